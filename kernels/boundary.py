@@ -1,0 +1,91 @@
+"""Exponential boundary repulsion on beads, summed over the walls of a sphere, cylinder or box.
+
+Per wall, with d the distance from the bead to the wall (positive inside) and n the inward normal:
+
+    U(d) = ε exp(−(d − a0)/λ)                       d ≥ 0
+    U(d) = ε exp(a0/λ) (1 − d/λ)                    d < 0   (linear continuation: C¹, finite force)
+
+so a bead at or beyond a wall has a large but finite energy and force F = −U'(d) n. Summing the walls
+keeps the energy smooth at a cylinder's rims and a box's edges. Evaluated in float64 (exp(a0/λ) is
+about 1e16 for the paper's a0 = 100 nm, λ = 2.7 nm) and cast back to the run's precision.
+
+Geometry: shape 0 box [0, L]; 1 sphere of radius R centred at (R, R, R); 2 cylinder of radius R about
+the z axis through (R, R), 0 ≤ z ≤ H.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from .precision import overload_precisions
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def wall(d: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float64):
+    """Energy U(d) and the magnitude −U'(d) of the inward force for one wall."""
+    if d >= wp.float64(0.0):
+        u = eps * wp.exp(-(d - a0) / lam)
+        return u, u / lam
+    u0 = eps * wp.exp(a0 / lam)
+    return u0 * (wp.float64(1.0) - d / lam), u0 / lam
+
+
+@wp.func
+def boundary_energy_force(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64, eps: wp.float64,
+                          lam: wp.float64, a0: wp.float64):
+    """Total wall energy (pN·nm) and force (pN) on a bead at p (nm)."""
+    energy = wp.float64(0.0)
+    force = wp.vec3d(0.0, 0.0, 0.0)
+    if shape == 1:
+        c = wp.vec3d(radius, radius, radius)
+        r = p - c
+        dist = wp.length(r)
+        u, f = wall(radius - dist, eps, lam, a0)
+        energy += u
+        if dist > wp.float64(0.0):
+            force -= (f / dist) * r
+        return energy, force
+    # axis-aligned planes: z for the cylinder, all three for the box
+    first = 0
+    if shape == 2:
+        first = 2
+        rxy = wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0))
+        dist = wp.length(rxy)
+        u, f = wall(radius - dist, eps, lam, a0)
+        energy += u
+        if dist > wp.float64(0.0):
+            force -= (f / dist) * rxy
+    for axis in range(first, 3):
+        u_lo, f_lo = wall(p[axis], eps, lam, a0)
+        u_hi, f_hi = wall(extent[axis] - p[axis], eps, lam, a0)
+        energy += u_lo + u_hi
+        force[axis] = force[axis] + f_lo - f_hi
+    return energy, force
+
+
+@wp.kernel
+def boundary_forces(
+    x: wp.array(dtype=Any),
+    shape: wp.int32,
+    extent: wp.vec3d,
+    radius: wp.float64,
+    eps: wp.float64,
+    lam: wp.float64,
+    a0: wp.float64,
+    with_forces: wp.int32,
+    forces: wp.array(dtype=Any),
+    energy: wp.array(dtype=wp.float64),
+    slot: wp.int32,
+):
+    """One thread per bead. x, forces: (beads,) vec3; energy (terms,) float64 at ``slot``."""
+    i = wp.tid()
+    xi = x[i]
+    u, f = boundary_energy_force(wp.vec3d(xi), shape, extent, radius, eps, lam, a0)
+    wp.atomic_add(energy, slot, u)
+    if with_forces != 0:
+        wp.atomic_add(forces, i, type(xi)(f))
+
+
+overload_precisions(boundary_forces, lambda s, v: {"x": wp.array(dtype=v), "forces": wp.array(dtype=v)})

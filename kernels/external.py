@@ -1,0 +1,41 @@
+"""Constant external forces on beads (users' mechanical experiments).
+
+A constant force F on a bead at x is the potential U = −F·(x − x_ref), x_ref the bead's position when
+the force was applied, so U is the (negative) work done by the force; the minimizer needs U to judge
+its line search.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from .precision import overload_precisions
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def external_forces(
+    x: wp.array(dtype=Any),
+    bead: wp.array(dtype=wp.int32),
+    force: wp.array(dtype=Any),
+    reference: wp.array(dtype=Any),
+    with_forces: wp.int32,
+    forces: wp.array(dtype=Any),
+    energy: wp.array(dtype=wp.float64),
+    slot: wp.int32,
+):
+    """One thread per loaded bead; bead, force, reference: (loads,) index, pN and nm."""
+    i = wp.tid()
+    b = bead[i]
+    f = force[i]
+    wp.atomic_add(energy, slot, -wp.float64(wp.dot(f, x[b] - reference[i])))
+    if with_forces != 0:
+        wp.atomic_add(forces, b, f)
+
+
+overload_precisions(
+    external_forces,
+    lambda s, v: {"x": wp.array(dtype=v), "force": wp.array(dtype=v), "reference": wp.array(dtype=v),
+                  "forces": wp.array(dtype=v)},
+)

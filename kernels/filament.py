@@ -1,0 +1,94 @@
+"""Filament backbone: cylinder stretching and bending between consecutive cylinders.
+
+Cylinders run from bead0 (pointed-end side) to bead1 (barbed-end side); ``cyl_next[c]`` is the
+neighbouring cylinder toward the barbed end (−1 at the barbed end). Both constants are given for a full
+108 nm cylinder and scaled by 108 nm / l0 of the cylinder (MEDYAN's convention, LITERATURE 1.3), where
+l0 = 2.7 nm × monomers; bending uses l0 of the barbed-end-side cylinder of the pair.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from .precision import overload_precisions
+
+wp.set_module_options({"enable_backward": False})
+
+MONOMER_LENGTH = wp.constant(2.7)
+FULL_CYLINDER = wp.constant(108.0)
+
+
+@wp.func
+def stretching(x0: Any, x1: Any, k: Any, l0: Any):
+    """U = ½ k (|x1 − x0| − l0)²; returns (U, F1) with F1 = −∂U/∂x1 (pN) and F0 = −F1."""
+    d = x1 - x0
+    length = wp.length(d)
+    stretch = length - l0
+    energy = type(k)(0.5) * k * stretch * stretch
+    f1 = -(k * stretch / length) * d
+    return energy, f1
+
+
+@wp.func
+def bending(x0: Any, x1: Any, x2: Any, k: Any):
+    """U = k (1 − cos θ), θ the angle between a = x1 − x0 and b = x2 − x1.
+
+    Returns (U, F0, F2) with F_i = −∂U/∂x_i (pN); F1 = −F0 − F2.
+    """
+    a = x1 - x0
+    b = x2 - x1
+    la = wp.length(a)
+    lb = wp.length(b)
+    inv = type(k)(1.0) / (la * lb)
+    cos_t = wp.dot(a, b) * inv
+    dcos_da = b * inv - a * (cos_t / (la * la))
+    dcos_db = a * inv - b * (cos_t / (lb * lb))
+    energy = k * (type(k)(1.0) - cos_t)
+    return energy, -k * dcos_da, k * dcos_db
+
+
+@wp.kernel
+def filament_forces(
+    x: wp.array(dtype=Any),
+    cyl_bead0: wp.array(dtype=wp.int32),
+    cyl_bead1: wp.array(dtype=wp.int32),
+    cyl_monomers: wp.array(dtype=wp.int32),
+    cyl_next: wp.array(dtype=wp.int32),
+    k_stretch: Any,
+    k_bend: Any,
+    with_forces: wp.int32,
+    forces: wp.array(dtype=Any),
+    energy: wp.array(dtype=wp.float64),
+    stretch_slot: wp.int32,
+    bend_slot: wp.int32,
+):
+    """One thread per cylinder: its stretching, and its bending with the next cylinder if any.
+
+    x, forces: (beads,) vec3 nm / pN; energy: (terms,) float64 pN·nm, accumulated at the two slots.
+    """
+    c = wp.tid()
+    i0 = cyl_bead0[c]
+    i1 = cyl_bead1[c]
+    l0 = type(k_stretch)(MONOMER_LENGTH) * type(k_stretch)(cyl_monomers[c])
+    scale = type(k_stretch)(FULL_CYLINDER) / l0
+    e_s, f1 = stretching(x[i0], x[i1], k_stretch * scale, l0)
+    wp.atomic_add(energy, stretch_slot, wp.float64(e_s))
+    if with_forces != 0:
+        wp.atomic_add(forces, i0, -f1)
+        wp.atomic_add(forces, i1, f1)
+    n = cyl_next[c]
+    if n >= 0:
+        i2 = cyl_bead1[n]
+        l0n = type(k_stretch)(MONOMER_LENGTH) * type(k_stretch)(cyl_monomers[n])
+        e_b, g0, g2 = bending(x[i0], x[i1], x[i2], k_bend * type(k_stretch)(FULL_CYLINDER) / l0n)
+        wp.atomic_add(energy, bend_slot, wp.float64(e_b))
+        if with_forces != 0:
+            wp.atomic_add(forces, i0, g0)
+            wp.atomic_add(forces, i1, -g0 - g2)
+            wp.atomic_add(forces, i2, g2)
+
+
+overload_precisions(
+    filament_forces,
+    lambda s, v: {"x": wp.array(dtype=v), "k_stretch": s, "k_bend": s, "forces": wp.array(dtype=v)},
+)

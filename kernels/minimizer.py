@@ -1,0 +1,67 @@
+"""Vector operations of the Polak–Ribière conjugate-gradient minimizer, fused so that one iteration
+needs few launches and one small host read.
+
+All reductions go into one float64 ``stats`` buffer whose layout the caller owns (offsets passed in):
+the host copies that buffer once per line-search trial and nothing else.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from .precision import overload_precisions
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def finish_forces(
+    forces: wp.array(dtype=Any),
+    free: wp.array(dtype=Any),
+    forces_old: wp.array(dtype=Any),
+    direction: wp.array(dtype=Any),
+    stats: wp.array(dtype=wp.float64),
+    offset: wp.int32,
+):
+    """Zero the forces on pinned beads (free = 0) and reduce, over beads:
+    stats[offset] = max |f|, +1: Σ f·f, +2: Σ f·f_old, +3: Σ f·p (pN, pN²)."""
+    i = wp.tid()
+    f = forces[i] * free[i]
+    forces[i] = f
+    ff = wp.float64(wp.dot(f, f))
+    wp.atomic_max(stats, offset, wp.sqrt(ff))
+    wp.atomic_add(stats, offset + 1, ff)
+    wp.atomic_add(stats, offset + 2, wp.float64(wp.dot(f, forces_old[i])))
+    wp.atomic_add(stats, offset + 3, wp.float64(wp.dot(f, direction[i])))
+
+
+@wp.kernel
+def update_direction(forces: wp.array(dtype=Any), beta: Any, direction: wp.array(dtype=Any),
+                     stats: wp.array(dtype=wp.float64), offset: wp.int32):
+    """p ← f + β p; stats[offset] = max |p| (pN)."""
+    i = wp.tid()
+    p = forces[i] + beta * direction[i]
+    direction[i] = p
+    wp.atomic_max(stats, offset, wp.float64(wp.length(p)))
+
+
+@wp.kernel
+def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), stats: wp.array(dtype=wp.float64),
+                    offset: wp.int32, max_step: wp.float64, max_displacement: wp.float64, factor: wp.float64,
+                    x_trial: wp.array(dtype=Any)):
+    """x_trial = x + λ p with λ = factor · min(max_step, max_displacement / max|p|) (nm/pN)."""
+    i = wp.tid()
+    lam = factor * wp.min(max_step, max_displacement / wp.max(stats[offset], wp.float64(1.0e-300)))
+    xi = x[i]
+    x_trial[i] = xi + type(xi[0])(lam) * direction[i]
+
+
+overload_precisions(
+    finish_forces,
+    lambda s, v: {"forces": wp.array(dtype=v), "free": wp.array(dtype=s), "forces_old": wp.array(dtype=v),
+                  "direction": wp.array(dtype=v)},
+)
+overload_precisions(update_direction, lambda s, v: {"forces": wp.array(dtype=v), "beta": s,
+                                                    "direction": wp.array(dtype=v)})
+overload_precisions(trial_positions, lambda s, v: {"x": wp.array(dtype=v), "direction": wp.array(dtype=v),
+                                                   "x_trial": wp.array(dtype=v)})

@@ -1,0 +1,255 @@
+"""Cylinder–cylinder volume exclusion: U = k ∬ dl_i dl_j / (r² + δ²)² over arc length, in closed form.
+
+Cylinder i is x(s) = x1 + s u, cylinder j is y(t) = y1 + t v (s, t ∈ [0, 1]); r = w + s u − t v with
+w = x1 − y1, and q = |r|² + δ². Arc length gives U = k |u| |v| I with I = ∬ ds dt / q².
+
+Closed form (derived for warpmedyan, see docs/mechanics.md). Let n = u × v, h the distance between the
+two infinite lines (h² = (w·n)²/|n|²) and α0, β0 the coordinates of the in-plane part of w,
+w − h n̂ = α0 u − β0 v, i.e. α0 = n·(w × v)/|n|², β0 = n·(w × u)/|n|². The fields α = s + α0,
+β = t + β0 satisfy ∂_s(α/q) + ∂_t(β/q) = 2(h² + δ²)/q², so by Green's theorem
+
+    I = [(1 + α0) L(x2) − α0 L(x1) + (1 + β0) M(y2) − β0 M(y1)] / (2 (h² + δ²)),
+
+where L(p) = ∫ dt / (|p − y(t)|² + δ²) and M(p) = ∫ ds / (|p − x(s)|² + δ²) are the endpoint-to-segment
+integrals g(A, B, C) = ∫₀¹ dλ / (Aλ² + 2Bλ + C) = atan2(R, C + B) / R, R = √(AC − B²).
+
+The regularization δ > 0 (default 0.1 nm) keeps touching, crossing and coincident pairs finite and
+removes the coplanar 0/0 (h → 0). The remaining singularity is parallel cylinders (|n| → 0), where α0
+and β0 grow like 1/sin θ and cancel; below sin²θ = PARALLEL_SIN2 the exact formula for parallel
+segments is used instead, ∬ dξ dη / (D² + (ξ − η)²)² = Σ ±Φ(ξ − η) over the four corners with
+Φ(z) = z atan(z/D) / (2 D³).
+
+Forces are the exact gradient of the same energy (reverse-mode by hand through the formula), computed
+in float64 whatever the run's precision and cast back.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from .precision import overload_precisions
+
+wp.set_module_options({"enable_backward": False})
+
+PARALLEL_SIN2 = wp.constant(wp.float64(1.0e-14))
+"""sin²θ below which a pair is treated as parallel (float64 cancellation ~1e-16/sin θ above it)."""
+
+
+@wp.func
+def segment_integral(A: wp.float64, B: wp.float64, C: wp.float64):
+    """g = ∫₀¹ dλ / (Aλ² + 2Bλ + C) and its partials (g, ∂g/∂A, ∂g/∂B, ∂g/∂C); needs AC > B², A > 0."""
+    R = wp.sqrt(A * C - B * B)
+    phi = wp.atan2(R, C + B)
+    g = phi / R
+    P = C * (A + wp.float64(2.0) * B + C)
+    kappa = (C + B) / (P * R) - phi / (R * R)
+    gA = kappa * C / (wp.float64(2.0) * R)
+    gB = -kappa * B / R - wp.float64(1.0) / P
+    gC = kappa * A / (wp.float64(2.0) * R) - wp.float64(1.0) / P
+    return g, gA, gB, gC
+
+
+@wp.func
+def corner(z: wp.float64, D: wp.float64):
+    """Φ(z) = z atan(z/D) / (2 D³) and its partials ∂Φ/∂z, ∂Φ/∂D."""
+    at = wp.atan(z / D)
+    D3 = D * D * D
+    phi = z * at / (wp.float64(2.0) * D3)
+    dz = at / (wp.float64(2.0) * D3) + z / (wp.float64(2.0) * D * D * (D * D + z * z))
+    dD = -z * z / (wp.float64(2.0) * D3 * (D * D + z * z)) - wp.float64(3.0) * phi / D
+    return phi, dz, dD
+
+
+@wp.func
+def parallel_pair(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d, k: wp.float64, delta2: wp.float64):
+    """Parallel segments: U = k ∬ dξ dη / (D² + (ξ − η)²)² along x's axis, D² the mean squared
+    distance of y's ends from x's line plus δ². Returns (U, ∂U/∂u, ∂U/∂v, ∂U/∂w)."""
+    a = wp.dot(u, u)
+    b = wp.dot(v, v)
+    c = wp.dot(w, w)
+    d = wp.dot(u, v)
+    e = wp.dot(u, w)
+    f = wp.dot(v, w)
+    la = wp.sqrt(a)
+    eta1 = -e / la
+    eta2 = (d - e) / la
+    p1 = c - e * e / a
+    p2 = (c - wp.float64(2.0) * f + b) - (d - e) * (d - e) / a
+    D = wp.sqrt(wp.float64(0.5) * (p1 + p2) + delta2)
+    sign = wp.float64(1.0)
+    if d < wp.float64(0.0):
+        sign = wp.float64(-1.0)
+    ph1, z1, D1 = corner(la - eta1, D)
+    ph2, z2, D2 = corner(-eta1, D)
+    ph3, z3, D3 = corner(la - eta2, D)
+    ph4, z4, D4 = corner(-eta2, D)
+    energy = k * sign * (ph1 - ph2 - ph3 + ph4)
+    ks = k * sign
+    # reverse mode: bars of la, eta1, eta2, D
+    la_b = ks * (z1 - z3)
+    eta1_b = ks * (-z1 + z2)
+    eta2_b = ks * (z3 - z4)
+    D_b = ks * (D1 - D2 - D3 + D4)
+    s_b = D_b / (wp.float64(2.0) * D) * wp.float64(0.5)  # bar of p1 and of p2
+    a_b = la_b / (wp.float64(2.0) * la)
+    # eta1 = -e/la, eta2 = (d - e)/la
+    e_b = -eta1_b / la - eta2_b / la
+    d_b = eta2_b / la
+    la_b2 = (eta1_b * e - eta2_b * (d - e)) / (la * la)
+    a_b += la_b2 / (wp.float64(2.0) * la)
+    # p1 = c - e²/a, p2 = c - 2f + b - (d - e)²/a
+    c_b = s_b + s_b
+    e_b += s_b * (-wp.float64(2.0) * e / a) + s_b * (wp.float64(2.0) * (d - e) / a)
+    d_b += s_b * (-wp.float64(2.0) * (d - e) / a)
+    a_b += s_b * (e * e + (d - e) * (d - e)) / (a * a)
+    b_b = s_b
+    f_b = -wp.float64(2.0) * s_b
+    gu = wp.float64(2.0) * a_b * u + d_b * v + e_b * w
+    gv = wp.float64(2.0) * b_b * v + d_b * u + f_b * w
+    gw = wp.float64(2.0) * c_b * w + e_b * u + f_b * v
+    return energy, gu, gv, gw
+
+
+@wp.func
+def exclusion_pair(x1: wp.vec3d, x2: wp.vec3d, y1: wp.vec3d, y2: wp.vec3d, k: wp.float64, delta: wp.float64):
+    """U = k ∬ dl_i dl_j / (r² + δ²)² for cylinders x1→x2 and y1→y2 (nm; k in pN·nm³).
+
+    Returns (U, F_x1, F_x2, F_y1, F_y2), forces in pN.
+    """
+    u = x2 - x1
+    v = y2 - y1
+    w = x1 - y1
+    delta2 = delta * delta
+    a = wp.dot(u, u)
+    b = wp.dot(v, v)
+    c = wp.dot(w, w)
+    d = wp.dot(u, v)
+    e = wp.dot(u, w)
+    f = wp.dot(v, w)
+    n = wp.cross(u, v)
+    n2 = wp.dot(n, n)
+    gu = wp.vec3d(0.0, 0.0, 0.0)
+    gv = wp.vec3d(0.0, 0.0, 0.0)
+    gw = wp.vec3d(0.0, 0.0, 0.0)
+    energy = wp.float64(0.0)
+    if n2 <= PARALLEL_SIN2 * a * b:
+        energy, gu, gv, gw = parallel_pair(u, v, w, k, delta2)
+    else:
+        wxv = wp.cross(w, v)
+        wxu = wp.cross(w, u)
+        T = wp.dot(w, n)
+        num_a = wp.dot(n, wxv)
+        num_b = wp.dot(n, wxu)
+        alpha0 = num_a / n2
+        beta0 = num_b / n2
+        h2 = T * T / n2
+        den = wp.float64(2.0) * (h2 + delta2)
+        L1, L1A, L1B, L1C = segment_integral(b, -f, c + delta2)
+        L2, L2A, L2B, L2C = segment_integral(b, -(f + d), a + wp.float64(2.0) * e + c + delta2)
+        M1, M1A, M1B, M1C = segment_integral(a, e, c + delta2)
+        M2, M2A, M2B, M2C = segment_integral(a, e - d, b - wp.float64(2.0) * f + c + delta2)
+        S = (wp.float64(1.0) + alpha0) * L2 - alpha0 * L1 + (wp.float64(1.0) + beta0) * M2 - beta0 * M1
+        integral = S / den
+        lij = wp.sqrt(a * b)
+        energy = k * lij * integral
+        # reverse mode
+        I_b = k * lij
+        lij_b = k * integral
+        S_b = I_b / den
+        den_b = -I_b * S / (den * den)
+        h2_b = wp.float64(2.0) * den_b
+        T_b = h2_b * wp.float64(2.0) * T / n2
+        n2_b = -h2_b * h2 / n2
+        alpha0_b = S_b * (L2 - L1)
+        beta0_b = S_b * (M2 - M1)
+        L2_b = S_b * (wp.float64(1.0) + alpha0)
+        L1_b = -S_b * alpha0
+        M2_b = S_b * (wp.float64(1.0) + beta0)
+        M1_b = -S_b * beta0
+        num_a_b = alpha0_b / n2
+        num_b_b = beta0_b / n2
+        n2_b += -(alpha0_b * alpha0 + beta0_b * beta0) / n2
+        a_b = lij_b * b / (wp.float64(2.0) * lij)
+        b_b = lij_b * a / (wp.float64(2.0) * lij)
+        c_b = wp.float64(0.0)
+        d_b = wp.float64(0.0)
+        e_b = wp.float64(0.0)
+        f_b = wp.float64(0.0)
+        # L1 = g(b, -f, c + δ²)
+        b_b += L1_b * L1A
+        f_b -= L1_b * L1B
+        c_b += L1_b * L1C
+        # L2 = g(b, -(f + d), a + 2e + c + δ²)
+        b_b += L2_b * L2A
+        f_b -= L2_b * L2B
+        d_b -= L2_b * L2B
+        a_b += L2_b * L2C
+        e_b += wp.float64(2.0) * L2_b * L2C
+        c_b += L2_b * L2C
+        # M1 = g(a, e, c + δ²)
+        a_b += M1_b * M1A
+        e_b += M1_b * M1B
+        c_b += M1_b * M1C
+        # M2 = g(a, e - d, b - 2f + c + δ²)
+        a_b += M2_b * M2A
+        e_b += M2_b * M2B
+        d_b -= M2_b * M2B
+        b_b += M2_b * M2C
+        f_b -= wp.float64(2.0) * M2_b * M2C
+        c_b += M2_b * M2C
+        # vector quantities: n2 = n·n, T = w·n, num_a = n·(w×v), num_b = n·(w×u)
+        n_b = wp.float64(2.0) * n2_b * n + T_b * w + num_a_b * wxv + num_b_b * wxu
+        gw = T_b * n + num_a_b * wp.cross(v, n) + num_b_b * wp.cross(u, n)
+        gv = num_a_b * wp.cross(n, w)
+        gu = num_b_b * wp.cross(n, w)
+        # n = u × v
+        gu += wp.cross(v, n_b)
+        gv += wp.cross(n_b, u)
+        # dot products a..f
+        gu += wp.float64(2.0) * a_b * u + d_b * v + e_b * w
+        gv += wp.float64(2.0) * b_b * v + d_b * u + f_b * w
+        gw += wp.float64(2.0) * c_b * w + e_b * u + f_b * v
+    # u = x2 − x1, v = y2 − y1, w = x1 − y1; F = −∂U/∂x
+    return energy, gu - gw, -gu, gv + gw, -gv
+
+
+@wp.kernel
+def exclusion_forces(
+    x: wp.array(dtype=Any),
+    cyl_bead0: wp.array(dtype=wp.int32),
+    cyl_bead1: wp.array(dtype=wp.int32),
+    pairs: wp.array2d(dtype=wp.int32),
+    k: wp.float64,
+    delta: wp.float64,
+    cutoff: wp.float64,
+    with_forces: wp.int32,
+    forces: wp.array(dtype=Any),
+    energy: wp.array(dtype=wp.float64),
+    slot: wp.int32,
+):
+    """One thread per candidate pair (pairs: (capacity, 2) cylinder indices; launched over the count).
+
+    A pair contributes only while its midpoints are closer than ``cutoff`` (nm), so the energy does not
+    depend on when the candidate list was built.
+    """
+    t = wp.tid()
+    ci = pairs[t, 0]
+    cj = pairs[t, 1]
+    x1 = wp.vec3d(x[cyl_bead0[ci]])
+    x2 = wp.vec3d(x[cyl_bead1[ci]])
+    y1 = wp.vec3d(x[cyl_bead0[cj]])
+    y2 = wp.vec3d(x[cyl_bead1[cj]])
+    mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
+    if wp.dot(mid, mid) >= cutoff * cutoff:
+        return
+    u, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
+    wp.atomic_add(energy, slot, u)
+    if with_forces != 0:
+        xv = x[0]
+        wp.atomic_add(forces, cyl_bead0[ci], type(xv)(f1))
+        wp.atomic_add(forces, cyl_bead1[ci], type(xv)(f2))
+        wp.atomic_add(forces, cyl_bead0[cj], type(xv)(g1))
+        wp.atomic_add(forces, cyl_bead1[cj], type(xv)(g2))
+
+
+overload_precisions(exclusion_forces, lambda s, v: {"x": wp.array(dtype=v), "forces": wp.array(dtype=v)})

@@ -1,0 +1,241 @@
+"""The force field a scene needs, and the conjugate-gradient minimizer that relaxes it.
+
+Energies (pN·nm), per term:
+
+- ``stretching``  ½ K (108/l0) (l − l0)² per cylinder                       (kernels/filament.py)
+- ``bending``     K (108/l0') (1 − cos θ) per consecutive pair              (kernels/filament.py)
+- ``volume_exclusion``  k ∬ dl_i dl_j / (r² + δ²)² per cylinder pair        (kernels/volume_exclusion.py)
+- ``linkers``, ``motors``  ½ k (|P − Q| − r0)²                              (kernels/springs.py)
+- ``boundary``    ε exp(−(d − a0)/λ) per bead and wall                      (kernels/boundary.py)
+- ``external``    −F·(x − x_ref) per loaded bead                            (kernels/external.py)
+
+Only the terms present in the scene are built and launched. The minimizer is Polak–Ribière conjugate
+gradient with a backtracking (Armijo) line search whose step λ is capped so that no bead moves more
+than ``max_displacement`` nm; it converges when the largest force on a free bead is below
+``force_tolerance`` pN. One small float64 buffer holds every reduction and is the only host read per
+line-search trial.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .kernels import boundary as kb
+from .kernels import external as ke
+from .kernels import filament as kf
+from .kernels import minimizer as km
+from .kernels import springs as ks
+from .kernels import volume_exclusion as kv
+from .neighbors import CandidatePairs
+from .scene import MinimizerSettings, Scene
+from .state import State
+
+__all__ = ["ForceField", "MinimizeResult", "MinimizationError", "TERMS"]
+
+TERMS = ("stretching", "bending", "volume_exclusion", "linkers", "motors", "boundary", "external")
+
+
+class MinimizationError(RuntimeError):
+    """The energy or a force became NaN or infinite."""
+
+
+@dataclass
+class MinimizeResult:
+    """Outcome of one minimization: converged, iterations, final max force (pN), energies (pN·nm)."""
+
+    converged: bool
+    iterations: int
+    max_force: float
+    energy_before: dict[str, float]
+    energy: dict[str, float]
+    reason: str = ""
+    neighbor_rebuilds: int = 0
+    energy_trace: list[float] = field(default_factory=list)
+
+
+class ForceField:
+    """The energy terms present in a scene, evaluated over a :class:`State`.
+
+    Stats buffer layout (float64): [0] max |p|, [1 : 1 + terms] energy per term, then max |f|, Σ f·f,
+    Σ f·f_old, Σ f·p.
+    """
+
+    def __init__(self, scene: Scene, state: State):
+        self.scene = scene
+        self.state = state
+        mech = scene.mechanics
+        cyl = state.cylinders.count
+        present = {
+            "stretching": cyl > 0,
+            "bending": bool(np.any(state.cylinders.host("next") >= 0)) if cyl else False,
+            "volume_exclusion": mech.volume_k > 0.0 and cyl > 1,
+            "linkers": state.linkers.count > 0,
+            "motors": state.motors.count > 0,
+            "boundary": state.beads.count > 0,
+            "external": state.loads.count > 0,
+        }
+        self.terms = tuple(t for t in TERMS if present[t])
+        self.slot = {t: 1 + i for i, t in enumerate(TERMS)}
+        self.stat = 1 + len(TERMS)  # offset of max|f|, Σf·f, Σf·f_old, Σf·p
+        self.stats = wp.zeros(self.stat + 4, dtype=wp.float64, device=state.device)
+        self.pairs = CandidatePairs(state.device, mech.volume_cutoff) if "volume_exclusion" in self.terms else None
+        self.neighbor_rebuilds = 0
+        s = state.scalar
+        self._k_stretch = s(mech.stretching_k)
+        self._k_bend = s(mech.bending_k)
+        b = scene.boundary
+        self._boundary = [int(b.shape_code), wp.vec3d(*b.extent), wp.float64(b.radius), wp.float64(b.repulsion),
+                          wp.float64(b.screening_length), wp.float64(b.shift)]
+
+    # ----------------------------------------------------------------------------------------------
+    def refresh_neighbors(self, x: wp.array) -> None:
+        """Rebuild the volume-exclusion candidate list at positions ``x``."""
+        if self.pairs is not None:
+            self.pairs.build(x, self.state.cylinders)
+            self.neighbor_rebuilds += 1
+
+    def launch(self, x: wp.array, forces: wp.array, with_forces: bool) -> None:
+        """Accumulate every present term's energy into the stats buffer and, if asked, its forces
+        into ``forces`` (which must be zeroed by the caller)."""
+        st, dev, wf = self.state, self.state.device, int(with_forces)
+        cyl = st.cylinders
+        e = self.stats
+        if "stretching" in self.terms:
+            wp.launch(kf.filament_forces, cyl.count,
+                      [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, self._k_stretch, self._k_bend, wf],
+                      [forces, e, self.slot["stretching"], self.slot["bending"]], device=dev)
+        if self.pairs is not None and self.pairs.count:
+            mech = self.scene.mechanics
+            wp.launch(kv.exclusion_forces, self.pairs.count,
+                      [x, cyl.bead0, cyl.bead1, self.pairs.pairs, wp.float64(mech.volume_k),
+                       wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wf],
+                      [forces, e, self.slot["volume_exclusion"]], device=dev)
+        for term, group in (("linkers", st.linkers), ("motors", st.motors)):
+            if term in self.terms:
+                wp.launch(ks.spring_forces, group.count,
+                          [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
+                           group.rest_length, wf], [forces, e, self.slot[term]], device=dev)
+        if "boundary" in self.terms:
+            wp.launch(kb.boundary_forces, st.beads.count, [x, *self._boundary, wf], [forces, e, self.slot["boundary"]],
+                      device=dev)
+        if "external" in self.terms:
+            ld = st.loads
+            wp.launch(ke.external_forces, ld.count, [x, ld.bead, ld.force, ld.reference, wf],
+                      [forces, e, self.slot["external"]], device=dev)
+
+    def energies(self, stats: np.ndarray) -> dict[str, float]:
+        """Energy per present term plus "total" (pN·nm) from a host copy of the stats buffer."""
+        out = {t: float(stats[self.slot[t]]) for t in self.terms}
+        out["total"] = float(sum(out.values()))
+        return out
+
+    def evaluate(self, with_forces: bool = True) -> tuple[dict[str, float], np.ndarray | None]:
+        """Energy per term and the (beads, 3) forces at the state's current positions (pinned beads
+        included, unmasked)."""
+        st = self.state
+        self.refresh_neighbors(st.beads.x)
+        forces = wp.zeros(st.beads.capacity, dtype=st.vec3, device=st.device)
+        self.stats.zero_()
+        self.launch(st.beads.x, forces, with_forces)
+        energy = self.energies(self.stats.numpy())
+        return energy, (forces.numpy()[: st.beads.count].astype(np.float64) if with_forces else None)
+
+    # ----------------------------------------------------------------------------------------------
+    def minimize(self, settings: MinimizerSettings, trace: bool = False) -> MinimizeResult:
+        """Relax the state's bead positions in place; see the module docstring for the method."""
+        st = self.state
+        n, dev, s = st.beads.count, st.device, st.scalar
+        x = st.beads.x
+        x_trial = wp.zeros_like(x)
+        f = wp.zeros_like(x)
+        f_trial = wp.zeros_like(x)
+        p = wp.zeros_like(x)
+        free = st.beads.free
+        stats, off = self.stats, self.stat
+        rest = stats[1:]
+
+        def evaluate_at(positions, out):
+            rest.zero_()
+            out.zero_()
+            self.launch(positions, out, True)
+            wp.launch(km.finish_forces, n, [out, free, f, p], [stats, off], device=dev)
+            host = stats.numpy()
+            energy = self.energies(host)
+            if not (math.isfinite(energy["total"]) and math.isfinite(host[off + 1])):
+                bad = [t for t in self.terms if not math.isfinite(energy[t])] or ["forces"]
+                raise MinimizationError(
+                    f"the {', '.join(bad)} became NaN or infinite during minimization; look for coincident "
+                    "beads, zero-length cylinders or constants far outside their usual range"
+                )
+            return host, energy
+
+        self.refresh_neighbors(x)
+        host, energy = evaluate_at(x, f)
+        before = dict(energy)
+        E, max_f, ff, fp = energy["total"], host[off], host[off + 1], host[off + 1]
+        energy_trace = [E] if trace else []
+        rebuilds_at_start = self.neighbor_rebuilds
+        stats[:1].zero_()
+        wp.launch(km.update_direction, n, [f, s(0.0)], [p, stats, 0], device=dev)
+        steepest = True
+        iterations = 0
+        converged = max_f < settings.force_tolerance
+        reason = "converged" if converged else ""
+        while not converged and iterations < settings.max_iterations:
+            if self.pairs is not None and self.pairs.stale_after(settings.max_displacement):
+                self.refresh_neighbors(x)
+            factor, accepted = 1.0, False
+            while True:
+                wp.launch(km.trial_positions, n,
+                          [x, p, stats, 0, wp.float64(settings.max_step), wp.float64(settings.max_displacement),
+                           wp.float64(factor)], [x_trial], device=dev)
+                host, trial = evaluate_at(x_trial, f_trial)
+                lam = factor * min(settings.max_step, settings.max_displacement / max(host[0], 1e-300))
+                if trial["total"] <= E - settings.armijo * lam * fp:
+                    accepted = True
+                    break
+                factor *= settings.backtrack
+                if lam * settings.backtrack < settings.min_step:
+                    break
+            if not accepted:
+                if steepest:
+                    reason = "line search found no lower energy along the force"
+                    break
+                stats[:1].zero_()
+                wp.launch(km.update_direction, n, [f, s(0.0)], [p, stats, 0], device=dev)
+                fp, steepest = ff, True
+                continue
+            iterations += 1
+            if self.pairs is not None:
+                self.pairs.moved_since_build += lam * host[0]
+            x, x_trial = x_trial, x
+            f, f_trial = f_trial, f
+            E, energy = trial["total"], trial
+            if trace:
+                energy_trace.append(E)
+            max_f, ff_new, f_dot_old, f_dot_p = host[off], host[off + 1], host[off + 2], host[off + 3]
+            if max_f < settings.force_tolerance:
+                converged, reason = True, "converged"
+                break
+            beta = max(0.0, (ff_new - f_dot_old) / ff) if ff > 0.0 else 0.0
+            fp = ff_new + beta * f_dot_p
+            if fp <= 0.0:
+                beta, fp = 0.0, ff_new
+            ff, steepest = ff_new, beta == 0.0
+            stats[:1].zero_()
+            wp.launch(km.update_direction, n, [f, s(beta)], [p, stats, 0], device=dev)
+        if x is not st.beads.x:
+            wp.copy(st.beads.x, x)
+        if not converged:
+            reason = reason or f"reached max_iterations = {settings.max_iterations}"
+            warnings.warn(
+                f"minimization did not converge: {reason}; max force {max_f:.4g} pN > tolerance "
+                f"{settings.force_tolerance:g} pN", RuntimeWarning, stacklevel=2,
+            )
+        return MinimizeResult(converged, iterations, float(max_f), before, energy, reason,
+                              self.neighbor_rebuilds - rebuilds_at_start, energy_trace)

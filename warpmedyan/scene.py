@@ -1,0 +1,498 @@
+"""Scenes: what a simulation contains, read once from TOML (or a dict) and validated into typed objects.
+
+Units throughout: nm, s, pN, µM. Every key is documented in ``docs/scene.md``. A scene that cannot be
+simulated raises :class:`SceneError` whose message names the offending key and the fix; nothing else
+in warpmedyan validates user input again.
+
+Geometry convention: every boundary's bounding box spans ``[0, extent]`` on each axis. A sphere is
+centred at ``(R, R, R)``; a cylinder (the paper's thin disk) has its axis along z through ``(R, R)``
+and spans ``0 <= z <= height``; a box spans ``[0, Lx] x [0, Ly] x [0, Lz]``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Boundary",
+    "Filament",
+    "Linker",
+    "Mechanics",
+    "MinimizerSettings",
+    "Motor",
+    "RandomFilaments",
+    "Scene",
+    "SceneError",
+    "MONOMER_LENGTH_NM",
+    "MAX_MONOMERS_PER_CYLINDER",
+]
+
+MONOMER_LENGTH_NM = 2.7
+"""Length added to a cylinder by one actin monomer (nm)."""
+MAX_MONOMERS_PER_CYLINDER = 40
+"""A full cylinder: 40 monomers = 108 nm."""
+
+_REQUIRED = object()
+
+
+class SceneError(ValueError):
+    """A scene that cannot be simulated. The message names the key and says how to fix it."""
+
+
+class _Table:
+    """Reads one TOML table, checking each key's type and range; unknown keys are errors."""
+
+    def __init__(self, data: Any, path: str):
+        if not isinstance(data, dict):
+            raise SceneError(f"'{path}' must be a table (got {type(data).__name__}); write it as [{path}]")
+        self.data = dict(data)
+        self.path = path
+        self.seen: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def _get(self, name: str, default: Any) -> Any:
+        self.seen.add(name)
+        if name in self.data:
+            return self.data[name]
+        if default is _REQUIRED:
+            raise SceneError(f"missing key '{self.key(name)}'; add it (see docs/scene.md)")
+        return default
+
+    def number(self, name: str, default: Any = _REQUIRED, *, positive: bool = True, minimum: float | None = None,
+               maximum: float | None = None) -> float:
+        value = self._get(name, default)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(f"'{self.key(name)}' must be a number (got {value!r})")
+        value = float(value)
+        if not math.isfinite(value):
+            raise SceneError(f"'{self.key(name)}' must be finite (got {value!r})")
+        if positive and value <= 0.0:
+            raise SceneError(f"'{self.key(name)}' must be positive (got {value!r}); give a value > 0")
+        if minimum is not None and value < minimum:
+            raise SceneError(f"'{self.key(name)}' must be >= {minimum} (got {value!r})")
+        if maximum is not None and value > maximum:
+            raise SceneError(f"'{self.key(name)}' must be <= {maximum} (got {value!r})")
+        return value
+
+    def integer(self, name: str, default: Any = _REQUIRED, *, minimum: int | None = None,
+                maximum: int | None = None) -> int:
+        value = self._get(name, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(f"'{self.key(name)}' must be an integer (got {value!r})")
+        if minimum is not None and value < minimum:
+            raise SceneError(f"'{self.key(name)}' must be >= {minimum} (got {value!r})")
+        if maximum is not None and value > maximum:
+            raise SceneError(f"'{self.key(name)}' must be <= {maximum} (got {value!r})")
+        return value
+
+    def string(self, name: str, choices: tuple[str, ...], default: Any = _REQUIRED) -> str:
+        value = self._get(name, default)
+        if value not in choices:
+            raise SceneError(f"'{self.key(name)}' must be one of {', '.join(map(repr, choices))} (got {value!r})")
+        return value
+
+    def numbers(self, name: str, length: int | None, default: Any = _REQUIRED, *, positive: bool = False) -> tuple:
+        value = self._get(name, default)
+        if value is None:
+            return None
+        if not isinstance(value, (list, tuple)) or (length is not None and len(value) != length):
+            want = f"a list of {length} numbers" if length else "a list of numbers"
+            raise SceneError(f"'{self.key(name)}' must be {want} (got {value!r})")
+        sub = _Table({str(i): v for i, v in enumerate(value)}, self.key(name))
+        return tuple(sub.number(str(i), positive=positive) for i in range(len(value)))
+
+    def table(self, name: str) -> _Table:
+        return _Table(self._get(name, {}), self.key(name))
+
+    def tables(self, name: str) -> list[_Table]:
+        value = self._get(name, [])
+        if not isinstance(value, list):
+            raise SceneError(f"'{self.key(name)}' must be an array of tables; write each as [[{self.key(name)}]]")
+        return [_Table(v, f"{self.key(name)}[{i}]") for i, v in enumerate(value)]
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.data) - self.seen)
+        if unknown:
+            allowed = ", ".join(sorted(self.seen)) or "none"
+            raise SceneError(
+                f"unknown key '{self.key(unknown[0])}'; remove it or use one of: {allowed} (see docs/scene.md)"
+            )
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """The confining boundary and its exponential repulsion ε·exp(−(d − a0)/λ).
+
+    shape: "box" (size = edge lengths), "sphere" (radius) or "cylinder" (radius, height; alias "disk").
+    repulsion ε (pN·nm), screening_length λ (nm), shift a0 (nm): the barrier sits a0 inside the wall.
+    """
+
+    shape: str
+    size: tuple[float, float, float]
+    radius: float
+    height: float
+    repulsion: float
+    screening_length: float
+    shift: float
+
+    @property
+    def extent(self) -> np.ndarray:
+        """Edge lengths of the bounding box (nm), shape (3,)."""
+        if self.shape == "box":
+            return np.array(self.size, dtype=float)
+        if self.shape == "sphere":
+            return np.full(3, 2.0 * self.radius)
+        return np.array([2.0 * self.radius, 2.0 * self.radius, self.height])
+
+    @property
+    def shape_code(self) -> int:
+        """Integer shape id used by the kernels: 0 box, 1 sphere, 2 cylinder."""
+        return {"box": 0, "sphere": 1, "cylinder": 2}[self.shape]
+
+    def wall_distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (nm) from each point to the nearest wall, positive inside; points (n, 3)."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        ext = self.extent
+        if self.shape == "box":
+            return np.minimum(p, ext - p).min(axis=1)
+        if self.shape == "sphere":
+            return self.radius - np.linalg.norm(p - self.radius, axis=1)
+        radial = self.radius - np.linalg.norm(p[:, :2] - self.radius, axis=1)
+        return np.minimum(radial, np.minimum(p[:, 2], self.height - p[:, 2]))
+
+    def random_point(self, rng: np.random.Generator, margin: float) -> np.ndarray:
+        """A uniform random point at least ``margin`` nm inside every wall."""
+        ext = self.extent
+        for _ in range(100000):
+            p = rng.uniform(0.0, ext)
+            if self.wall_distance(p)[0] >= margin:
+                return p
+        raise SceneError("boundary is too small for the requested filaments; enlarge it or shorten the filaments")
+
+    @property
+    def volume(self) -> float:
+        """Volume enclosed by the wall (nm³)."""
+        if self.shape == "box":
+            return float(np.prod(self.size))
+        if self.shape == "sphere":
+            return 4.0 / 3.0 * math.pi * self.radius**3
+        return math.pi * self.radius**2 * self.height
+
+
+@dataclass(frozen=True)
+class Mechanics:
+    """Mechanical constants (the paper's Table SI-1 by default); see docs/scene.md for conventions."""
+
+    stretching_k: float = 100.0  # pN/nm, for a full 108 nm cylinder; scaled by 108 nm / l0
+    bending_k: float = 672.0  # pN·nm, for a full cylinder; scaled by 108 nm / l0 of the barbed-side one
+    volume_k: float = 1.0e5 / 108.0**2  # pN·nm³, arc-length form U = k ∬ dl_i dl_j / r⁴ (1e5 / 108²)
+    volume_cutoff: float = 135.0  # nm, between cylinder midpoints; must exceed the longest cylinder
+    volume_regularization: float = 0.1  # nm, δ in 1/(r² + δ²)²
+    linker_k: float = 8.0  # pN/nm (α-actinin)
+    motor_k_per_head: float = 2.5  # pN/nm per bound head (NMII)
+    motor_duty_ratio: float = 0.1  # ρ: bound heads = ρ · heads at zero load (parallel cluster model)
+
+
+@dataclass(frozen=True)
+class MinimizerSettings:
+    """Polak–Ribière conjugate gradient with backtracking line search."""
+
+    force_tolerance: float = 1.0  # pN, converged when max |F_bead| < this
+    max_iterations: int = 10000
+    max_displacement: float = 1.0  # nm, cap on a bead's move per line-search step
+    max_step: float = 0.01  # nm/pN, cap on the step length λ (x += λ·p)
+    armijo: float = 0.4  # sufficient-decrease factor
+    backtrack: float = 0.5  # λ ← backtrack·λ on rejection
+    min_step: float = 1.0e-10  # nm/pN, the search gives up below this
+
+
+@dataclass(frozen=True)
+class Filament:
+    """An explicit filament: beads from the pointed end to the barbed end.
+
+    beads: (n, 3) nm; monomers: (n−1,) monomers per cylinder, each 1..40 (rest length 2.7 nm each);
+    pinned: indices of beads held fixed; forces: {bead index: constant external force (pN, 3)}.
+    """
+
+    beads: np.ndarray
+    monomers: np.ndarray
+    pinned: tuple[int, ...] = ()
+    forces: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RandomFilaments:
+    """``count`` straight filaments of ``monomers`` monomers, placed uniformly with random orientation
+    inside the shifted boundary (a0 from the wall); full 40-monomer cylinders from the pointed end and
+    the remainder in the barbed-end cylinder."""
+
+    count: int
+    monomers: int
+
+
+@dataclass(frozen=True)
+class Linker:
+    """A crosslinker between two filaments at fractional positions (0 pointed end, 1 barbed end).
+
+    stiffness in pN/nm; rest_length in nm (None: the distance between its ends when the state is built).
+    """
+
+    filaments: tuple[int, int]
+    positions: tuple[float, float]
+    stiffness: float
+    rest_length: float | None
+
+
+@dataclass(frozen=True)
+class Motor:
+    """A myosin minifilament: a linker with ``heads`` heads whose stiffness is k_head × bound heads."""
+
+    filaments: tuple[int, int]
+    positions: tuple[float, float]
+    heads: int
+    stiffness_per_head: float
+    rest_length: float | None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A validated scene. Build with :meth:`from_toml` or :meth:`from_dict`."""
+
+    boundary: Boundary
+    compartment_size: tuple[float, float, float]
+    mechanics: Mechanics
+    minimizer: MinimizerSettings
+    filaments: tuple[Filament, ...]
+    random_filaments: RandomFilaments | None
+    linkers: tuple[Linker, ...]
+    motors: tuple[Motor, ...]
+    source: str = ""
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Scene:
+        """Read and validate a TOML scene file."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as err:
+            raise SceneError(f"cannot read scene file '{path}': {err.strerror}") from None
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise SceneError(f"'{path}' is not valid TOML: {err}") from None
+        return cls.from_dict(data, source=text)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "") -> Scene:
+        """Validate a scene given as a Python dict with the TOML file's structure."""
+        root = _Table(data, "")
+        boundary = _read_boundary(root.table("boundary"))
+        comp = root.table("compartments")
+        default_size = (500.0, 500.0, 400.0) if boundary.shape == "cylinder" else (500.0, 500.0, 500.0)
+        compartment_size = comp.numbers("size", 3, default_size, positive=True)
+        comp.finish()
+        mechanics = _read_mechanics(root.table("mechanics"))
+        minimizer = _read_minimizer(root.table("minimizer"))
+        filaments = tuple(_read_filament(t, boundary) for t in root.tables("filaments"))
+        random_filaments = None
+        if root.has("random_filaments"):
+            random_filaments = _read_random_filaments(root.table("random_filaments"), boundary)
+        linkers = tuple(_read_linker(t, filaments, mechanics) for t in root.tables("linkers"))
+        motors = tuple(_read_motor(t, filaments, mechanics) for t in root.tables("motors"))
+        root.finish()
+        return cls(boundary, compartment_size, mechanics, minimizer, filaments, random_filaments, linkers,
+                   motors, source)
+
+    def summary(self) -> dict:
+        """What the scene contains, for ``warpmedyan check``."""
+        b = self.boundary
+        n_random = self.random_filaments.count if self.random_filaments else 0
+        return {
+            "boundary": b.shape,
+            "extent_nm": [float(x) for x in b.extent],
+            "compartment_size_nm": list(self.compartment_size),
+            "compartments": [int(math.ceil(e / h - 1e-9)) for e, h in zip(b.extent, self.compartment_size)],
+            "explicit_filaments": len(self.filaments),
+            "random_filaments": n_random,
+            "cylinders_explicit": int(sum(len(f.monomers) for f in self.filaments)),
+            "linkers": len(self.linkers),
+            "motors": len(self.motors),
+            "pinned_beads": int(sum(len(f.pinned) for f in self.filaments)),
+            "external_forces": int(sum(len(f.forces) for f in self.filaments)),
+        }
+
+
+def _read_boundary(t: _Table) -> Boundary:
+    shape = t.string("shape", ("box", "sphere", "cylinder", "disk"))
+    shape = "cylinder" if shape == "disk" else shape
+    size, radius, height = (0.0, 0.0, 0.0), 0.0, 0.0
+    if shape == "box":
+        size = t.numbers("size", 3, positive=True)
+    else:
+        radius = t.number("radius")
+        if shape == "cylinder":
+            height = t.number("height")
+    repulsion = t.number("repulsion", 100.0)
+    screening = t.number("screening_length", 2.7)
+    shift = t.number("shift", 100.0, positive=False, minimum=0.0)
+    t.finish()
+    b = Boundary(shape, size, radius, height, repulsion, screening, shift)
+    if 2.0 * shift >= float(b.extent.min()):
+        raise SceneError(
+            f"'{t.key('shift')}' = {shift} nm leaves no room inside a boundary {float(b.extent.min())} nm across; "
+            "make it smaller than half the smallest extent"
+        )
+    return b
+
+
+def _read_mechanics(t: _Table) -> Mechanics:
+    d = Mechanics()
+    m = Mechanics(
+        stretching_k=t.number("stretching_k", d.stretching_k),
+        bending_k=t.number("bending_k", d.bending_k),
+        volume_k=t.number("volume_k", d.volume_k, positive=False, minimum=0.0),
+        volume_cutoff=t.number("volume_cutoff", d.volume_cutoff),
+        volume_regularization=t.number("volume_regularization", d.volume_regularization),
+        linker_k=t.number("linker_k", d.linker_k),
+        motor_k_per_head=t.number("motor_k_per_head", d.motor_k_per_head),
+        motor_duty_ratio=t.number("motor_duty_ratio", d.motor_duty_ratio, maximum=1.0),
+    )
+    t.finish()
+    full = MAX_MONOMERS_PER_CYLINDER * MONOMER_LENGTH_NM
+    if m.volume_k > 0.0 and m.volume_cutoff <= full:
+        raise SceneError(
+            f"'{t.key('volume_cutoff')}' = {m.volume_cutoff} nm must exceed the longest cylinder ({full} nm) "
+            "so that no overlapping pair is missed; use 135 or more"
+        )
+    return m
+
+
+def _read_minimizer(t: _Table) -> MinimizerSettings:
+    d = MinimizerSettings()
+    s = MinimizerSettings(
+        force_tolerance=t.number("force_tolerance", d.force_tolerance),
+        max_iterations=t.integer("max_iterations", d.max_iterations, minimum=1),
+        max_displacement=t.number("max_displacement", d.max_displacement),
+        max_step=t.number("max_step", d.max_step),
+        armijo=t.number("armijo", d.armijo, maximum=0.999),
+        backtrack=t.number("backtrack", d.backtrack, maximum=0.999),
+        min_step=t.number("min_step", d.min_step),
+    )
+    t.finish()
+    return s
+
+
+def _check_inside(boundary: Boundary, points: np.ndarray, key: str) -> None:
+    d = boundary.wall_distance(points)
+    bad = np.nonzero(d < 0.0)[0]
+    if bad.size:
+        i = int(bad[0])
+        raise SceneError(
+            f"'{key}[{i}]' = {points[i].tolist()} lies {-d[i]:.4g} nm outside the {boundary.shape} boundary; "
+            f"move it inside [0, extent] = {boundary.extent.tolist()} nm"
+        )
+
+
+def _read_filament(t: _Table, boundary: Boundary) -> Filament:
+    raw = t._get("beads", _REQUIRED)
+    if not isinstance(raw, list) or len(raw) < 2:
+        raise SceneError(f"'{t.key('beads')}' must list at least 2 beads as [[x, y, z], ...] in nm")
+    beads = np.array([_Table({"b": b}, t.key("beads")).numbers("b", 3) for b in raw], dtype=float)
+    _check_inside(boundary, beads, t.key("beads"))
+    n_cyl = len(beads) - 1
+    raw_m = t._get("monomers", None)
+    if raw_m is None:
+        lengths = np.linalg.norm(np.diff(beads, axis=0), axis=1)
+        monomers = np.rint(lengths / MONOMER_LENGTH_NM).astype(int)
+    else:
+        if isinstance(raw_m, int) and not isinstance(raw_m, bool):
+            raw_m = [raw_m] * n_cyl
+        if not isinstance(raw_m, list) or len(raw_m) != n_cyl:
+            raise SceneError(
+                f"'{t.key('monomers')}' must be one integer or a list of {n_cyl} (one per cylinder)"
+            )
+        mt = _Table({str(i): v for i, v in enumerate(raw_m)}, t.key("monomers"))
+        monomers = np.array([mt.integer(str(i)) for i in range(n_cyl)], dtype=int)
+    for i, m in enumerate(monomers):
+        if not 1 <= m <= MAX_MONOMERS_PER_CYLINDER:
+            raise SceneError(
+                f"'{t.key('monomers')}[{i}]' = {int(m)}: a cylinder holds 1 to {MAX_MONOMERS_PER_CYLINDER} monomers "
+                f"({MONOMER_LENGTH_NM} nm each); split the filament into more beads or fix the count"
+            )
+    pinned_raw = t._get("pinned", [])
+    if not isinstance(pinned_raw, list) or not all(isinstance(p, int) and not isinstance(p, bool) for p in pinned_raw):
+        raise SceneError(f"'{t.key('pinned')}' must be a list of bead indices")
+    for p in pinned_raw:
+        if not 0 <= p < len(beads):
+            raise SceneError(f"'{t.key('pinned')}' has bead {p}, but the filament has beads 0..{len(beads) - 1}")
+    forces = {}
+    for ft in t.tables("forces"):
+        bead = ft.integer("bead", minimum=0, maximum=len(beads) - 1)
+        forces[bead] = ft.numbers("force", 3)
+        ft.finish()
+    t.finish()
+    return Filament(beads, monomers, tuple(sorted(set(pinned_raw))), forces)
+
+
+def _read_random_filaments(t: _Table, boundary: Boundary) -> RandomFilaments:
+    count = t.integer("count", minimum=0)
+    if t.has("monomers"):
+        monomers = t.integer("monomers", minimum=2)
+    else:
+        length = t.number("length")
+        monomers = max(2, int(round(length / MONOMER_LENGTH_NM)))
+    t.finish()
+    room = float(boundary.extent.min()) - 2.0 * boundary.shift
+    if monomers * MONOMER_LENGTH_NM >= room:
+        raise SceneError(
+            f"'{t.path}': filaments of {monomers * MONOMER_LENGTH_NM:.1f} nm do not fit inside the shifted boundary "
+            f"({room:.1f} nm across); shorten them or enlarge the boundary"
+        )
+    return RandomFilaments(count, monomers)
+
+
+def _read_endpoints(t: _Table, filaments: tuple[Filament, ...]) -> tuple[tuple[int, int], tuple[float, float]]:
+    fil = t._get("filaments", _REQUIRED)
+    if not (isinstance(fil, list) and len(fil) == 2 and all(isinstance(f, int) and not isinstance(f, bool) for f in fil)):
+        raise SceneError(f"'{t.key('filaments')}' must be two filament indices, e.g. [0, 1]")
+    for f in fil:
+        if not 0 <= f < len(filaments):
+            raise SceneError(
+                f"'{t.key('filaments')}' names filament {f}, but the scene lists {len(filaments)} explicit filaments "
+                "(indices from 0); linkers and motors attach to explicit [[filaments]] only"
+            )
+    positions = t.numbers("positions", 2)
+    for p in positions:
+        if not 0.0 <= p <= 1.0:
+            raise SceneError(f"'{t.key('positions')}' must be fractions in [0, 1] along each filament (got {p})")
+    return (fil[0], fil[1]), positions
+
+
+def _read_linker(t: _Table, filaments: tuple[Filament, ...], mechanics: Mechanics) -> Linker:
+    fil, pos = _read_endpoints(t, filaments)
+    linker = Linker(fil, pos, t.number("stiffness", mechanics.linker_k), t.number("rest_length", None, minimum=0.0,
+                                                                                  positive=False))
+    t.finish()
+    return linker
+
+
+def _read_motor(t: _Table, filaments: tuple[Filament, ...], mechanics: Mechanics) -> Motor:
+    fil, pos = _read_endpoints(t, filaments)
+    motor = Motor(fil, pos, t.integer("heads", 20, minimum=1),
+                  t.number("stiffness_per_head", mechanics.motor_k_per_head),
+                  t.number("rest_length", None, minimum=0.0, positive=False))
+    t.finish()
+    return motor

@@ -1,0 +1,242 @@
+"""The mutable state of a network: structure-of-arrays device arrays with capacities.
+
+Entities and their arrays (shapes are (capacity,) or (capacity, 2); the first ``count`` rows are live):
+
+- beads:     x (vec3, nm), free (scalar, 1 = free, 0 = pinned)
+- cylinders: bead0, bead1 (bead indices, pointed → barbed), monomers, filament, position (index along
+             its filament, increasing toward the barbed end), next (cylinder toward the barbed end, −1)
+- filaments: pointed, barbed (end cylinders)
+- linkers:   end_cyl (int32, 2), end_frac (scalar, 2), stiffness (pN/nm), rest_length (nm)
+- motors:    the linker arrays plus heads (int32) and bound_heads (scalar); stiffness = k_head × bound_heads
+- loads:     bead, force (vec3, pN), reference (vec3, nm): constant external forces
+
+Each entity's arrays share one capacity and grow together on the host (doubling) when an addition would
+fill them past :data:`GROWTH_THRESHOLD`; nothing is ever dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .device import precision_types
+from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, Filament, Scene
+
+__all__ = ["EntityArrays", "State", "build_state", "GROWTH_THRESHOLD"]
+
+GROWTH_THRESHOLD = 0.9
+"""Fraction of a capacity at which the arrays of an entity grow."""
+
+
+class EntityArrays:
+    """Device arrays of one entity with a common capacity.
+
+    specs: name → (Warp dtype, trailing shape); arrays are reachable as attributes.
+    """
+
+    def __init__(self, specs: dict[str, tuple[type, tuple[int, ...]]], capacity: int, device: str):
+        self.specs = specs
+        self.device = device
+        self.count = 0
+        self.capacity = max(int(capacity), 8)
+        self.arrays = {name: wp.zeros((self.capacity, *shape), dtype=dtype, device=device)
+                       for name, (dtype, shape) in specs.items()}
+
+    def __getattr__(self, name: str) -> wp.array:
+        try:
+            return self.__dict__["arrays"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def reserve(self, needed: int) -> bool:
+        """Make room for ``needed`` rows, keeping a fill fraction below GROWTH_THRESHOLD.
+
+        Returns True when the arrays were reallocated (callers holding array references must refresh).
+        """
+        if needed <= GROWTH_THRESHOLD * self.capacity:
+            return False
+        capacity = self.capacity
+        while needed > GROWTH_THRESHOLD * capacity:
+            capacity *= 2
+        for name, (dtype, shape) in self.specs.items():
+            grown = wp.zeros((capacity, *shape), dtype=dtype, device=self.device)
+            if self.count:
+                wp.copy(grown[: self.count], self.arrays[name][: self.count])
+            self.arrays[name] = grown
+        self.capacity = capacity
+        return True
+
+    def append(self, **rows: np.ndarray) -> None:
+        """Append host rows (every array of the entity must be given, same leading length)."""
+        n = len(next(iter(rows.values())))
+        if set(rows) != set(self.specs):
+            raise ValueError(f"append needs exactly {sorted(self.specs)}")
+        self.reserve(self.count + n)
+        for name, values in rows.items():
+            self.arrays[name][self.count : self.count + n].assign(np.asarray(values))
+        self.count += n
+
+    def host(self, name: str) -> np.ndarray:
+        """A host copy of the live rows of one array."""
+        return self.arrays[name].numpy()[: self.count]
+
+
+@dataclass
+class State:
+    """All entity arrays of one network on one device, in one precision."""
+
+    device: str
+    precision: str
+    beads: EntityArrays
+    cylinders: EntityArrays
+    filaments: EntityArrays
+    linkers: EntityArrays
+    motors: EntityArrays
+    loads: EntityArrays
+
+    @property
+    def scalar(self) -> type:
+        return precision_types(self.precision)[0]
+
+    @property
+    def vec3(self) -> type:
+        return precision_types(self.precision)[1]
+
+    def bead_positions(self) -> np.ndarray:
+        """Bead coordinates (beads, 3), nm, as float64 numpy."""
+        return self.beads.host("x").astype(np.float64)
+
+    def set_bead_positions(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64).reshape(self.beads.count, 3)
+        self.beads.x.assign(np.concatenate([x, np.zeros((self.beads.capacity - len(x), 3))]))
+
+
+def _entity_specs(scalar: type, vec3: type) -> dict[str, dict]:
+    i32 = wp.int32
+    spring = {"end_cyl": (i32, (2,)), "end_frac": (scalar, (2,)), "stiffness": (scalar, ()),
+              "rest_length": (scalar, ())}
+    return {
+        "beads": {"x": (vec3, ()), "free": (scalar, ())},
+        "cylinders": {name: (i32, ()) for name in ("bead0", "bead1", "monomers", "filament", "position", "next")},
+        "filaments": {"pointed": (i32, ()), "barbed": (i32, ())},
+        "linkers": spring,
+        "motors": {**spring, "heads": (i32, ()), "bound_heads": (scalar, ())},
+        "loads": {"bead": (i32, ()), "force": (vec3, ()), "reference": (vec3, ())},
+    }
+
+
+def split_monomers(total: int) -> list[int]:
+    """Monomers per cylinder for a filament of ``total`` monomers: full 40-monomer cylinders from the
+    pointed end, the remainder in the barbed-end cylinder."""
+    full, rest = divmod(total, MAX_MONOMERS_PER_CYLINDER)
+    return [MAX_MONOMERS_PER_CYLINDER] * full + ([rest] if rest else [])
+
+
+def random_filaments(scene: Scene, rng: np.random.Generator) -> list[Filament]:
+    """Straight filaments placed uniformly with isotropic orientation, every bead inside the shifted
+    boundary (at least a0 from each wall)."""
+    spec = scene.random_filaments
+    if spec is None:
+        return []
+    boundary = scene.boundary
+    monomers = np.array(split_monomers(spec.monomers))
+    offsets = np.concatenate([[0.0], np.cumsum(monomers)]) * MONOMER_LENGTH_NM
+    length = offsets[-1]
+    result = []
+    for _ in range(spec.count):
+        for _attempt in range(10000):
+            direction = rng.normal(size=3)
+            direction /= np.linalg.norm(direction)
+            start = boundary.random_point(rng, boundary.shift) - 0.5 * length * direction
+            beads = start + offsets[:, None] * direction
+            if boundary.wall_distance(beads).min() >= boundary.shift:
+                break
+        else:
+            raise ValueError("could not place a random filament inside the shifted boundary; enlarge the boundary")
+        result.append(Filament(beads, monomers))
+    return result
+
+
+def _locate(monomers: np.ndarray, fraction: float) -> tuple[int, float]:
+    """Cylinder index and fraction along it of a point at ``fraction`` of a filament's monomers."""
+    cum = np.concatenate([[0], np.cumsum(monomers)])
+    target = fraction * cum[-1]
+    c = int(min(np.searchsorted(cum, target, side="right") - 1, len(monomers) - 1))
+    return c, float((target - cum[c]) / monomers[c])
+
+
+def build_state(scene: Scene, device: str, precision: str, rng: np.random.Generator) -> State:
+    """Device arrays for every entity of ``scene``; random filaments are drawn from ``rng``."""
+    scalar, vec3 = precision_types(precision)
+    filaments = list(scene.filaments) + random_filaments(scene, rng)
+    n_beads = sum(len(f.beads) for f in filaments)
+    n_cyl = sum(len(f.monomers) for f in filaments)
+    groups = {}
+    sizes = {"beads": n_beads, "cylinders": n_cyl, "filaments": len(filaments), "linkers": len(scene.linkers),
+             "motors": len(scene.motors), "loads": sum(len(f.forces) for f in filaments)}
+    for name, specs in _entity_specs(scalar, vec3).items():
+        groups[name] = EntityArrays(specs, math.ceil(sizes[name] / GROWTH_THRESHOLD) + 1, device)
+    state = State(device, precision, **groups)
+
+    x, free, bead0, bead1, mono, fil, pos, nxt, pointed, barbed = ([] for _ in range(10))
+    load_bead, load_force, load_ref = [], [], []
+    first_cyl = []
+    for fi, f in enumerate(filaments):
+        b_off, c_off = len(x), len(bead0)
+        first_cyl.append(c_off)
+        x.extend(f.beads)
+        mask = np.ones(len(f.beads))
+        mask[list(f.pinned)] = 0.0
+        free.extend(mask)
+        n = len(f.monomers)
+        bead0.extend(range(b_off, b_off + n))
+        bead1.extend(range(b_off + 1, b_off + n + 1))
+        mono.extend(f.monomers)
+        fil.extend([fi] * n)
+        pos.extend(range(n))
+        nxt.extend(list(range(c_off + 1, c_off + n)) + [-1])
+        pointed.append(c_off)
+        barbed.append(c_off + n - 1)
+        for bead, force in sorted(f.forces.items()):
+            load_bead.append(b_off + bead)
+            load_force.append(force)
+            load_ref.append(f.beads[bead])
+    if x:
+        state.beads.append(x=np.array(x), free=np.array(free))
+        state.cylinders.append(bead0=np.array(bead0), bead1=np.array(bead1), monomers=np.array(mono),
+                               filament=np.array(fil), position=np.array(pos), next=np.array(nxt))
+        state.filaments.append(pointed=np.array(pointed), barbed=np.array(barbed))
+    if load_bead:
+        state.loads.append(bead=np.array(load_bead), force=np.array(load_force), reference=np.array(load_ref))
+
+    positions = np.array(x) if x else np.zeros((0, 3))
+    cyl_beads = (np.array(bead0, dtype=int), np.array(bead1, dtype=int))
+
+    def spring_rows(springs):
+        end_cyl, end_frac, rest = [], [], []
+        for s in springs:
+            ends = []
+            for end in (0, 1):
+                f = s.filaments[end]
+                c, frac = _locate(filaments[f].monomers, s.positions[end])
+                c += first_cyl[f]
+                ends.append(((1 - frac) * positions[cyl_beads[0][c]] + frac * positions[cyl_beads[1][c]]))
+                end_cyl.append(c)
+                end_frac.append(frac)
+            rest.append(s.rest_length if s.rest_length is not None else float(np.linalg.norm(ends[0] - ends[1])))
+        return np.array(end_cyl).reshape(-1, 2), np.array(end_frac).reshape(-1, 2), np.array(rest)
+
+    if scene.linkers:
+        end_cyl, end_frac, rest = spring_rows(scene.linkers)
+        state.linkers.append(end_cyl=end_cyl, end_frac=end_frac, rest_length=rest,
+                             stiffness=np.array([s.stiffness for s in scene.linkers]))
+    if scene.motors:
+        end_cyl, end_frac, rest = spring_rows(scene.motors)
+        heads = np.array([m.heads for m in scene.motors])
+        bound = scene.mechanics.motor_duty_ratio * heads
+        state.motors.append(end_cyl=end_cyl, end_frac=end_frac, rest_length=rest, heads=heads, bound_heads=bound,
+                            stiffness=np.array([m.stiffness_per_head for m in scene.motors]) * bound)
+    return state
