@@ -12,6 +12,7 @@ and spans ``0 <= z <= height``; a box spans ``[0, Lx] x [0, Ly] x [0, Lz]``.
 from __future__ import annotations
 
 import math
+import numbers
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,10 @@ MAX_MONOMERS_PER_CYLINDER = 40
 _REQUIRED = object()
 
 
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
 class SceneError(ValueError):
     """A scene that cannot be simulated. The message names the key and says how to fix it."""
 
@@ -56,6 +61,8 @@ class _Table:
         self.seen: set[str] = set()
 
     def key(self, name: str) -> str:
+        if name.isdigit():  # an element of a list
+            return f"{self.path}[{name}]"
         return f"{self.path}.{name}" if self.path else name
 
     def has(self, name: str) -> bool:
@@ -74,7 +81,7 @@ class _Table:
         value = self._get(name, default)
         if value is None:
             return None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
             raise SceneError(f"'{self.key(name)}' must be a number (got {value!r})")
         value = float(value)
         if not math.isfinite(value):
@@ -90,8 +97,9 @@ class _Table:
     def integer(self, name: str, default: Any = _REQUIRED, *, minimum: int | None = None,
                 maximum: int | None = None) -> int:
         value = self._get(name, default)
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
             raise SceneError(f"'{self.key(name)}' must be an integer (got {value!r})")
+        value = int(value)
         if minimum is not None and value < minimum:
             raise SceneError(f"'{self.key(name)}' must be >= {minimum} (got {value!r})")
         if maximum is not None and value > maximum:
@@ -408,7 +416,7 @@ def _check_inside(boundary: Boundary, points: np.ndarray, key: str) -> None:
 
 def _read_filament(t: _Table, boundary: Boundary) -> Filament:
     raw = t._get("beads", _REQUIRED)
-    if not isinstance(raw, list) or len(raw) < 2:
+    if not isinstance(raw, (list, tuple, np.ndarray)) or len(raw) < 2:
         raise SceneError(f"'{t.key('beads')}' must list at least 2 beads as [[x, y, z], ...] in nm")
     beads = np.array([_Table({"b": b}, t.key("beads")).numbers("b", 3) for b in raw], dtype=float)
     _check_inside(boundary, beads, t.key("beads"))
@@ -418,9 +426,9 @@ def _read_filament(t: _Table, boundary: Boundary) -> Filament:
         lengths = np.linalg.norm(np.diff(beads, axis=0), axis=1)
         monomers = np.rint(lengths / MONOMER_LENGTH_NM).astype(int)
     else:
-        if isinstance(raw_m, int) and not isinstance(raw_m, bool):
+        if _is_int(raw_m):
             raw_m = [raw_m] * n_cyl
-        if not isinstance(raw_m, list) or len(raw_m) != n_cyl:
+        if not isinstance(raw_m, (list, tuple)) or len(raw_m) != n_cyl:
             raise SceneError(
                 f"'{t.key('monomers')}' must be one integer or a list of {n_cyl} (one per cylinder)"
             )
@@ -433,7 +441,7 @@ def _read_filament(t: _Table, boundary: Boundary) -> Filament:
                 f"({MONOMER_LENGTH_NM} nm each); split the filament into more beads or fix the count"
             )
     pinned_raw = t._get("pinned", [])
-    if not isinstance(pinned_raw, list) or not all(isinstance(p, int) and not isinstance(p, bool) for p in pinned_raw):
+    if not isinstance(pinned_raw, (list, tuple)) or not all(_is_int(p) for p in pinned_raw):
         raise SceneError(f"'{t.key('pinned')}' must be a list of bead indices")
     for p in pinned_raw:
         if not 0 <= p < len(beads):
@@ -444,7 +452,7 @@ def _read_filament(t: _Table, boundary: Boundary) -> Filament:
         forces[bead] = ft.numbers("force", 3)
         ft.finish()
     t.finish()
-    return Filament(beads, monomers, tuple(sorted(set(pinned_raw))), forces)
+    return Filament(beads, monomers, tuple(sorted({int(p) for p in pinned_raw})), forces)
 
 
 def _read_random_filaments(t: _Table, boundary: Boundary) -> RandomFilaments:
@@ -466,7 +474,7 @@ def _read_random_filaments(t: _Table, boundary: Boundary) -> RandomFilaments:
 
 def _read_endpoints(t: _Table, filaments: tuple[Filament, ...]) -> tuple[tuple[int, int], tuple[float, float]]:
     fil = t._get("filaments", _REQUIRED)
-    if not (isinstance(fil, list) and len(fil) == 2 and all(isinstance(f, int) and not isinstance(f, bool) for f in fil)):
+    if not (isinstance(fil, (list, tuple)) and len(fil) == 2 and all(_is_int(f) for f in fil)):
         raise SceneError(f"'{t.key('filaments')}' must be two filament indices, e.g. [0, 1]")
     for f in fil:
         if not 0 <= f < len(filaments):
@@ -478,7 +486,7 @@ def _read_endpoints(t: _Table, filaments: tuple[Filament, ...]) -> tuple[tuple[i
     for p in positions:
         if not 0.0 <= p <= 1.0:
             raise SceneError(f"'{t.key('positions')}' must be fractions in [0, 1] along each filament (got {p})")
-    return (fil[0], fil[1]), positions
+    return (int(fil[0]), int(fil[1])), positions
 
 
 def _read_linker(t: _Table, filaments: tuple[Filament, ...], mechanics: Mechanics) -> Linker:

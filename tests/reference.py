@@ -1,0 +1,133 @@
+"""Plain NumPy references of every mechanical term, written from the formulas (not from the kernels).
+
+Volume exclusion is evaluated by Gauss–Legendre double quadrature of the integrand itself, so it is
+independent of the closed form; it is accurate for pairs that are not much closer than the cylinder
+length divided by the number of nodes. Each function returns (energy pN·nm, forces (beads, 3) pN).
+"""
+
+import numpy as np
+
+MONOMER = 2.7
+FULL = 108.0
+
+
+def stretching(x, b0, b1, monomers, k):
+    l0 = MONOMER * monomers
+    kk = k * FULL / l0
+    d = x[b1] - x[b0]
+    length = np.linalg.norm(d, axis=1)
+    energy = 0.5 * kk * (length - l0) ** 2
+    f1 = -(kk * (length - l0) / length)[:, None] * d
+    forces = np.zeros_like(x)
+    np.add.at(forces, b1, f1)
+    np.add.at(forces, b0, -f1)
+    return energy.sum(), forces
+
+
+def bending(x, b0, b1, nxt, monomers, k):
+    c = np.nonzero(nxt >= 0)[0]
+    n = nxt[c]
+    kk = k * FULL / (MONOMER * monomers[n])
+    p0, p1, p2 = x[b0[c]], x[b1[c]], x[b1[n]]
+    forces = np.zeros_like(x)
+    if len(c) == 0:
+        return 0.0, forces
+    a, b = p1 - p0, p2 - p1
+    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    cos = np.einsum("ij,ij->i", a, b) / (la * lb)
+    energy = kk * (1 - cos)
+    dca = b / (la * lb)[:, None] - a * (cos / la**2)[:, None]
+    dcb = a / (la * lb)[:, None] - b * (cos / lb**2)[:, None]
+    np.add.at(forces, b0[c], -kk[:, None] * dca)
+    np.add.at(forces, b1[c], kk[:, None] * (dca - dcb))
+    np.add.at(forces, b1[n], kk[:, None] * dcb)
+    return energy.sum(), forces
+
+
+def _wall(d, eps, lam, a0):
+    inside = d >= 0
+    u = np.where(inside, eps * np.exp(-(np.where(inside, d, 0) - a0) / lam), eps * np.exp(a0 / lam) * (1 - d / lam))
+    f = np.where(inside, u / lam, eps * np.exp(a0 / lam) / lam)
+    return u, f
+
+
+def boundary(x, shape, extent, radius, eps, lam, a0):
+    energy = 0.0
+    forces = np.zeros_like(x)
+    if shape == "sphere":
+        r = x - radius
+        dist = np.linalg.norm(r, axis=1)
+        u, f = _wall(radius - dist, eps, lam, a0)
+        return u.sum(), -(f / dist)[:, None] * r
+    axes = range(3)
+    if shape == "cylinder":
+        rxy = x[:, :2] - radius
+        dist = np.linalg.norm(rxy, axis=1)
+        u, f = _wall(radius - dist, eps, lam, a0)
+        energy += u.sum()
+        forces[:, :2] -= (f / dist)[:, None] * rxy
+        axes = [2]
+    for k in axes:
+        ul, fl = _wall(x[:, k], eps, lam, a0)
+        uh, fh = _wall(extent[k] - x[:, k], eps, lam, a0)
+        energy += ul.sum() + uh.sum()
+        forces[:, k] += fl - fh
+    return energy, forces
+
+
+def springs(x, b0, b1, end_cyl, end_frac, k, r0):
+    c0, c1 = end_cyl[:, 0], end_cyl[:, 1]
+    s0, s1 = end_frac[:, :1], end_frac[:, 1:]
+    p = (1 - s0) * x[b0[c0]] + s0 * x[b1[c0]]
+    q = (1 - s1) * x[b0[c1]] + s1 * x[b1[c1]]
+    d = p - q
+    length = np.linalg.norm(d, axis=1)
+    energy = 0.5 * k * (length - r0) ** 2
+    fp = -(k * (length - r0) / length)[:, None] * d
+    forces = np.zeros_like(x)
+    np.add.at(forces, b0[c0], (1 - s0) * fp)
+    np.add.at(forces, b1[c0], s0 * fp)
+    np.add.at(forces, b0[c1], -(1 - s1) * fp)
+    np.add.at(forces, b1[c1], -s1 * fp)
+    return energy.sum(), forces
+
+
+def exclusion_pairs(x, b0, b1, filament, position, cutoff, skip=2):
+    """All pairs i < j with midpoints closer than cutoff, minus same-filament neighbours (brute force)."""
+    mid = 0.5 * (x[b0] + x[b1])
+    i, j = np.triu_indices(len(b0), 1)
+    close = np.linalg.norm(mid[i] - mid[j], axis=1) < cutoff
+    same = (filament[i] == filament[j]) & (np.abs(position[i] - position[j]) <= skip)
+    keep = close & ~same
+    return np.stack([i[keep], j[keep]], axis=1)
+
+
+def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96):
+    """k ∬ dl_i dl_j / (r² + δ²)² by Gauss–Legendre quadrature, with forces from the differentiated
+    integrand."""
+    g, w = np.polynomial.legendre.leggauss(nodes)
+    s = 0.5 * (g + 1)
+    w = 0.5 * w
+    S, T = np.meshgrid(s, s, indexing="ij")
+    W = np.outer(w, w)
+    energy = 0.0
+    forces = np.zeros_like(x)
+    for ci, cj in pairs:
+        x1, x2, y1, y2 = x[b0[ci]], x[b1[ci]], x[b0[cj]], x[b1[cj]]
+        u, v, wv = x2 - x1, y2 - y1, x1 - y1
+        la, lb = np.linalg.norm(u), np.linalg.norm(v)
+        r = wv + S[..., None] * u - T[..., None] * v
+        q = np.einsum("...k,...k", r, r) + delta**2
+        J = np.sum(W / q**2)
+        energy += k * la * lb * J
+        g3 = W / q**3  # ∂(q⁻²)/∂r = −4 r q⁻³
+        dr = lambda coef: -4.0 * np.einsum("ij,ij,ijk->k", g3, coef, r)  # noqa: E731
+        dx1 = k * (-u / la * lb * J + la * lb * dr(1 - S))
+        dx2 = k * (u / la * lb * J + la * lb * dr(S))
+        dy1 = k * (-v / lb * la * J - la * lb * dr(1 - T))
+        dy2 = k * (v / lb * la * J - la * lb * dr(T))
+        forces[b0[ci]] -= dx1
+        forces[b1[ci]] -= dx2
+        forces[b0[cj]] -= dy1
+        forces[b1[cj]] -= dy2
+    return energy, forces
