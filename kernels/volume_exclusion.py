@@ -17,7 +17,7 @@ The regularization δ > 0 (default 0.1 nm) keeps touching, crossing and coincide
 removes the coplanar 0/0 (h → 0). The remaining singularity is parallel cylinders (|n| → 0), where α0
 and β0 grow like 1/sin θ and cancel; below sin²θ = PARALLEL_SIN2 the exact formula for parallel
 segments is used instead, ∬ dξ dη / (D² + (ξ − η)²)² = Σ ±Φ(ξ − η) over the four corners with
-Φ(z) = z atan(z/D) / (2 D³).
+Φ(z) = z atan(z/D) / (2 D³) (see parallel_pair for the cancellation-free arrangement).
 
 Forces are the exact gradient of the same energy (reverse-mode by hand through the formula), computed
 in float64 whatever the run's precision and cast back.
@@ -51,62 +51,77 @@ def segment_integral(A: wp.float64, B: wp.float64, C: wp.float64):
 
 @wp.func
 def corner(z: wp.float64, D: wp.float64):
-    """Φ(z) = z atan(z/D) / (2 D³) and its partials ∂Φ/∂z, ∂Φ/∂D."""
-    at = wp.atan(z / D)
-    D3 = D * D * D
-    phi = z * at / (wp.float64(2.0) * D3)
-    dz = at / (wp.float64(2.0) * D3) + z / (wp.float64(2.0) * D * D * (D * D + z * z))
-    dD = -z * z / (wp.float64(2.0) * D3 * (D * D + z * z)) - wp.float64(3.0) * phi / D
-    return phi, dz, dD
+    """ψ(z) = |z| atan(D/|z|) and its partials ∂ψ/∂z, ∂ψ/∂D (see parallel_pair)."""
+    az = wp.abs(z)
+    at = wp.atan2(D, az)
+    r2 = z * z + D * D
+    dz = at - az * D / r2
+    if z < wp.float64(0.0):
+        dz = -dz
+    return az * at, dz, z * z / r2
 
 
 @wp.func
 def parallel_pair(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d, k: wp.float64, delta2: wp.float64):
     """Parallel segments: U = k ∬ dξ dη / (D² + (ξ − η)²)² along x's axis, D² the mean squared
-    distance of y's ends from x's line plus δ². Returns (U, ∂U/∂u, ∂U/∂v, ∂U/∂w)."""
+    distance of y's ends from x's line plus δ². Returns (U, ∂U/∂u, ∂U/∂v, ∂U/∂w).
+
+    With corners z = (l_x − η1, −η1, l_x − η2, −η2) and signs s = (+, −, −, +),
+    U = ±k [π/4 Σ s|z| − ½ Σ s ψ(z)] / D³ (Φ(z) = z atan(z/D)/(2D³) = (π|z|/4 − ψ(z)/2)/D³): the sum
+    Σ s|z| is formed before scaling by 1/D³, so it cancels exactly for separated segments.
+    """
     a = wp.dot(u, u)
-    b = wp.dot(v, v)
-    c = wp.dot(w, w)
     d = wp.dot(u, v)
     e = wp.dot(u, w)
-    f = wp.dot(v, w)
     la = wp.sqrt(a)
     eta1 = -e / la
     eta2 = (d - e) / la
-    p1 = c - e * e / a
-    p2 = (c - wp.float64(2.0) * f + b) - (d - e) * (d - e) / a
+    # squared distances of y1 and y2 from x's line, from cross products (no cancellation when small)
+    q = v - w
+    m1 = wp.cross(u, w)
+    m2 = wp.cross(u, q)
+    p1 = wp.dot(m1, m1) / a
+    p2 = wp.dot(m2, m2) / a
     D = wp.sqrt(wp.float64(0.5) * (p1 + p2) + delta2)
-    sign = wp.float64(1.0)
+    ks = k
     if d < wp.float64(0.0):
-        sign = wp.float64(-1.0)
-    ph1, z1, D1 = corner(la - eta1, D)
-    ph2, z2, D2 = corner(-eta1, D)
-    ph3, z3, D3 = corner(la - eta2, D)
-    ph4, z4, D4 = corner(-eta2, D)
-    energy = k * sign * (ph1 - ph2 - ph3 + ph4)
-    ks = k * sign
-    # reverse mode: bars of la, eta1, eta2, D
-    la_b = ks * (z1 - z3)
-    eta1_b = ks * (-z1 + z2)
-    eta2_b = ks * (z3 - z4)
-    D_b = ks * (D1 - D2 - D3 + D4)
+        ks = -k
+    z1 = la - eta1
+    z2 = -eta1
+    z3 = la - eta2
+    z4 = -eta2
+    ps1, dz1, dD1 = corner(z1, D)
+    ps2, dz2, dD2 = corner(z2, D)
+    ps3, dz3, dD3 = corner(z3, D)
+    ps4, dz4, dD4 = corner(z4, D)
+    quarter_pi = wp.float64(0.7853981633974483)
+    A = (wp.abs(z1) - wp.abs(z2)) - (wp.abs(z3) - wp.abs(z4))
+    B = (ps1 - ps2) - (ps3 - ps4)
+    D3 = D * D * D
+    bracket = quarter_pi * A - wp.float64(0.5) * B
+    energy = ks * bracket / D3
+    # ∂U/∂z_k = ks s_k [π/4 sgn(z_k) − ½ ψ'(z_k)] / D³
+    g1 = ks * (quarter_pi * wp.sign(z1) - wp.float64(0.5) * dz1) / D3
+    g2 = -ks * (quarter_pi * wp.sign(z2) - wp.float64(0.5) * dz2) / D3
+    g3 = -ks * (quarter_pi * wp.sign(z3) - wp.float64(0.5) * dz3) / D3
+    g4 = ks * (quarter_pi * wp.sign(z4) - wp.float64(0.5) * dz4) / D3
+    D_b = -wp.float64(3.0) * energy / D - ks * wp.float64(0.5) * ((dD1 - dD2) - (dD3 - dD4)) / D3
+    la_b = g1 + g3
+    eta1_b = -g1 - g2
+    eta2_b = -g3 - g4
     s_b = D_b / (wp.float64(2.0) * D) * wp.float64(0.5)  # bar of p1 and of p2
     a_b = la_b / (wp.float64(2.0) * la)
     # eta1 = -e/la, eta2 = (d - e)/la
     e_b = -eta1_b / la - eta2_b / la
     d_b = eta2_b / la
-    la_b2 = (eta1_b * e - eta2_b * (d - e)) / (la * la)
-    a_b += la_b2 / (wp.float64(2.0) * la)
-    # p1 = c - e²/a, p2 = c - 2f + b - (d - e)²/a
-    c_b = s_b + s_b
-    e_b += s_b * (-wp.float64(2.0) * e / a) + s_b * (wp.float64(2.0) * (d - e) / a)
-    d_b += s_b * (-wp.float64(2.0) * (d - e) / a)
-    a_b += s_b * (e * e + (d - e) * (d - e)) / (a * a)
-    b_b = s_b
-    f_b = -wp.float64(2.0) * s_b
-    gu = wp.float64(2.0) * a_b * u + d_b * v + e_b * w
-    gv = wp.float64(2.0) * b_b * v + d_b * u + f_b * w
-    gw = wp.float64(2.0) * c_b * w + e_b * u + f_b * v
+    a_b += (eta1_b * e - eta2_b * (d - e)) / (la * la) / (wp.float64(2.0) * la)
+    # p1 = |u × w|²/a, p2 = |u × q|²/a with q = v − w
+    two_s = wp.float64(2.0) * s_b / a
+    gq = two_s * wp.cross(m2, u)
+    gu = two_s * (wp.cross(w, m1) + wp.cross(q, m2)) - two_s * (p1 + p2) * u
+    gu += wp.float64(2.0) * a_b * u + d_b * v + e_b * w
+    gv = gq + d_b * u
+    gw = two_s * wp.cross(m1, u) - gq + e_b * u
     return energy, gu, gv, gw
 
 

@@ -1,0 +1,173 @@
+"""Volume exclusion: the closed form against adaptive double quadrature (random and near-degenerate
+pairs), additivity when a cylinder is split, gradients, the candidate list and the skip rule."""
+
+import numpy as np
+import pytest
+from scipy import integrate
+
+import reference as ref
+from conftest import TOLERANCE, make_sim, relative_error
+
+K = 1.0e5 / 108.0**2
+DELTA = 0.1  # nm, the default regularization
+C = 1000.0
+
+
+def quadrature(x1, x2, y1, y2, k=K, delta=DELTA):
+    """k |u| |v| ∬ ds dt / (|r|² + δ²)² by scipy's adaptive quadrature (relative error ~1e-11)."""
+    x1, x2, y1, y2 = map(np.asarray, (x1, x2, y1, y2))
+    u, v, w = x2 - x1, y2 - y1, x1 - y1
+
+    def f(t, s):
+        r = w + s * u - t * v
+        return 1.0 / (r @ r + delta**2) ** 2
+
+    val, _ = integrate.dblquad(f, 0, 1, 0, 1, epsabs=0, epsrel=1e-12)
+    return k * np.linalg.norm(u) * np.linalg.norm(v) * val
+
+
+def pair_sim(x1, x2, y1, y2, device="cpu", precision="float64"):
+    """Two one-cylinder filaments; the cylinders' monomer counts do not matter for this term."""
+    a = np.array([x1, x2], float) + C
+    b = np.array([y1, y2], float) + C
+    return make_sim([(a, 20), (b, 20)], device=device, precision=precision, box=3000.0)
+
+
+def kernel_energy(x1, x2, y1, y2, device="cpu"):
+    return pair_sim(x1, x2, y1, y2, device).energy()["volume_exclusion"]
+
+
+DEGENERATE = {
+    # name: (x1, x2, y1, y2, relative tolerance)
+    "skew_perpendicular_5nm": ([0, -50, 0], [0, 50, 0], [-50, 0, 5], [50, 0, 5], 1e-9),
+    "coplanar_crossing": ([0, -50, 0], [0, 50, 0], [-50, 0, 0], [50, 0, 0], 1e-9),
+    "coplanar_far": ([0, 0, 0], [100, 0, 0], [0, 30, 0], [80, 60, 0], 1e-9),
+    "coplanar_T_junction": ([0, 0, 0], [100, 0, 0], [50, 3, 0], [50, 80, 0], 1e-9),
+    "collinear_gap": ([0, 0, 0], [100, 0, 0], [110, 0, 0], [200, 0, 0], 1e-9),
+    "touching_ends": ([0, 0, 0], [100, 0, 0], [100, 0, 0], [100, 100, 0], 1e-9),
+    "parallel_offset": ([0, 0, 0], [100, 0, 0], [20, 5, 0], [120, 5, 0], 1e-9),
+    "antiparallel_offset": ([0, 0, 0], [100, 0, 0], [120, 5, 0], [20, 5, 0], 1e-9),
+    "parallel_unequal": ([0, 0, 0], [108, 0, 0], [30, 0, 4], [57, 0, 4], 1e-9),
+    "coincident": ([0, 0, 0], [100, 0, 0], [0, 0, 0], [100, 0, 0], 1e-9),
+    "near_parallel_1e-4": ([0, 0, 0], [100, 0, 0], [20, 5, 0.3], [120, 5.01, 0.3], 1e-8),
+    "near_parallel_1e-6": ([0, 0, 0], [100, 0, 0], [20, 1, 0.3], [120, 1.0001, 0.3], 2e-6),
+    "near_parallel_3e-8": ([0, 0, 0], [100, 0, 0], [20, 1, 0.3], [120, 1 + 3e-6, 0.3], 2e-6),
+    "near_parallel_1e-10": ([0, 0, 0], [100, 0, 0], [20, 5, 1], [120, 5 + 1e-8, 1], 2e-6),
+    "crossing_at_1nm": ([0, -50, 0], [0, 50, 0], [-30, 0, 1], [70, 20, 1], 1e-9),
+    "short_cylinders": ([0, 0, 0], [2.7, 0, 0], [1, 3, 0], [1, 3, 2.7], 1e-9),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DEGENERATE))
+def test_near_degenerate_pairs_against_quadrature(name):
+    *ends, tol = DEGENERATE[name]
+    assert kernel_energy(*ends) == pytest.approx(quadrature(*ends), rel=tol)
+
+
+def test_random_pairs_against_quadrature():
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for _ in range(25):
+        ends = rng.normal(scale=25.0, size=(4, 3))
+        worst = max(worst, abs(kernel_energy(*ends) / quadrature(*ends) - 1.0))
+    assert worst < 1e-9
+
+
+def test_additivity_when_a_cylinder_is_split(device):
+    x = np.array([[0, 0, 0], [100, 10, 0]], float) + C
+    y = np.array([[20, -40, 6], [70, 60, -3]], float) + C
+    whole = make_sim([(x, 37), (y, 40)], device=device, box=3000.0).energy()["volume_exclusion"]
+    for frac in (0.5, 0.23):
+        mid = y[0] + frac * (y[1] - y[0])
+        split = make_sim([(x, 37), (np.array([y[0], mid, y[1]]), [20, 20])], device=device, box=3000.0)
+        assert split.energy()["volume_exclusion"] == pytest.approx(whole, rel=1e-10)
+
+
+def test_closed_form_continuous_across_the_parallel_switch():
+    # sin θ = 1e-7 is the switch (sin²θ = 1e-14): energies just either side agree to 2e-6
+    below = kernel_energy([0, 0, 0], [100, 0, 0], [20, 2, 0.5], [120, 2 + 0.9e-5, 0.5])
+    above = kernel_energy([0, 0, 0], [100, 0, 0], [20, 2, 0.5], [120, 2 + 1.1e-5, 0.5])
+    assert below == pytest.approx(above, rel=2e-6)
+
+
+def _translation_fd(sim, beads, h=1e-5):
+    """−dE/dε for rigid translations of ``beads`` along x, y, z (keeps parallel pairs parallel)."""
+    x0 = sim.bead_positions()
+    out = np.zeros(3)
+    for k in range(3):
+        values = []
+        for sign in (1, -1):
+            x = x0.copy()
+            x[beads, k] += sign * h
+            sim.set_bead_positions(x)
+            values.append(sim.energy()["volume_exclusion"])
+        out[k] = -(values[0] - values[1]) / (2 * h)
+    sim.set_bead_positions(x0)
+    return out
+
+
+@pytest.mark.parametrize("name", ["parallel_offset", "antiparallel_offset", "coplanar_crossing",
+                                  "coincident", "touching_ends"])
+def test_gradient_in_degenerate_configurations(name, device):
+    *ends, _ = DEGENERATE[name]
+    sim = make_sim([(np.array(ends[:2], float) + C, 37), (np.array(ends[2:], float) + C, 37)], device=device,
+                   box=3000.0, mechanics={"stretching_k": 1e-12, "bending_k": 1e-12})
+    f = sim.forces()
+    expected = _translation_fd(sim, [2, 3])
+    # finite differences resolve forces to ~1e-16 E / h; allow that on top of the relative error
+    noise = 1e-10 * sim.energy()["volume_exclusion"]
+    assert f[2] + f[3] == pytest.approx(expected, rel=1e-5, abs=noise + 1e-6 * np.abs(f).max())
+    assert np.abs(f.sum(axis=0)).max() < 1e-8 * max(np.abs(f).max(), 1e-12)
+
+
+def network(device, precision="float64", seed=11):
+    rng = np.random.default_rng(seed)
+    fils = []
+    for _ in range(25):
+        start = rng.uniform(800, 1200, size=3)
+        d = rng.normal(size=3)
+        fils.append((start + np.arange(5)[:, None] * 54.0 * d / np.linalg.norm(d), 20))
+    return make_sim(fils, device=device, precision=precision, box=2000.0)
+
+
+def test_candidate_list_matches_brute_force(device):
+    sim = network(device)
+    sim.energy()
+    st = sim.state
+    b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
+    x = sim.bead_positions()
+    got = sim.forcefield.pairs.pairs.numpy()[: sim.forcefield.pairs.count]
+    cutoff = sim.scene.mechanics.volume_cutoff + sim.forcefield.pairs.skin
+    want = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"), cutoff)
+    assert sorted(map(tuple, got)) == sorted(map(tuple, want))
+
+
+def test_network_against_quadrature_reference(device):
+    sim = network(device, seed=12)
+    st = sim.state
+    x = sim.bead_positions()
+    b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
+    pairs = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
+                                sim.scene.mechanics.volume_cutoff)
+    e_ref, f_ref = ref.volume_exclusion(x, b0, b1, pairs, K, DELTA, nodes=256)
+    e = sim.energy()
+    assert e["volume_exclusion"] == pytest.approx(e_ref, rel=1e-7)
+    # forces: subtract the backbone terms, computed by the NumPy reference
+    _, fs = ref.stretching(x, b0, b1, st.cylinders.host("monomers"), 100.0)
+    _, fb = ref.bending(x, b0, b1, st.cylinders.host("next"), st.cylinders.host("monomers"), 672.0)
+    assert relative_error(sim.forces() - fs - fb, f_ref) < 1e-6
+
+
+def test_skip_rule_on_a_folded_filament(device):
+    # a filament folded into a tight square spiral: cylinders 0 and 3 interact, 0 and 2 do not
+    beads = np.array([[0, 0, 0], [30, 0, 0], [30, 30, 0], [0, 30, 0], [0, 5, 3]], float) + C
+    sim = make_sim([(beads, [11, 11, 11, 9])], device=device)
+    sim.energy()
+    pairs = {tuple(p) for p in sim.forcefield.pairs.pairs.numpy()[: sim.forcefield.pairs.count]}
+    assert pairs == {(0, 3)}
+
+
+def test_float32_against_float64(device):
+    e64 = network(device, "float64").energy()["volume_exclusion"]
+    e32 = network(device, "float32").energy()["volume_exclusion"]
+    assert e32 == pytest.approx(e64, rel=TOLERANCE["float32"])
