@@ -11,9 +11,11 @@ Energies (pN·nm), per term:
 
 Only the terms present in the scene are built and launched. The minimizer is Polak–Ribière conjugate
 gradient with a backtracking (Armijo) line search whose step λ is capped so that no bead moves more
-than ``max_displacement`` nm; it converges when the largest force on a free bead is below
+than ``max_displacement`` nm and that starts from twice the previous accepted step (at most
+``max_step``); it converges when the largest force on a free bead is below
 ``force_tolerance`` pN. One small float64 buffer holds every reduction and is the only host read per
-line-search trial.
+line-search trial. After an accepted Armijo step, one secant step on dE/dλ is tried, which makes the
+search nearly exact on quadratic valleys, as conjugate gradients need.
 """
 
 from __future__ import annotations
@@ -152,8 +154,10 @@ class ForceField:
         n, dev, s = st.beads.count, st.device, st.scalar
         x = st.beads.x
         x_trial = wp.zeros_like(x)
+        x_alt = wp.zeros_like(x)
         f = wp.zeros_like(x)
         f_trial = wp.zeros_like(x)
+        f_alt = wp.zeros_like(x)
         p = wp.zeros_like(x)
         free = st.beads.free
         stats, off = self.stats, self.stat
@@ -184,6 +188,7 @@ class ForceField:
         wp.launch(km.update_direction, n, [f, s(0.0)], [p, stats, 0], device=dev)
         steepest = True
         iterations = 0
+        step_cap = settings.max_step  # the line search starts at min(step_cap, max_displacement / max|p|)
         converged = max_f < settings.force_tolerance
         reason = "converged" if converged else ""
         while not converged and iterations < settings.max_iterations:
@@ -192,10 +197,10 @@ class ForceField:
             factor, accepted = 1.0, False
             while True:
                 wp.launch(km.trial_positions, n,
-                          [x, p, stats, 0, wp.float64(settings.max_step), wp.float64(settings.max_displacement),
+                          [x, p, stats, 0, wp.float64(step_cap), wp.float64(settings.max_displacement),
                            wp.float64(factor)], [x_trial], device=dev)
                 host, trial = evaluate_at(x_trial, f_trial)
-                lam = factor * min(settings.max_step, settings.max_displacement / max(host[0], 1e-300))
+                lam = factor * min(step_cap, settings.max_displacement / max(host[0], 1e-300))
                 if trial["total"] <= E - settings.armijo * lam * fp:
                     accepted = True
                     break
@@ -208,9 +213,26 @@ class ForceField:
                     break
                 stats[:1].zero_()
                 wp.launch(km.update_direction, n, [f, s(0.0)], [p, stats, 0], device=dev)
-                fp, steepest = ff, True
+                fp, steepest, step_cap = ff, True, settings.max_step
                 continue
+            # one secant step on the directional derivative dE/dλ = −f·p (exact for a quadratic energy)
+            # keeps conjugate gradients conjugate; taken only where it lowers the energy further
+            g0, g1 = -fp, -host[off + 3]
+            if g1 > g0:
+                lam_star = min(lam * g0 / (g0 - g1), 4.0 * lam, settings.max_step,
+                               settings.max_displacement / max(host[0], 1e-300))
+                if abs(lam_star - lam) > 0.2 * lam:
+                    wp.launch(km.trial_positions, n,
+                              [x, p, stats, 0, wp.float64(lam_star), wp.float64(settings.max_displacement),
+                               wp.float64(1.0)], [x_alt], device=dev)
+                    host_alt, alt = evaluate_at(x_alt, f_alt)
+                    if alt["total"] < trial["total"]:
+                        x_trial, x_alt = x_alt, x_trial
+                        f_trial, f_alt = f_alt, f_trial
+                        host, trial, lam = host_alt, alt, lam_star
             iterations += 1
+            # start the next search at twice this step: adapts λ to the network's stiffness
+            step_cap = min(settings.max_step, 2.0 * lam)
             if self.pairs is not None:
                 self.pairs.moved_since_build += lam * host[0]
             x, x_trial = x_trial, x

@@ -66,12 +66,16 @@ class _Table:
         return f"{self.path}.{name}" if self.path else name
 
     def has(self, name: str) -> bool:
+        self.seen.add(name)  # a key the table may hold, listed in unknown-key messages
         return name in self.data
 
     def _get(self, name: str, default: Any) -> Any:
         self.seen.add(name)
         if name in self.data:
-            return self.data[name]
+            value = self.data[name]
+            if value is None and default is not None:
+                raise SceneError(f"'{self.key(name)}' must have a value; give one or leave the key out")
+            return value
         if default is _REQUIRED:
             raise SceneError(f"missing key '{self.key(name)}'; add it (see docs/scene.md)")
         return default
@@ -127,8 +131,8 @@ class _Table:
 
     def tables(self, name: str) -> list[_Table]:
         value = self._get(name, [])
-        if not isinstance(value, list):
-            raise SceneError(f"'{self.key(name)}' must be an array of tables; write each as [[{self.key(name)}]]")
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, dict) for v in value):
+            raise SceneError(f"'{self.key(name)}' must be an array of tables; write each entry as [[{self.key(name)}]]")
         return [_Table(v, f"{self.key(name)}[{i}]") for i, v in enumerate(value)]
 
     def finish(self) -> None:
@@ -221,7 +225,7 @@ class MinimizerSettings:
     force_tolerance: float = 1.0  # pN, converged when max |F_bead| < this
     max_iterations: int = 10000
     max_displacement: float = 1.0  # nm, cap on a bead's move per line-search step
-    max_step: float = 0.01  # nm/pN, cap on the step length λ (x += λ·p)
+    max_step: float = 1.0  # nm/pN, cap on the step length λ (x += λ·p); each search starts at 2× the last
     armijo: float = 0.4  # sufficient-decrease factor
     backtrack: float = 0.5  # λ ← backtrack·λ on rejection
     min_step: float = 1.0e-10  # nm/pN, the search gives up below this
@@ -294,9 +298,11 @@ class Scene:
         """Read and validate a TOML scene file."""
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except OSError as err:
             raise SceneError(f"cannot read scene file '{path}': {err.strerror}") from None
+        except UnicodeDecodeError:
+            raise SceneError(f"scene file '{path}' is not UTF-8 text; save it as UTF-8 TOML") from None
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as err:
@@ -357,6 +363,11 @@ def _read_boundary(t: _Table) -> Boundary:
     screening = t.number("screening_length", 2.7)
     shift = t.number("shift", 100.0, positive=False, minimum=0.0)
     t.finish()
+    if shift / screening > 60.0:
+        raise SceneError(
+            f"'{t.key('shift')}' / '{t.key('screening_length')}' = {shift / screening:.3g} makes the wall energy "
+            "exp(a0/λ) overflow single precision; keep a0/λ <= 60 (the paper: 100 / 2.7 = 37)"
+        )
     b = Boundary(shape, size, radius, height, repulsion, screening, shift)
     if 2.0 * shift >= float(b.extent.min()):
         raise SceneError(
@@ -383,7 +394,7 @@ def _read_mechanics(t: _Table) -> Mechanics:
     if m.volume_k > 0.0 and m.volume_cutoff <= full:
         raise SceneError(
             f"'{t.key('volume_cutoff')}' = {m.volume_cutoff} nm must exceed the longest cylinder ({full} nm) "
-            "so that no overlapping pair is missed; use 135 or more"
+            "so that no overlapping pair is missed; the default is 135"
         )
     return m
 
@@ -418,7 +429,8 @@ def _read_filament(t: _Table, boundary: Boundary) -> Filament:
     raw = t._get("beads", _REQUIRED)
     if not isinstance(raw, (list, tuple, np.ndarray)) or len(raw) < 2:
         raise SceneError(f"'{t.key('beads')}' must list at least 2 beads as [[x, y, z], ...] in nm")
-    beads = np.array([_Table({"b": b}, t.key("beads")).numbers("b", 3) for b in raw], dtype=float)
+    bead_table = _Table({str(i): b for i, b in enumerate(raw)}, t.key("beads"))
+    beads = np.array([bead_table.numbers(str(i), 3) for i in range(len(raw))], dtype=float)
     _check_inside(boundary, beads, t.key("beads"))
     n_cyl = len(beads) - 1
     raw_m = t._get("monomers", None)
@@ -449,6 +461,10 @@ def _read_filament(t: _Table, boundary: Boundary) -> Filament:
     forces = {}
     for ft in t.tables("forces"):
         bead = ft.integer("bead", minimum=0, maximum=len(beads) - 1)
+        if bead in forces:
+            raise SceneError(f"'{ft.key('bead')}': bead {bead} already has a force; give one force per bead (their sum)")
+        if bead in pinned_raw:
+            raise SceneError(f"'{ft.key('bead')}': bead {bead} is pinned, so a force on it does nothing; unpin it")
         forces[bead] = ft.numbers("force", 3)
         ft.finish()
     t.finish()
@@ -482,6 +498,8 @@ def _read_endpoints(t: _Table, filaments: tuple[Filament, ...]) -> tuple[tuple[i
                 f"'{t.key('filaments')}' names filament {f}, but the scene lists {len(filaments)} explicit filaments "
                 "(indices from 0); linkers and motors attach to explicit [[filaments]] only"
             )
+    if fil[0] == fil[1]:
+        raise SceneError(f"'{t.key('filaments')}' = {list(fil)}: the two ends must bind different filaments")
     positions = t.numbers("positions", 2)
     for p in positions:
         if not 0.0 <= p <= 1.0:
