@@ -18,6 +18,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .reduction import bin_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -79,11 +80,11 @@ def boundary_forces(
     energy: wp.array(dtype=wp.float64),
     slot: wp.int32,
 ):
-    """One thread per bead. x, forces: (beads,) vec3; energy (terms,) float64 at ``slot``."""
+    """One thread per bead. x, forces: (beads,) vec3; energy: float64 bins starting at ``slot``."""
     i = wp.tid()
     xi = x[i]
     u, f = boundary_energy_force(wp.vec3d(xi), shape, extent, radius, eps, lam, a0)
-    wp.atomic_add(energy, slot, u)
+    wp.atomic_add(energy, slot + bin_of(i), u)
     if with_forces != 0:
         wp.atomic_add(forces, i, type(xi)(f))
 

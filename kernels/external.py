@@ -10,6 +10,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .reduction import bin_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -29,7 +30,7 @@ def external_forces(
     i = wp.tid()
     b = bead[i]
     f = force[i]
-    wp.atomic_add(energy, slot, -wp.float64(wp.dot(f, x[b] - reference[i])))
+    wp.atomic_add(energy, slot + bin_of(i), -wp.float64(wp.dot(f, x[b] - reference[i])))
     if with_forces != 0:
         wp.atomic_add(forces, b, f)
 

@@ -11,6 +11,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .reduction import bin_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -64,7 +65,7 @@ def filament_forces(
 ):
     """One thread per cylinder: its stretching, and its bending with the next cylinder if any.
 
-    x, forces: (beads,) vec3 nm / pN; energy: (terms,) float64 pN·nm, accumulated at the two slots.
+    x, forces: (beads,) vec3 nm / pN; energy: float64 bins (pN·nm); each term's bins start at its slot (kernels/reduction.py).
     """
     c = wp.tid()
     i0 = cyl_bead0[c]
@@ -72,7 +73,7 @@ def filament_forces(
     l0 = type(k_stretch)(MONOMER_LENGTH) * type(k_stretch)(cyl_monomers[c])
     scale = type(k_stretch)(FULL_CYLINDER) / l0
     e_s, f1 = stretching(x[i0], x[i1], k_stretch * scale, l0)
-    wp.atomic_add(energy, stretch_slot, wp.float64(e_s))
+    wp.atomic_add(energy, stretch_slot + bin_of(c), wp.float64(e_s))
     if with_forces != 0:
         wp.atomic_add(forces, i0, -f1)
         wp.atomic_add(forces, i1, f1)
@@ -81,7 +82,7 @@ def filament_forces(
         i2 = cyl_bead1[n]
         l0n = type(k_stretch)(MONOMER_LENGTH) * type(k_stretch)(cyl_monomers[n])
         e_b, g0, g2 = bending(x[i0], x[i1], x[i2], k_bend * type(k_stretch)(FULL_CYLINDER) / l0n)
-        wp.atomic_add(energy, bend_slot, wp.float64(e_b))
+        wp.atomic_add(energy, bend_slot + bin_of(c), wp.float64(e_b))
         if with_forces != 0:
             wp.atomic_add(forces, i0, g0)
             wp.atomic_add(forces, i1, -g0 - g2)

@@ -1,8 +1,9 @@
 """Vector operations of the Polak–Ribière conjugate-gradient minimizer, fused so that one iteration
 needs few launches and one small host read.
 
-All reductions go into one float64 ``stats`` buffer whose layout the caller owns (offsets passed in):
-the host copies that buffer once per line-search trial and nothing else.
+All reductions go into one float64 ``stats`` buffer whose layout the caller owns (offsets passed in),
+each quantity spread over BINS entries (kernels/reduction.py): the host copies that buffer once per
+line-search trial and folds the bins.
 """
 
 from typing import Any
@@ -10,6 +11,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .reduction import BINS, bin_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -23,26 +25,36 @@ def finish_forces(
     stats: wp.array(dtype=wp.float64),
     offset: wp.int32,
 ):
-    """Zero the forces on pinned beads (free = 0) and reduce, over beads:
-    stats[offset] = max |f|, +1: Σ f·f, +2: Σ f·f_old, +3: Σ f·p (pN, pN²)."""
+    """Zero the forces on pinned beads (free = 0) and reduce, over beads, into four blocks of BINS
+    entries from ``offset``: max |f|, Σ f·f, Σ f·f_old, Σ f·p (pN, pN²)."""
     i = wp.tid()
     f = forces[i] * free[i]
     forces[i] = f
     ff = wp.float64(wp.dot(f, f))
-    wp.atomic_max(stats, offset, wp.sqrt(ff))
-    wp.atomic_add(stats, offset + 1, ff)
-    wp.atomic_add(stats, offset + 2, wp.float64(wp.dot(f, forces_old[i])))
-    wp.atomic_add(stats, offset + 3, wp.float64(wp.dot(f, direction[i])))
+    b = offset + bin_of(i)
+    wp.atomic_max(stats, b, wp.sqrt(ff))
+    wp.atomic_add(stats, b + BINS, ff)
+    wp.atomic_add(stats, b + 2 * BINS, wp.float64(wp.dot(f, forces_old[i])))
+    wp.atomic_add(stats, b + 3 * BINS, wp.float64(wp.dot(f, direction[i])))
 
 
 @wp.kernel
 def update_direction(forces: wp.array(dtype=Any), beta: Any, direction: wp.array(dtype=Any),
                      stats: wp.array(dtype=wp.float64), offset: wp.int32):
-    """p ← f + β p; stats[offset] = max |p| (pN)."""
+    """p ← f + β p; max |p| (pN) into the BINS entries from ``offset``."""
     i = wp.tid()
     p = forces[i] + beta * direction[i]
     direction[i] = p
-    wp.atomic_max(stats, offset, wp.float64(wp.length(p)))
+    wp.atomic_max(stats, offset + bin_of(i), wp.float64(wp.length(p)))
+
+
+@wp.kernel
+def fold_max(stats: wp.array(dtype=wp.float64), offset: wp.int32, out: wp.int32):
+    """stats[out] = max of the BINS entries from ``offset`` (one thread)."""
+    m = stats[offset]
+    for k in range(1, BINS):
+        m = wp.max(m, stats[offset + k])
+    stats[out] = m
 
 
 @wp.kernel

@@ -13,6 +13,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .reduction import bin_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -57,7 +58,7 @@ def spring_forces(
     p = (one - s0) * x[a0] + s0 * x[a1]
     q = (one - s1) * x[b0] + s1 * x[b1]
     u, f = spring(p, q, stiffness[i], rest_length[i])
-    wp.atomic_add(energy, slot, wp.float64(u))
+    wp.atomic_add(energy, slot + bin_of(i), wp.float64(u))
     if with_forces != 0:
         wp.atomic_add(forces, a0, (one - s0) * f)
         wp.atomic_add(forces, a1, s0 * f)

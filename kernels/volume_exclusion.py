@@ -28,6 +28,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .reduction import bin_of
 
 wp.set_module_options({"enable_backward": False})
 
@@ -258,7 +259,7 @@ def exclusion_forces(
     if wp.dot(mid, mid) >= cutoff * cutoff:
         return
     u, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
-    wp.atomic_add(energy, slot, u)
+    wp.atomic_add(energy, slot + bin_of(t), u)
     if with_forces != 0:
         xv = x[0]
         wp.atomic_add(forces, cyl_bead0[ci], type(xv)(f1))

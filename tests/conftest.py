@@ -11,8 +11,9 @@ os.environ.setdefault("WARP_CACHE_PATH", os.path.join(os.path.dirname(__file__),
 from warpmedyan import Scene, Simulation  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
 
-resolve_device("cpu")  # initialise Warp quietly
-DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+resolve_device("auto")  # initialise Warp quietly
+# CPU always in CI; CUDA where present (the CUDA machine's Warp may lack the CPU compiler)
+DEVICES = [d for d in ("cpu", "cuda:0") if d in {dev.alias for dev in wp.get_devices()}]
 
 # Tolerances per precision for comparing warpmedyan against references (relative, on norms).
 # float32: bead coordinates of ~1e3 nm carry ~6e-5 nm rounding, so bond-length differences of a few nm

@@ -3,7 +3,11 @@ pairs), additivity when a cylinder is split, gradients, the candidate list and t
 
 import numpy as np
 import pytest
-from scipy import integrate
+
+try:  # the adaptive quadrature reference (scipy is a test extra; the CUDA machine may lack it)
+    from scipy import integrate
+except ImportError:
+    integrate = None
 
 import reference as ref
 from conftest import TOLERANCE, make_sim, relative_error
@@ -11,6 +15,9 @@ from conftest import TOLERANCE, make_sim, relative_error
 K = 1.0e5 / 108.0**2
 DELTA = 0.1  # nm, the default regularization
 C = 1000.0
+
+
+needs_scipy = pytest.mark.skipif(integrate is None, reason="scipy is not installed")
 
 
 def quadrature(x1, x2, y1, y2, k=K, delta=DELTA):
@@ -58,12 +65,14 @@ DEGENERATE = {
 }
 
 
+@needs_scipy
 @pytest.mark.parametrize("name", sorted(DEGENERATE))
 def test_near_degenerate_pairs_against_quadrature(name):
     *ends, tol = DEGENERATE[name]
     assert kernel_energy(*ends) == pytest.approx(quadrature(*ends), rel=tol)
 
 
+@needs_scipy
 def test_random_pairs_against_quadrature():
     rng = np.random.default_rng(7)
     worst = 0.0

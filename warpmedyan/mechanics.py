@@ -33,6 +33,7 @@ from .kernels import filament as kf
 from .kernels import minimizer as km
 from .kernels import springs as ks
 from .kernels import volume_exclusion as kv
+from .kernels.reduction import REDUCTION_BINS as BINS
 from .neighbors import CandidatePairs
 from .scene import MinimizerSettings, Scene
 from .state import State
@@ -63,8 +64,9 @@ class MinimizeResult:
 class ForceField:
     """The energy terms present in a scene, evaluated over a :class:`State`.
 
-    Stats buffer layout (float64): [0] max |p|, [1 : 1 + terms] energy per term, then max |f|, Σ f·f,
-    Σ f·f_old, Σ f·p.
+    Stats buffer layout (float64, each block BINS entries wide, kernels/reduction.py): [0] max |p|
+    folded on the device, then the max |p| bins, one energy block per term, and the blocks max |f|,
+    Σ f·f, Σ f·f_old, Σ f·p.
     """
 
     def __init__(self, scene: Scene, state: State):
@@ -82,9 +84,10 @@ class ForceField:
             "external": state.loads.count > 0,
         }
         self.terms = tuple(t for t in TERMS if present[t])
-        self.slot = {t: 1 + i for i, t in enumerate(TERMS)}
-        self.stat = 1 + len(TERMS)  # offset of max|f|, Σf·f, Σf·f_old, Σf·p
-        self.stats = wp.zeros(self.stat + 4, dtype=wp.float64, device=state.device)
+        first_energy = 1 + BINS
+        self.slot = {t: first_energy + i * BINS for i, t in enumerate(TERMS)}
+        self.stat = first_energy + len(TERMS) * BINS  # blocks of max|f|, Σf·f, Σf·f_old, Σf·p
+        self.stats = wp.zeros(self.stat + 4 * BINS, dtype=wp.float64, device=state.device)
         self.pairs = CandidatePairs(state.device, mech.volume_cutoff) if "volume_exclusion" in self.terms else None
         self.neighbor_rebuilds = 0
         s = state.scalar
@@ -132,7 +135,7 @@ class ForceField:
 
     def energies(self, stats: np.ndarray) -> dict[str, float]:
         """Energy per present term plus "total" (pN·nm) from a host copy of the stats buffer."""
-        out = {t: float(stats[self.slot[t]]) for t in self.terms}
+        out = {t: float(stats[self.slot[t]: self.slot[t] + BINS].sum()) for t in self.terms}
         out["total"] = float(sum(out.values()))
         return out
 
@@ -161,7 +164,17 @@ class ForceField:
         p = wp.zeros_like(x)
         free = st.beads.free
         stats, off = self.stats, self.stat
-        rest = stats[1:]
+        rest = stats[1 + BINS:]  # energies and force reductions; max |p| stays for the trial steps
+
+        def folded(host):
+            """(max |p|, max |f|, Σ f·f, Σ f·f_old, Σ f·p) from a host copy of the stats."""
+            blocks = host[off: off + 4 * BINS].reshape(4, BINS)
+            return host[0], blocks[0].max(), blocks[1].sum(), blocks[2].sum(), blocks[3].sum()
+
+        def new_direction(beta):
+            stats[: 1 + BINS].zero_()
+            wp.launch(km.update_direction, n, [f, s(beta)], [p, stats, 1], device=dev)
+            wp.launch(km.fold_max, 1, [stats, 1, 0], device=dev)
 
         def evaluate_at(positions, out):
             rest.zero_()
@@ -170,7 +183,7 @@ class ForceField:
             wp.launch(km.finish_forces, n, [out, free, f, p], [stats, off], device=dev)
             host = stats.numpy()
             energy = self.energies(host)
-            if not (math.isfinite(energy["total"]) and math.isfinite(host[off + 1])):
+            if not (math.isfinite(energy["total"]) and math.isfinite(folded(host)[2])):
                 bad = [t for t in self.terms if not math.isfinite(energy[t])] or ["forces"]
                 raise MinimizationError(
                     f"the {', '.join(bad)} became NaN or infinite during minimization; look for coincident "
@@ -181,11 +194,11 @@ class ForceField:
         self.refresh_neighbors(x)
         host, energy = evaluate_at(x, f)
         before = dict(energy)
-        E, max_f, ff, fp = energy["total"], host[off], host[off + 1], host[off + 1]
+        _, max_f, ff, _, _ = folded(host)
+        E, fp = energy["total"], ff
         energy_trace = [E] if trace else []
         rebuilds_at_start = self.neighbor_rebuilds
-        stats[:1].zero_()
-        wp.launch(km.update_direction, n, [f, s(0.0)], [p, stats, 0], device=dev)
+        new_direction(0.0)
         steepest = True
         iterations = 0
         step_cap = settings.max_step  # the line search starts at min(step_cap, max_displacement / max|p|)
@@ -211,13 +224,12 @@ class ForceField:
                 if steepest:
                     reason = "line search found no lower energy along the force"
                     break
-                stats[:1].zero_()
-                wp.launch(km.update_direction, n, [f, s(0.0)], [p, stats, 0], device=dev)
+                new_direction(0.0)
                 fp, steepest, step_cap = ff, True, settings.max_step
                 continue
             # one secant step on the directional derivative dE/dλ = −f·p (exact for a quadratic energy)
             # keeps conjugate gradients conjugate; taken only where it lowers the energy further
-            g0, g1 = -fp, -host[off + 3]
+            g0, g1 = -fp, -folded(host)[4]
             if g1 > g0:
                 lam_star = min(lam * g0 / (g0 - g1), 4.0 * lam, settings.max_step,
                                settings.max_displacement / max(host[0], 1e-300))
@@ -240,7 +252,7 @@ class ForceField:
             E, energy = trial["total"], trial
             if trace:
                 energy_trace.append(E)
-            max_f, ff_new, f_dot_old, f_dot_p = host[off], host[off + 1], host[off + 2], host[off + 3]
+            _, max_f, ff_new, f_dot_old, f_dot_p = folded(host)
             if max_f < settings.force_tolerance:
                 converged, reason = True, "converged"
                 break
@@ -249,8 +261,7 @@ class ForceField:
             if fp <= 0.0:
                 beta, fp = 0.0, ff_new
             ff, steepest = ff_new, beta == 0.0
-            stats[:1].zero_()
-            wp.launch(km.update_direction, n, [f, s(beta)], [p, stats, 0], device=dev)
+            new_direction(beta)
         if x is not st.beads.x:
             wp.copy(st.beads.x, x)
         if not converged:
