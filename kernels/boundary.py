@@ -6,7 +6,8 @@ Per wall, with d the distance from the bead to the wall (positive inside) and n 
     U(d) = ε exp(a0/λ) (1 − d/λ)                    d < 0   (linear continuation: C¹, finite force)
 
 so a bead at or beyond a wall has a large but finite energy and force F = −U'(d) n. Summing the walls
-keeps the energy smooth at a cylinder's rims and a box's edges. Evaluated in float64 (exp(a0/λ) is
+keeps the energy smooth at a cylinder's rims and a box's edges. A wall farther than a0 + 50 λ is
+skipped (its contribution is below 2e-22 ε). Evaluated in float64 (exp(a0/λ) is
 about 1e16 for the paper's a0 = 100 nm, λ = 2.7 nm) and cast back to the run's precision.
 
 Geometry: shape 0 box [0, L]; 1 sphere of radius R centred at (R, R, R); 2 cylinder of radius R about
@@ -25,7 +26,10 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.func
 def wall(d: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float64):
-    """Energy U(d) and the magnitude −U'(d) of the inward force for one wall."""
+    """Energy U(d) and the magnitude −U'(d) of the inward force for one wall (zero, rather than
+    below ε·e⁻⁵⁰ ≈ 2e-22 ε, beyond d = a0 + 50 λ, which spares interior beads the exponentials)."""
+    if d - a0 > wp.float64(50.0) * lam:
+        return wp.float64(0.0), wp.float64(0.0)
     if d >= wp.float64(0.0):
         u = eps * wp.exp(-(d - a0) / lam)
         return u, u / lam
