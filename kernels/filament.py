@@ -12,23 +12,9 @@ import warp as wp
 
 from .precision import overload_precisions
 from .reduction import bin_of
+from .springs import spring
 
 wp.set_module_options({"enable_backward": False})
-
-MONOMER_LENGTH = wp.constant(2.7)
-FULL_CYLINDER = wp.constant(108.0)
-
-
-@wp.func
-def stretching(x0: Any, x1: Any, k: Any, l0: Any):
-    """U = ½ k (|x1 − x0| − l0)²; returns (U, F1) with F1 = −∂U/∂x1 (pN) and F0 = −F1."""
-    d = x1 - x0
-    length = wp.length(d)
-    stretch = length - l0
-    energy = type(k)(0.5) * k * stretch * stretch
-    f1 = -(k * stretch / length) * d
-    return energy, f1
-
 
 @wp.func
 def bending(x0: Any, x1: Any, x2: Any, k: Any):
@@ -57,6 +43,8 @@ def filament_forces(
     cyl_next: wp.array(dtype=wp.int32),
     k_stretch: Any,
     k_bend: Any,
+    monomer_length: Any,
+    full_length: Any,
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
@@ -65,14 +53,16 @@ def filament_forces(
 ):
     """One thread per cylinder: its stretching, and its bending with the next cylinder if any.
 
+    monomer_length (2.7 nm) and full_length (108 nm) set l0 = monomer_length × monomers and the
+    scale full_length / l0 of both constants.
+
     x, forces: (beads,) vec3 nm / pN; energy: float64 bins (pN·nm); each term's bins start at its slot (kernels/reduction.py).
     """
     c = wp.tid()
     i0 = cyl_bead0[c]
     i1 = cyl_bead1[c]
-    l0 = type(k_stretch)(MONOMER_LENGTH) * type(k_stretch)(cyl_monomers[c])
-    scale = type(k_stretch)(FULL_CYLINDER) / l0
-    e_s, f1 = stretching(x[i0], x[i1], k_stretch * scale, l0)
+    l0 = monomer_length * type(k_stretch)(cyl_monomers[c])
+    e_s, f1 = spring(x[i1], x[i0], k_stretch * full_length / l0, l0)  # F on bead1; bead0 gets −F
     wp.atomic_add(energy, stretch_slot + bin_of(c), wp.float64(e_s))
     if with_forces != 0:
         wp.atomic_add(forces, i0, -f1)
@@ -80,8 +70,8 @@ def filament_forces(
     n = cyl_next[c]
     if n >= 0:
         i2 = cyl_bead1[n]
-        l0n = type(k_stretch)(MONOMER_LENGTH) * type(k_stretch)(cyl_monomers[n])
-        e_b, g0, g2 = bending(x[i0], x[i1], x[i2], k_bend * type(k_stretch)(FULL_CYLINDER) / l0n)
+        l0n = monomer_length * type(k_stretch)(cyl_monomers[n])
+        e_b, g0, g2 = bending(x[i0], x[i1], x[i2], k_bend * full_length / l0n)
         wp.atomic_add(energy, bend_slot + bin_of(c), wp.float64(e_b))
         if with_forces != 0:
             wp.atomic_add(forces, i0, g0)
@@ -91,5 +81,6 @@ def filament_forces(
 
 overload_precisions(
     filament_forces,
-    lambda s, v: {"x": wp.array(dtype=v), "k_stretch": s, "k_bend": s, "forces": wp.array(dtype=v)},
+    lambda s, v: {"x": wp.array(dtype=v), "k_stretch": s, "k_bend": s, "monomer_length": s, "full_length": s,
+                  "forces": wp.array(dtype=v)},
 )

@@ -58,12 +58,15 @@ def fold_max(stats: wp.array(dtype=wp.float64), offset: wp.int32, out: wp.int32)
 
 
 @wp.kernel
-def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), stats: wp.array(dtype=wp.float64),
-                    offset: wp.int32, max_step: wp.float64, max_displacement: wp.float64, factor: wp.float64,
-                    x_trial: wp.array(dtype=Any)):
-    """x_trial = x + λ p with λ = factor · min(max_step, max_displacement / max|p|) (nm/pN)."""
+def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), step_cap: wp.float64,
+                    max_displacement: wp.float64, factor: wp.float64, x_trial: wp.array(dtype=Any),
+                    stats: wp.array(dtype=wp.float64)):
+    """x_trial = x + λ p with λ = factor · min(step_cap, max_displacement / max|p|) (nm/pN), where
+    max |p| is stats[0]; thread 0 records λ in stats[1]."""
     i = wp.tid()
-    lam = factor * wp.min(max_step, max_displacement / wp.max(stats[offset], wp.float64(1.0e-300)))
+    lam = factor * wp.min(step_cap, max_displacement / wp.max(stats[0], wp.float64(1.0e-300)))
+    if i == 0:
+        stats[1] = lam
     xi = x[i]
     x_trial[i] = xi + type(xi[0])(lam) * direction[i]
 

@@ -246,12 +246,14 @@ def exclusion_forces(
     """One thread per candidate pair (pairs: (capacity, 2) cylinder indices; launched over the count).
 
     A pair contributes only while its midpoints are closer than ``cutoff`` (nm), so the energy does not
-    depend on when the candidate list was built.
+    depend on when the candidate list was built. The cutoff makes the energy jump by the pair's value
+    at the cutoff (~1e-3 pN·nm for two full cylinders at 135 nm), which the line search tolerates.
     """
     t = wp.tid()
     ci = pairs[t, 0]
     cj = pairs[t, 1]
-    x1 = wp.vec3d(x[cyl_bead0[ci]])
+    xi = x[cyl_bead0[ci]]
+    x1 = wp.vec3d(xi)
     x2 = wp.vec3d(x[cyl_bead1[ci]])
     y1 = wp.vec3d(x[cyl_bead0[cj]])
     y2 = wp.vec3d(x[cyl_bead1[cj]])
@@ -261,11 +263,10 @@ def exclusion_forces(
     u, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
     wp.atomic_add(energy, slot + bin_of(t), u)
     if with_forces != 0:
-        xv = x[0]
-        wp.atomic_add(forces, cyl_bead0[ci], type(xv)(f1))
-        wp.atomic_add(forces, cyl_bead1[ci], type(xv)(f2))
-        wp.atomic_add(forces, cyl_bead0[cj], type(xv)(g1))
-        wp.atomic_add(forces, cyl_bead1[cj], type(xv)(g2))
+        wp.atomic_add(forces, cyl_bead0[ci], type(xi)(f1))
+        wp.atomic_add(forces, cyl_bead1[ci], type(xi)(f2))
+        wp.atomic_add(forces, cyl_bead0[cj], type(xi)(g1))
+        wp.atomic_add(forces, cyl_bead1[cj], type(xi)(g2))
 
 
 overload_precisions(exclusion_forces, lambda s, v: {"x": wp.array(dtype=v), "forces": wp.array(dtype=v)})

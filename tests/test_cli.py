@@ -204,3 +204,20 @@ def test_minimize_text_output(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "converged in" in result.stdout
     assert "total" in result.stdout
+
+
+def test_installed_package_carries_the_kernels(tmp_path):
+    """From outside the checkout, an installed warpmedyan finds warpmedyan.kernels inside its own package
+    (the wheel's copy of kernels/); skipped where warpmedyan is only available from the source tree."""
+    code = ("import importlib.util, sys; spec = importlib.util.find_spec('warpmedyan');"
+            "sys.exit(3) if spec is None else None;"
+            "import warpmedyan.kernels.filament as f, warpmedyan; print(f.__file__); print(warpmedyan.__file__)")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    if out.returncode == 3:
+        pytest.skip("warpmedyan is not installed in this environment")
+    assert out.returncode == 0, out.stderr
+    kernel_file, package_file = out.stdout.split()
+    package = Path(package_file).parent
+    # a wheel: warpmedyan/kernels/; an editable install or source tree: kernels/ beside warpmedyan/
+    assert Path(kernel_file).parent in {package / "kernels", package.parent / "kernels"}

@@ -20,7 +20,9 @@ def test_growth_keeps_every_row(device):
     assert group.count == 10 and group.capacity >= 10 / GROWTH_THRESHOLD
     assert group.host("x") == pytest.approx(rows_x)
     assert np.array_equal(group.host("pair"), rows_p)
-    assert group.reserve(group.count) is False  # enough room already
+    capacity = group.capacity
+    group.reserve(group.count)  # enough room already: no reallocation
+    assert group.capacity == capacity
 
 
 def test_split_monomers():

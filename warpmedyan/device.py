@@ -7,14 +7,19 @@ import os
 
 import warp as wp
 
-__all__ = ["resolve_device", "precision_types", "PRECISIONS"]
+__all__ = ["DeviceError", "resolve_device", "precision_types", "PRECISION_NAMES"]
 
-PRECISIONS = ("float32", "float64")
+PRECISION_NAMES = ("float32", "float64")
+
+
+class DeviceError(ValueError):
+    """A device or precision this machine cannot provide."""
 
 
 def _init_warp() -> None:
     """Initialise Warp once, without its banner (set WARPMEDYAN_VERBOSE_WARP=1 to see it)."""
     if not os.environ.get("WARPMEDYAN_VERBOSE_WARP"):
+        wp.config.quiet = True
         wp.config.log_level = logging.ERROR
     wp.init()
 
@@ -31,7 +36,7 @@ def resolve_device(device: str = "auto") -> str:
     if device == "cuda":
         device = "cuda:0"
     if device not in names:
-        raise ValueError(f"device '{device}' is not available here; choose one of: auto, {', '.join(names)}")
+        raise DeviceError(f"device '{device}' is not available here; choose one of: auto, {', '.join(names)}")
     return device
 
 
@@ -41,4 +46,4 @@ def precision_types(precision: str) -> tuple[type, type]:
         return wp.float32, wp.vec3f
     if precision == "float64":
         return wp.float64, wp.vec3d
-    raise ValueError(f"precision must be one of {', '.join(PRECISIONS)} (got {precision!r})")
+    raise DeviceError(f"precision must be one of {', '.join(PRECISION_NAMES)} (got {precision!r})")

@@ -35,16 +35,20 @@ from .kernels import springs as ks
 from .kernels import volume_exclusion as kv
 from .kernels.reduction import REDUCTION_BINS as BINS
 from .neighbors import CandidatePairs
-from .scene import MinimizerSettings, Scene
+from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings, Scene
 from .state import State
 
-__all__ = ["ForceField", "MinimizeResult", "MinimizationError", "TERMS"]
+__all__ = ["ConvergenceWarning", "ForceField", "MinimizeResult", "MinimizationError", "TERMS"]
 
 TERMS = ("stretching", "bending", "volume_exclusion", "linkers", "motors", "boundary", "external")
 
 
 class MinimizationError(RuntimeError):
     """The energy or a force became NaN or infinite."""
+
+
+class ConvergenceWarning(RuntimeWarning):
+    """A minimization stopped before the largest force fell below the tolerance."""
 
 
 @dataclass
@@ -65,8 +69,8 @@ class ForceField:
     """The energy terms present in a scene, evaluated over a :class:`State`.
 
     Stats buffer layout (float64, each block BINS entries wide, kernels/reduction.py): [0] max |p|
-    folded on the device, then the max |p| bins, one energy block per term, and the blocks max |f|,
-    Σ f·f, Σ f·f_old, Σ f·p.
+    folded on the device, [1] the step λ of the last trial, the max |p| bins, one energy block per
+    term, and the blocks max |f|, Σ f·f, Σ f·f_old, Σ f·p.
     """
 
     def __init__(self, scene: Scene, state: State):
@@ -84,15 +88,15 @@ class ForceField:
             "external": state.loads.count > 0,
         }
         self.terms = tuple(t for t in TERMS if present[t])
-        first_energy = 1 + BINS
+        first_energy = 2 + BINS
         self.slot = {t: first_energy + i * BINS for i, t in enumerate(TERMS)}
         self.stat = first_energy + len(TERMS) * BINS  # blocks of max|f|, Σf·f, Σf·f_old, Σf·p
         self.stats = wp.zeros(self.stat + 4 * BINS, dtype=wp.float64, device=state.device)
         self.pairs = CandidatePairs(state.device, mech.volume_cutoff) if "volume_exclusion" in self.terms else None
         self.neighbor_rebuilds = 0
         s = state.scalar
-        self._k_stretch = s(mech.stretching_k)
-        self._k_bend = s(mech.bending_k)
+        self._filament_constants = [s(mech.stretching_k), s(mech.bending_k), s(MONOMER_LENGTH_NM),
+                                    s(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
         b = scene.boundary
         self._boundary = [int(b.shape_code), wp.vec3d(*b.extent), wp.float64(b.radius), wp.float64(b.repulsion),
                           wp.float64(b.screening_length), wp.float64(b.shift)]
@@ -112,7 +116,7 @@ class ForceField:
         e = self.stats
         if "stretching" in self.terms:
             wp.launch(kf.filament_forces, cyl.count,
-                      [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, self._k_stretch, self._k_bend, wf],
+                      [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, *self._filament_constants, wf],
                       [forces, e, self.slot["stretching"], self.slot["bending"]], device=dev)
         if self.pairs is not None and self.pairs.count:
             mech = self.scene.mechanics
@@ -164,7 +168,7 @@ class ForceField:
         p = wp.zeros_like(x)
         free = st.beads.free
         stats, off = self.stats, self.stat
-        rest = stats[1 + BINS:]  # energies and force reductions; max |p| stays for the trial steps
+        rest = stats[2 + BINS:]  # energies and force reductions; max |p| and λ stay for the trial steps
 
         def folded(host):
             """(max |p|, max |f|, Σ f·f, Σ f·f_old, Σ f·p) from a host copy of the stats."""
@@ -172,9 +176,15 @@ class ForceField:
             return host[0], blocks[0].max(), blocks[1].sum(), blocks[2].sum(), blocks[3].sum()
 
         def new_direction(beta):
-            stats[: 1 + BINS].zero_()
-            wp.launch(km.update_direction, n, [f, s(beta)], [p, stats, 1], device=dev)
-            wp.launch(km.fold_max, 1, [stats, 1, 0], device=dev)
+            stats[: 2 + BINS].zero_()
+            wp.launch(km.update_direction, n, [f, s(beta)], [p, stats, 2], device=dev)
+            wp.launch(km.fold_max, 1, [stats, 2, 0], device=dev)
+
+        def trial_step(cap, factor, out):
+            """out = x + λ p with λ = factor · min(cap, max_displacement / max|p|), λ kept in stats[1]."""
+            wp.launch(km.trial_positions, n,
+                      [x, p, wp.float64(cap), wp.float64(settings.max_displacement), wp.float64(factor)],
+                      [out, stats], device=dev)
 
         def evaluate_at(positions, out):
             rest.zero_()
@@ -204,71 +214,69 @@ class ForceField:
         step_cap = settings.max_step  # the line search starts at min(step_cap, max_displacement / max|p|)
         converged = max_f < settings.force_tolerance
         reason = "converged" if converged else ""
-        while not converged and iterations < settings.max_iterations:
-            if self.pairs is not None and self.pairs.stale_after(settings.max_displacement):
-                self.refresh_neighbors(x)
-            factor, accepted = 1.0, False
-            while True:
-                wp.launch(km.trial_positions, n,
-                          [x, p, stats, 0, wp.float64(step_cap), wp.float64(settings.max_displacement),
-                           wp.float64(factor)], [x_trial], device=dev)
-                host, trial = evaluate_at(x_trial, f_trial)
-                lam = factor * min(step_cap, settings.max_displacement / max(host[0], 1e-300))
-                if trial["total"] <= E - settings.armijo * lam * fp:
-                    accepted = True
+        try:  # whatever happens, the state keeps the last accepted positions
+            while not converged and iterations < settings.max_iterations:
+                if self.pairs is not None and self.pairs.stale_after(settings.max_displacement):
+                    self.refresh_neighbors(x)
+                factor, accepted = 1.0, False
+                while True:
+                    trial_step(step_cap, factor, x_trial)
+                    host, trial = evaluate_at(x_trial, f_trial)
+                    lam = host[1]
+                    if trial["total"] <= E - settings.armijo * lam * fp:
+                        accepted = True
+                        break
+                    factor *= settings.backtrack
+                    if lam * settings.backtrack < settings.min_step:
+                        break
+                if not accepted:
+                    if steepest:
+                        reason = "line search found no lower energy along the force"
+                        break
+                    new_direction(0.0)
+                    fp, steepest, step_cap = ff, True, settings.max_step
+                    continue
+                # one secant step on the directional derivative dE/dλ = −f·p (exact for a quadratic energy)
+                # keeps conjugate gradients conjugate; taken only where it lowers the energy further
+                g0, g1 = -fp, -folded(host)[4]
+                if g1 > g0:
+                    lam_star = min(lam * g0 / (g0 - g1), 4.0 * lam, settings.max_step,
+                                   settings.max_displacement / max(host[0], 1e-300))
+                    if abs(lam_star - lam) > 0.2 * lam:
+                        trial_step(lam_star, 1.0, x_alt)
+                        host_alt, alt = evaluate_at(x_alt, f_alt)
+                        if alt["total"] < trial["total"]:
+                            x_trial, x_alt = x_alt, x_trial
+                            f_trial, f_alt = f_alt, f_trial
+                            host, trial, lam = host_alt, alt, host_alt[1]
+                iterations += 1
+                # start the next search at twice this step: adapts λ to the network's stiffness
+                step_cap = min(settings.max_step, 2.0 * lam)
+                if self.pairs is not None:
+                    self.pairs.moved_since_build += lam * host[0]
+                x, x_trial = x_trial, x
+                f, f_trial = f_trial, f
+                E, energy = trial["total"], trial
+                if trace:
+                    energy_trace.append(E)
+                _, max_f, ff_new, f_dot_old, f_dot_p = folded(host)
+                if max_f < settings.force_tolerance:
+                    converged, reason = True, "converged"
                     break
-                factor *= settings.backtrack
-                if lam * settings.backtrack < settings.min_step:
-                    break
-            if not accepted:
-                if steepest:
-                    reason = "line search found no lower energy along the force"
-                    break
-                new_direction(0.0)
-                fp, steepest, step_cap = ff, True, settings.max_step
-                continue
-            # one secant step on the directional derivative dE/dλ = −f·p (exact for a quadratic energy)
-            # keeps conjugate gradients conjugate; taken only where it lowers the energy further
-            g0, g1 = -fp, -folded(host)[4]
-            if g1 > g0:
-                lam_star = min(lam * g0 / (g0 - g1), 4.0 * lam, settings.max_step,
-                               settings.max_displacement / max(host[0], 1e-300))
-                if abs(lam_star - lam) > 0.2 * lam:
-                    wp.launch(km.trial_positions, n,
-                              [x, p, stats, 0, wp.float64(lam_star), wp.float64(settings.max_displacement),
-                               wp.float64(1.0)], [x_alt], device=dev)
-                    host_alt, alt = evaluate_at(x_alt, f_alt)
-                    if alt["total"] < trial["total"]:
-                        x_trial, x_alt = x_alt, x_trial
-                        f_trial, f_alt = f_alt, f_trial
-                        host, trial, lam = host_alt, alt, lam_star
-            iterations += 1
-            # start the next search at twice this step: adapts λ to the network's stiffness
-            step_cap = min(settings.max_step, 2.0 * lam)
-            if self.pairs is not None:
-                self.pairs.moved_since_build += lam * host[0]
-            x, x_trial = x_trial, x
-            f, f_trial = f_trial, f
-            E, energy = trial["total"], trial
-            if trace:
-                energy_trace.append(E)
-            _, max_f, ff_new, f_dot_old, f_dot_p = folded(host)
-            if max_f < settings.force_tolerance:
-                converged, reason = True, "converged"
-                break
-            beta = max(0.0, (ff_new - f_dot_old) / ff) if ff > 0.0 else 0.0
-            fp = ff_new + beta * f_dot_p
-            if fp <= 0.0:
-                beta, fp = 0.0, ff_new
-            ff, steepest = ff_new, beta == 0.0
-            new_direction(beta)
-        if x is not st.beads.x:
-            wp.copy(st.beads.x, x)
+                beta = max(0.0, (ff_new - f_dot_old) / ff) if ff > 0.0 else 0.0
+                fp = ff_new + beta * f_dot_p
+                if fp <= 0.0:
+                    beta, fp = 0.0, ff_new
+                ff, steepest = ff_new, beta == 0.0
+                new_direction(beta)
+        finally:
+            if x is not st.beads.x:
+                wp.copy(st.beads.x, x)
         if not converged:
             reason = reason or f"reached max_iterations = {settings.max_iterations}"
             warnings.warn(
                 f"minimization did not converge: {reason}; max force {max_f:.4g} pN > tolerance "
-                f"{settings.force_tolerance:g} pN", RuntimeWarning, stacklevel=2,
+                f"{settings.force_tolerance:g} pN", ConvergenceWarning, stacklevel=3,
             )
         return MinimizeResult(converged, iterations, float(max_f), before, energy, reason,
                               self.neighbor_rebuilds - rebuilds_at_start, energy_trace)

@@ -346,6 +346,8 @@ class Scene:
             "motors": len(self.motors),
             "pinned_beads": int(sum(len(f.pinned) for f in self.filaments)),
             "external_forces": int(sum(len(f.forces) for f in self.filaments)),
+            "beads_within_shift": int(sum(np.count_nonzero(b.wall_distance(f.beads) < b.shift)
+                                          for f in self.filaments)),
         }
 
 
@@ -365,8 +367,9 @@ def _read_boundary(t: _Table) -> Boundary:
     t.finish()
     if shift / screening > 60.0:
         raise SceneError(
-            f"'{t.key('shift')}' / '{t.key('screening_length')}' = {shift / screening:.3g} makes the wall energy "
-            "exp(a0/λ) overflow single precision; keep a0/λ <= 60 (the paper: 100 / 2.7 = 37)"
+            f"'{t.key('shift')}' / '{t.key('screening_length')}' = {shift / screening:.3g}: the wall force "
+            "ε·exp(a0/λ)/λ on a bead at the wall would not fit single precision; keep a0/λ <= 60 "
+            "(the paper: 100 / 2.7 = 37)"
         )
     b = Boundary(shape, size, radius, height, repulsion, screening, shift)
     if 2.0 * shift >= float(b.extent.min()):
@@ -421,7 +424,7 @@ def _check_inside(boundary: Boundary, points: np.ndarray, key: str) -> None:
         i = int(bad[0])
         raise SceneError(
             f"'{key}[{i}]' = {points[i].tolist()} lies {-d[i]:.4g} nm outside the {boundary.shape} boundary; "
-            f"move it inside [0, extent] = {boundary.extent.tolist()} nm"
+            "move it inside (see the geometry convention in docs/scene.md)"
         )
 
 
@@ -473,6 +476,8 @@ def _read_filament(t: _Table, boundary: Boundary) -> Filament:
 
 def _read_random_filaments(t: _Table, boundary: Boundary) -> RandomFilaments:
     count = t.integer("count", minimum=0)
+    if t.has("monomers") and t.has("length"):
+        raise SceneError(f"'{t.key('length')}' and '{t.key('monomers')}' are both given; keep one of them")
     if t.has("monomers"):
         monomers = t.integer("monomers", minimum=2)
     else:

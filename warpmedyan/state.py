@@ -51,13 +51,11 @@ class EntityArrays:
         except KeyError:
             raise AttributeError(name) from None
 
-    def reserve(self, needed: int) -> bool:
-        """Make room for ``needed`` rows, keeping a fill fraction below GROWTH_THRESHOLD.
-
-        Returns True when the arrays were reallocated (callers holding array references must refresh).
-        """
+    def reserve(self, needed: int) -> None:
+        """Make room for ``needed`` rows, keeping a fill fraction below GROWTH_THRESHOLD (arrays are
+        reallocated then: read them through this object, not from references kept elsewhere)."""
         if needed <= GROWTH_THRESHOLD * self.capacity:
-            return False
+            return
         capacity = self.capacity
         while needed > GROWTH_THRESHOLD * capacity:
             capacity *= 2
@@ -67,7 +65,6 @@ class EntityArrays:
                 wp.copy(grown[: self.count], self.arrays[name][: self.count])
             self.arrays[name] = grown
         self.capacity = capacity
-        return True
 
     def append(self, **rows: np.ndarray) -> None:
         """Append host rows (every array of the entity must be given, same leading length)."""
@@ -110,6 +107,7 @@ class State:
         return self.beads.host("x").astype(np.float64)
 
     def set_bead_positions(self, x: np.ndarray) -> None:
+        """Overwrite every bead's coordinates (nm); external-load reference positions stay as built."""
         x = np.asarray(x, dtype=np.float64).reshape(self.beads.count, 3)
         self.beads.x.assign(np.concatenate([x, np.zeros((self.beads.capacity - len(x), 3))]))
 
