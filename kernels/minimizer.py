@@ -30,12 +30,13 @@ def finish_forces(
     i = wp.tid()
     f = forces[i] * free[i]
     forces[i] = f
-    ff = wp.float64(wp.dot(f, f))
+    fd = wp.vec3d(f)  # products in float64: wall forces near 1e19 pN would overflow float32 squares
+    ff = wp.dot(fd, fd)
     b = offset + bin_of(i)
     wp.atomic_max(stats, b, wp.sqrt(ff))
     wp.atomic_add(stats, b + BINS, ff)
-    wp.atomic_add(stats, b + 2 * BINS, wp.float64(wp.dot(f, forces_old[i])))
-    wp.atomic_add(stats, b + 3 * BINS, wp.float64(wp.dot(f, direction[i])))
+    wp.atomic_add(stats, b + 2 * BINS, wp.dot(fd, wp.vec3d(forces_old[i])))
+    wp.atomic_add(stats, b + 3 * BINS, wp.dot(fd, wp.vec3d(direction[i])))
 
 
 @wp.kernel
@@ -45,7 +46,7 @@ def update_direction(forces: wp.array(dtype=Any), beta: Any, direction: wp.array
     i = wp.tid()
     p = forces[i] + beta * direction[i]
     direction[i] = p
-    wp.atomic_max(stats, offset + bin_of(i), wp.float64(wp.length(p)))
+    wp.atomic_max(stats, offset + bin_of(i), wp.length(wp.vec3d(p)))
 
 
 @wp.kernel
