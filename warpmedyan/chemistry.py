@@ -17,10 +17,7 @@ import warp as wp
 from .kernels import reactions as kr
 from .scene import Boundary
 
-__all__ = ["CompartmentGrid", "ReactionNetwork", "NRMEngine", "MOLECULES_PER_UM_NM3"]
-
-MOLECULES_PER_UM_NM3 = 6.02214076e23 * 1e-6 * 1e-24
-"""Molecules per nm³ at 1 µM (6.022e-7)."""
+__all__ = ["CompartmentGrid", "ReactionNetwork", "NRMEngine"]
 
 
 class CompartmentGrid:

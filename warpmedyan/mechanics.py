@@ -171,9 +171,9 @@ class ForceField:
         rest = stats[2 + BINS:]  # energies and force reductions; max |p| and λ stay for the trial steps
 
         def folded(host):
-            """(max |p|, max |f|, Σ f·f, Σ f·f_old, Σ f·p) from a host copy of the stats."""
+            """(max |p|, λ, max |f|, Σ f·f, Σ f·f_old, Σ f·p) from a host copy of the stats."""
             blocks = host[off: off + 4 * BINS].reshape(4, BINS)
-            return host[0], blocks[0].max(), blocks[1].sum(), blocks[2].sum(), blocks[3].sum()
+            return host[0], host[1], blocks[0].max(), blocks[1].sum(), blocks[2].sum(), blocks[3].sum()
 
         def new_direction(beta):
             stats[: 2 + BINS].zero_()
@@ -193,18 +193,19 @@ class ForceField:
             wp.launch(km.finish_forces, n, [out, free, f, p], [stats, off], device=dev)
             host = stats.numpy()
             energy = self.energies(host)
-            if not (math.isfinite(energy["total"]) and math.isfinite(folded(host)[2])):
+            reduced = folded(host)
+            if not (math.isfinite(energy["total"]) and math.isfinite(reduced[3])):
                 bad = [t for t in self.terms if not math.isfinite(energy[t])] or ["forces"]
                 raise MinimizationError(
                     f"the {', '.join(bad)} became NaN or infinite during minimization; look for coincident "
                     "beads, zero-length cylinders or constants far outside their usual range"
                 )
-            return host, energy
+            return reduced, energy
 
         self.refresh_neighbors(x)
-        host, energy = evaluate_at(x, f)
+        reduced, energy = evaluate_at(x, f)
         before = dict(energy)
-        _, max_f, ff, _, _ = folded(host)
+        _, _, max_f, ff, _, _ = reduced
         E, fp = energy["total"], ff
         energy_trace = [E] if trace else []
         rebuilds_at_start = self.neighbor_rebuilds
@@ -221,8 +222,8 @@ class ForceField:
                 factor, accepted = 1.0, False
                 while True:
                     trial_step(step_cap, factor, x_trial)
-                    host, trial = evaluate_at(x_trial, f_trial)
-                    lam = host[1]
+                    reduced, trial = evaluate_at(x_trial, f_trial)
+                    lam = reduced[1]
                     if trial["total"] <= E - settings.armijo * lam * fp:
                         accepted = True
                         break
@@ -238,28 +239,28 @@ class ForceField:
                     continue
                 # one secant step on the directional derivative dE/dλ = −f·p (exact for a quadratic energy)
                 # keeps conjugate gradients conjugate; taken only where it lowers the energy further
-                g0, g1 = -fp, -folded(host)[4]
+                g0, g1 = -fp, -reduced[5]
                 if g1 > g0:
                     lam_star = min(lam * g0 / (g0 - g1), 4.0 * lam, settings.max_step,
-                                   settings.max_displacement / max(host[0], 1e-300))
+                                   settings.max_displacement / max(reduced[0], 1e-300))
                     if abs(lam_star - lam) > 0.2 * lam:
                         trial_step(lam_star, 1.0, x_alt)
-                        host_alt, alt = evaluate_at(x_alt, f_alt)
+                        reduced_alt, alt = evaluate_at(x_alt, f_alt)
                         if alt["total"] < trial["total"]:
                             x_trial, x_alt = x_alt, x_trial
                             f_trial, f_alt = f_alt, f_trial
-                            host, trial, lam = host_alt, alt, host_alt[1]
+                            reduced, trial, lam = reduced_alt, alt, reduced_alt[1]
                 iterations += 1
                 # start the next search at twice this step: adapts λ to the network's stiffness
                 step_cap = min(settings.max_step, 2.0 * lam)
                 if self.pairs is not None:
-                    self.pairs.moved_since_build += lam * host[0]
+                    self.pairs.moved_since_build += lam * reduced[0]
                 x, x_trial = x_trial, x
                 f, f_trial = f_trial, f
                 E, energy = trial["total"], trial
                 if trace:
                     energy_trace.append(E)
-                _, max_f, ff_new, f_dot_old, f_dot_p = folded(host)
+                _, _, max_f, ff_new, f_dot_old, f_dot_p = reduced
                 if max_f < settings.force_tolerance:
                     converged, reason = True, "converged"
                     break
