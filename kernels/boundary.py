@@ -38,6 +38,21 @@ def wall(d: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float64):
 
 
 @wp.func
+def wall_distance(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64):
+    """Distance (nm) from p to the nearest wall, positive inside (the same geometry as below)."""
+    if shape == 1:
+        return radius - wp.length(p - wp.vec3d(radius, radius, radius))
+    d = wp.float64(1.0e300)
+    first = 0
+    if shape == 2:
+        first = 2
+        d = radius - wp.length(wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0)))
+    for axis in range(first, 3):
+        d = wp.min(d, wp.min(p[axis], extent[axis] - p[axis]))
+    return d
+
+
+@wp.func
 def boundary_energy_force(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64, eps: wp.float64,
                           lam: wp.float64, a0: wp.float64):
     """Total wall energy (pN·nm) and force (pN) on a bead at p (nm)."""

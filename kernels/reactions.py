@@ -19,31 +19,92 @@ depends on j (a CSR dependency graph that includes j itself) gets its new propen
 with τ = NEVER for a zero propensity and a fresh draw when a propensity becomes non-zero (exact,
 because exponential waiting times are memoryless). A window advances every replica exactly to
 time + dt: events past the end stay scheduled for the next window.
+
+Beyond mass action, a channel may carry a weight (a = c_j · x · W[w_j], the summed per-end weights of
+kernels/filament_chemistry.py) and an action (a filament edit chosen when it fires), and slots may be
+clamped (a buffered reservoir: its copy number never changes). Dependencies are then three CSR lists:
+the channels reading a slot the fired channel's stoichiometry changes, the channels reading a slot an
+action changed, and the weight-carrying channels of a compartment whose weights an action changed.
+
+Each replica keeps its random state in ``rng`` across launches, re-seeded by the host once per window
+from (seed, window), so the stream of a run does not depend on how a window is split into launches.
 """
 
+from typing import Any
+
 import warp as wp
+
+from . import filament_chemistry as fc
 
 wp.set_module_options({"enable_backward": False})
 
 NEVER = wp.constant(wp.float64(1.0e300))
 """Putative time of a channel with zero propensity (s)."""
 
+TOUCH = 8
+"""Scratch entries per replica: slots changed by an action at [0, 4), compartments at [4, 8)."""
+
+
+@wp.struct
+class Network:
+    """The channels of a reaction network (shared by every replica)."""
+
+    r0: wp.array(dtype=wp.int32)
+    r1: wp.array(dtype=wp.int32)
+    p0: wp.array(dtype=wp.int32)
+    p1: wp.array(dtype=wp.int32)
+    aux: wp.array(dtype=wp.int32)  # a slot an action changes: formin (destruction), G-actin (nucleation)
+    rate: wp.array(dtype=wp.float64)
+    weight: wp.array(dtype=wp.int32)  # index into the weights, −1 for none
+    action: wp.array(dtype=wp.int32)  # kernels/filament_chemistry.py, 0 for none
+    compartment: wp.array(dtype=wp.int32)
+    dep_start: wp.array(dtype=wp.int32)
+    dep: wp.array(dtype=wp.int32)
+    reader_start: wp.array(dtype=wp.int32)
+    reader: wp.array(dtype=wp.int32)
+    weighted_start: wp.array(dtype=wp.int32)
+    weighted: wp.array(dtype=wp.int32)
+    clamped: wp.array(dtype=wp.int32)  # per slot
+    slots: wp.int32
+    channels: wp.int32
+
+
+@wp.struct
+class Schedule:
+    """Per-replica NRM state: copy numbers (replicas × slots), clock, random state, propensities, τ,
+    the indexed heap (heap[i] = channel, where[channel] = i), cumulative firings, action scratch."""
+
+    counts: wp.array(dtype=wp.int32)
+    time: wp.array(dtype=wp.float64)
+    rng: wp.array(dtype=wp.uint32)
+    prop: wp.array(dtype=wp.float64)
+    tau: wp.array(dtype=wp.float64)
+    heap: wp.array(dtype=wp.int32)
+    where: wp.array(dtype=wp.int32)
+    fired: wp.array(dtype=wp.int64)
+    touched: wp.array(dtype=wp.int32)
+
 
 @wp.func
-def propensity(j: int, base: int, counts: wp.array(dtype=wp.int32), r0: wp.array(dtype=wp.int32),
-               r1: wp.array(dtype=wp.int32), rate: wp.array(dtype=wp.float64)):
-    """Mass-action propensity a_j (1/s) of channel j in the replica whose slots start at ``base``."""
-    a = rate[j]
-    s0 = r0[j]
-    s1 = r1[j]
+def propensity(net: Network, counts: wp.array(dtype=wp.int32), weights: wp.array(dtype=wp.float64), j: int,
+               cbase: int):
+    """Propensity a_j (1/s) of channel j in the replica whose slots start at ``cbase``."""
+    a = net.rate[j]
+    s0 = net.r0[j]
+    s1 = net.r1[j]
     if s0 >= 0:
-        x0 = wp.float64(counts[base + s0])
+        x0 = wp.float64(counts[cbase + s0])
         if s1 == s0:
             a = a * x0 * (x0 - wp.float64(1.0)) * wp.float64(0.5)
         else:
             a = a * x0
             if s1 >= 0:
-                a = a * wp.float64(counts[base + s1])
+                a = a * wp.float64(counts[cbase + s1])
+    if net.weight[j] >= 0:
+        a = a * weights[net.weight[j]]
+    if net.action[j] == fc.NUCLEATE:
+        if counts[cbase + s1] < 2:  # the intermediate takes a second G-actin at once
+            a = wp.float64(0.0)
     return wp.max(a, wp.float64(0.0))
 
 
@@ -95,88 +156,172 @@ def waiting_time(rng: wp.uint32, a: wp.float64):
     return -wp.log(wp.float64(1.0) - u) / a, rng
 
 
-@wp.kernel
-def nrm_start(counts: wp.array(dtype=wp.int32), r0: wp.array(dtype=wp.int32), r1: wp.array(dtype=wp.int32),
-              rate: wp.array(dtype=wp.float64), slots: int, channels: int, time: wp.array(dtype=wp.float64),
-              seed: int, stride: int, stream: wp.array(dtype=wp.int32), prop: wp.array(dtype=wp.float64),
-              tau: wp.array(dtype=wp.float64), heap: wp.array(dtype=wp.int32), where: wp.array(dtype=wp.int32)):
-    """Per replica: every propensity, a fresh τ per channel, and the heap built by insertion.
-
-    The replica's random stream is rand_init(seed, stream[r]); stream[r] then moves on by ``stride``
-    (the replica count), so no two launches or replicas share a stream.
-    """
-    r = wp.tid()
-    cbase = r * slots
-    base = r * channels
-    rng = wp.rand_init(seed, stream[r])
-    stream[r] = stream[r] + stride
-    t = time[r]
-    for j in range(channels):
-        a = propensity(j, cbase, counts, r0, r1, rate)
-        prop[base + j] = a
-        w, rng = waiting_time(rng, a)
+@wp.func
+def reschedule(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), k: int, fresh: bool,
+               t: wp.float64, rng: wp.uint32, cbase: int, base: int):
+    """New propensity of channel k at time t and its τ: a fresh draw when asked or when it was zero,
+    otherwise the Gibson–Bruck rescaling of the remaining waiting time. Returns the rng state."""
+    a_old = sc.prop[base + k]
+    a_new = propensity(net, sc.counts, weights, k, cbase)
+    sc.prop[base + k] = a_new
+    if fresh or a_old <= wp.float64(0.0):
+        w, rng = waiting_time(rng, a_new)
         if w < NEVER:
-            tau[base + j] = t + w
+            sc.tau[base + k] = t + w
         else:
-            tau[base + j] = NEVER
-        heap[base + j] = j
-        where[base + j] = j
-        heap_update(heap, where, tau, base, j + 1, j)
+            sc.tau[base + k] = NEVER
+    elif a_new <= wp.float64(0.0):
+        sc.tau[base + k] = NEVER
+    elif a_new != a_old:
+        sc.tau[base + k] = t + (a_old / a_new) * (sc.tau[base + k] - t)
+    heap_update(sc.heap, sc.where, sc.tau, base, net.channels, k)
+    return rng
+
+
+@wp.func
+def change(net: Network, sc: Schedule, slot: int, delta: int, cbase: int):
+    """counts[slot] += delta unless the slot is clamped."""
+    if slot >= 0:
+        if net.clamped[slot] == 0:
+            sc.counts[cbase + slot] = sc.counts[cbase + slot] + delta
+
+
+@wp.func
+def apply_action(net: Network, sc: Schedule, fs: fc.FilamentPool, x: wp.array(dtype=Any),
+                 free: wp.array(dtype=Any), j: int, t: wp.float64, rng: wp.uint32, cbase: int, tbase: int):
+    """The filament edit of channel j; records the slots and compartments it changed in the scratch.
+    Returns (rng, slots recorded, compartments recorded)."""
+    act = net.action[j]
+    c = net.compartment[j]
+    n_slots = int(0)
+    n_comps = int(0)
+    if act == fc.NUCLEATE:
+        change(net, sc, net.aux[j], -1, cbase)
+        sc.touched[tbase] = net.aux[j]
+        n_slots = 1
+        rng = fc.nucleate(fs, x, free, c, t, rng)
+        sc.touched[tbase + 4] = c
+        n_comps = 1
+        return rng, n_slots, n_comps
+    f = fc.select_filament(fs, act - 1, c, wp.float64(wp.randf(rng)))
+    if f < 0:  # cannot happen while the propensity is consistent with the weights
+        return rng, n_slots, n_comps
+    sc.touched[tbase + 4] = fs.end_comp[2 * f]
+    sc.touched[tbase + 5] = fs.end_comp[2 * f + 1]
+    n_comps = 2
+    if act == fc.POLYMERIZE_BARBED:
+        fc.polymerize(fs, x, free, f, 1)
+    elif act == fc.POLYMERIZE_POINTED:
+        fc.polymerize(fs, x, free, f, 0)
+    elif act == fc.DEPOLYMERIZE_BARBED:
+        fc.depolymerize(fs, x, f, 1)
+    elif act == fc.DEPOLYMERIZE_POINTED:
+        fc.depolymerize(fs, x, f, 0)
+    elif act == fc.RELEASE_FORMIN:
+        fc.release_formin(fs, f)
+    elif act == fc.DESTROY:
+        if fc.destroy(fs, f) != 0:
+            change(net, sc, net.aux[j], 1, cbase)
+            sc.touched[tbase] = net.aux[j]
+            n_slots = 1
+    return rng, n_slots, n_comps
 
 
 @wp.kernel
-def nrm_advance(counts: wp.array(dtype=wp.int32), r0: wp.array(dtype=wp.int32), r1: wp.array(dtype=wp.int32),
-                p0: wp.array(dtype=wp.int32), p1: wp.array(dtype=wp.int32), rate: wp.array(dtype=wp.float64),
-                dep_start: wp.array(dtype=wp.int32), dep: wp.array(dtype=wp.int32), slots: int, channels: int,
-                dt: wp.float64, seed: int, stride: int, stream: wp.array(dtype=wp.int32),
-                time: wp.array(dtype=wp.float64),
-                prop: wp.array(dtype=wp.float64), tau: wp.array(dtype=wp.float64), heap: wp.array(dtype=wp.int32),
-                where: wp.array(dtype=wp.int32), fired: wp.array(dtype=wp.int64)):
-    """Fire events of replica r in time order until time[r] + dt, then set time[r] = time[r] + dt.
+def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), fresh: int):
+    """Per replica: every propensity and τ, then the heap rebuilt by insertion. fresh = 1 draws every τ
+    anew (a start); fresh = 0 rescales the remaining waiting times (after copy numbers or weights were
+    changed from outside, e.g. new ratchet factors or a timed event: exact by memorylessness)."""
+    r = wp.tid()
+    cbase = r * net.slots
+    base = r * net.channels
+    rng = sc.rng[r]
+    t = sc.time[r]
+    for j in range(net.channels):
+        a_new = propensity(net, sc.counts, weights, j, cbase)
+        a_old = sc.prop[base + j]
+        sc.prop[base + j] = a_new
+        if fresh != 0 or a_old <= wp.float64(0.0):
+            w, rng = waiting_time(rng, a_new)
+            if w < NEVER:
+                sc.tau[base + j] = t + w
+            else:
+                sc.tau[base + j] = NEVER
+        elif a_new <= wp.float64(0.0):
+            sc.tau[base + j] = NEVER
+        else:
+            sc.tau[base + j] = t + (a_old / a_new) * (sc.tau[base + j] - t)
+        sc.heap[base + j] = j
+        sc.where[base + j] = j
+        heap_update(sc.heap, sc.where, sc.tau, base, j + 1, j)
+    sc.rng[r] = rng
 
-    counts: (replicas × slots) copy numbers; fired: (replicas × channels) cumulative event counts.
+
+@wp.kernel
+def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, x: wp.array(dtype=Any), free: wp.array(dtype=Any),
+                t_end: wp.float64):
+    """Fire the events of replica r in time order up to t_end, then set time[r] = t_end.
+
+    If an event may append filament rows that the arrays cannot take, the replica stops before it with
+    time[r] = its time and counters[STALLED] = 1; the host grows the arrays and launches again.
     """
     r = wp.tid()
-    cbase = r * slots
-    base = r * channels
-    rng = wp.rand_init(seed, stream[r])
-    stream[r] = stream[r] + stride
-    t_end = time[r] + dt
+    cbase = r * net.slots
+    base = r * net.channels
+    tbase = r * TOUCH
+    rng = sc.rng[r]
+    weights = fs.weights
     while True:
-        j = heap[base]
-        t = tau[base + j]
+        j = sc.heap[base]
+        t = sc.tau[base + j]
         if t > t_end:
             break
-        if r0[j] >= 0:
-            counts[cbase + r0[j]] = counts[cbase + r0[j]] - 1
-        if r1[j] >= 0:
-            counts[cbase + r1[j]] = counts[cbase + r1[j]] - 1
-        if p0[j] >= 0:
-            counts[cbase + p0[j]] = counts[cbase + p0[j]] + 1
-        if p1[j] >= 0:
-            counts[cbase + p1[j]] = counts[cbase + p1[j]] + 1
-        fired[base + j] = fired[base + j] + wp.int64(1)
-        for d in range(dep_start[j], dep_start[j + 1]):
-            k = dep[d]
-            a_old = prop[base + k]
-            a_new = propensity(k, cbase, counts, r0, r1, rate)
-            prop[base + k] = a_new
-            if k == j or a_old <= wp.float64(0.0):
-                w, rng = waiting_time(rng, a_new)
-                if w < NEVER:
-                    tau[base + k] = t + w
-                else:
-                    tau[base + k] = NEVER
-            elif a_new <= wp.float64(0.0):
-                tau[base + k] = NEVER
-            else:
-                tau[base + k] = t + (a_old / a_new) * (tau[base + k] - t)
-            heap_update(heap, where, tau, base, channels, k)
+        if not fc.room(fs, net.action[j]):
+            fs.counters[fc.STALLED] = 1
+            sc.time[r] = t
+            sc.rng[r] = rng
+            return
+        change(net, sc, net.r0[j], -1, cbase)
+        change(net, sc, net.r1[j], -1, cbase)
+        change(net, sc, net.p0[j], 1, cbase)
+        change(net, sc, net.p1[j], 1, cbase)
+        n_slots = int(0)
+        n_comps = int(0)
+        if net.action[j] != 0:
+            rng, n_slots, n_comps = apply_action(net, sc, fs, x, free, j, t, rng, cbase, tbase)
+        sc.fired[base + j] = sc.fired[base + j] + wp.int64(1)
+        rng = reschedule(net, sc, weights, j, True, t, rng, cbase, base)
+        for d in range(net.dep_start[j], net.dep_start[j + 1]):
+            k = net.dep[d]
+            if k != j:
+                rng = reschedule(net, sc, weights, k, False, t, rng, cbase, base)
+        for i in range(n_slots):
+            s = sc.touched[tbase + i]
+            for d in range(net.reader_start[s], net.reader_start[s + 1]):
+                rng = reschedule(net, sc, weights, net.reader[d], False, t, rng, cbase, base)
+        for i in range(n_comps):
+            c = sc.touched[tbase + 4 + i]
+            for d in range(net.weighted_start[c], net.weighted_start[c + 1]):
+                k = net.weighted[d]
+                if k != j:
+                    rng = reschedule(net, sc, weights, k, False, t, rng, cbase, base)
+    sc.time[r] = t_end
+    sc.rng[r] = rng
+
+
+@wp.kernel
+def reseed(seed: int, window: int, replicas: int, rng: wp.array(dtype=wp.uint32)):
+    """rng[r] = rand_init(seed, window × replicas + r): one fresh stream per (window, replica)."""
+    r = wp.tid()
+    rng[r] = wp.rand_init(seed, window * replicas + r)
+
+
+@wp.kernel
+def advance_clock(t_end: wp.float64, time: wp.array(dtype=wp.float64)):
+    """time[r] = t_end for a network without channels."""
+    r = wp.tid()
     time[r] = t_end
 
 
-@wp.kernel
-def advance_clock(dt: wp.float64, time: wp.array(dtype=wp.float64)):
-    """time[r] += dt for a network without channels."""
-    r = wp.tid()
-    time[r] = time[r] + dt
+for _vec3, _scalar in ((wp.vec3f, wp.float32), (wp.vec3d, wp.float64)):
+    wp.overload(nrm_advance, {"x": wp.array(dtype=_vec3), "free": wp.array(dtype=_scalar)})

@@ -1,9 +1,8 @@
 """Compartment reaction–diffusion: the grid, the reaction network, and the exact NRM engine.
 
-This is the first part of the chemistry (diffusing species, mass-action reactions within a
-compartment, diffusion between face neighbours); filament reactions come with later work.
-
-Units: nm, s, µM; D in nm²/s. One µM in a volume V (nm³) is V × 6.022e-7 molecules.
+Units: nm, s, µM; D in nm²/s. One µM in a volume V (nm³) is V × 6.022e-7 molecules
+(:data:`COPIES_PER_UM_NM3`). Filament-end channels (kernels/filament_chemistry.py) carry a weight and
+an action; the network a scene needs is assembled in warpmedyan/network.py.
 """
 
 from __future__ import annotations
@@ -17,7 +16,10 @@ import warp as wp
 from .kernels import reactions as kr
 from .scene import Boundary
 
-__all__ = ["CompartmentGrid", "ReactionNetwork", "NRMEngine"]
+__all__ = ["COPIES_PER_UM_NM3", "CompartmentGrid", "ReactionNetwork", "NRMEngine"]
+
+COPIES_PER_UM_NM3 = 6.02214076e-7
+"""Molecules per µM per nm³ (N_A × 1e-6 mol/L × 1e-24 L/nm³)."""
 
 
 class CompartmentGrid:
@@ -63,13 +65,38 @@ class CompartmentGrid:
         """Volume inside the boundary of each compartment (nm³), shape (count,)."""
         return self.fraction * float(np.prod(self.size))
 
+    def home(self) -> np.ndarray:
+        """(count,) int32: c for a compartment with volume inside, else the one with volume whose centre
+        is nearest (a bead placed in a sampled-empty corner is assigned there)."""
+        centre = self.corner + 0.5 * self.size
+        live = np.flatnonzero(self.fraction > 0)
+        nearest = live[np.argmin(((centre[:, None, :] - centre[None, live, :]) ** 2).sum(-1), axis=1)]
+        return np.where(self.fraction > 0, np.arange(self.count), nearest).astype(np.int32)
+
+    def interior_points(self, boundary: Boundary, margin: float, samples: int = 12) -> tuple[np.ndarray, np.ndarray]:
+        """Per compartment, a grid point at least ``margin`` nm inside the wall (the one nearest the
+        centre) and whether one exists: (points (count, 3) nm, valid (count,) bool)."""
+        u = (np.arange(samples) + 0.5) / samples
+        cube = np.stack(np.meshgrid(u, u, u, indexing="ij"), axis=-1).reshape(-1, 3)
+        order = np.argsort(((cube - 0.5) ** 2).sum(-1))
+        cube = cube[order]
+        points = np.zeros((self.count, 3))
+        valid = np.zeros(self.count, dtype=bool)
+        for c in range(self.count):
+            pts = self.corner[c] + cube * self.size
+            ok = np.flatnonzero(boundary.wall_distance(pts) >= margin)
+            if len(ok):
+                points[c], valid[c] = pts[ok[0]], True
+        return points, valid
+
 
 @dataclass
 class ReactionNetwork:
     """Channels over slots (species × compartments); slot = species_index * compartments + compartment.
 
-    Build with :meth:`add_reaction` and :meth:`add_diffusion`; rates are per-copy propensity constants
-    (1/s for first order, 1/s per copy for second order) so that a = c · x0 · x1.
+    Build with :meth:`add_reaction`, :meth:`add_diffusion` and :meth:`add_channel`; rates are per-copy
+    propensity constants (1/s for first order, 1/s per copy for second order) so that
+    a = c · x0 · x1 (· W[weight] for a weighted channel). ``clamped`` slots never change.
     """
 
     species: list[str]
@@ -78,8 +105,13 @@ class ReactionNetwork:
     r1: list[int] = field(default_factory=list)
     p0: list[int] = field(default_factory=list)
     p1: list[int] = field(default_factory=list)
+    aux: list[int] = field(default_factory=list)
     rate: list[float] = field(default_factory=list)
+    weight: list[int] = field(default_factory=list)
+    action: list[int] = field(default_factory=list)
+    compartment: list[int] = field(default_factory=list)
     kind: list[str] = field(default_factory=list)
+    clamped: set[int] = field(default_factory=set)
 
     def slot(self, species: str, compartment: int) -> int:
         return self.species.index(species) * self.compartments + compartment
@@ -92,6 +124,10 @@ class ReactionNetwork:
     def channels(self) -> int:
         return len(self.rate)
 
+    @property
+    def has_actions(self) -> bool:
+        return any(self.action)
+
     def add_reaction(self, reactants: list[str], products: list[str], rate: float, kind: str,
                      compartments: range | None = None) -> None:
         """The same reaction in every compartment (or the given ones); at most two reactants/products."""
@@ -100,7 +136,7 @@ class ReactionNetwork:
         for c in compartments if compartments is not None else range(self.compartments):
             r = [self.slot(s, c) for s in reactants] + [-1, -1]
             p = [self.slot(s, c) for s in products] + [-1, -1]
-            self._add(r[0], r[1], p[0], p[1], rate, kind)
+            self.add_channel(kind, rate, r[:2], p[:2], compartment=c)
 
     def add_diffusion(self, species: str, diffusion: float, grid: CompartmentGrid) -> None:
         """Jumps i → j and j → i across each open face at (D/h²)·σ_ij/φ_i, σ the open fraction of the
@@ -108,90 +144,185 @@ class ReactionNetwork:
         stationary occupancy is proportional to the inside volume (a finite-volume flux D·A·Δc/h)."""
         for i, j, axis, open_fraction in grid.faces:
             base = diffusion / grid.size[axis] ** 2 * open_fraction
-            self._add(self.slot(species, i), -1, self.slot(species, j), -1, base / grid.fraction[i], "diffusion")
-            self._add(self.slot(species, j), -1, self.slot(species, i), -1, base / grid.fraction[j], "diffusion")
+            self.add_channel("diffusion", base / grid.fraction[i], [self.slot(species, i)], [self.slot(species, j)],
+                             compartment=i)
+            self.add_channel("diffusion", base / grid.fraction[j], [self.slot(species, j)], [self.slot(species, i)],
+                             compartment=j)
 
-    def _add(self, r0: int, r1: int, p0: int, p1: int, rate: float, kind: str) -> None:
+    def add_channel(self, kind: str, rate: float, reactants=(), products=(), *, weight: int = -1, action: int = 0,
+                    compartment: int = -1, aux: int = -1) -> None:
+        """One channel: reactant and product slots (at most two each), optional weight index, action
+        (kernels/filament_chemistry.py) and auxiliary slot the action changes."""
         if not (rate >= 0 and math.isfinite(rate)):
             raise ValueError(f"rate of a {kind} channel must be finite and >= 0 (got {rate})")
-        self.r0.append(r0)
-        self.r1.append(r1)
-        self.p0.append(p0)
-        self.p1.append(p1)
+        r = [s for s in reactants if s >= 0] + [-1, -1]
+        p = [s for s in products if s >= 0] + [-1, -1]
+        self.r0.append(r[0])
+        self.r1.append(r[1])
+        self.p0.append(p[0])
+        self.p1.append(p[1])
+        self.aux.append(aux)
         self.rate.append(float(rate))
+        self.weight.append(weight)
+        self.action.append(action)
+        self.compartment.append(compartment)
         self.kind.append(kind)
 
-    def dependencies(self) -> tuple[np.ndarray, np.ndarray]:
-        """CSR (start, list): the channels whose propensity depends on a slot that channel j changes
-        (j itself always included)."""
+    def _readers(self) -> dict[int, set[int]]:
         readers: dict[int, set[int]] = {}
         for k in range(self.channels):
             for s in (self.r0[k], self.r1[k]):
                 if s >= 0:
                     readers.setdefault(s, set()).add(k)
-        start, deps = [0], []
+        return readers
+
+    @staticmethod
+    def _csr(groups: list) -> tuple[np.ndarray, np.ndarray]:
+        start = np.concatenate([[0], np.cumsum([len(g) for g in groups])]).astype(np.int32)
+        flat = np.array([k for g in groups for k in sorted(g)] or [0], dtype=np.int32)
+        return start, flat
+
+    def dependencies(self) -> tuple[np.ndarray, np.ndarray]:
+        """CSR (start, list): the channels whose propensity reads a non-clamped slot that channel j's
+        stoichiometry changes (j itself always included)."""
+        readers = self._readers()
+        groups = []
         for j in range(self.channels):
-            touched = {s for s in (self.r0[j], self.r1[j], self.p0[j], self.p1[j]) if s >= 0}
-            affected = {j}.union(*(readers.get(s, set()) for s in touched))
-            deps.extend(sorted(affected))
-            start.append(len(deps))
-        return np.array(start, dtype=np.int32), np.array(deps, dtype=np.int32)
+            touched = {s for s in (self.r0[j], self.r1[j], self.p0[j], self.p1[j]) if s >= 0 and s not in self.clamped}
+            groups.append({j}.union(*(readers.get(s, set()) for s in touched)))
+        return self._csr(groups)
+
+    def slot_readers(self) -> tuple[np.ndarray, np.ndarray]:
+        """CSR over slots: the channels whose propensity reads each slot."""
+        readers = self._readers()
+        return self._csr([readers.get(s, set()) for s in range(self.slots)])
+
+    def weighted_channels(self) -> tuple[np.ndarray, np.ndarray]:
+        """CSR over compartments: the weight-carrying channels of each compartment."""
+        groups = [set() for _ in range(self.compartments)]
+        for k in range(self.channels):
+            if self.weight[k] >= 0:
+                groups[self.compartment[k]].add(k)
+        return self._csr(groups)
+
+    def device_struct(self, device: str) -> kr.Network:
+        """The network as a kernels/reactions.py Network struct on ``device``."""
+        net = kr.Network()
+        arr = lambda a, dt: wp.array(np.asarray(a, dtype=np.float64 if dt == wp.float64 else np.int32).reshape(-1)  # noqa: E731
+                                     if len(a) else np.zeros(1), dtype=dt, device=device)
+        for name in ("r0", "r1", "p0", "p1", "aux", "weight", "action", "compartment"):
+            setattr(net, name, arr(getattr(self, name), wp.int32))
+        net.rate = arr(self.rate, wp.float64)
+        net.dep_start, net.dep = (arr(a, wp.int32) for a in self.dependencies())
+        net.reader_start, net.reader = (arr(a, wp.int32) for a in self.slot_readers())
+        net.weighted_start, net.weighted = (arr(a, wp.int32) for a in self.weighted_channels())
+        clamped = np.zeros(max(self.slots, 1), dtype=np.int32)
+        clamped[list(self.clamped)] = 1
+        net.clamped = arr(clamped, wp.int32)
+        net.slots = self.slots
+        net.channels = self.channels
+        return net
 
 
 class NRMEngine:
     """Exact Gibson–Bruck NRM for ``replicas`` independent copies of a network, one thread each.
 
-    counts: initial copy numbers, (slots,) or (replicas, slots). The RNG stream of replica r in
-    launch n is ``wp.rand_init(seed, stream)`` with stream = r + replicas × n (kept in ``stream``, so
-    a copy of the engine's arrays is a checkpoint).
+    counts: initial copy numbers, (slots,) or (replicas, slots). Each window (one :meth:`advance`) re-seeds
+    replica r's stream with ``rand_init(seed, window × replicas + r)``; ``window`` is part of the state,
+    so a copy of the engine's arrays and ``window`` is a checkpoint. A network with filament actions needs
+    ``filaments`` (warpmedyan/filament_chemistry.py) and runs one replica.
     """
 
-    def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1):
+    def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1,
+                 filaments=None):
         self.network, self.device, self.seed, self.replicas = network, device, int(seed) & 0x7FFFFFFF, replicas
+        if network.has_actions and (filaments is None or replicas != 1):
+            raise ValueError("a network with filament reactions needs its FilamentChemistry and one replica")
+        self.filaments = filaments
         n, m = network.slots, network.channels
         counts = np.broadcast_to(np.asarray(counts, dtype=np.int32), (replicas, n))
         if (counts < 0).any():
             raise ValueError("copy numbers must be >= 0")
-        arr = lambda a, dt: wp.array(np.asarray(a), dtype=dt, device=device)  # noqa: E731
-        self.counts = arr(counts.reshape(-1), wp.int32)
-        self.r0, self.r1 = arr(network.r0, wp.int32), arr(network.r1, wp.int32)
-        self.p0, self.p1 = arr(network.p0, wp.int32), arr(network.p1, wp.int32)
-        self.rate = arr(network.rate, wp.float64)
-        start, deps = network.dependencies()
-        self.dep_start, self.dep = arr(start, wp.int32), arr(deps if len(deps) else [0], wp.int32)
-        self.time = wp.zeros(replicas, dtype=wp.float64, device=device)
-        self.stream = arr(np.arange(replicas), wp.int32)
-        self.prop = wp.zeros(replicas * m, dtype=wp.float64, device=device)
-        self.tau = wp.zeros(replicas * m, dtype=wp.float64, device=device)
-        self.heap = wp.zeros(replicas * m, dtype=wp.int32, device=device)
-        self.where = wp.zeros(replicas * m, dtype=wp.int32, device=device)
-        self.fired = wp.zeros(replicas * m, dtype=wp.int64, device=device)
-        self._restart()
+        self.net = network.device_struct(device)
+        sc = kr.Schedule()
+        sc.counts = wp.array(np.ascontiguousarray(counts).reshape(-1), dtype=wp.int32, device=device)
+        sc.time = wp.zeros(replicas, dtype=wp.float64, device=device)
+        sc.rng = wp.zeros(replicas, dtype=wp.uint32, device=device)
+        sc.prop = wp.zeros(max(replicas * m, 1), dtype=wp.float64, device=device)
+        sc.tau = wp.zeros(max(replicas * m, 1), dtype=wp.float64, device=device)
+        sc.heap = wp.zeros(max(replicas * m, 1), dtype=wp.int32, device=device)
+        sc.where = wp.zeros(max(replicas * m, 1), dtype=wp.int32, device=device)
+        sc.fired = wp.zeros(max(replicas * m, 1), dtype=wp.int64, device=device)
+        sc.touched = wp.zeros(replicas * kr.TOUCH, dtype=wp.int32, device=device)
+        self.schedule = sc
+        self.window = 0
+        self.clock = 0.0
+        self._empty = None
+        self._no_weights = wp.zeros(1, dtype=wp.float64, device=device)
+        self._reseed()
+        self._start(fresh=True)
 
-    def _restart(self) -> None:
-        """Recompute every propensity and putative time (after copy numbers change from outside)."""
-        net = self.network
-        if net.channels:
-            wp.launch(kr.nrm_start, self.replicas,
-                      [self.counts, self.r0, self.r1, self.rate, net.slots, net.channels, self.time, self.seed,
-                       self.replicas], [self.stream, self.prop, self.tau, self.heap, self.where], device=self.device)
+    @property
+    def counts(self) -> wp.array:
+        return self.schedule.counts
+
+    @property
+    def time(self) -> wp.array:
+        return self.schedule.time
+
+    def _weights(self) -> wp.array:
+        return self.filaments.pool.weights if self.filaments is not None else self._no_weights
+
+    def _reseed(self) -> None:
+        wp.launch(kr.reseed, self.replicas, [self.seed, self.window, self.replicas], [self.schedule.rng],
+                  device=self.device)
+
+    def _start(self, fresh: bool) -> None:
+        if self.network.channels:
+            wp.launch(kr.nrm_start, self.replicas, [self.net, self.schedule, self._weights(), int(fresh)],
+                      device=self.device)
+
+    def refresh(self) -> None:
+        """Recompute every propensity after copy numbers or weights changed from outside (exact: the
+        remaining waiting times are rescaled)."""
+        self._start(fresh=False)
 
     def advance(self, dt: float) -> None:
-        """Advance every replica exactly by dt seconds."""
-        net = self.network
-        if net.channels:
-            wp.launch(kr.nrm_advance, self.replicas,
-                      [self.counts, self.r0, self.r1, self.p0, self.p1, self.rate, self.dep_start, self.dep,
-                       net.slots, net.channels, wp.float64(dt), self.seed, self.replicas, self.stream],
-                      [self.time, self.prop, self.tau, self.heap, self.where, self.fired], device=self.device)
+        """Advance every replica exactly by dt seconds (one chemistry window; replicas share the clock)."""
+        t_end = wp.float64(self.clock + dt)
+        self.window += 1
+        self._reseed()
+        if not self.network.channels:
+            wp.launch(kr.advance_clock, self.replicas, [t_end], [self.schedule.time], device=self.device)
+        elif self.filaments is None:
+            if self._empty is None:
+                from .filament_chemistry import empty_pool
+                self._empty = (empty_pool(self.device), wp.zeros(1, dtype=wp.vec3d, device=self.device),
+                               wp.zeros(1, dtype=wp.float64, device=self.device))
+            wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._empty, t_end],
+                      device=self.device)
         else:
-            wp.launch(kr.advance_clock, self.replicas, [wp.float64(dt)], [self.time], device=self.device)
+            fil = self.filaments
+            stalled = True
+            while stalled:
+                fil.before_launch()
+                wp.launch(kr.nrm_advance, 1, [self.net, self.schedule, fil.pool, fil.state.beads.x,
+                                              fil.state.beads.free, t_end], device=self.device)
+                stalled = fil.after_launch()
+        self.clock = float(t_end)
 
     def copy_numbers(self) -> np.ndarray:
         """(replicas, slots) copy numbers."""
-        return self.counts.numpy().reshape(self.replicas, -1)
+        return self.schedule.counts.numpy().reshape(self.replicas, -1)
+
+    def set_copy_numbers(self, counts: np.ndarray) -> None:
+        """Overwrite the copy numbers ((replicas, slots) or (slots,)) and rescale the schedule."""
+        counts = np.broadcast_to(np.asarray(counts, dtype=np.int32), (self.replicas, self.network.slots))
+        if (counts < 0).any():
+            raise ValueError("copy numbers must be >= 0")
+        self.schedule.counts.assign(np.ascontiguousarray(counts).reshape(-1))
+        self.refresh()
 
     def events(self) -> np.ndarray:
         """(replicas, channels) cumulative firings."""
-        return self.fired.numpy().reshape(self.replicas, -1)
-
+        return self.schedule.fired.numpy().reshape(self.replicas, -1)[:, : self.network.channels]

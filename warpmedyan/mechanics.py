@@ -77,22 +77,12 @@ class ForceField:
         self.scene = scene
         self.state = state
         mech = scene.mechanics
-        cyl = state.cylinders.count
-        present = {
-            "stretching": cyl > 0,
-            "bending": bool(np.any(state.cylinders.host("next") >= 0)) if cyl else False,
-            "volume_exclusion": mech.volume_k > 0.0 and cyl > 1,
-            "linkers": state.linkers.count > 0,
-            "motors": state.motors.count > 0,
-            "boundary": state.beads.count > 0,
-            "external": state.loads.count > 0,
-        }
-        self.terms = tuple(t for t in TERMS if present[t])
+        self.pairs = None
+        self.refresh_terms()
         first_energy = 2 + BINS
         self.slot = {t: first_energy + i * BINS for i, t in enumerate(TERMS)}
         self.stat = first_energy + len(TERMS) * BINS  # blocks of max|f|, Σf·f, Σf·f_old, Σf·p
         self.stats = wp.zeros(self.stat + 4 * BINS, dtype=wp.float64, device=state.device)
-        self.pairs = CandidatePairs(state.device, mech.volume_cutoff) if "volume_exclusion" in self.terms else None
         self.neighbor_rebuilds = 0
         s = state.scalar
         self._filament_constants = [s(mech.stretching_k), s(mech.bending_k), s(MONOMER_LENGTH_NM),
@@ -101,6 +91,24 @@ class ForceField:
         self._boundary = [int(b.shape_code), wp.vec3d(*b.extent), wp.float64(b.radius), wp.float64(b.repulsion),
                           wp.float64(b.screening_length), wp.float64(b.shift)]
 
+    def refresh_terms(self) -> None:
+        """Decide which terms are present from the state's current contents (call after chemistry has
+        added or removed filaments, linkers or motors)."""
+        st, mech = self.state, self.scene.mechanics
+        cyl = st.cylinders.count
+        present = {
+            "stretching": cyl > 0,
+            "bending": cyl > st.filaments.count,  # some filament has two cylinders
+            "volume_exclusion": mech.volume_k > 0.0 and cyl > 1,
+            "linkers": st.linkers.count > 0,
+            "motors": st.motors.count > 0,
+            "boundary": st.beads.count > 0,
+            "external": st.loads.count > 0,
+        }
+        self.terms = tuple(t for t in TERMS if present[t])
+        if "volume_exclusion" in self.terms and self.pairs is None:
+            self.pairs = CandidatePairs(st.device, mech.volume_cutoff)
+
     # ----------------------------------------------------------------------------------------------
     def refresh_neighbors(self, x: wp.array) -> None:
         """Rebuild the volume-exclusion candidate list at positions ``x``."""
@@ -108,31 +116,32 @@ class ForceField:
             self.pairs.build(x, self.state.cylinders)
             self.neighbor_rebuilds += 1
 
-    def launch(self, x: wp.array, forces: wp.array, with_forces: bool) -> None:
-        """Accumulate every present term's energy into the stats buffer and, if asked, its forces
-        into ``forces`` (which must be zeroed by the caller)."""
+    def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:
+        """Accumulate the energy of every present term (or of those of ``terms`` present) into the stats
+        buffer and, if asked, its forces into ``forces`` (which must be zeroed by the caller)."""
         st, dev, wf = self.state, self.state.device, int(with_forces)
         cyl = st.cylinders
         e = self.stats
-        if "stretching" in self.terms:
+        active = self.terms if terms is None else tuple(t for t in self.terms if t in terms)
+        if "stretching" in active:
             wp.launch(kf.filament_forces, cyl.count,
                       [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, *self._filament_constants, wf],
                       [forces, e, self.slot["stretching"], self.slot["bending"]], device=dev)
-        if self.pairs is not None and self.pairs.count:
+        if "volume_exclusion" in active and self.pairs.count:
             mech = self.scene.mechanics
             wp.launch(kv.exclusion_forces, self.pairs.count,
                       [x, cyl.bead0, cyl.bead1, self.pairs.pairs, wp.float64(mech.volume_k),
                        wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wf],
                       [forces, e, self.slot["volume_exclusion"]], device=dev)
         for term, group in (("linkers", st.linkers), ("motors", st.motors)):
-            if term in self.terms:
+            if term in active:
                 wp.launch(ks.spring_forces, group.count,
                           [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
                            group.rest_length, wf], [forces, e, self.slot[term]], device=dev)
-        if "boundary" in self.terms:
+        if "boundary" in active:
             wp.launch(kb.boundary_forces, st.beads.count, [x, *self._boundary, wf], [forces, e, self.slot["boundary"]],
                       device=dev)
-        if "external" in self.terms:
+        if "external" in active:
             ld = st.loads
             wp.launch(ke.external_forces, ld.count, [x, ld.bead, ld.force, ld.reference, wf],
                       [forces, e, self.slot["external"]], device=dev)
@@ -153,6 +162,16 @@ class ForceField:
         self.launch(st.beads.x, forces, with_forces)
         energy = self.energies(self.stats.numpy())
         return energy, (forces.numpy()[: st.beads.count].astype(np.float64) if with_forces else None)
+
+    def load_forces(self) -> wp.array:
+        """Per-bead force (device array, pN) of every present term but the filament backbone (stretching,
+        bending): the load that boundaries, neighbours, springs and external forces put on each bead."""
+        st = self.state
+        self.refresh_neighbors(st.beads.x)
+        forces = wp.zeros(st.beads.capacity, dtype=st.vec3, device=st.device)
+        self.stats.zero_()
+        self.launch(st.beads.x, forces, True, tuple(t for t in TERMS if t not in ("stretching", "bending")))
+        return forces
 
     # ----------------------------------------------------------------------------------------------
     def minimize(self, settings: MinimizerSettings, trace: bool = False) -> MinimizeResult:

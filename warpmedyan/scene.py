@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from .scene_chemistry import Chemistry, read_chemistry
+
 __all__ = [
     "Boundary",
     "Filament",
@@ -291,6 +293,7 @@ class Scene:
     random_filaments: RandomFilaments | None
     linkers: tuple[Linker, ...]
     motors: tuple[Motor, ...]
+    chemistry: Chemistry | None = None
     source: str = ""
 
     @classmethod
@@ -326,9 +329,10 @@ class Scene:
             random_filaments = _read_random_filaments(root.table("random_filaments"), boundary)
         linkers = tuple(_read_linker(t, filaments, mechanics) for t in root.tables("linkers"))
         motors = tuple(_read_motor(t, filaments, mechanics) for t in root.tables("motors"))
+        chemistry = read_chemistry(root.table("chemistry"), SceneError) if root.has("chemistry") else None
         root.finish()
         return cls(boundary, compartment_size, mechanics, minimizer, filaments, random_filaments, linkers,
-                   motors, source)
+                   motors, chemistry, source)
 
     def summary(self) -> dict:
         """What the scene contains, for ``warpmedyan check``."""
@@ -344,6 +348,8 @@ class Scene:
             "cylinders_explicit": int(sum(len(f.monomers) for f in self.filaments)),
             "linkers": len(self.linkers),
             "motors": len(self.motors),
+            "chemistry": None if self.chemistry is None else {"engine": self.chemistry.engine,
+                                                             "species": list(self.chemistry.species)},
             "pinned_beads": int(sum(len(f.pinned) for f in self.filaments)),
             "external_forces": int(sum(len(f.forces) for f in self.filaments)),
             "beads_within_shift": int(sum(np.count_nonzero(b.wall_distance(f.beads) < b.shift)

@@ -6,8 +6,11 @@ import secrets
 
 import numpy as np
 
+from .chemistry import COPIES_PER_UM_NM3, CompartmentGrid, NRMEngine
 from .device import precision_types, resolve_device
+from .filament_chemistry import FilamentChemistry
 from .mechanics import ForceField, MinimizeResult
+from .network import build_network, initial_counts
 from .scene import Scene
 from .state import build_state
 
@@ -31,6 +34,74 @@ class Simulation:
         self.state = build_state(scene, self.device, precision, self.rng)
         self.forcefield = ForceField(scene, self.state)
         self.unconverged_minimizations = 0
+        self.time = 0.0
+        self.chemistry = scene.chemistry
+        if self.chemistry is not None:
+            self.grid = CompartmentGrid(scene.boundary, scene.compartment_size)
+            self.filament_chemistry = FilamentChemistry(self.state, self.grid, scene.boundary)
+            self.network = build_network(scene, self.grid, self.filament_chemistry.can_nucleate)
+            counts = initial_counts(scene, self.grid, self.network, self.rng)
+            self.filament_chemistry.prepare()
+            self.engine = NRMEngine(self.network, counts, self.device, self.seed, filaments=self.filament_chemistry)
+            self._pending_events = list(self.chemistry.events)
+
+    # ----------------------------------------------------------------------------------------------
+    def advance_chemistry(self, dt: float) -> None:
+        """Chemistry only, for dt seconds: ends are assigned to compartments, timed events due inside
+        the window are applied at their time (the window is split there), and removed rows compacted."""
+        if self.chemistry is None:
+            raise ValueError("the scene has no [chemistry] table")
+        t_end = self.time + dt
+        self.filament_chemistry.prepare()
+        self.engine.refresh()
+        while self._pending_events and self._pending_events[0].time <= t_end:
+            event = self._pending_events.pop(0)
+            if event.time > self.time:
+                self.engine.advance(event.time - self.time)
+                self.time = event.time
+            self._apply_event(event)
+        if t_end > self.time:
+            self.engine.advance(t_end - self.time)
+        self.time = t_end
+        self.filament_chemistry.compact()
+        self.forcefield.refresh_terms()
+
+    def _apply_event(self, event) -> None:
+        """Add (or remove, never below zero) event.amount µM of a species, spread by inside volume."""
+        counts = self.engine.copy_numbers()[0].astype(np.int64)
+        i = self.network.species.index(event.species)
+        block = slice(i * self.grid.count, (i + 1) * self.grid.count)
+        n = int(round(abs(event.amount) * COPIES_PER_UM_NM3 * self.grid.volume.sum()))
+        if event.amount >= 0:
+            counts[block] += self.rng.multinomial(n, self.grid.volume / self.grid.volume.sum())
+        else:  # remove n copies chosen uniformly among those present
+            present = counts[block]
+            n = min(n, int(present.sum()))
+            counts[block] = present - self.rng.multivariate_hypergeometric(present, n)
+        self.engine.set_copy_numbers(counts)
+
+    def step(self) -> MinimizeResult | None:
+        """One protocol window: chemistry for the scene's window, then minimization, then the
+        force-dependent rates from the relaxed forces. Returns the minimization result (None without
+        beads)."""
+        self.advance_chemistry(self.chemistry.window)
+        if self.state.beads.count == 0:
+            return None
+        result = self.minimize()
+        load = self.forcefield.load_forces()
+        self.filament_chemistry.update_ratchet(load, self.chemistry.actin.ratchet_force)
+        return result
+
+    def copy_numbers(self, species: str) -> np.ndarray:
+        """(compartments,) copies of a diffusing species."""
+        i = self.network.species.index(species)
+        return self.engine.copy_numbers()[0][i * self.grid.count: (i + 1) * self.grid.count]
+
+    def filament_lengths(self) -> np.ndarray:
+        """Monomers per live filament."""
+        fil = self.state.filaments
+        alive = fil.host("alive") != 0
+        return (fil.host("plus") - fil.host("minus"))[alive]
 
     def energy(self) -> dict[str, float]:
         """Energy per present term and "total", pN·nm, at the current positions."""

@@ -3,9 +3,15 @@
 Entities and their arrays (shapes are (capacity,) or (capacity, 2); the first ``count`` rows are live):
 
 - beads:     x (vec3, nm), free (scalar, 1 = free, 0 = pinned)
-- cylinders: bead0, bead1 (bead indices, pointed → barbed), monomers, filament, position (index along
-             its filament, increasing toward the barbed end), next (cylinder toward the barbed end, −1)
-- filaments: pointed, barbed (end cylinders)
+- cylinders: bead0, bead1 (bead indices, pointed → barbed), monomers, filament (−1: removed, awaiting
+             compaction), position (index along its filament, increasing toward the barbed end), next and
+             prev (neighbouring cylinders toward the barbed / pointed end, −1 at the ends), first (filament
+             monomer index of its pointed-side monomer)
+- filaments: pointed, barbed (end cylinders), minus, plus (monomer indices: the filament holds monomers
+             minus ≤ m < plus, counted cumulatively so that growth and shrinkage at either end are
+             recorded), formin (1: formin-bound barbed end), alive (0: destroyed), ident (persistent id),
+             birth (s); per end (pointed, barbed): ratchet (polymerization rate factor), end_comp
+             (compartment), end_next (chemistry bookkeeping, kernels/filament_chemistry.py)
 - linkers:   end_cyl (int32, 2), end_frac (scalar, 2), stiffness (pN/nm), rest_length (nm)
 - motors:    the linker arrays plus heads (int32) and bound_heads (scalar); stiffness = k_head × bound_heads
 - loads:     bead, force (vec3, pN), reference (vec3, nm): constant external forces
@@ -72,9 +78,18 @@ class EntityArrays:
         if set(rows) != set(self.specs):
             raise ValueError(f"append needs exactly {sorted(self.specs)}")
         self.reserve(self.count + n)
+        if n == 0:
+            return
         for name, values in rows.items():
             self.arrays[name][self.count : self.count + n].assign(np.asarray(values))
         self.count += n
+
+    def replace(self, **rows: np.ndarray) -> None:
+        """Make the given host rows (every array, same leading length) the live rows."""
+        if set(rows) != set(self.specs):
+            raise ValueError(f"replace needs exactly {sorted(self.specs)}")
+        self.count = 0
+        self.append(**rows)
 
     def host(self, name: str) -> np.ndarray:
         """A host copy of the live rows of one array."""
@@ -118,8 +133,11 @@ def _entity_specs(scalar: type, vec3: type) -> dict[str, dict]:
               "rest_length": (scalar, ())}
     return {
         "beads": {"x": (vec3, ()), "free": (scalar, ())},
-        "cylinders": {name: (i32, ()) for name in ("bead0", "bead1", "monomers", "filament", "position", "next")},
-        "filaments": {"pointed": (i32, ()), "barbed": (i32, ())},
+        "cylinders": {name: (i32, ()) for name in ("bead0", "bead1", "monomers", "filament", "position", "next",
+                                                    "prev", "first")},
+        "filaments": {**{name: (i32, ()) for name in ("pointed", "barbed", "minus", "plus", "formin", "alive",
+                                                     "ident")}, "birth": (wp.float64, ()),
+                      "ratchet": (wp.float64, (2,)), "end_comp": (i32, (2,)), "end_next": (i32, (2,))},
         "linkers": spring,
         "motors": {**spring, "heads": (i32, ()), "bound_heads": (scalar, ())},
         "loads": {"bead": (i32, ()), "force": (vec3, ()), "reference": (vec3, ())},
@@ -179,7 +197,7 @@ def build_state(scene: Scene, device: str, precision: str, rng: np.random.Genera
         groups[name] = EntityArrays(specs, math.ceil(sizes[name] / GROWTH_THRESHOLD) + 1, device)
     state = State(device, precision, **groups)
 
-    x, free, bead0, bead1, mono, fil, pos, nxt, pointed, barbed = ([] for _ in range(10))
+    x, free, bead0, bead1, mono, fil, pos, nxt, prv, first, pointed, barbed, plus = ([] for _ in range(13))
     load_bead, load_force, load_ref = [], [], []
     first_cyl = []
     for fi, f in enumerate(filaments):
@@ -196,8 +214,11 @@ def build_state(scene: Scene, device: str, precision: str, rng: np.random.Genera
         fil.extend([fi] * n)
         pos.extend(range(n))
         nxt.extend(list(range(c_off + 1, c_off + n)) + [-1])
+        prv.extend([-1] + list(range(c_off, c_off + n - 1)))
+        first.extend(np.concatenate([[0], np.cumsum(f.monomers)[:-1]]))
         pointed.append(c_off)
         barbed.append(c_off + n - 1)
+        plus.append(int(np.sum(f.monomers)))
         for bead, force in sorted(f.forces.items()):
             load_bead.append(b_off + bead)
             load_force.append(force)
@@ -205,8 +226,13 @@ def build_state(scene: Scene, device: str, precision: str, rng: np.random.Genera
     if x:
         state.beads.append(x=np.array(x), free=np.array(free))
         state.cylinders.append(bead0=np.array(bead0), bead1=np.array(bead1), monomers=np.array(mono),
-                               filament=np.array(fil), position=np.array(pos), next=np.array(nxt))
-        state.filaments.append(pointed=np.array(pointed), barbed=np.array(barbed))
+                               filament=np.array(fil), position=np.array(pos), next=np.array(nxt),
+                               prev=np.array(prv), first=np.array(first))
+        n_fil = len(filaments)
+        state.filaments.append(pointed=np.array(pointed), barbed=np.array(barbed), minus=np.zeros(n_fil),
+                               plus=np.array(plus), formin=np.zeros(n_fil), alive=np.ones(n_fil),
+                               ident=np.arange(n_fil), birth=np.zeros(n_fil), ratchet=np.ones((n_fil, 2)),
+                               end_comp=np.zeros((n_fil, 2)), end_next=np.full((n_fil, 2), -1))
     if load_bead:
         state.loads.append(bead=np.array(load_bead), force=np.array(load_force), reference=np.array(load_ref))
 

@@ -1,0 +1,172 @@
+"""Host side of the filament-end chemistry: the device pool the NRM kernel edits, its capacity, the
+per-window assignment of ends to compartments, compaction of removed rows, and ratchet factors.
+
+Per window: :meth:`FilamentChemistry.prepare` (ends → compartments, weights from scratch), the engine's
+launches (each preceded by :meth:`before_launch`, which keeps spare rows, and followed by
+:meth:`after_launch`, which reads the live counts back), then :meth:`compact` if anything was removed.
+The kernels and the weight formulas are in kernels/filament_chemistry.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .chemistry import CompartmentGrid
+from .kernels import filament_chemistry as kfc
+from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, Boundary
+from .state import State
+
+__all__ = ["FilamentChemistry", "empty_pool"]
+
+SPARE_ROWS = 64
+"""Rows kept free before each launch (beyond 1/8 of the live count); a launch that still runs out stops
+early and is continued after the arrays grow."""
+
+
+class FilamentChemistry:
+    """The filament pool of one state on its device."""
+
+    def __init__(self, state: State, grid: CompartmentGrid, boundary: Boundary):
+        self.state, self.grid, self.boundary = state, grid, boundary
+        dev = state.device
+        fil = state.filaments
+        next_ident = int(fil.host("ident").max()) + 1 if fil.count else 0
+        self.counters = wp.array([state.beads.count, state.cylinders.count, fil.count, 0, 0, next_ident],
+                                 dtype=wp.int32, device=dev)
+        self.end_head = wp.full(2 * grid.count, -1, dtype=wp.int32, device=dev)
+        self.weights = wp.zeros(kfc.KINDS * grid.count, dtype=wp.float64, device=dev)
+        self.home = wp.array(grid.home(), dtype=wp.int32, device=dev)
+        points, self.can_nucleate = grid.interior_points(boundary, boundary.shift + 2.0 * MONOMER_LENGTH_NM)
+        self.nucleation_point = wp.array(points, dtype=wp.vec3d, device=dev)
+        self.pool = self._struct()
+
+    def _struct(self) -> kfc.FilamentPool:
+        st, g, b = self.state, self.grid, self.boundary
+        fs = kfc.FilamentPool()
+        for name in ("bead0", "bead1", "monomers", "filament", "position", "next", "prev", "first"):
+            setattr(fs, "cyl_" + name, getattr(st.cylinders, name))
+        for name in ("pointed", "barbed", "minus", "plus", "formin", "alive", "ident", "birth"):
+            setattr(fs, "fil_" + name, getattr(st.filaments, name))
+        fs.end_comp = st.filaments.end_comp.flatten()
+        fs.end_next = st.filaments.end_next.flatten()
+        fs.ratchet = st.filaments.ratchet.flatten()
+        fs.end_head, fs.weights, fs.counters = self.end_head, self.weights, self.counters
+        fs.bead_capacity = st.beads.capacity
+        fs.cylinder_capacity = st.cylinders.capacity
+        fs.filament_capacity = st.filaments.capacity
+        fs.compartments = g.count
+        fs.grid_size = wp.vec3d(*g.size)
+        fs.grid_shape = wp.vec3i(*g.shape)
+        fs.home, fs.nucleation_point = self.home, self.nucleation_point
+        fs.shape = b.shape_code
+        fs.extent = wp.vec3d(*b.extent)
+        fs.radius = float(b.radius)
+        fs.shift = float(b.shift)
+        fs.max_monomers = MAX_MONOMERS_PER_CYLINDER
+        fs.monomer_length = MONOMER_LENGTH_NM
+        return fs
+
+    # ----------------------------------------------------------------------------------------------
+    def prepare(self) -> None:
+        """Assign every end to the compartment holding its bead and recompute every weight."""
+        wp.launch(kfc.prepare_ends, 1, [self.pool, self.state.beads.x], device=self.state.device)
+
+    def before_launch(self) -> None:
+        """Keep SPARE_ROWS + 1/8 of the live rows free in every filament array (growing on the host)."""
+        st = self.state
+        for group in (st.beads, st.cylinders, st.filaments):
+            group.reserve(group.count + SPARE_ROWS + group.count // 8)
+        self.pool = self._struct()
+
+    def after_launch(self) -> bool:
+        """Read the live counts back into the state; returns whether the launch stopped for lack of rows."""
+        counters = self.counters.numpy()
+        st = self.state
+        st.beads.count, st.cylinders.count, st.filaments.count = (int(v) for v in counters[:3])
+        if counters[kfc.STALLED]:
+            counters[kfc.STALLED] = 0
+            self.counters.assign(counters)
+            return True
+        return False
+
+    def compact(self) -> bool:
+        """Drop destroyed filaments, removed cylinders and their orphaned beads, renumbering every
+        reference (cylinders, filament ends, loads, linkers, motors); returns whether anything changed."""
+        counters = self.counters.numpy()
+        if counters[kfc.REMOVED] == 0:
+            return False
+        st = self.state
+        cyl = {k: st.cylinders.host(k) for k in st.cylinders.specs}
+        fil = {k: st.filaments.host(k) for k in st.filaments.specs}
+        bead = {k: st.beads.host(k) for k in st.beads.specs}
+        keep_f = fil["alive"] != 0
+        keep_c = cyl["filament"] >= 0
+        keep_b = np.zeros(st.beads.count, dtype=bool)
+        keep_b[cyl["bead0"][keep_c]] = True
+        keep_b[cyl["bead1"][keep_c]] = True
+        fmap, cmap, bmap = (np.cumsum(k) - 1 for k in (keep_f, keep_c, keep_b))
+        relink = lambda a: np.where(a >= 0, cmap[np.maximum(a, 0)], -1)  # noqa: E731
+        cyl_rows = {k: v[keep_c] for k, v in cyl.items()}
+        cyl_rows.update(bead0=bmap[cyl_rows["bead0"]], bead1=bmap[cyl_rows["bead1"]],
+                        filament=fmap[cyl_rows["filament"]], next=relink(cyl_rows["next"]),
+                        prev=relink(cyl_rows["prev"]))
+        fil_rows = {k: v[keep_f] for k, v in fil.items()}
+        fil_rows.update(pointed=cmap[fil_rows["pointed"]], barbed=cmap[fil_rows["barbed"]],
+                        end_next=np.full((int(keep_f.sum()), 2), -1))
+        st.beads.replace(**{k: v[keep_b] for k, v in bead.items()})
+        st.cylinders.replace(**cyl_rows)
+        st.filaments.replace(**fil_rows)
+        if st.loads.count:
+            loads = {k: st.loads.host(k) for k in st.loads.specs}
+            rows = {k: v[keep_b[loads["bead"]]] for k, v in loads.items()}
+            rows["bead"] = bmap[rows["bead"]]
+            st.loads.replace(**rows)
+        for group in (st.linkers, st.motors):
+            if group.count:
+                ends = group.host("end_cyl")
+                if not keep_c[ends].all():
+                    raise RuntimeError("a linker or motor is bound to a removed cylinder")
+                group.end_cyl[: group.count].assign(cmap[ends].astype(np.int32))
+        counters[:3] = st.beads.count, st.cylinders.count, st.filaments.count
+        counters[kfc.REMOVED] = 0
+        self.counters.assign(counters)
+        self.pool = self._struct()
+        return True
+
+    def update_ratchet(self, load: wp.array, ratchet_force: float) -> None:
+        """Brownian-ratchet factors exp(−F/F0) of every end from ``load``, the per-bead force of every
+        term but the filament backbone (pN), at relaxed positions."""
+        st = self.state
+        if st.filaments.count:
+            wp.launch(kfc.ratchet_factors, st.filaments.count, [self.pool, st.beads.x, load, wp.float64(ratchet_force)],
+                      device=st.device)
+
+    def actin_in_filaments(self) -> int:
+        """Monomers in live filaments."""
+        fil = self.state.filaments
+        alive = fil.host("alive") != 0
+        return int((fil.host("plus") - fil.host("minus"))[alive].sum())
+
+
+def empty_pool(device: str) -> kfc.FilamentPool:
+    """A pool with no rows, for networks without filament reactions."""
+    fs = kfc.FilamentPool()
+    one_i = lambda: wp.zeros(1, dtype=wp.int32, device=device)  # noqa: E731
+    for name in ("bead0", "bead1", "monomers", "filament", "position", "next", "prev", "first"):
+        setattr(fs, "cyl_" + name, one_i())
+    for name in ("pointed", "barbed", "minus", "plus", "formin", "alive", "ident"):
+        setattr(fs, "fil_" + name, one_i())
+    fs.fil_birth = wp.zeros(1, dtype=wp.float64, device=device)
+    fs.end_comp, fs.end_next, fs.end_head, fs.home = one_i(), one_i(), one_i(), one_i()
+    fs.ratchet = wp.zeros(1, dtype=wp.float64, device=device)
+    fs.weights = wp.zeros(1, dtype=wp.float64, device=device)
+    fs.counters = wp.zeros(kfc.COUNTERS, dtype=wp.int32, device=device)
+    fs.nucleation_point = wp.zeros(1, dtype=wp.vec3d, device=device)
+    fs.compartments = 1
+    fs.grid_size = wp.vec3d(1.0, 1.0, 1.0)
+    fs.grid_shape = wp.vec3i(1, 1, 1)
+    fs.extent = wp.vec3d(1.0, 1.0, 1.0)
+    fs.max_monomers = MAX_MONOMERS_PER_CYLINDER
+    fs.monomer_length = MONOMER_LENGTH_NM
+    return fs
