@@ -187,6 +187,14 @@ def change(net: Network, sc: Schedule, slot: int, delta: int, cbase: int):
 
 
 @wp.func
+def weight_available(net: Network, weights: wp.array(dtype=wp.float64), j: int):
+    """Whether a weighted channel still has an end to act on (always true without a weight)."""
+    if net.weight[j] < 0:
+        return True
+    return weights[net.weight[j]] > wp.float64(0.0)
+
+
+@wp.func
 def apply_action(net: Network, sc: Schedule, fs: fc.FilamentPool, x: wp.array(dtype=Any),
                  free: wp.array(dtype=Any), j: int, t: wp.float64, rng: wp.uint32, cbase: int, tbase: int):
     """The filament edit of channel j; records the slots and compartments it changed in the scratch.

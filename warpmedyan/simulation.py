@@ -13,6 +13,7 @@ from .mechanics import ForceField, MinimizeResult
 from .network import build_network, initial_counts
 from .scene import Scene
 from .state import build_state
+from .tau_leaping import TauLeapEngine
 
 __all__ = ["Simulation"]
 
@@ -22,9 +23,11 @@ class Simulation:
 
     precision: "float64" (default) or "float32" for positions, forces and constants (energies are
     always accumulated in float64). seed: an integer; None draws one, recorded in ``self.seed``.
+    engine ("nrm" or "tau") and tau_epsilon override the scene's chemistry settings.
     """
 
-    def __init__(self, scene: Scene, device: str = "auto", precision: str = "float64", seed: int | None = None):
+    def __init__(self, scene: Scene, device: str = "auto", precision: str = "float64", seed: int | None = None,
+                 engine: str | None = None, tau_epsilon: float | None = None):
         precision_types(precision)  # validates
         self.scene = scene
         self.device = resolve_device(device)
@@ -42,7 +45,16 @@ class Simulation:
             self.network = build_network(scene, self.grid, self.filament_chemistry.can_nucleate)
             counts = initial_counts(scene, self.grid, self.network, self.rng)
             self.filament_chemistry.prepare()
-            self.engine = NRMEngine(self.network, counts, self.device, self.seed, filaments=self.filament_chemistry)
+            self.engine_name = engine or self.chemistry.engine
+            if self.engine_name not in ("nrm", "tau"):
+                raise ValueError(f"engine must be 'nrm' or 'tau' (got {self.engine_name!r})")
+            if self.engine_name == "tau":
+                epsilon = tau_epsilon if tau_epsilon is not None else self.chemistry.tau_epsilon
+                self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
+                                            filaments=self.filament_chemistry, epsilon=epsilon)
+            else:
+                self.engine = NRMEngine(self.network, counts, self.device, self.seed,
+                                        filaments=self.filament_chemistry)
             self._pending_events = list(self.chemistry.events)
 
     # ----------------------------------------------------------------------------------------------

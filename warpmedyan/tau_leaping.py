@@ -1,0 +1,105 @@
+"""The tau-leaping engine: the NRM engine's network, copy numbers and filament pool, advanced by leaps
+(kernels/tau_leaping.py has the method and its bounds)."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .chemistry import NRMEngine, ReactionNetwork
+from .kernels import tau_leaping as kt
+
+__all__ = ["TauLeapEngine", "CRITICAL_COPIES"]
+
+CRITICAL_COPIES = 10
+"""A channel with a reactant below this many copies fires exactly (Cao et al. 2005 use n_c = 10)."""
+
+LEAPS_PER_CHECK = 8
+"""Leaps launched between two host reads of the clocks."""
+
+
+class TauLeapEngine(NRMEngine):
+    """Tau-leaping with accuracy ``epsilon`` (ε of Cao et al. 2006; 0.03 is their recommendation).
+
+    Same interface as :class:`NRMEngine`; ``leaps()`` and ``dropped()`` count accepted leaps and filament
+    firings dropped for lack of a reactant or a weight within a leap (zero in a sound run)."""
+
+    def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1,
+                 filaments=None, epsilon: float = 0.03, critical: int = CRITICAL_COPIES):
+        self.epsilon, self.critical = float(epsilon), int(critical)
+        super().__init__(network, counts, device, seed, replicas, filaments)
+        m, n = max(network.channels, 1), max(network.slots, 1)
+        z = lambda size, dt: wp.zeros(size, dtype=dt, device=device)  # noqa: E731
+        self.flag, self.fires = z(replicas * m, wp.int32), z(replicas * m, wp.int32)
+        self.channel_rng = z(replicas * m, wp.uint32)
+        self.mu, self.sigma2 = z(replicas * n, wp.float64), z(replicas * n, wp.float64)
+        self.delta = z(replicas * n, wp.int32)
+        self.scale = wp.full(replicas, 1.0, dtype=wp.float64, device=device)
+        self.leap, self.chosen = z(replicas, wp.float64), z(replicas, wp.int32)
+        self.accepted, self.dropped_events = z(replicas, wp.int64), z(replicas, wp.int64)
+        actions = [j for j in range(network.channels) if network.action[j]]
+        self.n_actions = len(actions)
+        self.actions = wp.array(actions or [0], dtype=wp.int32, device=device)
+        order = np.zeros(n, dtype=np.int32)  # 0: not a reactant of any channel, left out of the bound
+        for j in range(network.channels):
+            r0, r1 = network.r0[j], network.r1[j]
+            for s in {r0, r1} - {-1}:
+                order[s] = max(order[s], 1 if r1 < 0 else (3 if r0 == r1 else 2))
+            if network.action[j] and network.aux[j] >= 0 and r1 >= 0:
+                order[network.aux[j]] = max(order[network.aux[j]], 2)
+        self.order = wp.array(order, dtype=wp.int32, device=device)
+
+    def _start(self, fresh: bool) -> None:
+        """Leaps keep no schedule: propensities are recomputed at every leap."""
+
+    def advance(self, dt: float) -> None:
+        """Advance every replica by dt seconds in leaps."""
+        t_end = wp.float64(self.clock + dt)
+        self.window += 1
+        self._reseed()
+        net = self.network
+        if net.channels:
+            window_seed = (self.seed * 1000003 + self.window * 2654435761) & 0x7FFFFFFF
+            wp.launch(kt.reseed_channels, self.replicas * net.channels, [window_seed, net.channels],
+                      [self.channel_rng], device=self.device)
+            while True:
+                for _ in range(LEAPS_PER_CHECK):
+                    self._leap(t_end)
+                if self.filaments is not None:
+                    self.filaments.after_launch()
+                if self.schedule.time.numpy().min() >= float(t_end):
+                    break
+        else:
+            self.schedule.time.fill_(float(t_end))
+        self.clock = float(t_end)
+
+    def _leap(self, t_end) -> None:
+        net, sc, dev, R = self.net, self.schedule, self.device, self.replicas
+        fil = self.filaments
+        if fil is not None:
+            fil.before_launch()
+            pool, x, free = fil.pool, fil.state.beads.x, fil.state.beads.free
+        else:
+            if self._empty is None:
+                from .filament_chemistry import empty_pool
+                self._empty = (empty_pool(dev), wp.zeros(1, dtype=wp.vec3d, device=dev),
+                               wp.zeros(1, dtype=wp.float64, device=dev))
+            pool, x, free = self._empty
+        m = self.network.channels
+        wp.launch(kt.leap_rates, (R, m), [net, sc, pool.weights, self.critical, t_end],
+                  [self.flag, self.mu, self.sigma2], device=dev)
+        wp.launch(kt.leap_size, R, [net, sc, self.order, wp.float64(self.epsilon), t_end, self.flag, self.mu,
+                                    self.sigma2, self.scale], [self.leap, self.chosen], device=dev)
+        wp.launch(kt.leap_fire, (R, m), [net, sc, t_end, self.flag, self.leap, self.chosen, self.channel_rng],
+                  [self.fires, self.delta], device=dev)
+        wp.launch(kt.leap_commit, R, [net, sc, pool, x, free, t_end, self.actions, self.n_actions, self.fires,
+                                      self.leap, self.delta, self.mu, self.sigma2, self.scale, self.accepted,
+                                      self.dropped_events], device=dev)
+
+    def leaps(self) -> np.ndarray:
+        """(replicas,) accepted leaps so far."""
+        return self.accepted.numpy()
+
+    def dropped(self) -> np.ndarray:
+        """(replicas,) filament firings dropped within leaps."""
+        return self.dropped_events.numpy()
