@@ -36,28 +36,30 @@ def spring_forces(
     cyl_bead0: wp.array(dtype=wp.int32),
     cyl_bead1: wp.array(dtype=wp.int32),
     end_cyl: wp.array2d(dtype=wp.int32),
-    end_frac: wp.array2d(dtype=Any),
-    stiffness: wp.array(dtype=Any),
-    rest_length: wp.array(dtype=Any),
+    end_frac: wp.array2d(dtype=wp.float64),
+    stiffness: wp.array(dtype=wp.float64),
+    rest_length: wp.array(dtype=wp.float64),
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
     slot: wp.int32,
 ):
-    """One thread per spring. end_cyl, end_frac: (springs, 2) cylinder index and fraction of each end."""
+    """One thread per spring. end_cyl, end_frac: (springs, 2) cylinder index and fraction of each end;
+    the spring parameters are float64 (chemistry writes them) and used in the positions' precision."""
     i = wp.tid()
     c0 = end_cyl[i, 0]
     c1 = end_cyl[i, 1]
-    s0 = end_frac[i, 0]
-    s1 = end_frac[i, 1]
-    one = type(s0)(1.0)
+    zero = x[cyl_bead0[c0]][0] * type(x[cyl_bead0[c0]][0])(0.0)
+    s0 = type(zero)(end_frac[i, 0])
+    s1 = type(zero)(end_frac[i, 1])
+    one = type(zero)(1.0)
     a0 = cyl_bead0[c0]
     a1 = cyl_bead1[c0]
     b0 = cyl_bead0[c1]
     b1 = cyl_bead1[c1]
     p = (one - s0) * x[a0] + s0 * x[a1]
     q = (one - s1) * x[b0] + s1 * x[b1]
-    u, f = spring(p, q, stiffness[i], rest_length[i])
+    u, f = spring(p, q, type(zero)(stiffness[i]), type(zero)(rest_length[i]))
     wp.atomic_add(energy, slot + bin_of(i), wp.float64(u))
     if with_forces != 0:
         wp.atomic_add(forces, a0, (one - s0) * f)
@@ -70,9 +72,6 @@ overload_precisions(
     spring_forces,
     lambda s, v: {
         "x": wp.array(dtype=v),
-        "end_frac": wp.array2d(dtype=s),
-        "stiffness": wp.array(dtype=s),
-        "rest_length": wp.array(dtype=s),
         "forces": wp.array(dtype=v),
     },
 )

@@ -12,8 +12,12 @@ Entities and their arrays (shapes are (capacity,) or (capacity, 2); the first ``
              recorded), formin (1: formin-bound barbed end), alive (0: destroyed), ident (persistent id),
              birth (s); per end (pointed, barbed): ratchet (polymerization rate factor), end_comp
              (compartment), end_next (chemistry bookkeeping, kernels/filament_chemistry.py)
-- linkers:   end_cyl (int32, 2), end_frac (scalar, 2), stiffness (pN/nm), rest_length (nm)
-- motors:    the linker arrays plus heads (int32) and bound_heads (scalar); stiffness = k_head × bound_heads
+- linkers:   end_cyl (int32, 2), end_frac (2), stiffness (pN/nm), rest_length (nm), end_monomer (2: the
+             attachment's monomer coordinate along its filament, a binding site m at m + ½), alive (0:
+             unbound, awaiting compaction), comp (compartment), list_next, unbinding (1/s), all float64
+             but the indices
+- motors:    the linker arrays plus heads (int32), bound_heads and walking (2, 1/s per end);
+             stiffness = k_head × bound_heads
 - loads:     bead, force (vec3, pN), reference (vec3, nm): constant external forces
 
 Each entity's arrays share one capacity and grow together on the host (doubling) when an addition would
@@ -129,8 +133,10 @@ class State:
 
 def _entity_specs(scalar: type, vec3: type) -> dict[str, dict]:
     i32 = wp.int32
-    spring = {"end_cyl": (i32, (2,)), "end_frac": (scalar, (2,)), "stiffness": (scalar, ()),
-              "rest_length": (scalar, ())}
+    f64 = wp.float64
+    spring = {"end_cyl": (i32, (2,)), "end_frac": (f64, (2,)), "stiffness": (f64, ()), "rest_length": (f64, ()),
+              "end_monomer": (f64, (2,)), "alive": (i32, ()), "comp": (i32, ()), "list_next": (i32, ()),
+              "unbinding": (f64, ())}
     return {
         "beads": {"x": (vec3, ()), "free": (scalar, ())},
         "cylinders": {name: (i32, ()) for name in ("bead0", "bead1", "monomers", "filament", "position", "next",
@@ -139,7 +145,7 @@ def _entity_specs(scalar: type, vec3: type) -> dict[str, dict]:
                                                      "ident")}, "birth": (wp.float64, ()),
                       "ratchet": (wp.float64, (2,)), "end_comp": (i32, (2,)), "end_next": (i32, (2,))},
         "linkers": spring,
-        "motors": {**spring, "heads": (i32, ()), "bound_heads": (scalar, ())},
+        "motors": {**spring, "heads": (i32, ()), "bound_heads": (f64, ()), "walking": (f64, (2,))},
         "loads": {"bead": (i32, ()), "force": (vec3, ()), "reference": (vec3, ())},
     }
 
@@ -239,7 +245,11 @@ def build_state(scene: Scene, device: str, precision: str, rng: np.random.Genera
     positions = np.array(x) if x else np.zeros((0, 3))
     cyl_beads = (np.array(bead0, dtype=int), np.array(bead1, dtype=int))
 
+    cyl_first = np.array(first, dtype=float)
+    cyl_monomers = np.array(mono, dtype=float)
+
     def spring_rows(springs):
+        """Columns of permanent springs (comp −1: never unbound or walked by chemistry)."""
         end_cyl, end_frac, rest = [], [], []
         for s in springs:
             ends = []
@@ -251,16 +261,18 @@ def build_state(scene: Scene, device: str, precision: str, rng: np.random.Genera
                 end_cyl.append(c)
                 end_frac.append(frac)
             rest.append(s.rest_length if s.rest_length is not None else float(np.linalg.norm(ends[0] - ends[1])))
-        return np.array(end_cyl).reshape(-1, 2), np.array(end_frac).reshape(-1, 2), np.array(rest)
+        end_cyl, end_frac = np.array(end_cyl).reshape(-1, 2), np.array(end_frac).reshape(-1, 2)
+        n = len(springs)
+        return dict(end_cyl=end_cyl, end_frac=end_frac, rest_length=np.array(rest),
+                    end_monomer=cyl_first[end_cyl] + end_frac * cyl_monomers[end_cyl], alive=np.ones(n),
+                    comp=np.full(n, -1), list_next=np.full(n, -1), unbinding=np.zeros(n))
 
     if scene.linkers:
-        end_cyl, end_frac, rest = spring_rows(scene.linkers)
-        state.linkers.append(end_cyl=end_cyl, end_frac=end_frac, rest_length=rest,
-                             stiffness=np.array([s.stiffness for s in scene.linkers]))
+        state.linkers.append(**spring_rows(scene.linkers), stiffness=np.array([s.stiffness for s in scene.linkers]))
     if scene.motors:
-        end_cyl, end_frac, rest = spring_rows(scene.motors)
         heads = np.array([m.heads for m in scene.motors])
         bound = scene.mechanics.motor_duty_ratio * heads
-        state.motors.append(end_cyl=end_cyl, end_frac=end_frac, rest_length=rest, heads=heads, bound_heads=bound,
-                            stiffness=np.array([m.stiffness_per_head for m in scene.motors]) * bound)
+        state.motors.append(**spring_rows(scene.motors), heads=heads, bound_heads=bound,
+                            stiffness=np.array([m.stiffness_per_head for m in scene.motors]) * bound,
+                            walking=np.zeros((len(heads), 2)))
     return state
