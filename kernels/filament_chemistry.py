@@ -45,8 +45,15 @@ BARBED_DEPOLY = wp.constant(2)
 POINTED_DEPOLY = wp.constant(3)
 FORMIN_BOUND = wp.constant(4)
 DIMER = wp.constant(5)
-KINDS = 6
-"""Weight kinds per compartment (the constants above)."""
+# the weights of linker and motor channels share the layout (kernels/binding.py)
+LINKER_PAIRS = wp.constant(6)
+MOTOR_PAIRS = wp.constant(7)
+LINKER_UNBIND = wp.constant(8)
+MOTOR_UNBIND = wp.constant(9)
+MOTOR_WALK = wp.constant(10)
+FILAMENT_KINDS = 6
+KINDS = 11
+"""Weight kinds per compartment (the constants above); the first FILAMENT_KINDS belong to filaments."""
 
 # actions of a channel: 0 plain mass action; 1..6 pick a filament by weight kind (action − 1)
 POLYMERIZE_BARBED = wp.constant(1)
@@ -56,6 +63,12 @@ DEPOLYMERIZE_POINTED = wp.constant(4)
 RELEASE_FORMIN = wp.constant(5)
 DESTROY = wp.constant(6)
 NUCLEATE = wp.constant(7)
+# 8..12: linker and motor actions (kernels/binding.py), which apply their own copy-number changes
+BIND_LINKER = wp.constant(8)
+UNBIND_LINKER = wp.constant(9)
+BIND_MOTOR = wp.constant(10)
+UNBIND_MOTOR = wp.constant(11)
+WALK_MOTOR = wp.constant(12)
 
 # counters[...]: live rows and flags
 BEADS = wp.constant(0)
@@ -152,7 +165,7 @@ def contribution(fs: FilamentPool, f: int, kind: int):
 
 @wp.func
 def add_contributions(fs: FilamentPool, f: int, sign: wp.float64):
-    for kind in range(KINDS):
+    for kind in range(FILAMENT_KINDS):
         i = kind * fs.compartments + fs.end_comp[2 * f + kind_end(kind)]
         fs.weights[i] = fs.weights[i] + sign * contribution(fs, f, kind)
 
@@ -381,7 +394,7 @@ def prepare_ends(fs: FilamentPool, x: wp.array(dtype=Any)):
     filament order) and recompute every weight W[K, c] from scratch."""
     for i in range(2 * fs.compartments):
         fs.end_head[i] = -1
-    for i in range(KINDS * fs.compartments):
+    for i in range(FILAMENT_KINDS * fs.compartments):
         fs.weights[i] = wp.float64(0.0)
     n = fs.counters[FILAMENTS]
     for k in range(n):

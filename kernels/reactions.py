@@ -34,6 +34,7 @@ from typing import Any
 
 import warp as wp
 
+from . import binding as bd
 from . import filament_chemistry as fc
 
 wp.set_module_options({"enable_backward": False})
@@ -187,52 +188,110 @@ def change(net: Network, sc: Schedule, slot: int, delta: int, cbase: int):
 
 
 @wp.func
-def weight_available(net: Network, weights: wp.array(dtype=wp.float64), j: int):
-    """Whether a weighted channel still has an end to act on (always true without a weight)."""
-    if net.weight[j] < 0:
-        return True
-    return weights[net.weight[j]] > wp.float64(0.0)
+def stoichiometry(net: Network, sc: Schedule, j: int, cbase: int):
+    """The copy-number change of one firing of channel j (clamped slots excepted)."""
+    change(net, sc, net.r0[j], -1, cbase)
+    change(net, sc, net.r1[j], -1, cbase)
+    change(net, sc, net.p0[j], 1, cbase)
+    change(net, sc, net.p1[j], 1, cbase)
 
 
 @wp.func
-def apply_action(net: Network, sc: Schedule, fs: fc.FilamentPool, x: wp.array(dtype=Any),
+def returned(net: Network, sc: Schedule, slot: int, cbase: int, tbase: int, n_slots: int, n_comps: int,
+             compartments: int):
+    """A molecule unbound by an action returns to ``slot``: add it and record slot and compartment."""
+    if slot < 0:
+        return n_slots, n_comps
+    change(net, sc, slot, 1, cbase)
+    sc.touched[tbase + n_slots] = slot
+    sc.touched[tbase + 4 + n_comps] = slot % compartments
+    return n_slots + 1, n_comps + 1
+
+
+@wp.func
+def apply_action(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.BindingPool, x: wp.array(dtype=Any),
                  free: wp.array(dtype=Any), j: int, t: wp.float64, rng: wp.uint32, cbase: int, tbase: int):
-    """The filament edit of channel j; records the slots and compartments it changed in the scratch.
-    Returns (rng, slots recorded, compartments recorded)."""
+    """One firing of action channel j, copy-number changes included; records the slots and compartments
+    it changed in the scratch. Returns (rng, slots recorded, compartments recorded, outcome) with
+    outcome 1 for an event, 0 for a null event (a binding pair or walking target was taken), −1 when
+    nothing was left to act on (an empty weight: a round-off remnant)."""
     act = net.action[j]
     c = net.compartment[j]
+    C = fs.compartments
     n_slots = int(0)
     n_comps = int(0)
+    u = wp.float64(wp.randf(rng))
     if act == fc.NUCLEATE:
+        stoichiometry(net, sc, j, cbase)
         change(net, sc, net.aux[j], -1, cbase)
         sc.touched[tbase] = net.aux[j]
-        n_slots = 1
-        rng = fc.nucleate(fs, x, free, c, t, rng)
         sc.touched[tbase + 4] = c
-        n_comps = 1
-        return rng, n_slots, n_comps
-    f = fc.select_filament(fs, act - 1, c, wp.float64(wp.randf(rng)))
-    if f < 0:  # cannot happen while the propensity is consistent with the weights
-        return rng, n_slots, n_comps
-    sc.touched[tbase + 4] = fs.end_comp[2 * f]
-    sc.touched[tbase + 5] = fs.end_comp[2 * f + 1]
-    n_comps = 2
-    if act == fc.POLYMERIZE_BARBED:
-        fc.polymerize(fs, x, free, f, 1)
-    elif act == fc.POLYMERIZE_POINTED:
-        fc.polymerize(fs, x, free, f, 0)
-    elif act == fc.DEPOLYMERIZE_BARBED:
-        fc.depolymerize(fs, x, f, 1)
-    elif act == fc.DEPOLYMERIZE_POINTED:
-        fc.depolymerize(fs, x, f, 0)
-    elif act == fc.RELEASE_FORMIN:
-        fc.release_formin(fs, f)
-    elif act == fc.DESTROY:
-        if fc.destroy(fs, f) != 0:
-            change(net, sc, net.aux[j], 1, cbase)
-            sc.touched[tbase] = net.aux[j]
-            n_slots = 1
-    return rng, n_slots, n_comps
+        rng = fc.nucleate(fs, x, free, c, t, rng)
+        return rng, 1, 1, 1
+    if act <= fc.DESTROY:
+        f = fc.select_filament(fs, act - 1, c, u)
+        if f < 0:
+            return rng, n_slots, n_comps, -1
+        stoichiometry(net, sc, j, cbase)
+        sc.touched[tbase + 4] = fs.end_comp[2 * f]
+        sc.touched[tbase + 5] = fs.end_comp[2 * f + 1]
+        n_comps = int(2)
+        if act == fc.POLYMERIZE_BARBED:
+            fc.polymerize(fs, x, free, f, 1)
+        elif act == fc.POLYMERIZE_POINTED:
+            fc.polymerize(fs, x, free, f, 0)
+        elif act == fc.DEPOLYMERIZE_BARBED:
+            end_cyl = fs.fil_barbed[f]
+            fc.depolymerize(fs, x, f, 1)
+            n_slots, n_comps = returned(net, sc, bd.lose_site(bp, fs, end_cyl, fs.fil_plus[f]), cbase, tbase,
+                                        n_slots, n_comps, C)
+        elif act == fc.DEPOLYMERIZE_POINTED:
+            end_cyl = fs.fil_pointed[f]
+            lost = fs.fil_minus[f]
+            fc.depolymerize(fs, x, f, 0)
+            n_slots, n_comps = returned(net, sc, bd.lose_site(bp, fs, end_cyl, lost), cbase, tbase, n_slots,
+                                        n_comps, C)
+        elif act == fc.RELEASE_FORMIN:
+            fc.release_formin(fs, f)
+        elif act == fc.DESTROY:
+            cyl = fs.fil_pointed[f]
+            while cyl >= 0:
+                for k in range(fs.cyl_monomers[cyl]):
+                    if n_slots < 3:
+                        n_slots, n_comps = returned(net, sc, bd.lose_site(bp, fs, cyl, fs.cyl_first[cyl] + k),
+                                                    cbase, tbase, n_slots, n_comps, C)
+                cyl = fs.cyl_next[cyl]
+            if fc.destroy(fs, f) != 0:
+                change(net, sc, net.aux[j], 1, cbase)
+                sc.touched[tbase + n_slots] = net.aux[j]
+                n_slots += 1
+        return rng, n_slots, n_comps, 1
+    motor = int(0)
+    if act == fc.BIND_MOTOR or act == fc.UNBIND_MOTOR:
+        motor = 1
+    if act == fc.BIND_LINKER or act == fc.BIND_MOTOR:
+        ok, rng = bd.bind(bp, fs, x, motor, c, rng)
+        if not ok:
+            return rng, 0, 0, 0
+        change(net, sc, net.r0[j], -1, cbase)
+        sc.touched[tbase] = net.r0[j]
+        sc.touched[tbase + 4] = c
+        return rng, 1, 1, 1
+    total = fs.weights[net.weight[j]]
+    if act == fc.UNBIND_LINKER or act == fc.UNBIND_MOTOR:
+        i = bd.select_bound(bp, motor, c, u, total)
+        if i < 0:
+            return rng, 0, 0, -1
+        n_slots, n_comps = returned(net, sc, bd.unbind(bp, fs, motor, i), cbase, tbase, 0, 0, C)
+        return rng, n_slots, n_comps, 1
+    e = bd.select_walker(bp, c, u, total)
+    if e < 0:
+        return rng, 0, 0, -1
+    outcome = bd.walk(bp, fs, x, e)
+    if outcome < 0:  # walked off the barbed end
+        n_slots, n_comps = returned(net, sc, bd.unbind(bp, fs, 1, e / 2), cbase, tbase, 0, 0, C)
+        return rng, n_slots, n_comps, 1
+    return rng, 0, 0, outcome
 
 
 @wp.kernel
@@ -266,8 +325,8 @@ def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), f
 
 
 @wp.kernel
-def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, x: wp.array(dtype=Any), free: wp.array(dtype=Any),
-                t_end: wp.float64):
+def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.BindingPool, x: wp.array(dtype=Any),
+                free: wp.array(dtype=Any), t_end: wp.float64):
     """Fire the events of replica r in time order up to t_end, then set time[r] = t_end.
 
     If an event may append filament rows that the arrays cannot take, the replica stops before it with
@@ -284,20 +343,20 @@ def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, x: wp.array(dty
         t = sc.tau[base + j]
         if t > t_end:
             break
-        if not fc.room(fs, net.action[j]):
+        if not (fc.room(fs, net.action[j]) and bd.room(bp, net.action[j])):
             fs.counters[fc.STALLED] = 1
             sc.time[r] = t
             sc.rng[r] = rng
             return
-        change(net, sc, net.r0[j], -1, cbase)
-        change(net, sc, net.r1[j], -1, cbase)
-        change(net, sc, net.p0[j], 1, cbase)
-        change(net, sc, net.p1[j], 1, cbase)
         n_slots = int(0)
         n_comps = int(0)
-        if net.action[j] != 0:
-            rng, n_slots, n_comps = apply_action(net, sc, fs, x, free, j, t, rng, cbase, tbase)
-        sc.fired[base + j] = sc.fired[base + j] + wp.int64(1)
+        outcome = int(1)
+        if net.action[j] == 0:
+            stoichiometry(net, sc, j, cbase)
+        else:
+            rng, n_slots, n_comps, outcome = apply_action(net, sc, fs, bp, x, free, j, t, rng, cbase, tbase)
+        if outcome > 0:
+            sc.fired[base + j] = sc.fired[base + j] + wp.int64(1)
         rng = reschedule(net, sc, weights, j, True, t, rng, cbase, base)
         for d in range(net.dep_start[j], net.dep_start[j + 1]):
             k = net.dep[d]

@@ -18,7 +18,7 @@ One leap of length τ, per replica r:
 4. ``leap_commit`` (one thread per replica): if any slot would go negative the leap is rejected (the
    bound halves, nothing changes); otherwise the changes are applied and the channels with filament
    actions fire their k_j events one at a time, each chosen by the current weights (so an end never
-   loses monomers it lacks; firings left without a reactant are dropped and counted).
+   loses monomers it lacks; firings left without a reactant or a weight are dropped and counted).
 
 Poisson draws: inversion (exact) below a mean of 10, ``wp.poisson`` from 10 to 1e4, and above 1e4 a
 normal approximation round(λ + √λ z), whose error in probability is O(λ^-1/2) ≤ 1%.
@@ -28,6 +28,7 @@ from typing import Any
 
 import warp as wp
 
+from . import binding as bd
 from . import filament_chemistry as fc
 from . import reactions as kr
 
@@ -215,7 +216,7 @@ def reactants_available(net: kr.Network, counts: wp.array(dtype=wp.int32), j: in
 
 
 @wp.kernel
-def leap_commit(net: kr.Network, sc: kr.Schedule, fs: fc.FilamentPool, x: wp.array(dtype=Any),
+def leap_commit(net: kr.Network, sc: kr.Schedule, fs: fc.FilamentPool, bp: bd.BindingPool, x: wp.array(dtype=Any),
                 free: wp.array(dtype=Any), t_end: wp.float64, actions: wp.array(dtype=wp.int32), n_actions: int,
                 fires: wp.array(dtype=wp.int32), leap: wp.array(dtype=wp.float64), delta: wp.array(dtype=wp.int32),
                 mu: wp.array(dtype=wp.float64), sigma2: wp.array(dtype=wp.float64),
@@ -244,21 +245,14 @@ def leap_commit(net: kr.Network, sc: kr.Schedule, fs: fc.FilamentPool, x: wp.arr
         for a in range(n_actions):
             j = actions[a]
             for _ in range(fires[base + j]):
-                if not reactants_available(net, sc.counts, j, cbase) or not fc.room(fs, net.action[j]):
+                act = net.action[j]
+                if not (reactants_available(net, sc.counts, j, cbase) and fc.room(fs, act) and bd.room(bp, act)):
                     dropped[r] = dropped[r] + wp.int64(1)
                     continue
-                kr.change(net, sc, net.r0[j], -1, cbase)
-                kr.change(net, sc, net.r1[j], -1, cbase)
-                kr.change(net, sc, net.p0[j], 1, cbase)
-                kr.change(net, sc, net.p1[j], 1, cbase)
-                if kr.weight_available(net, fs.weights, j):
-                    rng, n_slots, n_comps = kr.apply_action(net, sc, fs, x, free, j, t, rng, cbase, tbase)
+                rng, n_slots, n_comps, outcome = kr.apply_action(net, sc, fs, bp, x, free, j, t, rng, cbase, tbase)
+                if outcome > 0:
                     sc.fired[base + j] = sc.fired[base + j] + wp.int64(1)
-                else:  # the weight ran out within this leap: undo and drop
-                    kr.change(net, sc, net.r0[j], 1, cbase)
-                    kr.change(net, sc, net.r1[j], 1, cbase)
-                    kr.change(net, sc, net.p0[j], -1, cbase)
-                    kr.change(net, sc, net.p1[j], -1, cbase)
+                elif outcome < 0:  # the weight ran out within this leap
                     dropped[r] = dropped[r] + wp.int64(1)
         sc.rng[r] = rng
         sc.time[r] = t + leap[r]

@@ -234,11 +234,11 @@ class NRMEngine:
     """
 
     def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1,
-                 filaments=None):
+                 filaments=None, binding=None):
         self.network, self.device, self.seed, self.replicas = network, device, int(seed) & 0x7FFFFFFF, replicas
         if network.has_actions and (filaments is None or replicas != 1):
             raise ValueError("a network with filament reactions needs its FilamentChemistry and one replica")
-        self.filaments = filaments
+        self.filaments, self.binding = filaments, binding
         n, m = network.slots, network.channels
         counts = np.broadcast_to(np.asarray(counts, dtype=np.int32), (replicas, n))
         if (counts < 0).any():
@@ -258,6 +258,7 @@ class NRMEngine:
         self.window = 0
         self.clock = 0.0
         self._empty = None
+        self._empty_binding = None
         self._no_weights = wp.zeros(1, dtype=wp.float64, device=device)
         self._reseed()
         self._start(fresh=True)
@@ -294,22 +295,43 @@ class NRMEngine:
         self._reseed()
         if not self.network.channels:
             wp.launch(kr.advance_clock, self.replicas, [t_end], [self.schedule.time], device=self.device)
-        elif self.filaments is None:
-            if self._empty is None:
-                from .filament_chemistry import empty_pool
-                self._empty = (empty_pool(self.device), wp.zeros(1, dtype=wp.vec3d, device=self.device),
-                               wp.zeros(1, dtype=wp.float64, device=self.device))
-            wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._empty, t_end],
-                      device=self.device)
         else:
-            fil = self.filaments
             stalled = True
             while stalled:
-                fil.before_launch()
-                wp.launch(kr.nrm_advance, 1, [self.net, self.schedule, fil.pool, fil.state.beads.x,
-                                              fil.state.beads.free, t_end], device=self.device)
-                stalled = fil.after_launch()
+                pools = self._pools()
+                wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *pools, t_end], device=self.device)
+                stalled = self._after_launch()
         self.clock = float(t_end)
+
+    def _pools(self) -> tuple:
+        """(filament pool, binding pool, positions, free flags) for a launch, after making room."""
+        if self.filaments is None:
+            if self._empty is None:
+                from .binding import empty_binding_pool
+                from .filament_chemistry import empty_pool
+                self._empty = (empty_pool(self.device), empty_binding_pool(self.device),
+                               wp.zeros(1, dtype=wp.vec3d, device=self.device),
+                               wp.zeros(1, dtype=wp.float64, device=self.device))
+            return self._empty
+        fil = self.filaments
+        fil.before_launch()
+        if self.binding is not None:
+            self.binding.before_launch()
+            bp = self.binding.pool
+        else:
+            if self._empty_binding is None:
+                from .binding import empty_binding_pool
+                self._empty_binding = empty_binding_pool(self.device)
+            bp = self._empty_binding
+        return fil.pool, bp, fil.state.beads.x, fil.state.beads.free
+
+    def _after_launch(self) -> bool:
+        """Read live counts back; whether the launch stopped for lack of rows."""
+        if self.filaments is None:
+            return False
+        if self.binding is not None:
+            self.binding.after_launch()
+        return self.filaments.after_launch()
 
     def copy_numbers(self) -> np.ndarray:
         """(replicas, slots) copy numbers."""

@@ -8,6 +8,9 @@ Per compartment c with inside volume V_c (nm³) and N = 6.022e-7 copies per µM 
     destruction                  a = k_d · #(2-monomer filaments), releasing 2 G-actin (and a formin)
     formin dissociation          a = k_fd · #(formin-bound barbed ends), releasing the formin
     formin nucleation            a = k_nu · (V_ref/V_c) · F_c · G_c  when G_c ≥ 2, consuming 2 G-actin
+    α-actinin binding            a = k_on/(N V_c) · L_c · P_c        P_c: site pairs in range listed in c
+    NMII binding                 a = k_b · (V_ref/V_c) · M_c · P_c   k_b in MEDYAN's copy-number units
+    unbinding, walking           a = Σ over the bound molecules of c of their force-dependent rates
 
 k_nu (1/s) is read as MEDYAN states it, per (formin, G-actin) pair in a compartment of the paper's
 V_ref = 500 × 500 × 400 nm³, i.e. a bimolecular constant k_nu · V_ref · N ≈ 0.30 µM⁻¹s⁻¹ for the
@@ -38,8 +41,9 @@ def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray 
     n = grid.count
     live = [c for c in range(n) if grid.fraction[c] > 0]
     species_d = {"actin": chem.actin.diffusion}
-    if chem.formin:
-        species_d["formin"] = chem.formin.diffusion
+    for name, part in (("formin", chem.formin), ("alpha_actinin", chem.linkers), ("myosin", chem.motors)):
+        if part:
+            species_d[name] = part.diffusion
     for name, d in species_d.items():
         if d > 0 and n > 1:
             net.add_diffusion(name, d * UM2_PER_S_TO_NM2, grid)
@@ -66,6 +70,16 @@ def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray 
             rate = chem.formin.nucleation * REFERENCE_COMPARTMENT_NM3 / grid.volume[c]
             if ok and rate > 0:
                 net.add_channel("nucleation", rate, [formin_slot, g], (), action=kfc.NUCLEATE, compartment=c, aux=g)
+        if chem.linkers:
+            slot = net.slot("alpha_actinin", c)
+            weighted("linker_binding", chem.linkers.binding * per_copy, kfc.LINKER_PAIRS, kfc.BIND_LINKER, [slot])
+            weighted("linker_unbinding", 1.0, kfc.LINKER_UNBIND, kfc.UNBIND_LINKER, aux=slot)
+        if chem.motors:
+            slot = net.slot("myosin", c)
+            weighted("motor_binding", chem.motors.binding * REFERENCE_COMPARTMENT_NM3 / grid.volume[c],
+                     kfc.MOTOR_PAIRS, kfc.BIND_MOTOR, [slot])
+            weighted("motor_unbinding", 1.0, kfc.MOTOR_UNBIND, kfc.UNBIND_MOTOR, aux=slot)
+            weighted("motor_walking", 1.0, kfc.MOTOR_WALK, kfc.WALK_MOTOR, aux=slot)
     if a.clamped:
         net.clamped.update(net.slot("actin", c) for c in range(n))
     return net
@@ -83,8 +97,9 @@ def initial_counts(scene: Scene, grid: CompartmentGrid, net: ReactionNetwork, rn
     chem = scene.chemistry
     counts = np.zeros(net.slots, dtype=np.int64)
     conc = {"actin": chem.actin.concentration}
-    if chem.formin:
-        conc["formin"] = chem.formin.concentration
+    for name, part in (("formin", chem.formin), ("alpha_actinin", chem.linkers), ("myosin", chem.motors)):
+        if part:
+            conc[name] = part.concentration
     for name, c in conc.items():
         i = net.species.index(name)
         if name == "actin" and chem.actin.clamped:

@@ -11,10 +11,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Actin", "Chemistry", "Formin", "TimedEvent", "read_chemistry", "SPECIES_DEFAULT_DIFFUSION"]
+__all__ = ["Actin", "Chemistry", "Formin", "Linkers", "Motors", "TimedEvent", "read_chemistry",
+           "SPECIES_DEFAULT_DIFFUSION"]
 
-SPECIES_DEFAULT_DIFFUSION = {"actin": 20.0, "formin": 13.0}
-"""µm²/s. Actin from the paper (Hu & Papoian 2010); formin (mDia1, ≈150 kDa) is 20 × (42/150)^(1/3)."""
+SPECIES_DEFAULT_DIFFUSION = {"actin": 20.0, "formin": 13.0, "alpha_actinin": 12.0, "myosin": 2.8}
+"""µm²/s. Actin from the paper (Hu & Papoian 2010); the others scaled from actin's 42 kDa by
+Stokes–Einstein, D ∝ M^(−1/3): formin (mDia1 dimer, ≈150 kDa), α-actinin (dimer, ≈200 kDa), an NMII
+minifilament (≈30 myosins of ≈500 kDa, 15 MDa)."""
 
 REFERENCE_COMPARTMENT_NM3 = 500.0 * 500.0 * 400.0
 """The paper's compartment (nm³): the copy-number units in which MEDYAN states k_nu."""
@@ -46,6 +49,36 @@ class Formin:
 
 
 @dataclass(frozen=True)
+class Linkers:
+    """α-actinin crosslinkers: binding between sites of two filaments in a distance range."""
+
+    concentration: float  # µM of free molecules at t = 0
+    diffusion: float  # µm²/s
+    binding: float  # 1/(µM·s) per available pair: a = binding/(N V_c) · free · pairs
+    unbinding: float  # 1/s at zero force
+    unbinding_force: float  # pN, F_un of the slip bond k_off exp(F/F_un)
+    range: tuple[float, float]  # nm
+
+
+@dataclass(frozen=True)
+class Motors:
+    """NMII minifilaments: binding, catch-bond unbinding and walking of the parallel cluster model."""
+
+    concentration: float
+    diffusion: float
+    binding: float  # 1/s per (motor, pair) in a reference compartment (MEDYAN's copy-number units)
+    unbinding: float  # k_off per head, 1/s
+    range: tuple[float, float]  # nm
+    heads: tuple[int, int]  # drawn uniformly at each binding
+    beta: float
+    gamma: float  # 1/pN
+    xi: float
+    stall_force: float  # F_s per head, pN
+    unbinding_force: float  # F0, pN
+    step: float  # nm, the power stroke: k0 = ((1 − ρ)/ρ) · binding · step / site spacing
+
+
+@dataclass(frozen=True)
 class TimedEvent:
     """At ``time`` (s), add ``amount`` µM of ``species`` (negative removes, never below zero)."""
 
@@ -63,12 +96,16 @@ class Chemistry:
     tau_epsilon: float  # tau-leaping accuracy ε (Cao–Gillespie–Petzold 2006)
     actin: Actin
     formin: Formin | None
+    linkers: Linkers | None
+    motors: Motors | None
+    binding_sites: int  # per full 40-monomer cylinder
     events: tuple[TimedEvent, ...]
 
     @property
     def species(self) -> tuple[str, ...]:
         """Diffusing species in slot order."""
-        return ("actin",) + (("formin",) if self.formin else ())
+        return tuple(name for name, part in (("actin", True), ("formin", self.formin),
+                                             ("alpha_actinin", self.linkers), ("myosin", self.motors)) if part)
 
 
 def read_chemistry(t, error) -> Chemistry:
@@ -102,7 +139,46 @@ def read_chemistry(t, error) -> Chemistry:
             dissociation=f.number("dissociation", 0.01, positive=False, minimum=0.0),
         )
         f.finish()
-    species = ("actin",) + (("formin",) if formin else ())
+    linkers = None
+    if t.has("alpha_actinin"):
+        a = t.table("alpha_actinin")
+        linkers = Linkers(
+            concentration=a.number("concentration", 0.0, positive=False, minimum=0.0),
+            diffusion=a.number("diffusion", SPECIES_DEFAULT_DIFFUSION["alpha_actinin"], positive=False, minimum=0.0),
+            binding=a.number("binding", 0.7, positive=False, minimum=0.0),
+            unbinding=a.number("unbinding", 0.3, positive=False, minimum=0.0),
+            unbinding_force=a.number("unbinding_force", 17.2),
+            range=_range(a, (30.0, 40.0), error),
+        )
+        a.finish()
+    motors = None
+    if t.has("myosin"):
+        m = t.table("myosin")
+        heads = m._get("heads", [15, 30])
+        if (not isinstance(heads, (list, tuple)) or len(heads) != 2 or not all(isinstance(h, int) for h in heads)
+                or not 1 <= heads[0] <= heads[1]):
+            raise error(f"'{m.key('heads')}' must be [min, max] head counts with 1 <= min <= max (got {heads!r})")
+        motors = Motors(
+            concentration=m.number("concentration", 0.0, positive=False, minimum=0.0),
+            diffusion=m.number("diffusion", SPECIES_DEFAULT_DIFFUSION["myosin"], positive=False, minimum=0.0),
+            binding=m.number("binding", 0.2, positive=False, minimum=0.0),
+            unbinding=m.number("unbinding", 1.7),
+            range=_range(m, (175.0, 225.0), error),
+            heads=(int(heads[0]), int(heads[1])),
+            beta=m.number("beta", 0.2),
+            gamma=m.number("gamma", 0.05, positive=False, minimum=0.0),
+            xi=m.number("xi", 0.1),
+            stall_force=m.number("stall_force", 12.62),
+            unbinding_force=m.number("unbinding_force", 12.62),
+            step=m.number("step", 6.0),
+        )
+        m.finish()
+    binding_sites = t.integer("binding_sites", 4, minimum=1, maximum=40)
+    if 40 % binding_sites:
+        raise error(f"'{t.key('binding_sites')}' = {binding_sites} must divide the 40 monomers of a cylinder "
+                    "(1, 2, 4, 5, 8, 10, 20 or 40)")
+    species = ("actin",) + (("formin",) if formin else ()) + (("alpha_actinin",) if linkers else ()) + (
+        ("myosin",) if motors else ())
     events = []
     for e in t.tables("events"):
         name = e.string("species", species)
@@ -110,4 +186,14 @@ def read_chemistry(t, error) -> Chemistry:
                                  e.number("amount", positive=False)))
         e.finish()
     t.finish()
-    return Chemistry(engine, window, tau_epsilon, actin, formin, tuple(sorted(events, key=lambda ev: ev.time)))
+    return Chemistry(engine, window, tau_epsilon, actin, formin, linkers, motors, binding_sites,
+                     tuple(sorted(events, key=lambda ev: ev.time)))
+
+
+def _range(t, default, error) -> tuple[float, float]:
+    lo, hi = t.numbers("range", 2, default, positive=True)
+    if lo >= hi:
+        raise error(f"'{t.key('range')}' = [{lo}, {hi}] must be [min, max] distances in nm with min < max")
+    if hi > 400.0:
+        raise error(f"'{t.key('range')}' reaches {hi} nm; binding ranges above 400 nm are not supported")
+    return (lo, hi)

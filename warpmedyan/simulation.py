@@ -6,6 +6,7 @@ import secrets
 
 import numpy as np
 
+from .binding import BindingChemistry
 from .chemistry import COPIES_PER_UM_NM3, CompartmentGrid, NRMEngine
 from .device import precision_types, resolve_device
 from .filament_chemistry import FilamentChemistry
@@ -44,17 +45,22 @@ class Simulation:
             self.filament_chemistry = FilamentChemistry(self.state, self.grid, scene.boundary)
             self.network = build_network(scene, self.grid, self.filament_chemistry.can_nucleate)
             counts = initial_counts(scene, self.grid, self.network, self.rng)
-            self.filament_chemistry.prepare()
+            self.binding = None
+            if self.chemistry.linkers or self.chemistry.motors:
+                slot0 = {name: self.network.slot(name, 0) for name in ("alpha_actinin", "myosin")
+                         if name in self.network.species}
+                self.binding = BindingChemistry(scene, self.state, self.grid, slot0)
+            self._prepare_chemistry()
             self.engine_name = engine or self.chemistry.engine
             if self.engine_name not in ("nrm", "tau"):
                 raise ValueError(f"engine must be 'nrm' or 'tau' (got {self.engine_name!r})")
             if self.engine_name == "tau":
                 epsilon = tau_epsilon if tau_epsilon is not None else self.chemistry.tau_epsilon
                 self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
-                                            filaments=self.filament_chemistry, epsilon=epsilon)
+                                            filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon)
             else:
                 self.engine = NRMEngine(self.network, counts, self.device, self.seed,
-                                        filaments=self.filament_chemistry)
+                                        filaments=self.filament_chemistry, binding=self.binding)
             self._pending_events = list(self.chemistry.events)
 
     # ----------------------------------------------------------------------------------------------
@@ -64,7 +70,7 @@ class Simulation:
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table")
         t_end = self.time + dt
-        self.filament_chemistry.prepare()
+        self._prepare_chemistry()
         self.engine.refresh()
         while self._pending_events and self._pending_events[0].time <= t_end:
             event = self._pending_events.pop(0)
@@ -75,8 +81,16 @@ class Simulation:
         if t_end > self.time:
             self.engine.advance(t_end - self.time)
         self.time = t_end
+        if self.binding is not None:
+            self.binding.finish_window(self.filament_chemistry.pool)
         self.filament_chemistry.compact()
         self.forcefield.refresh_terms()
+
+    def _prepare_chemistry(self) -> None:
+        """Ends and bound molecules to compartments, sites and pairs, weights: the start of a window."""
+        self.filament_chemistry.prepare()
+        if self.binding is not None:
+            self.binding.prepare(self.filament_chemistry.pool)
 
     def _apply_event(self, event) -> None:
         """Add (or remove, never below zero) event.amount µM of a species, spread by inside volume."""
@@ -96,12 +110,16 @@ class Simulation:
         """One protocol window: chemistry for the scene's window, then minimization, then the
         force-dependent rates from the relaxed forces. Returns the minimization result (None without
         beads)."""
+        if self.chemistry is None:
+            raise ValueError("the scene has no [chemistry] table; use minimize() for mechanics alone")
         self.advance_chemistry(self.chemistry.window)
         if self.state.beads.count == 0:
             return None
         result = self.minimize()
         load = self.forcefield.load_forces()
         self.filament_chemistry.update_ratchet(load, self.chemistry.actin.ratchet_force)
+        if self.binding is not None:
+            self.binding.update_rates(self.filament_chemistry.pool)
         return result
 
     def copy_numbers(self, species: str) -> np.ndarray:

@@ -25,9 +25,9 @@ class TauLeapEngine(NRMEngine):
     firings dropped for lack of a reactant or a weight within a leap (zero in a sound run)."""
 
     def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1,
-                 filaments=None, epsilon: float = 0.03, critical: int = CRITICAL_COPIES):
+                 filaments=None, binding=None, epsilon: float = 0.03, critical: int = CRITICAL_COPIES):
         self.epsilon, self.critical = float(epsilon), int(critical)
-        super().__init__(network, counts, device, seed, replicas, filaments)
+        super().__init__(network, counts, device, seed, replicas, filaments, binding)
         m, n = max(network.channels, 1), max(network.slots, 1)
         z = lambda size, dt: wp.zeros(size, dtype=dt, device=device)  # noqa: E731
         self.flag, self.fires = z(replicas * m, wp.int32), z(replicas * m, wp.int32)
@@ -63,28 +63,19 @@ class TauLeapEngine(NRMEngine):
             wp.launch(kt.reseed_channels, self.replicas * net.channels, [window_seed, net.channels],
                       [self.channel_rng], device=self.device)
             while True:
+                pools = self._pools()  # room for this batch; a leap that still runs out drops and counts
                 for _ in range(LEAPS_PER_CHECK):
-                    self._leap(t_end)
-                if self.filaments is not None:
-                    self.filaments.after_launch()
+                    self._leap(t_end, pools)
+                self._after_launch()
                 if self.schedule.time.numpy().min() >= float(t_end):
                     break
         else:
             self.schedule.time.fill_(float(t_end))
         self.clock = float(t_end)
 
-    def _leap(self, t_end) -> None:
+    def _leap(self, t_end, pools) -> None:
         net, sc, dev, R = self.net, self.schedule, self.device, self.replicas
-        fil = self.filaments
-        if fil is not None:
-            fil.before_launch()
-            pool, x, free = fil.pool, fil.state.beads.x, fil.state.beads.free
-        else:
-            if self._empty is None:
-                from .filament_chemistry import empty_pool
-                self._empty = (empty_pool(dev), wp.zeros(1, dtype=wp.vec3d, device=dev),
-                               wp.zeros(1, dtype=wp.float64, device=dev))
-            pool, x, free = self._empty
+        pool, bp, x, free = pools
         m = self.network.channels
         wp.launch(kt.leap_rates, (R, m), [net, sc, pool.weights, self.critical, t_end],
                   [self.flag, self.mu, self.sigma2], device=dev)
@@ -92,7 +83,7 @@ class TauLeapEngine(NRMEngine):
                                     self.sigma2, self.scale], [self.leap, self.chosen], device=dev)
         wp.launch(kt.leap_fire, (R, m), [net, sc, t_end, self.flag, self.leap, self.chosen, self.channel_rng],
                   [self.fires, self.delta], device=dev)
-        wp.launch(kt.leap_commit, R, [net, sc, pool, x, free, t_end, self.actions, self.n_actions, self.fires,
+        wp.launch(kt.leap_commit, R, [net, sc, pool, bp, x, free, t_end, self.actions, self.n_actions, self.fires,
                                       self.leap, self.delta, self.mu, self.sigma2, self.scale, self.accepted,
                                       self.dropped_events], device=dev)
 

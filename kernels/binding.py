@@ -1,0 +1,582 @@
+"""Linker (α-actinin) and motor (NMII minifilament) chemistry on device: binding sites, the binding
+pairs of a window, binding, unbinding, walking, and the force-dependent rates.
+
+Binding sites sit on a lattice of filament monomer indices, m ≡ offset (mod spacing), spacing =
+40 / sites per cylinder (MEDYAN: 4 sites, spacing 10 monomers = 27 nm), offset = spacing / 2; an
+attachment at site m sits at monomer coordinate u = m + ½, i.e. at fraction (u − first)/monomers of
+the cylinder holding m. A site holds at most one linker or motor end.
+
+Per window (after each minimization) the host lists every existing site and, from a hash grid on
+site positions, every pair of sites on different filaments whose distance lies in the species' range
+(α-actinin 30–40 nm, NMII 175–225 nm), sorted by the compartment holding the pair's midpoint. The
+binding channel of compartment c then has
+
+    a = k · L_c · P_c      (P_c: pairs listed in c, L_c: free molecules in c)
+
+and a firing picks one of the P_c pairs uniformly; if either site is taken (or lost to
+depolymerization) the event is a null event. This is exact thinning: each *free* pair binds at
+k · L_c, as if it were its own channel. New sites made by polymerization join at the next window.
+
+A bound linker or motor belongs to the compartment of its midpoint (re-assigned each window); its
+unbinding rate (and a motor's walking rate per end) is fixed between minimizations by
+:func:`update_rates` from the relaxed spring tension F = max(0, k (l − l0)):
+
+    α-actinin (slip bond)      k_off exp(min(F / F_un, ln 1e6))
+    NMII (parallel cluster)    N_b = min(N, ρ N + γ F);  k_unbind = β k_off / N_b · exp(−F / (N_b F0))
+                               k_walk = k0 · max(0, F_s − F/N) / (F_s + F / (N ξ))   per end
+
+(LITERATURE.md 1.4; the slip factor is capped at 1e6 so every rate stays finite; walking stops at and
+past stall). A motor end walks one site toward its filament's barbed end (null if that site is taken
+or is new this window) and its rest length resets to the new distance; past the barbed end it unbinds.
+A linker or motor whose site is removed (depolymerization, destruction) unbinds, and every unbound
+molecule returns to its compartment.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from . import filament_chemistry as fc
+
+wp.set_module_options({"enable_backward": False})
+
+FREE = wp.constant(-1)
+LOST = wp.constant(-2)
+LOG_SLIP_CAP = wp.constant(wp.float64(13.815510557964274))  # ln 1e6
+
+# counters[...]
+LINKERS = wp.constant(0)
+MOTORS = wp.constant(1)
+REMOVED_LINKERS = wp.constant(2)
+REMOVED_MOTORS = wp.constant(3)
+COUNTERS = 4
+
+
+@wp.struct
+class BindingPool:
+    """Sites and pairs of the current window and the bound linker and motor rows."""
+
+    spacing: wp.int32
+    offset: wp.int32
+    n_cyl: wp.int32  # cylinders listed when the sites were built
+    site_start: wp.array(dtype=wp.int32)  # (n_cyl + 1,) CSR of sites per cylinder
+    site_first: wp.array(dtype=wp.int32)  # (n_cyl,) monomer index of each cylinder's first site
+    site_cyl: wp.array(dtype=wp.int32)
+    site_m: wp.array(dtype=wp.int32)
+    occupant: wp.array(dtype=wp.int32)  # FREE, LOST, 2i (linker i) or 2i + 1 (motor i)
+    lpair: wp.array(dtype=wp.int32)  # (2 × pairs,) site indices, sorted by compartment
+    lpair_start: wp.array(dtype=wp.int32)  # (compartments + 1,)
+    mpair: wp.array(dtype=wp.int32)
+    mpair_start: wp.array(dtype=wp.int32)
+    # linkers
+    l_cyl: wp.array(dtype=wp.int32)  # (2 × capacity,) flattened end_cyl
+    l_frac: wp.array(dtype=wp.float64)
+    l_u: wp.array(dtype=wp.float64)
+    l_k: wp.array(dtype=wp.float64)
+    l_rest: wp.array(dtype=wp.float64)
+    l_alive: wp.array(dtype=wp.int32)
+    l_comp: wp.array(dtype=wp.int32)
+    l_next: wp.array(dtype=wp.int32)
+    l_rate: wp.array(dtype=wp.float64)
+    l_head: wp.array(dtype=wp.int32)  # (compartments,)
+    # motors
+    m_cyl: wp.array(dtype=wp.int32)
+    m_frac: wp.array(dtype=wp.float64)
+    m_u: wp.array(dtype=wp.float64)
+    m_k: wp.array(dtype=wp.float64)
+    m_rest: wp.array(dtype=wp.float64)
+    m_alive: wp.array(dtype=wp.int32)
+    m_comp: wp.array(dtype=wp.int32)
+    m_next: wp.array(dtype=wp.int32)
+    m_rate: wp.array(dtype=wp.float64)
+    m_heads: wp.array(dtype=wp.int32)
+    m_bound: wp.array(dtype=wp.float64)
+    m_walk: wp.array(dtype=wp.float64)  # (2 × capacity,)
+    m_head: wp.array(dtype=wp.int32)
+    counters: wp.array(dtype=wp.int32)
+    linker_capacity: wp.int32
+    motor_capacity: wp.int32
+    linker_slot0: wp.int32  # slot of the free linker species in compartment 0 (−1: none)
+    motor_slot0: wp.int32
+    # constants
+    linker_k: wp.float64  # pN/nm
+    linker_off: wp.float64  # 1/s
+    linker_force: wp.float64  # F_un, pN
+    motor_k_head: wp.float64  # pN/nm per bound head
+    motor_off: wp.float64  # k_off per head, 1/s
+    duty: wp.float64  # ρ
+    beta: wp.float64
+    gamma: wp.float64  # 1/pN
+    xi: wp.float64
+    stall: wp.float64  # F_s per head, pN
+    motor_force: wp.float64  # F0, pN
+    walk0: wp.float64  # k0, 1/s
+    heads_min: wp.int32
+    heads_max: wp.int32
+
+
+@wp.func
+def floor_div(a: int, b: int):
+    q = a / b
+    if (a % b != 0) and ((a < 0) != (b < 0)):
+        q = q - 1
+    return q
+
+
+@wp.func
+def site_of(bp: BindingPool, c: int, m: int):
+    """Index of the listed site at monomer m on cylinder c, or −1."""
+    if c < 0 or c >= bp.n_cyl:
+        return -1
+    d = m - bp.site_first[c]
+    if d < 0 or d % bp.spacing != 0:
+        return -1
+    k = d / bp.spacing
+    if k >= bp.site_start[c + 1] - bp.site_start[c]:
+        return -1
+    return bp.site_start[c] + k
+
+
+@wp.func
+def attachment(fs: fc.FilamentPool, x: wp.array(dtype=Any), c: int, u: wp.float64):
+    """Position (nm) of monomer coordinate u on cylinder c, and its fraction along the cylinder."""
+    s = (u - wp.float64(fs.cyl_first[c])) / wp.float64(fs.cyl_monomers[c])
+    p0 = fc.to3d(x[fs.cyl_bead0[c]])
+    p1 = fc.to3d(x[fs.cyl_bead1[c]])
+    return p0 + s * (p1 - p0), s
+
+
+@wp.func
+def add_weight(fs: fc.FilamentPool, kind: int, c: int, w: wp.float64):
+    i = kind * fs.compartments + c
+    fs.weights[i] = wp.float64(wp.max(wp.float64(0.0), fs.weights[i] + w))
+
+
+@wp.func
+def walk_rate(bp: BindingPool, heads: wp.float64, force: wp.float64):
+    """k_walk per end (1/s) at spring tension F (pN) for N heads: zero at and past stall."""
+    per_head = force / heads
+    return bp.walk0 * wp.max(wp.float64(0.0), bp.stall - per_head) / (bp.stall + per_head / bp.xi)
+
+
+@wp.func
+def motor_rates(bp: BindingPool, heads: wp.float64, force: wp.float64):
+    """(bound heads N_b, unbinding rate, walking rate per end) of a motor at tension F."""
+    nb = wp.min(heads, bp.duty * heads + bp.gamma * force)
+    unbind = bp.beta * bp.motor_off / nb * wp.exp(-force / (nb * bp.motor_force))
+    return nb, unbind, walk_rate(bp, heads, force)
+
+
+@wp.func
+def linker_rate(bp: BindingPool, force: wp.float64):
+    return bp.linker_off * wp.exp(wp.min(force / bp.linker_force, LOG_SLIP_CAP))
+
+
+@wp.func
+def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: int, c: int, rng: wp.uint32):
+    """Bind one molecule of compartment c to a uniformly chosen pair of c; returns (bound?, rng)."""
+    start = bp.lpair_start[c]
+    n = bp.lpair_start[c + 1] - start
+    if motor != 0:
+        start = bp.mpair_start[c]
+        n = bp.mpair_start[c + 1] - start
+    if n <= 0:
+        return False, rng
+    k = start + wp.min(int(wp.randf(rng) * float(n)), n - 1)
+    si = bp.lpair[2 * k]
+    sj = bp.lpair[2 * k + 1]
+    if motor != 0:
+        si = bp.mpair[2 * k]
+        sj = bp.mpair[2 * k + 1]
+    if bp.occupant[si] != FREE or bp.occupant[sj] != FREE:
+        return False, rng  # a null event: one of the sites is taken or gone
+    ci = bp.site_cyl[si]
+    cj = bp.site_cyl[sj]
+    ui = wp.float64(bp.site_m[si]) + wp.float64(0.5)
+    uj = wp.float64(bp.site_m[sj]) + wp.float64(0.5)
+    pi, fi = attachment(fs, x, ci, ui)
+    pj, fj = attachment(fs, x, cj, uj)
+    rest = wp.length(pi - pj)
+    if motor == 0:
+        i = bp.counters[LINKERS]
+        bp.counters[LINKERS] = i + 1
+        bp.l_cyl[2 * i] = ci
+        bp.l_cyl[2 * i + 1] = cj
+        bp.l_u[2 * i] = ui
+        bp.l_u[2 * i + 1] = uj
+        bp.l_frac[2 * i] = fi
+        bp.l_frac[2 * i + 1] = fj
+        bp.l_rest[i] = rest
+        bp.l_k[i] = bp.linker_k
+        bp.l_alive[i] = 1
+        bp.l_comp[i] = c
+        bp.l_next[i] = bp.l_head[c]
+        bp.l_head[c] = i
+        bp.l_rate[i] = bp.linker_off
+        add_weight(fs, fc.LINKER_UNBIND, c, bp.linker_off)
+        bp.occupant[si] = 2 * i
+        bp.occupant[sj] = 2 * i
+    else:
+        i = bp.counters[MOTORS]
+        bp.counters[MOTORS] = i + 1
+        heads = bp.heads_min + wp.min(int(wp.randf(rng) * float(bp.heads_max - bp.heads_min + 1)),
+                                      bp.heads_max - bp.heads_min)
+        nb, unbind, walk = motor_rates(bp, wp.float64(heads), wp.float64(0.0))
+        bp.m_cyl[2 * i] = ci
+        bp.m_cyl[2 * i + 1] = cj
+        bp.m_u[2 * i] = ui
+        bp.m_u[2 * i + 1] = uj
+        bp.m_frac[2 * i] = fi
+        bp.m_frac[2 * i + 1] = fj
+        bp.m_rest[i] = rest
+        bp.m_heads[i] = heads
+        bp.m_bound[i] = nb
+        bp.m_k[i] = bp.motor_k_head * nb
+        bp.m_alive[i] = 1
+        bp.m_comp[i] = c
+        bp.m_next[i] = bp.m_head[c]
+        bp.m_head[c] = i
+        bp.m_rate[i] = unbind
+        bp.m_walk[2 * i] = walk
+        bp.m_walk[2 * i + 1] = walk
+        add_weight(fs, fc.MOTOR_UNBIND, c, unbind)
+        add_weight(fs, fc.MOTOR_WALK, c, walk + walk)
+        bp.occupant[si] = 2 * i + 1
+        bp.occupant[sj] = 2 * i + 1
+    return True, rng
+
+
+@wp.func
+def release_site(bp: BindingPool, c: int, u: wp.float64, code: int):
+    s = site_of(bp, c, int(wp.floor(u)))
+    if s >= 0:
+        if bp.occupant[s] == code:
+            bp.occupant[s] = FREE
+
+
+@wp.func
+def unbind(bp: BindingPool, fs: fc.FilamentPool, motor: int, i: int):
+    """Unbind linker (motor = 0) or motor i: its sites are freed and its weights removed; returns the
+    slot its molecule returns to (the caller adds the copy)."""
+    if motor == 0:
+        c = bp.l_comp[i]
+        bp.l_alive[i] = 0
+        add_weight(fs, fc.LINKER_UNBIND, c, -bp.l_rate[i])
+        release_site(bp, bp.l_cyl[2 * i], bp.l_u[2 * i], 2 * i)
+        release_site(bp, bp.l_cyl[2 * i + 1], bp.l_u[2 * i + 1], 2 * i)
+        bp.counters[REMOVED_LINKERS] = bp.counters[REMOVED_LINKERS] + 1
+        return bp.linker_slot0 + c
+    c = bp.m_comp[i]
+    bp.m_alive[i] = 0
+    add_weight(fs, fc.MOTOR_UNBIND, c, -bp.m_rate[i])
+    add_weight(fs, fc.MOTOR_WALK, c, -(bp.m_walk[2 * i] + bp.m_walk[2 * i + 1]))
+    release_site(bp, bp.m_cyl[2 * i], bp.m_u[2 * i], 2 * i + 1)
+    release_site(bp, bp.m_cyl[2 * i + 1], bp.m_u[2 * i + 1], 2 * i + 1)
+    bp.counters[REMOVED_MOTORS] = bp.counters[REMOVED_MOTORS] + 1
+    return bp.motor_slot0 + c
+
+
+@wp.func
+def select_bound(bp: BindingPool, motor: int, c: int, u: wp.float64, total: wp.float64):
+    """A bound linker or motor of compartment c chosen with probability rate / total; −1 if none."""
+    target = u * total
+    acc = wp.float64(0.0)
+    chosen = int(-1)
+    i = bp.l_head[c]
+    if motor != 0:
+        i = bp.m_head[c]
+    while i >= 0:
+        w = bp.l_rate[i] * wp.float64(bp.l_alive[i])
+        nxt = bp.l_next[i]
+        if motor != 0:
+            w = bp.m_rate[i] * wp.float64(bp.m_alive[i])
+            nxt = bp.m_next[i]
+        if w > wp.float64(0.0):
+            acc = acc + w
+            chosen = i
+            if acc > target:
+                break
+        i = nxt
+    return chosen
+
+
+@wp.func
+def select_walker(bp: BindingPool, c: int, u: wp.float64, total: wp.float64):
+    """A (motor, end) of compartment c chosen with probability k_walk / total, as 2i + end; −1 if none."""
+    target = u * total
+    acc = wp.float64(0.0)
+    chosen = int(-1)
+    i = bp.m_head[c]
+    while i >= 0:
+        if bp.m_alive[i] != 0:
+            for e in range(2):
+                w = bp.m_walk[2 * i + e]
+                if w > wp.float64(0.0) and acc <= target:
+                    acc = acc + w
+                    chosen = 2 * i + e
+        if acc > target:
+            i = -1
+        else:
+            i = bp.m_next[i]
+    return chosen
+
+
+@wp.func
+def room(bp: BindingPool, action: int):
+    """Whether a binding event of this action has a free row."""
+    if action == fc.BIND_LINKER:
+        return bp.counters[LINKERS] + 1 <= bp.linker_capacity
+    if action == fc.BIND_MOTOR:
+        return bp.counters[MOTORS] + 1 <= bp.motor_capacity
+    return True
+
+
+@wp.func
+def walk(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), end: int):
+    """Move motor end ``end`` (2i + e) one site toward its filament's barbed end. Returns 1 if it
+    walked, 0 for a null event, −1 if it walked off the barbed end (the caller unbinds it)."""
+    i = end / 2
+    c = bp.m_cyl[end]
+    u = bp.m_u[end]
+    m = int(wp.floor(u))
+    target = m + bp.spacing
+    f = fs.cyl_filament[c]
+    if target >= fs.fil_plus[f]:
+        return -1
+    nc = c
+    if target >= fs.cyl_first[c] + fs.cyl_monomers[c]:
+        nc = fs.cyl_next[c]
+    s_new = site_of(bp, nc, target)
+    if s_new < 0:
+        return 0
+    if bp.occupant[s_new] != FREE:
+        return 0
+    release_site(bp, c, u, 2 * i + 1)
+    bp.occupant[s_new] = 2 * i + 1
+    nu = wp.float64(target) + wp.float64(0.5)
+    bp.m_cyl[end] = nc
+    bp.m_u[end] = nu
+    other = end + 1 - 2 * (end % 2)
+    p, s = attachment(fs, x, nc, nu)
+    q, s_other = attachment(fs, x, bp.m_cyl[other], bp.m_u[other])
+    bp.m_frac[end] = s
+    bp.m_rest[i] = wp.length(p - q)
+    return 1
+
+
+@wp.func
+def lose_site(bp: BindingPool, fs: fc.FilamentPool, c: int, m: int):
+    """Monomer m of cylinder c is gone: its site (if listed) is lost and its occupant unbound.
+    Returns the slot the occupant's molecule returns to, or −1."""
+    s = site_of(bp, c, m)
+    if s < 0:
+        return -1
+    code = bp.occupant[s]
+    bp.occupant[s] = LOST
+    if code < 0:
+        return -1
+    return unbind(bp, fs, code % 2, code / 2)
+
+
+@wp.kernel
+def count_sites(bp: BindingPool, fs: fc.FilamentPool, n_cyl: int, counts: wp.array(dtype=wp.int32)):
+    """Sites on each live cylinder (and its first site's monomer index)."""
+    c = wp.tid()
+    counts[c] = 0
+    if fs.cyl_filament[c] < 0:
+        return
+    lo = fs.cyl_first[c]
+    hi = lo + fs.cyl_monomers[c]  # monomers lo <= m < hi
+    first = bp.offset + bp.spacing * (floor_div(lo - bp.offset - 1, bp.spacing) + 1)
+    bp.site_first[c] = first
+    if first < hi:
+        counts[c] = (hi - 1 - first) / bp.spacing + 1
+
+
+@wp.kernel
+def fill_sites(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), points: wp.array(dtype=wp.vec3f),
+               site_fil: wp.array(dtype=wp.int32)):
+    """Site rows of cylinder c: cylinder, monomer, position (float32 for the hash grid), filament."""
+    c = wp.tid()
+    for k in range(bp.site_start[c + 1] - bp.site_start[c]):
+        s = bp.site_start[c] + k
+        m = bp.site_first[c] + k * bp.spacing
+        bp.site_cyl[s] = c
+        bp.site_m[s] = m
+        bp.occupant[s] = FREE
+        site_fil[s] = fs.cyl_filament[c]
+        p, frac = attachment(fs, x, c, wp.float64(m) + wp.float64(0.5))
+        points[s] = wp.vec3f(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2]))
+
+
+@wp.kernel
+def mark_occupied(bp: BindingPool, motor: int, alive: wp.array(dtype=wp.int32), comp: wp.array(dtype=wp.int32),
+                  cyl: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float64)):
+    """Sites held by bound chemistry linkers (motor = 0) or motors (comp −1: permanent, holding none)."""
+    i = wp.tid()
+    if alive[i] == 0 or comp[i] < 0:
+        return
+    for e in range(2):
+        s = site_of(bp, cyl[2 * i + e], int(wp.floor(u[2 * i + e])))
+        if s >= 0:
+            bp.occupant[s] = 2 * i + motor
+
+
+@wp.kernel
+def count_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
+                r_min: wp.float32, r_max: wp.float32, counts: wp.array(dtype=wp.int32)):
+    """Pairs (i < j) of sites on different filaments with r_min ≤ |p_i − p_j| ≤ r_max, per site i."""
+    i = wp.tid()
+    p = points[i]
+    n = int(0)
+    query = wp.hash_grid_query(grid, p, r_max)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j > i and site_fil[j] != site_fil[i]:
+            d = wp.length(points[j] - p)
+            if d >= r_min and d <= r_max:
+                n += 1
+    counts[i] = n
+
+
+@wp.kernel
+def fill_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
+               r_min: wp.float32, r_max: wp.float32, offsets: wp.array(dtype=wp.int32), fs: fc.FilamentPool,
+               pairs: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32)):
+    """The pairs counted by count_pairs at offsets[i]; key = compartment of the pair's midpoint."""
+    i = wp.tid()
+    p = points[i]
+    k = offsets[i]
+    query = wp.hash_grid_query(grid, p, r_max)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j > i and site_fil[j] != site_fil[i]:
+            d = wp.length(points[j] - p)
+            if d >= r_min and d <= r_max:
+                pairs[2 * k] = i
+                pairs[2 * k + 1] = j
+                mid = (points[j] + p) * wp.float32(0.5)
+                keys[k] = fc.compartment_of(fs, wp.vec3d(wp.float64(mid[0]), wp.float64(mid[1]), wp.float64(mid[2])))
+                order[k] = k
+                k += 1
+
+
+@wp.kernel
+def gather_pairs(order: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32),
+                 sorted_pairs: wp.array(dtype=wp.int32)):
+    k = wp.tid()
+    sorted_pairs[2 * k] = pairs[2 * order[k]]
+    sorted_pairs[2 * k + 1] = pairs[2 * order[k] + 1]
+
+
+@wp.kernel
+def pair_starts(keys: wp.array(dtype=wp.int32), n: int, start: wp.array(dtype=wp.int32)):
+    """start[c] = first sorted pair with key >= c (a lower bound by bisection), for c = 0..compartments."""
+    c = wp.tid()
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if keys[mid] < c:
+            lo = mid + 1
+        else:
+            hi = mid
+    start[c] = lo
+
+
+@wp.kernel
+def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n_linkers: int, n_motors: int):
+    """One thread: assign bound chemistry linkers and motors to the compartment of their midpoint,
+    rebuild the lists and the unbinding and walking weights; pair weights from the pair lists."""
+    for c in range(fs.compartments):
+        bp.l_head[c] = -1
+        bp.m_head[c] = -1
+        for kind in range(fc.LINKER_PAIRS, fc.KINDS):
+            fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
+        fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(bp.lpair_start[c + 1] - bp.lpair_start[c])
+        fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(bp.mpair_start[c + 1] - bp.mpair_start[c])
+    for k in range(n_linkers):
+        i = n_linkers - 1 - k
+        if bp.l_alive[i] != 0 and bp.l_comp[i] >= 0:
+            p, s = attachment(fs, x, bp.l_cyl[2 * i], bp.l_u[2 * i])
+            q, t = attachment(fs, x, bp.l_cyl[2 * i + 1], bp.l_u[2 * i + 1])
+            c = fc.compartment_of(fs, (p + q) * wp.float64(0.5))
+            bp.l_comp[i] = c
+            bp.l_next[i] = bp.l_head[c]
+            bp.l_head[c] = i
+            add_weight(fs, fc.LINKER_UNBIND, c, bp.l_rate[i])
+    for k in range(n_motors):
+        i = n_motors - 1 - k
+        if bp.m_alive[i] != 0 and bp.m_comp[i] >= 0:
+            p, s = attachment(fs, x, bp.m_cyl[2 * i], bp.m_u[2 * i])
+            q, t = attachment(fs, x, bp.m_cyl[2 * i + 1], bp.m_u[2 * i + 1])
+            c = fc.compartment_of(fs, (p + q) * wp.float64(0.5))
+            bp.m_comp[i] = c
+            bp.m_next[i] = bp.m_head[c]
+            bp.m_head[c] = i
+            add_weight(fs, fc.MOTOR_UNBIND, c, bp.m_rate[i])
+            add_weight(fs, fc.MOTOR_WALK, c, bp.m_walk[2 * i] + bp.m_walk[2 * i + 1])
+
+
+@wp.kernel
+def refresh_attachments(fs: fc.FilamentPool, cyl: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float64),
+                        frac: wp.array(dtype=wp.float64), alive: wp.array(dtype=wp.int32),
+                        removed: wp.array(dtype=wp.int32), slot: int):
+    """After chemistry: each attachment's fraction along its (possibly grown or shrunk) cylinder; a
+    permanent spring whose monomer is gone detaches (chemistry springs were unbound when their site
+    went). removed[slot] counts the detached ones."""
+    i = wp.tid()
+    if alive[i] == 0:
+        return
+    for e in range(2):
+        c = cyl[2 * i + e]
+        lo = wp.float64(fs.cyl_first[c])
+        n = wp.float64(fs.cyl_monomers[c])
+        if fs.cyl_filament[c] < 0 or u[2 * i + e] < lo or u[2 * i + e] > lo + n:
+            alive[i] = 0
+            wp.atomic_add(removed, slot, 1)
+            return
+        frac[2 * i + e] = (u[2 * i + e] - lo) / n
+
+
+@wp.kernel
+def update_rates(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: int):
+    """From the relaxed positions: tension F = max(0, k (l − l0)), then the slip-bond unbinding rate of
+    a linker, or a motor's bound heads, stiffness, catch-bond unbinding and walking rates."""
+    i = wp.tid()
+    if motor == 0:
+        if bp.l_alive[i] == 0 or bp.l_comp[i] < 0:
+            return
+        p, s = attachment(fs, x, bp.l_cyl[2 * i], bp.l_u[2 * i])
+        q, t = attachment(fs, x, bp.l_cyl[2 * i + 1], bp.l_u[2 * i + 1])
+        force = wp.max(wp.float64(0.0), bp.l_k[i] * (wp.length(p - q) - bp.l_rest[i]))
+        bp.l_rate[i] = linker_rate(bp, force)
+        return
+    if bp.m_alive[i] == 0 or bp.m_comp[i] < 0:
+        return
+    p, s = attachment(fs, x, bp.m_cyl[2 * i], bp.m_u[2 * i])
+    q, t = attachment(fs, x, bp.m_cyl[2 * i + 1], bp.m_u[2 * i + 1])
+    force = wp.max(wp.float64(0.0), bp.m_k[i] * (wp.length(p - q) - bp.m_rest[i]))
+    nb, unbind_rate, walk_rate_end = motor_rates(bp, wp.float64(bp.m_heads[i]), force)
+    bp.m_bound[i] = nb
+    bp.m_k[i] = bp.motor_k_head * nb
+    bp.m_rate[i] = unbind_rate
+    bp.m_walk[2 * i] = walk_rate_end
+    bp.m_walk[2 * i + 1] = walk_rate_end
+
+
+@wp.kernel
+def rate_laws(bp: BindingPool, heads: wp.array(dtype=wp.float64), force: wp.array(dtype=wp.float64),
+              out: wp.array2d(dtype=wp.float64)):
+    """Rate laws at given (heads, F), for tests: linker unbinding, motor N_b, unbinding, walking."""
+    i = wp.tid()
+    nb, unbind_rate, walk_rate_end = motor_rates(bp, heads[i], force[i])
+    out[i, 0] = linker_rate(bp, force[i])
+    out[i, 1] = nb
+    out[i, 2] = unbind_rate
+    out[i, 3] = walk_rate_end
+
+
+for _vec3 in (wp.vec3f, wp.vec3d):
+    for _kernel in (fill_sites, prepare_bound, update_rates):
+        wp.overload(_kernel, {"x": wp.array(dtype=_vec3)})
