@@ -256,3 +256,55 @@ def test_protocol_steps_conserve_actin_and_relax():
     assert np.isfinite(x).all()
     ratchet = sim.state.filaments.host("ratchet")
     assert ((ratchet > 0) & (ratchet <= 1)).all()
+
+
+def test_timed_events_add_and_remove_copies_at_their_time():
+    # +0.5 µM formin at 0.25 s and -10 µM (more than present: clipped at zero) at 0.75 s, in 1 µm³
+    data = scene_dict([], box=1000.0, compartments={"size": [500.0] * 3},
+                      chemistry={"actin": dict(NONE, concentration=0.0),
+                                 "formin": {"concentration": 0.2, "nucleation": 0.0, "dissociation": 0.0},
+                                 "events": [{"time": 0.75, "species": "formin", "amount": -10.0},
+                                            {"time": 0.25, "species": "formin", "amount": 0.5}]})
+    sim = Simulation(Scene.from_dict(data), device="cpu", seed=1)
+    nv = COPIES_PER_UM_NM3 * 1e9
+    start = sim.copy_numbers("formin").sum()
+    assert start == round(0.2 * nv)
+    sim.advance_chemistry(0.2)
+    assert sim.copy_numbers("formin").sum() == start
+    sim.advance_chemistry(0.1)  # the window [0.2, 0.3] holds the event
+    assert sim.copy_numbers("formin").sum() == start + round(0.5 * nv)
+    sim.advance_chemistry(0.5)
+    assert sim.copy_numbers("formin").sum() == 0
+
+
+@pytest.mark.parametrize("engine", ["nrm", "tau"])
+@pytest.mark.filterwarnings("ignore::warpmedyan.mechanics.ConvergenceWarning")  # 50 monomers per window into a wall
+def test_extremes_zero_copies_fast_rates_and_ends_at_the_wall(engine):
+    # (1) nothing at all to react: the clock advances and nothing changes
+    sim = Simulation(Scene.from_dict(scene_dict([], box=1000.0, chemistry={"actin": dict(NONE, concentration=0.0)})),
+                     device="cpu", seed=1, engine=engine)
+    sim.advance_chemistry(0.5)
+    assert sim.copy_numbers("actin").sum() == 0 and sim.time == pytest.approx(0.5)
+    # (2) depolymerization at 1e3 /s at both ends over a short window: filaments stop at 2 monomers
+    # and every monomer is back in solution
+    sim = chemistry_sim(20, 300, dict(NONE, barbed_off=1e3, pointed_off=1e3, concentration=0.0), seed=2)
+    total = actin_total(sim)
+    sim.advance_chemistry(0.2)
+    assert (sim.filament_lengths() == 2).all() and actin_total(sim) == total
+    check_topology(sim)
+    # (3) 8 filaments spanning the box, every end 2 nm from the barrier, polymerizing fast
+    # (1e3 µM⁻¹s⁻¹ at clamped 5 µM) through full protocol steps: the walls load the ends (ratchet < 1)
+    # until the filaments buckle; nothing becomes NaN, leaves the box or goes negative
+    filaments = [straight([12.0, 300.0 + 50 * i, 500.0], 361) for i in range(8)]
+    data = scene_dict(filaments, box=1000.0, compartments={"size": [500.0] * 3},
+                      chemistry={"engine": engine, "actin": dict(NONE, barbed_on=1e3, pointed_on=1e3,
+                                                                 concentration=5.0, clamped=True)})
+    sim = Simulation(Scene.from_dict(data), device="cpu", seed=3)
+    for _ in range(3):
+        sim.step()
+    x = sim.state.bead_positions()
+    ratchet = sim.state.filaments.host("ratchet")
+    assert np.isfinite(x).all() and np.isfinite(ratchet).all()
+    assert ((ratchet > 0) & (ratchet <= 1)).all() and ratchet.min() < 0.9
+    assert sim.scene.boundary.wall_distance(x).min() > 0
+    assert sim.copy_numbers("actin").min() >= 0
