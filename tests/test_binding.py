@@ -42,12 +42,12 @@ def attachment_points(sim, group):
     return (1 - frac[..., None]) * x[b0[cyl]] + frac[..., None] * x[b1[cyl]]
 
 
-def test_linkers_bind_in_range_between_different_filaments():
+def test_linkers_bind_in_range_between_different_filaments(device):
     # 3 pairs of filaments of 60 monomers (6 sites each) 35 nm apart: sites of a pair at the same x are
     # 35 nm apart (in range), sites one lattice step apart are sqrt(35² + 27²) = 44 nm (out of range),
     # so every bound linker joins two filaments of one pair at the same lattice site.
     scene = pair_scene(3, 35.0, monomers=60, linkers={"concentration": 2.0, "binding": 5.0, "unbinding": 0.01})
-    sim = Simulation(scene, device="cpu", seed=3)
+    sim = Simulation(scene, device=device, seed=3)
     for _ in range(20):
         sim.advance_chemistry(0.1)
     lk = sim.state.linkers
@@ -107,13 +107,13 @@ def test_a_vanishing_site_unbinds_its_linker():
     assert (sim2.filament_lengths() <= 5).all() and sim2.state.linkers.count == 0
 
 
-def test_motors_walk_toward_the_barbed_end_and_off_it():
+def test_motors_walk_toward_the_barbed_end_and_off_it(device):
     # motors between pairs of 80-monomer filaments 200 nm apart (NMII range), no unbinding: each end
     # steps +10 monomers (one site) toward the barbed end, the rest length follows the new distance,
     # and at the barbed end the motor walks off and returns to solution
     motors = {"concentration": 0.05, "binding": 50.0, "unbinding": 1e-9}
     scene = pair_scene(4, 200.0, monomers=80, motors=motors)
-    sim = Simulation(scene, device="cpu", seed=4)
+    sim = Simulation(scene, device=device, seed=4)
     copies = sim.copy_numbers("myosin").sum()
     sim.advance_chemistry(0.05)
     mo = sim.state.motors

@@ -155,10 +155,10 @@ def test_cylinders_are_created_and_removed_at_both_ends():
     assert (sim.filament_lengths() == 2).all() and sim.state.cylinders.count == 9
 
 
-def test_destruction_of_two_monomer_filaments_is_binomial():
+def test_destruction_of_two_monomer_filaments_is_binomial(device):
     # 400 filaments of 2 monomers, destruction at 1 /s, nothing else: survivors after 0.5 s are
     # Binomial(400, e^-0.5); every destroyed filament returns exactly 2 G-actin.
-    sim = chemistry_sim(400, 2, dict(NONE, destruction=1.0, concentration=0.0), seed=5)
+    sim = chemistry_sim(400, 2, dict(NONE, destruction=1.0, concentration=0.0), device=device, seed=5)
     sim.advance_chemistry(0.25)
     sim.advance_chemistry(0.25)
     survivors = sim.state.filaments.count
@@ -168,11 +168,12 @@ def test_destruction_of_two_monomer_filaments_is_binomial():
     check_topology(sim)
 
 
-def test_formin_nucleation_is_binomial():
+def test_formin_nucleation_is_binomial(device):
     # G clamped at n copies, no dissociation: each of F0 formins nucleates independently at
     # k' n with k' = k_nu V_ref / V, so after T the nucleated count is Binomial(F0, 1 - exp(-k' n T)).
     sim = chemistry_sim(0, 2, dict(NONE, concentration=1.0, clamped=True),
-                        formin={"concentration": 1.0, "nucleation": 0.005, "dissociation": 0.0}, seed=9)
+                        formin={"concentration": 1.0, "nucleation": 0.005, "dissociation": 0.0}, device=device,
+                        seed=9)
     f0 = int(sim.copy_numbers("formin")[0])
     n = int(sim.copy_numbers("actin")[0])
     k = 0.005 * (500.0 * 500.0 * 400.0) / 1e9
