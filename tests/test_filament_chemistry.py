@@ -11,6 +11,7 @@ import pytest
 
 from warpmedyan import Scene, Simulation
 from warpmedyan.chemistry import COPIES_PER_UM_NM3
+from warpmedyan.filament_chemistry import FilamentChemistry
 from warpmedyan.state import split_monomers
 
 from conftest import scene_dict
@@ -309,3 +310,37 @@ def test_extremes_zero_copies_fast_rates_and_ends_at_the_wall(engine):
     assert ((ratchet > 0) & (ratchet <= 1)).all() and ratchet.min() < 0.9
     assert sim.scene.boundary.wall_distance(x).min() > 0
     assert sim.copy_numbers("actin").min() >= 0
+
+
+def test_a_window_split_by_lack_of_rows_is_bit_identical(monkeypatch):
+    # growth and nucleation with arrays that have no spare rows: launches stop before each event that
+    # needs a row, the host grows the arrays and continues; the stream is per window, so the result
+    # must equal the run with room to spare, bit for bit
+    def run(tight):
+        if tight:
+            def before_launch(self):
+                for group in (self.state.beads, self.state.cylinders, self.state.filaments):
+                    group.reserve(group.count + 1)
+                self.pool = self._struct()
+            monkeypatch.setattr(FilamentChemistry, "before_launch", before_launch)
+        stalls = []
+        original = FilamentChemistry.after_launch
+
+        def after_launch(self):
+            stalled = original(self)
+            stalls.append(stalled)
+            return stalled
+        monkeypatch.setattr(FilamentChemistry, "after_launch", after_launch)
+        sim = chemistry_sim(4, 38, dict(NONE, barbed_on=11.6, concentration=5.0, clamped=True),
+                            formin={"concentration": 0.5, "nucleation": 0.5}, seed=12)
+        for _ in range(5):
+            sim.advance_chemistry(0.2)
+        monkeypatch.undo()
+        return sim, sum(stalls)
+
+    loose, loose_stalls = run(False)
+    tight, tight_stalls = run(True)
+    assert tight_stalls > loose_stalls + 3
+    assert np.array_equal(loose.state.bead_positions(), tight.state.bead_positions())
+    assert np.array_equal(loose.state.filaments.host("plus"), tight.state.filaments.host("plus"))
+    assert np.array_equal(loose.engine.events(), tight.engine.events())
