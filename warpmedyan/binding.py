@@ -22,8 +22,9 @@ __all__ = ["BindingChemistry", "empty_binding_pool"]
 SPARE_ROWS = 64
 """Linker and motor rows kept free before each launch (beyond 1/8 of the live count)."""
 
-HASH_CELLS = 64
-"""Hash-grid resolution per axis for the pair search."""
+MAX_HASH_CELLS = 256
+"""Hash-grid cells per axis at most; below that the grid spans the boundary with cells of the binding
+range, so that no two cells of the domain share a hash bucket."""
 
 
 class BindingChemistry:
@@ -40,7 +41,11 @@ class BindingChemistry:
         self.heads = (wp.full(grid.count, -1, dtype=wp.int32, device=dev),
                       wp.full(grid.count, -1, dtype=wp.int32, device=dev))
         self.species_slot0 = species_slot0
-        self.hash = wp.HashGrid(HASH_CELLS, HASH_CELLS, HASH_CELLS, device=dev)
+        self.hash = {}
+        for prefix, spec in (("l", self.linkers), ("m", self.motors)):
+            if spec:
+                dims = [min(MAX_HASH_CELLS, max(1, int(np.ceil(e / spec.range[1])) + 1)) for e in scene.boundary.extent]
+                self.hash[prefix] = wp.HashGrid(*dims, device=dev)
         empty = lambda: wp.zeros(1, dtype=wp.int32, device=dev)  # noqa: E731
         self.sites = {"site_start": empty(), "site_first": empty(), "site_cyl": empty(), "site_m": empty(),
                       "occupant": empty()}
@@ -132,16 +137,17 @@ class BindingChemistry:
             self.pairs[prefix + "pair"], self.pairs[prefix + "pair_start"] = wp.zeros(2, dtype=wp.int32, device=dev), start
             return
         r_min, r_max = (wp.float32(r) for r in distance)
-        self.hash.build(points[:n_sites], float(distance[1]))
+        grid = self.hash[prefix]
+        grid.build(points[:n_sites], float(distance[1]))
         counts = wp.zeros(n_sites, dtype=wp.int32, device=dev)
-        wp.launch(kb.count_pairs, n_sites, [self.hash.id, points, site_fil, r_min, r_max], [counts], device=dev)
+        wp.launch(kb.count_pairs, n_sites, [grid.id, points, site_fil, r_min, r_max], [counts], device=dev)
         offsets = wp.zeros(n_sites, dtype=wp.int32, device=dev)
         wp.utils.array_scan(counts, offsets, inclusive=False)
         n = int(offsets.numpy()[-1] + counts.numpy()[-1])
         pairs = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
         keys = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
         order = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
-        wp.launch(kb.fill_pairs, n_sites, [self.hash.id, points, site_fil, r_min, r_max, offsets, filament_pool],
+        wp.launch(kb.fill_pairs, n_sites, [grid.id, points, site_fil, r_min, r_max, offsets, filament_pool],
                   [pairs, keys, order], device=dev)
         sorted_pairs = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
         if n:
