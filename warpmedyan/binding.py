@@ -55,6 +55,10 @@ class BindingChemistry:
         self.pool = self._struct()
 
     # ----------------------------------------------------------------------------------------------
+    def rebuild_pool(self) -> None:
+        """Point the device pool at the state's current arrays (after they were replaced or grown)."""
+        self.pool = self._struct()
+
     def _struct(self) -> kb.BindingPool:
         st, chem, mech = self.state, self.scene.chemistry, self.scene.mechanics
         bp = kb.BindingPool()

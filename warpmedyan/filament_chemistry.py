@@ -41,6 +41,10 @@ class FilamentChemistry:
         self.nucleation_point = wp.array(points, dtype=wp.vec3d, device=dev)
         self.pool = self._struct()
 
+    def rebuild_pool(self) -> None:
+        """Point the device pool at the state's current arrays (after they were replaced or grown)."""
+        self.pool = self._struct()
+
     def _struct(self) -> kfc.FilamentPool:
         st, g, b = self.state, self.grid, self.boundary
         fs = kfc.FilamentPool()

@@ -11,6 +11,7 @@ and spans ``0 <= z <= height``; a box spans ``[0, Lx] x [0, Ly] x [0, Lz]``.
 
 from __future__ import annotations
 
+import json
 import math
 import numbers
 import tomllib
@@ -30,6 +31,7 @@ __all__ = [
     "MinimizerSettings",
     "Motor",
     "RandomFilaments",
+    "RunSettings",
     "Scene",
     "SceneError",
     "MONOMER_LENGTH_NM",
@@ -234,6 +236,14 @@ class MinimizerSettings:
 
 
 @dataclass(frozen=True)
+class RunSettings:
+    """How long a run lasts and how often it writes a snapshot (both in simulated seconds)."""
+
+    time: float = 10.0
+    snapshot_interval: float = 1.0
+
+
+@dataclass(frozen=True)
 class Filament:
     """An explicit filament: beads from the pointed end to the barbed end.
 
@@ -294,6 +304,7 @@ class Scene:
     linkers: tuple[Linker, ...]
     motors: tuple[Motor, ...]
     chemistry: Chemistry | None = None
+    run: RunSettings = RunSettings()
     source: str = ""
 
     @classmethod
@@ -313,9 +324,22 @@ class Scene:
         return cls.from_dict(data, source=text)
 
     @classmethod
+    def from_text(cls, text: str) -> Scene:
+        """Read and validate a scene from its ``source`` text (TOML, or the JSON kept for a scene built
+        from a dict), e.g. the copy stored in a trajectory."""
+        try:
+            data = json.loads(text) if text.lstrip().startswith("{") else tomllib.loads(text)
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
+            raise SceneError(f"the scene text cannot be read: {err}") from None
+        return cls.from_dict(data, source=text)
+
+    @classmethod
     def from_dict(cls, data: dict, source: str = "") -> Scene:
-        """Validate a scene given as a Python dict with the TOML file's structure."""
+        """Validate a scene given as a Python dict with the TOML file's structure (``source``, the
+        scene's text, defaults to the dict as JSON)."""
         root = _Table(data, "")
+        if not source:
+            source = json.dumps(data, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v))
         boundary = _read_boundary(root.table("boundary"))
         comp = root.table("compartments")
         default_size = (500.0, 500.0, 400.0) if boundary.shape == "cylinder" else (500.0, 500.0, 500.0)
@@ -330,9 +354,10 @@ class Scene:
         linkers = tuple(_read_linker(t, filaments, mechanics) for t in root.tables("linkers"))
         motors = tuple(_read_motor(t, filaments, mechanics) for t in root.tables("motors"))
         chemistry = read_chemistry(root.table("chemistry"), SceneError) if root.has("chemistry") else None
+        run = _read_run(root.table("run"), chemistry)
         root.finish()
         return cls(boundary, compartment_size, mechanics, minimizer, filaments, random_filaments, linkers,
-                   motors, chemistry, source)
+                   motors, chemistry, run, source)
 
     def summary(self) -> dict:
         """What the scene contains, for ``warpmedyan check``."""
@@ -355,6 +380,16 @@ class Scene:
             "beads_within_shift": int(sum(np.count_nonzero(b.wall_distance(f.beads) < b.shift)
                                           for f in self.filaments)),
         }
+
+
+def _read_run(t: _Table, chemistry: Chemistry | None) -> RunSettings:
+    run = RunSettings(t.number("time", RunSettings.time), t.number("snapshot_interval", RunSettings.snapshot_interval))
+    t.finish()
+    if chemistry is not None:
+        if run.snapshot_interval < chemistry.window * (1 - 1e-9):
+            raise SceneError(f"'{t.key('snapshot_interval')}' = {run.snapshot_interval} s is shorter than the chemistry "
+                             f"window ({chemistry.window} s); snapshots are taken between windows, so make it at least that")
+    return run
 
 
 def _read_boundary(t: _Table) -> Boundary:

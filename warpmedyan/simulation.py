@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import secrets
+import signal
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -16,7 +22,24 @@ from .scene import Scene
 from .state import build_state
 from .tau_leaping import TauLeapEngine
 
-__all__ = ["Simulation"]
+__all__ = ["Simulation", "Interrupted", "RunResult"]
+
+
+class Interrupted(RuntimeError):
+    """A run stopped by SIGINT or SIGTERM after writing a snapshot and a checkpoint."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"stopped by signal {signal.Signals(signum).name}; resume with --resume")
+        self.signum = signum
+
+
+@dataclass
+class RunResult:
+    """What a run did: windows stepped, snapshots written, minimizations that did not converge."""
+
+    windows: int
+    snapshots: int
+    unconverged_minimizations: int
 
 
 class Simulation:
@@ -39,6 +62,7 @@ class Simulation:
         self.forcefield = ForceField(scene, self.state)
         self.unconverged_minimizations = 0
         self.time = 0.0
+        self.windows_done = 0
         self.chemistry = scene.chemistry
         if self.chemistry is not None:
             self.grid = CompartmentGrid(scene.boundary, scene.compartment_size)
@@ -121,6 +145,86 @@ class Simulation:
         if self.binding is not None:
             self.binding.update_rates(self.filament_chemistry.pool)
         return result
+
+    # ----------------------------------------------------------------------------------------------
+    def run(self, until: float | None = None, out: str | Path | None = None, writer=None,
+            progress: Callable[[Simulation], None] | None = None) -> RunResult:
+        """Step windows until ``until`` seconds (default: the scene's ``run.time``), writing a snapshot
+        and a checkpoint every ``run.snapshot_interval`` to ``out`` (or an open ``writer``, e.g. after a
+        resume). The initial state is the first snapshot. SIGINT and SIGTERM finish the current window,
+        write a snapshot and a checkpoint, and raise :class:`Interrupted`."""
+        from .checkpoint import capture
+        from .trajectory import TrajectoryWriter
+
+        if self.chemistry is None:
+            raise ValueError("the scene has no [chemistry] table, so there is nothing to run; use minimize()")
+        until = self.scene.run.time if until is None else float(until)
+        window = self.chemistry.window
+        total = int(round(until / window))
+        per_snapshot = max(1, int(round(self.scene.run.snapshot_interval / window)))
+        if writer is None and out is not None:
+            writer = TrajectoryWriter.create(out, self)
+        written = 0
+
+        def snapshot(result=None):
+            nonlocal written
+            if writer is not None:
+                writer.write(self, result)
+                writer.checkpoint(*capture(self))
+                written += 1
+
+        stop: dict[str, int | None] = {"signum": None}
+        previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                previous[signum] = signal.signal(signum, lambda s, _f: stop.__setitem__("signum", s))
+        start = self.windows_done
+        try:
+            if writer is not None and writer.steps == 0:
+                snapshot()
+            while self.windows_done < total:
+                result = self.step()
+                self.windows_done += 1
+                due = self.windows_done % per_snapshot == 0 or self.windows_done == total
+                if due or stop["signum"] is not None:
+                    snapshot(result)
+                if progress is not None:
+                    progress(self)
+                if stop["signum"] is not None:
+                    raise Interrupted(stop["signum"])
+            if writer is not None:
+                writer.finish(True)
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+            if writer is not None:
+                writer.close()
+        return RunResult(self.windows_done - start, written, self.unconverged_minimizations)
+
+    @classmethod
+    def resume(cls, path: str | Path, device: str | None = None) -> tuple[Simulation, object]:
+        """A simulation continued from the checkpoint of trajectory ``path`` (same scene, seed, device
+        and precision as recorded unless ``device`` is given), and the writer to append to it."""
+        from .checkpoint import restore
+        from .trajectory import TrajectoryWriter
+
+        writer = TrajectoryWriter.open(path)
+        meta = writer.data
+        if "checkpoint" not in meta:
+            writer.close()
+            raise ValueError(f"'{path}' has no checkpoint to resume from")
+        scene = Scene.from_text(str(meta.attrs["scene"]))
+        engine = str(meta.attrs["engine"])
+        sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
+                  seed=int(meta.attrs["seed"]), engine=engine if engine in ("nrm", "tau") else None)
+        restore(sim, meta["checkpoint"])
+        snapshots = writer.steps
+        windows = int(meta["checkpoint"].attrs["windows"])
+        per_snapshot = max(1, int(round(scene.run.snapshot_interval / scene.chemistry.window)))
+        expected = 1 + math.ceil(windows / per_snapshot)
+        if snapshots > expected:  # snapshots written after the checkpoint cannot exist; be safe
+            writer.truncate(expected)
+        return sim, writer
 
     def copy_numbers(self, species: str) -> np.ndarray:
         """(compartments,) copies of a diffusing species."""

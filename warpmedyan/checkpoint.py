@@ -1,0 +1,71 @@
+"""Everything a run needs to continue exactly: the state's live rows, the engine's schedule and random
+state, the filament and binding counters, the host random generator, the clock and the window count.
+
+A checkpoint is a flat mapping name → array plus scalar attributes, written into the trajectory by
+:meth:`~warpmedyan.trajectory.TrajectoryWriter.checkpoint`. Restoring it into a Simulation built from
+the same scene, seed, device and precision continues the run bit for bit on the CPU (the NRM's stream
+is re-seeded per window from the window count; the minimizer keeps no state between windows).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+ENTITIES = ("beads", "cylinders", "filaments", "linkers", "motors", "loads")
+SCHEDULE = ("counts", "time", "rng", "prop", "tau", "fired")
+TAU_EXTRA = ("scale", "accepted", "dropped_events")
+
+__all__ = ["capture", "restore"]
+
+
+def capture(sim) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, attributes) of the simulation's full state."""
+    payload = {}
+    for name in ENTITIES:
+        group = getattr(sim.state, name)
+        for key in group.specs:
+            payload[f"{name}/{key}"] = group.host(key)
+    attrs = {"time": sim.time, "windows": sim.windows_done, "rng": json.dumps(sim.rng.bit_generator.state),
+             "unconverged": sim.unconverged_minimizations}
+    if sim.chemistry is not None:
+        eng = sim.engine
+        for key in SCHEDULE:
+            payload[f"engine/{key}"] = getattr(eng.schedule, key).numpy()
+        if hasattr(eng, "accepted"):
+            for key in TAU_EXTRA:
+                payload[f"engine/{key}"] = getattr(eng, key).numpy()
+        payload["filament_counters"] = sim.filament_chemistry.counters.numpy()
+        if sim.binding is not None:
+            payload["binding_counters"] = sim.binding.counters.numpy()
+        attrs.update(engine_window=eng.window, engine_clock=eng.clock,
+                     events_applied=len(sim.chemistry.events) - len(sim._pending_events))
+    return payload, attrs
+
+
+def restore(sim, group) -> None:
+    """Load a checkpoint (an h5py group written from :func:`capture`) into ``sim``."""
+    for name in ENTITIES:
+        entity = getattr(sim.state, name)
+        entity.replace(**{key: group[f"{name}/{key}"][()] for key in entity.specs})
+    a = group.attrs
+    sim.time = float(a["time"])
+    sim.windows_done = int(a["windows"])
+    sim.rng.bit_generator.state = json.loads(a["rng"])
+    sim.unconverged_minimizations = int(a["unconverged"])
+    if sim.chemistry is not None:
+        eng = sim.engine
+        for key in SCHEDULE:
+            getattr(eng.schedule, key).assign(group[f"engine/{key}"][()])
+        if hasattr(eng, "accepted"):
+            for key in TAU_EXTRA:
+                getattr(eng, key).assign(group[f"engine/{key}"][()])
+        eng.window, eng.clock = int(a["engine_window"]), float(a["engine_clock"])
+        sim.filament_chemistry.counters.assign(group["filament_counters"][()])
+        sim.filament_chemistry.rebuild_pool()
+        if sim.binding is not None:
+            sim.binding.counters.assign(group["binding_counters"][()])
+            sim.binding.rebuild_pool()
+        sim._pending_events = list(sim.chemistry.events)[int(a["events_applied"]):]
+    sim.forcefield.refresh_terms()

@@ -1,0 +1,311 @@
+"""HDF5 trajectories (h5py): a VTKHDF temporal PolyData main group that ParaView and pyvista open
+directly, the simulator's own per-snapshot data, and a checkpoint for exact restart. The schema is
+documented in docs/trajectory.md.
+
+Writing is incremental: each snapshot appends to resizable datasets, then the step count is bumped
+and the file flushed, so a run killed at any point leaves every finished snapshot readable (a reader
+uses ``Steps.NSteps`` and ignores rows past it). The checkpoint is written into a fresh group and then
+swapped in for the old one, so a kill during a checkpoint leaves the previous one intact.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import __version__
+from .mechanics import TERMS
+
+__all__ = ["TrajectoryWriter", "Trajectory", "polylines"]
+
+TOPOLOGIES = ("Vertices", "Lines", "Polygons", "Strips")
+CELL_KINDS = {"filament": 0, "linker": 1, "motor": 2}
+
+
+def polylines(state) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Bead indices of every live filament from pointed to barbed end: (filament rows, [indices])."""
+    cyl = state.cylinders
+    n = cyl.count
+    if n == 0:
+        return np.zeros(0, dtype=int), []
+    fil, pos = cyl.host("filament"), cyl.host("position")
+    order = np.lexsort((pos, fil))
+    fil_sorted = fil[order]
+    starts = np.flatnonzero(np.r_[True, fil_sorted[1:] != fil_sorted[:-1]])
+    ends = np.r_[starts[1:], n]
+    b0, b1 = cyl.host("bead0")[order], cyl.host("bead1")[order]
+    lines = [np.r_[b0[s:e], b1[e - 1]] for s, e in zip(starts, ends)]
+    return fil_sorted[starts], lines
+
+
+def _append(group: h5py.Group, name: str, rows: np.ndarray, dtype=None) -> None:
+    """Append rows to a resizable dataset (created on first use)."""
+    rows = np.asarray(rows, dtype=dtype)
+    if name not in group:
+        group.create_dataset(name, data=rows, maxshape=(None, *rows.shape[1:]),
+                             chunks=(max(1024 if rows.ndim == 1 else 256, 1), *rows.shape[1:]))
+        return
+    ds = group[name]
+    n = ds.shape[0]
+    ds.resize(n + len(rows), axis=0)
+    ds[n:] = rows
+
+
+def _ascii(text: str) -> np.bytes_:
+    return np.bytes_(text.encode("ascii"))
+
+
+class TrajectoryWriter:
+    """Appends snapshots of a :class:`~warpmedyan.simulation.Simulation` to an HDF5 file.
+
+    ``create`` starts a file (the run's metadata and the scene text); ``open`` re-opens one to append
+    after a resume, first dropping rows past its last complete snapshot.
+    """
+
+    def __init__(self, handle: h5py.File):
+        self.file = handle
+        self.vtk = handle["VTKHDF"]
+        self.data = handle["warpmedyan"]
+
+    @classmethod
+    def create(cls, path: str | Path, sim) -> TrajectoryWriter:
+        f = h5py.File(path, "w")
+        vtk = f.create_group("VTKHDF")
+        vtk.attrs["Version"] = np.array([2, 2], dtype=np.int64)
+        vtk.attrs["Type"] = _ascii("PolyData")
+        for topology in TOPOLOGIES:
+            vtk.create_group(topology)
+        steps = vtk.create_group("Steps")
+        steps.attrs["NSteps"] = np.int64(0)
+        vtk.create_group("CellData")
+        steps.create_group("CellDataOffsets")
+        meta = f.create_group("warpmedyan")
+        meta.attrs.update({
+            "version": __version__, "scene": sim.scene.source, "seed": str(sim.seed), "device": sim.device,
+            "precision": sim.precision, "engine": getattr(sim, "engine_name", "none"), "finished": False,
+            "species": json.dumps(list(sim.network.species) if sim.chemistry else []),
+            "channel_kinds": json.dumps(sorted(set(sim.network.kind)) if sim.chemistry else []),
+            "terms": json.dumps(list(TERMS)),
+            "compartment_shape": json.dumps(list(sim.grid.shape) if sim.chemistry else []),
+        })
+        meta.create_group("snapshots")
+        f.flush()
+        return cls(f)
+
+    @classmethod
+    def open(cls, path: str | Path) -> TrajectoryWriter:
+        f = h5py.File(path, "r+")
+        writer = cls(f)
+        writer.truncate(int(f["VTKHDF/Steps"].attrs["NSteps"]))
+        return writer
+
+    @property
+    def steps(self) -> int:
+        return int(self.vtk["Steps"].attrs["NSteps"])
+
+    def truncate(self, steps: int) -> None:
+        """Drop every row written for snapshots at index >= steps (a partial write after a kill)."""
+        if steps == 0:
+            raise ValueError("the trajectory has no complete snapshot to resume from")
+        vtk, snap = self.vtk, self.data["snapshots"]
+        st = vtk["Steps"]
+        n_points = int(st["PointOffsets"][steps - 1] + vtk["NumberOfPoints"][steps - 1])
+        _resize(vtk["Points"], n_points)
+        _resize(vtk["NumberOfPoints"], steps)
+        total_cells = 0
+        for k, topology in enumerate(TOPOLOGIES):
+            g = vtk[topology]
+            cells = int(st["CellOffsets"][steps - 1, k] + g["NumberOfCells"][steps - 1])
+            ids = int(st["ConnectivityIdOffsets"][steps - 1, k] + g["NumberOfConnectivityIds"][steps - 1])
+            _resize(g["NumberOfCells"], steps)
+            _resize(g["NumberOfConnectivityIds"], steps)
+            _resize(g["Connectivity"], ids)
+            _resize(g["Offsets"], cells + steps)
+            total_cells += cells
+        for name in vtk["CellData"]:
+            _resize(vtk["CellData"][name], total_cells)
+        for name in ("Values", "PartOffsets", "NumberOfParts", "PointOffsets", "CellOffsets", "ConnectivityIdOffsets"):
+            _resize(st[name], steps)
+        for name in st["CellDataOffsets"]:
+            _resize(st["CellDataOffsets"][name], steps)
+        for name, ds in snap.items():
+            if name.endswith("_offsets"):
+                continue
+            if name + "_offsets" in snap:  # ragged: rows up to the end of snapshot steps − 1
+                offsets = snap[name + "_offsets"]
+                _resize(offsets, steps + 1)
+                _resize(ds, int(offsets[steps]))
+            else:
+                _resize(ds, steps)
+        self.file.flush()
+
+    # ----------------------------------------------------------------------------------------------
+    def write(self, sim, minimization=None) -> None:
+        """Append one snapshot of ``sim`` (after its last step) and flush."""
+        st = sim.state
+        vtk, snap = self.vtk, self.data["snapshots"]
+        step = self.steps
+        x = st.bead_positions()
+        rows, lines = polylines(st)
+        points = [x[np.concatenate(lines)]] if lines else []
+        sizes = [len(line) for line in lines]
+        kinds = [CELL_KINDS["filament"]] * len(lines)
+        fil = st.filaments
+        ident = fil.host("ident")
+        ids = list(ident[rows]) if len(rows) else []
+        for name, group in (("linker", st.linkers), ("motor", st.motors)):
+            if group.count:
+                ends = _attachments(st, x, group)
+                points.append(ends.reshape(-1, 3))
+                sizes += [2] * group.count
+                kinds += [CELL_KINDS[name]] * group.count
+                ids += [-1] * group.count
+        pts = np.concatenate(points) if points else np.zeros((0, 3))
+        n_cells = len(sizes)
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        connectivity = np.arange(len(pts), dtype=np.int64)
+        steps = vtk["Steps"]
+        point_offset = int(steps["PointOffsets"][-1] + vtk["NumberOfPoints"][-1]) if step else 0
+        cell_offsets, id_offsets = [], []
+        for k, topology in enumerate(TOPOLOGIES):
+            g = vtk[topology]
+            cell_offsets.append(int(steps["CellOffsets"][-1, k] + g["NumberOfCells"][-1]) if step else 0)
+            id_offsets.append(int(steps["ConnectivityIdOffsets"][-1, k] + g["NumberOfConnectivityIds"][-1]) if step else 0)
+            is_lines = topology == "Lines"
+            _append(g, "NumberOfCells", [n_cells if is_lines else 0], np.int64)
+            _append(g, "NumberOfConnectivityIds", [len(connectivity) if is_lines else 0], np.int64)
+            _append(g, "Offsets", offsets if is_lines else [0], np.int64)
+            _append(g, "Connectivity", connectivity if is_lines else np.zeros(0), np.int64)
+        _append(vtk, "Points", pts, np.float64)
+        _append(vtk, "NumberOfPoints", [len(pts)], np.int64)
+        for name, values in (("kind", kinds), ("filament_id", ids)):
+            cell_data = vtk["CellData"]
+            base = cell_data[name].shape[0] if name in cell_data else 0
+            _append(cell_data, name, np.asarray(values, dtype=np.int32), np.int32)
+            _append(steps["CellDataOffsets"], name, [base], np.int64)
+        _append(steps, "Values", [sim.time], np.float64)
+        _append(steps, "PartOffsets", [step], np.int64)
+        _append(steps, "NumberOfParts", [1], np.int64)
+        _append(steps, "PointOffsets", [point_offset], np.int64)
+        _append(steps, "CellOffsets", np.array([cell_offsets]), np.int64)
+        _append(steps, "ConnectivityIdOffsets", np.array([id_offsets]), np.int64)
+        self._write_simulator_data(sim, snap, step, rows, minimization)
+        steps.attrs["NSteps"] = np.int64(step + 1)
+        self.file.flush()
+
+    def _write_simulator_data(self, sim, snap: h5py.Group, step: int, rows: np.ndarray, minimization) -> None:
+        st = sim.state
+        fil = st.filaments
+        _append(snap, "time", [sim.time], np.float64)
+        ragged = {
+            "filament_id": fil.host("ident")[rows], "filament_birth": fil.host("birth")[rows],
+            "filament_minus": fil.host("minus")[rows], "filament_plus": fil.host("plus")[rows],
+            "filament_formin": fil.host("formin")[rows],
+            "cylinder_monomers": _chain_monomers(st),
+            "linker_ends": _attachments(st, st.bead_positions(), st.linkers).reshape(-1, 6),
+            "motor_ends": _attachments(st, st.bead_positions(), st.motors).reshape(-1, 6),
+            "motor_heads": st.motors.host("heads"), "motor_bound_heads": st.motors.host("bound_heads"),
+        }
+        for name, values in ragged.items():
+            values = np.asarray(values)
+            if name + "_offsets" not in snap:
+                _append(snap, name + "_offsets", [0], np.int64)
+            _append(snap, name + "_offsets", [int(snap[name + "_offsets"][-1]) + len(values)], np.int64)
+            _append(snap, name, values if len(values) else np.zeros((0, *values.shape[1:]), values.dtype))
+        energy = sim.energy() if st.beads.count else {}
+        _append(snap, "energy", np.array([[energy.get(t, np.nan) for t in TERMS]]), np.float64)
+        if minimization is not None:
+            stats = [minimization.iterations, minimization.max_force, float(minimization.converged)]
+        else:
+            stats = [0, np.nan, np.nan]
+        _append(snap, "minimizer", np.array([stats]), np.float64)
+        if sim.chemistry is not None:
+            counts = sim.engine.copy_numbers()[0].reshape(len(sim.network.species), sim.grid.count)
+            _append(snap, "copy_numbers", counts[None], np.int64)
+            kinds = json.loads(self.data.attrs["channel_kinds"])
+            fired = sim.engine.events()[0]
+            channel_kind = np.array(sim.network.kind)
+            _append(snap, "events", np.array([[fired[channel_kind == k].sum() for k in kinds]]), np.int64)
+
+    def checkpoint(self, payload: dict[str, np.ndarray], attrs: dict) -> None:
+        """Replace the checkpoint with ``payload`` (name → array) and ``attrs``."""
+        meta = self.data
+        if "checkpoint_new" in meta:
+            del meta["checkpoint_new"]
+        g = meta.create_group("checkpoint_new")
+        for name, value in payload.items():
+            g.create_dataset(name, data=np.asarray(value))
+        g.attrs.update(attrs)
+        self.file.flush()
+        if "checkpoint" in meta:
+            del meta["checkpoint"]
+        meta.move("checkpoint_new", "checkpoint")
+        self.file.flush()
+
+    def finish(self, finished: bool) -> None:
+        self.data.attrs["finished"] = bool(finished)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _resize(ds: h5py.Dataset, n: int) -> None:
+    if ds.shape[0] > n:
+        ds.resize(n, axis=0)
+
+
+def _attachments(st, x: np.ndarray, group) -> np.ndarray:
+    """(n, 2, 3) positions of the two ends of each linker or motor, nm."""
+    if group.count == 0:
+        return np.zeros((0, 2, 3))
+    b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
+    cyl, frac = group.host("end_cyl"), group.host("end_frac")
+    return (1 - frac[..., None]) * x[b0[cyl]] + frac[..., None] * x[b1[cyl]]
+
+
+def _chain_monomers(st) -> np.ndarray:
+    """Monomers per cylinder, filament by filament from the pointed end (the polyline order)."""
+    cyl = st.cylinders
+    if cyl.count == 0:
+        return np.zeros(0, dtype=np.int32)
+    order = np.lexsort((cyl.host("position"), cyl.host("filament")))
+    return cyl.host("monomers")[order]
+
+
+class Trajectory:
+    """Read access to a trajectory: ``steps``, ``times``, and per-snapshot arrays by name."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.file = h5py.File(path, "r")
+        self.meta = self.file["warpmedyan"]
+        self.snap = self.meta["snapshots"]
+        self.steps = int(self.file["VTKHDF/Steps"].attrs["NSteps"])
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.file.close()
+
+    @property
+    def times(self) -> np.ndarray:
+        return self.snap["time"][: self.steps]
+
+    def frame(self, name: str, step: int) -> np.ndarray:
+        """The rows of a per-snapshot array at ``step`` (ragged arrays sliced by their offsets)."""
+        if not -self.steps <= step < self.steps:
+            raise IndexError(f"snapshot {step} of {self.steps}")
+        step %= self.steps
+        if name + "_offsets" in self.snap:
+            offsets = self.snap[name + "_offsets"]
+            return self.snap[name][int(offsets[step]): int(offsets[step + 1])]
+        return self.snap[name][step]
+
+    def series(self, name: str) -> np.ndarray:
+        """A fixed-shape per-snapshot array over all finished snapshots."""
+        return self.snap[name][: self.steps]
