@@ -290,7 +290,11 @@ class NRMEngine:
 
     def advance(self, dt: float) -> None:
         """Advance every replica exactly by dt seconds (one chemistry window; replicas share the clock)."""
-        t_end = wp.float64(self.clock + dt)
+        self.advance_to(self.clock + dt)
+
+    def advance_to(self, t: float) -> None:
+        """Advance every replica exactly to time t (s)."""
+        t_end = wp.float64(t)
         self.window += 1
         self._reseed()
         if not self.network.channels:

@@ -1,7 +1,8 @@
-"""Command line: ``warpmedyan check SCENE`` and ``warpmedyan minimize SCENE``.
+"""Command line: ``warpmedyan check | minimize | run | info``.
 
-A scene (or device) the user must fix exits with status 2 and one message, no traceback; a
-minimization that fails (NaN) or does not converge exits with status 1.
+A scene, device or output the user must fix exits with status 2 and one message, no traceback, and
+creates no output; a minimization that fails (NaN) or does not converge exits with status 1; a run
+stopped by SIGINT or SIGTERM writes a checkpoint and exits with 128 + the signal number.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import json
 import sys
 import time
 import warnings
+from pathlib import Path
 
 from .device import PRECISION_NAMES, DeviceError
 from .scene import Scene, SceneError
@@ -30,6 +32,20 @@ def _parser() -> argparse.ArgumentParser:
     mini.add_argument("--precision", default="float64", choices=PRECISION_NAMES)
     mini.add_argument("--seed", type=int, default=None, help="seed for random filaments (default: drawn)")
     mini.add_argument("--json", action="store_true", help="print the result as JSON")
+    run = sub.add_parser("run", help="simulate a scene and write its trajectory")
+    run.add_argument("scene", nargs="?", help="scene file (not with --resume)")
+    run.add_argument("--out", help="trajectory to write (default: the scene's name with .vtkhdf)")
+    run.add_argument("--resume", metavar="TRAJ", help="continue TRAJ from its last checkpoint")
+    run.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto (default; a resume keeps its own)")
+    run.add_argument("--precision", default="float64", choices=PRECISION_NAMES)
+    run.add_argument("--seed", type=int, default=None, help="random seed (default: drawn, printed and recorded)")
+    run.add_argument("--time", type=float, default=None, help="simulated end time in s (default: the scene's run.time)")
+    run.add_argument("--chemistry", choices=("nrm", "tau"), default=None, help="chemistry engine (default: the scene's)")
+    run.add_argument("--tau-epsilon", type=float, default=None, help="tau-leaping accuracy ε (default: the scene's)")
+    run.add_argument("--force", action="store_true", help="overwrite an existing output")
+    info = sub.add_parser("info", help="summarize a trajectory")
+    info.add_argument("trajectory")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
     return parser
 
 
@@ -86,13 +102,131 @@ def _minimize(args) -> int:
     return 0 if result.converged else 1
 
 
+class UsageError(ValueError):
+    """A command-line request that cannot be carried out as given (exit status 2)."""
+
+
+def _progress(total_time: float, interactive: bool):
+    """A progress callback: simulated time, wall time, ETA and events per second on a terminal."""
+    start = time.perf_counter()
+    sim_start: list[float] = []
+    events_start: list[int] = []
+
+    def report(sim) -> None:
+        if not interactive:
+            return
+        if not sim_start:
+            sim_start.append(sim.time)
+            events_start.append(int(sim.engine.events().sum()))
+            return
+        wall = time.perf_counter() - start
+        done = sim.time - sim_start[0]
+        rate = done / wall if wall > 0 else 0.0
+        eta = (total_time - sim.time) / rate if rate > 0 else float("inf")
+        events = (int(sim.engine.events().sum()) - events_start[0]) / wall if wall > 0 else 0.0
+        width = 30
+        filled = int(width * min(1.0, sim.time / total_time)) if total_time > 0 else width
+        print(f"\r[{'#' * filled}{'.' * (width - filled)}] t = {sim.time:8.3f} / {total_time:g} s  "
+              f"wall {wall:7.1f} s  ETA {eta:7.1f} s  {events:9.3g} events/s", end="", file=sys.stderr, flush=True)
+
+    return report
+
+
+def _run(args) -> int:
+    from .simulation import Interrupted, Simulation
+
+    if args.resume:
+        if args.scene:
+            raise UsageError("give either a scene or --resume TRAJ, not both")
+        if not Path(args.resume).is_file():
+            raise UsageError(f"cannot resume: '{args.resume}' does not exist")
+        sim, writer = Simulation.resume(args.resume, device=args.device)
+        out = args.resume
+    else:
+        if not args.scene:
+            raise UsageError("give a scene file (or --resume TRAJ)")
+        scene = Scene.from_toml(args.scene)
+        if scene.chemistry is None:
+            raise UsageError(f"'{args.scene}' has no [chemistry] table, so there is nothing to run; "
+                             "use 'warpmedyan minimize' for mechanics alone")
+        if args.tau_epsilon is not None and not 0 < args.tau_epsilon <= 1:
+            raise UsageError(f"--tau-epsilon must be in (0, 1] (got {args.tau_epsilon})")
+        if args.time is not None and not args.time > 0:
+            raise UsageError(f"--time must be a positive number of seconds (got {args.time})")
+        out = args.out or str(Path(args.scene).with_suffix(".vtkhdf"))
+        if Path(out).exists() and not args.force:
+            raise UsageError(f"'{out}' exists; choose another --out or pass --force to overwrite it")
+        try:
+            sim = Simulation(scene, device=args.device or "auto", precision=args.precision, seed=args.seed,
+                             engine=args.chemistry, tau_epsilon=args.tau_epsilon)
+        except ValueError as err:  # e.g. random filaments that do not fit
+            raise UsageError(str(err)) from None
+        writer = None
+    until = args.time if args.time is not None else sim.scene.run.time
+    interactive = sys.stderr.isatty()
+    print(f"warpmedyan run: {out} on {sim.device} ({sim.precision}, {sim.engine_name}), seed {sim.seed}, "
+          f"from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
+    start = time.perf_counter()
+    try:
+        if writer is None:
+            from .trajectory import TrajectoryWriter
+
+            writer = TrajectoryWriter.create(out, sim)
+        result = sim.run(until=until, writer=writer, progress=_progress(until, interactive))
+    except Interrupted as err:
+        print(f"\nwarpmedyan run: {err}; the trajectory keeps every finished snapshot", file=sys.stderr)
+        return 128 + err.signum
+    if interactive:
+        print(file=sys.stderr)
+    print(f"warpmedyan run: done, t = {sim.time:g} s, {result.snapshots} snapshots, "
+          f"{time.perf_counter() - start:.1f} s wall, {result.unconverged_minimizations} unconverged minimizations",
+          file=sys.stderr)
+    return 0
+
+
+def _info(args) -> int:
+    import numpy as np
+
+    from .trajectory import Trajectory
+
+    if not Path(args.trajectory).is_file():
+        raise UsageError(f"'{args.trajectory}' does not exist")
+    try:
+        traj = Trajectory(args.trajectory)
+    except (OSError, KeyError) as err:
+        raise UsageError(f"'{args.trajectory}' is not a warpmedyan trajectory ({err})") from None
+    with traj:
+        meta = traj.meta.attrs
+        species = json.loads(meta["species"])
+        summary = {"trajectory": args.trajectory, "warpmedyan_version": str(meta["version"]),
+                   "seed": int(meta["seed"]), "device": str(meta["device"]), "precision": str(meta["precision"]),
+                   "engine": str(meta["engine"]), "finished": bool(meta["finished"]), "snapshots": traj.steps,
+                   "checkpoint": "checkpoint" in traj.meta}
+        if traj.steps:
+            times = traj.times
+            lengths = traj.frame("filament_plus", -1) - traj.frame("filament_minus", -1)
+            summary.update(time_first_s=float(times[0]), time_last_s=float(times[-1]),
+                           filaments=int(len(lengths)),
+                           mean_filament_length_nm=float(2.7 * lengths.mean()) if len(lengths) else None,
+                           linkers=int(len(traj.frame("linker_ends", -1))), motors=int(len(traj.frame("motor_ends", -1))))
+            if species:
+                counts = traj.frame("copy_numbers", -1)
+                summary["free_copies"] = {name: int(np.sum(counts[i])) for i, name in enumerate(species)}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        for key, value in summary.items():
+            print(f"  {key:26s} {value}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     from .mechanics import MinimizationError
 
     args = _parser().parse_args(argv)
     try:
-        return {"check": _check, "minimize": _minimize}[args.command](args)
-    except (SceneError, DeviceError) as err:
+        return {"check": _check, "minimize": _minimize, "run": _run, "info": _info}[args.command](args)
+    except (SceneError, DeviceError, UsageError) as err:
         print(f"warpmedyan: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except MinimizationError as err:

@@ -93,17 +93,19 @@ class Simulation:
         the window are applied at their time (the window is split there), and removed rows compacted."""
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table")
-        t_end = self.time + dt
+        self._advance_chemistry_to(self.time + dt)
+
+    def _advance_chemistry_to(self, t_end: float) -> None:
         self._prepare_chemistry()
         self.engine.refresh()
         while self._pending_events and self._pending_events[0].time <= t_end:
             event = self._pending_events.pop(0)
             if event.time > self.time:
-                self.engine.advance(event.time - self.time)
+                self.engine.advance_to(event.time)
                 self.time = event.time
             self._apply_event(event)
         if t_end > self.time:
-            self.engine.advance(t_end - self.time)
+            self.engine.advance_to(t_end)
         self.time = t_end
         if self.binding is not None:
             self.binding.finish_window(self.filament_chemistry.pool)
@@ -131,12 +133,13 @@ class Simulation:
         self.engine.set_copy_numbers(counts)
 
     def step(self) -> MinimizeResult | None:
-        """One protocol window: chemistry for the scene's window, then minimization, then the
-        force-dependent rates from the relaxed forces. Returns the minimization result (None without
-        beads)."""
+        """One protocol window: chemistry up to the next multiple of the scene's window (so the clock
+        stays on the grid windows × window), then minimization, then the force-dependent rates from
+        the relaxed forces. Returns the minimization result (None without beads)."""
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table; use minimize() for mechanics alone")
-        self.advance_chemistry(self.chemistry.window)
+        self.windows_done += 1
+        self._advance_chemistry_to(self.windows_done * self.chemistry.window)
         if self.state.beads.count == 0:
             return None
         result = self.minimize()
@@ -184,7 +187,6 @@ class Simulation:
                 snapshot()
             while self.windows_done < total:
                 result = self.step()
-                self.windows_done += 1
                 due = self.windows_done % per_snapshot == 0 or self.windows_done == total
                 if due or stop["signum"] is not None:
                     snapshot(result)

@@ -52,9 +52,9 @@ class TauLeapEngine(NRMEngine):
     def _start(self, fresh: bool) -> None:
         """Leaps keep no schedule: propensities are recomputed at every leap."""
 
-    def advance(self, dt: float) -> None:
-        """Advance every replica by dt seconds in leaps."""
-        t_end = wp.float64(self.clock + dt)
+    def advance_to(self, t: float) -> None:
+        """Advance every replica to time t (s) in leaps."""
+        t_end = wp.float64(t)
         self.window += 1
         self._reseed()
         net = self.network

@@ -1,0 +1,221 @@
+"""The protocol loop end to end: examples, trajectories readable by h5py, VTK and pyvista, actin
+conservation in every snapshot, reproducibility from the seed, resume equal to an uninterrupted run,
+SIGKILL and SIGTERM in a subprocess, and the run/info commands."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from warpmedyan import Scene, Simulation
+from warpmedyan.cli import main
+from warpmedyan.trajectory import Trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+
+
+def small_scene(**run) -> Scene:
+    data = {"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
+            "random_filaments": {"count": 12, "monomers": 60},
+            "chemistry": {"actin": {"concentration": 3.0}, "formin": {"concentration": 0.05, "nucleation": 0.05},
+                          "alpha_actinin": {"concentration": 0.5}, "myosin": {"concentration": 0.05}},
+            "run": {"time": 0.3, "snapshot_interval": 0.1, **run}}
+    return Scene.from_dict(data)
+
+
+def actin_per_snapshot(path) -> np.ndarray:
+    with Trajectory(path) as traj:
+        species = json.loads(traj.meta.attrs["species"])
+        g = traj.series("copy_numbers")[:, species.index("actin")].sum(axis=1)
+        f = [int((traj.frame("filament_plus", k) - traj.frame("filament_minus", k)).sum()) for k in range(traj.steps)]
+    return g + np.array(f)
+
+
+def vtk_steps(path):
+    """(points, lines) per step through VTK's own VTKHDF reader."""
+    import vtk
+
+    reader = vtk.vtkHDFReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    out = []
+    for k in range(reader.GetNumberOfSteps()):
+        reader.SetStep(k)
+        reader.Update()
+        data = reader.GetOutput()
+        out.append((data.GetNumberOfPoints(), data.GetLines().GetNumberOfCells()))
+    return out
+
+
+@pytest.mark.parametrize("name,windows", [("actin_treadmilling", 20), ("actomyosin_1um", 10), ("ring_disk", 2),
+                                          ("cortex_sphere", 1)])
+def test_examples_run_and_write_readable_trajectories(tmp_path, name, windows):
+    scene = Scene.from_toml(EXAMPLES / f"{name}.toml")
+    sim = Simulation(scene, device="cpu", seed=1)
+    out = tmp_path / f"{name}.vtkhdf"
+    sim.run(until=windows * scene.chemistry.window, out=out)
+    with h5py.File(out, "r") as f:
+        assert f["warpmedyan"].attrs["finished"]
+        steps = int(f["VTKHDF/Steps"].attrs["NSteps"])
+        assert steps == 2  # the initial state and the end (the snapshot interval is longer than the run)
+    totals = actin_per_snapshot(out)
+    assert (totals == totals[0]).all()  # G + F actin conserved in every snapshot
+    with Trajectory(out) as traj:
+        lines = [len(traj.frame("filament_id", k)) + len(traj.frame("linker_ends", k)) + len(traj.frame("motor_ends", k))
+                 for k in range(traj.steps)]
+        points = [int(traj.frame("cylinder_monomers", k).size + len(traj.frame("filament_id", k))
+                      + 2 * len(traj.frame("linker_ends", k)) + 2 * len(traj.frame("motor_ends", k)))
+                  for k in range(traj.steps)]
+    assert vtk_steps(out) == list(zip(points, lines))
+    import pyvista as pv
+
+    mesh = pv.read(out)  # the first step through pyvista's reader
+    assert mesh.n_cells == lines[0] and mesh.n_points == points[0]
+
+
+def test_the_vtk_geometry_is_the_state(tmp_path):
+    sim = Simulation(small_scene(), device="cpu", seed=2)
+    out = tmp_path / "t.vtkhdf"
+    sim.run(out=out)
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    reader = vtk.vtkHDFReader()
+    reader.SetFileName(str(out))
+    reader.SetStep(3)
+    reader.Update()
+    data = reader.GetOutput()
+    points = vtk_to_numpy(data.GetPoints().GetData())
+    kinds = vtk_to_numpy(data.GetCellData().GetArray("kind"))
+    st = sim.state
+    n_fil = st.filaments.count
+    assert (kinds[:n_fil] == 0).all() and (kinds[n_fil:n_fil + st.linkers.count] == 1).all()
+    assert (kinds[n_fil + st.linkers.count:] == 2).all() and st.motors.count > 0
+    # every bead appears as a point (each filament's polyline runs over its beads)
+    x = st.bead_positions()
+    assert len(points) == st.cylinders.count + n_fil + 2 * (st.linkers.count + st.motors.count)
+    assert np.allclose(np.sort(points[: st.cylinders.count + n_fil], axis=0), np.sort(x, axis=0))
+
+
+def test_same_seed_same_trajectory_different_seed_different(tmp_path):
+    def final(seed, name):
+        sim = Simulation(small_scene(), device="cpu", seed=seed)
+        sim.run(out=tmp_path / name)
+        with Trajectory(tmp_path / name) as traj:
+            return traj.frame("filament_plus", -1), traj.series("copy_numbers")[-1], sim.state.bead_positions()
+    a, b, c = final(5, "a.vtkhdf"), final(5, "b.vtkhdf"), final(6, "c.vtkhdf")
+    assert all(np.array_equal(u, v) for u, v in zip(a, b))
+    assert not np.array_equal(a[1], c[1])
+
+
+def test_resume_equals_the_uninterrupted_run(tmp_path):
+    whole = Simulation(small_scene(time=0.4), device="cpu", seed=9)
+    whole.run(out=tmp_path / "whole.vtkhdf")
+    part = Simulation(small_scene(time=0.4), device="cpu", seed=9)
+    part.run(until=0.2, out=tmp_path / "part.vtkhdf")
+    resumed, writer = Simulation.resume(tmp_path / "part.vtkhdf")
+    assert resumed.time == pytest.approx(0.2) and resumed.windows_done == 20
+    resumed.run(until=0.4, writer=writer)
+    assert np.array_equal(resumed.state.bead_positions(), whole.state.bead_positions())
+    with Trajectory(tmp_path / "whole.vtkhdf") as a, Trajectory(tmp_path / "part.vtkhdf") as b:
+        assert a.steps == b.steps == 5
+        for name in ("copy_numbers", "events", "energy", "time"):
+            assert np.array_equal(a.series(name), b.series(name), equal_nan=True)
+        for name in ("filament_plus", "linker_ends", "motor_heads"):
+            assert np.array_equal(a.frame(name, -1), b.frame(name, -1))
+
+
+def _cli(*args, **kwargs):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-m", "warpmedyan.cli", *map(str, args)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def _wait_for_snapshots(path, n, proc, timeout=120.0):
+    start = time.time()
+    while time.time() - start < timeout:
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended early: {proc.communicate()}")
+        try:
+            with h5py.File(path, "r", locking=False) as f:
+                if int(f["VTKHDF/Steps"].attrs["NSteps"]) >= n:
+                    return
+        except (OSError, KeyError):
+            pass
+        time.sleep(0.2)
+    raise AssertionError("no snapshots appeared")
+
+
+def _scene_file(tmp_path, **run) -> Path:
+    path = tmp_path / "scene.toml"
+    path.write_text(
+        '[boundary]\nshape = "box"\nsize = [1000.0, 1000.0, 1000.0]\n[compartments]\nsize = [500.0, 500.0, 500.0]\n'
+        "[random_filaments]\ncount = 12\nmonomers = 60\n[chemistry.actin]\nconcentration = 3.0\n"
+        f"[run]\ntime = {run.get('time', 30.0)}\nsnapshot_interval = {run.get('interval', 0.05)}\n")
+    return path
+
+
+def test_sigkill_keeps_every_finished_snapshot(tmp_path):
+    scene = _scene_file(tmp_path)
+    out = tmp_path / "killed.vtkhdf"
+    proc = _cli("run", scene, "--out", out, "--device", "cpu", "--seed", "3")
+    _wait_for_snapshots(out, 3, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with Trajectory(out) as traj:
+        assert traj.steps >= 3 and not traj.meta.attrs["finished"]
+        for k in range(traj.steps):
+            traj.frame("filament_plus", k)
+            traj.frame("cylinder_monomers", k)
+    steps = vtk_steps(out)
+    assert len(steps) >= 3 and all(p > 0 for p, _ in steps)
+
+
+def test_sigterm_then_resume_equals_the_uninterrupted_run(tmp_path):
+    scene = _scene_file(tmp_path, time=0.6, interval=0.05)
+    out = tmp_path / "stopped.vtkhdf"
+    proc = _cli("run", scene, "--out", out, "--device", "cpu", "--seed", "4")
+    _wait_for_snapshots(out, 3, proc)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the signal arrived")
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    with Trajectory(out) as traj:
+        assert not traj.meta.attrs["finished"] and "checkpoint" in traj.meta
+    resumed = _cli("run", "--resume", out)
+    _, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    whole_out = tmp_path / "whole.vtkhdf"
+    assert main(["run", str(scene), "--out", str(whole_out), "--device", "cpu", "--seed", "4"]) == 0
+    with Trajectory(out) as a, Trajectory(whole_out) as b:
+        assert a.meta.attrs["finished"] and a.times[-1] == pytest.approx(b.times[-1])
+        for name in ("filament_plus", "filament_minus", "cylinder_monomers"):
+            assert np.array_equal(a.frame(name, -1), b.frame(name, -1))
+        assert np.array_equal(a.series("copy_numbers")[-1], b.series("copy_numbers")[-1])
+
+
+def test_run_command_refuses_to_overwrite_and_reports_bad_input(tmp_path, capsys):
+    scene = _scene_file(tmp_path, time=0.02, interval=0.01)
+    out = tmp_path / "o.vtkhdf"
+    assert main(["run", str(scene), "--out", str(out), "--device", "cpu", "--seed", "1"]) == 0
+    stamp = out.stat().st_mtime_ns
+    assert main(["run", str(scene), "--out", str(out), "--device", "cpu"]) == 2
+    assert "--force" in capsys.readouterr().err and out.stat().st_mtime_ns == stamp
+    assert main(["run", str(scene), "--out", str(out), "--device", "cpu", "--force", "--seed", "2"]) == 0
+    mech = tmp_path / "mech.toml"
+    mech.write_text('[boundary]\nshape = "box"\nsize = [1000.0, 1000.0, 1000.0]\n')
+    assert main(["run", str(mech), "--out", str(tmp_path / "m.vtkhdf")]) == 2
+    assert not (tmp_path / "m.vtkhdf").exists()
+    assert main(["run", "--resume", str(tmp_path / "missing.vtkhdf")]) == 2
+    assert main(["info", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["finished"] and summary["snapshots"] == 3 and summary["seed"] == 2
