@@ -219,3 +219,17 @@ def test_run_command_refuses_to_overwrite_and_reports_bad_input(tmp_path, capsys
     assert main(["info", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["finished"] and summary["snapshots"] == 3 and summary["seed"] == 2
+
+
+BAD_SCENES = sorted((ROOT / "tests" / "data" / "bad_scenes").glob("*.toml"))
+
+
+def test_run_rejects_every_bad_scene_and_creates_nothing(tmp_path, capsys):
+    assert len(BAD_SCENES) >= 20
+    for path in BAD_SCENES:
+        out = tmp_path / f"{path.stem}.vtkhdf"
+        assert main(["run", str(path), "--out", str(out), "--device", "cpu"]) == 2, path.name
+        expected = path.read_text().splitlines()[0].removeprefix("# expect:").strip()
+        err = capsys.readouterr().err
+        assert expected in err and len(err.strip().splitlines()) == 1, (path.name, err)
+        assert not out.exists()

@@ -181,6 +181,10 @@ def read_chemistry(t, error) -> Chemistry:
         ("myosin",) if motors else ())
     events = []
     for e in t.tables("events"):
+        name = e._get("species", None)
+        if name in ("formin", "alpha_actinin", "myosin") and name not in species:
+            raise error(f"'{e.key('species')}' = {name!r}: the scene has no [chemistry.{name}]; declare it "
+                        "(an empty table will do) to add it at a given time")
         name = e.string("species", species)
         events.append(TimedEvent(e.number("time", positive=False, minimum=0.0), name,
                                  e.number("amount", positive=False)))
