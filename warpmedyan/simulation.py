@@ -6,6 +6,7 @@ import math
 import secrets
 import signal
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +64,7 @@ class Simulation:
         self.unconverged_minimizations = 0
         self.time = 0.0
         self.windows_done = 0
+        self.timings = {"chemistry": 0.0, "minimization": 0.0}  # wall seconds spent in step()
         self.chemistry = scene.chemistry
         if self.chemistry is not None:
             self.grid = CompartmentGrid(scene.boundary, scene.compartment_size)
@@ -135,11 +137,16 @@ class Simulation:
     def step(self) -> MinimizeResult | None:
         """One protocol window: chemistry up to the next multiple of the scene's window (so the clock
         stays on the grid windows × window), then minimization, then the force-dependent rates from
-        the relaxed forces. Returns the minimization result (None without beads)."""
+        the relaxed forces. Returns the minimization result (None without beads). ``timings`` accumulates
+        the wall time of the chemistry and of the minimization with the rate update (each phase ends
+        with a host read, so the times include the device work)."""
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table; use minimize() for mechanics alone")
         self.windows_done += 1
+        start = time.perf_counter()
         self._advance_chemistry_to(self.windows_done * self.chemistry.window)
+        middle = time.perf_counter()
+        self.timings["chemistry"] += middle - start
         if self.state.beads.count == 0:
             return None
         result = self.minimize()
@@ -147,6 +154,7 @@ class Simulation:
         self.filament_chemistry.update_ratchet(load, self.chemistry.actin.ratchet_force)
         if self.binding is not None:
             self.binding.update_rates(self.filament_chemistry.pool)
+        self.timings["minimization"] += time.perf_counter() - middle
         return result
 
     # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,94 @@
+"""End-to-end speed: simulated seconds per wall hour of the protocol (chemistry windows, minimization,
+rate updates, snapshots) for examples/actomyosin_1um.toml and examples/ring_disk.toml, with the wall
+time split between chemistry, minimization (with the rate update) and output, against MEDYAN's
+published figures.
+
+Each scene runs a warm-up (compilation, first binding) and then a timed stretch of windows with a
+snapshot every 10 windows. The ring scene is started at the paper's steady-state composition (the
+filaments and G-actin of benchmarks/chemistry.py, NMII and α-actinin present) instead of the 300 s
+growth phase, which this benchmark cannot afford.
+
+    python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--out docs/performance.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import warp as wp
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from chemistry import ring_scene, write_block  # noqa: E402
+
+from warpmedyan import Scene, Simulation  # noqa: E402
+from warpmedyan.device import resolve_device  # noqa: E402
+from warpmedyan.trajectory import TrajectoryWriter  # noqa: E402
+
+MEDYAN = {  # wall seconds per simulated second (LITERATURE.md 2.2, issue 4)
+    "actomyosin_1um": ("MEDYAN 4.0, one CPU core: 2.5 h per 1000 s", 9.0),
+}
+
+
+def measure(scene: Scene, device: str, windows: int, warmup: int) -> dict:
+    sim = Simulation(scene, device=device, seed=1)
+    for _ in range(warmup):
+        sim.step()
+    split = {"output": 0.0}
+    before = dict(sim.timings)
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = TrajectoryWriter.create(Path(tmp) / "bench.vtkhdf", sim)
+        start = time.perf_counter()
+        for k in range(windows):
+            result = sim.step()
+            if (k + 1) % 10 == 0:
+                t = time.perf_counter()
+                writer.write(sim, result)
+                split["output"] += time.perf_counter() - t
+        wp.synchronize_device(device)
+        wall = time.perf_counter() - start
+        writer.close()
+    split.update({k: sim.timings[k] - before[k] for k in before})
+    simulated = windows * sim.chemistry.window
+    return {"wall_per_sim_s": wall / simulated, "sim_s_per_hour": 3600.0 * simulated / wall,
+            "split": {k: v / wall for k, v in split.items()}, "cylinders": sim.state.cylinders.count,
+            "linkers": sim.state.linkers.count, "motors": sim.state.motors.count}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--devices", nargs="+", default=["cpu"])
+    parser.add_argument("--windows", type=int, default=100)
+    parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"))
+    args = parser.parse_args()
+    scenes = {"actomyosin_1um": Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml"),
+              "ring_disk (steady-state start)": ring_scene("nrm")}
+    for device in args.devices:
+        device = resolve_device(device)
+        name = wp.get_device(device).name if device.startswith("cuda") else "CPU, one thread"
+        rows = []
+        for label, scene in scenes.items():
+            r = measure(scene, device, args.windows, warmup=20)
+            print(device, label, r, flush=True)
+            anchor = MEDYAN.get(label.split()[0])
+            ratio = f"{anchor[1] / r['wall_per_sim_s']:.2g}× ({anchor[0]})" if anchor else "–"
+            s = r["split"]
+            rows.append(f"| {label} | {r['cylinders']} / {r['linkers']} / {r['motors']} | {r['wall_per_sim_s']:.3g} | "
+                        f"{r['sim_s_per_hour']:.3g} | {s['chemistry']:.0%} / {s['minimization']:.0%} / "
+                        f"{s['output']:.0%} | {ratio} |")
+        write_block(Path(args.out), f"end-to-end:{device}", [
+            f"### End to end on {name} ({device})",
+            f"Measured {time.strftime('%Y-%m-%d')} with `benchmarks/end_to_end.py`, warm (20 windows first), "
+            f"{args.windows} windows of 10 ms, a snapshot every 10 windows.", "",
+            "| scene | cylinders / linkers / motors at the end | wall s per simulated s | simulated s per wall hour | "
+            "chemistry / minimization / output | vs MEDYAN |", "|---|---:|---:|---:|---|---|", *rows])
+
+
+if __name__ == "__main__":
+    main()
