@@ -27,7 +27,10 @@ unbinding rate (and a motor's walking rate per end) is fixed between minimizatio
 
 (LITERATURE.md 1.4; the slip factor is capped at 1e6 so every rate stays finite; walking stops at and
 past stall). A motor end walks one site toward its filament's barbed end (null if that site is taken
-or is new this window) and its rest length resets to the new distance; past the barbed end it unbinds.
+or is new this window); by default its rest length stays the one set at binding, so walking loads the
+spring until the force–velocity law stalls it (``walking_rest_length = "reset"`` instead sets it to the
+new distance after each step, the paper's wording, under which a step never loads the motor); past
+the barbed end it unbinds.
 A linker or motor whose site is removed (depolymerization, destruction) unbinds, and every unbound
 molecule returns to its compartment.
 """
@@ -113,6 +116,7 @@ class BindingPool:
     walk0: wp.float64  # k0, 1/s
     heads_min: wp.int32
     heads_max: wp.int32
+    reset_rest: wp.int32  # 1: a walking step resets the rest length to the new distance; 0: keeps it
 
 
 @wp.func
@@ -360,7 +364,8 @@ def walk(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), end: int)
     p, s = attachment(fs, x, nc, nu)
     q, s_other = attachment(fs, x, bp.m_cyl[other], bp.m_u[other])
     bp.m_frac[end] = s
-    bp.m_rest[i] = wp.length(p - q)
+    if bp.reset_rest != 0:
+        bp.m_rest[i] = wp.length(p - q)
     return 1
 
 

@@ -107,11 +107,13 @@ def test_a_vanishing_site_unbinds_its_linker():
     assert (sim2.filament_lengths() <= 5).all() and sim2.state.linkers.count == 0
 
 
-def test_motors_walk_toward_the_barbed_end_and_off_it(device):
+@pytest.mark.parametrize("rest", ["reset", "keep"])
+def test_motors_walk_toward_the_barbed_end_and_off_it(device, rest):
     # motors between pairs of 80-monomer filaments 200 nm apart (NMII range), no unbinding: each end
-    # steps +10 monomers (one site) toward the barbed end, the rest length follows the new distance,
-    # and at the barbed end the motor walks off and returns to solution
-    motors = {"concentration": 0.05, "binding": 50.0, "unbinding": 1e-9}
+    # steps +10 monomers (one site) toward the barbed end; the rest length follows the new distance
+    # ("reset") or stays the distance at binding ("keep"); at the barbed end the motor walks off and
+    # returns to solution
+    motors = {"concentration": 0.05, "binding": 50.0, "unbinding": 1e-9, "walking_rest_length": rest}
     scene = pair_scene(4, 200.0, monomers=80, motors=motors)
     sim = Simulation(scene, device=device, seed=4)
     copies = sim.copy_numbers("myosin").sum()
@@ -128,7 +130,11 @@ def test_motors_walk_toward_the_barbed_end_and_off_it(device):
         if mo.count:
             walked |= bool(len({tuple(r) for r in after} - before))
             ends = attachment_points(sim, mo)
-            assert mo.host("rest_length") == pytest.approx(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1), abs=1e-9)
+            distance = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
+            if rest == "reset":
+                assert mo.host("rest_length") == pytest.approx(distance, abs=1e-9)
+            else:  # still a binding distance, in the NMII range
+                assert ((mo.host("rest_length") >= 175 - 1e-9) & (mo.host("rest_length") <= 225 + 1e-9)).all()
             assert ((after - 0.5 - 5) % 10 == 0).all()
     assert walked
     # with unbinding at 1e-9 /s, every binding that is no longer bound walked off the barbed end

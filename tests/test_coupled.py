@@ -53,3 +53,33 @@ def test_a_filament_stalls_against_the_wall_where_the_ratchet_balances_depolymer
     assert 3.0 < expected < 6.0  # it stalled short of the wall, a few monomers in
     x = sim.state.bead_positions()
     assert 1000.0 - x[:, 0].max() > a0 - 10.0
+
+
+def radius_of_gyration(sim) -> float:
+    x = sim.state.bead_positions()
+    return float(np.sqrt(((x - x.mean(axis=0)) ** 2).sum(axis=1).mean()))
+
+
+def test_motors_contract_a_crosslinked_network_and_nothing_else_does():
+    # 30 random filaments of 270 nm in a 1 µm box, no polymerization, α-actinin binding, with and
+    # without NMII. Walking loads the motor springs (rest lengths kept from binding), the minimizer
+    # pulls the filaments together, and the radius of gyration of the beads falls; without motors
+    # nothing drives the relaxed network and it stays put.
+    def run(myosin):
+        still = {"concentration": 0.0, "barbed_on": 0.0, "barbed_off": 0.0, "pointed_on": 0.0, "pointed_off": 0.0,
+                 "destruction": 0.0}
+        data = {"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [1000.0] * 3},
+                "random_filaments": {"count": 30, "monomers": 100},
+                "chemistry": {"window": 0.05, "actin": still, "alpha_actinin": {"concentration": 1.0, "binding": 5.0},
+                              "myosin": {"concentration": myosin, "binding": 5.0}}}
+        sim = Simulation(Scene.from_dict(data), device="cpu", seed=3)
+        sim.minimize()
+        before = radius_of_gyration(sim)
+        for _ in range(25):
+            sim.step()
+        return before, radius_of_gyration(sim), sim.state.motors.count
+
+    rg0, rg1, motors = run(0.2)
+    assert motors > 50 and rg1 < 0.95 * rg0
+    rg0, rg1, motors = run(0.0)
+    assert motors == 0 and abs(rg1 / rg0 - 1) < 0.005

@@ -93,6 +93,7 @@ class BindingChemistry:
             rho = mech.motor_duty_ratio
             bp.walk0 = (1.0 - rho) / rho * mo.binding * mo.step / (self.spacing * 2.7)
             bp.heads_min, bp.heads_max = mo.heads
+            bp.reset_rest = int(mo.walking_rest_length == "reset")
         else:
             bp.motor_off, bp.beta, bp.gamma, bp.xi, bp.stall, bp.motor_force, bp.walk0 = 1, 1, 0, 1, 1, 1, 0
             bp.heads_min, bp.heads_max = 1, 1

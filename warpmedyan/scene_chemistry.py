@@ -76,6 +76,7 @@ class Motors:
     stall_force: float  # F_s per head, pN
     unbinding_force: float  # F0, pN
     step: float  # nm, the power stroke: k0 = ((1 − ρ)/ρ) · binding · step / site spacing
+    walking_rest_length: str  # "keep" (set at binding) or "reset" (to the new distance after each step)
 
 
 @dataclass(frozen=True)
@@ -171,6 +172,7 @@ def read_chemistry(t, error) -> Chemistry:
             stall_force=m.number("stall_force", 12.62),
             unbinding_force=m.number("unbinding_force", 12.62),
             step=m.number("step", 6.0),
+            walking_rest_length=m.string("walking_rest_length", ("keep", "reset"), "keep"),
         )
         m.finish()
     binding_sites = t.integer("binding_sites", 4, minimum=1, maximum=40)
