@@ -33,6 +33,7 @@ from .kernels import filament as kf
 from .kernels import minimizer as km
 from .kernels import springs as ks
 from .kernels import volume_exclusion as kv
+from .kernels.precision import for_precision
 from .kernels.reduction import REDUCTION_BINS as BINS
 from .neighbors import CandidatePairs
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings, Scene
@@ -85,6 +86,10 @@ class ForceField:
         self.stats = wp.zeros(self.stat + 4 * BINS, dtype=wp.float64, device=state.device)
         self.neighbor_rebuilds = 0
         s = state.scalar
+        self.kernels = {name: for_precision(kernel, s) for name, kernel in (
+            ("filament", kf.filament_forces), ("exclusion", kv.exclusion_forces), ("springs", ks.spring_forces),
+            ("boundary", kb.boundary_forces), ("external", ke.external_forces), ("finish", km.finish_forces),
+            ("direction", km.update_direction), ("trial", km.trial_positions))}
         self._filament_constants = [s(mech.stretching_k), s(mech.bending_k), s(MONOMER_LENGTH_NM),
                                     s(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
         b = scene.boundary
@@ -124,26 +129,26 @@ class ForceField:
         e = self.stats
         active = self.terms if terms is None else tuple(t for t in self.terms if t in terms)
         if "stretching" in active:
-            wp.launch(kf.filament_forces, cyl.count,
+            wp.launch(self.kernels["filament"], cyl.count,
                       [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, *self._filament_constants, wf],
                       [forces, e, self.slot["stretching"], self.slot["bending"]], device=dev)
         if "volume_exclusion" in active and self.pairs.count:
             mech = self.scene.mechanics
-            wp.launch(kv.exclusion_forces, self.pairs.count,
+            wp.launch(self.kernels["exclusion"], self.pairs.count,
                       [x, cyl.bead0, cyl.bead1, self.pairs.pairs, wp.float64(mech.volume_k),
                        wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wf],
                       [forces, e, self.slot["volume_exclusion"]], device=dev)
         for term, group in (("linkers", st.linkers), ("motors", st.motors)):
             if term in active:
-                wp.launch(ks.spring_forces, group.count,
+                wp.launch(self.kernels["springs"], group.count,
                           [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
                            group.rest_length, wf], [forces, e, self.slot[term]], device=dev)
         if "boundary" in active:
-            wp.launch(kb.boundary_forces, st.beads.count, [x, *self._boundary, wf], [forces, e, self.slot["boundary"]],
+            wp.launch(self.kernels["boundary"], st.beads.count, [x, *self._boundary, wf], [forces, e, self.slot["boundary"]],
                       device=dev)
         if "external" in active:
             ld = st.loads
-            wp.launch(ke.external_forces, ld.count, [x, ld.bead, ld.force, ld.reference, wf],
+            wp.launch(self.kernels["external"], ld.count, [x, ld.bead, ld.force, ld.reference, wf],
                       [forces, e, self.slot["external"]], device=dev)
 
     def energies(self, stats: np.ndarray) -> dict[str, float]:
@@ -196,12 +201,12 @@ class ForceField:
 
         def new_direction(beta):
             stats[: 2 + BINS].zero_()
-            wp.launch(km.update_direction, n, [f, s(beta)], [p, stats, 2], device=dev)
+            wp.launch(self.kernels["direction"], n, [f, s(beta)], [p, stats, 2], device=dev)
             wp.launch(km.fold_max, 1, [stats, 2, 0], device=dev)
 
         def trial_step(cap, factor, out):
             """out = x + λ p with λ = factor · min(cap, max_displacement / max|p|), λ kept in stats[1]."""
-            wp.launch(km.trial_positions, n,
+            wp.launch(self.kernels["trial"], n,
                       [x, p, wp.float64(cap), wp.float64(settings.max_displacement), wp.float64(factor)],
                       [out, stats], device=dev)
 
@@ -209,7 +214,7 @@ class ForceField:
             rest.zero_()
             out.zero_()
             self.launch(positions, out, True)
-            wp.launch(km.finish_forces, n, [out, free, f, p], [stats, off], device=dev)
+            wp.launch(self.kernels["finish"], n, [out, free, f, p], [stats, off], device=dev)
             host = stats.numpy()
             energy = self.energies(host)
             reduced = folded(host)
