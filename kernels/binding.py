@@ -489,6 +489,15 @@ def pair_starts(keys: wp.array(dtype=wp.int32), n: int, start: wp.array(dtype=wp
     start[c] = lo
 
 
+@wp.func
+def midpoint_compartment(fs: fc.FilamentPool, x: wp.array(dtype=Any), cyl: wp.array(dtype=wp.int32),
+                         u: wp.array(dtype=wp.float64), i: int):
+    """Compartment holding the midpoint of the two attachments of row i."""
+    p, s = attachment(fs, x, cyl[2 * i], u[2 * i])
+    q, t = attachment(fs, x, cyl[2 * i + 1], u[2 * i + 1])
+    return fc.compartment_of(fs, (p + q) * wp.float64(0.5))
+
+
 @wp.kernel
 def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n_linkers: int, n_motors: int):
     """One thread: assign bound chemistry linkers and motors to the compartment of their midpoint,
@@ -503,9 +512,7 @@ def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), 
     for k in range(n_linkers):
         i = n_linkers - 1 - k
         if bp.l_alive[i] != 0 and bp.l_comp[i] >= 0:
-            p, s = attachment(fs, x, bp.l_cyl[2 * i], bp.l_u[2 * i])
-            q, t = attachment(fs, x, bp.l_cyl[2 * i + 1], bp.l_u[2 * i + 1])
-            c = fc.compartment_of(fs, (p + q) * wp.float64(0.5))
+            c = midpoint_compartment(fs, x, bp.l_cyl, bp.l_u, i)
             bp.l_comp[i] = c
             bp.l_next[i] = bp.l_head[c]
             bp.l_head[c] = i
@@ -513,9 +520,7 @@ def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), 
     for k in range(n_motors):
         i = n_motors - 1 - k
         if bp.m_alive[i] != 0 and bp.m_comp[i] >= 0:
-            p, s = attachment(fs, x, bp.m_cyl[2 * i], bp.m_u[2 * i])
-            q, t = attachment(fs, x, bp.m_cyl[2 * i + 1], bp.m_u[2 * i + 1])
-            c = fc.compartment_of(fs, (p + q) * wp.float64(0.5))
+            c = midpoint_compartment(fs, x, bp.m_cyl, bp.m_u, i)
             bp.m_comp[i] = c
             bp.m_next[i] = bp.m_head[c]
             bp.m_head[c] = i

@@ -210,19 +210,25 @@ def room(fs: FilamentPool, action: int):
 
 
 @wp.func
-def polymerize(fs: FilamentPool, x: wp.array(dtype=Any), free: wp.array(dtype=Any), f: int, end: int):
-    """Add one monomer at the barbed (end = 1) or pointed (end = 0) end of filament f."""
-    add_contributions(fs, f, wp.float64(-1.0))
-    delta = fs.monomer_length
+def end_cylinder(fs: FilamentPool, x: wp.array(dtype=Any), f: int, end: int):
+    """The barbed (end = 1) or pointed (0) end cylinder of filament f: (cylinder, bead0, bead1, their
+    positions, unit axis toward the barbed end)."""
+    c = fs.fil_pointed[f]
     if end == 1:
         c = fs.fil_barbed[f]
-    else:
-        c = fs.fil_pointed[f]
     b0 = fs.cyl_bead0[c]
     b1 = fs.cyl_bead1[c]
     p0 = to3d(x[b0])
     p1 = to3d(x[b1])
-    d = wp.normalize(p1 - p0)
+    return c, b0, b1, p0, p1, wp.normalize(p1 - p0)
+
+
+@wp.func
+def polymerize(fs: FilamentPool, x: wp.array(dtype=Any), free: wp.array(dtype=Any), f: int, end: int):
+    """Add one monomer at the barbed (end = 1) or pointed (end = 0) end of filament f."""
+    add_contributions(fs, f, wp.float64(-1.0))
+    delta = fs.monomer_length
+    c, b0, b1, p0, p1, d = end_cylinder(fs, x, f, end)
     if fs.cyl_monomers[c] < fs.max_monomers:
         fs.cyl_monomers[c] = fs.cyl_monomers[c] + 1
         if end == 1:
@@ -270,15 +276,7 @@ def depolymerize(fs: FilamentPool, x: wp.array(dtype=Any), f: int, end: int):
     """Remove one monomer at the barbed (1) or pointed (0) end of a filament of more than 2 monomers."""
     add_contributions(fs, f, wp.float64(-1.0))
     delta = fs.monomer_length
-    if end == 1:
-        c = fs.fil_barbed[f]
-    else:
-        c = fs.fil_pointed[f]
-    b0 = fs.cyl_bead0[c]
-    b1 = fs.cyl_bead1[c]
-    p0 = to3d(x[b0])
-    p1 = to3d(x[b1])
-    d = wp.normalize(p1 - p0)
+    c, b0, b1, p0, p1, d = end_cylinder(fs, x, f, end)
     fs.cyl_monomers[c] = fs.cyl_monomers[c] - 1
     if end == 0:
         fs.cyl_first[c] = fs.cyl_first[c] + 1

@@ -158,8 +158,8 @@ def waiting_time(rng: wp.uint32, a: wp.float64):
 
 
 @wp.func
-def reschedule(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), k: int, fresh: bool,
-               t: wp.float64, rng: wp.uint32, cbase: int, base: int):
+def new_time(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), k: int, fresh: bool,
+             t: wp.float64, rng: wp.uint32, cbase: int, base: int):
     """New propensity of channel k at time t and its τ: a fresh draw when asked or when it was zero,
     otherwise the Gibson–Bruck rescaling of the remaining waiting time. Returns the rng state."""
     a_old = sc.prop[base + k]
@@ -175,6 +175,14 @@ def reschedule(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), 
         sc.tau[base + k] = NEVER
     elif a_new != a_old:
         sc.tau[base + k] = t + (a_old / a_new) * (sc.tau[base + k] - t)
+    return rng
+
+
+@wp.func
+def reschedule(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), k: int, fresh: bool,
+               t: wp.float64, rng: wp.uint32, cbase: int, base: int):
+    """:func:`new_time` for channel k, then its place in the heap restored."""
+    rng = new_time(net, sc, weights, k, fresh, t, rng, cbase, base)
     heap_update(sc.heap, sc.where, sc.tau, base, net.channels, k)
     return rng
 
@@ -305,19 +313,7 @@ def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), f
     rng = sc.rng[r]
     t = sc.time[r]
     for j in range(net.channels):
-        a_new = propensity(net, sc.counts, weights, j, cbase)
-        a_old = sc.prop[base + j]
-        sc.prop[base + j] = a_new
-        if fresh != 0 or a_old <= wp.float64(0.0):
-            w, rng = waiting_time(rng, a_new)
-            if w < NEVER:
-                sc.tau[base + j] = t + w
-            else:
-                sc.tau[base + j] = NEVER
-        elif a_new <= wp.float64(0.0):
-            sc.tau[base + j] = NEVER
-        else:
-            sc.tau[base + j] = t + (a_old / a_new) * (sc.tau[base + j] - t)
+        rng = new_time(net, sc, weights, j, fresh != 0, t, rng, cbase, base)
         sc.heap[base + j] = j
         sc.where[base + j] = j
         heap_update(sc.heap, sc.where, sc.tau, base, j + 1, j)
