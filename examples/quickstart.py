@@ -3,10 +3,12 @@
     python examples/quickstart.py
 """
 
+from pathlib import Path
+
 from warpmedyan import Scene, Simulation
 from warpmedyan.trajectory import Trajectory
 
-scene = Scene.from_toml("examples/actin_treadmilling.toml")
+scene = Scene.from_toml(Path(__file__).parent / "actin_treadmilling.toml")
 sim = Simulation(scene, device="auto", seed=1)          # "cpu", "cuda", "cuda:N" or "auto"
 print(f"{len(sim.filament_lengths())} filaments, {sim.copy_numbers('actin').sum()} free G-actin on {sim.device}")
 
@@ -15,6 +17,6 @@ for _ in range(50):                                     # 0.5 s: 50 windows of c
 print(f"t = {sim.time:.2f} s: mean length {2.7 * sim.filament_lengths().mean():.0f} nm, "
       f"{sim.copy_numbers('actin').sum()} free G-actin, energy {result.energy['total']:.3g} pN·nm")
 
-sim.run(until=2.0, out="quickstart.vtkhdf")           # snapshots every run.snapshot_interval
+sim.run(until=2.0, out="quickstart.vtkhdf")           # snapshots every run.snapshot_interval (overwrites)
 with Trajectory("quickstart.vtkhdf") as traj:
     print(f"{traj.steps} snapshots at t = {traj.times}")

@@ -233,3 +233,11 @@ def test_run_rejects_every_bad_scene_and_creates_nothing(tmp_path, capsys):
         err = capsys.readouterr().err
         assert expected in err and len(err.strip().splitlines()) == 1, (path.name, err)
         assert not out.exists()
+
+
+def test_quickstart_script_runs(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    done = subprocess.run([sys.executable, str(EXAMPLES / "quickstart.py")], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "snapshots at t =" in done.stdout and (tmp_path / "quickstart.vtkhdf").exists()
