@@ -55,6 +55,15 @@ def vtk_steps(path):
     return out
 
 
+FIRING = {  # reaction kinds that fire within the short test runs (the others need longer: formin
+    # dissociation at 0.01 /s, destruction of 2-monomer filaments, NMII and α-actinin added at 50 or 301 s)
+    "actin_treadmilling": ["diffusion", "barbed_polymerization", "barbed_depolymerization", "pointed_depolymerization"],
+    "actomyosin_1um": ["diffusion", "barbed_polymerization", "pointed_polymerization", "motor_binding", "motor_walking"],
+    "ring_disk": ["diffusion", "barbed_polymerization", "nucleation"],
+    "cortex_sphere": ["diffusion", "barbed_polymerization"],
+}
+
+
 @pytest.mark.parametrize("name,windows", [("actin_treadmilling", 20), ("actomyosin_1um", 10), ("ring_disk", 2),
                                           ("cortex_sphere", 1)])
 def test_examples_run_and_write_readable_trajectories(tmp_path, name, windows):
@@ -68,6 +77,10 @@ def test_examples_run_and_write_readable_trajectories(tmp_path, name, windows):
         assert steps == 2  # the initial state and the end (the snapshot interval is longer than the run)
     totals = actin_per_snapshot(out)
     assert (totals == totals[0]).all()  # G + F actin conserved in every snapshot
+    with Trajectory(out) as traj:
+        kinds = json.loads(traj.meta.attrs["channel_kinds"])
+        fired = dict(zip(kinds, traj.series("events")[-1]))
+    assert all(fired[kind] > 0 for kind in FIRING[name]), fired
     with Trajectory(out) as traj:
         lines = [len(traj.frame("filament_id", k)) + len(traj.frame("linker_ends", k)) + len(traj.frame("motor_ends", k))
                  for k in range(traj.steps)]
