@@ -8,7 +8,7 @@ snapshot every 10 windows. The ring scene is started at the paper's steady-state
 filaments and G-actin of benchmarks/chemistry.py, NMII and α-actinin present) instead of the 300 s
 growth phase, which this benchmark cannot afford.
 
-    python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--out docs/performance.md]
+    python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20] [--out docs/performance.md]
 """
 
 from __future__ import annotations
@@ -65,6 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--devices", nargs="+", default=["cpu"])
     parser.add_argument("--windows", type=int, default=100)
+    parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"))
     args = parser.parse_args()
     scenes = {"actomyosin_1um": Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml"),
@@ -74,7 +75,7 @@ def main() -> None:
         name = wp.get_device(device).name if device.startswith("cuda") else "CPU, one thread"
         rows = []
         for label, scene in scenes.items():
-            r = measure(scene, device, args.windows, warmup=20)
+            r = measure(scene, device, args.windows, warmup=args.warmup)
             print(device, label, r, flush=True)
             anchor = MEDYAN.get(label.split()[0])
             ratio = f"{anchor[1] / r['wall_per_sim_s']:.2g}× ({anchor[0]})" if anchor else "–"
@@ -84,7 +85,7 @@ def main() -> None:
                         f"{s['output']:.0%} | {ratio} |")
         write_block(Path(args.out), f"end-to-end:{device}", [
             f"### End to end on {name} ({device})",
-            f"Measured {time.strftime('%Y-%m-%d')} with `benchmarks/end_to_end.py`, warm (20 windows first), "
+            f"Measured {time.strftime('%Y-%m-%d')} with `benchmarks/end_to_end.py`, warm ({args.warmup} windows first), "
             f"{args.windows} windows of 10 ms, a snapshot every 10 windows.", "",
             "| scene | cylinders / linkers / motors at the end | wall s per simulated s | simulated s per wall hour | "
             "chemistry / minimization / output | vs MEDYAN |", "|---|---:|---:|---:|---|---|", *rows])
