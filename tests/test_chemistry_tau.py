@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from conftest import scene_dict
 from test_filament_chemistry import PAPER, chemistry_sim
 
-from warpmedyan import Scene
+from warpmedyan import Scene, Simulation
 from warpmedyan.chemistry import CompartmentGrid, ReactionNetwork
 from warpmedyan.kernels import tau_leaping as kt
 from warpmedyan.tau_leaping import TauLeapEngine
@@ -107,9 +106,7 @@ def test_treadmilling_steady_state_with_tau_leaping():
     # the closed box of the NRM test (tests/test_filament_chemistry.py): G at c_ss N V = 102.7 copies,
     # elongation 0.578 /s. Allowed error: the NRM test's 4 sigma plus 3% for the leap's bias.
     F, T = 200, 100.0
-    sim = chemistry_sim(F, 300, dict(PAPER, concentration=1.0, destruction=0.0), seed=7)
-    scene = sim.scene
-    from warpmedyan import Simulation
+    scene = chemistry_sim(F, 300, dict(PAPER, concentration=1.0, destruction=0.0), seed=7).scene
     sim = Simulation(scene, device="cpu", seed=7, engine="tau", tau_epsilon=0.03)
     total = int(sim.copy_numbers("actin").sum() + sim.filament_lengths().sum())
     for _ in range(10):

@@ -60,7 +60,7 @@ class BindingChemistry:
         self.pool = self._struct()
 
     def _struct(self) -> kb.BindingPool:
-        st, chem, mech = self.state, self.scene.chemistry, self.scene.mechanics
+        st, mech = self.state, self.scene.mechanics
         bp = kb.BindingPool()
         bp.spacing, bp.offset, bp.n_cyl = self.spacing, self.spacing // 2, self.n_cyl
         for name, arr in {**self.sites, **self.pairs}.items():
