@@ -254,3 +254,10 @@ def test_quickstart_script_runs(tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "snapshots at t =" in done.stdout and (tmp_path / "quickstart.vtkhdf").exists()
+
+
+def test_the_readme_scene_is_valid():
+    text = (ROOT / "README.md").read_text()
+    block = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    scene = Scene.from_text(block)
+    assert scene.chemistry is not None and scene.run.time == 5.0
