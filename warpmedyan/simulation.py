@@ -228,6 +228,7 @@ class Simulation:
         sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
                   seed=int(meta.attrs["seed"]), engine=engine if engine in ("nrm", "tau") else None)
         restore(sim, meta["checkpoint"])
+        writer.finish(False)  # until this continuation reaches its own end
         snapshots = writer.steps
         windows = int(meta["checkpoint"].attrs["windows"])
         per_snapshot = max(1, int(round(scene.run.snapshot_interval / scene.chemistry.window)))

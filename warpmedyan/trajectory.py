@@ -281,7 +281,7 @@ class Trajectory:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.file = h5py.File(path, "r")
+        self.file = h5py.File(path, "r", locking=False)  # readable while a run is still writing it
         self.meta = self.file["warpmedyan"]
         self.snap = self.meta["snapshots"]
         self.steps = int(self.file["VTKHDF/Steps"].attrs["NSteps"])
