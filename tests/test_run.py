@@ -261,3 +261,41 @@ def test_the_readme_scene_is_valid():
     block = text.split("```toml\n", 1)[1].split("```", 1)[0]
     scene = Scene.from_text(block)
     assert scene.chemistry is not None and scene.run.time == 5.0
+
+
+def test_resume_after_a_kill_between_snapshot_and_checkpoint_and_chained_resumes(tmp_path):
+    from warpmedyan.trajectory import TrajectoryWriter
+
+    whole = Simulation(small_scene(time=0.4), device="cpu", seed=9)
+    whole.run(out=tmp_path / "whole.vtkhdf")
+    # a run to 0.2 s, then one more snapshot written without its checkpoint (a kill in between)
+    part = Simulation(small_scene(time=0.4), device="cpu", seed=9)
+    part.run(until=0.2, out=tmp_path / "part.vtkhdf")
+    extra = Simulation(small_scene(time=0.4), device="cpu", seed=9)
+    extra.run(until=0.3, out=tmp_path / "scratch.vtkhdf")
+    writer = TrajectoryWriter(h5py.File(tmp_path / "part.vtkhdf", "r+"))
+    writer.write(extra)
+    writer.close()
+    # chained resumes off the snapshot grid: 0.2 -> 0.25 -> 0.4
+    for until in (0.25, 0.4):
+        sim, writer = Simulation.resume(tmp_path / "part.vtkhdf")
+        sim.run(until=until, writer=writer)
+    assert np.array_equal(sim.state.bead_positions(), whole.state.bead_positions())
+    with Trajectory(tmp_path / "part.vtkhdf") as traj:
+        assert np.allclose(traj.times, [0.0, 0.1, 0.2, 0.25, 0.3, 0.4]) and traj.meta.attrs["finished"]
+    assert len(vtk_steps(tmp_path / "part.vtkhdf")) == 6
+
+
+def test_resume_keeps_the_tau_epsilon_and_refuses_other_changes(tmp_path, capsys):
+    sim = Simulation(small_scene(), device="cpu", seed=3, engine="tau", tau_epsilon=0.01)
+    sim.run(until=0.1, out=tmp_path / "t.vtkhdf")
+    resumed, writer = Simulation.resume(tmp_path / "t.vtkhdf")
+    assert resumed.engine_name == "tau" and resumed.engine.epsilon == 0.01
+    writer.close()
+    path = str(tmp_path / "t.vtkhdf")
+    for extra in (["--seed", "2"], ["--chemistry", "nrm"], ["--time", "inf"], ["--time", "0.05"], ["--force"]):
+        assert main(["run", "--resume", path, *extra]) == 2, extra
+    assert main(["run", "--resume", str(tmp_path / "junk.vtkhdf")]) == 2
+    (tmp_path / "junk.txt").write_text("not hdf5")
+    assert main(["run", "--resume", str(tmp_path / "junk.txt")]) == 2
+    assert "Traceback" not in capsys.readouterr().err

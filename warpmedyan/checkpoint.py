@@ -13,6 +13,8 @@ import json
 
 import numpy as np
 
+from .state import GROWTH_THRESHOLD
+
 ENTITIES = ("beads", "cylinders", "filaments", "linkers", "motors", "loads")
 SCHEDULE = ("counts", "time", "rng", "prop", "tau", "fired")
 TAU_EXTRA = ("scale", "accepted", "dropped_events")
@@ -23,12 +25,13 @@ __all__ = ["capture", "restore"]
 def capture(sim) -> tuple[dict[str, np.ndarray], dict]:
     """(arrays, attributes) of the simulation's full state."""
     payload = {}
+    attrs = {"time": sim.time, "windows": sim.windows_done, "rng": json.dumps(sim.rng.bit_generator.state),
+             "unconverged": sim.unconverged_minimizations}
     for name in ENTITIES:
         group = getattr(sim.state, name)
         for key in group.specs:
             payload[f"{name}/{key}"] = group.host(key)
-    attrs = {"time": sim.time, "windows": sim.windows_done, "rng": json.dumps(sim.rng.bit_generator.state),
-             "unconverged": sim.unconverged_minimizations}
+        attrs[f"capacity_{name}"] = group.capacity  # restored too: tau-leaping's drops depend on room
     if sim.chemistry is not None:
         eng = sim.engine
         for key in SCHEDULE:
@@ -46,10 +49,11 @@ def capture(sim) -> tuple[dict[str, np.ndarray], dict]:
 
 def restore(sim, group) -> None:
     """Load a checkpoint (an h5py group written from :func:`capture`) into ``sim``."""
+    a = group.attrs
     for name in ENTITIES:
         entity = getattr(sim.state, name)
+        entity.reserve(int(GROWTH_THRESHOLD * int(a[f"capacity_{name}"])))  # the same doublings as the run
         entity.replace(**{key: group[f"{name}/{key}"][()] for key in entity.specs})
-    a = group.attrs
     sim.time = float(a["time"])
     sim.windows_done = int(a["windows"])
     sim.rng.bit_generator.state = json.loads(a["rng"])

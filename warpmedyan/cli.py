@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 import warnings
@@ -37,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="trajectory to write (default: the scene's name with .vtkhdf)")
     run.add_argument("--resume", metavar="TRAJ", help="continue TRAJ from its last checkpoint")
     run.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto (default; a resume keeps its own)")
-    run.add_argument("--precision", default="float64", choices=PRECISION_NAMES)
+    run.add_argument("--precision", default=None, choices=PRECISION_NAMES, help="default float64")
     run.add_argument("--seed", type=int, default=None, help="random seed (default: drawn, printed and recorded)")
     run.add_argument("--time", type=float, default=None, help="simulated end time in s (default: the scene's run.time)")
     run.add_argument("--chemistry", choices=("nrm", "tau"), default=None, help="chemistry engine (default: the scene's)")
@@ -135,12 +136,22 @@ def _progress(total_time: float, interactive: bool):
 def _run(args) -> int:
     from .simulation import Interrupted, Simulation
 
+    if args.time is not None and not (math.isfinite(args.time) and args.time > 0):
+        raise UsageError(f"--time must be a positive, finite number of seconds (got {args.time})")
     if args.resume:
         if args.scene:
             raise UsageError("give either a scene or --resume TRAJ, not both")
+        fixed = [f"--{name.replace('_', '-')}" for name in ("seed", "precision", "chemistry", "tau_epsilon", "out")
+                 if getattr(args, name) is not None] + (["--force"] if args.force else [])
+        if fixed:
+            raise UsageError(f"{', '.join(fixed)} cannot change a run being resumed (it keeps its own settings); "
+                             "only --time and --device may be given")
         if not Path(args.resume).is_file():
             raise UsageError(f"cannot resume: '{args.resume}' does not exist")
-        sim, writer = Simulation.resume(args.resume, device=args.device)
+        try:
+            sim, writer = Simulation.resume(args.resume, device=args.device)
+        except (OSError, KeyError, ValueError) as err:
+            raise UsageError(f"cannot resume '{args.resume}': {err}") from None
         out = args.resume
     else:
         if not args.scene:
@@ -151,18 +162,25 @@ def _run(args) -> int:
                              "use 'warpmedyan minimize' for mechanics alone")
         if args.tau_epsilon is not None and not 0 < args.tau_epsilon <= 1:
             raise UsageError(f"--tau-epsilon must be in (0, 1] (got {args.tau_epsilon})")
-        if args.time is not None and not args.time > 0:
-            raise UsageError(f"--time must be a positive number of seconds (got {args.time})")
         out = args.out or str(Path(args.scene).with_suffix(".vtkhdf"))
+        if Path(out).resolve() == Path(args.scene).resolve():
+            raise UsageError(f"--out '{out}' is the scene file itself; choose another output")
         if Path(out).exists() and not args.force:
             raise UsageError(f"'{out}' exists; choose another --out or pass --force to overwrite it")
+        if not Path(out).resolve().parent.is_dir():
+            raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
         try:
-            sim = Simulation(scene, device=args.device or "auto", precision=args.precision, seed=args.seed,
-                             engine=args.chemistry, tau_epsilon=args.tau_epsilon)
+            sim = Simulation(scene, device=args.device or "auto", precision=args.precision or "float64",
+                             seed=args.seed, engine=args.chemistry, tau_epsilon=args.tau_epsilon)
         except ValueError as err:  # e.g. random filaments that do not fit
             raise UsageError(str(err)) from None
         writer = None
     until = args.time if args.time is not None else sim.scene.run.time
+    windows = int(round(until / sim.chemistry.window))
+    if windows < 1:
+        raise UsageError(f"--time {until:g} s is shorter than one chemistry window ({sim.chemistry.window:g} s)")
+    if windows < sim.windows_done:
+        raise UsageError(f"'{out}' is already at t = {sim.time:g} s, past --time {until:g} s")
     interactive = sys.stderr.isatty()
     print(f"warpmedyan run: {out} on {sim.device} ({sim.precision}, {sim.engine_name}), seed {sim.seed}, "
           f"from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
@@ -185,8 +203,6 @@ def _run(args) -> int:
 
 
 def _info(args) -> int:
-    import numpy as np
-
     from .trajectory import Trajectory
 
     if not Path(args.trajectory).is_file():
@@ -196,28 +212,38 @@ def _info(args) -> int:
     except (OSError, KeyError) as err:
         raise UsageError(f"'{args.trajectory}' is not a warpmedyan trajectory ({err})") from None
     with traj:
-        meta = traj.meta.attrs
-        species = json.loads(meta["species"])
-        summary = {"trajectory": args.trajectory, "warpmedyan_version": str(meta["version"]),
-                   "seed": int(meta["seed"]), "device": str(meta["device"]), "precision": str(meta["precision"]),
-                   "engine": str(meta["engine"]), "finished": bool(meta["finished"]), "snapshots": traj.steps,
-                   "checkpoint": "checkpoint" in traj.meta}
-        if traj.steps:
-            times = traj.times
-            lengths = traj.frame("filament_plus", -1) - traj.frame("filament_minus", -1)
-            summary.update(time_first_s=float(times[0]), time_last_s=float(times[-1]),
-                           filaments=int(len(lengths)),
-                           mean_filament_length_nm=float(2.7 * lengths.mean()) if len(lengths) else None,
-                           linkers=int(len(traj.frame("linker_ends", -1))), motors=int(len(traj.frame("motor_ends", -1))))
-            if species:
-                counts = traj.frame("copy_numbers", -1)
-                summary["free_copies"] = {name: int(np.sum(counts[i])) for i, name in enumerate(species)}
+        try:
+            summary = _summary(traj, args.trajectory)
+        except (KeyError, IndexError) as err:
+            raise UsageError(f"'{args.trajectory}' is incomplete or not a warpmedyan trajectory ({err})") from None
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         for key, value in summary.items():
             print(f"  {key:26s} {value}")
     return 0
+
+
+def _summary(traj, path: str) -> dict:
+    """What ``info`` reports about a trajectory."""
+    import numpy as np
+
+    meta = traj.meta.attrs
+    species = json.loads(meta["species"])
+    summary = {"trajectory": path, "warpmedyan_version": str(meta["version"]),
+               "seed": int(meta["seed"]), "device": str(meta["device"]), "precision": str(meta["precision"]),
+               "engine": str(meta["engine"]), "finished": bool(meta["finished"]), "snapshots": traj.steps,
+               "checkpoint": "checkpoint" in traj.meta}
+    if traj.steps:
+        times = traj.times
+        lengths = traj.frame("filament_plus", -1) - traj.frame("filament_minus", -1)
+        summary.update(time_first_s=float(times[0]), time_last_s=float(times[-1]), filaments=int(len(lengths)),
+                       mean_filament_length_nm=float(2.7 * lengths.mean()) if len(lengths) else None,
+                       linkers=int(len(traj.frame("linker_ends", -1))), motors=int(len(traj.frame("motor_ends", -1))))
+        if species:
+            counts = traj.frame("copy_numbers", -1)
+            summary["free_copies"] = {name: int(np.sum(counts[i])) for i, name in enumerate(species)}
+    return summary
 
 
 def main(argv: list[str] | None = None) -> int:

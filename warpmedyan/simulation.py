@@ -200,7 +200,7 @@ class Simulation:
                     snapshot(result)
                 if progress is not None:
                     progress(self)
-                if stop["signum"] is not None:
+                if stop["signum"] is not None and self.windows_done < total:
                     raise Interrupted(stop["signum"])
             if writer is not None:
                 writer.finish(True)
@@ -219,22 +219,19 @@ class Simulation:
         from .trajectory import TrajectoryWriter
 
         writer = TrajectoryWriter.open(path)
-        meta = writer.data
-        if "checkpoint" not in meta:
+        try:
+            meta = writer.data
+            scene = Scene.from_text(str(meta.attrs["scene"]))
+            engine = str(meta.attrs["engine"])
+            epsilon = float(meta.attrs.get("tau_epsilon", math.nan))
+            sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
+                      seed=int(meta.attrs["seed"]), engine=engine if engine in ("nrm", "tau") else None,
+                      tau_epsilon=epsilon if math.isfinite(epsilon) else None)
+            restore(sim, writer.checkpoint_group)
+            writer.finish(False)  # until this continuation reaches its own end
+        except Exception:
             writer.close()
-            raise ValueError(f"'{path}' has no checkpoint to resume from")
-        scene = Scene.from_text(str(meta.attrs["scene"]))
-        engine = str(meta.attrs["engine"])
-        sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
-                  seed=int(meta.attrs["seed"]), engine=engine if engine in ("nrm", "tau") else None)
-        restore(sim, meta["checkpoint"])
-        writer.finish(False)  # until this continuation reaches its own end
-        snapshots = writer.steps
-        windows = int(meta["checkpoint"].attrs["windows"])
-        per_snapshot = max(1, int(round(scene.run.snapshot_interval / scene.chemistry.window)))
-        expected = 1 + math.ceil(windows / per_snapshot)
-        if snapshots > expected:  # snapshots written after the checkpoint cannot exist; be safe
-            writer.truncate(expected)
+            raise
         return sim, writer
 
     def copy_numbers(self, species: str) -> np.ndarray:

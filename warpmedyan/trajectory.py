@@ -86,6 +86,7 @@ class TrajectoryWriter:
         meta.attrs.update({
             "version": __version__, "scene": sim.scene.source, "seed": str(sim.seed), "device": sim.device,
             "precision": sim.precision, "engine": getattr(sim, "engine_name", "none"), "finished": False,
+            "tau_epsilon": float(getattr(sim.engine, "epsilon", np.nan)) if sim.chemistry else np.nan,
             "species": json.dumps(list(sim.network.species) if sim.chemistry else []),
             "channel_kinds": json.dumps(sorted(set(sim.network.kind)) if sim.chemistry else []),
             "terms": json.dumps(list(TERMS)),
@@ -97,10 +98,25 @@ class TrajectoryWriter:
 
     @classmethod
     def open(cls, path: str | Path) -> TrajectoryWriter:
+        """Re-open a trajectory to continue it from its checkpoint: rows past the snapshot the
+        checkpoint was taken at are dropped (a kill between a snapshot and its checkpoint)."""
         f = h5py.File(path, "r+")
-        writer = cls(f)
-        writer.truncate(int(f["VTKHDF/Steps"].attrs["NSteps"]))
+        try:
+            writer = cls(f)
+            meta = writer.data
+            if "checkpoint" not in meta and "checkpoint_new" in meta:  # killed between swap steps
+                meta.move("checkpoint_new", "checkpoint")
+            if "checkpoint" not in meta:
+                raise ValueError(f"'{path}' has no checkpoint to resume from")
+            writer.truncate(int(meta["checkpoint"].attrs["snapshots"]))
+        except Exception:
+            f.close()
+            raise
         return writer
+
+    @property
+    def checkpoint_group(self) -> h5py.Group:
+        return self.data["checkpoint"]
 
     @property
     def steps(self) -> int:
@@ -140,6 +156,7 @@ class TrajectoryWriter:
                 _resize(ds, int(offsets[steps]))
             else:
                 _resize(ds, steps)
+        st.attrs["NSteps"] = np.int64(steps)
         self.file.flush()
 
     # ----------------------------------------------------------------------------------------------
@@ -231,7 +248,8 @@ class TrajectoryWriter:
             _append(snap, "events", np.array([[fired[channel_kind == k].sum() for k in kinds]]), np.int64)
 
     def checkpoint(self, payload: dict[str, np.ndarray], attrs: dict) -> None:
-        """Replace the checkpoint with ``payload`` (name → array) and ``attrs``."""
+        """Replace the checkpoint with ``payload`` (name → array) and ``attrs``; it records how many
+        snapshots the file held when it was taken, which is where a resume continues."""
         meta = self.data
         if "checkpoint_new" in meta:
             del meta["checkpoint_new"]
@@ -239,6 +257,7 @@ class TrajectoryWriter:
         for name, value in payload.items():
             g.create_dataset(name, data=np.asarray(value))
         g.attrs.update(attrs)
+        g.attrs["snapshots"] = self.steps
         self.file.flush()
         if "checkpoint" in meta:
             del meta["checkpoint"]
@@ -281,7 +300,10 @@ class Trajectory:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.file = h5py.File(path, "r", locking=False)  # readable while a run is still writing it
+        try:
+            self.file = h5py.File(path, "r")
+        except OSError:  # a run still writing it holds the lock: read without one
+            self.file = h5py.File(path, "r", locking=False)
         self.meta = self.file["warpmedyan"]
         self.snap = self.meta["snapshots"]
         self.steps = int(self.file["VTKHDF/Steps"].attrs["NSteps"])
