@@ -344,3 +344,12 @@ def test_a_window_split_by_lack_of_rows_is_bit_identical(monkeypatch):
     assert np.array_equal(loose.state.bead_positions(), tight.state.bead_positions())
     assert np.array_equal(loose.state.filaments.host("plus"), tight.state.filaments.host("plus"))
     assert np.array_equal(loose.engine.events(), tight.engine.events())
+
+
+def test_step_after_advance_chemistry_goes_to_the_next_window():
+    sim = chemistry_sim(2, 40, dict(PAPER, concentration=1.0))
+    sim.advance_chemistry(0.015)
+    sim.step()
+    assert sim.time == pytest.approx(0.02) and sim.windows_done == 2
+    with pytest.raises(ValueError, match="backwards"):
+        sim.advance_chemistry(-0.01)

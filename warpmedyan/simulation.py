@@ -98,6 +98,8 @@ class Simulation:
         self._advance_chemistry_to(self.time + dt)
 
     def _advance_chemistry_to(self, t_end: float) -> None:
+        if t_end < self.time:
+            raise ValueError(f"cannot advance the chemistry backwards, from t = {self.time} s to {t_end} s")
         self._prepare_chemistry()
         self.engine.refresh()
         while self._pending_events and self._pending_events[0].time <= t_end:
@@ -142,7 +144,8 @@ class Simulation:
         with a host read, so the times include the device work)."""
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table; use minimize() for mechanics alone")
-        self.windows_done += 1
+        # the next point of the window grid (after advance_chemistry() moved the clock off it, a shorter window)
+        self.windows_done = max(self.windows_done, int(math.floor(self.time / self.chemistry.window + 1e-9))) + 1
         start = time.perf_counter()
         self._advance_chemistry_to(self.windows_done * self.chemistry.window)
         middle = time.perf_counter()
