@@ -162,7 +162,7 @@ def _wait_for_snapshots(path, n, proc, timeout=120.0):
                 if int(f["VTKHDF/Steps"].attrs["NSteps"]) >= n:
                     return
         except (OSError, KeyError):
-            pass
+            pass  # not created, or its first snapshot not written yet: poll again
         time.sleep(0.2)
     raise AssertionError("no snapshots appeared")
 

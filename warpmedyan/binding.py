@@ -9,13 +9,17 @@ unbound rows. After each minimization :meth:`update_rates` sets the rates from t
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import warp as wp
 
-from .chemistry import CompartmentGrid
 from .kernels import binding as kb
 from .scene import MAX_MONOMERS_PER_CYLINDER, Scene
 from .state import State
+
+if TYPE_CHECKING:  # the grid's module builds engines that use this one
+    from .chemistry import CompartmentGrid
 
 __all__ = ["BindingChemistry", "empty_binding_pool"]
 
@@ -52,6 +56,8 @@ class BindingChemistry:
         starts = lambda: wp.zeros(grid.count + 1, dtype=wp.int32, device=dev)  # noqa: E731
         self.pairs = {"lpair": empty(), "lpair_start": starts(), "mpair": empty(), "mpair_start": starts()}
         self.n_cyl = 0
+        self._buffers: dict[str, wp.array] = {}
+        self._unbound = (0, 0)
         self.pool = self._struct()
 
     # ----------------------------------------------------------------------------------------------
@@ -99,26 +105,39 @@ class BindingChemistry:
             bp.heads_min, bp.heads_max = 1, 1
         return bp
 
+    def _scratch(self, name: str, n: int, dtype) -> wp.array:
+        """A device buffer of ``n`` elements (at least one) kept between windows, grown by doubling: the
+        per-window site and pair lists reuse their memory instead of allocating it afresh."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape[0] < max(n, 1):
+            buf = wp.zeros(max(2 * n, 16), dtype=dtype, device=self.state.device)
+            self._buffers[name] = buf
+        return buf[: max(n, 1)]
+
+    def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
+        """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total)."""
+        start = self._scratch(name, n + 1, wp.int32)
+        start[:1].zero_()
+        if n:
+            wp.utils.array_scan(counts[:n], start[1:], inclusive=True)
+        return start, int(start[n:].numpy()[0])
+
     def prepare(self, filament_pool) -> None:
         """List the sites and the pairs in range at the current positions, mark the occupied sites,
         and rebuild the compartment lists and weights of the bound molecules."""
         st, dev = self.state, self.state.device
         n_cyl = st.cylinders.count
-        counts = wp.zeros(max(n_cyl, 1), dtype=wp.int32, device=dev)
-        self.sites["site_first"] = wp.zeros(max(n_cyl, 1), dtype=wp.int32, device=dev)
+        counts = self._scratch("site_counts", n_cyl, wp.int32)
+        self.sites["site_first"] = self._scratch("site_first", n_cyl, wp.int32)
         self.n_cyl = n_cyl
         self.pool = self._struct()
         if n_cyl:
             wp.launch(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts], device=dev)
-        start = wp.zeros(n_cyl + 1, dtype=wp.int32, device=dev)
-        if n_cyl:
-            wp.utils.array_scan(counts[:n_cyl], start[1:], inclusive=True)
-        n_sites = int(start.numpy()[-1])
-        self.sites["site_start"] = start
+        self.sites["site_start"], n_sites = self._prefix_sum("site_start", counts, n_cyl)
         for name in ("site_cyl", "site_m", "occupant"):
-            self.sites[name] = wp.zeros(max(n_sites, 1), dtype=wp.int32, device=dev)
-        points = wp.zeros(max(n_sites, 1), dtype=wp.vec3f, device=dev)
-        site_fil = wp.zeros(max(n_sites, 1), dtype=wp.int32, device=dev)
+            self.sites[name] = self._scratch(name, n_sites, wp.int32)
+        points = self._scratch("points", n_sites, wp.vec3f)
+        site_fil = self._scratch("site_fil", n_sites, wp.int32)
         self.pool = self._struct()
         if n_cyl:
             wp.launch(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x], [points, site_fil], device=dev)
@@ -137,29 +156,29 @@ class BindingChemistry:
                filament_pool) -> None:
         """Pairs of sites in ``distance`` sorted by compartment, with their CSR starts."""
         dev = self.state.device
-        start = wp.zeros(self.grid.count + 1, dtype=wp.int32, device=dev)
+        start = self._scratch(prefix + "pair_start", self.grid.count + 1, wp.int32)
+        key = prefix + "pair"
         if distance is None or n_sites < 2:
-            self.pairs[prefix + "pair"], self.pairs[prefix + "pair_start"] = wp.zeros(2, dtype=wp.int32, device=dev), start
+            start.zero_()
+            self.pairs[key], self.pairs[key + "_start"] = self._scratch(key, 2, wp.int32), start
             return
         r_min, r_max = (wp.float32(r) for r in distance)
         grid = self.hash[prefix]
         grid.build(points[:n_sites], float(distance[1]))
-        counts = wp.zeros(n_sites, dtype=wp.int32, device=dev)
+        counts = self._scratch(key + "_counts", n_sites, wp.int32)
         wp.launch(kb.count_pairs, n_sites, [grid.id, points, site_fil, r_min, r_max], [counts], device=dev)
-        offsets = wp.zeros(n_sites, dtype=wp.int32, device=dev)
-        wp.utils.array_scan(counts, offsets, inclusive=False)
-        n = int(offsets.numpy()[-1] + counts.numpy()[-1])
-        pairs = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
-        keys = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
-        order = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
+        offsets, n = self._prefix_sum(key + "_offsets", counts, n_sites)
+        pairs = self._scratch(key + "_unsorted", 2 * n, wp.int32)
+        keys = self._scratch(key + "_keys", 2 * n, wp.int32)  # radix sort needs twice the length
+        order = self._scratch(key + "_order", 2 * n, wp.int32)
         wp.launch(kb.fill_pairs, n_sites, [grid.id, points, site_fil, r_min, r_max, offsets, filament_pool],
                   [pairs, keys, order], device=dev)
-        sorted_pairs = wp.zeros(max(2 * n, 2), dtype=wp.int32, device=dev)
+        sorted_pairs = self._scratch(key, 2 * n, wp.int32)
         if n:
             wp.utils.radix_sort_pairs(keys, order, n)
             wp.launch(kb.gather_pairs, n, [order, pairs], [sorted_pairs], device=dev)
         wp.launch(kb.pair_starts, self.grid.count + 1, [keys, n], [start], device=dev)
-        self.pairs[prefix + "pair"], self.pairs[prefix + "pair_start"] = sorted_pairs, start
+        self.pairs[key], self.pairs[key + "_start"] = sorted_pairs, start
 
     # ----------------------------------------------------------------------------------------------
     def before_launch(self) -> None:
@@ -169,25 +188,32 @@ class BindingChemistry:
         self.pool = self._struct()
 
     def after_launch(self) -> None:
-        """Read the live row counts back into the state."""
+        """Read the live row counts (and the unbindings so far) back into the state."""
         counters = self.counters.numpy()
         self.state.linkers.count, self.state.motors.count = int(counters[0]), int(counters[1])
+        self._unbound = (int(counters[kb.REMOVED_LINKERS]), int(counters[kb.REMOVED_MOTORS]))
 
     def finish_window(self, filament_pool) -> None:
-        """Attachment fractions on the (grown or shrunk) cylinders, then drop unbound rows."""
+        """Attachment fractions on the (grown or shrunk) cylinders, then drop unbound rows (only where
+        the window unbound something or a permanent spring lost its monomer)."""
         st, dev = self.state, self.state.device
-        removed = wp.zeros(2, dtype=wp.int32, device=dev)
+        removed = self._scratch("detached", 2, wp.int32)
+        removed.zero_()
         for slot, group in ((0, st.linkers), (1, st.motors)):
             if group.count:
                 wp.launch(kb.refresh_attachments, group.count,
                           [filament_pool, group.end_cyl.flatten(), group.end_monomer.flatten(),
                            group.end_frac.flatten(), group.alive, removed, slot], device=dev)
-        for group in (st.linkers, st.motors):
-            if group.count:
+        detached = removed.numpy()
+        changed = False
+        for group, unbound, lost in zip((st.linkers, st.motors), self._unbound, detached):
+            if unbound or lost:
                 alive = group.host("alive") != 0
-                if not alive.all():
-                    group.replace(**{k: group.host(k)[alive] for k in group.specs})
-        self.counters.assign(np.array([st.linkers.count, st.motors.count, 0, 0], dtype=np.int32))
+                group.replace(**{k: group.host(k)[alive] for k in group.specs})
+                changed = True
+        if changed:
+            self.counters.assign(np.array([st.linkers.count, st.motors.count, 0, 0], dtype=np.int32))
+            self._unbound = (0, 0)
         self.pool = self._struct()
 
     def update_rates(self, filament_pool) -> None:

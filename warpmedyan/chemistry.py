@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from .binding import empty_binding_pool
+from .filament_chemistry import empty_pool
 from .kernels import reactions as kr
 from .scene import Boundary
 
@@ -257,22 +259,15 @@ class NRMEngine:
         self.schedule = sc
         self.window = 0
         self.clock = 0.0
-        self._empty = None
-        self._empty_binding = None
-        self._no_weights = wp.zeros(1, dtype=wp.float64, device=device)
+        # what a launch gets where the network has no filaments, or no linkers and motors
+        self._no_filaments = (empty_pool(device), wp.zeros(1, dtype=wp.vec3d, device=device),
+                              wp.zeros(1, dtype=wp.float64, device=device)) if filaments is None else None
+        self._no_binding = empty_binding_pool(device) if binding is None else None
         self._reseed()
         self._start(fresh=True)
 
-    @property
-    def counts(self) -> wp.array:
-        return self.schedule.counts
-
-    @property
-    def time(self) -> wp.array:
-        return self.schedule.time
-
     def _weights(self) -> wp.array:
-        return self.filaments.pool.weights if self.filaments is not None else self._no_weights
+        return (self.filaments.pool if self.filaments is not None else self._no_filaments[0]).weights
 
     def _reseed(self) -> None:
         wp.launch(kr.reseed, self.replicas, [self.seed, self.window, self.replicas], [self.schedule.rng],
@@ -309,24 +304,14 @@ class NRMEngine:
 
     def _pools(self) -> tuple:
         """(filament pool, binding pool, positions, free flags) for a launch, after making room."""
-        if self.filaments is None:
-            if self._empty is None:
-                from .binding import empty_binding_pool
-                from .filament_chemistry import empty_pool
-                self._empty = (empty_pool(self.device), empty_binding_pool(self.device),
-                               wp.zeros(1, dtype=wp.vec3d, device=self.device),
-                               wp.zeros(1, dtype=wp.float64, device=self.device))
-            return self._empty
-        fil = self.filaments
-        fil.before_launch()
         if self.binding is not None:
             self.binding.before_launch()
-            bp = self.binding.pool
-        else:
-            if self._empty_binding is None:
-                from .binding import empty_binding_pool
-                self._empty_binding = empty_binding_pool(self.device)
-            bp = self._empty_binding
+        bp = self.binding.pool if self.binding is not None else self._no_binding
+        if self.filaments is None:
+            pool, x, free = self._no_filaments
+            return pool, bp, x, free
+        fil = self.filaments
+        fil.before_launch()
         return fil.pool, bp, fil.state.beads.x, fil.state.beads.free
 
     def _after_launch(self) -> bool:

@@ -9,13 +9,17 @@ The kernels and the weight formulas are in kernels/filament_chemistry.py.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import warp as wp
 
-from .chemistry import CompartmentGrid
 from .kernels import filament_chemistry as kfc
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, Boundary
 from .state import State
+
+if TYPE_CHECKING:  # the grid's module builds engines that use this one
+    from .chemistry import CompartmentGrid
 
 __all__ = ["FilamentChemistry", "empty_pool"]
 
@@ -34,6 +38,7 @@ class FilamentChemistry:
         next_ident = int(fil.host("ident").max()) + 1 if fil.count else 0
         self.counters = wp.array([state.beads.count, state.cylinders.count, fil.count, 0, 0, next_ident],
                                  dtype=wp.int32, device=dev)
+        self._removed = 0
         self.end_head = wp.full(2 * grid.count, -1, dtype=wp.int32, device=dev)
         self.weights = wp.zeros(kfc.KINDS * grid.count, dtype=wp.float64, device=dev)
         self.home = wp.array(grid.home(), dtype=wp.int32, device=dev)
@@ -86,6 +91,7 @@ class FilamentChemistry:
     def after_launch(self) -> bool:
         """Read the live counts back into the state; returns whether the launch stopped for lack of rows."""
         counters = self.counters.numpy()
+        self._removed = int(counters[kfc.REMOVED])  # read here once; compact() needs it after the window
         st = self.state
         st.beads.count, st.cylinders.count, st.filaments.count = (int(v) for v in counters[:3])
         if counters[kfc.STALLED]:
@@ -97,9 +103,9 @@ class FilamentChemistry:
     def compact(self) -> bool:
         """Drop destroyed filaments, removed cylinders and their orphaned beads, renumbering every
         reference (cylinders, filament ends, loads, linkers, motors); returns whether anything changed."""
-        counters = self.counters.numpy()
-        if counters[kfc.REMOVED] == 0:
+        if self._removed == 0:
             return False
+        counters = self.counters.numpy()
         st = self.state
         cyl = {k: st.cylinders.host(k) for k in st.cylinders.specs}
         fil = {k: st.filaments.host(k) for k in st.filaments.specs}
@@ -135,6 +141,7 @@ class FilamentChemistry:
         counters[:3] = st.beads.count, st.cylinders.count, st.filaments.count
         counters[kfc.REMOVED] = 0
         self.counters.assign(counters)
+        self._removed = 0
         self.pool = self._struct()
         return True
 
@@ -145,12 +152,6 @@ class FilamentChemistry:
         if st.filaments.count:
             wp.launch(kfc.ratchet_factors, st.filaments.count, [self.pool, st.beads.x, load, wp.float64(ratchet_force)],
                       device=st.device)
-
-    def actin_in_filaments(self) -> int:
-        """Monomers in live filaments."""
-        fil = self.state.filaments
-        alive = fil.host("alive") != 0
-        return int((fil.host("plus") - fil.host("minus"))[alive].sum())
 
 
 def empty_pool(device: str) -> kfc.FilamentPool:

@@ -79,6 +79,7 @@ class ForceField:
         self.state = state
         mech = scene.mechanics
         self.pairs = None
+        self._load = None
         self.refresh_terms()
         first_energy = 2 + BINS
         self.slot = {t: first_energy + i * BINS for i, t in enumerate(TERMS)}
@@ -113,6 +114,8 @@ class ForceField:
         self.terms = tuple(t for t in TERMS if present[t])
         if "volume_exclusion" in self.terms and self.pairs is None:
             self.pairs = CandidatePairs(st.device, mech.volume_cutoff)
+        if self.pairs is not None:  # cylinders may have been added, removed or renumbered
+            self.pairs.moved_since_build = math.inf
 
     # ----------------------------------------------------------------------------------------------
     def refresh_neighbors(self, x: wp.array) -> None:
@@ -170,13 +173,18 @@ class ForceField:
 
     def load_forces(self) -> wp.array:
         """Per-bead force (device array, pN) of every present term but the filament backbone (stretching,
-        bending): the load that boundaries, neighbours, springs and external forces put on each bead."""
+        bending): the load that boundaries, neighbours, springs and external forces put on each bead. The
+        array is reused by the next call."""
         st = self.state
-        self.refresh_neighbors(st.beads.x)
-        forces = wp.zeros(st.beads.capacity, dtype=st.vec3, device=st.device)
+        if self.pairs is not None and self.pairs.stale_after(0.0):  # the minimizer's list is usually still good
+            self.refresh_neighbors(st.beads.x)
+        if self._load is None or self._load.shape[0] != st.beads.capacity:  # kept between windows
+            self._load = wp.zeros(st.beads.capacity, dtype=st.vec3, device=st.device)
+        else:
+            self._load.zero_()
         self.stats.zero_()
-        self.launch(st.beads.x, forces, True, tuple(t for t in TERMS if t not in ("stretching", "bending")))
-        return forces
+        self.launch(st.beads.x, self._load, True, tuple(t for t in TERMS if t not in ("stretching", "bending")))
+        return self._load
 
     # ----------------------------------------------------------------------------------------------
     def minimize(self, settings: MinimizerSettings, trace: bool = False) -> MinimizeResult:

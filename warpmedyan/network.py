@@ -27,7 +27,7 @@ from .kernels import filament_chemistry as kfc
 from .scene import Scene
 from .scene_chemistry import REFERENCE_COMPARTMENT_NM3
 
-__all__ = ["build_network", "initial_counts", "copies"]
+__all__ = ["build_network", "initial_counts", "copies", "total_copies"]
 
 UM2_PER_S_TO_NM2 = 1.0e6
 """1 µm²/s in nm²/s."""
@@ -40,13 +40,9 @@ def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray 
     net = ReactionNetwork(list(chem.species), grid.count)
     n = grid.count
     live = [c for c in range(n) if grid.fraction[c] > 0]
-    species_d = {"actin": chem.actin.diffusion}
-    for name, part in (("formin", chem.formin), ("alpha_actinin", chem.linkers), ("myosin", chem.motors)):
-        if part:
-            species_d[name] = part.diffusion
-    for name, d in species_d.items():
-        if d > 0 and n > 1:
-            net.add_diffusion(name, d * UM2_PER_S_TO_NM2, grid)
+    for name, part in chem.diffusing().items():
+        if part.diffusion > 0 and n > 1:
+            net.add_diffusion(name, part.diffusion * UM2_PER_S_TO_NM2, grid)
     a = chem.actin
     for c in live:
         g = net.slot("actin", c)
@@ -85,26 +81,26 @@ def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray 
     return net
 
 
+def total_copies(concentration: float, grid: CompartmentGrid) -> int:
+    """round(c N V): the molecules ``concentration`` µM makes in the whole inside volume."""
+    return int(round(concentration * COPIES_PER_UM_NM3 * grid.volume.sum()))
+
+
 def copies(concentration: float, grid: CompartmentGrid, rng: np.random.Generator) -> np.ndarray:
     """(compartments,) copy numbers for ``concentration`` µM spread over the inside volume: the total
     round(c N V) placed multinomially with probabilities V_c / V (a well-mixed start)."""
-    total = int(round(concentration * COPIES_PER_UM_NM3 * grid.volume.sum()))
-    return rng.multinomial(total, grid.volume / grid.volume.sum())
+    return rng.multinomial(total_copies(concentration, grid), grid.volume / grid.volume.sum())
 
 
 def initial_counts(scene: Scene, grid: CompartmentGrid, net: ReactionNetwork, rng: np.random.Generator) -> np.ndarray:
     """(slots,) copy numbers at t = 0. A clamped species holds round(c N V_c) in every compartment."""
     chem = scene.chemistry
     counts = np.zeros(net.slots, dtype=np.int64)
-    conc = {"actin": chem.actin.concentration}
-    for name, part in (("formin", chem.formin), ("alpha_actinin", chem.linkers), ("myosin", chem.motors)):
-        if part:
-            conc[name] = part.concentration
-    for name, c in conc.items():
+    for name, part in chem.diffusing().items():
         i = net.species.index(name)
         if name == "actin" and chem.actin.clamped:
-            values = np.rint(c * COPIES_PER_UM_NM3 * grid.volume)
+            values = np.rint(part.concentration * COPIES_PER_UM_NM3 * grid.volume)
         else:
-            values = copies(c, grid, rng)
+            values = copies(part.concentration, grid, rng)
         counts[i * grid.count: (i + 1) * grid.count] = values
     return counts

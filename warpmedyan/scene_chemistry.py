@@ -9,7 +9,7 @@ D ∝ M^(−1/3) (docs/chemistry.md). Every key is documented in docs/scene.md.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 __all__ = ["Actin", "Chemistry", "Formin", "Linkers", "Motors", "TimedEvent", "read_chemistry",
            "SPECIES_DEFAULT_DIFFUSION"]
@@ -102,11 +102,22 @@ class Chemistry:
     binding_sites: int  # per full 40-monomer cylinder
     events: tuple[TimedEvent, ...]
 
+    def diffusing(self) -> dict:
+        """Each diffusing species of the scene, in slot order, with its table (every one has
+        ``concentration`` and ``diffusion``)."""
+        parts = (("actin", self.actin), ("formin", self.formin), ("alpha_actinin", self.linkers),
+                 ("myosin", self.motors))
+        return {name: part for name, part in parts if part is not None}
+
     @property
     def species(self) -> tuple[str, ...]:
         """Diffusing species in slot order."""
-        return tuple(name for name, part in (("actin", True), ("formin", self.formin),
-                                             ("alpha_actinin", self.linkers), ("myosin", self.motors)) if part)
+        return tuple(self.diffusing())
+
+
+def _rate(t, name: str, default: float) -> float:
+    """A rate, concentration or diffusion constant: a number >= 0."""
+    return t.number(name, default, positive=False, minimum=0.0)
 
 
 def read_chemistry(t, error) -> Chemistry:
@@ -117,14 +128,14 @@ def read_chemistry(t, error) -> Chemistry:
     a = t.table("actin")
     factor = a.number("treadmilling_factor", 1.0)
     actin = Actin(
-        concentration=a.number("concentration", 40.0, positive=False, minimum=0.0),
-        diffusion=a.number("diffusion", SPECIES_DEFAULT_DIFFUSION["actin"], positive=False, minimum=0.0),
+        concentration=_rate(a, "concentration", 40.0),
+        diffusion=_rate(a, "diffusion", SPECIES_DEFAULT_DIFFUSION["actin"]),
         clamped=bool(a._get("clamped", False)),
-        barbed_on=factor * a.number("barbed_on", 11.6, positive=False, minimum=0.0),
-        barbed_off=a.number("barbed_off", 1.4, positive=False, minimum=0.0),
-        pointed_on=a.number("pointed_on", 1.3, positive=False, minimum=0.0),
-        pointed_off=factor * a.number("pointed_off", 0.8, positive=False, minimum=0.0),
-        destruction=a.number("destruction", 1.0, positive=False, minimum=0.0),
+        barbed_on=factor * _rate(a, "barbed_on", 11.6),
+        barbed_off=_rate(a, "barbed_off", 1.4),
+        pointed_on=_rate(a, "pointed_on", 1.3),
+        pointed_off=factor * _rate(a, "pointed_off", 0.8),
+        destruction=_rate(a, "destruction", 1.0),
         ratchet_force=a.number("ratchet_force", 1.5),
     )
     if not isinstance(a.data.get("clamped", False), bool):
@@ -134,20 +145,20 @@ def read_chemistry(t, error) -> Chemistry:
     if t.has("formin"):
         f = t.table("formin")
         formin = Formin(
-            concentration=f.number("concentration", 0.1, positive=False, minimum=0.0),
-            diffusion=f.number("diffusion", SPECIES_DEFAULT_DIFFUSION["formin"], positive=False, minimum=0.0),
-            nucleation=f.number("nucleation", 0.005, positive=False, minimum=0.0),
-            dissociation=f.number("dissociation", 0.01, positive=False, minimum=0.0),
+            concentration=_rate(f, "concentration", 0.1),
+            diffusion=_rate(f, "diffusion", SPECIES_DEFAULT_DIFFUSION["formin"]),
+            nucleation=_rate(f, "nucleation", 0.005),
+            dissociation=_rate(f, "dissociation", 0.01),
         )
         f.finish()
     linkers = None
     if t.has("alpha_actinin"):
         a = t.table("alpha_actinin")
         linkers = Linkers(
-            concentration=a.number("concentration", 0.0, positive=False, minimum=0.0),
-            diffusion=a.number("diffusion", SPECIES_DEFAULT_DIFFUSION["alpha_actinin"], positive=False, minimum=0.0),
-            binding=a.number("binding", 0.7, positive=False, minimum=0.0),
-            unbinding=a.number("unbinding", 0.3, positive=False, minimum=0.0),
+            concentration=_rate(a, "concentration", 0.0),
+            diffusion=_rate(a, "diffusion", SPECIES_DEFAULT_DIFFUSION["alpha_actinin"]),
+            binding=_rate(a, "binding", 0.7),
+            unbinding=_rate(a, "unbinding", 0.3),
             unbinding_force=a.number("unbinding_force", 17.2),
             range=_range(a, (30.0, 40.0), error),
         )
@@ -160,14 +171,14 @@ def read_chemistry(t, error) -> Chemistry:
                 or not 1 <= heads[0] <= heads[1]):
             raise error(f"'{m.key('heads')}' must be [min, max] head counts with 1 <= min <= max (got {heads!r})")
         motors = Motors(
-            concentration=m.number("concentration", 0.0, positive=False, minimum=0.0),
-            diffusion=m.number("diffusion", SPECIES_DEFAULT_DIFFUSION["myosin"], positive=False, minimum=0.0),
-            binding=m.number("binding", 0.2, positive=False, minimum=0.0),
+            concentration=_rate(m, "concentration", 0.0),
+            diffusion=_rate(m, "diffusion", SPECIES_DEFAULT_DIFFUSION["myosin"]),
+            binding=_rate(m, "binding", 0.2),
             unbinding=m.number("unbinding", 1.7),
             range=_range(m, (175.0, 225.0), error),
             heads=(int(heads[0]), int(heads[1])),
             beta=m.number("beta", 0.2),
-            gamma=m.number("gamma", 0.05, positive=False, minimum=0.0),
+            gamma=_rate(m, "gamma", 0.05),
             xi=m.number("xi", 0.1),
             stall_force=m.number("stall_force", 12.62),
             unbinding_force=m.number("unbinding_force", 12.62),
@@ -179,8 +190,8 @@ def read_chemistry(t, error) -> Chemistry:
     if 40 % binding_sites:
         raise error(f"'{t.key('binding_sites')}' = {binding_sites} must divide the 40 monomers of a cylinder "
                     "(1, 2, 4, 5, 8, 10, 20 or 40)")
-    species = ("actin",) + (("formin",) if formin else ()) + (("alpha_actinin",) if linkers else ()) + (
-        ("myosin",) if motors else ())
+    chemistry = Chemistry(engine, window, tau_epsilon, actin, formin, linkers, motors, binding_sites, ())
+    species = chemistry.species
     events = []
     for e in t.tables("events"):
         name = e._get("species", None)
@@ -192,8 +203,7 @@ def read_chemistry(t, error) -> Chemistry:
                                  e.number("amount", positive=False)))
         e.finish()
     t.finish()
-    return Chemistry(engine, window, tau_epsilon, actin, formin, linkers, motors, binding_sites,
-                     tuple(sorted(events, key=lambda ev: ev.time)))
+    return replace(chemistry, events=tuple(sorted(events, key=lambda ev: ev.time)))
 
 
 def _range(t, default, error) -> tuple[float, float]:

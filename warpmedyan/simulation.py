@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from .binding import BindingChemistry
-from .chemistry import COPIES_PER_UM_NM3, CompartmentGrid, NRMEngine
+from .chemistry import CompartmentGrid, NRMEngine
 from .device import precision_types, resolve_device
 from .filament_chemistry import FilamentChemistry
 from .mechanics import ForceField, MinimizeResult
-from .network import build_network, initial_counts
+from .network import build_network, copies, initial_counts, total_copies
 from .scene import Scene
 from .state import build_state
 from .tau_leaping import TauLeapEngine
@@ -127,12 +127,11 @@ class Simulation:
         counts = self.engine.copy_numbers()[0].astype(np.int64)
         i = self.network.species.index(event.species)
         block = slice(i * self.grid.count, (i + 1) * self.grid.count)
-        n = int(round(abs(event.amount) * COPIES_PER_UM_NM3 * self.grid.volume.sum()))
         if event.amount >= 0:
-            counts[block] += self.rng.multinomial(n, self.grid.volume / self.grid.volume.sum())
-        else:  # remove n copies chosen uniformly among those present
+            counts[block] += copies(event.amount, self.grid, self.rng)
+        else:  # remove copies chosen uniformly among those present
             present = counts[block]
-            n = min(n, int(present.sum()))
+            n = min(total_copies(-event.amount, self.grid), int(present.sum()))
             counts[block] = present - self.rng.multivariate_hypergeometric(present, n)
         self.engine.set_copy_numbers(counts)
 

@@ -25,12 +25,13 @@ TOPOLOGIES = ("Vertices", "Lines", "Polygons", "Strips")
 CELL_KINDS = {"filament": 0, "linker": 1, "motor": 2}
 
 
-def polylines(state) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Bead indices of every live filament from pointed to barbed end: (filament rows, [indices])."""
+def polylines(state) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """Every live filament from pointed to barbed end: (filament rows, [bead indices], monomers per
+    cylinder in that chain order)."""
     cyl = state.cylinders
     n = cyl.count
     if n == 0:
-        return np.zeros(0, dtype=int), []
+        return np.zeros(0, dtype=int), [], np.zeros(0, dtype=np.int32)
     fil, pos = cyl.host("filament"), cyl.host("position")
     order = np.lexsort((pos, fil))
     fil_sorted = fil[order]
@@ -38,7 +39,7 @@ def polylines(state) -> tuple[np.ndarray, list[np.ndarray]]:
     ends = np.r_[starts[1:], n]
     b0, b1 = cyl.host("bead0")[order], cyl.host("bead1")[order]
     lines = [np.r_[b0[s:e], b1[e - 1]] for s, e in zip(starts, ends)]
-    return fil_sorted[starts], lines
+    return fil_sorted[starts], lines, cyl.host("monomers")[order]
 
 
 def _append(group: h5py.Group, name: str, rows: np.ndarray, dtype=None) -> None:
@@ -166,7 +167,8 @@ class TrajectoryWriter:
         vtk, snap = self.vtk, self.data["snapshots"]
         step = self.steps
         x = st.bead_positions()
-        rows, lines = polylines(st)
+        rows, lines, chain_monomers = polylines(st)
+        ends = {name: _attachments(st, x, group) for name, group in (("linker", st.linkers), ("motor", st.motors))}
         points = [x[np.concatenate(lines)]] if lines else []
         sizes = [len(line) for line in lines]
         kinds = [CELL_KINDS["filament"]] * len(lines)
@@ -175,8 +177,7 @@ class TrajectoryWriter:
         ids = list(ident[rows]) if len(rows) else []
         for name, group in (("linker", st.linkers), ("motor", st.motors)):
             if group.count:
-                ends = _attachments(st, x, group)
-                points.append(ends.reshape(-1, 3))
+                points.append(ends[name].reshape(-1, 3))
                 sizes += [2] * group.count
                 kinds += [CELL_KINDS[name]] * group.count
                 ids += [-1] * group.count
@@ -209,11 +210,12 @@ class TrajectoryWriter:
         _append(steps, "PointOffsets", [point_offset], np.int64)
         _append(steps, "CellOffsets", np.array([cell_offsets]), np.int64)
         _append(steps, "ConnectivityIdOffsets", np.array([id_offsets]), np.int64)
-        self._write_simulator_data(sim, snap, step, rows, minimization)
+        self._write_simulator_data(sim, snap, rows, chain_monomers, ends, minimization)
         steps.attrs["NSteps"] = np.int64(step + 1)
         self.file.flush()
 
-    def _write_simulator_data(self, sim, snap: h5py.Group, step: int, rows: np.ndarray, minimization) -> None:
+    def _write_simulator_data(self, sim, snap: h5py.Group, rows: np.ndarray, chain_monomers: np.ndarray,
+                              ends: dict[str, np.ndarray], minimization) -> None:
         st = sim.state
         fil = st.filaments
         _append(snap, "time", [sim.time], np.float64)
@@ -221,9 +223,8 @@ class TrajectoryWriter:
             "filament_id": fil.host("ident")[rows], "filament_birth": fil.host("birth")[rows],
             "filament_minus": fil.host("minus")[rows], "filament_plus": fil.host("plus")[rows],
             "filament_formin": fil.host("formin")[rows],
-            "cylinder_monomers": _chain_monomers(st),
-            "linker_ends": _attachments(st, st.bead_positions(), st.linkers).reshape(-1, 6),
-            "motor_ends": _attachments(st, st.bead_positions(), st.motors).reshape(-1, 6),
+            "cylinder_monomers": chain_monomers,
+            "linker_ends": ends["linker"].reshape(-1, 6), "motor_ends": ends["motor"].reshape(-1, 6),
             "motor_heads": st.motors.host("heads"), "motor_bound_heads": st.motors.host("bound_heads"),
         }
         for name, values in ragged.items():
@@ -232,7 +233,10 @@ class TrajectoryWriter:
                 _append(snap, name + "_offsets", [0], np.int64)
             _append(snap, name + "_offsets", [int(snap[name + "_offsets"][-1]) + len(values)], np.int64)
             _append(snap, name, values if len(values) else np.zeros((0, *values.shape[1:]), values.dtype))
-        energy = sim.energy() if st.beads.count else {}
+        if minimization is not None:  # the energy at the relaxed positions, already evaluated
+            energy = minimization.energy
+        else:
+            energy = sim.energy() if st.beads.count else {}
         _append(snap, "energy", np.array([[energy.get(t, np.nan) for t in TERMS]]), np.float64)
         if minimization is not None:
             stats = [minimization.iterations, minimization.max_force, float(minimization.converged)]
@@ -284,15 +288,6 @@ def _attachments(st, x: np.ndarray, group) -> np.ndarray:
     b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
     cyl, frac = group.host("end_cyl"), group.host("end_frac")
     return (1 - frac[..., None]) * x[b0[cyl]] + frac[..., None] * x[b1[cyl]]
-
-
-def _chain_monomers(st) -> np.ndarray:
-    """Monomers per cylinder, filament by filament from the pointed end (the polyline order)."""
-    cyl = st.cylinders
-    if cyl.count == 0:
-        return np.zeros(0, dtype=np.int32)
-    order = np.lexsort((cyl.host("position"), cyl.host("filament")))
-    return cyl.host("monomers")[order]
 
 
 class Trajectory:
