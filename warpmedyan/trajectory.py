@@ -18,6 +18,7 @@ import numpy as np
 
 from . import __version__
 from .mechanics import TERMS
+from .scene import Scene
 
 __all__ = ["TrajectoryWriter", "Trajectory", "polylines"]
 
@@ -313,6 +314,11 @@ class Trajectory:
     def times(self) -> np.ndarray:
         return self.snap["time"][: self.steps]
 
+    @property
+    def scene(self) -> Scene:
+        """The scene the trajectory was run from (its stored text, validated again)."""
+        return Scene.from_text(self.meta.attrs["scene"])
+
     def frame(self, name: str, step: int) -> np.ndarray:
         """The rows of a per-snapshot array at ``step`` (ragged arrays sliced by their offsets)."""
         if not -self.steps <= step < self.steps:
@@ -326,3 +332,28 @@ class Trajectory:
     def series(self, name: str) -> np.ndarray:
         """A fixed-shape per-snapshot array over all finished snapshots."""
         return self.snap[name][: self.steps]
+
+    def cells(self, step: int) -> tuple[np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
+        """The VTKHDF geometry of snapshot ``step``: (points (n, 3) nm, [point indices of each line
+        cell], kind per cell (0 filament, 1 linker, 2 motor), filament id per cell). Filament cells
+        come first, pointed end to barbed end, in the row order of the ``filament_*`` arrays."""
+        if not -self.steps <= step < self.steps:
+            raise IndexError(f"snapshot {step} of {self.steps}")
+        step %= self.steps
+        vtk = self.file["VTKHDF"]
+        st = vtk["Steps"]
+        first = int(st["PointOffsets"][step])
+        points = vtk["Points"][first: first + int(vtk["NumberOfPoints"][step])]
+        lines = TOPOLOGIES.index("Lines")
+        n_cells = int(vtk["Lines/NumberOfCells"][step])
+        cell0 = int(st["CellOffsets"][step, lines])
+        id0 = int(st["ConnectivityIdOffsets"][step, lines])
+        # each step stores n_cells + 1 offsets, so step k's start in Offsets is CellOffsets + k
+        offsets = vtk["Lines/Offsets"][cell0 + step: cell0 + step + n_cells + 1]
+        connectivity = vtk["Lines/Connectivity"][id0: id0 + int(vtk["Lines/NumberOfConnectivityIds"][step])]
+        cells = [connectivity[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
+        data = {}
+        for name in ("kind", "filament_id"):
+            start = int(st["CellDataOffsets"][name][step])
+            data[name] = vtk["CellData"][name][start: start + n_cells]
+        return points, cells, data["kind"], data["filament_id"]
