@@ -1,4 +1,8 @@
-"""Command line: ``warpmedyan check | minimize | run | info``.
+"""Command line: ``warpmedyan check | minimize | run | info | analyze | plot | sweep``.
+
+``sweep`` runs a grid of scene values × replicas (docs/sweep.md) in this process or on a Dask cluster
+(``--scheduler ADDRESS`` or ``--local-cluster N``); a failed run exits with status 1 after listing it,
+and giving the same command again resumes the sweep.
 
 A scene, device or output the user must fix exits with status 2 and one message, no traceback, and
 creates no output; a minimization that fails (NaN) or does not converge exits with status 1; a run
@@ -47,6 +51,27 @@ def _parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="summarize a trajectory")
     info.add_argument("trajectory")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    analyze = sub.add_parser("analyze", help="the paper's measurements of a trajectory (docs/analysis.md)")
+    plot = sub.add_parser("plot", help="PNG figures of a trajectory's measurements")
+    for command in (analyze, plot):
+        command.add_argument("trajectory")
+        command.add_argument("--after", type=float, default=None,
+                             help="s: start of <r_TM> and of averages (default: half the last time)")
+        command.add_argument("--t0", type=float, default=None, help="s: when turnover marks F-actin (default: --after)")
+        command.add_argument("--bin", type=float, default=100.0, help="nm: concentration map bin (default 100)")
+        command.add_argument("--depth", type=float, default=None, help="nm: bin depth (default: the boundary's height)")
+        command.add_argument("--threshold", type=float, default=160.0, help="µM: cluster threshold (default 160)")
+        command.add_argument("--min-bins", type=int, default=4, help="smallest cluster kept, in bins (default 4)")
+    analyze.add_argument("--json", action="store_true", help="print every measurement as JSON")
+    plot.add_argument("--out", required=True, help="directory for the PNG files")
+    sweep = sub.add_parser("sweep", help="run a grid of scene values x replicas into one results table")
+    sweep.add_argument("sweep", help="sweep file (docs/sweep.md)")
+    sweep.add_argument("--out", required=True, help="folder for runs/ and results.csv/json (re-running resumes)")
+    where = sweep.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask cluster at ADDRESS (tcp://host:port)")
+    where.add_argument("--local-cluster", type=int, metavar="N", help="run on an embedded Dask cluster of N workers")
+    sweep.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default), on every worker")
+    sweep.add_argument("--retries", type=int, default=2, help="further attempts of a failed batch (default 2)")
     return parser
 
 
@@ -202,16 +227,20 @@ def _run(args) -> int:
     return 0
 
 
-def _info(args) -> int:
+def _open_trajectory(path: str):
+    """A :class:`~warpmedyan.trajectory.Trajectory`, or a UsageError naming what is wrong with ``path``."""
     from .trajectory import Trajectory
 
-    if not Path(args.trajectory).is_file():
-        raise UsageError(f"'{args.trajectory}' does not exist")
+    if not Path(path).is_file():
+        raise UsageError(f"'{path}' does not exist")
     try:
-        traj = Trajectory(args.trajectory)
+        return Trajectory(path)
     except (OSError, KeyError) as err:
-        raise UsageError(f"'{args.trajectory}' is not a warpmedyan trajectory ({err})") from None
-    with traj:
+        raise UsageError(f"'{path}' is not a warpmedyan trajectory ({err})") from None
+
+
+def _info(args) -> int:
+    with _open_trajectory(args.trajectory) as traj:
         try:
             summary = _summary(traj, args.trajectory)
         except (KeyError, IndexError) as err:
@@ -221,6 +250,74 @@ def _info(args) -> int:
     else:
         for key, value in summary.items():
             print(f"  {key:26s} {value}")
+    return 0
+
+
+def _analysis_options(args) -> dict:
+    for name in ("after", "t0"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise UsageError(f"--{name} must be a time ≥ 0 in s (got {value})")
+    for name in ("bin", "depth", "threshold"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"--{name} must be a positive number (got {value})")
+    if args.min_bins < 1:
+        raise UsageError(f"--min-bins must be at least 1 (got {args.min_bins})")
+    return {"after": args.after, "t0": args.t0, "bin_nm": args.bin, "depth_nm": args.depth,
+            "threshold": args.threshold, "min_bins": args.min_bins}
+
+
+def _report(args):
+    """The analysis report of ``args.trajectory``, or a UsageError for a file it cannot read."""
+    from .analysis import analyze
+
+    options = _analysis_options(args)
+    with _open_trajectory(args.trajectory) as traj:
+        try:
+            return analyze(traj, **options)
+        except (KeyError, IndexError, ValueError) as err:
+            raise UsageError(f"'{args.trajectory}' cannot be analysed: {err}") from None
+
+
+def _analyze(args) -> int:
+    report = _report(args)
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+
+    def last(key):
+        values = report[key]
+        return values[-1] if values else None
+
+    def fmt(value, unit=""):
+        return "n/a" if value is None else f"{value:.4g}{unit}"
+
+    t = report["time_s"]
+    print(f"{report['trajectory']}: {len(t)} snapshots, t = {t[0]:g} to {t[-1]:g} s")
+    print(f"  filaments (last)              {last('filament_count')}")
+    print(f"  mean filament length (last)   {fmt(last('mean_filament_length_nm'), ' nm')}")
+    print(f"  free G-actin (last)           {fmt(last('g_actin_uM') if report['g_actin_uM'] else None, ' µM')}")
+    print(f"  treadmilling <r_TM> after {report['treadmilling_after_s']:g} s  "
+          f"{fmt(report['treadmilling_rate_per_s'], ' /s')} (pointed-end loss "
+          f"{fmt(report['pointed_end_loss_rate_per_s'], ' /s')})")
+    print(f"  turnover half-time from {fmt(report['turnover_t0_s'], ' s')}  {fmt(report['turnover_half_time_s'], ' s')}")
+    print(f"  clusters (last)               {last('cluster_count')}, local F-actin "
+          f"{fmt(last('cluster_concentration_uM'), ' µM')}")
+    print(f"  R_median (last)               {fmt(last('r_median_nm'), ' nm')}")
+    print(f"  bound linkers / motors (last) {last('bound_linkers')} / {last('bound_motors')}")
+    print(f"  mechanical energy (last)      {fmt(report['energy_pN_nm']['total'][-1], ' pN nm')}")
+    return 0
+
+
+def _plot(args) -> int:
+    from .plots import write_figures
+
+    report = _report(args)
+    with _open_trajectory(args.trajectory) as traj:
+        paths = write_figures(traj, report, args.out)
+    for path in paths:
+        print(path)
     return 0
 
 
@@ -246,12 +343,51 @@ def _summary(traj, path: str) -> dict:
     return summary
 
 
+def _sweep(args) -> int:
+    from .simulation import Interrupted
+    from .sweep import Sweep, run_sweep
+
+    sweep = Sweep.from_toml(args.sweep)
+    total = len(sweep.runs)
+    done = 0
+
+    def report(row: dict) -> None:
+        nonlocal done
+        done += 1
+        if row["status"] == "ok":
+            print(f"warpmedyan sweep: [{done}/{total}] {row['run_id']} ok ({row['action']}), "
+                  f"t = {row['sim_time_s']:g} s, {row['wall_s']:.1f} s wall", file=sys.stderr)
+        else:
+            print(f"warpmedyan sweep: [{done}/{total}] {row['run_id']} {row['status']}: {row['error']}", file=sys.stderr)
+
+    where = (f"the Dask cluster at {args.scheduler}" if args.scheduler else
+             f"an embedded Dask cluster of {args.local_cluster} workers" if args.local_cluster else "this process")
+    print(f"warpmedyan sweep: {total} runs ({len(sweep.batches())} grid points x {sweep.replicas} replicas) "
+          f"on {where}, into {args.out}", file=sys.stderr)
+    try:
+        rows = run_sweep(sweep, args.out, scheduler=args.scheduler, local_cluster=args.local_cluster,
+                         retries=args.retries, device=args.device, progress=report)
+    except Interrupted as err:
+        print(f"warpmedyan sweep: {err}; give the same command again to continue the sweep", file=sys.stderr)
+        return 128 + err.signum
+    failed = [row for row in rows if row["status"] != "ok"]
+    table = Path(args.out) / "results.csv"
+    if failed:
+        print(f"warpmedyan sweep: {len(failed)} of {total} runs failed (see {table}):", file=sys.stderr)
+        for row in failed:
+            print(f"  {row['run_id']}: {row['error']}", file=sys.stderr)
+        return 1
+    print(f"warpmedyan sweep: done, {total} runs ok, results in {table} and results.json", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     from .mechanics import MinimizationError
 
     args = _parser().parse_args(argv)
     try:
-        return {"check": _check, "minimize": _minimize, "run": _run, "info": _info}[args.command](args)
+        return {"check": _check, "minimize": _minimize, "run": _run, "info": _info, "analyze": _analyze,
+                "plot": _plot, "sweep": _sweep}[args.command](args)
     except (SceneError, DeviceError, UsageError) as err:
         print(f"warpmedyan: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
