@@ -1,4 +1,8 @@
-"""Command line: ``warpmedyan check | minimize | run | info | analyze | plot | sweep``.
+"""Command line: ``warpmedyan check | minimize | run | info | analyze | plot | sweep | render | export``.
+
+``render`` draws a trajectory offscreen as a PNG (one snapshot) or an MP4 (all snapshots), and
+``export`` writes it as MEDYAN's ``snapshot.traj`` text or as VTK files per snapshot
+(docs/visualization.md).
 
 ``sweep`` runs a grid of scene values × replicas (docs/sweep.md) in this process or on a Dask cluster
 (``--scheduler ADDRESS`` or ``--local-cluster N``); a failed run exits with status 1 after listing it,
@@ -12,8 +16,10 @@ stopped by SIGINT or SIGTERM writes a checkpoint and exits with 128 + the signal
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import shutil
 import sys
 import time
 import warnings
@@ -72,6 +78,22 @@ def _parser() -> argparse.ArgumentParser:
     where.add_argument("--local-cluster", type=int, metavar="N", help="run on an embedded Dask cluster of N workers")
     sweep.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default), on every worker")
     sweep.add_argument("--retries", type=int, default=2, help="further attempts of a failed batch (default 2)")
+    render = sub.add_parser("render", help="draw a trajectory offscreen: a PNG picture or an MP4 movie")
+    render.add_argument("trajectory")
+    render.add_argument("--out", required=True, help="frame.png (one snapshot) or movie.mp4 (all snapshots)")
+    render.add_argument("--frame", type=int, default=None,
+                        help="snapshot to draw, negative from the end (default: the last for a PNG, all for a movie)")
+    render.add_argument("--color-by", choices=("filament", "age"), default="filament",
+                        help="filament colour: one per filament (default) or its age in s")
+    render.add_argument("--size", default="1024x768", help="WIDTHxHEIGHT in pixels (default 1024x768)")
+    render.add_argument("--fps", type=float, default=10.0, help="movie frames per second (default 10)")
+    render.add_argument("--force", action="store_true", help="overwrite an existing output")
+    export = sub.add_parser("export", help="write a trajectory as MEDYAN snapshot.traj or VTK files per snapshot")
+    export.add_argument("trajectory")
+    export.add_argument("--format", required=True, choices=("traj", "vtk"),
+                        help="traj: MEDYAN's text snapshot.traj; vtk: a folder of .vtp files and frames.pvd")
+    export.add_argument("--out", required=True, help="a .traj file (--format traj) or a folder (--format vtk)")
+    export.add_argument("--force", action="store_true", help="overwrite an existing output")
     return parser
 
 
@@ -321,6 +343,101 @@ def _plot(args) -> int:
     return 0
 
 
+def _new_output(out: Path, force: bool) -> None:
+    """A UsageError unless ``out`` may be written: absent (or ``force``), in an existing folder."""
+    if out.exists() and not force:
+        raise UsageError(f"'{out}' exists; choose another --out or pass --force to overwrite it")
+    if not out.resolve().parent.is_dir():
+        raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
+
+
+@contextlib.contextmanager
+def _cleanup_on_failure(out: Path):
+    """Remove what a failed or interrupted write left at ``out`` (a folder only if it was created here)."""
+    existed = out.exists()
+    try:
+        yield
+    except BaseException:
+        if out.is_file():
+            out.unlink()
+        elif out.is_dir() and not existed:
+            shutil.rmtree(out)
+        raise
+
+
+def _snapshots(traj, path: str, frame: int | None) -> None:
+    """A UsageError unless ``traj`` has snapshots and ``frame`` (if given) is one of them."""
+    if traj.steps == 0:
+        raise UsageError(f"'{path}' has no snapshots")
+    if frame is not None and not -traj.steps <= frame < traj.steps:
+        raise UsageError(f"--frame {frame} is out of range: '{path}' has {traj.steps} snapshots "
+                         f"(0 to {traj.steps - 1}, or -{traj.steps} to -1 from the end)")
+
+
+def _render(args) -> int:
+    from .render import render_frame, render_movie
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".png", ".mp4"):
+        raise UsageError(f"--out '{out}' must end in .png (a picture) or .mp4 (a movie), "
+                         f"not {repr(out.suffix) if out.suffix else 'no extension'}")
+    try:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        size = ()
+    if len(size) != 2 or min(size) < 16:
+        raise UsageError(f"--size must be WIDTHxHEIGHT with both at least 16 pixels (got '{args.size}')")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise UsageError(f"--fps must be a positive number (got {args.fps})")
+    _new_output(out, args.force)
+    with _open_trajectory(args.trajectory) as traj:
+        _snapshots(traj, args.trajectory, args.frame)
+        start = time.perf_counter()
+        with _cleanup_on_failure(out):
+            try:
+                if out.suffix.lower() == ".png":
+                    render_frame(traj, -1 if args.frame is None else args.frame, out, args.color_by, size)
+                else:
+                    frames = None if args.frame is None else [args.frame]
+                    count = render_movie(traj, out, frames, fps=args.fps, color_by=args.color_by, size=size)
+                    print(f"warpmedyan render: {count} frames, {time.perf_counter() - start:.1f} s wall",
+                          file=sys.stderr)
+            except (KeyError, IndexError, ValueError) as err:
+                raise UsageError(f"'{args.trajectory}' cannot be rendered: {err}") from None
+    print(out)
+    return 0
+
+
+def _export(args) -> int:
+    from .export import PVD_NAME, write_snapshot_traj, write_vtk_frames
+
+    out = Path(args.out)
+    if args.format == "traj":
+        if out.suffix.lower() != ".traj":
+            raise UsageError(f"--out '{out}' must end in .traj for --format traj (MEDYAN calls it snapshot.traj)")
+        _new_output(out, args.force)
+    else:
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"--out '{out}' is a file; --format vtk writes a folder of .vtp files and {PVD_NAME}")
+        if out.is_dir() and any(out.iterdir()) and not args.force:
+            raise UsageError(f"'{out}' is not empty; choose another --out or pass --force to write into it")
+        if not out.resolve().parent.is_dir():
+            raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
+    with _open_trajectory(args.trajectory) as traj:
+        _snapshots(traj, args.trajectory, None)
+        with _cleanup_on_failure(out):
+            try:
+                if args.format == "traj":
+                    write_snapshot_traj(traj, out)
+                else:
+                    write_vtk_frames(traj, out)
+                    out = out / PVD_NAME
+            except (KeyError, IndexError, ValueError) as err:
+                raise UsageError(f"'{args.trajectory}' cannot be exported: {err}") from None
+    print(out)
+    return 0
+
+
 def _summary(traj, path: str) -> dict:
     """What ``info`` reports about a trajectory."""
     import numpy as np
@@ -349,24 +466,26 @@ def _sweep(args) -> int:
 
     sweep = Sweep.from_toml(args.sweep)
     total = len(sweep.runs)
-    done = 0
+    done: set[str] = set()  # run_ids reported so far (a retried run is reported again)
 
     def report(row: dict) -> None:
-        nonlocal done
-        done += 1
-        if row["status"] == "ok":
-            print(f"warpmedyan sweep: [{done}/{total}] {row['run_id']} ok ({row['action']}), "
-                  f"t = {row['sim_time_s']:g} s, {row['wall_s']:.1f} s wall", file=sys.stderr)
+        done.add(row["run_id"])
+        head = f"warpmedyan sweep: [{len(done)}/{total}] {row['run_id']}"
+        if row["status"] != "ok":
+            print(f"{head} {row['status']}: {row['error']}", file=sys.stderr)
+        elif row["action"] == "existing":
+            print(f"{head} ok (existing), t = {row['sim_time_s']:g} s", file=sys.stderr)
         else:
-            print(f"warpmedyan sweep: [{done}/{total}] {row['run_id']} {row['status']}: {row['error']}", file=sys.stderr)
+            print(f"{head} ok ({row['action']}), t = {row['sim_time_s']:g} s, {row['wall_s']:.1f} s wall",
+                  file=sys.stderr)
 
-    where = (f"the Dask cluster at {args.scheduler}" if args.scheduler else
-             f"an embedded Dask cluster of {args.local_cluster} workers" if args.local_cluster else "this process")
-    print(f"warpmedyan sweep: {total} runs ({len(sweep.batches())} grid points x {sweep.replicas} replicas) "
-          f"on {where}, into {args.out}", file=sys.stderr)
+    def started(where: str) -> None:
+        print(f"warpmedyan sweep: {total} runs ({len(sweep.batches())} grid points x {sweep.replicas} replicas) "
+              f"{where}, into {args.out}", file=sys.stderr)
+
     try:
         rows = run_sweep(sweep, args.out, scheduler=args.scheduler, local_cluster=args.local_cluster,
-                         retries=args.retries, device=args.device, progress=report)
+                         retries=args.retries, device=args.device, progress=report, started=started)
     except Interrupted as err:
         print(f"warpmedyan sweep: {err}; give the same command again to continue the sweep", file=sys.stderr)
         return 128 + err.signum
@@ -387,7 +506,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return {"check": _check, "minimize": _minimize, "run": _run, "info": _info, "analyze": _analyze,
-                "plot": _plot, "sweep": _sweep}[args.command](args)
+                "plot": _plot, "sweep": _sweep, "render": _render, "export": _export}[args.command](args)
     except (SceneError, DeviceError, UsageError) as err:
         print(f"warpmedyan: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
