@@ -1,5 +1,5 @@
-"""Vector operations of the Polak–Ribière conjugate-gradient minimizer, fused so that one iteration
-needs few launches and one small host read.
+"""Vector operations of the minimizers (L-BFGS and Polak–Ribière conjugate gradient), fused so that
+one iteration needs few launches and small host reads.
 
 All reductions go into one float64 ``stats`` buffer whose layout the caller owns (offsets passed in),
 each quantity spread over BINS entries (kernels/reduction.py): the host copies that buffer once per
@@ -72,6 +72,59 @@ def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), step
     x_trial[i] = xi + type(xi[0])(lam) * direction[i]
 
 
+@wp.kernel
+def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new: wp.array(dtype=Any),
+                  f_old: wp.array(dtype=Any), slot: wp.int32, memory: wp.int32, s: wp.array2d(dtype=Any),
+                  y: wp.array2d(dtype=Any), dots: wp.array(dtype=wp.float64), bins: wp.int32):
+    """Store the accepted step's pair in ``slot``: s = x_new − x_old (nm), y = g_new − g_old = f_old − f_new
+    (pN), and reduce, for every slot j < ``memory``, five products into blocks of ``bins`` entries at
+    5j·bins + {0..4}·bins: s_j·f_new, y_j·f_new, s·y_j, y·y_j, s_j·y (float64)."""
+    i = wp.tid()
+    si = x_new[i] - x_old[i]
+    yi = f_old[i] - f_new[i]
+    s[slot, i] = si
+    y[slot, i] = yi
+    sd = wp.vec3d(si)
+    yd = wp.vec3d(yi)
+    fd = wp.vec3d(f_new[i])
+    b = i % bins
+    for j in range(memory):
+        sj = wp.vec3d(s[j, i])
+        yj = wp.vec3d(y[j, i])
+        base = 5 * j * bins + b
+        wp.atomic_add(dots, base, wp.dot(sj, fd))
+        wp.atomic_add(dots, base + bins, wp.dot(yj, fd))
+        wp.atomic_add(dots, base + 2 * bins, wp.dot(sd, yj))
+        wp.atomic_add(dots, base + 3 * bins, wp.dot(yd, yj))
+        wp.atomic_add(dots, base + 4 * bins, wp.dot(sj, yd))
+
+
+@wp.kernel
+def lbfgs_direction(forces: wp.array(dtype=Any), s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
+                    coefficients: wp.array(dtype=wp.float64), memory: wp.int32, direction: wp.array(dtype=Any),
+                    stats: wp.array(dtype=wp.float64), offset: wp.int32):
+    """p = c_f f + Σ_j (a_j s_j + b_j y_j) with coefficients = [c_f, a_0, b_0, a_1, b_1, ...] from the
+    two-loop recursion (done on the host from the history's inner products); max |p| into the BINS
+    entries from ``offset``."""
+    i = wp.tid()
+    f = forces[i]
+    p = type(f[0])(coefficients[0]) * f
+    for j in range(memory):
+        p += type(f[0])(coefficients[1 + 2 * j]) * s[j, i] + type(f[0])(coefficients[2 + 2 * j]) * y[j, i]
+    direction[i] = p
+    wp.atomic_max(stats, offset + bin_of(i), wp.length(wp.vec3d(p)))
+
+
+overload_precisions(
+    lbfgs_history,
+    lambda s, v: {"x_new": wp.array(dtype=v), "x_old": wp.array(dtype=v), "f_new": wp.array(dtype=v),
+                  "f_old": wp.array(dtype=v), "s": wp.array2d(dtype=v), "y": wp.array2d(dtype=v)},
+)
+overload_precisions(
+    lbfgs_direction,
+    lambda s, v: {"forces": wp.array(dtype=v), "s": wp.array2d(dtype=v), "y": wp.array2d(dtype=v),
+                  "direction": wp.array(dtype=v)},
+)
 overload_precisions(
     finish_forces,
     lambda s, v: {"forces": wp.array(dtype=v), "free": wp.array(dtype=s), "forces_old": wp.array(dtype=v),

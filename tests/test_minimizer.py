@@ -1,5 +1,6 @@
-"""Conjugate-gradient minimizer: monotone energy, convergence on a large random network, Euler buckling
-of a clamped chain at the load derived from its discrete energy, and honest failure reports."""
+"""Minimizers (L-BFGS and conjugate gradient): monotone energy, convergence on a large random network,
+the same minimum from both, the L-BFGS direction against the explicit two-loop recursion, Euler
+buckling of a clamped chain at the load derived from its discrete energy, and honest failure reports."""
 
 import math
 import warnings
@@ -9,18 +10,20 @@ import pytest
 
 from conftest import make_sim
 from warpmedyan import Scene, Simulation
-from warpmedyan.mechanics import MinimizationError
+from warpmedyan.mechanics import MinimizationError, lbfgs_coefficients
 
 
-def random_network_scene(count, box=2000.0, monomers=100):
+def random_network_scene(count, box=2000.0, monomers=100, **minimizer):
     return Scene.from_dict({
         "boundary": {"shape": "box", "size": [box] * 3, "shift": 100.0},
         "random_filaments": {"count": count, "monomers": monomers},
+        "minimizer": minimizer,
     })
 
 
-def test_energy_never_increases(device):
-    sim = Simulation(random_network_scene(60, box=800.0), device=device, seed=5)
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+def test_energy_never_increases(device, method):
+    sim = Simulation(random_network_scene(60, box=800.0, method=method), device=device, seed=5)
     # perturb the beads so every term has something to relax
     rng = np.random.default_rng(0)
     sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=1.5, size=sim.bead_positions().shape))
@@ -32,7 +35,71 @@ def test_energy_never_increases(device):
     assert result.energy["total"] < result.energy_before["total"]
 
 
-def test_converges_on_500_filament_network(device):
+def test_lbfgs_coefficients_equal_the_two_loop_recursion():
+    # Nocedal & Wright, Algorithm 7.4, on explicit vectors, against the inner-product form
+    rng = np.random.default_rng(4)
+    n, m = 30, 6
+    A = rng.normal(size=(n, n))
+    A = A @ A.T + n * np.eye(n)          # a positive definite Hessian, so every s·y > 0
+    s = [rng.normal(size=n) for _ in range(m - 1)]
+    y = [A @ v for v in s]
+    order = [3, 0, 4, 1, 2]              # slots in ring-buffer order, oldest first; slot 5 unused
+    slots = {slot: (s[k], y[k]) for k, slot in enumerate(order)}
+    f = rng.normal(size=n)
+    q = -f
+    alpha = {}
+    for slot in reversed(order):
+        sj, yj = slots[slot]
+        alpha[slot] = sj @ q / (sj @ yj)
+        q = q - alpha[slot] * yj
+    sn, yn = slots[order[-1]]
+    r = (sn @ yn) / (yn @ yn) * q
+    for slot in order:
+        sj, yj = slots[slot]
+        r = r + sj * (alpha[slot] - yj @ r / (sj @ yj))
+    expected = -r
+    sy, yy, s_f, y_f = np.zeros((m, m)), np.zeros((m, m)), np.zeros(m), np.zeros(m)
+    for i, (si, yi) in slots.items():
+        s_f[i], y_f[i] = si @ f, yi @ f
+        for j, (sj, yj) in slots.items():
+            sy[i, j], yy[i, j] = si @ yj, yi @ yj
+    c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, f @ f, m)
+    p = c[0] * f + sum(c[1 + 2 * j] * slots[j][0] + c[2 + 2 * j] * slots[j][1] for j in order)
+    np.testing.assert_allclose(p, expected, rtol=1e-12, atol=1e-12)
+    assert fp == pytest.approx(f @ expected, rel=1e-12)
+    assert c[1 + 2 * 5] == c[2 + 2 * 5] == 0.0
+    c0, fp0 = lbfgs_coefficients([], sy, yy, s_f, y_f, f @ f, m)  # no pairs: along the force
+    assert c0[0] == 1.0 and not c0[1:].any() and fp0 == f @ f
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+def test_both_methods_find_the_straight_clamped_chain(device, method):
+    # three chains of 5 cylinders, each clamped by its first two beads, start bent and stretched at
+    # random; the only minimum is the straight chain along the clamped cylinder at rest lengths
+    rng = np.random.default_rng(1)
+    monomers = [20, 30, 40, 25, 35]
+    filaments, expected = [], []
+    for k in range(3):
+        start = np.array([300.0, 300.0 + 200 * k, 500.0])
+        axis = np.array([1.0, 0.2 * k, 0.0]) / np.linalg.norm([1.0, 0.2 * k, 0.0])
+        rest = start + np.outer(np.concatenate([[0], np.cumsum(monomers)]) * 2.7, axis)
+        beads = rest + np.vstack([np.zeros((2, 3)), rng.normal(scale=4.0, size=(4, 3))])
+        filaments.append({"beads": beads.tolist(), "monomers": monomers, "pinned": [0, 1]})
+        expected.append(rest)
+    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1500.0] * 3, "shift": 10.0},
+                             "filaments": filaments,
+                             "minimizer": {"method": method, "force_tolerance": 1e-5}})
+    sim = Simulation(scene, device=device, seed=0)
+    result = sim.minimize()
+    assert result.converged, result.reason
+    # the softest mode is a chain's tip bending like a cantilever, stiffness ~3 K_b l0 / L³ ≈ 0.01 pN/nm
+    # (K_b l0 = 672 · 108 pN nm², L ≈ 400 nm): a residual 1e-5 pN leaves the tip ~1e-3 nm off. (Much
+    # tighter tolerances end in the energy's rounding, ~1e-11 pN nm, before the force gets there.)
+    np.testing.assert_allclose(sim.bead_positions(), np.concatenate(expected), atol=3e-3)
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+def test_converges_on_500_filament_network(device, method):
     sim = Simulation(random_network_scene(500), device=device, seed=2)
     assert sim.state.cylinders.count == 1500
     # jiggle every bead by ~1 nm so that stretching, bending and exclusion all start far from balance

@@ -9,13 +9,20 @@ Energies (pN·nm), per term:
 - ``boundary``    ε exp(−(d − a0)/λ) per bead and wall                      (kernels/boundary.py)
 - ``external``    −F·(x − x_ref) per loaded bead                            (kernels/external.py)
 
-Only the terms present in the scene are built and launched. The minimizer is Polak–Ribière conjugate
-gradient with a backtracking (Armijo) line search whose step λ is capped so that no bead moves more
-than ``max_displacement`` nm and that starts from twice the previous accepted step (at most
-``max_step``); it converges when the largest force on a free bead is below
-``force_tolerance`` pN. One small float64 buffer holds every reduction and is the only host read per
-line-search trial. After an accepted Armijo step, one secant step on dE/dλ is tried, which makes the
-search nearly exact on quadratic valleys, as conjugate gradients need.
+Only the terms present in the scene are built and launched. Two minimizers relax the network until
+the largest force on a free bead is below ``force_tolerance`` pN (``[minimizer] method``):
+
+- ``lbfgs`` (default): limited-memory BFGS with the ``history`` latest pairs (s, y), the pairs on the
+  device and the two-loop recursion on the host from their inner products (one fused reduction per
+  iteration). Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On growth-phase
+  states of the paper's disk it needs 4× fewer force evaluations than CG (docs/mechanics.md).
+- ``cg``: Polak–Ribière conjugate gradient. Its search starts from twice the previous accepted step
+  (at most ``max_step``) with the scene's ``armijo`` factor. After an accepted step it tries one
+  secant step on dE/dλ, which makes the search nearly exact on quadratic valleys, as conjugate
+  gradients need.
+
+Both searches backtrack, and both cap λ so that no bead moves more than ``max_displacement`` nm. One
+small float64 buffer holds every reduction, and it is the only host read per line-search trial.
 """
 
 from __future__ import annotations
@@ -90,7 +97,8 @@ class ForceField:
         self.kernels = {name: for_precision(kernel, s) for name, kernel in (
             ("filament", kf.filament_forces), ("exclusion", kv.exclusion_forces), ("springs", ks.spring_forces),
             ("boundary", kb.boundary_forces), ("external", ke.external_forces), ("finish", km.finish_forces),
-            ("direction", km.update_direction), ("trial", km.trial_positions))}
+            ("direction", km.update_direction), ("trial", km.trial_positions),
+            ("lbfgs_history", km.lbfgs_history), ("lbfgs_direction", km.lbfgs_direction))}
         self._filament_constants = [s(mech.stretching_k), s(mech.bending_k), s(MONOMER_LENGTH_NM),
                                     s(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
         b = scene.boundary
@@ -188,128 +196,276 @@ class ForceField:
 
     # ----------------------------------------------------------------------------------------------
     def minimize(self, settings: MinimizerSettings, trace: bool = False) -> MinimizeResult:
-        """Relax the state's bead positions in place; see the module docstring for the method."""
-        st = self.state
-        n, dev, s = st.beads.count, st.device, st.scalar
-        x = st.beads.x
-        x_trial = wp.zeros_like(x)
-        x_alt = wp.zeros_like(x)
-        f = wp.zeros_like(x)
-        f_trial = wp.zeros_like(x)
-        f_alt = wp.zeros_like(x)
-        p = wp.zeros_like(x)
-        free = st.beads.free
-        stats, off = self.stats, self.stat
-        rest = stats[2 + BINS:]  # energies and force reductions; max |p| and λ stay for the trial steps
-
-        def folded(host):
-            """(max |p|, λ, max |f|, Σ f·f, Σ f·f_old, Σ f·p) from a host copy of the stats."""
-            blocks = host[off: off + 4 * BINS].reshape(4, BINS)
-            return host[0], host[1], blocks[0].max(), blocks[1].sum(), blocks[2].sum(), blocks[3].sum()
-
-        def new_direction(beta):
-            stats[: 2 + BINS].zero_()
-            wp.launch(self.kernels["direction"], n, [f, s(beta)], [p, stats, 2], device=dev)
-            wp.launch(km.fold_max, 1, [stats, 2, 0], device=dev)
-
-        def trial_step(cap, factor, out):
-            """out = x + λ p with λ = factor · min(cap, max_displacement / max|p|), λ kept in stats[1]."""
-            wp.launch(self.kernels["trial"], n,
-                      [x, p, wp.float64(cap), wp.float64(settings.max_displacement), wp.float64(factor)],
-                      [out, stats], device=dev)
-
-        def evaluate_at(positions, out):
-            rest.zero_()
-            out.zero_()
-            self.launch(positions, out, True)
-            wp.launch(self.kernels["finish"], n, [out, free, f, p], [stats, off], device=dev)
-            host = stats.numpy()
-            energy = self.energies(host)
-            reduced = folded(host)
-            if not (math.isfinite(energy["total"]) and math.isfinite(reduced[3])):
-                bad = [t for t in self.terms if not math.isfinite(energy[t])] or ["forces"]
-                raise MinimizationError(
-                    f"the {', '.join(bad)} became NaN or infinite during minimization; look for coincident "
-                    "beads, zero-length cylinders or constants far outside their usual range"
-                )
-            return reduced, energy
-
-        self.refresh_neighbors(x)
-        reduced, energy = evaluate_at(x, f)
-        before = dict(energy)
-        _, _, max_f, ff, _, _ = reduced
-        E, fp = energy["total"], ff
-        energy_trace = [E] if trace else []
-        rebuilds_at_start = self.neighbor_rebuilds
-        new_direction(0.0)
-        steepest = True
-        iterations = 0
-        step_cap = settings.max_step  # the line search starts at min(step_cap, max_displacement / max|p|)
-        converged = max_f < settings.force_tolerance
-        reason = "converged" if converged else ""
-        try:  # whatever happens, the state keeps the last accepted positions
-            while not converged and iterations < settings.max_iterations:
-                if self.pairs is not None and self.pairs.stale_after(settings.max_displacement):
-                    self.refresh_neighbors(x)
-                factor, accepted = 1.0, False
-                while True:
-                    trial_step(step_cap, factor, x_trial)
-                    reduced, trial = evaluate_at(x_trial, f_trial)
-                    lam = reduced[1]
-                    if trial["total"] <= E - settings.armijo * lam * fp:
-                        accepted = True
-                        break
-                    factor *= settings.backtrack
-                    if lam * settings.backtrack < settings.min_step:
-                        break
-                if not accepted:
-                    if steepest:
-                        reason = "line search found no lower energy along the force"
-                        break
-                    new_direction(0.0)
-                    fp, steepest, step_cap = ff, True, settings.max_step
-                    continue
-                # one secant step on the directional derivative dE/dλ = −f·p (exact for a quadratic energy)
-                # keeps conjugate gradients conjugate; taken only where it lowers the energy further
-                g0, g1 = -fp, -reduced[5]
-                if g1 > g0:
-                    lam_star = min(lam * g0 / (g0 - g1), 4.0 * lam, settings.max_step,
-                                   settings.max_displacement / max(reduced[0], 1e-300))
-                    if abs(lam_star - lam) > 0.2 * lam:
-                        trial_step(lam_star, 1.0, x_alt)
-                        reduced_alt, alt = evaluate_at(x_alt, f_alt)
-                        if alt["total"] < trial["total"]:
-                            x_trial, x_alt = x_alt, x_trial
-                            f_trial, f_alt = f_alt, f_trial
-                            reduced, trial, lam = reduced_alt, alt, reduced_alt[1]
-                iterations += 1
-                # start the next search at twice this step: adapts λ to the network's stiffness
-                step_cap = min(settings.max_step, 2.0 * lam)
-                if self.pairs is not None:
-                    self.pairs.moved_since_build += lam * reduced[0]
-                x, x_trial = x_trial, x
-                f, f_trial = f_trial, f
-                E, energy = trial["total"], trial
-                if trace:
-                    energy_trace.append(E)
-                _, _, max_f, ff_new, f_dot_old, f_dot_p = reduced
-                if max_f < settings.force_tolerance:
-                    converged, reason = True, "converged"
-                    break
-                beta = max(0.0, (ff_new - f_dot_old) / ff) if ff > 0.0 else 0.0
-                fp = ff_new + beta * f_dot_p
-                if fp <= 0.0:
-                    beta, fp = 0.0, ff_new
-                ff, steepest = ff_new, beta == 0.0
-                new_direction(beta)
+        """Relax the state's bead positions in place with ``settings.method`` (see the module
+        docstring). Whatever happens, the state keeps the last accepted positions."""
+        search = _LineSearch(self, settings)
+        if search.converged:
+            return search.result(trace)
+        try:
+            if settings.method == "lbfgs":
+                self._lbfgs(search)
+            else:
+                self._conjugate_gradient(search)
         finally:
-            if x is not st.beads.x:
-                wp.copy(st.beads.x, x)
-        if not converged:
-            reason = reason or f"reached max_iterations = {settings.max_iterations}"
-            warnings.warn(
-                f"minimization did not converge: {reason}; max force {max_f:.4g} pN > tolerance "
-                f"{settings.force_tolerance:g} pN", ConvergenceWarning, stacklevel=3,
+            search.keep_positions()
+        return search.result(trace)
+
+    def _conjugate_gradient(self, search: _LineSearch) -> None:
+        """Polak–Ribière conjugate gradient: p ← f + β p, β = max(0, (f·f − f·f_old) / f_old·f_old),
+        restarted along the force when p stops being a descent direction or a search fails."""
+        settings = search.settings
+        search.steepest_direction()
+        fp, steepest = search.ff, True
+        while search.more():
+            if not search.line_search(fp, settings.armijo, quasi_newton=False):
+                if steepest:
+                    search.reason = "line search found no lower energy along the force"
+                    return
+                search.steepest_direction()
+                fp, steepest = search.ff, True
+                search.step_cap = settings.max_step
+                continue
+            search.secant_refinement(fp)
+            ff_old = search.ff
+            reduced = search.accept()
+            if search.converged:
+                return
+            ff_new, f_dot_old, f_dot_p = reduced[3], reduced[4], reduced[5]
+            beta = max(0.0, (ff_new - f_dot_old) / ff_old) if ff_old > 0.0 else 0.0
+            fp = ff_new + beta * f_dot_p
+            if fp <= 0.0:
+                beta, fp = 0.0, ff_new
+            steepest = beta == 0.0
+            search.direction(beta)
+
+    def _lbfgs(self, search: _LineSearch) -> None:
+        """Limited-memory BFGS (Nocedal & Wright, Algorithm 7.4) with the ``history`` most recent pairs
+        s = Δx, y = Δ(−f). The pairs live on the device; the two-loop recursion runs on the host from
+        their inner products (``lbfgs_coefficients``), which one fused launch per iteration reduces,
+        and one launch forms p = −H∇E. The search starts at the unit quasi-Newton step (capped so that
+        no bead moves more than ``max_displacement``); a pair with s·y ≤ 0 is not stored; a failed
+        search drops the history and retries along the force."""
+        settings, st = search.settings, self.state
+        m, bins = settings.history, HISTORY_BINS
+        s_hist = wp.zeros((m, st.beads.capacity), dtype=st.vec3, device=st.device)
+        y_hist = wp.zeros_like(s_hist)
+        dots = wp.zeros(5 * m * bins, dtype=wp.float64, device=st.device)
+        coefficients = wp.zeros(2 * m + 1, dtype=wp.float64, device=st.device)
+        sy, yy = np.zeros((m, m)), np.zeros((m, m))
+        s_f, y_f = np.zeros(m), np.zeros(m)  # s_j·f, y_j·f at the current positions
+        order: list[int] = []  # slots of the stored pairs, oldest first
+        while search.more():
+            c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
+            if fp <= 0.0:  # not a descent direction: start again from the force
+                order.clear()
+                c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
+            coefficients.assign(c)
+            search.stats[: 2 + BINS].zero_()
+            wp.launch(self.kernels["lbfgs_direction"], st.beads.count,
+                      [search.f, s_hist, y_hist, coefficients, m], [search.p, search.stats, 2], device=st.device)
+            wp.launch(km.fold_max, 1, [search.stats, 2, 0], device=st.device)
+            quasi_newton = bool(order)
+            if not search.line_search(fp, LBFGS_ARMIJO, quasi_newton):
+                if not quasi_newton:
+                    search.reason = "line search found no lower energy along the force"
+                    return
+                order.clear()
+                continue
+            slot = next(j for j in range(m) if j not in order) if len(order) < m else order.pop(0)
+            used = max(order + [slot]) + 1  # slots fill from 0, so the ones past this were never written
+            dots.zero_()
+            wp.launch(self.kernels["lbfgs_history"], st.beads.count,
+                      [search.x_trial, search.x, search.f_trial, search.f, slot, used, s_hist, y_hist],
+                      [dots, bins], device=st.device)
+            h = np.zeros((m, 5))  # per slot: s_j·f, y_j·f, s·y_j, y·y_j, s_j·y
+            h[:used] = dots.numpy()[: 5 * used * bins].reshape(used, 5, bins).sum(axis=2)
+            if h[slot, 2] > 0.0:  # curvature condition s·y > 0 keeps H positive definite
+                sy[slot, :], sy[:, slot] = h[:, 2], h[:, 4]
+                yy[slot, :] = yy[:, slot] = h[:, 3]
+                order.append(slot)
+            s_f, y_f = h[:, 0], h[:, 1]
+            search.accept()
+            if search.converged:
+                return
+
+
+HISTORY_BINS = 32
+"""Bins per L-BFGS inner product (kernels/minimizer.py lbfgs_history): 5 · history blocks are read per
+iteration, so fewer bins than the energies' keep that read small."""
+
+LBFGS_ARMIJO = 1.0e-4
+"""Sufficient-decrease factor of the L-BFGS search (Nocedal & Wright's usual c1); the scene's ``armijo``
+is the conjugate-gradient search's."""
+
+
+def lbfgs_coefficients(order: list[int], sy: np.ndarray, yy: np.ndarray, s_f: np.ndarray, y_f: np.ndarray,
+                       ff: float, memory: int) -> tuple[np.ndarray, float]:
+    """The L-BFGS direction p = −H∇E = γ f + Σ_j (a_j s_j + b_j y_j) from inner products only.
+
+    The two-loop recursion (Nocedal & Wright, Algorithm 7.4) with q = ∇E = −f, written for vectors
+    kept as combinations of f, s_j and y_j: ``sy[i, j]`` = s_i·y_j, ``yy[i, j]`` = y_i·y_j, ``s_f[j]`` =
+    s_j·f, ``y_f[j]`` = y_j·f, ``ff`` = f·f, ``order`` the stored slots oldest first, γ = s·y / y·y of
+    the newest pair. Returns ([γ, a_0, b_0, a_1, b_1, ...] (2·memory + 1,), f·p); with no pairs, p = f.
+    """
+    c = np.zeros(2 * memory + 1)
+    if not order:
+        c[0] = 1.0
+        return c, ff
+    alpha: dict[int, float] = {}
+    for i in reversed(order):  # q ← q − α_i y_i, α_i = ρ_i s_i·q
+        alpha[i] = (-s_f[i] - sum(a * sy[i, j] for j, a in alpha.items())) / sy[i, i]
+    newest = order[-1]
+    gamma = sy[newest, newest] / yy[newest, newest]
+    s_coef: dict[int, float] = {}
+    for i in order:  # r ← r + (α_i − β_i) s_i, β_i = ρ_i y_i·r, from r = γ q
+        y_q = -y_f[i] - sum(alpha[j] * yy[i, j] for j in order)
+        y_r = gamma * y_q + sum(cj * sy[j, i] for j, cj in s_coef.items())
+        s_coef[i] = alpha[i] - y_r / sy[i, i]
+    c[0] = gamma  # p = −r = γ f + γ Σ α_j y_j − Σ (α_j − β_j) s_j
+    for j in order:
+        c[1 + 2 * j] = -s_coef[j]
+        c[2 + 2 * j] = gamma * alpha[j]
+    fp = gamma * ff + sum(c[1 + 2 * j] * s_f[j] + c[2 + 2 * j] * y_f[j] for j in order)
+    return c, fp
+
+
+class _LineSearch:
+    """The buffers and the backtracking (Armijo) line search that both minimizers share.
+
+    Holds the positions x and forces f of the last accepted point, the trial point's, and the search
+    direction p, all on the device. Each trial evaluates energies and forces and reads the force
+    field's stats buffer once: (max |p|, λ, max |f|, Σ f·f, Σ f·f_old, Σ f·p) and the energies.
+    """
+
+    def __init__(self, field: ForceField, settings: MinimizerSettings):
+        self.field, self.settings = field, settings
+        st = field.state
+        self.n, self.device, self.scalar = st.beads.count, st.device, st.scalar
+        self.x = st.beads.x
+        self.x_trial, self.x_alt = wp.zeros_like(self.x), wp.zeros_like(self.x)
+        self.f, self.f_trial, self.f_alt = (wp.zeros_like(self.x) for _ in range(3))
+        self.p = wp.zeros_like(self.x)
+        self.stats = field.stats
+        self.rest = self.stats[2 + BINS:]  # energies and force reductions; max |p| and λ stay for the trials
+        self.rebuilds_at_start = field.neighbor_rebuilds
+        field.refresh_neighbors(self.x)
+        reduced, self.energy = self.evaluate_at(self.x, self.f)
+        self.before = dict(self.energy)
+        self.max_f, self.ff = reduced[2], reduced[3]
+        self.trace = [self.energy["total"]]
+        self.iterations = 0
+        self.step_cap = settings.max_step  # a search starts at min(step_cap, max_displacement / max|p|)
+        self.converged = self.max_f < settings.force_tolerance
+        self.reason = "converged" if self.converged else ""
+
+    def evaluate_at(self, positions: wp.array, out: wp.array) -> tuple[tuple, dict[str, float]]:
+        """Energies and forces at ``positions`` into ``out``: ((max |p|, λ, max |f|, Σ f·f, Σ f·f_old,
+        Σ f·p), energy per term); raises MinimizationError on a NaN or infinity."""
+        field = self.field
+        self.rest.zero_()
+        out.zero_()
+        field.launch(positions, out, True)
+        wp.launch(field.kernels["finish"], self.n, [out, field.state.beads.free, self.f, self.p],
+                  [self.stats, field.stat], device=self.device)
+        host = self.stats.numpy()
+        energy = field.energies(host)
+        blocks = host[field.stat: field.stat + 4 * BINS].reshape(4, BINS)
+        reduced = (host[0], host[1], blocks[0].max(), blocks[1].sum(), blocks[2].sum(), blocks[3].sum())
+        if not (math.isfinite(energy["total"]) and math.isfinite(reduced[3])):
+            bad = [t for t in field.terms if not math.isfinite(energy[t])] or ["forces"]
+            raise MinimizationError(
+                f"the {', '.join(bad)} became NaN or infinite during minimization; look for coincident "
+                "beads, zero-length cylinders or constants far outside their usual range"
             )
-        return MinimizeResult(converged, iterations, float(max_f), before, energy, reason,
-                              self.neighbor_rebuilds - rebuilds_at_start, energy_trace)
+        return reduced, energy
+
+    def more(self) -> bool:
+        """Whether to iterate again; refreshes the neighbour list when beads may have moved too far."""
+        pairs = self.field.pairs
+        if pairs is not None and pairs.stale_after(self.settings.max_displacement):
+            self.field.refresh_neighbors(self.x)
+        return not self.converged and self.iterations < self.settings.max_iterations
+
+    def direction(self, beta: float) -> None:
+        """p ← f + β p, with max |p| folded into stats[0] on the device."""
+        self.stats[: 2 + BINS].zero_()
+        wp.launch(self.field.kernels["direction"], self.n, [self.f, self.scalar(beta)], [self.p, self.stats, 2],
+                  device=self.device)
+        wp.launch(km.fold_max, 1, [self.stats, 2, 0], device=self.device)
+
+    def steepest_direction(self) -> None:
+        self.direction(0.0)
+
+    def trial_step(self, cap: float, factor: float, out: wp.array) -> None:
+        """out = x + λ p with λ = factor · min(cap, max_displacement / max|p|), λ kept in stats[1]."""
+        wp.launch(self.field.kernels["trial"], self.n,
+                  [self.x, self.p, wp.float64(cap), wp.float64(self.settings.max_displacement), wp.float64(factor)],
+                  [out, self.stats], device=self.device)
+
+    def line_search(self, fp: float, armijo: float, quasi_newton: bool) -> bool:
+        """Backtrack from λ = min(cap, max_displacement / max|p|) until E(x + λp) ≤ E − armijo·λ·f·p; the cap
+        is 1 (the quasi-Newton step) or twice the last accepted λ. False if λ falls below ``min_step``."""
+        settings = self.settings
+        cap = 1.0 if quasi_newton else self.step_cap
+        factor = 1.0
+        while True:
+            self.trial_step(cap, factor, self.x_trial)
+            self.reduced, self.trial = self.evaluate_at(self.x_trial, self.f_trial)
+            lam = self.reduced[1]
+            if self.trial["total"] <= self.energy["total"] - armijo * lam * fp:
+                return True
+            factor *= settings.backtrack
+            if lam * settings.backtrack < settings.min_step:
+                return False
+
+    def secant_refinement(self, fp: float) -> None:
+        """One secant step on dE/dλ = −f·p (exact for a quadratic energy) after an accepted trial, kept only
+        where it lowers the energy further: it keeps conjugate gradients conjugate."""
+        settings = self.settings
+        lam = self.reduced[1]
+        g0, g1 = -fp, -self.reduced[5]
+        if g1 <= g0:
+            return
+        lam_star = min(lam * g0 / (g0 - g1), 4.0 * lam, settings.max_step,
+                       settings.max_displacement / max(self.reduced[0], 1e-300))
+        if abs(lam_star - lam) <= 0.2 * lam:
+            return
+        self.trial_step(lam_star, 1.0, self.x_alt)
+        reduced_alt, alt = self.evaluate_at(self.x_alt, self.f_alt)
+        if alt["total"] < self.trial["total"]:
+            self.x_trial, self.x_alt = self.x_alt, self.x_trial
+            self.f_trial, self.f_alt = self.f_alt, self.f_trial
+            self.reduced, self.trial = reduced_alt, alt
+
+    def accept(self) -> tuple:
+        """Move to the trial point; returns its reductions."""
+        lam, reduced = self.reduced[1], self.reduced
+        self.iterations += 1
+        self.step_cap = min(self.settings.max_step, 2.0 * lam)  # adapts λ to the network's stiffness
+        if self.field.pairs is not None:
+            self.field.pairs.moved_since_build += lam * reduced[0]
+        self.x, self.x_trial = self.x_trial, self.x
+        self.f, self.f_trial = self.f_trial, self.f
+        self.energy = self.trial
+        self.trace.append(self.energy["total"])
+        self.max_f, self.ff = reduced[2], reduced[3]
+        if self.max_f < self.settings.force_tolerance:
+            self.converged, self.reason = True, "converged"
+        return reduced
+
+    def keep_positions(self) -> None:
+        """Leave the last accepted positions in the state."""
+        st = self.field.state
+        if self.x is not st.beads.x:
+            wp.copy(st.beads.x, self.x)
+
+    def result(self, trace: bool) -> MinimizeResult:
+        if not self.converged:
+            self.reason = self.reason or f"reached max_iterations = {self.settings.max_iterations}"
+            warnings.warn(
+                f"minimization did not converge: {self.reason}; max force {self.max_f:.4g} pN > tolerance "
+                f"{self.settings.force_tolerance:g} pN", ConvergenceWarning, stacklevel=4,
+            )
+        return MinimizeResult(self.converged, self.iterations, float(self.max_f), self.before, self.energy,
+                              self.reason, self.field.neighbor_rebuilds - self.rebuilds_at_start,
+                              self.trace if trace else [])

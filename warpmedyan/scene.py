@@ -39,6 +39,7 @@ __all__ = [
 ]
 
 MONOMER_LENGTH_NM = 2.7
+MINIMIZER_METHODS = ("lbfgs", "cg")
 """Length added to a cylinder by one actin monomer (nm)."""
 MAX_MONOMERS_PER_CYLINDER = 40
 """A full cylinder: 40 monomers = 108 nm."""
@@ -224,13 +225,15 @@ class Mechanics:
 
 @dataclass(frozen=True)
 class MinimizerSettings:
-    """Polak–Ribière conjugate gradient with backtracking line search."""
+    """L-BFGS or Polak–Ribière conjugate gradient, each with a backtracking line search."""
 
+    method: str = "lbfgs"  # "lbfgs" or "cg"
+    history: int = 10  # L-BFGS: (s, y) pairs kept
     force_tolerance: float = 1.0  # pN, converged when max |F_bead| < this
     max_iterations: int = 10000
     max_displacement: float = 1.0  # nm, cap on a bead's move per line-search step
     max_step: float = 1.0  # nm/pN, cap on the step length λ (x += λ·p); each search starts at 2× the last
-    armijo: float = 0.4  # sufficient-decrease factor
+    armijo: float = 0.4  # sufficient-decrease factor of the CG search (L-BFGS uses 1e-4)
     backtrack: float = 0.5  # λ ← backtrack·λ on rejection
     min_step: float = 1.0e-10  # nm/pN, the search gives up below this
 
@@ -446,6 +449,8 @@ def _read_mechanics(t: _Table) -> Mechanics:
 def _read_minimizer(t: _Table) -> MinimizerSettings:
     d = MinimizerSettings()
     s = MinimizerSettings(
+        method=t.string("method", MINIMIZER_METHODS, d.method),
+        history=t.integer("history", d.history, minimum=1, maximum=100),
         force_tolerance=t.number("force_tolerance", d.force_tolerance),
         max_iterations=t.integer("max_iterations", d.max_iterations, minimum=1),
         max_displacement=t.number("max_displacement", d.max_displacement),
