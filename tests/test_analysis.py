@@ -138,7 +138,7 @@ def test_a_ring_of_known_radius_gives_r_median_and_parallel_orientation(tmp_path
     assert report["orientation_deg"][1] is None        # inside 0.8 R: not counted
     assert report["orientation_deg"][2] == pytest.approx(90.0, abs=1e-6)
     with Trajectory(path) as traj:
-        edges, rho, median = analysis.radial_profile(traj, 1)
+        edges, rho, median = analysis.radial_profile(analysis.snapshot(traj, 1), traj.scene)
         assert np.sum(rho * np.diff(edges)) == pytest.approx(1.0)
         assert edges[np.argmax(rho)] == pytest.approx(950.0)  # the 950–1000 nm bin holds the ring
 
@@ -167,12 +167,55 @@ def test_a_block_of_known_concentration_is_one_cluster(tmp_path):
     thin = analysis.analyze(path, depth_nm=200.0)  # the effective 200 nm height doubles it
     assert thin["cluster_concentration_uM"][0] == pytest.approx(2 * expected, rel=1e-12)
     with Trajectory(path) as traj:
-        conc, xe, ye = analysis.concentration_map(traj, 0)
+        conc, xe, ye = analysis.concentration_map(analysis.snapshot(traj, 0), traj.scene)
         assert conc.sum() * COPIES_PER_UM_NM3 * 100 * 100 * 400 == pytest.approx(sum(sum(f.monomers) for f in fils))
         assert conc.shape == (40, 40)
     # nothing above a threshold higher than the block: no cluster, a null
     none = analysis.analyze(path, threshold=300.0)
     assert none["cluster_count"] == [0] and none["cluster_concentration_uM"] == [None]
+
+
+def test_clusters_are_edge_connected_and_counted_separately():
+    conc = np.zeros((12, 12))
+    conc[1:3, 1:3] = 200.0            # a 2 × 2 cluster
+    conc[3:5, 3:5] = 300.0            # touches the first only at a corner: a separate cluster
+    conc[8, 2:9] = 170.0              # a 7-bin line
+    conc[10, 10] = conc[11, 11] = 900.0  # diagonal singles: two 1-bin clusters, dropped
+    labels, n = analysis.clusters(conc)
+    assert n == 3
+    assert len({labels[1, 1], labels[3, 3], labels[8, 2]}) == 3 and labels[10, 10] == labels[11, 11] == 0
+    assert analysis.cluster_concentration(conc, labels) == pytest.approx((4 * 200 + 4 * 300 + 7 * 170) / 15)
+    assert analysis.clusters(conc, min_bins=5)[1] == 1  # only the line has 5 or more bins
+
+
+def test_orientation_in_the_plane(tmp_path):
+    # barbed-end cylinders at 1700 nm from the axis: one at 45° to the tangent, one tilted out of the
+    # plane but tangent in projection, one vertical (skipped)
+    R, c = 1700.0, np.array(C)
+    tangent, radial = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    mid = np.array([c[0] + R, c[1], 200.0])
+    def fil(ident, d):
+        d = np.asarray(d, float) / np.linalg.norm(d) * 108
+        return Fil(ident, [mid - 2 * d, mid - 0.5 * d, mid + 0.5 * d], [40, 40])
+    frames = [Frame(0.0, [fil(0, tangent + radial)]), Frame(1.0, [fil(1, tangent + [0, 0, 0.5])]),
+              Frame(2.0, [fil(2, [0, 0, 1.0])])]
+    path = tmp_path / "angles.vtkhdf"
+    write(path, disk_scene(), frames)
+    angles = analysis.analyze(path, after=0.0)["orientation_deg"]
+    assert angles[0] == pytest.approx(45.0, abs=1e-9)
+    assert angles[1] == pytest.approx(0.0, abs=1e-6)
+    assert angles[2] is None
+
+
+def test_g_actin_in_a_disk_uses_the_inside_volume(tmp_path):
+    # 64 compartments of 500 × 500 × 400 nm, many cut by the wall: their inside volumes must add up to
+    # π R² h (to the midpoint rule's sampling error, well under 1%)
+    copies = np.full(64, 1000)
+    frames = [Frame(0.0, [straight(0, [1500, 2000, 200], [1, 0, 0], 1)], actin_copies=copies)]
+    path = tmp_path / "disk.vtkhdf"
+    write(path, disk_scene(), frames)
+    g = analysis.analyze(path)["g_actin_uM"][0]
+    assert g == pytest.approx(64000 / (COPIES_PER_UM_NM3 * math.pi * 2000.0**2 * 400.0), rel=0.01)
 
 
 def test_g_actin_bound_molecules_energy_and_scalars(tmp_path):
@@ -208,7 +251,7 @@ def short_run(tmp_path_factory):
 
 def test_analyze_json_on_a_real_run(short_run, capsys):
     assert main(["analyze", str(short_run), "--json", "--after", "1"]) == 0
-    report = json.loads(capsys.readouterr().out)
+    report = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
     for key in ("time_s", "filament_count", "mean_filament_length_nm", "g_actin_uM", "treadmilling_rate_per_s",
                 "treadmilling_after_s", "turnover_half_time_s", "cluster_concentration_uM", "r_median_nm",
                 "bound_linkers", "bound_motors", "energy_pN_nm", "orientation_deg", "turnover_fraction"):
@@ -247,6 +290,13 @@ def test_plot_writes_figures(short_run, tmp_path):
     assert names == ["concentration.png", "radial.png", "timeseries.png", "turnover.png"]
     for p in out.iterdir():
         assert p.stat().st_size > 10_000
+    stamp = (out / "radial.png").stat().st_mtime_ns
+    assert main(["plot", str(short_run), "--out", str(out)]) == 2  # figures there: --force needed
+    assert (out / "radial.png").stat().st_mtime_ns == stamp
+    assert main(["plot", str(short_run), "--out", str(out), "--force"]) == 0
+    (tmp_path / "afile").write_text("x")
+    assert main(["plot", str(short_run), "--out", str(tmp_path / "afile")]) == 2
+    assert main(["plot", str(short_run), "--out", str(tmp_path / "no" / "such")]) == 2
     proc = subprocess.run([sys.executable, "-m", "warpmedyan.cli", "plot", str(tmp_path / "nope.vtkhdf"), "--out",
                            str(tmp_path / "x")], capture_output=True, text=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr

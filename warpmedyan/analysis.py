@@ -13,14 +13,14 @@ N = 6.022e-7 copies per µM per nm³.
   when its end of the filament retreats past it (its index leaves [max minus, min plus] seen so far)
   or its filament is destroyed. f(t) = 1 − marked still in filaments / marked at t0; t½ is where f
   first reaches ½, interpolated linearly between snapshots.
-- Concentration map (``concentration_map``): F-actin per 100 nm × 100 nm column over the boundary's
-  full height (so an even spread reads as the scene's input concentration); clusters (``clusters``):
+- Concentration map (``concentration_map``): F-actin per 100 nm × 100 nm column through the boundary's
+  full height, per the column's volume (so an even spread reads as the scene's input concentration); clusters (``clusters``):
   4-connected bins above 160 µM, clusters under 4 bins ignored; the local concentration is the mean
   over the bins of the retained clusters (the paper's supplement, section 3).
 - ρ(r) (``radial_profile``): the distribution of F-actin over the distance r from the vertical axis
   through the boundary's centre (fraction per nm); R_median is its median.
-- Orientation (``orientation``): the angle between each filament's barbed-end cylinder and the
-  boundary tangent at its midpoint, 0° parallel, 90° radial; only filaments longer than 200 nm whose
+- Orientation (``orientation``): the in-plane angle between each filament's barbed-end cylinder and
+  the boundary tangent at its midpoint, 0° parallel, 90° radial; only filaments longer than 200 nm whose
   barbed-end cylinder lies beyond 0.8 R (the paper's r > 1600 nm of 2000 nm).
 """
 
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 import numpy as np
 
 from .chemistry import COPIES_PER_UM_NM3, CompartmentGrid
@@ -35,8 +36,8 @@ from .scene import MONOMER_LENGTH_NM
 from .trajectory import Trajectory
 
 __all__ = [
-    "analyze", "summarize", "monomer_positions", "concentration_map", "clusters", "radial_profile",
-    "orientation", "treadmilling_rate", "turnover", "SCALARS",
+    "analyze", "summarize", "Snapshot", "snapshot", "disk_axis", "concentration_map", "clusters",
+    "cluster_concentration", "radial_profile", "orientation", "treadmilling_rate", "turnover", "g_actin", "SCALARS",
 ]
 
 CLUSTER_THRESHOLD_UM = 160.0
@@ -53,43 +54,50 @@ def _open(source) -> tuple[Trajectory, bool]:
 
 # --- per snapshot ---------------------------------------------------------------------------------
 
-def filament_polylines(traj: Trajectory, k: int) -> list[np.ndarray]:
-    """Bead positions (n_f, 3) nm of each filament at snapshot k, pointed end first."""
+@dataclass(frozen=True)
+class Snapshot:
+    """One snapshot's F-actin geometry, read once: ``lines`` the bead positions (n_f, 3) nm of each
+    filament pointed end first, ``monomers`` (monomers, 3) nm the F-actin monomer centres, ``lengths``
+    (filaments,) nm."""
+
+    lines: list
+    monomers: np.ndarray
+    lengths: np.ndarray
+
+
+def snapshot(traj: Trajectory, k: int) -> Snapshot:
+    """The geometry of snapshot k; monomers are spread evenly along each cylinder."""
     points, cells, kind, _ = traj.cells(k)
-    return [points[c] for c, t in zip(cells, kind) if t == 0]
-
-
-def monomer_positions(traj: Trajectory, k: int) -> np.ndarray:
-    """(monomers, 3) nm: F-actin monomer centres at snapshot k, spread evenly along each cylinder."""
-    lines = filament_polylines(traj, k)
+    lines = [points[c] for c, t in zip(cells, kind) if t == 0]
+    lengths = (traj.frame("filament_plus", k) - traj.frame("filament_minus", k)) * MONOMER_LENGTH_NM
     if not lines:
-        return np.zeros((0, 3))
+        return Snapshot(lines, np.zeros((0, 3)), lengths)
     a = np.concatenate([line[:-1] for line in lines])
     b = np.concatenate([line[1:] for line in lines])
     m = np.asarray(traj.frame("cylinder_monomers", k), dtype=np.int64)
     cyl = np.repeat(np.arange(len(m)), m)
     j = np.arange(len(cyl)) - np.repeat(np.cumsum(m) - m, m)
     u = (j + 0.5) / m[cyl]
-    return a[cyl] + u[:, None] * (b[cyl] - a[cyl])
+    return Snapshot(lines, a[cyl] + u[:, None] * (b[cyl] - a[cyl]), lengths)
 
 
-def _axis_and_radius(scene) -> tuple[np.ndarray, float]:
-    """The vertical axis through the boundary's centre (x, y) and the in-plane radius of the boundary
-    (the disk's radius; half the smaller side of a box)."""
+def disk_axis(scene) -> tuple[np.ndarray, float]:
+    """The vertical axis through the boundary's centre, (x, y) nm, and the boundary's in-plane radius
+    (the disk's or sphere's radius; half the smaller side of a box)."""
     ext = scene.boundary.extent
     radius = scene.boundary.radius if scene.boundary.shape != "box" else 0.5 * float(min(ext[:2]))
     return 0.5 * ext[:2], float(radius)
 
 
-def concentration_map(traj: Trajectory, k: int, bin_nm: float = MAP_BIN_NM,
+def concentration_map(snap: Snapshot, scene, bin_nm: float = MAP_BIN_NM,
                       depth_nm: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """F-actin concentration (µM) in bin_nm × bin_nm columns of depth ``depth_nm`` (default: the
-    boundary's full height) covering the boundary's bounding box: (map (nx, ny), x edges, y edges)."""
-    scene = traj.scene
+    """F-actin concentration (µM) in bin_nm × bin_nm columns through the boundary's whole height,
+    covering its bounding box; a column's count is converted with the volume bin_nm² · ``depth_nm``
+    (default: the boundary's height). Returns (map (nx, ny), x edges, y edges)."""
     ext = scene.boundary.extent
     depth = float(ext[2]) if depth_nm is None else float(depth_nm)
     edges = [np.arange(0.0, e + bin_nm - 1e-9, bin_nm) for e in ext[:2]]
-    x = monomer_positions(traj, k)
+    x = snap.monomers
     counts, _, _ = np.histogram2d(x[:, 0], x[:, 1], bins=edges)
     return counts / (COPIES_PER_UM_NM3 * bin_nm * bin_nm * depth), edges[0], edges[1]
 
@@ -127,41 +135,40 @@ def cluster_concentration(conc: np.ndarray, labels: np.ndarray) -> float | None:
     return float(conc[inside].mean()) if inside.any() else None
 
 
-def radial_profile(traj: Trajectory, k: int, bin_nm: float = RADIAL_BIN_NM) -> tuple[np.ndarray, np.ndarray, float | None]:
+def radial_profile(snap: Snapshot, scene, bin_nm: float = RADIAL_BIN_NM) -> tuple[np.ndarray, np.ndarray, float | None]:
     """ρ(r): the fraction of F-actin per nm of distance r from the vertical axis through the
-    boundary's centre, in bins of ``bin_nm`` out to the boundary's radius: (edges, ρ, R_median)."""
-    centre, radius = _axis_and_radius(traj.scene)
-    x = monomer_positions(traj, k)
-    edges = np.arange(0.0, radius + bin_nm - 1e-9, bin_nm)
+    boundary's centre, in bins of ``bin_nm`` out to the boundary's radius (or the farthest monomer,
+    e.g. in a box's corners), so that Σ ρ Δr = 1: (edges, ρ, R_median)."""
+    centre, radius = disk_axis(scene)
+    x = snap.monomers
     if len(x) == 0:
+        edges = np.arange(0.0, radius + bin_nm - 1e-9, bin_nm)
         return edges, np.zeros(len(edges) - 1), None
     r = np.linalg.norm(x[:, :2] - centre, axis=1)
+    edges = np.arange(0.0, max(radius, float(r.max())) + bin_nm - 1e-9, bin_nm)
+    if edges[-1] <= r.max():
+        edges = np.append(edges, edges[-1] + bin_nm)
     counts, _ = np.histogram(r, bins=edges)
     return edges, counts / (len(r) * bin_nm), float(np.median(r))
 
 
-def orientation(traj: Trajectory, k: int, min_length_nm: float = 200.0, outer_fraction: float = 0.8) -> float | None:
-    """Mean angle (degrees, 0 = parallel) between barbed-end cylinders and the boundary tangent, over
-    filaments longer than ``min_length_nm`` whose barbed-end cylinder midpoint lies beyond
-    ``outer_fraction`` of the boundary's radius; None when no filament qualifies."""
-    centre, radius = _axis_and_radius(traj.scene)
-    lengths = _lengths(traj, k)
+def orientation(snap: Snapshot, scene, min_length_nm: float = 200.0, outer_fraction: float = 0.8) -> float | None:
+    """Mean angle (degrees, 0 = parallel, 90 = radial) in the disk's plane between barbed-end cylinders
+    and the boundary tangent, over filaments longer than ``min_length_nm`` whose barbed-end cylinder
+    midpoint lies beyond ``outer_fraction`` of the boundary's radius; cylinders are projected on the
+    plane and vertical ones skipped. None when no filament qualifies."""
+    centre, radius = disk_axis(scene)
     angles = []
-    for line, length in zip(filament_polylines(traj, k), lengths):
+    for line, length in zip(snap.lines, snap.lengths):
         mid = 0.5 * (line[-1] + line[-2])
         r = mid[:2] - centre
-        if length <= min_length_nm or np.linalg.norm(r) <= outer_fraction * radius:
+        d = (line[-1] - line[-2])[:2]
+        if length <= min_length_nm or np.linalg.norm(r) <= outer_fraction * radius or np.linalg.norm(d) < 1e-9:
             continue
-        d = line[-1] - line[-2]
-        tangent = np.array([-r[1], r[0], 0.0]) / np.linalg.norm(r)
-        cosine = min(1.0, abs(float(d @ tangent)) / max(float(np.linalg.norm(d)), 1e-300))
+        tangent = np.array([-r[1], r[0]]) / np.linalg.norm(r)
+        cosine = min(1.0, abs(float(d @ tangent)) / float(np.linalg.norm(d)))
         angles.append(math.degrees(math.acos(cosine)))
     return float(np.mean(angles)) if angles else None
-
-
-def _lengths(traj: Trajectory, k: int) -> np.ndarray:
-    """Filament lengths (nm) at snapshot k: monomers × 2.7 nm."""
-    return (traj.frame("filament_plus", k) - traj.frame("filament_minus", k)) * MONOMER_LENGTH_NM
 
 
 # --- over time ------------------------------------------------------------------------------------
@@ -279,15 +286,16 @@ def analyze(source, after: float | None = None, t0: float | None = None, bin_nm:
         t0 = after if t0 is None else float(t0)
         scene = traj.scene
         depth = float(scene.boundary.extent[2]) if depth_nm is None else float(depth_nm)
-        lengths = [_lengths(traj, k) for k in range(len(t))]
-        cluster_conc, cluster_count, r_median, angles = [], [], [], []
+        lengths, cluster_conc, cluster_count, r_median, angles = [], [], [], [], []
         for k in range(len(t)):
-            conc, _, _ = concentration_map(traj, k, bin_nm, depth)
+            snap = snapshot(traj, k)
+            lengths.append(snap.lengths)
+            conc, _, _ = concentration_map(snap, scene, bin_nm, depth)
             labels, n = clusters(conc, threshold, min_bins)
             cluster_conc.append(cluster_concentration(conc, labels))
             cluster_count.append(n)
-            r_median.append(radial_profile(traj, k)[2])
-            angles.append(orientation(traj, k))
+            r_median.append(radial_profile(snap, scene)[2])
+            angles.append(orientation(snap, scene))
         rate, loss = treadmilling_rate(traj, after)
         turn_t, turn_f, half = turnover(traj, t0)
         energy = traj.series("energy")

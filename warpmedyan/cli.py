@@ -65,11 +65,14 @@ def _parser() -> argparse.ArgumentParser:
                              help="s: start of <r_TM> and of averages (default: half the last time)")
         command.add_argument("--t0", type=float, default=None, help="s: when turnover marks F-actin (default: --after)")
         command.add_argument("--bin", type=float, default=100.0, help="nm: concentration map bin (default 100)")
-        command.add_argument("--depth", type=float, default=None, help="nm: bin depth (default: the boundary's height)")
+        command.add_argument("--depth", type=float, default=None,
+                             help="nm: depth of the volume that converts a bin's count (the whole height) to µM "
+                                  "(default: the boundary's height; 200 for the disk's effective height)")
         command.add_argument("--threshold", type=float, default=160.0, help="µM: cluster threshold (default 160)")
         command.add_argument("--min-bins", type=int, default=4, help="smallest cluster kept, in bins (default 4)")
     analyze.add_argument("--json", action="store_true", help="print every measurement as JSON")
-    plot.add_argument("--out", required=True, help="directory for the PNG files")
+    plot.add_argument("--out", required=True, help="folder for the PNG files (created if absent)")
+    plot.add_argument("--force", action="store_true", help="overwrite figures already in --out")
     sweep = sub.add_parser("sweep", help="run a grid of scene values x replicas into one results table")
     sweep.add_argument("sweep", help="sweep file (docs/sweep.md)")
     sweep.add_argument("--out", required=True, help="folder for runs/ and results.csv/json (re-running resumes)")
@@ -305,7 +308,7 @@ def _report(args):
 def _analyze(args) -> int:
     report = _report(args)
     if args.json:
-        print(json.dumps(report, indent=1))
+        print(json.dumps(report, indent=1, allow_nan=False))
         return 0
 
     def last(key):
@@ -333,11 +336,19 @@ def _analyze(args) -> int:
 
 
 def _plot(args) -> int:
-    from .plots import write_figures
+    from .plots import FIGURES, write_figures
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out '{out}' is a file; give a folder for the figures")
+    if not out.resolve().parent.is_dir():
+        raise UsageError(f"the folder above --out '{out}' does not exist; create it first")
+    present = [name for name in FIGURES if (out / name).exists()]
+    if present and not args.force:
+        raise UsageError(f"'{out}' already holds {', '.join(present)}; choose another --out or pass --force")
     report = _report(args)
-    with _open_trajectory(args.trajectory) as traj:
-        paths = write_figures(traj, report, args.out)
+    with _open_trajectory(args.trajectory) as traj, _cleanup_on_failure(out):
+        paths = write_figures(traj, report, out)
     for path in paths:
         print(path)
     return 0

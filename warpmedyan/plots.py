@@ -7,15 +7,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .analysis import clusters, concentration_map, disk_axis, radial_profile, snapshot
+from .trajectory import Trajectory
 
-from .analysis import clusters, concentration_map, radial_profile  # noqa: E402
-from .trajectory import Trajectory  # noqa: E402
+__all__ = ["FIGURES", "write_figures"]
 
-__all__ = ["write_figures"]
+FIGURES = ("timeseries.png", "concentration.png", "radial.png", "turnover.png")
 
 
 def _series(ax, t, values, label=None, **style):
@@ -25,7 +25,8 @@ def _series(ax, t, values, label=None, **style):
 
 def _time_series(report: dict, path: Path) -> None:
     t = np.asarray(report["time_s"])
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7), constrained_layout=True)
+    fig = Figure(figsize=(13, 7), layout="constrained")
+    axes = fig.subplots(2, 3)
     panels = [("filament_count", "filaments"), ("mean_filament_length_nm", "mean filament length (nm)"),
               ("g_actin_uM", "free G-actin (µM)"), ("r_median_nm", "R_median (nm)")]
     for ax, (key, label) in zip(axes.flat, panels):
@@ -48,24 +49,23 @@ def _time_series(report: dict, path: Path) -> None:
                  + (f"{report['treadmilling_rate_per_s']:.3g} /s after {report['treadmilling_after_s']:g} s"
                     if report["treadmilling_rate_per_s"] is not None else "n/a"))
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _concentration(traj: Trajectory, report: dict, path: Path) -> None:
-    k = traj.steps - 1
-    conc, xe, ye = concentration_map(traj, k, report["map_bin_nm"], report["map_depth_nm"])
+    scene = traj.scene
+    conc, xe, ye = concentration_map(snapshot(traj, traj.steps - 1), scene, report["map_bin_nm"], report["map_depth_nm"])
     labels, n = clusters(conc, report["cluster_threshold_uM"], report["cluster_min_bins"])
-    fig, ax = plt.subplots(figsize=(7, 6), constrained_layout=True)
+    fig = Figure(figsize=(7, 6), layout="constrained")
+    ax = fig.subplots()
     image = ax.pcolormesh(xe, ye, conc.T, cmap="magma", shading="flat")
     fig.colorbar(image, ax=ax, label="F-actin (µM)")
     if n:
         centres_x, centres_y = 0.5 * (xe[1:] + xe[:-1]), 0.5 * (ye[1:] + ye[:-1])
         ax.contour(centres_x, centres_y, (labels > 0).T.astype(float), levels=[0.5], colors="cyan", linewidths=1.2)
-    scene = traj.scene
     if scene.boundary.shape == "cylinder":
         phi = np.linspace(0, 2 * np.pi, 200)
-        c, r = 0.5 * scene.boundary.extent[0], scene.boundary.radius
-        ax.plot(c + r * np.cos(phi), c + r * np.sin(phi), color="w", lw=0.8)
+        c, r = disk_axis(scene)
+        ax.plot(c[0] + r * np.cos(phi), c[1] + r * np.sin(phi), color="w", lw=0.8)
     local = report["cluster_concentration_uM"][-1]
     ax.set_title(f"t = {report['time_s'][-1]:.4g} s: {n} cluster(s) above {report['cluster_threshold_uM']:g} µM"
                  + (f", mean {local:.0f} µM" if local is not None else ""))
@@ -73,16 +73,16 @@ def _concentration(traj: Trajectory, report: dict, path: Path) -> None:
     ax.set_ylabel("y (nm)")
     ax.set_aspect("equal")
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _radial(traj: Trajectory, report: dict, path: Path) -> None:
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True)
+    fig = Figure(figsize=(12, 5), layout="constrained")
+    ax, ax2 = fig.subplots(1, 2)
     times = np.asarray(report["time_s"])
     picks = np.unique(np.linspace(0, traj.steps - 1, min(traj.steps, 8)).astype(int))
-    colours = plt.cm.viridis(np.linspace(0, 1, len(picks)))
+    colours = matplotlib.colormaps["viridis"](np.linspace(0, 1, len(picks)))
     for k, colour in zip(picks, colours):
-        edges, rho, _ = radial_profile(traj, int(k))
+        edges, rho, _ = radial_profile(snapshot(traj, int(k)), traj.scene)
         ax.step(edges[:-1], rho, where="post", color=colour, label=f"t = {times[k]:.4g} s")
     ax.set_xlabel("distance from the axis r (nm)")
     ax.set_ylabel("ρ(r): F-actin fraction per nm")
@@ -91,11 +91,11 @@ def _radial(traj: Trajectory, report: dict, path: Path) -> None:
     ax2.set_xlabel("time (s)")
     ax2.set_ylabel("R_median (nm)")
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _turnover(report: dict, path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+    fig = Figure(figsize=(6, 4.5), layout="constrained")
+    ax = fig.subplots()
     if report["turnover_fraction"]:
         _series(ax, report["turnover_time_s"], report["turnover_fraction"], color="k")
     ax.axhline(0.5, color="grey", ls=":")
@@ -103,11 +103,12 @@ def _turnover(report: dict, path: Path) -> None:
     if half is not None:
         ax.axvline(half, color="tab:red", ls="--", label=f"t½ = {half:.3g} s")
         ax.legend()
-    ax.set_xlabel(f"time after marking at t0 = {report['turnover_t0_s']} s (s)")
+    t0 = report["turnover_t0_s"]
+    ax.set_xlabel("time after marking (s)" + (f", marked at t0 = {t0:g} s" if t0 is not None else
+                                               ": no snapshot at or after t0"))
     ax.set_ylabel("fraction of marked F-actin replaced")
     ax.set_ylim(0, 1)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def write_figures(traj: Trajectory, report: dict, out: str | Path) -> list[Path]:
@@ -115,7 +116,7 @@ def write_figures(traj: Trajectory, report: dict, out: str | Path) -> list[Path]
     :func:`~warpmedyan.analysis.analyze` report of ``traj``; returns their paths."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / name for name in ("timeseries.png", "concentration.png", "radial.png", "turnover.png")]
+    paths = [out / name for name in FIGURES]
     _time_series(report, paths[0])
     _concentration(traj, report, paths[1])
     _radial(traj, report, paths[2])
