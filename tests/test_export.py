@@ -1,6 +1,8 @@
 """Exports: MEDYAN's snapshot.traj round-trips through a reader written here from MEDYAN's documented
-format (not from the writer), the VTK frames and their .pvd collection read back with pyvista, and
-the export command's bad inputs exit 2 without creating anything."""
+format (not from the writer), the VTK frames and their .pvd collection read back with pyvista, a
+failed or forced VTK export leaves no partial or stale frames, the export command's bad inputs exit 2
+without creating anything, and ``Trajectory.cells`` (which every export reads) agrees with VTK's own
+VTKHDF reader at every time step."""
 
 import re
 from pathlib import Path
@@ -10,6 +12,7 @@ import pytest
 import pyvista as pv
 from network_trajectory import empty_scene, network_scene, run_trajectory
 
+from warpmedyan import export as export_module
 from warpmedyan.cli import main
 from warpmedyan.export import PVD_NAME, write_snapshot_traj, write_vtk_frames
 from warpmedyan.trajectory import Trajectory
@@ -153,3 +156,84 @@ def test_export_bad_input_exits_2(case, traj_path, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("warpmedyan: error: ")
     assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing created or removed
+
+
+def test_trajectory_cells_match_vtks_own_vtkhdf_reader(traj_path):
+    """Points, cells (point ids per line), and the cell data kind and filament_id of every snapshot,
+    as vtkHDFReader gives them when the pipeline asks for that snapshot's time."""
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    reader = vtk.vtkHDFReader()
+    reader.SetFileName(str(traj_path))
+    reader.UpdateInformation()
+    with Trajectory(traj_path) as traj:
+        assert reader.GetNumberOfSteps() == traj.steps >= 3
+        sizes = set()
+        for k in range(traj.steps):
+            reader.UpdateTimeStep(float(traj.times[k]))
+            out = reader.GetOutput()
+            assert reader.GetStep() == k
+            assert out.GetInformation().Get(vtk.vtkDataObject.DATA_TIME_STEP()) == traj.times[k]
+            points, cells, kinds, ids = traj.cells(k)
+            np.testing.assert_array_equal(vtk_to_numpy(out.GetPoints().GetData()), points)
+            assert out.GetNumberOfCells() == out.GetLines().GetNumberOfCells() == len(cells)
+            offsets = vtk_to_numpy(out.GetLines().GetOffsetsArray())
+            connectivity = vtk_to_numpy(out.GetLines().GetConnectivityArray())
+            assert [list(connectivity[a:b]) for a, b in zip(offsets[:-1], offsets[1:])] == [list(c) for c in cells]
+            np.testing.assert_array_equal(vtk_to_numpy(out.GetCellData().GetArray("kind")), kinds)
+            np.testing.assert_array_equal(vtk_to_numpy(out.GetCellData().GetArray("filament_id")), ids)
+            sizes.add((len(points), len(cells)))
+            assert set(np.unique(kinds)) == {0, 1, 2}, k  # filaments, linkers and motors in every snapshot
+    assert len(sizes) == traj.steps  # the geometry changes from step to step, so an offset error would show
+
+
+def fail_at_frame(monkeypatch, k: int) -> None:
+    """Make write_vtk_frames fail (ValueError, which the command reports as exit 2) at snapshot k."""
+    real = export_module.frame_polydata
+
+    def frame(traj, step, kind=None):
+        if step == k:
+            raise ValueError(f"broken snapshot {k}")
+        return real(traj, step, kind)
+
+    monkeypatch.setattr(export_module, "frame_polydata", frame)
+
+
+def contents(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_a_failed_vtk_export_leaves_the_folder_as_it_was(traj_path, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "frames"
+    out.mkdir()  # an existing, empty folder
+    with monkeypatch.context() as patch:
+        fail_at_frame(patch, 2)
+        assert main(["export", str(traj_path), "--format", "vtk", "--out", str(out)]) == 2
+    assert "broken snapshot 2" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [out] and list(out.iterdir()) == []  # no partial frames, no staging folder
+    # with --force over an earlier export: that export is kept whole
+    assert main(["export", str(traj_path), "--format", "vtk", "--out", str(out)]) == 0
+    before = contents(out)
+    assert len(before) == 5
+    with monkeypatch.context() as patch:
+        fail_at_frame(patch, 3)
+        assert main(["export", str(traj_path), "--format", "vtk", "--out", str(out), "--force"]) == 2
+    assert list(tmp_path.iterdir()) == [out] and contents(out) == before
+
+
+def test_force_replaces_a_longer_earlier_vtk_export(traj_path, tmp_path, capsys):
+    out = tmp_path / "frames"
+    assert main(["export", str(traj_path), "--format", "vtk", "--out", str(out)]) == 0
+    (out / "notes.txt").write_text("keep me")
+    short = run_trajectory(empty_scene("box"), tmp_path / "short.vtkhdf")
+    assert main(["export", str(short), "--format", "vtk", "--out", str(out), "--force"]) == 0
+    with Trajectory(short) as traj:
+        frames = [f"frame_{k:04d}.vtp" for k in range(traj.steps)]
+        assert traj.steps == 3
+        assert sorted(p.name for p in out.iterdir()) == sorted([*frames, PVD_NAME, "notes.txt"])
+        assert (out / "notes.txt").read_text() == "keep me"
+        reader = pv.get_reader(out / PVD_NAME)
+        np.testing.assert_allclose(reader.time_values, traj.times)
+        assert all(pv.read(out / name).n_points == 0 for name in frames)  # the new, empty frames
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames", "short.vtkhdf"]

@@ -1,7 +1,10 @@
 """Sweeps (warpmedyan/sweep.py, docs/sweep.md): the grid, run_ids and seeds; every validation error
 exits 2 from the CLI naming its key and creating nothing; the same table locally and on an embedded
-Dask cluster; a killed worker's batch retried; failures reported, never dropped; a finished sweep
-re-runs nothing and an unfinished run is resumed.
+Dask cluster; a killed worker's batch retried (on an external cluster and on the embedded one, where
+--retries is Dask's allowed-failures); failures reported, never dropped; a finished sweep re-runs
+nothing and an unfinished run is resumed; wall times come from the trajectories (summed over
+resumes, kept through retries and SIGTERM); run_ids never change as a sweep grows; results.json is
+strict JSON; a misspelt --device exits 2 before anything starts.
 
 The scene is tiny (a 500 nm box, 3 filaments, 0.05 s simulated) so that the file runs in seconds.
 The task wrappers below are top-level functions: Dask workers import this module by name to run them.
@@ -80,6 +83,17 @@ def by_id(rows: list[dict]) -> dict[str, dict]:
     return {row["run_id"]: row for row in rows}
 
 
+def table_row(row: dict, drop: str) -> dict:
+    """``row`` as results.json holds it (NaN as null, so that rows compare), without column ``drop``."""
+    return {key: sweep_module._json_value(value) for key, value in row.items() if key != drop}
+
+
+def wall_in_file(path: Path) -> float | None:
+    with h5py.File(path, "r") as f:
+        value = f["warpmedyan"].attrs.get("wall_s")
+    return None if value is None else float(value)
+
+
 # Task wrappers run on Dask workers (and so defined at the top level of an importable module).
 
 def kill_after_first_run(runs, out, device, on_row=None, marker=None):
@@ -120,6 +134,23 @@ def cluster():
 
 
 # --------------------------------------------------------------------------------------------------
+def test_run_ids_keep_their_width_as_a_sweep_grows(tmp_path):
+    """Crossing 100 replicas or 1000 grid points adds longer ids; it renames none of the existing
+    ones (which would orphan their trajectories and rerun everything)."""
+    one_point = SWEEP.replace("[1.0, 3.0]", "[1.0]")
+
+    def ids(text, folder):
+        return [run.run_id for run in Sweep.from_toml(write_sweep(tmp_path / folder, text)).runs]
+
+    small = ids(one_point, "small")
+    assert small == ["p000_r00", "p000_r01", "p001_r00", "p001_r01"]
+    replicas = ids(one_point.replace("replicas = 2", "replicas = 101"), "replicas")
+    assert replicas[:2] == small[:2] and replicas[99:102] == ["p000_r99", "p000_r100", "p001_r00"]
+    values = ", ".join(str(2.0 + 0.01 * i) for i in range(1001))
+    points = ids(one_point.replace("[2.0, 4.0]", f"[{values}]"), "points")
+    assert points[:4] == small and points[1999:] == ["p999_r01", "p1000_r00", "p1000_r01"]
+
+
 def test_grid_run_ids_and_seeds(tmp_path):
     sweep = Sweep.from_toml(write_sweep(tmp_path))
     ids = [run.run_id for run in sweep.runs]
@@ -166,6 +197,8 @@ BAD = {  # sweep text → a piece of the one-line error (the key)
     "repeated_value": (SWEEP.replace("[2.0, 4.0]", "[2.0, 2.0]"), "chemistry.actin.concentration"),
     "not_a_table": (SWEEP + '"boundary.size.x" = [400.0]\n', "boundary.size"),
     "snapshot_shorter_than_window": (SWEEP + '"run.snapshot_interval" = [0.001]\n', "snapshot_interval"),
+    "nan_value": (SWEEP.replace("[2.0, 4.0]", "[2.0, nan]"), "chemistry.actin.concentration"),
+    "nested_inf": (SWEEP + '"boundary.size" = [[500.0, 500.0, inf]]\n', "boundary.size"),
 }
 
 
@@ -187,6 +220,28 @@ def test_a_bad_sweep_from_the_shell_has_no_traceback(tmp_path):
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "'chemistry.actin.concentration' = -4.0" in done.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("where", [["--local-cluster", "2"], ["--scheduler", "tcp://127.0.0.1:9"], []])
+@pytest.mark.parametrize("device", ["gpu", "cuda:", "cuda:-1", "CPU"])
+def test_a_misspelt_device_exits_2_before_any_cluster_or_output(tmp_path, capsys, where, device):
+    path = write_sweep(tmp_path)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--device", device, *where]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("warpmedyan: error: --device must be cpu, cuda, cuda:N or auto") and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+def test_on_dask_the_device_need_not_exist_here(cluster, tmp_path):
+    """Only the spelling is checked on this machine: 'cuda:7' reaches the workers (whose task here
+    fails every batch, as a worker without that GPU would)."""
+    path = write_sweep(tmp_path, SWEEP.replace("[2.0, 4.0]", "[2.0]").replace("[1.0, 3.0]", "[1.0]"))
+    log = tmp_path / "attempts"
+    rows = run_sweep(path, tmp_path / "out", scheduler=cluster.scheduler_address, retries=0, device="cuda:7",
+                     task=functools.partial(always_fail, log=str(log)))
+    assert log.read_text().split() == ["p000_r00"]
+    assert [row["error"] for row in rows] == ["RuntimeError: no GPU left for p000_r00"] * 2
 
 
 def test_output_of_another_sweep_is_refused(local_sweep, capsys):
@@ -211,19 +266,40 @@ def test_the_local_sweep_writes_one_row_per_run(local_sweep):
     for row in rows:
         with h5py.File(out / row["trajectory"], "r") as f:
             assert f["warpmedyan"].attrs["seed"] == str(row["seed"]) and f["warpmedyan"].attrs["finished"]
+            assert row["wall_s"] == f["warpmedyan"].attrs["wall_s"] > 0
     # more G-actin at t = 0 leaves more G-actin at the end
     assert by_id(rows)["p001_r00"]["g_actin_uM"] > by_id(rows)["p000_r00"]["g_actin_uM"]
 
 
 def test_an_embedded_dask_cluster_gives_the_same_table(local_sweep, tmp_path):
+    """Every column but wall_s: ids, parameters, seed, status, action, end time, trajectory, error
+    and every metric (compared as the table holds them, NaN as null)."""
     folder, _, local_rows = local_sweep
     rows = run_sweep(folder / "sweep.toml", tmp_path / "out", local_cluster=2, device="cpu")
     local = by_id(local_rows)
     assert [row["run_id"] for row in rows] == list(local)
     for row in rows:
         expect = local[row["run_id"]]
-        assert row["status"] == "ok" and row["seed"] == expect["seed"]
-        assert {k: row[k] for k in METRICS} == {k: expect[k] for k in METRICS}, row["run_id"]
+        assert row["status"] == "ok" and row.keys() == expect.keys()
+        assert table_row(row, drop="wall_s") == table_row(expect, drop="wall_s"), row["run_id"]
+
+
+def test_results_json_is_strict_json(local_sweep, tmp_path):
+    def strict(text):
+        return json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in results.json"))
+
+    _, out, rows = local_sweep
+    assert len(strict((out / "results.json").read_text())) == len(rows)
+    # NaN and inf, also nested in a parameter's list value or a metric's list, are written as null
+    row = {"run_id": "p000_r00", "point": 0, "replica": 0, "size": [1.0, float("nan")], "seed": 1,
+           "status": "ok", "wall_s": np.float64("inf"), "lengths": np.array([2.0, np.nan]),
+           "nested": {"a": [np.float32("nan"), np.int64(3), np.bool_(True)]}}
+    sweep_module._write_results(tmp_path, [row], ["size"])
+    (back,) = strict((tmp_path / "results.json").read_text())
+    assert back["size"] == [1.0, None] and back["wall_s"] is None and back["lengths"] == [2.0, None]
+    assert back["nested"] == {"a": [None, 3, True]}
+    csv_row = (tmp_path / "results.csv").read_text().splitlines()[1]
+    assert '"[1.0, null]"' in csv_row and "NaN" not in csv_row
 
 
 def test_a_killed_worker_batch_is_retried(cluster, tmp_path):
@@ -235,6 +311,24 @@ def test_a_killed_worker_batch_is_retried(cluster, tmp_path):
     assert [row["status"] for row in rows] == ["ok"] * 4
     # the killed attempt had finished its batch's first run, which the retry only read
     assert sorted(row["action"] for row in rows) == ["existing", "ran", "ran", "ran"]
+    # every row has the time its run took (the trajectory's record), not the time to read it
+    for row in rows:
+        assert row["wall_s"] > 0 and row["wall_s"] == wall_in_file(tmp_path / "out" / row["trajectory"])
+
+
+def test_the_embedded_cluster_counts_a_killed_worker_against_retries(tmp_path):
+    """--local-cluster sets Dask's allowed-failures to --retries: with none, the worker killed in the
+    batch's first attempt fails the batch (KilledWorker); with one, the batch is run again."""
+    path = write_sweep(tmp_path, SWEEP.replace("[2.0, 4.0]", "[2.0]").replace("[1.0, 3.0]", "[1.0]"))
+    for retries, expect in ((0, "failed"), (1, "ok")):
+        out = tmp_path / f"out{retries}"
+        marker = tmp_path / f"killed{retries}"
+        rows = run_sweep(path, out, local_cluster=1, retries=retries, device="cpu",
+                         task=functools.partial(kill_after_first_run, marker=str(marker)))
+        assert marker.exists() and [row["status"] for row in rows] == [expect] * 2, rows
+    killed = json.loads((tmp_path / "out0" / "results.json").read_text())
+    assert all(row["error"].startswith("KilledWorker") for row in killed)
+    assert [row["action"] for row in rows] == ["existing", "ran"]
 
 
 def test_failed_batches_are_retried_then_reported(cluster, tmp_path):
@@ -293,8 +387,66 @@ def test_an_unfinished_run_is_resumed(local_sweep, tmp_path):
     Simulation(Scene.from_text(run.scene), device="cpu", seed=run.seed).run(until=0.02, out=path)
     with h5py.File(path, "r+") as f:  # as a run killed after its checkpoint at 0.02 s leaves it
         f["warpmedyan"].attrs["finished"] = False
+    before = wall_in_file(path)
+    old = copy / sweep.runs[0].trajectory
+    with h5py.File(old, "r+") as f:  # as a trajectory written before wall_s was recorded
+        del f["warpmedyan"].attrs["wall_s"]
     rows = by_id(run_sweep(sweep, copy, device="cpu"))
     assert rows[run.run_id]["action"] == "resumed"
     assert [r["action"] for r in rows.values()].count("existing") == 7
     expect = by_id(first)[run.run_id]
     assert {k: rows[run.run_id][k] for k in METRICS} == {k: expect[k] for k in METRICS}
+    # the resumed run's wall time is both pieces; an old file's is unknown: null, and empty in the CSV
+    assert rows[run.run_id]["wall_s"] == wall_in_file(path) > before > 0
+    assert np.isnan(rows[sweep.runs[0].run_id]["wall_s"])
+    assert json.loads((copy / "results.json").read_text())[0]["wall_s"] is None
+    header, line = (copy / "results.csv").read_text().splitlines()[:2]
+    assert dict(zip(header.split(","), line.split(",")))["wall_s"] == ""
+
+
+def test_a_retried_batch_keeps_the_wall_time_of_its_finished_runs(tmp_path, monkeypatch):
+    """In this process: the batch's second run fails once, so the batch is retried and its first run
+    comes back "existing", with the time it took to run (from its trajectory)."""
+    path = write_sweep(tmp_path, SWEEP.replace("[2.0, 4.0]", "[2.0]").replace("[1.0, 3.0]", "[1.0]"))
+    real, calls = sweep_module.run_one, []
+
+    def fail_once(run, out, device="auto"):
+        calls.append(run.run_id)
+        if calls == ["p000_r00", "p000_r01"]:
+            raise RuntimeError("transient")
+        return real(run, out, device)
+
+    monkeypatch.setattr(sweep_module, "run_one", fail_once)
+    rows = run_sweep(path, tmp_path / "out", retries=1, device="cpu")
+    assert calls == ["p000_r00", "p000_r01", "p000_r00", "p000_r01"]
+    assert [(row["status"], row["action"]) for row in rows] == [("ok", "existing"), ("ok", "ran")]
+    for row in rows:
+        assert row["wall_s"] > 0.01 and row["wall_s"] == wall_in_file(tmp_path / "out" / row["trajectory"])
+
+
+def test_the_wall_time_survives_sigterm_and_adds_up_over_resumes(tmp_path):
+    """SIGTERM ends Simulation.run with Interrupted after its time is written; a resume adds its own."""
+    from warpmedyan import Scene, Simulation
+    from warpmedyan.simulation import Interrupted
+
+    sweep = Sweep.from_toml(write_sweep(tmp_path))
+    run = sweep.runs[0]
+    path = tmp_path / "stopped.vtkhdf"
+    sim = Simulation(Scene.from_text(run.scene), device="cpu", seed=run.seed)
+    with pytest.raises(Interrupted):
+        sim.run(out=path, progress=lambda s: s.windows_done == 2 and os.kill(os.getpid(), signal.SIGTERM))
+    with h5py.File(path, "r") as f:
+        assert not f["warpmedyan"].attrs["finished"]
+    first = wall_in_file(path)
+    assert first > 0
+    old = tmp_path / "old.vtkhdf"
+    shutil.copy(path, old)
+    with h5py.File(old, "r+") as f:  # as a run stopped before wall times were kept
+        del f["warpmedyan"].attrs["wall_s"]
+    for stopped in (path, old):
+        resumed, writer = Simulation.resume(stopped)
+        resumed.run(writer=writer)
+        with h5py.File(stopped, "r") as f:
+            assert f["warpmedyan"].attrs["finished"]
+    assert wall_in_file(path) > first
+    assert np.isnan(wall_in_file(old))  # unknown, not just the resumed part

@@ -30,6 +30,10 @@ What warpmedyan writes in each field:
 
 from __future__ import annotations
 
+import os
+import re
+import shutil
+import uuid
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -42,6 +46,9 @@ __all__ = ["frame_polydata", "write_snapshot_traj", "write_vtk_frames", "PVD_NAM
 
 PVD_NAME = "frames.pvd"
 """The collection file :func:`write_vtk_frames` writes beside the frames."""
+
+FRAME_NAME = re.compile(r"frame_[0-9]{4,}\.vtp")
+"""The names of the frames :func:`write_vtk_frames` writes."""
 
 COORDINATE_FORMAT = "{:.3f}"
 """nm with 3 decimals in ``snapshot.traj``."""
@@ -94,21 +101,47 @@ def write_snapshot_traj(traj: Trajectory, path: str | Path) -> None:
 def write_vtk_frames(traj: Trajectory, outdir: str | Path) -> list[Path]:
     """Write snapshot k to ``outdir/frame_KKKK.vtp`` (XML PolyData, :func:`frame_polydata`, with the
     time in the field data ``TimeValue``) and a ParaView collection ``outdir/frames.pvd`` that lists
-    every frame with its time (s). The folder is created if missing; returns the frame paths."""
+    every frame with its time (s); returns the frame paths.
+
+    Every file is first written into a fresh hidden folder beside ``outdir``, which is removed if
+    anything fails, so an export that fails while writing leaves ``outdir`` as it was (absent, empty,
+    or an earlier export). At the end that folder becomes ``outdir`` if there was none; into an
+    existing ``outdir`` its files are moved, and the frames of an earlier export that this one did not
+    replace (a longer trajectory's) are removed. Other files in ``outdir`` are kept."""
     outdir = Path(outdir)
-    outdir.mkdir(exist_ok=True)
     width = max(4, len(str(traj.steps - 1)))
     times = traj.times
-    paths = []
-    for k in range(traj.steps):
-        mesh = frame_polydata(traj, k)
-        mesh.field_data["TimeValue"] = np.array([times[k]], dtype=np.float64)
-        path = outdir / f"frame_{k:0{width}d}.vtp"
-        mesh.save(path)
-        paths.append(path)
-    entries = "\n".join(f'    <DataSet timestep="{float(t)!r}" group="" part="0" file={quoteattr(p.name)}/>'
-                        for t, p in zip(times, paths))
-    (outdir / PVD_NAME).write_text('<?xml version="1.0"?>\n'
-                                   '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">\n'
-                                   f"  <Collection>\n{entries}\n  </Collection>\n</VTKFile>\n", encoding="ascii")
-    return paths
+    staging = outdir.parent / f".{outdir.name}.{uuid.uuid4().hex[:12]}.partial"
+    staging.mkdir()  # not tempfile.mkdtemp: its mode 0700 would become outdir's
+    try:
+        names = []
+        for k in range(traj.steps):
+            mesh = frame_polydata(traj, k)
+            mesh.field_data["TimeValue"] = np.array([times[k]], dtype=np.float64)
+            names.append(f"frame_{k:0{width}d}.vtp")
+            mesh.save(staging / names[-1])
+        entries = "\n".join(f'    <DataSet timestep="{float(t)!r}" group="" part="0" file={quoteattr(name)}/>'
+                            for t, name in zip(times, names))
+        (staging / PVD_NAME).write_text('<?xml version="1.0"?>\n'
+                                        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">\n'
+                                        f"  <Collection>\n{entries}\n  </Collection>\n</VTKFile>\n",
+                                        encoding="ascii")
+        _swap_in(staging, outdir, names)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # already gone after a swap
+    return [outdir / name for name in names]
+
+
+def _swap_in(staging: Path, outdir: Path, names: list[str]) -> None:
+    """Make ``staging``'s frames and collection the contents of ``outdir`` (see :func:`write_vtk_frames`):
+    the new frames, then the collection that lists them, then the old frames it does not list."""
+    if not outdir.exists():
+        staging.rename(outdir)
+        return
+    for name in names:
+        os.replace(staging / name, outdir / name)
+    os.replace(staging / PVD_NAME, outdir / PVD_NAME)
+    keep = set(names)
+    for old in outdir.iterdir():
+        if FRAME_NAME.fullmatch(old.name) and old.name not in keep:
+            old.unlink()

@@ -165,7 +165,10 @@ class Simulation:
         """Step windows until ``until`` seconds (default: the scene's ``run.time``), writing a snapshot
         and a checkpoint every ``run.snapshot_interval`` to ``out`` (or an open ``writer``, e.g. after a
         resume). The initial state is the first snapshot. SIGINT and SIGTERM finish the current window,
-        write a snapshot and a checkpoint, and raise :class:`Interrupted`."""
+        write a snapshot and a checkpoint, and raise :class:`Interrupted`. However the call ends, its
+        wall seconds are added to the trajectory's ``/warpmedyan@wall_s``."""
+        import contextlib
+
         from .checkpoint import capture
         from .trajectory import TrajectoryWriter
 
@@ -175,6 +178,7 @@ class Simulation:
         window = self.chemistry.window
         total = int(round(until / window))
         per_snapshot = max(1, int(round(self.scene.run.snapshot_interval / window)))
+        began = time.perf_counter()
         if writer is None and out is not None:
             writer = TrajectoryWriter.create(out, self)
         written = 0
@@ -185,6 +189,14 @@ class Simulation:
                 writer.write(self, result)
                 writer.checkpoint(*capture(self))
                 written += 1
+
+        unrecorded = writer is not None
+
+        def record_wall_time():  # once per call, whichever way the run ends
+            nonlocal unrecorded
+            if unrecorded:
+                unrecorded = False
+                writer.add_wall_time(time.perf_counter() - began)
 
         stop: dict[str, int | None] = {"signum": None}
         previous = {}
@@ -205,7 +217,12 @@ class Simulation:
                 if stop["signum"] is not None and self.windows_done < total:
                     raise Interrupted(stop["signum"])
             if writer is not None:
+                record_wall_time()
                 writer.finish(True)
+        except BaseException:  # Interrupted (SIGINT, SIGTERM) or an error: the time counts all the same
+            with contextlib.suppress(Exception):  # but the run's own exception is the one to report
+                record_wall_time()
+            raise
         finally:
             for signum, handler in previous.items():
                 signal.signal(signum, handler)

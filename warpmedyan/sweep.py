@@ -23,7 +23,7 @@ import itertools
 import json
 import math
 import os
-import time
+import re
 import tomllib
 import uuid
 from collections.abc import Callable, Iterator
@@ -40,6 +40,7 @@ __all__ = ["BatchFailed", "Run", "Sweep", "SweepError", "run_batch", "run_one", 
 SWEEP_KEYS = ("parameters", "replicas", "scene", "seed", "time")
 FIXED_COLUMNS = ("run_id", "point", "replica")
 RUN_COLUMNS = ("seed", "status", "action", "wall_s", "sim_time_s", "trajectory", "error")
+DEVICE_SYNTAX = re.compile(r"cpu|auto|cuda(:(0|[1-9][0-9]*))?")
 
 
 class SweepError(SceneError):
@@ -144,19 +145,25 @@ class Sweep:
 
         keys = list(parameters)
         points = list(itertools.product(*(range(len(v)) for v in parameters.values())))
-        width_p, width_r = max(3, len(str(len(points) - 1))), max(2, len(str(replicas - 1)))
         runs = []
         for p, indices in enumerate(points):
             values = {key: parameters[key][i] for key, i in zip(keys, indices)}
             label = ", ".join(f"'{k}' = {v!r}" for k, v in values.items())
-            source = _validate(_variant(base_data, values, scene_name), f"grid point p{p:0{width_p}d} ({label})")
+            source = _validate(_variant(base_data, values, scene_name), f"grid point p{p:03d} ({label})")
             for r in range(replicas):
-                runs.append(Run(f"p{p:0{width_p}d}_r{r:0{width_r}d}", p, r, values, _seed(seed, indices, r), source))
+                runs.append(Run(_run_id(p, r), p, r, values, _seed(seed, indices, r), source))
         return cls(path, scene_path, parameters, replicas, seed, None if end is None else float(end), tuple(runs))
 
     def batches(self) -> list[list[Run]]:
         """The runs grouped by grid point: one batch (and one Dask task) per point."""
         return [list(group) for _, group in itertools.groupby(self.runs, key=lambda run: run.point)]
+
+
+def _run_id(point: int, replica: int) -> str:
+    """``p<point>_r<replica>`` with at least 3 and 2 digits: fixed widths, so an id never depends on
+    how many points or replicas the sweep has (p1000 and r100 only appear once a sweep grows that far,
+    and every existing id stays the same)."""
+    return f"p{point:03d}_r{replica:02d}"
 
 
 def _integer(data: dict, key: str, default: int | None, minimum: int) -> int:
@@ -182,7 +189,11 @@ def _flatten(table: Any, prefix: str) -> dict[str, list]:
         if not isinstance(values, list) or not values:
             raise SweepError(f"[parameters] '{name}' must be a non-empty list of values, e.g. [1.0, 2.0] "
                              f"(got {values!r})")
-        texts = [json.dumps(v, sort_keys=True, default=str) for v in values]
+        try:
+            texts = [json.dumps(v, sort_keys=True, default=str, allow_nan=False) for v in values]
+        except ValueError:  # nan or inf: no scene key takes one, and the JSON table could not hold it
+            raise SweepError(f"[parameters] '{name}' has a value that is not a finite number ({values!r}); "
+                             "give finite values") from None
         if len(set(texts)) != len(texts):
             raise SweepError(f"[parameters] '{name}' lists a value twice ({values!r}); list each value once "
                              "(use replicas for repeats)")
@@ -249,15 +260,15 @@ def _stage(path: Path) -> str:
 
 def run_one(run: Run, out: str | Path, device: str = "auto") -> dict:
     """Run (or resume, or only read) one run into ``out/runs/<run_id>.vtkhdf`` and return its row:
-    status "ok", action ("ran", "resumed" or "existing"), the wall seconds it took now (metrics not
-    included), the simulated end time and the metrics of ``warpmedyan.analysis.summarize``. Errors
-    propagate."""
+    status "ok", action ("ran", "resumed" or "existing"), the wall seconds of the simulation as the
+    trajectory records them (``/warpmedyan@wall_s``: every piece of the run, not the time to read it;
+    NaN, null in the table, for a file written before that attribute), the simulated end time and the
+    metrics of ``warpmedyan.analysis.summarize``. Errors propagate."""
     from .analysis import summarize
     from .simulation import Simulation
     from .trajectory import Trajectory
 
     path = Path(out) / run.trajectory
-    start = time.perf_counter()
     action = {"finished": "existing", "unfinished": "resumed", "new": "ran"}[_stage(path)]
     if action == "resumed":
         try:
@@ -268,9 +279,9 @@ def run_one(run: Run, out: str | Path, device: str = "auto") -> dict:
             sim.run(writer=writer)
     if action == "ran":
         Simulation(Scene.from_text(run.scene), device=device, seed=run.seed).run(out=path)
-    wall = time.perf_counter() - start
     with Trajectory(path) as traj:
         sim_time = float(traj.times[-1])
+        wall = float(traj.meta.attrs.get("wall_s", math.nan))
     return _row(run, "ok", action, wall, sim_time) | dict(summarize(path))
 
 
@@ -346,18 +357,17 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path, scheduler: str | None 
         raise SweepError(f"--local-cluster must be a number of workers >= 1 (got {local_cluster})")
     if retries < 0:
         raise SweepError(f"--retries must be >= 0 (got {retries})")
+    if not isinstance(device, str) or DEVICE_SYNTAX.fullmatch(device) is None:
+        # only the syntax here: whether the device exists is for the machine that runs a batch to say
+        raise SweepError(f"--device must be cpu, cuda, cuda:N or auto (got {device!r})")
     if out.exists() and not out.is_dir():
         raise SweepError(f"the output '{out}' exists and is not a folder; choose another")
     _check_existing(sweep, out)
     task = task or run_batch
-    previous = _previous_rows(out)
     rows = {run.run_id: _row(run, "pending", None, None, None) for run in sweep.runs}
 
     def gathered(batch_rows: list[dict]) -> None:
         for row in batch_rows:
-            old = previous.get(row["run_id"])
-            if row["action"] == "existing" and old and old.get("seed") == row["seed"] and old.get("wall_s") is not None:
-                row["wall_s"] = old["wall_s"]  # the time it took when it ran, not the time to read it
             rows[row["run_id"]] = row
         _write_results(out, list(rows.values()), list(sweep.parameters))
 
@@ -402,14 +412,6 @@ def _check_existing(sweep: Sweep, out: Path) -> None:
             raise SweepError(f"'{path}' was written for another scene or seed than run {run.run_id} of this sweep; "
                              "choose another --out, or remove it to run it again (more replicas, or values appended "
                              "to the first parameter's list, keep the existing run_ids; see docs/sweep.md)")
-
-
-def _previous_rows(out: Path) -> dict[str, dict]:
-    """The rows of an earlier results.json in ``out``, by run_id (empty if there is none)."""
-    try:
-        return {row["run_id"]: row for row in json.loads((out / "results.json").read_text(encoding="utf-8"))}
-    except (OSError, ValueError, KeyError, TypeError):
-        return {}
 
 
 def _local_batch(task: Callable, batch: list[Run], out: Path, device: str, retries: int,
@@ -481,13 +483,14 @@ def _write_results(out: Path, rows: list[dict], parameters: list[str]) -> None:
 
     Columns: run_id, point, replica, the parameters, seed, status, action, wall_s, sim_time_s,
     trajectory, error, then the metrics in the order they first appear. In CSV a missing value is
-    empty and a list is its JSON text; in JSON a non-finite number is null.
+    empty and a list is its JSON text; in JSON a non-finite number is null, inside lists too (the
+    files are strict JSON: no NaN or Infinity).
     """
     columns = [*FIXED_COLUMNS, *parameters, *RUN_COLUMNS]
     for row in rows:
         columns += [key for key in row if key not in columns]
     clean = [{key: _json_value(row.get(key)) for key in columns} for row in rows]
-    _replace(out / "results.json", json.dumps(clean, indent=1) + "\n")
+    _replace(out / "results.json", json.dumps(clean, indent=1, allow_nan=False) + "\n")
     tmp = out / "results.csv.tmp"
     with open(tmp, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
@@ -498,10 +501,19 @@ def _write_results(out: Path, rows: list[dict], parameters: list[str]) -> None:
 
 
 def _json_value(value: Any) -> Any:
+    """``value`` as plain JSON data: a non-finite number becomes None, at any depth of lists and tables."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
     if isinstance(value, (float, np.floating)):
         return float(value) if math.isfinite(value) else None
     if isinstance(value, np.integer):
         return int(value)
+    if isinstance(value, np.ndarray):
+        return _json_value(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return [_json_value(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _json_value(v) for k, v in value.items()}
     return value
 
 
@@ -509,7 +521,7 @@ def _csv_value(value: Any) -> Any:
     if value is None:
         return ""
     if isinstance(value, (list, dict)):
-        return json.dumps(value)
+        return json.dumps(value, allow_nan=False)
     return value
 
 

@@ -10,6 +10,7 @@ swapped in for the old one, so a kill during a checkpoint leaves the previous on
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -111,6 +112,8 @@ class TrajectoryWriter:
             if "checkpoint" not in meta:
                 raise ValueError(f"'{path}' has no checkpoint to resume from")
             writer.truncate(int(meta["checkpoint"].attrs["snapshots"]))
+            if "wall_s" not in meta.attrs:  # written before wall times were kept: the total stays unknown
+                meta.attrs["wall_s"] = np.nan
         except Exception:
             f.close()
             raise
@@ -273,6 +276,13 @@ class TrajectoryWriter:
         self.data.attrs["finished"] = bool(finished)
         self.file.flush()
 
+    def add_wall_time(self, seconds: float) -> None:
+        """Add ``seconds`` of wall time to ``/warpmedyan@wall_s``, the wall seconds spent in
+        ``Simulation.run`` on this trajectory, summed over the first run and every resume (NaN, and so
+        unknown, for a file from before wall times were kept that was then resumed)."""
+        self.data.attrs["wall_s"] = float(self.data.attrs.get("wall_s", 0.0)) + float(seconds)
+        self.file.flush()
+
     def close(self) -> None:
         self.file.close()
 
@@ -314,9 +324,9 @@ class Trajectory:
     def times(self) -> np.ndarray:
         return self.snap["time"][: self.steps]
 
-    @property
+    @functools.cached_property
     def scene(self) -> Scene:
-        """The scene the trajectory was run from (its stored text, validated again)."""
+        """The scene the trajectory was run from (its stored text, validated once, on first use)."""
         return Scene.from_text(self.meta.attrs["scene"])
 
     def frame(self, name: str, step: int) -> np.ndarray:
@@ -342,15 +352,18 @@ class Trajectory:
         step %= self.steps
         vtk = self.file["VTKHDF"]
         st = vtk["Steps"]
+        if int(st["NumberOfParts"][step]) != 1:
+            raise ValueError(f"snapshot {step} has {int(st['NumberOfParts'][step])} parts; warpmedyan writes one")
+        part = int(st["PartOffsets"][step])  # the per-part arrays (NumberOf*) are indexed by part, not step
         first = int(st["PointOffsets"][step])
-        points = vtk["Points"][first: first + int(vtk["NumberOfPoints"][step])]
+        points = vtk["Points"][first: first + int(vtk["NumberOfPoints"][part])]
         lines = TOPOLOGIES.index("Lines")
-        n_cells = int(vtk["Lines/NumberOfCells"][step])
+        n_cells = int(vtk["Lines/NumberOfCells"][part])
         cell0 = int(st["CellOffsets"][step, lines])
         id0 = int(st["ConnectivityIdOffsets"][step, lines])
-        # each step stores n_cells + 1 offsets, so step k's start in Offsets is CellOffsets + k
-        offsets = vtk["Lines/Offsets"][cell0 + step: cell0 + step + n_cells + 1]
-        connectivity = vtk["Lines/Connectivity"][id0: id0 + int(vtk["Lines/NumberOfConnectivityIds"][step])]
+        # each part stores n_cells + 1 offsets, so a part's start in Offsets is CellOffsets + its index
+        offsets = vtk["Lines/Offsets"][cell0 + part: cell0 + part + n_cells + 1]
+        connectivity = vtk["Lines/Connectivity"][id0: id0 + int(vtk["Lines/NumberOfConnectivityIds"][part])]
         cells = [connectivity[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
         data = {}
         for name in ("kind", "filament_id"):
