@@ -228,7 +228,7 @@ class MinimizerSettings:
     """L-BFGS or Polak–Ribière conjugate gradient, each with a backtracking line search."""
 
     method: str = "lbfgs"  # "lbfgs" or "cg"
-    history: int = 10  # L-BFGS: (s, y) pairs kept
+    history: int = 3  # L-BFGS: (s, y) pairs kept (3 was fastest, benchmarks/minimizer.py)
     force_tolerance: float = 1.0  # pN, converged when max |F_bead| < this
     max_iterations: int = 10000
     max_displacement: float = 1.0  # nm, cap on a bead's move per line-search step
