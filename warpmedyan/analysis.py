@@ -13,10 +13,11 @@ N = 6.022e-7 copies per µM per nm³.
   when its end of the filament retreats past it (its index leaves [max minus, min plus] seen so far)
   or its filament is destroyed. f(t) = 1 − marked still in filaments / marked at t0; t½ is where f
   first reaches ½, interpolated linearly between snapshots.
-- Concentration map (``concentration_map``): F-actin per 100 nm × 100 nm column through the boundary's
-  full height, per the column's volume (so an even spread reads as the scene's input concentration); clusters (``clusters``):
-  4-connected bins above 160 µM, clusters under 4 bins ignored; the local concentration is the mean
-  over the bins of the retained clusters (the paper's supplement, section 3).
+- Concentration map (``concentration_map``): F-actin per 100 nm × 100 nm column through the
+  boundary's full height, per the column's volume (so an even spread reads as the scene's input
+  concentration). Clusters (``clusters``): 4-connected bins above 160 µM, clusters under 4 bins
+  ignored; the local concentration is the mean over the bins of the retained clusters (the paper's
+  supplement, section 3).
 - ρ(r) (``radial_profile``): the distribution of F-actin over the distance r from the vertical axis
   through the boundary's centre (fraction per nm); R_median is its median.
 - Orientation (``orientation``): the in-plane angle between each filament's barbed-end cylinder and
@@ -29,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass
+
 import numpy as np
 
 from .chemistry import COPIES_PER_UM_NM3, CompartmentGrid
