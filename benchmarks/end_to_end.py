@@ -1,19 +1,21 @@
 """End-to-end speed: simulated seconds per wall hour of the protocol (chemistry windows, minimization,
-rate updates, snapshots) for examples/actomyosin_1um.toml and examples/ring_disk.toml, with the wall
-time split between chemistry, minimization (with the rate update) and output, against MEDYAN's
-published figures.
+rate updates, snapshots) for examples/actomyosin_1um.toml and examples/ring_disk.toml, with each
+minimizer (``--methods``), the wall time split between chemistry, minimization (with the rate update)
+and output, against MEDYAN's published figures.
 
 Each scene runs a warm-up (compilation, first binding) and then a timed stretch of windows with a
 snapshot every 10 windows. The ring scene is started at the paper's steady-state composition (the
 filaments and G-actin of benchmarks/chemistry.py, NMII and α-actinin present) instead of the 300 s
 growth phase, which this benchmark cannot afford.
 
-    python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20] [--out docs/performance.md]
+    python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20] [--methods lbfgs cg]
+                                    [--out docs/performance.md]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 import time
@@ -66,10 +68,13 @@ def main() -> None:
     parser.add_argument("--devices", nargs="+", default=["cpu"])
     parser.add_argument("--windows", type=int, default=100)
     parser.add_argument("--warmup", type=int, default=20)
+    parser.add_argument("--methods", nargs="+", default=["lbfgs", "cg"], help="minimizers to compare")
     parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"))
     args = parser.parse_args()
-    scenes = {"actomyosin_1um": Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml"),
-              "ring_disk (steady-state start)": ring_scene("nrm")}
+    base = {"actomyosin_1um": Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml"),
+            "ring_disk (steady-state start)": ring_scene("nrm")}
+    scenes = {f"{label}, {method}": dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer, method=method))
+              for label, scene in base.items() for method in args.methods}
     for device in args.devices:
         device = resolve_device(device)
         name = wp.get_device(device).name if device.startswith("cuda") else "CPU, one thread"
@@ -77,7 +82,7 @@ def main() -> None:
         for label, scene in scenes.items():
             r = measure(scene, device, args.windows, warmup=args.warmup)
             print(device, label, r, flush=True)
-            anchor = MEDYAN.get(label.split()[0])
+            anchor = MEDYAN.get(label.split(",")[0].split()[0])
             ratio = f"{anchor[1] / r['wall_per_sim_s']:.2g}× ({anchor[0]})" if anchor else "–"
             s = r["split"]
             rows.append(f"| {label} | {r['cylinders']} / {r['linkers']} / {r['motors']} | {r['wall_per_sim_s']:.3g} | "

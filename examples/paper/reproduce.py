@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))  # a source checkout works without installing
 RING = ROOT / "examples" / "ring_disk.toml"
 FACTORS = (1, 2, 3)
 MODES = ("actin", "motors")
@@ -181,12 +182,13 @@ def report(args) -> int:
             trajs = sorted((out / "runs").glob(f"{mode}_tf{factor}_r*.vtkhdf"))
             if not trajs:
                 continue
-            reports = []
+            reports, walls = [], []
             for path in trajs:
                 with Trajectory(path) as traj:
                     if traj.steps < 2:
                         continue
                     device = str(traj.meta.attrs["device"])
+                    walls.append(float(traj.meta.attrs.get("wall_s", progress.get(path.name, {}).get("wall_s", math.nan))))
                     t_end = float(traj.times[-1])
                     after = min(1000.0, 0.5 * t_end) if args.after is None else args.after
                     reports.append(analyze(traj, after=after))
@@ -201,13 +203,12 @@ def report(args) -> int:
             length = _mean_sem([_late_mean(r, "mean_filament_length_nm") for r in reports])
             count = _mean_sem([_late_mean(r, "filament_count") for r in reports])
             g = _mean_sem([_late_mean(r, "g_actin_uM") for r in reports])
-            walls = [progress.get(p.name, {}).get("wall_s") for p in trajs]
             reached = [r["time_s"][-1] for r in reports]
             rows.append({
                 "condition": f"{'actin only' if mode == 'actin' else 'NMII + α-actinin'}, f = {factor}",
                 "replicas": len(reports), "reached": f"{min(reached):g}–{max(reached):g}",
                 "after": f"{reports[0]['treadmilling_after_s']:g}",
-                "wall": f"{sum(w for w in walls if w) / 3600:.2f}" if any(walls) else "–",
+                "wall": f"{np.nansum(walls) / 3600:.2f}" if np.isfinite(walls).any() else "–",
                 "rate": _fmt(*rate[:2]), "paper_rate": PAPER_RATE.get(key, "–"),
                 "half": _fmt(*half[:2]) + ("" if half[2] == len(reports) else f" ({half[2]} of {len(reports)})"),
                 "paper_half": PAPER_HALF_TIME.get(factor, "–"),
