@@ -88,14 +88,15 @@ def test_both_methods_find_the_straight_clamped_chain(device, method):
         expected.append(rest)
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1500.0] * 3, "shift": 10.0},
                              "filaments": filaments,
-                             "minimizer": {"method": method, "force_tolerance": 1e-5}})
+                             "minimizer": {"method": method, "force_tolerance": 1e-4}})
     sim = Simulation(scene, device=device, seed=0)
     result = sim.minimize()
     assert result.converged, result.reason
     # the softest mode is a chain's tip bending like a cantilever, stiffness ~3 K_b l0 / L³ ≈ 0.01 pN/nm
-    # (K_b l0 = 672 · 108 pN nm², L ≈ 400 nm): a residual 1e-5 pN leaves the tip ~1e-3 nm off. (Much
-    # tighter tolerances end in the energy's rounding, ~1e-11 pN nm, before the force gets there.)
-    np.testing.assert_allclose(sim.bead_positions(), np.concatenate(expected), atol=3e-3)
+    # (K_b l0 = 672 · 108 pN nm², L ≈ 400 nm): a residual 1e-4 pN leaves the tip ~1e-2 nm off, against
+    # the 4 nm of the start. (Much tighter tolerances end in the energy's rounding before the force gets
+    # there, sooner on CUDA, whose float atomics reorder the sums.)
+    np.testing.assert_allclose(sim.bead_positions(), np.concatenate(expected), atol=3e-2)
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "cg"])
