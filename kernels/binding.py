@@ -187,11 +187,14 @@ def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: in
     if n <= 0:
         return False, rng
     k = start + wp.min(int(wp.randf(rng) * float(n)), n - 1)
-    si = bp.lpair[2 * k]
-    sj = bp.lpair[2 * k + 1]
-    if motor != 0:
+    si = int(0)
+    sj = int(0)
+    if motor != 0:  # k indexes the motor pairs only: never read the linker list with it
         si = bp.mpair[2 * k]
         sj = bp.mpair[2 * k + 1]
+    else:
+        si = bp.lpair[2 * k]
+        sj = bp.lpair[2 * k + 1]
     if bp.occupant[si] != FREE or bp.occupant[sj] != FREE:
         return False, rng  # a null event: one of the sites is taken or gone
     ci = bp.site_cyl[si]
@@ -290,11 +293,14 @@ def select_bound(bp: BindingPool, motor: int, c: int, u: wp.float64, total: wp.f
     if motor != 0:
         i = bp.m_head[c]
     while i >= 0:
-        w = bp.l_rate[i] * wp.float64(bp.l_alive[i])
-        nxt = bp.l_next[i]
-        if motor != 0:
+        w = wp.float64(0.0)
+        nxt = int(-1)
+        if motor != 0:  # i is a motor row: the linker arrays may be shorter
             w = bp.m_rate[i] * wp.float64(bp.m_alive[i])
             nxt = bp.m_next[i]
+        else:
+            w = bp.l_rate[i] * wp.float64(bp.l_alive[i])
+            nxt = bp.l_next[i]
         if w > wp.float64(0.0):
             acc = acc + w
             chosen = i

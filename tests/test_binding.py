@@ -1,8 +1,12 @@
 """Linker and motor chemistry: binding range and partners, rest lengths, the binding propensity against
-a two-state closed form, unbinding when a site disappears, walking toward the barbed end, and the rate
-laws at zero and large force."""
+a two-state closed form, unbinding when a site disappears, walking toward the barbed end, the rate
+laws at zero and large force, and array bounds when motors outnumber linkers."""
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -194,3 +198,36 @@ def test_protocol_with_linkers_and_motors_conserves_and_relaxes():
     bound = sim.state.motors.host("bound_heads")
     heads = sim.state.motors.host("heads")
     assert ((bound >= 0.1 * heads - 1e-12) & (bound <= heads)).all()
+
+
+BOUNDS_CHECKED_RUN = """
+import warp as wp
+import warpmedyan.kernels.binding as kb
+import warpmedyan.kernels.filament_chemistry as kfc
+import warpmedyan.kernels.reactions as kr
+import warpmedyan.kernels.tau_leaping as kt
+for module in (kb, kfc, kr, kt):  # Warp's debug build checks every array index
+    wp.set_module_options({"mode": "debug"}, module=module)
+from warpmedyan import Scene, Simulation
+for engine in ("nrm", "tau"):
+    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3},
+                             "random_filaments": {"count": 100, "monomers": 160},
+                             "chemistry": {"engine": engine, "actin": {"concentration": 0.2},
+                                           "alpha_actinin": {"concentration": 0.05}, "myosin": {"concentration": 0.4}}})
+    sim = Simulation(scene, device="cpu", seed=1)
+    for _ in range(3):
+        sim.advance_chemistry(0.01)
+    print(engine, sim.state.motors.count, sim.state.linkers.capacity)
+"""
+
+
+def test_motor_rows_beyond_the_linker_capacity_stay_in_bounds():
+    # Many more NMII than α-actinin: motor rows and motor pair indices run past the linker arrays'
+    # lengths. Binding and unbinding once read the linker arrays at motor indices (out of bounds: a
+    # crash on the paper's disk); under Warp's bounds-checked build any such read aborts the process.
+    proc = subprocess.run([sys.executable, "-c", BOUNDS_CHECKED_RUN], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for line, engine in zip(proc.stdout.split("\n"), ("nrm", "tau")):
+        name, motors, linker_capacity = line.split()
+        assert name == engine and int(motors) > int(linker_capacity)  # the case that used to read out of bounds
