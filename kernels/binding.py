@@ -179,11 +179,14 @@ def linker_rate(bp: BindingPool, force: wp.float64):
 @wp.func
 def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: int, c: int, rng: wp.uint32):
     """Bind one molecule of compartment c to a uniformly chosen pair of c; returns (bound?, rng)."""
-    start = bp.lpair_start[c]
-    n = bp.lpair_start[c + 1] - start
+    start = int(0)
+    n = int(0)
     if motor != 0:
         start = bp.mpair_start[c]
         n = bp.mpair_start[c + 1] - start
+    else:
+        start = bp.lpair_start[c]
+        n = bp.lpair_start[c + 1] - start
     if n <= 0:
         return False, rng
     k = start + wp.min(int(wp.randf(rng) * float(n)), n - 1)
@@ -272,6 +275,8 @@ def unbind(bp: BindingPool, fs: fc.FilamentPool, motor: int, i: int):
         release_site(bp, bp.l_cyl[2 * i], bp.l_u[2 * i], 2 * i)
         release_site(bp, bp.l_cyl[2 * i + 1], bp.l_u[2 * i + 1], 2 * i)
         bp.counters[REMOVED_LINKERS] = bp.counters[REMOVED_LINKERS] + 1
+        if bp.linker_slot0 < 0:  # no α-actinin species: nothing returns to a pool
+            return -1
         return bp.linker_slot0 + c
     c = bp.m_comp[i]
     bp.m_alive[i] = 0
@@ -280,6 +285,8 @@ def unbind(bp: BindingPool, fs: fc.FilamentPool, motor: int, i: int):
     release_site(bp, bp.m_cyl[2 * i], bp.m_u[2 * i], 2 * i + 1)
     release_site(bp, bp.m_cyl[2 * i + 1], bp.m_u[2 * i + 1], 2 * i + 1)
     bp.counters[REMOVED_MOTORS] = bp.counters[REMOVED_MOTORS] + 1
+    if bp.motor_slot0 < 0:
+        return -1
     return bp.motor_slot0 + c
 
 
@@ -289,9 +296,11 @@ def select_bound(bp: BindingPool, motor: int, c: int, u: wp.float64, total: wp.f
     target = u * total
     acc = wp.float64(0.0)
     chosen = int(-1)
-    i = bp.l_head[c]
+    i = int(-1)
     if motor != 0:
         i = bp.m_head[c]
+    else:
+        i = bp.l_head[c]
     while i >= 0:
         w = wp.float64(0.0)
         nxt = int(-1)

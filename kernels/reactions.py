@@ -261,7 +261,7 @@ def apply_action(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.Binding
                                         n_comps, C)
         elif act == fc.RELEASE_FORMIN:
             fc.release_formin(fs, f)
-        elif act == fc.DESTROY:
+        elif act == fc.DESTROY:  # a dimer: at most 2 sites, so at most 2 returned molecules fit the scratch
             cyl = fs.fil_pointed[f]
             while cyl >= 0:
                 for k in range(fs.cyl_monomers[cyl]):

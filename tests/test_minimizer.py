@@ -101,7 +101,7 @@ def test_both_methods_find_the_straight_clamped_chain(device, method):
 
 @pytest.mark.parametrize("method", ["lbfgs", "cg"])
 def test_converges_on_500_filament_network(device, method):
-    sim = Simulation(random_network_scene(500), device=device, seed=2)
+    sim = Simulation(random_network_scene(500, method=method), device=device, seed=2)
     assert sim.state.cylinders.count == 1500
     # jiggle every bead by ~1 nm so that stretching, bending and exclusion all start far from balance
     x = sim.bead_positions()
@@ -137,14 +137,14 @@ def critical_load(m=N_CYL - 1, compressed=True):
     return f
 
 
-def buckling_sim(load, device):
+def buckling_sim(load, device, method="lbfgs"):
     start = np.array([1000.0, 1000.0, 1000.0])
     beads = start + np.arange(N_CYL + 1)[:, None] * np.array([L0, 0.0, 0.0])
     beads[2:, 1] += 0.05 * np.arange(N_CYL - 1) ** 2  # a slight bend (1.25 nm at the tip)
     data = {
         "boundary": {"shape": "box", "size": [2000.0] * 3, "shift": 10.0},
         "mechanics": {"volume_k": 0.0},
-        "minimizer": {"force_tolerance": 1e-4, "max_iterations": 20000},
+        "minimizer": {"force_tolerance": 1e-4, "max_iterations": 20000, "method": method},
         "filaments": [{"beads": beads.tolist(), "monomers": 10, "pinned": [0, 1],
                        "forces": [{"bead": N_CYL, "force": [-load, 0.0, 0.0]}]}],
     }
@@ -163,10 +163,11 @@ def test_critical_load_derivation():
     assert critical_load(m, compressed=False) == pytest.approx(continuum, rel=5e-3)
 
 
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
 @pytest.mark.parametrize("ratio", [0.9, 1.1])
-def test_clamped_chain_buckles_above_the_critical_load(device, ratio):
+def test_clamped_chain_buckles_above_the_critical_load(device, ratio, method):
     fc = critical_load()
-    sim = buckling_sim(ratio * fc, device)
+    sim = buckling_sim(ratio * fc, device, method)
     result = sim.minimize()
     assert result.converged, result.reason
     if ratio < 1:
@@ -177,8 +178,9 @@ def test_clamped_chain_buckles_above_the_critical_load(device, ratio):
         assert tip_deflection(sim) > 0.1 * N_CYL * L0  # buckled
 
 
-def test_non_convergence_is_reported():
-    sim = Simulation(random_network_scene(30, box=800.0), device="cpu", seed=1)
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+def test_non_convergence_is_reported(method):
+    sim = Simulation(random_network_scene(30, box=800.0, method=method), device="cpu", seed=1)
     sim.set_bead_positions(sim.bead_positions() + np.random.default_rng(1).normal(scale=3.0, size=(
         sim.state.beads.count, 3)))
     object.__setattr__(sim.scene.minimizer, "max_iterations", 2)
@@ -187,6 +189,24 @@ def test_non_convergence_is_reported():
     assert not result.converged and result.iterations == 2
     assert "max_iterations" in result.reason
     assert sim.unconverged_minimizations == 1
+
+
+def test_float32_lbfgs_stops_at_its_resolution_instead_of_spinning():
+    # float32 cannot resolve this soft mode to 1e-7 pN: the search must end ("no lower energy") early,
+    # not run to max_iterations on steps that leave the positions unchanged (it used to run all 20000)
+    sim = Simulation(buckling_sim(0.9 * critical_load(), "cpu").scene, device="cpu", precision="float32", seed=0)
+    object.__setattr__(sim.scene.minimizer, "force_tolerance", 1e-7)
+    with pytest.warns(RuntimeWarning, match="no lower energy"):
+        result = sim.minimize()
+    assert not result.converged and result.iterations < 2000
+    assert result.energy["total"] <= result.energy_before["total"]
+
+
+def test_unknown_method_is_refused():
+    sim = make_sim([(np.array([[1000.0, 1000.0, 1000.0], [1027.0, 1000.0, 1000.0]]), 10)])
+    object.__setattr__(sim.scene.minimizer, "method", "LBFGS")
+    with pytest.raises(ValueError, match="minimizer method"):
+        sim.minimize()
 
 
 def test_nan_stops_with_a_clear_error():

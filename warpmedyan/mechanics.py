@@ -43,7 +43,7 @@ from .kernels import volume_exclusion as kv
 from .kernels.precision import for_precision
 from .kernels.reduction import REDUCTION_BINS as BINS
 from .neighbors import CandidatePairs
-from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings, Scene
+from .scene import MAX_MONOMERS_PER_CYLINDER, MINIMIZER_METHODS, MONOMER_LENGTH_NM, MinimizerSettings, Scene
 from .state import State
 
 __all__ = ["ConvergenceWarning", "ForceField", "MinimizeResult", "MinimizationError", "TERMS"]
@@ -198,6 +198,9 @@ class ForceField:
     def minimize(self, settings: MinimizerSettings, trace: bool = False) -> MinimizeResult:
         """Relax the state's bead positions in place with ``settings.method`` (see the module
         docstring). Whatever happens, the state keeps the last accepted positions."""
+        if settings.method not in MINIMIZER_METHODS or settings.history < 1:
+            raise ValueError(f"minimizer method must be one of {MINIMIZER_METHODS} with history >= 1 "
+                             f"(got {settings.method!r}, history {settings.history})")
         search = _LineSearch(self, settings)
         if search.converged:
             return search.result(trace)
@@ -254,6 +257,7 @@ class ForceField:
         sy, yy = np.zeros((m, m)), np.zeros((m, m))
         s_f, y_f = np.zeros(m), np.zeros(m)  # s_j·f, y_j·f at the current positions
         order: list[int] = []  # slots of the stored pairs, oldest first
+        used = 0  # slots written so far
         while search.more():
             c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
             if fp <= 0.0:  # not a descent direction: start again from the force
@@ -262,17 +266,20 @@ class ForceField:
             coefficients.assign(c)
             search.stats[: 2 + BINS].zero_()
             wp.launch(self.kernels["lbfgs_direction"], st.beads.count,
-                      [search.f, s_hist, y_hist, coefficients, m], [search.p, search.stats, 2], device=st.device)
+                      [search.f, s_hist, y_hist, coefficients, used], [search.p, search.stats, 2], device=st.device)
             wp.launch(km.fold_max, 1, [search.stats, 2, 0], device=st.device)
             quasi_newton = bool(order)
-            if not search.line_search(fp, LBFGS_ARMIJO, quasi_newton):
+            # a step that does not lower the energy (one below the positions' resolution) counts as failed
+            found = search.line_search(fp, LBFGS_ARMIJO, quasi_newton)
+            if not found or search.trial["total"] >= search.energy["total"]:
                 if not quasi_newton:
                     search.reason = "line search found no lower energy along the force"
                     return
                 order.clear()
+                search.step_cap = settings.max_step
                 continue
             slot = next(j for j in range(m) if j not in order) if len(order) < m else order.pop(0)
-            used = max(order + [slot]) + 1  # slots fill from 0, so the ones past this were never written
+            used = max(used, slot + 1)  # slots fill from 0: the ones past this were never written
             dots.zero_()
             wp.launch(self.kernels["lbfgs_history"], st.beads.count,
                       [search.x_trial, search.x, search.f_trial, search.f, slot, used, s_hist, y_hist],
@@ -347,8 +354,8 @@ class _LineSearch:
         self.p = wp.zeros_like(self.x)
         self.stats = field.stats
         self.rest = self.stats[2 + BINS:]  # energies and force reductions; max |p| and λ stay for the trials
-        self.rebuilds_at_start = field.neighbor_rebuilds
         field.refresh_neighbors(self.x)
+        self.rebuilds_at_start = field.neighbor_rebuilds  # rebuilds during the iterations are reported
         reduced, self.energy = self.evaluate_at(self.x, self.f)
         self.before = dict(self.energy)
         self.max_f, self.ff = reduced[2], reduced[3]
@@ -380,11 +387,13 @@ class _LineSearch:
         return reduced, energy
 
     def more(self) -> bool:
-        """Whether to iterate again; refreshes the neighbour list when beads may have moved too far."""
+        """Whether to iterate again; if so, refreshes the neighbour list when beads may have moved too far."""
+        if self.converged or self.iterations >= self.settings.max_iterations:
+            return False
         pairs = self.field.pairs
         if pairs is not None and pairs.stale_after(self.settings.max_displacement):
             self.field.refresh_neighbors(self.x)
-        return not self.converged and self.iterations < self.settings.max_iterations
+        return True
 
     def direction(self, beta: float) -> None:
         """p ← f + β p, with max |p| folded into stats[0] on the device."""

@@ -39,8 +39,8 @@ __all__ = [
 ]
 
 MONOMER_LENGTH_NM = 2.7
-MINIMIZER_METHODS = ("lbfgs", "cg")
 """Length added to a cylinder by one actin monomer (nm)."""
+MINIMIZER_METHODS = ("lbfgs", "cg")
 MAX_MONOMERS_PER_CYLINDER = 40
 """A full cylinder: 40 monomers = 108 nm."""
 
