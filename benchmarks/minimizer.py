@@ -30,8 +30,8 @@ from warpmedyan import Scene, Simulation, mechanics  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
 
 SCENES = {
-    "disk, actin only": (ROOT / "examples" / "ring_disk.toml", "ring"),
-    "actomyosin 1 µm³": (ROOT / "examples" / "actomyosin_1um.toml", "actomyosin"),
+    "disk, actin only": ROOT / "examples" / "ring_disk.toml",
+    "actomyosin 1 µm³": ROOT / "examples" / "actomyosin_1um.toml",
 }
 METHODS = (("cg", 10), ("lbfgs", 3), ("lbfgs", 5), ("lbfgs", 10))
 
@@ -94,7 +94,7 @@ def main() -> None:
                  "first). Evaluations count energy-and-force launches; wall in ms.", "",
                  "| state | beads | method | iterations | evaluations | wall (ms) | energy reached (pN·nm) |",
                  "|---|---|---|---|---|---|---|"]
-        for label, (path, _) in SCENES.items():
+        for label, path in SCENES.items():
             for windows in args.windows:
                 sim = state(path, device, windows)
                 for row in compare(sim):

@@ -189,11 +189,9 @@ def device_memory(device: str) -> dict:
         return {}
     d = wp.get_device(device)
     out = {"device_used_bytes": d.total_memory - d.free_memory}
-    try:
+    if wp.is_mempool_enabled(d):  # the pool's counters exist only where it is in use
         out["mempool_used_bytes"] = wp.get_mempool_used_mem_current(device)
         out["mempool_high_bytes"] = wp.get_mempool_used_mem_high(device)
-    except Exception:  # noqa: BLE001 — older Warp or no mempool
-        pass
     return out
 
 

@@ -254,6 +254,10 @@ class ForceField:
         y_hist = wp.zeros_like(s_hist)
         dots = wp.zeros(5 * m * bins, dtype=wp.float64, device=st.device)
         coefficients = wp.zeros(2 * m + 1, dtype=wp.float64, device=st.device)
+        # written on the host each iteration: on the CPU the device buffer itself, else a pinned staging copy
+        on_cpu = wp.get_device(st.device).is_cpu
+        staging = coefficients if on_cpu else wp.zeros(2 * m + 1, dtype=wp.float64, device="cpu", pinned=True)
+        staged = staging.numpy()
         sy, yy = np.zeros((m, m)), np.zeros((m, m))
         s_f, y_f = np.zeros(m), np.zeros(m)  # s_j·f, y_j·f at the current positions
         order: list[int] = []  # slots of the stored pairs, oldest first
@@ -263,7 +267,9 @@ class ForceField:
             if fp <= 0.0:  # not a descent direction: start again from the force
                 order.clear()
                 c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
-            coefficients.assign(c)
+            staged[:] = c  # no allocation in the loop (the previous copy ended with the last host read)
+            if not on_cpu:
+                wp.copy(coefficients, staging)
             search.stats[: 2 + BINS].zero_()
             wp.launch(self.kernels["lbfgs_direction"], st.beads.count,
                       [search.f, s_hist, y_hist, coefficients, used], [search.p, search.stats, 2], device=st.device)
