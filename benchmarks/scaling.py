@@ -322,14 +322,20 @@ def measure_ring(task: dict) -> dict:
 
 
 def measure_replicas(task: dict) -> dict:
+    """N replicas of one network, the same seeds twice: as N separate Simulations stepped in lockstep
+    (the baseline) and as one Batch (mechanics of all N in one set of launches)."""
     import warp as wp
 
     from warpmedyan import Scene, Simulation
+    from warpmedyan.batch import Batch
 
     device = task["device"]
     out = {"n": task["n"]}
-    with wp.ScopedMemoryTracker("replicas", print=False) as tracker:
+    if task.get("scene"):
+        scene = Scene.from_toml(task["scene"])
+    else:
         scene = Scene.from_dict(network_scene(task["cylinders"], task["actin"], task["alpha_actinin"], task["myosin"]))
+    with wp.ScopedMemoryTracker("replicas", print=False) as tracker:
         sims = [Simulation(scene, device=device, seed=1 + r) for r in range(task["n"])]
         out["device_name"] = wp.get_device(device).name
         for s in sims:
@@ -337,9 +343,26 @@ def measure_replicas(task: dict) -> dict:
         for _ in range(task["warmup"]):
             for s in sims:
                 s.step()
-        out.update(timed_windows(sims, task["windows"]))
+        out["separate"] = timed_windows(sims, task["windows"])
         out["memory"] = tracker_numbers(tracker, device)
         out["cylinders"] = sum(s.state.cylinders.count for s in sims) / len(sims)
+    del sims
+    batch = Batch(sims=[Simulation(scene, device=device, seed=1 + r) for r in range(task["n"])])
+    for s in batch.sims:
+        s.minimize()
+    for _ in range(task["warmup"]):
+        batch.step()
+    emit(task, out, "batch warmed up")
+    before = dict(batch.timings)
+    wp.synchronize_device(device)
+    start = time.perf_counter()
+    iterations = 0
+    for _ in range(task["windows"]):
+        iterations += sum(r.iterations for r in batch.step() if r is not None)
+    wp.synchronize_device(device)
+    n = task["windows"] * task["n"]
+    out["batch"] = {"wall_per_window_s": (time.perf_counter() - start) / n, "iterations_per_window": iterations / n,
+                    **{f"{k}_per_window_s": (batch.timings[k] - before[k]) / n for k in batch.timings}}
     return out
 
 
@@ -521,22 +544,27 @@ def table(results: dict) -> list[str]:
     if reps:
         lines += [
             "",
-            "Replicas: **not batched yet**. Measured instead: N independent `Simulation` objects of the "
-            f"{meta['replica_cylinders']}-cylinder network in one process on one device, stepped one after "
-            "another in lockstep. This is the baseline that batching has to beat.", "",
-            "| N | wall per window, all N (ms) | per replica (ms) | minimizer iterations per window and replica | "
-            "live per replica (MB) |", "|---:|---:|---:|---:|---:|",
+            f"Replicas of {meta.get('replica_scene') or str(meta['replica_cylinders']) + '-cylinder network'}, "
+            "the same seeds twice: N separate "
+            "`Simulation` objects stepped in lockstep, and one `Batch` (warpmedyan/batch.py: chemistry replica "
+            "by replica, the mechanics of all N in one set of launches). Times are per window and replica.", "",
+            "| N | separate (ms) | batch (ms) | separate / batch | batch: chemistry, gather, minimization, rates (ms) "
+            "| minimizer iterations per window and replica | live per replica, separate (MB) |",
+            "|---:|---:|---:|---:|---|---:|---:|",
         ]
         for r in reps:
-            if "error" in r:
-                lines.append(f"| {r.get('n', '?')} | failed: {r['error']} | | | |")
+            if "error" in r or "batch" not in r:
+                lines.append(f"| {r.get('n', '?')} | failed: {r.get('error', r.get('stage'))} | | | | | |")
                 continue
-            n = r["n"]
+            n, sep, bat = r["n"], r["separate"], r["batch"]
             live = r["memory"].get("live_bytes")
-            lines.append(f"| {n} | {1e3 * r['wall_per_window_s'] * n:.3g} | {1e3 * r['wall_per_window_s']:.3g} | "
-                         f"{fmt(r['iterations_per_window'])} | {mb(live / n if live else None)} |")
+            split = ", ".join(f"{1e3 * bat[f'{k}_per_window_s']:.3g}" for k in ("chemistry", "gather", "minimization",
+                                                                                 "rates"))
+            lines.append(f"| {n} | {1e3 * sep['wall_per_window_s']:.3g} | {1e3 * bat['wall_per_window_s']:.3g} | "
+                         f"{sep['wall_per_window_s'] / bat['wall_per_window_s']:.2f} | {split} | "
+                         f"{fmt(bat['iterations_per_window'])} | {mb(live / n if live else None)} |")
     else:
-        lines += ["", "Replica scaling: not measured: replicas are not batched yet."]
+        lines += ["", "Replica scaling: not measured."]
     return lines
 
 
@@ -563,6 +591,7 @@ def main() -> None:
     parser.add_argument("--replicas", nargs="*", type=int, default=[1, 4, 16],
                         help="N independent simulations stepped in lockstep (empty: skip)")
     parser.add_argument("--replica-cylinders", type=int, default=1000)
+    parser.add_argument("--replica-scene", help="a scene file for the replicas instead of the generated network")
     parser.add_argument("--ring-chemistry-windows", type=int, default=30)
     parser.add_argument("--no-ring", action="store_true")
     parser.add_argument("--timeout", type=float, default=300.0, help="s per measurement before it is given up")
@@ -600,7 +629,8 @@ def main() -> None:
                                     workdir, args.timeout)
             print("ring", results["ring"], flush=True)
         for n in args.replicas:
-            r = spawn({**common, "kind": "replicas", "n": n, "cylinders": args.replica_cylinders, "warmup": 1},
+            r = spawn({**common, "kind": "replicas", "n": n, "cylinders": args.replica_cylinders, "warmup": 1,
+                       "scene": args.replica_scene and str(Path(args.replica_scene).resolve())},
                       workdir, args.timeout)
             print("replicas", n, r, flush=True)
             results["replicas"].append({"n": n, **r})
@@ -613,6 +643,7 @@ def main() -> None:
                        "date": time.strftime("%Y-%m-%d"), "windows": args.windows, "warmup": args.warmup,
                        "iterations": args.iterations, "actin": args.actin, "alpha_actinin": args.alpha_actinin,
                        "myosin": args.myosin, "replica_cylinders": args.replica_cylinders,
+                       "replica_scene": args.replica_scene,
                        "ring_chemistry_windows": args.ring_chemistry_windows,
                        "method": ", ".join(sorted(methods)) or "default", "elapsed_s": time.perf_counter() - start_all,
                        "load_average": [load0, os.getloadavg()[0]], "cpu_count": os.cpu_count()}

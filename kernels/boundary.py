@@ -19,7 +19,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .reduction import bin_of
+from .reduction import replica_bin
 
 wp.set_module_options({"enable_backward": False})
 
@@ -97,13 +97,16 @@ def boundary_forces(
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
+    replica: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int32),
+    stride: wp.int32,
     slot: wp.int32,
 ):
-    """One thread per bead. x, forces: (beads,) vec3; energy: float64 bins starting at ``slot``."""
+    """One thread per bead. x, forces: (beads,) vec3; energy: float64 bins at ``slot`` of each bead's replica."""
     i = wp.tid()
     xi = x[i]
     u, f = boundary_energy_force(wp.vec3d(xi), shape, extent, radius, eps, lam, a0)
-    wp.atomic_add(energy, slot + bin_of(i), u)
+    wp.atomic_add(energy, replica_bin(replica, i, first, stride, slot, i), u)
     if with_forces != 0:
         wp.atomic_add(forces, i, type(xi)(f))
 

@@ -10,7 +10,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .reduction import bin_of
+from .reduction import replica_bin
 
 wp.set_module_options({"enable_backward": False})
 
@@ -24,13 +24,16 @@ def external_forces(
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
+    replica: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int32),
+    stride: wp.int32,
     slot: wp.int32,
 ):
     """One thread per loaded bead; bead, force, reference: (loads,) index, pN and nm."""
     i = wp.tid()
     b = bead[i]
     f = force[i]
-    wp.atomic_add(energy, slot + bin_of(i), -wp.float64(wp.dot(f, x[b] - reference[i])))
+    wp.atomic_add(energy, replica_bin(replica, b, first, stride, slot, i), -wp.float64(wp.dot(f, x[b] - reference[i])))
     if with_forces != 0:
         wp.atomic_add(forces, b, f)
 

@@ -11,7 +11,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .reduction import bin_of
+from .reduction import replica_bin
 from .springs import spring
 
 wp.set_module_options({"enable_backward": False})
@@ -48,6 +48,9 @@ def filament_forces(
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
+    replica: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int32),
+    stride: wp.int32,
     stretch_slot: wp.int32,
     bend_slot: wp.int32,
 ):
@@ -63,7 +66,7 @@ def filament_forces(
     i1 = cyl_bead1[c]
     l0 = monomer_length * type(k_stretch)(cyl_monomers[c])
     e_s, f1 = spring(x[i1], x[i0], k_stretch * full_length / l0, l0)  # F on bead1; bead0 gets −F
-    wp.atomic_add(energy, stretch_slot + bin_of(c), wp.float64(e_s))
+    wp.atomic_add(energy, replica_bin(replica, i0, first, stride, stretch_slot, c), wp.float64(e_s))
     if with_forces != 0:
         wp.atomic_add(forces, i0, -f1)
         wp.atomic_add(forces, i1, f1)
@@ -72,7 +75,7 @@ def filament_forces(
         i2 = cyl_bead1[n]
         l0n = monomer_length * type(k_stretch)(cyl_monomers[n])
         e_b, g0, g2 = bending(x[i0], x[i1], x[i2], k_bend * full_length / l0n)
-        wp.atomic_add(energy, bend_slot + bin_of(c), wp.float64(e_b))
+        wp.atomic_add(energy, replica_bin(replica, i0, first, stride, bend_slot, c), wp.float64(e_b))
         if with_forces != 0:
             wp.atomic_add(forces, i0, g0)
             wp.atomic_add(forces, i1, -g0 - g2)

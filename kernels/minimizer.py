@@ -1,9 +1,11 @@
 """Vector operations of the minimizers (L-BFGS and Polak–Ribière conjugate gradient), fused so that
-one iteration needs few launches and small host reads.
+one iteration needs few launches and small host reads, for one network or a batch of replicas.
 
-All reductions go into one float64 ``stats`` buffer whose layout the caller owns (offsets passed in),
-each quantity spread over BINS entries (kernels/reduction.py): the host copies that buffer once per
-line-search trial and folds the bins.
+Every bead carries the index of its replica (``replica``, all 0 for one network), and every per-replica
+quantity lives in that replica's row: the scalars of the line search (step cap and factor, β, the
+L-BFGS coefficients) in small (replicas, k) arrays the host writes, and the reductions in float64
+buffers of ``stride`` entries per replica, each quantity spread over BINS entries (kernels/reduction.py).
+``fold_blocks`` folds the bins into a (replicas, k) summary, the one array the host reads per trial.
 """
 
 from typing import Any
@@ -11,9 +13,25 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .reduction import BINS, bin_of
+from .reduction import BINS, replica_bin
 
 wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def fold_blocks(bins_buffer: wp.array(dtype=wp.float64), bins: wp.int32, stride: wp.int32, max_block: wp.int32,
+                first_out: wp.int32, out_stride: wp.int32, out: wp.array(dtype=wp.float64)):
+    """Thread (r, b): out[r·out_stride + first_out + b] = the sum (the max for b = ``max_block``) of the
+    ``bins`` entries of block b of replica r, which start at r·stride + b·bins."""
+    r, b = wp.tid()
+    start = r * stride + b * bins
+    v = bins_buffer[start]
+    for k in range(1, bins):
+        if b == max_block:
+            v = wp.max(v, bins_buffer[start + k])
+        else:
+            v = v + bins_buffer[start + k]
+    out[r * out_stride + first_out + b] = v
 
 
 @wp.kernel
@@ -22,17 +40,20 @@ def finish_forces(
     free: wp.array(dtype=Any),
     forces_old: wp.array(dtype=Any),
     direction: wp.array(dtype=Any),
-    stats: wp.array(dtype=wp.float64),
+    replica: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int32),
+    stride: wp.int32,
     offset: wp.int32,
+    stats: wp.array(dtype=wp.float64),
 ):
-    """Zero the forces on pinned beads (free = 0) and reduce, over beads, into four blocks of BINS
-    entries from ``offset``: max |f|, Σ f·f, Σ f·f_old, Σ f·p (pN, pN²)."""
+    """Zero the forces on pinned beads (free = 0) and reduce, over each replica's beads, into four blocks
+    of BINS entries from ``offset``: max |f|, Σ f·f, Σ f·f_old, Σ f·p (pN, pN²)."""
     i = wp.tid()
     f = forces[i] * free[i]
     forces[i] = f
     fd = wp.vec3d(f)  # products in float64: wall forces near 1e19 pN would overflow float32 squares
     ff = wp.dot(fd, fd)
-    b = offset + bin_of(i)
+    b = replica_bin(replica, i, first, stride, offset, i)
     wp.atomic_max(stats, b, wp.sqrt(ff))
     wp.atomic_add(stats, b + BINS, ff)
     wp.atomic_add(stats, b + 2 * BINS, wp.dot(fd, wp.vec3d(forces_old[i])))
@@ -40,58 +61,70 @@ def finish_forces(
 
 
 @wp.kernel
-def update_direction(forces: wp.array(dtype=Any), beta: Any, direction: wp.array(dtype=Any),
-                     stats: wp.array(dtype=wp.float64), offset: wp.int32):
-    """p ← f + β p; max |p| (pN) into the BINS entries from ``offset``."""
+def update_direction(forces: wp.array(dtype=Any), beta: wp.array(dtype=wp.float64), replica: wp.array(dtype=wp.int32),
+                     first: wp.array(dtype=wp.int32), direction: wp.array(dtype=Any), pstats: wp.array(dtype=wp.float64)):
+    """p ← f + β_r p (β per replica); max |p| (pN) into the replica's BINS entries of ``pstats``."""
     i = wp.tid()
-    p = forces[i] + beta * direction[i]
+    f = forces[i]
+    p = f + type(f[0])(beta[replica[i]]) * direction[i]
     direction[i] = p
-    wp.atomic_max(stats, offset + bin_of(i), wp.length(wp.vec3d(p)))
+    wp.atomic_max(pstats, replica_bin(replica, i, first, BINS, 0, i), wp.length(wp.vec3d(p)))
 
 
 @wp.kernel
-def fold_max(stats: wp.array(dtype=wp.float64), offset: wp.int32, out: wp.int32):
-    """stats[out] = max of the BINS entries from ``offset`` (one thread)."""
-    m = stats[offset]
-    for k in range(1, BINS):
-        m = wp.max(m, stats[offset + k])
-    stats[out] = m
-
-
-@wp.kernel
-def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), step_cap: wp.float64,
-                    max_displacement: wp.float64, factor: wp.float64, x_trial: wp.array(dtype=Any),
-                    stats: wp.array(dtype=wp.float64)):
-    """x_trial = x + λ p with λ = factor · min(step_cap, max_displacement / max|p|) (nm/pN), where
-    max |p| is stats[0]; thread 0 records λ in stats[1]."""
+def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32),
+                    step: wp.array2d(dtype=wp.float64), max_displacement: wp.float64, summary: wp.array(dtype=wp.float64),
+                    width: wp.int32, max_p: wp.int32, lam_out: wp.int32, x_trial: wp.array(dtype=Any)):
+    """x_trial = x + λ_r p with λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) (nm/pN), where
+    step[r] = (cap_r, factor_r) and max |p|_r is entry ``max_p`` of the replica's row (``width`` entries)
+    of ``summary``; λ_r is recorded in its entry ``lam_out`` (every bead of the replica writes the same
+    value)."""
     i = wp.tid()
-    lam = factor * wp.min(step_cap, max_displacement / wp.max(stats[0], wp.float64(1.0e-300)))
-    if i == 0:
-        stats[1] = lam
+    r = replica[i]
+    row = r * width
+    lam = step[r, 1] * wp.min(step[r, 0], max_displacement / wp.max(summary[row + max_p], wp.float64(1.0e-300)))
+    summary[row + lam_out] = lam
     xi = x[i]
     x_trial[i] = xi + type(xi[0])(lam) * direction[i]
 
 
 @wp.kernel
-def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new: wp.array(dtype=Any),
-                  f_old: wp.array(dtype=Any), slot: wp.int32, memory: wp.int32, s: wp.array2d(dtype=Any),
-                  y: wp.array2d(dtype=Any), dots: wp.array(dtype=wp.float64), bins: wp.int32):
-    """Store the accepted step's pair in ``slot``: s = x_new − x_old (nm), y = g_new − g_old = f_old − f_new
-    (pN), and reduce, for every slot j < ``memory``, five products into blocks of ``bins`` entries at
-    5j·bins + {0..4}·bins: s_j·f_new, y_j·f_new, s·y_j, y·y_j, s_j·y (float64)."""
+def take_where(take: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32), x_src: wp.array(dtype=Any),
+               f_src: wp.array(dtype=Any), x_dst: wp.array(dtype=Any), f_dst: wp.array(dtype=Any)):
+    """x_dst, f_dst ← x_src, f_src on the beads of the replicas with take[r] = 1 (accepting a trial)."""
     i = wp.tid()
+    if take[replica[i]] != 0:
+        x_dst[i] = x_src[i]
+        f_dst[i] = f_src[i]
+
+
+@wp.kernel
+def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new: wp.array(dtype=Any),
+                  f_old: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
+                  slot: wp.array(dtype=wp.int32),
+                  memory: wp.int32, bins: wp.int32, s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
+                  dots: wp.array(dtype=wp.float64)):
+    """For the replicas r with slot[r] ≥ 0, store the accepted step's pair in that slot: s = x_new − x_old
+    (nm), y = g_new − g_old = f_old − f_new (pN), and reduce, for every slot j < ``memory``, five products
+    into blocks of ``bins`` entries at (5·memory·r + 5j + {0..4})·bins: s_j·f_new, y_j·f_new, s·y_j,
+    y·y_j, s_j·y (float64)."""
+    i = wp.tid()
+    r = replica[i]
+    k = slot[r]
+    if k < 0:
+        return
     si = x_new[i] - x_old[i]
     yi = f_old[i] - f_new[i]
-    s[slot, i] = si
-    y[slot, i] = yi
+    s[k, i] = si
+    y[k, i] = yi
     sd = wp.vec3d(si)
     yd = wp.vec3d(yi)
     fd = wp.vec3d(f_new[i])
-    b = i % bins
+    b = (i - first[r]) % bins  # the bead's row within its replica
     for j in range(memory):
         sj = wp.vec3d(s[j, i])
         yj = wp.vec3d(y[j, i])
-        base = 5 * j * bins + b
+        base = (5 * memory * r + 5 * j) * bins + b
         wp.atomic_add(dots, base, wp.dot(sj, fd))
         wp.atomic_add(dots, base + bins, wp.dot(yj, fd))
         wp.atomic_add(dots, base + 2 * bins, wp.dot(sd, yj))
@@ -101,18 +134,20 @@ def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new:
 
 @wp.kernel
 def lbfgs_direction(forces: wp.array(dtype=Any), s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
-                    coefficients: wp.array(dtype=wp.float64), memory: wp.int32, direction: wp.array(dtype=Any),
-                    stats: wp.array(dtype=wp.float64), offset: wp.int32):
-    """p = c_f f + Σ_j (a_j s_j + b_j y_j) with coefficients = [c_f, a_0, b_0, a_1, b_1, ...] from the
-    two-loop recursion (done on the host from the history's inner products); max |p| into the BINS
-    entries from ``offset``."""
+                    replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
+                    coefficients: wp.array2d(dtype=wp.float64), memory: wp.int32,
+                    direction: wp.array(dtype=Any), pstats: wp.array(dtype=wp.float64)):
+    """p = c_f f + Σ_j (a_j s_j + b_j y_j) with coefficients[r] = [c_f, a_0, b_0, a_1, b_1, ...] of the
+    bead's replica, from the two-loop recursion (done on the host from the history's inner products);
+    max |p| into the replica's BINS entries of ``pstats``."""
     i = wp.tid()
+    r = replica[i]
     f = forces[i]
-    p = type(f[0])(coefficients[0]) * f
+    p = type(f[0])(coefficients[r, 0]) * f
     for j in range(memory):
-        p += type(f[0])(coefficients[1 + 2 * j]) * s[j, i] + type(f[0])(coefficients[2 + 2 * j]) * y[j, i]
+        p += type(f[0])(coefficients[r, 1 + 2 * j]) * s[j, i] + type(f[0])(coefficients[r, 2 + 2 * j]) * y[j, i]
     direction[i] = p
-    wp.atomic_max(stats, offset + bin_of(i), wp.length(wp.vec3d(p)))
+    wp.atomic_max(pstats, replica_bin(replica, i, first, BINS, 0, i), wp.length(wp.vec3d(p)))
 
 
 overload_precisions(
@@ -130,7 +165,8 @@ overload_precisions(
     lambda s, v: {"forces": wp.array(dtype=v), "free": wp.array(dtype=s), "forces_old": wp.array(dtype=v),
                   "direction": wp.array(dtype=v)},
 )
-overload_precisions(update_direction, lambda s, v: {"forces": wp.array(dtype=v), "beta": s,
-                                                    "direction": wp.array(dtype=v)})
+overload_precisions(update_direction, lambda s, v: {"forces": wp.array(dtype=v), "direction": wp.array(dtype=v)})
 overload_precisions(trial_positions, lambda s, v: {"x": wp.array(dtype=v), "direction": wp.array(dtype=v),
                                                    "x_trial": wp.array(dtype=v)})
+overload_precisions(take_where, lambda s, v: {"x_src": wp.array(dtype=v), "f_src": wp.array(dtype=v),
+                                              "x_dst": wp.array(dtype=v), "f_dst": wp.array(dtype=v)})

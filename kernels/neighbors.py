@@ -1,9 +1,11 @@
 """Candidate cylinder pairs from a ``wp.HashGrid`` on cylinder midpoints (volume exclusion).
 
-Pairs (i < j) whose midpoints lie within ``radius`` (cutoff + skin, nm) are appended to a pair list with
-an atomic counter; cylinders of one filament within ``skip`` positions of each other are left out
-(neighbours along a chain are handled by stretching and bending). The counter may exceed the capacity:
-the caller then grows the list and rebuilds, so no pair is ever dropped silently.
+Pairs (i < j) of one replica whose midpoints lie within ``radius`` (cutoff + skin, nm) are appended to
+a pair list with an atomic counter; cylinders of one filament within ``skip`` positions of each other
+are left out (neighbours along a chain are handled by stretching and bending). The counter may exceed
+the capacity: the caller then grows the list and rebuilds, so no pair is ever dropped silently. The
+list is then sorted into (i, j) order, so that its order, and with it the order in which forces and
+energies are summed, depends neither on the threads' timing nor on the other replicas of a batch.
 """
 
 from typing import Any
@@ -20,17 +22,28 @@ def cylinder_midpoints(
     x: wp.array(dtype=Any),
     cyl_bead0: wp.array(dtype=wp.int32),
     cyl_bead1: wp.array(dtype=wp.int32),
+    replica: wp.array(dtype=wp.int32),
+    pitch: wp.float64,
     midpoints: wp.array(dtype=wp.vec3f),
+    grid_points: wp.array(dtype=wp.vec3f),
 ):
-    """midpoints[c] = ½ (x[bead0] + x[bead1]) in float32 (the hash grid's type), nm."""
+    """midpoints[c] = ½ (x[bead0] + x[bead1]) in float32 (the hash grid's type), nm, and the point the
+    grid sorts, shifted by (r·pitch, 0, 0) for the cylinder's replica r (replicas of a batch sit side by
+    side for the grid, so that a query rarely visits another replica's cylinders)."""
     c = wp.tid()
-    midpoints[c] = wp.vec3f(wp.vec3d(x[cyl_bead0[c]]) * wp.float64(0.5) + wp.vec3d(x[cyl_bead1[c]]) * wp.float64(0.5))
+    b0 = cyl_bead0[c]
+    mid = wp.vec3d(x[b0]) * wp.float64(0.5) + wp.vec3d(x[cyl_bead1[c]]) * wp.float64(0.5)
+    midpoints[c] = wp.vec3f(mid)
+    grid_points[c] = wp.vec3f(mid + wp.vec3d(wp.float64(replica[b0]) * pitch, wp.float64(0.0), wp.float64(0.0)))
 
 
 @wp.kernel
 def candidate_pairs(
     grid: wp.uint64,
+    grid_points: wp.array(dtype=wp.vec3f),
     midpoints: wp.array(dtype=wp.vec3f),
+    cyl_bead0: wp.array(dtype=wp.int32),
+    replica: wp.array(dtype=wp.int32),
     cyl_filament: wp.array(dtype=wp.int32),
     cyl_position: wp.array(dtype=wp.int32),
     radius: wp.float32,
@@ -39,13 +52,17 @@ def candidate_pairs(
     pairs: wp.array2d(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
 ):
-    """One thread per cylinder; writes pairs[k] = (i, j) for k < capacity and counts them all."""
+    """One thread per cylinder; writes pairs[k] = (i, j) of one replica for k < capacity and counts them
+    all. The distance test uses the unshifted midpoints, so a replica's pairs are those of its own run."""
     i = wp.tid()
     p = midpoints[i]
-    query = wp.hash_grid_query(grid, p, radius)
+    r = replica[cyl_bead0[i]]
+    query = wp.hash_grid_query(grid, grid_points[i], radius)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         if j <= i:
+            continue
+        if replica[cyl_bead0[j]] != r:
             continue
         if cyl_filament[j] == cyl_filament[i] and wp.abs(cyl_position[j] - cyl_position[i]) <= skip:
             continue
@@ -55,6 +72,25 @@ def candidate_pairs(
         if k < capacity:
             pairs[k, 0] = i
             pairs[k, 1] = j
+
+
+@wp.kernel
+def pair_keys(pairs: wp.array2d(dtype=wp.int32), cylinders: wp.int64, keys: wp.array(dtype=wp.int64),
+              order: wp.array(dtype=wp.int32)):
+    """keys[k] = i · cylinders + j and order[k] = k for pair k = (i, j): sorting by key puts the list in
+    (i, j) order, whatever order the threads appended it in."""
+    k = wp.tid()
+    keys[k] = wp.int64(pairs[k, 0]) * cylinders + wp.int64(pairs[k, 1])
+    order[k] = k
+
+
+@wp.kernel
+def gather_pairs(pairs: wp.array2d(dtype=wp.int32), order: wp.array(dtype=wp.int32), out: wp.array2d(dtype=wp.int32)):
+    """out[k] = pairs[order[k]]."""
+    k = wp.tid()
+    src = order[k]
+    out[k, 0] = pairs[src, 0]
+    out[k, 1] = pairs[src, 1]
 
 
 overload_precisions(cylinder_midpoints, lambda s, v: {"x": wp.array(dtype=v)})

@@ -13,7 +13,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .reduction import bin_of
+from .reduction import replica_bin
 
 wp.set_module_options({"enable_backward": False})
 
@@ -42,6 +42,9 @@ def spring_forces(
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
+    replica: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int32),
+    stride: wp.int32,
     slot: wp.int32,
 ):
     """One thread per spring. end_cyl, end_frac: (springs, 2) cylinder index and fraction of each end;
@@ -60,7 +63,7 @@ def spring_forces(
     p = (one - s0) * x[a0] + s0 * x[a1]
     q = (one - s1) * x[b0] + s1 * x[b1]
     u, f = spring(p, q, type(zero)(stiffness[i]), type(zero)(rest_length[i]))
-    wp.atomic_add(energy, slot + bin_of(i), wp.float64(u))
+    wp.atomic_add(energy, replica_bin(replica, a0, first, stride, slot, i), wp.float64(u))
     if with_forces != 0:
         wp.atomic_add(forces, a0, (one - s0) * f)
         wp.atomic_add(forces, a1, s0 * f)

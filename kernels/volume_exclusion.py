@@ -28,7 +28,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .reduction import bin_of
+from .reduction import replica_bin
 
 wp.set_module_options({"enable_backward": False})
 
@@ -241,6 +241,9 @@ def exclusion_forces(
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
+    replica: wp.array(dtype=wp.int32),
+    first: wp.array(dtype=wp.int32),
+    stride: wp.int32,
     slot: wp.int32,
 ):
     """One thread per candidate pair (pairs: (capacity, 2) cylinder indices; launched over the count).
@@ -261,7 +264,7 @@ def exclusion_forces(
     if wp.dot(mid, mid) >= cutoff * cutoff:
         return
     u, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
-    wp.atomic_add(energy, slot + bin_of(t), u)
+    wp.atomic_add(energy, replica_bin(replica, cyl_bead0[ci], first, stride, slot, ci), u)
     if with_forces != 0:
         wp.atomic_add(forces, cyl_bead0[ci], type(xi)(f1))
         wp.atomic_add(forces, cyl_bead1[ci], type(xi)(f2))

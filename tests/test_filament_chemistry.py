@@ -280,7 +280,7 @@ def test_timed_events_add_and_remove_copies_at_their_time():
 
 
 @pytest.mark.parametrize("engine", ["nrm", "tau"])
-@pytest.mark.filterwarnings("ignore::warpmedyan.mechanics.ConvergenceWarning")  # 50 monomers per window into a wall
+@pytest.mark.filterwarnings("ignore::warpmedyan.minimizer.ConvergenceWarning")  # 50 monomers per window into a wall
 def test_extremes_zero_copies_fast_rates_and_ends_at_the_wall(engine):
     # (1) nothing at all to react: the clock advances and nothing changes
     sim = Simulation(Scene.from_dict(scene_dict([], box=1000.0, chemistry={"actin": dict(NONE, concentration=0.0)})),

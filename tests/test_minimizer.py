@@ -10,7 +10,7 @@ import pytest
 
 from conftest import make_sim
 from warpmedyan import Scene, Simulation
-from warpmedyan.mechanics import MinimizationError, lbfgs_coefficients
+from warpmedyan.minimizer import MinimizationError, lbfgs_coefficients
 
 
 def random_network_scene(count, box=2000.0, monomers=100, **minimizer):

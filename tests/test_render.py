@@ -54,15 +54,21 @@ def test_png_shows_the_filaments_in_their_colours(paths, tmp_path):
     assert np.mean(np.abs(empty - BACKGROUND_RGB).max(-1) > 8) > 0.2
     palette_hues = mcolors.rgb_to_hsv(filament_colors(np.arange(16)) / 255.0)[:, 0] * 360.0
     with Trajectory(paths["network"]) as traj:
-        ids = {k: np.unique(traj.frame("filament_id", k)) for k in (0, -1)}
+        ids = {k: traj.frame("filament_id", k) for k in (0, -1)}
+        # a filament of 40 monomers (108 nm) is ~60 pixels long; a just-nucleated one, a few pixels,
+        # may hide behind others
+        long = {k: ids[k][traj.frame("filament_plus", k) - traj.frame("filament_minus", k) >= 40] for k in (0, -1)}
     for k in (0, -1):
         image = picture(paths["network"], tmp_path / f"frame{k}.png", k)
         changed = np.abs(image - empty).max(-1) > CHANGED
         assert changed.mean() > 0.003  # filaments, linkers and motors cover thousands of pixels
         hues = hue_pixels(image, changed)
-        present = filament_colors(ids[k])
-        for hue in mcolors.rgb_to_hsv(present / 255.0)[:, 0] * 360.0:
-            assert near(hues, hue) >= 20, f"filament hue {hue:.0f}° missing in frame {k}"
+        present = filament_colors(np.unique(ids[k]))
+        assert len(long[k]) >= 8
+        counts = [near(hues, hue) for hue in mcolors.rgb_to_hsv(filament_colors(long[k]) / 255.0)[:, 0] * 360.0]
+        # one seen end-on (along the view) covers only a spot, so the typical one must be well covered
+        assert min(counts) >= 10, f"a filament hue is missing in frame {k}: {counts}"
+        assert np.median(counts) >= 50, counts
         if k == 0:  # 12 filaments: palette hues no filament has are absent
             present_hues = mcolors.rgb_to_hsv(present / 255.0)[:, 0] * 360.0
             for hue in palette_hues:

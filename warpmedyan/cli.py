@@ -46,7 +46,10 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="simulate a scene and write its trajectory")
     run.add_argument("scene", nargs="?", help="scene file (not with --resume)")
     run.add_argument("--out", help="trajectory to write (default: the scene's name with .vtkhdf)")
-    run.add_argument("--resume", metavar="TRAJ", help="continue TRAJ from its last checkpoint")
+    run.add_argument("--resume", metavar="TRAJ", nargs="+",
+                     help="continue TRAJ from its last checkpoint (several: as one batch of replicas)")
+    run.add_argument("--replicas", type=int, default=None,
+                     help="run N replicas as one batch, seeds spawned from --seed; writes OUT_r00.vtkhdf, ...")
     run.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto (default; a resume keeps its own)")
     run.add_argument("--precision", default=None, choices=PRECISION_NAMES, help="default float64")
     run.add_argument("--seed", type=int, default=None, help="random seed (default: drawn, printed and recorded)")
@@ -116,7 +119,7 @@ def _check(args) -> int:
 
 
 def _minimize(args) -> int:
-    from .mechanics import ConvergenceWarning
+    from .minimizer import ConvergenceWarning
     from .simulation import Simulation
 
     scene = Scene.from_toml(args.scene)
@@ -184,25 +187,36 @@ def _progress(total_time: float, interactive: bool):
 
 
 def _run(args) -> int:
+    from .batch import Batch, replica_paths
     from .simulation import Interrupted, Simulation
 
     if args.time is not None and not (math.isfinite(args.time) and args.time > 0):
         raise UsageError(f"--time must be a positive, finite number of seconds (got {args.time})")
+    if args.replicas is not None and args.replicas < 1:
+        raise UsageError(f"--replicas must be at least 1 (got {args.replicas})")
+    writers = None
     if args.resume:
         if args.scene:
             raise UsageError("give either a scene or --resume TRAJ, not both")
-        fixed = [f"--{name.replace('_', '-')}" for name in ("seed", "precision", "chemistry", "tau_epsilon", "out")
+        fixed = [f"--{name.replace('_', '-')}" for name in ("seed", "precision", "chemistry", "tau_epsilon", "out",
+                                                            "replicas")
                  if getattr(args, name) is not None] + (["--force"] if args.force else [])
         if fixed:
             raise UsageError(f"{', '.join(fixed)} cannot change a run being resumed (it keeps its own settings); "
                              "only --time and --device may be given")
-        if not Path(args.resume).is_file():
-            raise UsageError(f"cannot resume: '{args.resume}' does not exist")
+        for path in args.resume:
+            if not Path(path).is_file():
+                raise UsageError(f"cannot resume: '{path}' does not exist")
         try:
-            sim, writer = Simulation.resume(args.resume, device=args.device)
+            if len(args.resume) == 1:
+                sim, writer = Simulation.resume(args.resume[0], device=args.device)
+                sims, writers = [sim], [writer]
+            else:
+                batch, writers = Batch.resume(args.resume, device=args.device)
+                sims = batch.sims
         except (OSError, KeyError, ValueError) as err:
-            raise UsageError(f"cannot resume '{args.resume}': {err}") from None
-        out = args.resume
+            raise UsageError(f"cannot resume {', '.join(repr(p) for p in args.resume)}: {err}") from None
+        outs = list(args.resume)
     else:
         if not args.scene:
             raise UsageError("give a scene file (or --resume TRAJ)")
@@ -213,41 +227,57 @@ def _run(args) -> int:
         if args.tau_epsilon is not None and not 0 < args.tau_epsilon <= 1:
             raise UsageError(f"--tau-epsilon must be in (0, 1] (got {args.tau_epsilon})")
         out = args.out or str(Path(args.scene).with_suffix(".vtkhdf"))
-        if Path(out).resolve() == Path(args.scene).resolve():
-            raise UsageError(f"--out '{out}' is the scene file itself; choose another output")
-        if Path(out).exists() and not args.force:
-            raise UsageError(f"'{out}' exists; choose another --out or pass --force to overwrite it")
+        outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
+        for path in outs:
+            if Path(path).resolve() == Path(args.scene).resolve():
+                raise UsageError(f"--out '{path}' is the scene file itself; choose another output")
+            if Path(path).exists() and not args.force:
+                raise UsageError(f"'{path}' exists; choose another --out or pass --force to overwrite it")
         if not Path(out).resolve().parent.is_dir():
             raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
+        settings = dict(device=args.device or "auto", precision=args.precision or "float64", engine=args.chemistry,
+                        tau_epsilon=args.tau_epsilon)
         try:
-            sim = Simulation(scene, device=args.device or "auto", precision=args.precision or "float64",
-                             seed=args.seed, engine=args.chemistry, tau_epsilon=args.tau_epsilon)
+            if args.replicas is None:
+                sims = [Simulation(scene, seed=args.seed, **settings)]
+            else:
+                batch = Batch(scene, replicas=args.replicas, seed=args.seed, **settings)
+                sims = batch.sims
         except ValueError as err:  # e.g. random filaments that do not fit
             raise UsageError(str(err)) from None
-        writer = None
+    sim = sims[0]
     until = args.time if args.time is not None else sim.scene.run.time
     windows = int(round(until / sim.chemistry.window))
     if windows < 1:
         raise UsageError(f"--time {until:g} s is shorter than one chemistry window ({sim.chemistry.window:g} s)")
     if windows < sim.windows_done:
-        raise UsageError(f"'{out}' is already at t = {sim.time:g} s, past --time {until:g} s")
+        raise UsageError(f"'{outs[0]}' is already at t = {sim.time:g} s, past --time {until:g} s")
     interactive = sys.stderr.isatty()
-    print(f"warpmedyan run: {out} on {sim.device} ({sim.precision}, {sim.engine_name}), seed {sim.seed}, "
-          f"from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
+    what = outs[0] if len(outs) == 1 else f"{len(outs)} replicas ({outs[0]} ... {outs[-1]})"
+    seeds = ", ".join(str(s.seed) for s in sims)
+    print(f"warpmedyan run: {what} on {sim.device} ({sim.precision}, {sim.engine_name}), seed{'s' * (len(sims) > 1)} "
+          f"{seeds}, from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
     start = time.perf_counter()
     try:
-        if writer is None:
+        if writers is None:
             from .trajectory import TrajectoryWriter
 
-            writer = TrajectoryWriter.create(out, sim)
-        result = sim.run(until=until, writer=writer, progress=_progress(until, interactive))
+            writers = []
+            for path, s in zip(outs, sims):
+                writers.append(TrajectoryWriter.create(path, s))
+        progress = _progress(until, interactive)
+        if len(sims) == 1:
+            result = sim.run(until=until, writer=writers[0], progress=progress)
+        else:
+            result = batch.run(until=until, writers=writers, progress=progress)
     except Interrupted as err:
         print(f"\nwarpmedyan run: {err}; the trajectory keeps every finished snapshot", file=sys.stderr)
         return 128 + err.signum
     if interactive:
         print(file=sys.stderr)
+    unconverged = sum(s.unconverged_minimizations for s in sims)
     print(f"warpmedyan run: done, t = {sim.time:g} s, {result.snapshots} snapshots, "
-          f"{time.perf_counter() - start:.1f} s wall, {result.unconverged_minimizations} unconverged minimizations",
+          f"{time.perf_counter() - start:.1f} s wall, {unconverged} unconverged minimizations",
           file=sys.stderr)
     return 0
 
@@ -512,7 +542,7 @@ def _sweep(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .mechanics import MinimizationError
+    from .minimizer import MinimizationError
 
     args = _parser().parse_args(argv)
     try:

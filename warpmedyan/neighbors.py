@@ -29,30 +29,52 @@ class CandidatePairs:
         self.capacity = 1024
         self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
-        self.midpoints = None
+        self.midpoints = self.grid_points = None
+        self._keys = self._order = self._sorted = None  # the sort's buffers
         self.count = 0
         self.moved_since_build = np.inf  # an upper bound on any bead's displacement (nm)
 
-    def build(self, x: wp.array, cylinders) -> None:
-        """Rebuild from bead positions ``x`` and the cylinder arrays (one host read of the pair count)."""
-        n = cylinders.count
+    def build(self, x: wp.array, cylinders, replica: wp.array, pitch: float = 0.0) -> None:
+        """Rebuild from bead positions ``x`` and the cylinder arrays (one host read of the pair count).
+
+        ``replica`` (per bead) keeps the replicas of a batch apart: no pair joins two of them, and the
+        grid sees replica r's midpoints shifted by r·``pitch`` nm along x, which keeps a query from
+        visiting other replicas' cylinders when the pitch exceeds the boundary's extent plus the radius."""
+        n, dev = cylinders.count, self.device
         if self.midpoints is None or self.midpoints.shape[0] < n:
-            self.midpoints = wp.zeros(max(n, 1), dtype=wp.vec3f, device=self.device)
-        wp.launch(kn.cylinder_midpoints, n, [x, cylinders.bead0, cylinders.bead1], [self.midpoints],
-                  device=self.device)
+            self.midpoints = wp.zeros(max(n, 1), dtype=wp.vec3f, device=dev)
+            self.grid_points = wp.zeros_like(self.midpoints)
+        wp.launch(kn.cylinder_midpoints, n, [x, cylinders.bead0, cylinders.bead1, replica, wp.float64(pitch)],
+                  [self.midpoints, self.grid_points], device=dev)
         radius = self.cutoff + self.skin
-        self.grid.build(self.midpoints[:n], radius)
+        self.grid.build(self.grid_points[:n], radius)
         while True:
             self.counter.zero_()
             wp.launch(kn.candidate_pairs, n,
-                      [self.grid.id, self.midpoints, cylinders.filament, cylinders.position, wp.float32(radius),
-                       SAME_FILAMENT_SKIP, self.capacity], [self.pairs, self.counter], device=self.device)
+                      [self.grid.id, self.grid_points, self.midpoints, cylinders.bead0, replica, cylinders.filament,
+                       cylinders.position, wp.float32(radius), SAME_FILAMENT_SKIP, self.capacity],
+                      [self.pairs, self.counter], device=dev)
             self.count = int(self.counter.numpy()[0])
             if self.count <= self.capacity:
                 break
             self.capacity = 2 * self.count
-            self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=self.device)
+            self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=dev)
+        if self.count > 1:
+            self._sort(n)
         self.moved_since_build = 0.0
+
+    def _sort(self, cylinders: int) -> None:
+        """Put the pairs in (i, j) order (a stable radix sort on i · cylinders + j)."""
+        dev, count = self.device, self.count
+        if self._keys is None or self._keys.shape[0] < 2 * count:
+            self._keys = wp.zeros(2 * self.capacity, dtype=wp.int64, device=dev)
+            self._order = wp.zeros(2 * self.capacity, dtype=wp.int32, device=dev)
+        wp.launch(kn.pair_keys, count, [self.pairs, wp.int64(cylinders)], [self._keys, self._order], device=dev)
+        wp.utils.radix_sort_pairs(self._keys, self._order, count)
+        if self._sorted is None or self._sorted.shape[0] != self.capacity:
+            self._sorted = wp.zeros_like(self.pairs)
+        wp.launch(kn.gather_pairs, count, [self.pairs, self._order], [self._sorted], device=dev)
+        self.pairs, self._sorted = self._sorted, self.pairs
 
     def stale_after(self, displacement: float) -> bool:
         """Whether a further move of up to ``displacement`` nm could leave a pair out of the list."""

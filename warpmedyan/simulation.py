@@ -17,13 +17,14 @@ from .binding import BindingChemistry
 from .chemistry import CompartmentGrid, NRMEngine
 from .device import precision_types, resolve_device
 from .filament_chemistry import FilamentChemistry
-from .mechanics import ForceField, MinimizeResult
+from .mechanics import ForceField
+from .minimizer import MinimizeResult
 from .network import build_network, copies, initial_counts, total_copies
 from .scene import Scene
 from .state import build_state
 from .tau_leaping import TauLeapEngine
 
-__all__ = ["Simulation", "Interrupted", "RunResult"]
+__all__ = ["Simulation", "Interrupted", "RunResult", "run_windows"]
 
 
 class Interrupted(RuntimeError):
@@ -141,23 +142,31 @@ class Simulation:
         the relaxed forces. Returns the minimization result (None without beads). ``timings`` accumulates
         the wall time of the chemistry and of the minimization with the rate update (each phase ends
         with a host read, so the times include the device work)."""
+        self.step_chemistry()
+        if self.state.beads.count == 0:
+            return None
+        start = time.perf_counter()
+        result = self.minimize()
+        self.update_rates()
+        self.timings["minimization"] += time.perf_counter() - start
+        return result
+
+    def step_chemistry(self) -> None:
+        """The chemistry of one window (the first part of :meth:`step`), timed into ``timings``."""
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table; use minimize() for mechanics alone")
         # the next point of the window grid (after advance_chemistry() moved the clock off it, a shorter window)
         self.windows_done = max(self.windows_done, int(math.floor(self.time / self.chemistry.window + 1e-9))) + 1
         start = time.perf_counter()
         self._advance_chemistry_to(self.windows_done * self.chemistry.window)
-        middle = time.perf_counter()
-        self.timings["chemistry"] += middle - start
-        if self.state.beads.count == 0:
-            return None
-        result = self.minimize()
+        self.timings["chemistry"] += time.perf_counter() - start
+
+    def update_rates(self) -> None:
+        """The force-dependent rates (ratchet factors, unbinding, walking) from the relaxed forces."""
         load = self.forcefield.load_forces()
         self.filament_chemistry.update_ratchet(load, self.chemistry.actin.ratchet_force)
         if self.binding is not None:
             self.binding.update_rates(self.filament_chemistry.pool)
-        self.timings["minimization"] += time.perf_counter() - middle
-        return result
 
     # ----------------------------------------------------------------------------------------------
     def run(self, until: float | None = None, out: str | Path | None = None, writer=None,
@@ -167,68 +176,13 @@ class Simulation:
         resume). The initial state is the first snapshot. SIGINT and SIGTERM finish the current window,
         write a snapshot and a checkpoint, and raise :class:`Interrupted`. However the call ends, its
         wall seconds are added to the trajectory's ``/warpmedyan@wall_s``."""
-        import contextlib
-
-        from .checkpoint import capture
         from .trajectory import TrajectoryWriter
 
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table, so there is nothing to run; use minimize()")
-        until = self.scene.run.time if until is None else float(until)
-        window = self.chemistry.window
-        total = int(round(until / window))
-        per_snapshot = max(1, int(round(self.scene.run.snapshot_interval / window)))
-        began = time.perf_counter()
         if writer is None and out is not None:
             writer = TrajectoryWriter.create(out, self)
-        written = 0
-
-        def snapshot(result=None):
-            nonlocal written
-            if writer is not None:
-                writer.write(self, result)
-                writer.checkpoint(*capture(self))
-                written += 1
-
-        unrecorded = writer is not None
-
-        def record_wall_time():  # once per call, whichever way the run ends
-            nonlocal unrecorded
-            if unrecorded:
-                unrecorded = False
-                writer.add_wall_time(time.perf_counter() - began)
-
-        stop: dict[str, int | None] = {"signum": None}
-        previous = {}
-        if threading.current_thread() is threading.main_thread():
-            for signum in (signal.SIGINT, signal.SIGTERM):
-                previous[signum] = signal.signal(signum, lambda s, _f: stop.__setitem__("signum", s))
-        start = self.windows_done
-        try:
-            if writer is not None and writer.steps == 0:
-                snapshot()
-            while self.windows_done < total:
-                result = self.step()
-                due = self.windows_done % per_snapshot == 0 or self.windows_done == total
-                if due or stop["signum"] is not None:
-                    snapshot(result)
-                if progress is not None:
-                    progress(self)
-                if stop["signum"] is not None and self.windows_done < total:
-                    raise Interrupted(stop["signum"])
-            if writer is not None:
-                record_wall_time()
-                writer.finish(True)
-        except BaseException:  # Interrupted (SIGINT, SIGTERM) or an error: the time counts all the same
-            with contextlib.suppress(Exception):  # but the run's own exception is the one to report
-                record_wall_time()
-            raise
-        finally:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
-            if writer is not None:
-                writer.close()
-        return RunResult(self.windows_done - start, written, self.unconverged_minimizations)
+        return run_windows([self], [writer], lambda: [self.step()], until, progress)
 
     @classmethod
     def resume(cls, path: str | Path, device: str | None = None) -> tuple[Simulation, object]:
@@ -283,7 +237,80 @@ class Simulation:
     def minimize(self, trace: bool = False) -> MinimizeResult:
         """Relax the network with the scene's minimizer settings; a non-converged result is counted in
         ``unconverged_minimizations`` and warned about."""
-        result = self.forcefield.minimize(self.scene.minimizer, trace=trace)
+        return self.count_minimization(self.forcefield.minimize(self.scene.minimizer, trace=trace))
+
+    def count_minimization(self, result: MinimizeResult) -> MinimizeResult:
         if not result.converged:
             self.unconverged_minimizations += 1
         return result
+
+
+def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list], until: float | None,
+                progress: Callable[[Simulation], None] | None = None) -> RunResult:
+    """The window loop of :meth:`Simulation.run` for simulations that step together (one, or the
+    replicas of a :class:`~warpmedyan.batch.Batch`): ``step()`` advances all of them by one window and
+    returns their minimization results; ``writers[i]`` (or None) records ``sims[i]``. ``progress`` is
+    called with the first simulation after each window. The counts returned are the first's."""
+    import contextlib
+
+    from .checkpoint import capture
+
+    lead = sims[0]
+    until = lead.scene.run.time if until is None else float(until)
+    window = lead.chemistry.window
+    total = int(round(until / window))
+    per_snapshot = max(1, int(round(lead.scene.run.snapshot_interval / window)))
+    began = time.perf_counter()
+    written = 0
+
+    def snapshot(results):
+        nonlocal written
+        for sim, writer, result in zip(sims, writers, results):
+            if writer is not None:
+                writer.write(sim, result)
+                writer.checkpoint(*capture(sim))
+        written += any(w is not None for w in writers)
+
+    unrecorded = True
+
+    def record_wall_time():  # once per call, whichever way the run ends
+        nonlocal unrecorded
+        if unrecorded:
+            unrecorded = False
+            for writer in writers:
+                if writer is not None:
+                    writer.add_wall_time(time.perf_counter() - began)
+
+    stop: dict[str, int | None] = {"signum": None}
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, lambda s, _f: stop.__setitem__("signum", s))
+    start = lead.windows_done
+    try:
+        if any(w is not None and w.steps == 0 for w in writers):
+            snapshot([None] * len(sims))
+        while lead.windows_done < total:
+            results = step()
+            due = lead.windows_done % per_snapshot == 0 or lead.windows_done == total
+            if due or stop["signum"] is not None:
+                snapshot(results)
+            if progress is not None:
+                progress(lead)
+            if stop["signum"] is not None and lead.windows_done < total:
+                raise Interrupted(stop["signum"])
+        record_wall_time()
+        for writer in writers:
+            if writer is not None:
+                writer.finish(True)
+    except BaseException:  # Interrupted (SIGINT, SIGTERM) or an error: the time counts all the same
+        with contextlib.suppress(Exception):  # but the run's own exception is the one to report
+            record_wall_time()
+        raise
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        for writer in writers:
+            if writer is not None:
+                writer.close()
+    return RunResult(lead.windows_done - start, written, lead.unconverged_minimizations)

@@ -232,11 +232,12 @@ def _validate(data: dict, what: str) -> str:
 
 def _seed(seed: int, indices: tuple[int, ...], replica: int) -> int:
     """The seed of replica ``replica`` at the grid point whose values have ``indices`` in their lists:
-    ``SeedSequence(seed, spawn_key=(*indices, replica))``, which is ``SeedSequence(seed)`` spawned along
-    each parameter axis and then over the replicas, as a 31-bit integer (the chemistry engines use 31
-    bits of a seed). It depends on nothing else, so more replicas or values appended to any list keep
-    every existing combination's seed."""
-    return int(np.random.SeedSequence(seed, spawn_key=(*indices, replica)).generate_state(1)[0] >> 1)
+    ``SeedSequence(seed, spawn_key=(*indices, replica))`` (warpmedyan.batch.replica_seed), so a sweep's
+    replicas of one point are those of ``warpmedyan run --replicas`` spawned from that key, and more
+    replicas or values appended to any list keep every existing combination's seed."""
+    from .batch import replica_seed
+
+    return replica_seed(seed, replica, indices)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -287,17 +288,29 @@ def run_one(run: Run, out: str | Path, device: str = "auto") -> dict:
 
 def run_batch(runs: list[Run], out: str | Path, device: str = "auto",
               on_row: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run one batch (today: its runs one after the other on ``device``; batched replicas in one set
-    of launches will replace this loop) and return a row per run. ``on_row`` is called with each row
-    as its run ends. A run that fails does not stop the others; if any failed, :class:`BatchFailed`
-    is raised at the end with every row, so that Dask retries the batch (its finished runs are then
-    only read)."""
+    """Run one batch on ``device`` and return a row per run: the runs that have not started run
+    together as one :class:`~warpmedyan.batch.Batch` (replicas in one set of launches), then every run
+    is resumed or read one by one (:func:`run_one`). ``on_row`` is called with each row as it is made.
+    A run that fails does not stop the others; if any failed, :class:`BatchFailed` is raised at the end
+    with every row, so that Dask retries the batch (its finished runs are then only read)."""
     from .simulation import Interrupted
 
+    fresh = [run for run in runs if _stage(Path(out) / run.trajectory) == "new"]
+    together: dict[str, str | None] = {}  # run_id → the batch's error, or None when it ran
+    if len(fresh) > 1:
+        try:
+            _run_together(fresh, out, device)
+            together = dict.fromkeys((run.run_id for run in fresh), None)
+        except Interrupted:
+            raise
+        except Exception as err:  # each run is then tried alone below, and reports its own error
+            together = dict.fromkeys((run.run_id for run in fresh), _describe(err))
     rows = []
     for run in runs:
         try:
             row = run_one(run, out, device)
+            if run.run_id in together and together[run.run_id] is None:
+                row["action"] = "ran"
         except Interrupted:
             raise
         except Exception as err:  # recorded in the table, and the batch retried
@@ -309,6 +322,27 @@ def run_batch(runs: list[Run], out: str | Path, device: str = "auto",
     if failed:
         raise BatchFailed(f"{len(failed)} of {len(rows)} runs failed: {', '.join(failed)}", rows)
     return rows
+
+
+def _run_together(runs: list[Run], out: str | Path, device: str) -> None:
+    """Run the replicas of one grid point (one scene, new trajectories) as one batch."""
+    from .batch import Batch
+    from .simulation import Simulation
+    from .trajectory import TrajectoryWriter
+
+    scene = Scene.from_text(runs[0].scene)
+    sims = [Simulation(scene, device=device, seed=run.seed) for run in runs]
+    writers = []
+    try:
+        for run, sim in zip(runs, sims):
+            path = Path(out) / run.trajectory
+            path.parent.mkdir(parents=True, exist_ok=True)
+            writers.append(TrajectoryWriter.create(path, sim))
+    except Exception:
+        for writer in writers:
+            writer.close()
+        raise
+    Batch(sims=sims).run(writers=writers)
 
 
 def _row(run: Run, status: str, action: str | None, wall: float | None, sim_time: float | None,

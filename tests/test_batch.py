@@ -1,0 +1,168 @@
+"""Batched replicas: a batch of N replicas gives, replica by replica, the runs that N separate
+simulations with the same seeds give (same device and precision), and its trajectories are ordinary
+ones (readable, resumable one by one or as a batch)."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from warpmedyan import Scene, Simulation
+from warpmedyan.batch import Batch, replica_paths, replica_seed
+from warpmedyan.minimizer import ConvergenceWarning
+from warpmedyan.trajectory import Trajectory
+
+
+def actomyosin_scene(method: str = "lbfgs", **run) -> Scene:
+    """A 1 µm box with filaments that polymerize, linkers and motors that bind and walk, volume
+    exclusion and the boundary: every term and every kind of chemistry event in a few windows."""
+    data = {"minimizer": {"method": method}, "boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
+            "random_filaments": {"count": 10, "monomers": 60},
+            "chemistry": {"actin": {"concentration": 5.0}, "formin": {"concentration": 0.05, "nucleation": 0.5},
+                          "alpha_actinin": {"concentration": 1.0}, "myosin": {"concentration": 0.2}},
+            "run": {"time": 0.25, "snapshot_interval": 0.05, **run}}
+    return Scene.from_dict(data)
+
+
+def observables(sim: Simulation) -> dict:
+    st = sim.state
+    return {"positions": sim.bead_positions(), "lengths": sim.filament_lengths(),
+            "actin": sim.copy_numbers("actin"), "linkers": st.linkers.count, "motors": st.motors.count,
+            "events": sim.engine.events().copy(), "time": sim.time}
+
+
+def assert_same(a: dict, b: dict, what: str) -> None:
+    for key in ("lengths", "actin", "linkers", "motors", "events", "time"):
+        assert np.array_equal(a[key], b[key]), f"{what}: {key} differ"
+    np.testing.assert_array_equal(a["positions"], b["positions"], err_msg=what)
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+def test_a_batch_equals_separate_runs_with_the_same_seeds(device, method):
+    scene = actomyosin_scene(method)
+    batch = Batch(scene, replicas=3, device=device, seed=11)
+    alone = [Simulation(scene, device=device, seed=replica_seed(11, r)) for r in range(3)]
+    assert [s.seed for s in batch.sims] == [s.seed for s in alone]
+    assert len({s.seed for s in alone}) == 3
+    if device != "cpu":
+        # float atomics sum in a different order in every launch on a GPU, so two runs with one seed
+        # part ways once a rounding difference decides a line-search test: compare the first window
+        results = batch.step()
+        for r, sim in enumerate(alone):
+            result = sim.step()
+            np.testing.assert_allclose(results[r].energy_before["total"], result.energy_before["total"], rtol=1e-9)
+            assert results[r].converged and result.converged
+            np.testing.assert_allclose(results[r].energy["total"], result.energy["total"], rtol=1e-3)
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for window in range(5):
+            results = batch.step()
+            for r, sim in enumerate(alone):
+                result = sim.step()
+                # on the CPU a replica's sums are grouped and ordered as alone: the same numbers, bit for bit
+                assert results[r].iterations == result.iterations, f"window {window}, replica {r}"
+                assert results[r].converged == result.converged
+                assert results[r].energy == result.energy
+                assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
+    # the replicas differ from each other: the batch did not run one replica three times
+    finals = [observables(s) for s in alone]
+    assert not np.array_equal(finals[0]["events"], finals[1]["events"])
+    assert sum(int(f["motors"]) + int(f["linkers"]) for f in finals) > 0, "no linker or motor bound: a weak test"
+
+
+def test_replicas_do_not_interact_through_volume_exclusion(device):
+    """Replicas overlap in space; the pair list must not join two of them. One replica's filaments
+    copied into a second replica: the batch energy of each equals the energy alone."""
+    scene = actomyosin_scene()
+    batch = Batch(scene, replicas=2, device=device, seed=3)
+    twin = batch.sims[1]
+    twin.set_bead_positions(batch.sims[0].bead_positions() + 0.5)  # same layout, overlapping beads
+    batch._gather()
+    from warpmedyan.minimizer import minimize
+
+    results = minimize(batch.forcefield, scene.minimizer)
+    for r, sim in enumerate(batch.sims):
+        alone = Simulation(scene, device=device, seed=sim.seed)
+        alone.set_bead_positions(sim.bead_positions() if r == 0 else batch.sims[0].bead_positions() + 0.5)
+        np.testing.assert_allclose(results[r].energy_before["total"], alone.energy()["total"], rtol=1e-9)
+        assert results[r].energy_before["volume_exclusion"] == pytest.approx(alone.energy()["volume_exclusion"],
+                                                                              rel=1e-9, abs=1e-12)
+
+
+def test_batch_trajectories_are_ordinary_and_resume(tmp_path):
+    scene = actomyosin_scene(time=0.2, snapshot_interval=0.1)
+    out = tmp_path / "ensemble.vtkhdf"
+    Batch(scene, replicas=2, device="cpu", seed=5).run(until=0.1, out=out)
+    paths = replica_paths(out, 2)
+    assert [p.name for p in paths] == ["ensemble_r00.vtkhdf", "ensemble_r01.vtkhdf"]
+    batch, writers = Batch.resume(paths)
+    batch.run(writers=writers)
+    for r, path in enumerate(paths):
+        with Trajectory(path) as traj:
+            assert traj.steps == 3 and traj.times[-1] == pytest.approx(0.2)
+            assert int(traj.meta.attrs["seed"]) == replica_seed(5, r)
+            assert float(traj.meta.attrs["wall_s"]) > 0
+        alone = Simulation(scene, device="cpu", seed=replica_seed(5, r))
+        alone.run(until=0.2, out=tmp_path / f"alone_{r}.vtkhdf")
+        with Trajectory(path) as a, Trajectory(tmp_path / f"alone_{r}.vtkhdf") as b:
+            np.testing.assert_array_equal(a.series("copy_numbers"), b.series("copy_numbers"))
+            np.testing.assert_array_equal(a.cells(2)[0], b.cells(2)[0])
+
+
+def test_replica_seeds_are_spawned_from_the_base_seed():
+    seeds = [replica_seed(7, r) for r in range(4)]
+    assert len(set(seeds)) == 4 and all(0 <= s < 2**31 for s in seeds)
+    expected = int(np.random.SeedSequence(7).spawn(2)[1].generate_state(1)[0] >> 1)
+    assert seeds[1] == expected
+    assert replica_seed(7, 1) == seeds[1]  # depends only on (seed, replica)
+
+
+SCENE_TOML = """
+[boundary]
+shape = "box"
+size = [1000.0, 1000.0, 1000.0]
+
+[compartments]
+size = [500.0, 500.0, 500.0]
+
+[random_filaments]
+count = 6
+monomers = 60
+
+[chemistry.actin]
+concentration = 5.0
+
+[chemistry.myosin]
+concentration = 0.2
+
+[run]
+time = 0.2
+snapshot_interval = 0.1
+"""
+
+
+def test_run_command_with_replicas_writes_one_trajectory_each_and_resumes_them(tmp_path, capsys):
+    from warpmedyan.cli import main
+
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE_TOML)
+    out = tmp_path / "ens.vtkhdf"
+    assert main(["run", str(scene), "--replicas", "0", "--out", str(out)]) == 2
+    assert "--replicas must be at least 1" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [scene]
+    assert main(["run", str(scene), "--replicas", "2", "--seed", "9", "--time", "0.1", "--out", str(out),
+                 "--device", "cpu"]) == 0
+    paths = [tmp_path / "ens_r00.vtkhdf", tmp_path / "ens_r01.vtkhdf"]
+    assert main(["run", str(scene), "--replicas", "2", "--out", str(out)]) == 2  # would overwrite
+    assert main(["run", "--resume", *map(str, paths)]) == 0
+    for r, path in enumerate(paths):
+        with Trajectory(path) as traj:
+            assert traj.steps == 3 and traj.times[-1] == pytest.approx(0.2)
+            assert int(traj.meta.attrs["seed"]) == replica_seed(9, r)
+    # replica 1 alone, from its recorded seed, is the same trajectory
+    assert main(["run", str(scene), "--seed", str(replica_seed(9, 1)), "--out", str(tmp_path / "alone.vtkhdf"),
+                 "--device", "cpu"]) == 0
+    with Trajectory(paths[1]) as a, Trajectory(tmp_path / "alone.vtkhdf") as b:
+        np.testing.assert_array_equal(a.series("copy_numbers"), b.series("copy_numbers"))
+        np.testing.assert_array_equal(a.cells(2)[0], b.cells(2)[0])

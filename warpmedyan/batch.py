@@ -1,0 +1,191 @@
+"""Batched replicas: N independent runs of one scene that minimize together, in one set of launches.
+
+Each replica is a full :class:`~warpmedyan.simulation.Simulation` with its own seed, state, chemistry
+and trajectory, so a replica of a batch is the run that ``warpmedyan run --seed SEED_r`` makes alone
+(tests/test_batch.py checks this). Per window:
+
+1. chemistry, replica by replica (each its own NRM or tau-leaping launches);
+2. the mechanical state of every replica is gathered into one state: rows of replica r follow those of
+   replicas < r, with its bead, cylinder and filament indices offset, and ``replica[bead] = r``;
+3. one minimization of that state, in which every reduction, line search, L-BFGS history and
+   convergence test is per replica (warpmedyan/minimizer.py), so the launches cover all replicas;
+4. the relaxed positions go back to each replica, which updates its force-dependent rates.
+
+Replica seeds come from the base seed with numpy's SeedSequence: replica r's seed is
+``SeedSequence(seed, spawn_key=(r,))`` as 31 bits (:func:`replica_seed`), recorded in its trajectory.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from .mechanics import ENTITIES, ForceField
+from .minimizer import MinimizeResult, minimize
+from .scene import Scene
+from .simulation import RunResult, Simulation, run_windows
+from .state import EntityArrays, State
+
+__all__ = ["Batch", "replica_seed", "replica_paths"]
+
+_MECHANICS_COLUMNS = {
+    "beads": ("x", "free"),
+    "cylinders": ("bead0", "bead1", "monomers", "filament", "position", "next"),
+    "filaments": ("alive",),
+    "linkers": ("end_cyl", "end_frac", "stiffness", "rest_length"),
+    "motors": ("end_cyl", "end_frac", "stiffness", "rest_length"),
+    "loads": ("bead", "force", "reference"),
+}
+"""The columns the force field reads, the only ones a batch gathers."""
+
+
+def replica_seed(seed: int, replica: int, indices: tuple[int, ...] = ()) -> int:
+    """The seed of replica ``replica`` (at the sweep grid point whose values have ``indices`` in their
+    lists): ``SeedSequence(seed, spawn_key=(*indices, replica))`` as a 31-bit integer (the chemistry
+    engines use 31 bits of a seed). It depends on nothing else, so adding replicas (or sweep values)
+    keeps every existing seed."""
+    return int(np.random.SeedSequence(seed, spawn_key=(*indices, replica)).generate_state(1)[0] >> 1)
+
+
+def replica_paths(out: str | Path, replicas: int) -> list[Path]:
+    """Trajectory paths of a batch written to ``out``: STEM_r00.vtkhdf, STEM_r01.vtkhdf, ..."""
+    out = Path(out)
+    stem = out.with_suffix("") if out.suffix == ".vtkhdf" else out
+    width = max(2, len(str(replicas - 1)))
+    return [stem.with_name(f"{stem.name}_r{r:0{width}d}.vtkhdf") for r in range(replicas)]
+
+
+class Batch:
+    """``replicas`` runs of ``scene`` on one device, seeds from :func:`replica_seed` of ``seed``
+    (drawn if None), or the simulations given in ``sims`` (e.g. resumed; same scene, device and
+    precision, at the same time)."""
+
+    def __init__(self, scene: Scene | None = None, replicas: int = 1, device: str = "auto", precision: str = "float64",
+                 seed: int | None = None, engine: str | None = None, tau_epsilon: float | None = None,
+                 sims: list[Simulation] | None = None):
+        if sims is None:
+            if replicas < 1:
+                raise ValueError(f"replicas must be at least 1 (got {replicas})")
+            if seed is None:
+                seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
+            self.seed = int(seed)
+            sims = [Simulation(scene, device=device, precision=precision, seed=replica_seed(self.seed, r),
+                               engine=engine, tau_epsilon=tau_epsilon) for r in range(replicas)]
+        self.sims = sims
+        lead = sims[0]
+        if any(s.device != lead.device or s.precision != lead.precision or s.scene.source != lead.scene.source
+               or s.windows_done != lead.windows_done for s in sims):
+            raise ValueError("the simulations of a batch need one scene, device and precision, at one time")
+        if lead.chemistry is None:
+            raise ValueError("the scene has no [chemistry] table, so there is nothing to run")
+        self.scene, self.device = lead.scene, lead.device
+        self.state = _empty_state(lead.state)
+        b, mech = self.scene.boundary, self.scene.mechanics
+        pitch = float(max(b.extent)) + 2.0 * (mech.volume_cutoff + 20.0) + 1000.0  # 20 nm: the pair list's skin
+        self.forcefield = ForceField(self.scene, self.state, replicas=len(sims), replica_pitch=pitch)
+        self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
+
+    @property
+    def replicas(self) -> int:
+        return len(self.sims)
+
+    # ----------------------------------------------------------------------------------------------
+    def step(self) -> list[MinimizeResult | None]:
+        """One window of every replica; their minimization results (None for a replica without beads)."""
+        t0 = time.perf_counter()
+        for sim in self.sims:
+            sim.step_chemistry()
+        t1 = time.perf_counter()
+        offsets = self._gather()
+        t2 = time.perf_counter()
+        results = minimize(self.forcefield, self.scene.minimizer,
+                           terms=[sim.forcefield.terms for sim in self.sims])
+        for sim, (start, count) in zip(self.sims, offsets["beads"]):
+            if count:
+                wp.copy(sim.state.beads.x, self.state.beads.x, src_offset=start, count=count)
+        t3 = time.perf_counter()
+        out: list[MinimizeResult | None] = []
+        for sim, result, (_, count) in zip(self.sims, results, offsets["beads"]):
+            if count == 0:
+                out.append(None)
+                continue
+            out.append(sim.count_minimization(result))
+            sim.update_rates()
+        t4 = time.perf_counter()
+        for key, seconds in zip(self.timings, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            self.timings[key] += seconds
+        return out
+
+    def _gather(self) -> dict[str, list[tuple[int, int]]]:
+        """Copy every replica's mechanical rows into the batch state (indices offset, ``replica`` set);
+        returns, per entity, each replica's (first row, rows)."""
+        offsets: dict[str, list[tuple[int, int]]] = {name: [] for name in _MECHANICS_COLUMNS}
+        columns: dict[str, dict[str, list[np.ndarray]]] = {
+            name: {c: [] for c in cols} for name, cols in _MECHANICS_COLUMNS.items()}
+        start = dict.fromkeys(_MECHANICS_COLUMNS, 0)
+        replica = []
+        for r, sim in enumerate(self.sims):
+            st = sim.state
+            for name in _MECHANICS_COLUMNS:
+                group = getattr(st, name)
+                offsets[name].append((start[name], group.count))
+                for column in _MECHANICS_COLUMNS[name]:
+                    values = group.host(column)
+                    if (name, column) in (("cylinders", "bead0"), ("cylinders", "bead1"), ("loads", "bead")):
+                        values = values + start["beads"]
+                    elif (name, column) == ("cylinders", "filament"):
+                        values = values + start["filaments"]
+                    elif (name, column) in (("cylinders", "next"), ("linkers", "end_cyl"), ("motors", "end_cyl")):
+                        values = np.where(values >= 0, values + start["cylinders"], values)
+                    columns[name][column].append(values)
+            replica.append(np.full(st.beads.count, r, dtype=np.int32))
+            for name in _MECHANICS_COLUMNS:
+                start[name] += getattr(st, name).count
+        for name, cols in columns.items():
+            getattr(self.state, name).replace(**{c: np.concatenate(v) for c, v in cols.items()})
+        first = {name: [row for row, _ in offsets[name]] for name in ENTITIES}
+        self.forcefield.set_replicas(np.concatenate(replica), first)
+        self.forcefield.refresh_terms()
+        return offsets
+
+    # ----------------------------------------------------------------------------------------------
+    def run(self, until: float | None = None, out: str | Path | None = None, writers: list | None = None,
+            progress: Callable[[Simulation], None] | None = None) -> RunResult:
+        """Step every replica to ``until`` s (default: the scene's run.time), replica r writing to
+        ``replica_paths(out)[r]`` (or to ``writers[r]``, e.g. after a resume). Snapshots, checkpoints,
+        signals and wall time as :meth:`Simulation.run`; each trajectory records the batch's wall time."""
+        from .trajectory import TrajectoryWriter
+
+        if writers is None:
+            writers = [None] * self.replicas
+            if out is not None:
+                writers = [TrajectoryWriter.create(path, sim) for path, sim in zip(replica_paths(out, self.replicas),
+                                                                                  self.sims)]
+        return run_windows(self.sims, writers, self.step, until, progress)
+
+    @classmethod
+    def resume(cls, paths: list[str | Path], device: str | None = None) -> tuple[Batch, list]:
+        """A batch continued from the checkpoints of the trajectories ``paths`` (each as
+        :meth:`Simulation.resume`), and their writers."""
+        sims, writers = [], []
+        try:
+            for path in paths:
+                sim, writer = Simulation.resume(path, device=device)
+                sims.append(sim)
+                writers.append(writer)
+            return cls(sims=sims), writers
+        except Exception:
+            for writer in writers:
+                writer.close()
+            raise
+
+
+def _empty_state(like: State) -> State:
+    """A state with the mechanics columns of ``like``'s entities and no rows."""
+    groups = {name: EntityArrays({c: getattr(like, name).specs[c] for c in cols}, 8, like.device)
+              for name, cols in _MECHANICS_COLUMNS.items()}
+    return State(like.device, like.precision, **groups)
