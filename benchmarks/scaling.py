@@ -331,23 +331,29 @@ def measure_replicas(task: dict) -> dict:
 
     device = task["device"]
     out = {"n": task["n"]}
-    if task.get("scene"):
+    if task.get("scene") == "ring":
+        from chemistry import ring_scene
+
+        scene = ring_scene("nrm")
+    elif task.get("scene"):
         scene = Scene.from_toml(task["scene"])
     else:
         scene = Scene.from_dict(network_scene(task["cylinders"], task["actin"], task["alpha_actinin"], task["myosin"]))
-    with wp.ScopedMemoryTracker("replicas", print=False) as tracker:
-        sims = [Simulation(scene, device=device, seed=1 + r) for r in range(task["n"])]
-        out["device_name"] = wp.get_device(device).name
-        for s in sims:
-            s.minimize()
-        for _ in range(task["warmup"]):
+    out["device_name"] = wp.get_device(device).name
+    if not task.get("batch_only"):
+        with wp.ScopedMemoryTracker("replicas", print=False) as tracker:
+            sims = [Simulation(scene, device=device, seed=1 + r) for r in range(task["n"])]
             for s in sims:
-                s.step()
-        out["separate"] = timed_windows(sims, task["windows"])
-        out["memory"] = tracker_numbers(tracker, device)
-        out["cylinders"] = sum(s.state.cylinders.count for s in sims) / len(sims)
-    del sims
+                s.minimize()
+            for _ in range(task["warmup"]):
+                for s in sims:
+                    s.step()
+            out["separate"] = timed_windows(sims, task["windows"])
+            out["memory"] = tracker_numbers(tracker, device)
+        del sims
+        emit(task, out, "separate runs timed")
     batch = Batch(sims=[Simulation(scene, device=device, seed=1 + r) for r in range(task["n"])])
+    out["cylinders"] = sum(s.state.cylinders.count for s in batch.sims) / task["n"]
     for s in batch.sims:
         s.minimize()
     for _ in range(task["warmup"]):
@@ -361,6 +367,7 @@ def measure_replicas(task: dict) -> dict:
         iterations += sum(r.iterations for r in batch.step() if r is not None)
     wp.synchronize_device(device)
     n = task["windows"] * task["n"]
+    out["window_s"] = batch.scene.chemistry.window
     out["batch"] = {"wall_per_window_s": (time.perf_counter() - start) / n, "iterations_per_window": iterations / n,
                     **{f"{k}_per_window_s": (batch.timings[k] - before[k]) / n for k in batch.timings}}
     return out
@@ -549,20 +556,23 @@ def table(results: dict) -> list[str]:
             "`Simulation` objects stepped in lockstep, and one `Batch` (warpmedyan/batch.py: chemistry replica "
             "by replica, the mechanics of all N in one set of launches). Times are per window and replica.", "",
             "| N | separate (ms) | batch (ms) | separate / batch | batch: chemistry, gather, minimization, rates (ms) "
-            "| minimizer iterations per window and replica | live per replica, separate (MB) |",
-            "|---:|---:|---:|---:|---|---:|---:|",
+            "| minimizer iterations per window and replica | batch: wall s per simulated s and replica "
+            "| live per replica, separate (MB) |",
+            "|---:|---:|---:|---:|---|---:|---:|---:|",
         ]
         for r in reps:
             if "error" in r or "batch" not in r:
-                lines.append(f"| {r.get('n', '?')} | failed: {r.get('error', r.get('stage'))} | | | | | |")
+                lines.append(f"| {r.get('n', '?')} | failed: {r.get('error', r.get('stage'))} | | | | | | |")
                 continue
-            n, sep, bat = r["n"], r["separate"], r["batch"]
-            live = r["memory"].get("live_bytes")
+            n, sep, bat = r["n"], r.get("separate"), r["batch"]
+            live = r.get("memory", {}).get("live_bytes")
             split = ", ".join(f"{1e3 * bat[f'{k}_per_window_s']:.3g}" for k in ("chemistry", "gather", "minimization",
                                                                                  "rates"))
-            lines.append(f"| {n} | {1e3 * sep['wall_per_window_s']:.3g} | {1e3 * bat['wall_per_window_s']:.3g} | "
-                         f"{sep['wall_per_window_s'] / bat['wall_per_window_s']:.2f} | {split} | "
-                         f"{fmt(bat['iterations_per_window'])} | {mb(live / n if live else None)} |")
+            sep_ms = f"{1e3 * sep['wall_per_window_s']:.3g}" if sep else "not run"
+            ratio = f"{sep['wall_per_window_s'] / bat['wall_per_window_s']:.2f}" if sep else "–"
+            lines.append(f"| {n} | {sep_ms} | {1e3 * bat['wall_per_window_s']:.3g} | {ratio} | {split} | "
+                         f"{fmt(bat['iterations_per_window'])} | {fmt(bat['wall_per_window_s'] / r['window_s'])} | "
+                         f"{mb(live / n if live else None)} |")
     else:
         lines += ["", "Replica scaling: not measured."]
     return lines
@@ -591,7 +601,10 @@ def main() -> None:
     parser.add_argument("--replicas", nargs="*", type=int, default=[1, 4, 16],
                         help="N independent simulations stepped in lockstep (empty: skip)")
     parser.add_argument("--replica-cylinders", type=int, default=1000)
-    parser.add_argument("--replica-scene", help="a scene file for the replicas instead of the generated network")
+    parser.add_argument("--replica-scene",
+                        help="a scene file for the replicas instead of the generated network ('ring': "
+                             "benchmarks/chemistry.py's steady-state ring scene)")
+    parser.add_argument("--batch-only", action="store_true", help="time only the batch, not N separate runs")
     parser.add_argument("--ring-chemistry-windows", type=int, default=30)
     parser.add_argument("--no-ring", action="store_true")
     parser.add_argument("--timeout", type=float, default=300.0, help="s per measurement before it is given up")
@@ -630,7 +643,9 @@ def main() -> None:
             print("ring", results["ring"], flush=True)
         for n in args.replicas:
             r = spawn({**common, "kind": "replicas", "n": n, "cylinders": args.replica_cylinders, "warmup": 1,
-                       "scene": args.replica_scene and str(Path(args.replica_scene).resolve())},
+                       "batch_only": args.batch_only,
+                       "scene": args.replica_scene if args.replica_scene in (None, "ring")
+                       else str(Path(args.replica_scene).resolve())},
                       workdir, args.timeout)
             print("replicas", n, r, flush=True)
             results["replicas"].append({"n": n, **r})

@@ -405,8 +405,9 @@ def test_an_unfinished_run_is_resumed(local_sweep, tmp_path):
 
 
 def test_a_retried_batch_keeps_the_wall_time_of_its_finished_runs(tmp_path, monkeypatch):
-    """In this process: the batch's second run fails once, so the batch is retried and its first run
-    comes back "existing", with the time it took to run (from its trajectory)."""
+    """In this process: the batch's two replicas run together, then reading the second fails once, so
+    the batch is retried and both come back "existing", with the time they took to run (from their
+    trajectories: the batch's wall time)."""
     path = write_sweep(tmp_path, SWEEP.replace("[2.0, 4.0]", "[2.0]").replace("[1.0, 3.0]", "[1.0]"))
     real, calls = sweep_module.run_one, []
 
@@ -419,7 +420,7 @@ def test_a_retried_batch_keeps_the_wall_time_of_its_finished_runs(tmp_path, monk
     monkeypatch.setattr(sweep_module, "run_one", fail_once)
     rows = run_sweep(path, tmp_path / "out", retries=1, device="cpu")
     assert calls == ["p000_r00", "p000_r01", "p000_r00", "p000_r01"]
-    assert [(row["status"], row["action"]) for row in rows] == [("ok", "existing"), ("ok", "ran")]
+    assert [(row["status"], row["action"]) for row in rows] == [("ok", "existing"), ("ok", "existing")]
     for row in rows:
         assert row["wall_s"] > 0.01 and row["wall_s"] == wall_in_file(tmp_path / "out" / row["trajectory"])
 

@@ -88,6 +88,7 @@ class Batch:
         pitch = float(max(b.extent)) + 2.0 * (mech.volume_cutoff + 20.0) + 1000.0  # 20 nm: the pair list's skin
         self.forcefield = ForceField(self.scene, self.state, replicas=len(sims), replica_pitch=pitch)
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
+        self._streams: list[wp.Stream] = []
 
     @property
     def replicas(self) -> int:
@@ -97,8 +98,7 @@ class Batch:
     def step(self) -> list[MinimizeResult | None]:
         """One window of every replica; their minimization results (None for a replica without beads)."""
         t0 = time.perf_counter()
-        for sim in self.sims:
-            sim.step_chemistry()
+        self._chemistry()
         t1 = time.perf_counter()
         offsets = self._gather()
         t2 = time.perf_counter()
@@ -119,6 +119,33 @@ class Batch:
         for key, seconds in zip(self.timings, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
             self.timings[key] += seconds
         return out
+
+    def _chemistry(self) -> None:
+        """One chemistry window of every replica. The engines' advances, the long part, are launched
+        for all replicas before any is read back; on a GPU each replica launches on a stream of its
+        own, so that the replicas' one-thread NRM kernels run side by side."""
+        ends = [sim.next_window_end() for sim in self.sims]
+        for sim, t_end in zip(self.sims, ends):
+            sim.begin_chemistry(t_end)
+        device = wp.get_device(self.device)
+        for r, (sim, t_end) in enumerate(zip(self.sims, ends)):
+            if t_end > sim.time:
+                if device.is_cpu:
+                    sim.engine.launch_advance(t_end)
+                    continue
+                stream = self._stream(r)
+                stream.wait_stream(device.stream)  # after this replica's preparation
+                with wp.ScopedStream(stream):
+                    sim.engine.launch_advance(t_end)
+        for sim, t_end in zip(self.sims, ends):
+            if t_end > sim.time:
+                sim.engine.complete_advance(t_end)  # the first read waits for every stream
+            sim.end_chemistry(t_end)
+
+    def _stream(self, r: int) -> wp.Stream:
+        while len(self._streams) <= r:
+            self._streams.append(wp.Stream(self.device))
+        return self._streams[r]
 
     def _gather(self) -> dict[str, list[tuple[int, int]]]:
         """Copy every replica's mechanical rows into the batch state (indices offset, ``replica`` set);

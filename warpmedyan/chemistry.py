@@ -289,17 +289,28 @@ class NRMEngine:
 
     def advance_to(self, t: float) -> None:
         """Advance every replica exactly to time t (s)."""
+        self.launch_advance(t)
+        self.complete_advance(t)
+
+    def launch_advance(self, t: float) -> None:
+        """The first launches of :meth:`advance_to`, with no host read: on a GPU they run while the host
+        goes on, e.g. to launch other replicas' chemistry on other streams (warpmedyan/batch.py)."""
         t_end = wp.float64(t)
         self.window += 1
         self._reseed()
         if not self.network.channels:
             wp.launch(kr.advance_clock, self.replicas, [t_end], [self.schedule.time], device=self.device)
         else:
-            stalled = True
-            while stalled:
-                pools = self._pools()
-                wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *pools, t_end], device=self.device)
-                stalled = self._after_launch()
+            wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), t_end], device=self.device)
+
+    def complete_advance(self, t: float) -> None:
+        """The rest of :meth:`advance_to` after :meth:`launch_advance`: read the live counts back, and
+        launch again after growing the arrays while a launch stopped for lack of rows."""
+        t_end = wp.float64(t)
+        if self.network.channels:
+            while self._after_launch():
+                wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), t_end],
+                          device=self.device)
         self.clock = float(t_end)
 
     def _pools(self) -> tuple:

@@ -99,6 +99,15 @@ class Simulation:
         self._advance_chemistry_to(self.time + dt)
 
     def _advance_chemistry_to(self, t_end: float) -> None:
+        self.begin_chemistry(t_end)
+        if t_end > self.time:
+            self.engine.advance_to(t_end)
+        self.end_chemistry(t_end)
+
+    def begin_chemistry(self, t_end: float) -> None:
+        """The start of a chemistry advance to ``t_end``: compartments and weights, then every timed event
+        due by ``t_end`` at its time. What remains is the engine's advance from ``self.time`` to
+        ``t_end`` (which a batch overlaps between replicas), then :meth:`end_chemistry`."""
         if t_end < self.time:
             raise ValueError(f"cannot advance the chemistry backwards, from t = {self.time} s to {t_end} s")
         self._prepare_chemistry()
@@ -109,8 +118,9 @@ class Simulation:
                 self.engine.advance_to(event.time)
                 self.time = event.time
             self._apply_event(event)
-        if t_end > self.time:
-            self.engine.advance_to(t_end)
+
+    def end_chemistry(self, t_end: float) -> None:
+        """After the engine reached ``t_end``: unbound molecules and removed rows compacted."""
         self.time = t_end
         if self.binding is not None:
             self.binding.finish_window(self.filament_chemistry.pool)
@@ -153,13 +163,17 @@ class Simulation:
 
     def step_chemistry(self) -> None:
         """The chemistry of one window (the first part of :meth:`step`), timed into ``timings``."""
+        start = time.perf_counter()
+        self._advance_chemistry_to(self.next_window_end())
+        self.timings["chemistry"] += time.perf_counter() - start
+
+    def next_window_end(self) -> float:
+        """Count one more window and return the time it ends: the next point of the grid windows ×
+        window (after advance_chemistry() moved the clock off it, the window is shorter)."""
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table; use minimize() for mechanics alone")
-        # the next point of the window grid (after advance_chemistry() moved the clock off it, a shorter window)
         self.windows_done = max(self.windows_done, int(math.floor(self.time / self.chemistry.window + 1e-9))) + 1
-        start = time.perf_counter()
-        self._advance_chemistry_to(self.windows_done * self.chemistry.window)
-        self.timings["chemistry"] += time.perf_counter() - start
+        return self.windows_done * self.chemistry.window
 
     def update_rates(self) -> None:
         """The force-dependent rates (ratchet factors, unbinding, walking) from the relaxed forces."""

@@ -52,6 +52,13 @@ class TauLeapEngine(NRMEngine):
     def _start(self, fresh: bool) -> None:
         """Leaps keep no schedule: propensities are recomputed at every leap."""
 
+    def launch_advance(self, t: float) -> None:
+        """All of :meth:`advance_to`: a leap's acceptance is checked on the host, so nothing overlaps."""
+        self.advance_to(t)
+
+    def complete_advance(self, t: float) -> None:
+        """Nothing is left after :meth:`launch_advance`."""
+
     def advance_to(self, t: float) -> None:
         """Advance every replica to time t (s) in leaps."""
         t_end = wp.float64(t)
