@@ -547,14 +547,23 @@ def table(results: dict) -> list[str]:
         if "error" in ring:
             last = f" (last stage reached: {ring['stage']})" if ring.get("stage") else ""
             lines += ["", f"Ring scene: the measurement failed{last}: {ring['error']}."]
+    lines += replica_lines(results)
+    return lines
+
+
+def replica_lines(results: dict) -> list[str]:
+    """The replica-scaling table: N separate runs against one batch."""
+    meta = results["meta"]
+    lines: list[str] = []
     reps = results.get("replicas") or []
     if reps:
         lines += [
             "",
             f"Replicas of {meta.get('replica_scene') or str(meta['replica_cylinders']) + '-cylinder network'}, "
             "the same seeds twice: N separate "
-            "`Simulation` objects stepped in lockstep, and one `Batch` (warpmedyan/batch.py: chemistry replica "
-            "by replica, the mechanics of all N in one set of launches). Times are per window and replica.", "",
+            "`Simulation` objects stepped in lockstep, and one `Batch` (docs/batch.md: every replica's chemistry "
+            "launched before any is read back, on its own CUDA stream on a GPU; the mechanics of all N in one set "
+            "of launches). Times are per window and replica.", "",
             "| N | separate (ms) | batch (ms) | separate / batch | batch: chemistry, gather, minimization, rates (ms) "
             "| minimizer iterations per window and replica | batch: wall s per simulated s and replica "
             "| live per replica, separate (MB) |",
@@ -581,7 +590,17 @@ def table(results: dict) -> list[str]:
 def write_table(results: dict, out: Path) -> None:
     from chemistry import write_block
 
-    write_block(out, f"scaling:{results['meta']['device']}", table(results))
+    meta = results["meta"]
+    if results["sizes"]:
+        write_block(out, f"scaling:{meta['device']}", table(results))
+        return
+    # a replicas-only run: its own block per scene and device
+    scene = Path(meta.get("replica_scene") or f"network{meta['replica_cylinders']}").stem
+    label = meta.get("label") or f"{meta['device_name']} ({meta['device']})"
+    heading = [f"### Batched replicas on {label}: {scene}",
+               f"Measured {meta['date']} with `benchmarks/scaling.py`, {meta['windows']} timed windows after "
+               f"{meta['warmup']} untimed ones per measurement, warm (kernels compiled and cached)."]
+    write_block(out, f"replicas-{scene}:{meta['device']}", heading + replica_lines(results))
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -591,7 +610,8 @@ def main() -> None:
         return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--sizes", nargs="+", type=int, default=[1000, 3000, 10000, 30000, 100000])
+    parser.add_argument("--sizes", nargs="*", type=int, default=[1000, 3000, 10000, 30000, 100000],
+                        help="cylinders per size measurement (none: only the replicas, in a block of their own)")
     parser.add_argument("--windows", type=int, default=5, help="timed windows per size")
     parser.add_argument("--warmup", type=int, default=2, help="untimed windows per size first")
     parser.add_argument("--iterations", type=int, default=30, help="minimizer iterations timed per size")
@@ -649,7 +669,7 @@ def main() -> None:
                       workdir, args.timeout)
             print("replicas", n, r, flush=True)
             results["replicas"].append({"n": n, **r})
-    names = [r.get("device_name") for r in results["sizes"] if r.get("device_name")]
+    names = [r.get("device_name") for r in results["sizes"] + results["replicas"] if r.get("device_name")]
     device_name = names[0] if names else device
     if device_name.lower() == "cpu":
         device_name = f"CPU {platform.machine()} ({os.cpu_count()} cores), one thread"

@@ -166,3 +166,23 @@ def test_run_command_with_replicas_writes_one_trajectory_each_and_resumes_them(t
     with Trajectory(paths[1]) as a, Trajectory(tmp_path / "alone.vtkhdf") as b:
         np.testing.assert_array_equal(a.series("copy_numbers"), b.series("copy_numbers"))
         np.testing.assert_array_equal(a.cells(2)[0], b.cells(2)[0])
+
+
+def test_replicas_without_beads_wait_while_the_others_minimize():
+    """No filaments at the start, only nucleation: for a while some replicas have beads and some have
+    none (their result is None, as for a run alone), and every replica still equals its run alone."""
+    scene = Scene.from_dict({
+        "boundary": {"shape": "box", "size": [600.0] * 3}, "compartments": {"size": [300.0] * 3},
+        "chemistry": {"actin": {"concentration": 2.0}, "formin": {"concentration": 0.02, "nucleation": 0.05}},
+        "run": {"time": 0.3, "snapshot_interval": 0.1}})
+    batch = Batch(scene, replicas=4, device="cpu", seed=1)
+    alone = [Simulation(scene, device="cpu", seed=replica_seed(1, r)) for r in range(4)]
+    mixed = False
+    for window in range(8):
+        results = batch.step()
+        singles = [sim.step() for sim in alone]
+        assert [r is None for r in results] == [s is None for s in singles]
+        mixed |= len({r is None for r in results}) == 2
+        for r, sim in enumerate(alone):
+            assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
+    assert mixed, "every replica had beads (or none had) in every window: the case is not exercised"

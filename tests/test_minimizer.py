@@ -63,13 +63,25 @@ def test_lbfgs_coefficients_equal_the_two_loop_recursion():
         s_f[i], y_f[i] = si @ f, yi @ f
         for j, (sj, yj) in slots.items():
             sy[i, j], yy[i, j] = si @ yj, yi @ yj
-    c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, f @ f, m)
+    def one(order_r):  # one replica
+        c, fp = lbfgs_coefficients([order_r], sy[None], yy[None], s_f[None], y_f[None], np.array([f @ f]), m)
+        return c[0], fp[0]
+
+    c, fp = one(order)
     p = c[0] * f + sum(c[1 + 2 * j] * slots[j][0] + c[2 + 2 * j] * slots[j][1] for j in order)
     np.testing.assert_allclose(p, expected, rtol=1e-12, atol=1e-12)
     assert fp == pytest.approx(f @ expected, rel=1e-12)
     assert c[1 + 2 * 5] == c[2 + 2 * 5] == 0.0
-    c0, fp0 = lbfgs_coefficients([], sy, yy, s_f, y_f, f @ f, m)  # no pairs: along the force
+    c0, fp0 = one([])  # no pairs: along the force
     assert c0[0] == 1.0 and not c0[1:].any() and fp0 == f @ f
+    # replicas with histories of every length, in one call: each gets exactly its own numbers
+    orders = [order, [], order[2:], [order[-1]], order[:3]]
+    k = len(orders)
+    c_all, fp_all = lbfgs_coefficients(orders, np.repeat(sy[None], k, 0), np.repeat(yy[None], k, 0),
+                                       np.repeat(s_f[None], k, 0), np.repeat(y_f[None], k, 0), np.full(k, f @ f), m)
+    for r, o in enumerate(orders):
+        c_r, fp_r = one(o)
+        assert np.array_equal(c_all[r], c_r) and fp_all[r] == fp_r
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "cg"])

@@ -144,12 +144,12 @@ def _lbfgs(search: LineSearch) -> None:
     used = 0  # slots written so far by any replica (unwritten slots hold zeros and get zero coefficients)
     while search.more():
         active = search.active()
-        c, fp = np.zeros((n, 2 * m + 1)), np.zeros(n)
-        for r in np.flatnonzero(active):
-            c[r], fp[r] = lbfgs_coefficients(order[r], sy[r], yy[r], s_f[r], y_f[r], search.ff[r], m)
-            if fp[r] <= 0.0:  # not a descent direction: start again from the force
+        c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
+        uphill = np.flatnonzero(active & (fp <= 0.0))
+        if len(uphill):  # not a descent direction: start again from the force
+            for r in uphill:
                 order[r].clear()
-                c[r], fp[r] = lbfgs_coefficients(order[r], sy[r], yy[r], s_f[r], y_f[r], search.ff[r], m)
+            c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
         search.upload(coefficients, c)
         search.pstats.zero_()
         wp.launch(field.kernels["lbfgs_direction"], st.beads.count,
@@ -192,46 +192,74 @@ def _lbfgs(search: LineSearch) -> None:
         search.accept(ok)
 
 
-def lbfgs_coefficients(order: list[int], sy: np.ndarray, yy: np.ndarray, s_f: np.ndarray, y_f: np.ndarray,
-                       ff: float, memory: int) -> tuple[np.ndarray, float]:
-    """The L-BFGS direction p = −H∇E = γ f + Σ_j (a_j s_j + b_j y_j) from inner products only.
+def lbfgs_coefficients(order: list[list[int]], sy: np.ndarray, yy: np.ndarray, s_f: np.ndarray, y_f: np.ndarray,
+                       ff: np.ndarray, memory: int) -> tuple[np.ndarray, np.ndarray]:
+    """The L-BFGS direction p = −H∇E = γ f + Σ_j (a_j s_j + b_j y_j) of every replica, from inner
+    products only.
 
     The two-loop recursion (Nocedal & Wright, Algorithm 7.4) with q = ∇E = −f, written for vectors
-    kept as combinations of f, s_j and y_j: ``sy[i, j]`` = s_i·y_j, ``yy[i, j]`` = y_i·y_j, ``s_f[j]`` =
-    s_j·f, ``y_f[j]`` = y_j·f, ``ff`` = f·f, ``order`` the stored slots oldest first, γ = s·y / y·y of
-    the newest pair. Returns ([γ, a_0, b_0, a_1, b_1, ...] (2·memory + 1,), f·p); with no pairs, p = f.
+    kept as combinations of f, s_j and y_j, per replica r: ``sy[r, i, j]`` = s_i·y_j, ``yy[r, i, j]`` =
+    y_i·y_j, ``s_f[r, j]`` = s_j·f, ``y_f[r, j]`` = y_j·f, ``ff[r]`` = f·f, ``order[r]`` the stored slots
+    oldest first, γ = s·y / y·y of the newest pair. Replicas are vectorized along the first axis, each
+    summed in its own order, so a replica's numbers do not depend on the others. Returns
+    ((replicas, 2·memory + 1) coefficients [γ, a_0, b_0, a_1, b_1, ...], (replicas,) f·p); with no
+    pairs, p = f.
     """
-    c = np.zeros(2 * memory + 1)
-    if not order:
-        c[0] = 1.0
-        return c, ff
-    alpha: dict[int, float] = {}
-    for i in reversed(order):  # q ← q − α_i y_i, α_i = ρ_i s_i·q
-        alpha[i] = (-s_f[i] - sum(a * sy[i, j] for j, a in alpha.items())) / sy[i, i]
-    newest = order[-1]
-    gamma = sy[newest, newest] / yy[newest, newest]
-    s_coef: dict[int, float] = {}
-    for i in order:  # r ← r + (α_i − β_i) s_i, β_i = ρ_i y_i·r, from r = γ q
-        y_q = -y_f[i] - sum(alpha[j] * yy[i, j] for j in order)
-        y_r = gamma * y_q + sum(cj * sy[j, i] for j, cj in s_coef.items())
-        s_coef[i] = alpha[i] - y_r / sy[i, i]
-    c[0] = gamma  # p = −r = γ f + γ Σ α_j y_j − Σ (α_j − β_j) s_j
-    for j in order:
-        c[1 + 2 * j] = -s_coef[j]
-        c[2 + 2 * j] = gamma * alpha[j]
-    fp = gamma * ff + sum(c[1 + 2 * j] * s_f[j] + c[2 + 2 * j] * y_f[j] for j in order)
-    return c, fp
+    n = len(order)
+    count = np.array([len(o) for o in order])
+    slot = np.zeros((n, memory), dtype=int)  # slot at each position of the order, padded with slot 0
+    for r, o in enumerate(order):
+        slot[r, : len(o)] = o
+    rows = np.arange(n)[:, None, None]
+    SY = sy[rows, slot[:, :, None], slot[:, None, :]]  # by position: SY[r, k, l] = s_{order k}·y_{order l}
+    YY = yy[rows, slot[:, :, None], slot[:, None, :]]
+    SF = np.take_along_axis(s_f, slot, axis=1)
+    YF = np.take_along_axis(y_f, slot, axis=1)
+    live = np.arange(memory)[None, :] < count[:, None]  # (replicas, positions)
+    zero = np.zeros(n)
+    alpha = np.zeros((n, memory))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in reversed(range(memory)):  # newest first: q ← q − α_k y_k, α_k = ρ_k s_k·q
+            acc = zero
+            for j in reversed(range(k + 1, memory)):
+                acc = acc + np.where(live[:, j], alpha[:, j] * SY[:, k, j], 0.0)
+            alpha[:, k] = np.where(live[:, k], (-SF[:, k] - acc) / SY[:, k, k], 0.0)
+        newest = np.maximum(count - 1, 0)
+        gamma = np.where(count > 0, SY[np.arange(n), newest, newest] / YY[np.arange(n), newest, newest], 1.0)
+        s_coef = np.zeros((n, memory))
+        for k in range(memory):  # oldest first: r ← r + (α_k − β_k) s_k, β_k = ρ_k y_k·r, from r = γ q
+            y_q = zero
+            for j in range(memory):
+                y_q = y_q + np.where(live[:, j], alpha[:, j] * YY[:, k, j], 0.0)
+            y_q = -YF[:, k] - y_q
+            acc = zero
+            for j in range(k):
+                acc = acc + np.where(live[:, j], s_coef[:, j] * SY[:, j, k], 0.0)
+            y_r = gamma * y_q + acc
+            s_coef[:, k] = np.where(live[:, k], alpha[:, k] - y_r / SY[:, k, k], 0.0)
+    c = np.zeros((n, 2 * memory + 1))
+    c[:, 0] = gamma  # p = −r = γ f + γ Σ α_j y_j − Σ (α_j − β_j) s_j
+    fp = zero
+    for k in range(memory):
+        a, b = np.where(live[:, k], -s_coef[:, k], 0.0), np.where(live[:, k], gamma * alpha[:, k], 0.0)
+        r = np.flatnonzero(live[:, k])
+        c[r, 1 + 2 * slot[r, k]] = a[r]
+        c[r, 2 + 2 * slot[r, k]] = b[r]
+        fp = fp + np.where(live[:, k], a * SF[:, k] + b * YF[:, k], 0.0)
+    return c, gamma * ff + fp
 
 
 class _Upload:
     """A small device array the host rewrites every iteration, without allocating: on the CPU the
-    device array itself, else a pinned host copy that is copied over."""
+    device array itself, else a pinned host copy that is copied over asynchronously (``copied``: the
+    event after which the host may write the copy again)."""
 
     def __init__(self, shape: tuple[int, ...], dtype, device: str):
         self.device_array = wp.zeros(shape, dtype=dtype, device=device)
         self.on_cpu = wp.get_device(device).is_cpu
         self.staging = self.device_array if self.on_cpu else wp.zeros(shape, dtype=dtype, device="cpu", pinned=True)
         self.host = self.staging.numpy()
+        self.copied = None
 
 
 class LineSearch:
@@ -273,10 +301,16 @@ class LineSearch:
         return _Upload(shape, dtype, self.device)
 
     def upload(self, buffer: _Upload, values: np.ndarray) -> None:
-        """Write ``values`` into a device buffer (no allocation; the previous copy ended with the last host read)."""
+        """Write ``values`` into a device buffer without allocating (after its previous copy has left
+        the pinned staging memory)."""
+        if buffer.on_cpu:
+            buffer.host[...] = values
+            return
+        if buffer.copied is not None:
+            wp.synchronize_event(buffer.copied)
         buffer.host[...] = values
-        if not buffer.on_cpu:
-            wp.copy(buffer.device_array, buffer.staging)
+        wp.copy(buffer.device_array, buffer.staging)
+        buffer.copied = wp.get_stream(self.device).record_event()
 
     def evaluate_at(self, positions: wp.array, out: wp.array) -> np.ndarray:
         """Energies and forces at ``positions`` into ``out``; returns the folded summary (replicas, WIDTH)
