@@ -150,6 +150,16 @@ def lbfgs_direction(forces: wp.array(dtype=Any), s: wp.array2d(dtype=Any), y: wp
     wp.atomic_max(pstats, replica_bin(replica, i, first, BINS, 0, i), wp.length(wp.vec3d(p)))
 
 
+@wp.kernel
+def offset_indices(values: wp.array(dtype=wp.int32), offset: wp.int32):
+    """values[i] += offset where values[i] ≥ 0 (−1, "none", stays): a replica's row indices renumbered
+    when its rows are gathered into a batch's state (warpmedyan/batch.py)."""
+    i = wp.tid()
+    v = values[i]
+    if v >= 0:
+        values[i] = v + offset
+
+
 overload_precisions(
     lbfgs_history,
     lambda s, v: {"x_new": wp.array(dtype=v), "x_old": wp.array(dtype=v), "f_new": wp.array(dtype=v),

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from .kernels import minimizer as km
 from .mechanics import ENTITIES, ForceField
 from .minimizer import MinimizeResult, minimize
 from .scene import Scene
@@ -41,6 +42,11 @@ _MECHANICS_COLUMNS = {
     "loads": ("bead", "force", "reference"),
 }
 """The columns the force field reads, the only ones a batch gathers."""
+
+_INDEX_COLUMNS = {("cylinders", "bead0"): "beads", ("cylinders", "bead1"): "beads", ("loads", "bead"): "beads",
+                  ("cylinders", "filament"): "filaments", ("cylinders", "next"): "cylinders",
+                  ("linkers", "end_cyl"): "cylinders", ("motors", "end_cyl"): "cylinders"}
+"""Columns that hold row indices, and the entity whose rows they index."""
 
 
 def replica_seed(seed: int, replica: int, indices: tuple[int, ...] = ()) -> int:
@@ -148,34 +154,33 @@ class Batch:
         return self._streams[r]
 
     def _gather(self) -> dict[str, list[tuple[int, int]]]:
-        """Copy every replica's mechanical rows into the batch state (indices offset, ``replica`` set);
-        returns, per entity, each replica's (first row, rows)."""
+        """Copy every replica's mechanical rows into the batch state on the device (index columns offset,
+        ``replica`` set; no host read); returns, per entity, each replica's (first row, rows)."""
         offsets: dict[str, list[tuple[int, int]]] = {name: [] for name in _MECHANICS_COLUMNS}
-        columns: dict[str, dict[str, list[np.ndarray]]] = {
-            name: {c: [] for c in cols} for name, cols in _MECHANICS_COLUMNS.items()}
-        start = dict.fromkeys(_MECHANICS_COLUMNS, 0)
-        replica = []
+        for name in _MECHANICS_COLUMNS:
+            start = 0
+            for sim in self.sims:
+                count = getattr(sim.state, name).count
+                offsets[name].append((start, count))
+                start += count
+            group = getattr(self.state, name)
+            group.count = 0  # nothing to keep: reserve() then only reallocates
+            group.reserve(start)
+            group.count = start
         for r, sim in enumerate(self.sims):
-            st = sim.state
-            for name in _MECHANICS_COLUMNS:
-                group = getattr(st, name)
-                offsets[name].append((start[name], group.count))
-                for column in _MECHANICS_COLUMNS[name]:
-                    values = group.host(column)
-                    if (name, column) in (("cylinders", "bead0"), ("cylinders", "bead1"), ("loads", "bead")):
-                        values = values + start["beads"]
-                    elif (name, column) == ("cylinders", "filament"):
-                        values = values + start["filaments"]
-                    elif (name, column) in (("cylinders", "next"), ("linkers", "end_cyl"), ("motors", "end_cyl")):
-                        values = np.where(values >= 0, values + start["cylinders"], values)
-                    columns[name][column].append(values)
-            replica.append(np.full(st.beads.count, r, dtype=np.int32))
-            for name in _MECHANICS_COLUMNS:
-                start[name] += getattr(st, name).count
-        for name, cols in columns.items():
-            getattr(self.state, name).replace(**{c: np.concatenate(v) for c, v in cols.items()})
-        first = {name: [row for row, _ in offsets[name]] for name in ENTITIES}
-        self.forcefield.set_replicas(np.concatenate(replica), first)
+            for name, columns in _MECHANICS_COLUMNS.items():
+                src, dst = getattr(sim.state, name), getattr(self.state, name)
+                first, count = offsets[name][r]
+                if count == 0:
+                    continue
+                for column in columns:
+                    width = int(np.prod(src.specs[column][1], dtype=int))  # scalars per row
+                    to = dst.arrays[column].flatten()[first * width: (first + count) * width]
+                    wp.copy(to, src.arrays[column].flatten()[: count * width])
+                    shift = _INDEX_COLUMNS.get((name, column))
+                    if shift is not None and offsets[shift][r][0]:
+                        wp.launch(km.offset_indices, count * width, [to, offsets[shift][r][0]], device=self.device)
+        self.forcefield.set_replicas({name: [row for row, _ in offsets[name]] for name in ENTITIES})
         self.forcefield.refresh_terms()
         return offsets
 

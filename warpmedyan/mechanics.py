@@ -84,14 +84,18 @@ class ForceField:
         self._boundary = [int(b.shape_code), wp.vec3d(*b.extent), wp.float64(b.radius), wp.float64(b.repulsion),
                           wp.float64(b.screening_length), wp.float64(b.shift)]
 
-    def set_replicas(self, replica: np.ndarray, first: dict[str, np.ndarray]) -> None:
-        """The replica of every live bead, (beads,) ints in [0, replicas), and per entity of ENTITIES
-        the first row of each replica, (replicas,) ints (the rows of a replica are consecutive)."""
-        replica = np.asarray(replica, dtype=np.int32)
-        if len(replica) != self.state.beads.count:
-            raise ValueError(f"set_replicas needs one replica per bead ({self.state.beads.count}), got {len(replica)}")
-        self.replica = wp.zeros(self.state.beads.capacity, dtype=wp.int32, device=self.state.device)
-        self.replica[: len(replica)].assign(replica)
+    def set_replicas(self, first: dict[str, list[int]]) -> None:
+        """Per entity of ENTITIES, the first row of each replica ((replicas,) ints: the rows of a
+        replica are consecutive, the beads' up to the bead count); sets ``replica`` of every bead."""
+        st = self.state
+        starts = list(first["beads"]) + [st.beads.count]
+        if len(starts) != self.replicas + 1 or any(b < a for a, b in zip(starts, starts[1:])):
+            raise ValueError(f"set_replicas needs {self.replicas} increasing first bead rows, got {first['beads']}")
+        if self.replica.shape[0] < st.beads.capacity:
+            self.replica = wp.zeros(st.beads.capacity, dtype=wp.int32, device=st.device)
+        for r in range(self.replicas):
+            if starts[r + 1] > starts[r]:
+                self.replica[starts[r]: starts[r + 1]].fill_(r)
         for name in ENTITIES:
             self.first[name].assign(np.asarray(first[name], dtype=np.int32))
 
