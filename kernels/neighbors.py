@@ -23,18 +23,22 @@ def cylinder_midpoints(
     cyl_bead0: wp.array(dtype=wp.int32),
     cyl_bead1: wp.array(dtype=wp.int32),
     replica: wp.array(dtype=wp.int32),
-    pitch: wp.float64,
+    pitch: wp.vec3d,
+    lattice: wp.vec3i,
     midpoints: wp.array(dtype=wp.vec3f),
     grid_points: wp.array(dtype=wp.vec3f),
 ):
     """midpoints[c] = ½ (x[bead0] + x[bead1]) in float32 (the hash grid's type), nm, and the point the
-    grid sorts, shifted by (r·pitch, 0, 0) for the cylinder's replica r (replicas of a batch sit side by
-    side for the grid, so that a query rarely visits another replica's cylinders)."""
+    grid sorts: shifted to replica r's place in a lattice of lattice[0] × lattice[1] × ... replicas
+    ``pitch`` nm apart, so that the replicas of a batch sit side by side for the grid."""
     c = wp.tid()
     b0 = cyl_bead0[c]
     mid = wp.vec3d(x[b0]) * wp.float64(0.5) + wp.vec3d(x[cyl_bead1[c]]) * wp.float64(0.5)
     midpoints[c] = wp.vec3f(mid)
-    grid_points[c] = wp.vec3f(mid + wp.vec3d(wp.float64(replica[b0]) * pitch, wp.float64(0.0), wp.float64(0.0)))
+    r = replica[b0]
+    site = wp.vec3d(wp.float64(r % lattice[0]), wp.float64((r / lattice[0]) % lattice[1]),
+                    wp.float64(r / (lattice[0] * lattice[1])))
+    grid_points[c] = wp.vec3f(mid + wp.cw_mul(site, pitch))
 
 
 @wp.kernel

@@ -4,6 +4,7 @@ ones (readable, resumable one by one or as a batch)."""
 
 import warnings
 
+import h5py
 import numpy as np
 import pytest
 
@@ -160,6 +161,24 @@ def test_run_command_with_replicas_writes_one_trajectory_each_and_resumes_them(t
         with Trajectory(path) as traj:
             assert traj.steps == 3 and traj.times[-1] == pytest.approx(0.2)
             assert int(traj.meta.attrs["seed"]) == replica_seed(9, r)
+            assert int(traj.meta.attrs["batch_seed"]) == 9 and int(traj.meta.attrs["replica"]) == r
+    # refused resumes leave the files as they were: a path named twice, files at different times,
+    # a --time already passed
+    def state(path):
+        with h5py.File(path, "r") as f:
+            return bool(f["warpmedyan"].attrs["finished"]), int(f["VTKHDF/Steps"].attrs["NSteps"])
+
+    before = [state(p) for p in paths]
+    other = tmp_path / "other.vtkhdf"
+    assert main(["run", str(scene), "--seed", "1", "--time", "0.1", "--out", str(other), "--device", "cpu"]) == 0
+    capsys.readouterr()
+    assert main(["run", "--resume", str(paths[0]), str(paths[0])]) == 2
+    assert "named twice" in capsys.readouterr().err
+    assert main(["run", "--resume", str(paths[0]), str(other)]) == 2
+    assert "at one time" in capsys.readouterr().err
+    assert main(["run", "--resume", *map(str, paths), "--time", "0.1"]) == 2
+    assert "past --time" in capsys.readouterr().err
+    assert [state(p) for p in paths] == before
     # replica 1 alone, from its recorded seed, is the same trajectory
     assert main(["run", str(scene), "--seed", str(replica_seed(9, 1)), "--out", str(tmp_path / "alone.vtkhdf"),
                  "--device", "cpu"]) == 0

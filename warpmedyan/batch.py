@@ -31,7 +31,7 @@ from .scene import Scene
 from .simulation import RunResult, Simulation, run_windows
 from .state import EntityArrays, State
 
-__all__ = ["Batch", "replica_seed", "replica_paths"]
+__all__ = ["Batch", "check_resumable", "replica_seed", "replica_paths"]
 
 _MECHANICS_COLUMNS = {
     "beads": ("x", "free"),
@@ -81,6 +81,10 @@ class Batch:
             self.seed = int(seed)
             sims = [Simulation(scene, device=device, precision=precision, seed=replica_seed(self.seed, r),
                                engine=engine, tau_epsilon=tau_epsilon) for r in range(replicas)]
+        else:
+            self.seed = None  # the simulations' own seeds are in their trajectories
+        if len({id(s) for s in sims}) != len(sims):
+            raise ValueError("a simulation appears twice in the batch")
         self.sims = sims
         lead = sims[0]
         if any(s.device != lead.device or s.precision != lead.precision or s.scene.source != lead.scene.source
@@ -90,9 +94,7 @@ class Batch:
             raise ValueError("the scene has no [chemistry] table, so there is nothing to run")
         self.scene, self.device = lead.scene, lead.device
         self.state = _empty_state(lead.state)
-        b, mech = self.scene.boundary, self.scene.mechanics
-        pitch = float(max(b.extent)) + 2.0 * (mech.volume_cutoff + 20.0) + 1000.0  # 20 nm: the pair list's skin
-        self.forcefield = ForceField(self.scene, self.state, replicas=len(sims), replica_pitch=pitch)
+        self.forcefield = ForceField(self.scene, self.state, replicas=len(sims))
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
         self._streams: list[wp.Stream] = []
 
@@ -190,19 +192,38 @@ class Batch:
         """Step every replica to ``until`` s (default: the scene's run.time), replica r writing to
         ``replica_paths(out)[r]`` (or to ``writers[r]``, e.g. after a resume). Snapshots, checkpoints,
         signals and wall time as :meth:`Simulation.run`; each trajectory records the batch's wall time."""
-        from .trajectory import TrajectoryWriter
-
         if writers is None:
             writers = [None] * self.replicas
             if out is not None:
-                writers = [TrajectoryWriter.create(path, sim) for path, sim in zip(replica_paths(out, self.replicas),
-                                                                                  self.sims)]
+                writers = self.create_writers(replica_paths(out, self.replicas))
         return run_windows(self.sims, writers, self.step, until, progress)
+
+    def create_writers(self, paths: list[str | Path]) -> list:
+        """New trajectories for the replicas. A batch spawned from a base seed records it and each
+        replica's index (``/warpmedyan@batch_seed``, ``@replica``). If one cannot be created, none is
+        left behind."""
+        from .trajectory import TrajectoryWriter
+
+        writers = []
+        try:
+            for r, (path, sim) in enumerate(zip(paths, self.sims)):
+                writer = TrajectoryWriter.create(path, sim)
+                writers.append(writer)
+                if self.seed is not None:
+                    writer.data.attrs.update({"batch_seed": str(self.seed), "replica": r})
+        except Exception:
+            for writer, path in zip(writers, paths):
+                writer.close()
+                Path(path).unlink(missing_ok=True)
+            raise
+        return writers
 
     @classmethod
     def resume(cls, paths: list[str | Path], device: str | None = None) -> tuple[Batch, list]:
         """A batch continued from the checkpoints of the trajectories ``paths`` (each as
-        :meth:`Simulation.resume`), and their writers."""
+        :meth:`Simulation.resume`), and their writers. The files are checked read-only first (distinct,
+        one scene, precision and checkpoint time), so a refused batch leaves them as they were."""
+        check_resumable(paths)
         sims, writers = [], []
         try:
             for path in paths:
@@ -214,6 +235,28 @@ class Batch:
             for writer in writers:
                 writer.close()
             raise
+
+
+def check_resumable(paths: list[str | Path]) -> float:
+    """Raise ValueError unless ``paths`` are distinct trajectories with checkpoints of one scene and
+    precision at one time (read-only); returns that time (s)."""
+    import h5py
+
+    resolved = [Path(p).resolve() for p in paths]
+    if len(set(resolved)) != len(resolved):
+        raise ValueError("a trajectory is named twice")
+    seen = set()
+    for path in paths:
+        with h5py.File(path, "r") as f:
+            meta = f["warpmedyan"]
+            group = meta.get("checkpoint") or meta.get("checkpoint_new")
+            if group is None:
+                raise ValueError(f"'{path}' has no checkpoint to resume from")
+            seen.add((str(meta.attrs["scene"]), str(meta.attrs["precision"]), float(group.attrs["time"])))
+    if len(seen) > 1:
+        raise ValueError("the trajectories of a batch need one scene and precision, checkpointed at one time; "
+                         f"these have {len(seen)} different combinations")
+    return next(iter(seen))[2]
 
 
 def _empty_state(like: State) -> State:

@@ -187,7 +187,7 @@ def _progress(total_time: float, interactive: bool):
 
 
 def _run(args) -> int:
-    from .batch import Batch, replica_paths
+    from .batch import Batch, check_resumable, replica_paths
     from .simulation import Interrupted, Simulation
 
     if args.time is not None and not (math.isfinite(args.time) and args.time > 0):
@@ -207,6 +207,14 @@ def _run(args) -> int:
         for path in args.resume:
             if not Path(path).is_file():
                 raise UsageError(f"cannot resume: '{path}' does not exist")
+        try:  # read-only checks first: a refused resume leaves the files as they were
+            at = check_resumable(args.resume)
+            scene_text = _trajectory_scene(args.resume[0])
+        except (OSError, KeyError, ValueError) as err:
+            raise UsageError(f"cannot resume {', '.join(repr(p) for p in args.resume)}: {err}") from None
+        window = Scene.from_text(scene_text).chemistry.window
+        if args.time is not None and int(round(args.time / window)) < int(round(at / window)):
+            raise UsageError(f"'{args.resume[0]}' is already at t = {at:g} s, past --time {args.time:g} s")
         try:
             if len(args.resume) == 1:
                 sim, writer = Simulation.resume(args.resume[0], device=args.device)
@@ -255,16 +263,18 @@ def _run(args) -> int:
     interactive = sys.stderr.isatty()
     what = outs[0] if len(outs) == 1 else f"{len(outs)} replicas ({outs[0]} ... {outs[-1]})"
     seeds = ", ".join(str(s.seed) for s in sims)
+    base = f" (spawned from base seed {batch.seed})" if len(sims) > 1 and batch.seed is not None else ""
     print(f"warpmedyan run: {what} on {sim.device} ({sim.precision}, {sim.engine_name}), seed{'s' * (len(sims) > 1)} "
-          f"{seeds}, from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
+          f"{seeds}{base}, from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
     start = time.perf_counter()
-    try:
-        if writers is None:
-            from .trajectory import TrajectoryWriter
+    if writers is None:
+        from .trajectory import TrajectoryWriter
 
-            writers = []
-            for path, s in zip(outs, sims):
-                writers.append(TrajectoryWriter.create(path, s))
+        try:
+            writers = [TrajectoryWriter.create(outs[0], sim)] if args.replicas is None else batch.create_writers(outs)
+        except OSError as err:
+            raise UsageError(f"cannot create the output: {err}") from None
+    try:
         progress = _progress(until, interactive)
         if len(sims) == 1:
             result = sim.run(until=until, writer=writers[0], progress=progress)
@@ -280,6 +290,14 @@ def _run(args) -> int:
           f"{time.perf_counter() - start:.1f} s wall, {unconverged} unconverged minimizations",
           file=sys.stderr)
     return 0
+
+
+def _trajectory_scene(path: str) -> str:
+    """The scene text a trajectory was run from (read-only)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return str(f["warpmedyan"].attrs["scene"])
 
 
 def _open_trajectory(path: str):

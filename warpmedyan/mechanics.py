@@ -53,11 +53,10 @@ class ForceField:
     MAX_F, FF, FF_OLD, FP, MAX_P, LAMBDA = range(len(TERMS), len(TERMS) + 6)
     WIDTH = len(TERMS) + 6
 
-    def __init__(self, scene: Scene, state: State, replicas: int = 1, replica_pitch: float = 0.0):
+    def __init__(self, scene: Scene, state: State, replicas: int = 1):
         self.scene = scene
         self.state = state
         self.replicas = int(replicas)
-        self.replica_pitch = float(replica_pitch)
         mech = scene.mechanics
         self.pairs = None
         self._load = None
@@ -116,6 +115,8 @@ class ForceField:
         self.terms = tuple(t for t in TERMS if present[t])
         if "volume_exclusion" in self.terms and self.pairs is None:
             self.pairs = CandidatePairs(st.device, mech.volume_cutoff)
+            if self.replicas > 1:
+                self.pairs.lay_out(self.replicas, self.scene.boundary.extent)
         if self.pairs is not None:  # cylinders may have been added, removed or renumbered
             self.pairs.moved_since_build = math.inf
 
@@ -130,7 +131,7 @@ class ForceField:
         """Rebuild the volume-exclusion candidate list at positions ``x``."""
         self._cover_beads()
         if self.pairs is not None:
-            self.pairs.build(x, self.state.cylinders, self.replica, self.replica_pitch)
+            self.pairs.build(x, self.state.cylinders, self.replica)
             self.neighbor_rebuilds += 1
 
     def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:

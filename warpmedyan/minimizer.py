@@ -119,8 +119,9 @@ def _conjugate_gradient(search: LineSearch) -> None:
         beta = np.where(restart, 0.0, beta)
         fp = np.where(restart, search.ff, fp)
         steepest = steepest | restart
-        if search.active().any():
-            search.direction(beta)
+        active = search.active()
+        if active.any():  # a stopped replica's direction stays f: a stale β > 1 would grow p without end
+            search.direction(np.where(active, beta, 0.0))
 
 
 def _lbfgs(search: LineSearch) -> None:

@@ -14,6 +14,9 @@ from .kernels import neighbors as kn
 
 __all__ = ["CandidatePairs"]
 
+MAX_GRID_CELLS = 1 << 21
+"""Cells of the hashed grid of a batch at most (two int32 per cell: 16 MB)."""
+
 SAME_FILAMENT_SKIP = 2
 """Cylinders of one filament within this many positions of each other do not exclude each other."""
 
@@ -26,6 +29,7 @@ class CandidatePairs:
         self.cutoff = float(cutoff)
         self.skin = float(skin)
         self.grid = wp.HashGrid(64, 64, 64, device=device)
+        self.pitch, self.lattice = wp.vec3d(0.0, 0.0, 0.0), wp.vec3i(1, 1, 1)
         self.capacity = 1024
         self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
@@ -34,17 +38,15 @@ class CandidatePairs:
         self.count = 0
         self.moved_since_build = np.inf  # an upper bound on any bead's displacement (nm)
 
-    def build(self, x: wp.array, cylinders, replica: wp.array, pitch: float = 0.0) -> None:
+    def build(self, x: wp.array, cylinders, replica: wp.array) -> None:
         """Rebuild from bead positions ``x`` and the cylinder arrays (one host read of the pair count).
-
         ``replica`` (per bead) keeps the replicas of a batch apart: no pair joins two of them, and the
-        grid sees replica r's midpoints shifted by r·``pitch`` nm along x, which keeps a query from
-        visiting other replicas' cylinders when the pitch exceeds the boundary's extent plus the radius."""
+        grid sees each replica at its own place of the layout (:meth:`lay_out`)."""
         n, dev = cylinders.count, self.device
         if self.midpoints is None or self.midpoints.shape[0] < n:
             self.midpoints = wp.zeros(max(n, 1), dtype=wp.vec3f, device=dev)
             self.grid_points = wp.zeros_like(self.midpoints)
-        wp.launch(kn.cylinder_midpoints, n, [x, cylinders.bead0, cylinders.bead1, replica, wp.float64(pitch)],
+        wp.launch(kn.cylinder_midpoints, n, [x, cylinders.bead0, cylinders.bead1, replica, self.pitch, self.lattice],
                   [self.midpoints, self.grid_points], device=dev)
         radius = self.cutoff + self.skin
         self.grid.build(self.grid_points[:n], radius)
@@ -75,6 +77,22 @@ class CandidatePairs:
             self._sorted = wp.zeros_like(self.pairs)
         wp.launch(kn.gather_pairs, count, [self.pairs, self._order], [self._sorted], device=dev)
         self.pairs, self._sorted = self._sorted, self.pairs
+
+    def lay_out(self, replicas: int, extent: tuple[float, float, float]) -> None:
+        """Place the replicas of a batch in a lattice for the grid: ``extent`` (nm, the boundary's) plus
+        twice the search radius plus 1 µm apart, as few along each axis as keep the lattice near
+        cubic, and size the hashed grid (at most MAX_GRID_CELLS cells) to hold the whole lattice, so
+        that cells of different replicas rarely share a hash."""
+        radius = self.cutoff + self.skin
+        pitch = np.asarray(extent, dtype=float) + 2.0 * radius + 1000.0
+        lattice = np.ones(3, dtype=int)
+        while lattice.prod() < replicas:  # grow the axis along which the lattice is shortest
+            lattice[np.argmin(lattice * pitch)] += 1
+        self.pitch, self.lattice = wp.vec3d(*pitch), wp.vec3i(*(int(k) for k in lattice))
+        dims = np.maximum(64, np.ceil(lattice * pitch / radius)).astype(int)
+        while dims.prod() > MAX_GRID_CELLS:
+            dims = np.maximum(1, dims // 2)
+        self.grid = wp.HashGrid(*(int(d) for d in dims), device=self.device)
 
     def stale_after(self, displacement: float) -> bool:
         """Whether a further move of up to ``displacement`` nm could leave a pair out of the list."""

@@ -264,7 +264,8 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
     """The window loop of :meth:`Simulation.run` for simulations that step together (one, or the
     replicas of a :class:`~warpmedyan.batch.Batch`): ``step()`` advances all of them by one window and
     returns their minimization results; ``writers[i]`` (or None) records ``sims[i]``. ``progress`` is
-    called with the first simulation after each window. The counts returned are the first's."""
+    called with the first simulation after each window. Returns the windows and snapshots of the first
+    and the unconverged minimizations of all."""
     import contextlib
 
     from .checkpoint import capture
@@ -327,4 +328,4 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
         for writer in writers:
             if writer is not None:
                 writer.close()
-    return RunResult(lead.windows_done - start, written, lead.unconverged_minimizations)
+    return RunResult(lead.windows_done - start, written, sum(s.unconverged_minimizations for s in sims))

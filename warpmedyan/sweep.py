@@ -328,21 +328,13 @@ def _run_together(runs: list[Run], out: str | Path, device: str) -> None:
     """Run the replicas of one grid point (one scene, new trajectories) as one batch."""
     from .batch import Batch
     from .simulation import Simulation
-    from .trajectory import TrajectoryWriter
 
     scene = Scene.from_text(runs[0].scene)
-    sims = [Simulation(scene, device=device, seed=run.seed) for run in runs]
-    writers = []
-    try:
-        for run, sim in zip(runs, sims):
-            path = Path(out) / run.trajectory
-            path.parent.mkdir(parents=True, exist_ok=True)
-            writers.append(TrajectoryWriter.create(path, sim))
-    except Exception:
-        for writer in writers:
-            writer.close()
-        raise
-    Batch(sims=sims).run(writers=writers)
+    batch = Batch(sims=[Simulation(scene, device=device, seed=run.seed) for run in runs])
+    paths = [Path(out) / run.trajectory for run in runs]
+    for path in paths:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    batch.run(writers=batch.create_writers(paths))
 
 
 def _row(run: Run, status: str, action: str | None, wall: float | None, sim_time: float | None,
