@@ -71,6 +71,7 @@ class ForceField:
         self.pstats = wp.zeros(self.replicas * BINS, dtype=wp.float64, device=dev)
         self.summary = wp.zeros(self.replicas * self.WIDTH, dtype=wp.float64, device=dev)
         self.neighbor_rebuilds = 0
+        self.uploads: dict = {}  # small host-written arrays of the minimizers (warpmedyan/minimizer.py)
         s = state.scalar
         self.kernels = {name: for_precision(kernel, s) for name, kernel in (
             ("filament", kf.filament_forces), ("exclusion", kv.exclusion_forces), ("springs", ks.spring_forces),

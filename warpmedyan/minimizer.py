@@ -137,8 +137,8 @@ def _lbfgs(search: LineSearch) -> None:
     y_hist = wp.zeros_like(s_hist)
     dots = wp.zeros(n * 5 * m * bins, dtype=wp.float64, device=st.device)
     folded = wp.zeros(n * 5 * m, dtype=wp.float64, device=st.device)
-    coefficients = search.upload_buffer((n, 2 * m + 1))
-    slots = search.upload_buffer((n,), wp.int32)
+    coefficients = search.upload_buffer("coefficients", (n, 2 * m + 1))
+    slots = search.upload_buffer("slots", (n,), wp.int32)
     sy, yy = np.zeros((n, m, m)), np.zeros((n, m, m))
     s_f, y_f = np.zeros((n, m)), np.zeros((n, m))  # s_j·f, y_j·f at the current positions
     order: list[list[int]] = [[] for _ in range(n)]  # per replica, slots of the stored pairs, oldest first
@@ -282,9 +282,9 @@ class LineSearch:
         self.f, self.f_trial, self.f_alt = (wp.zeros_like(self.x) for _ in range(3))
         self.p = wp.zeros_like(self.x)
         self.pstats = field.pstats
-        self._step = self.upload_buffer((self.replicas, 2))
-        self._take = self.upload_buffer((self.replicas,), wp.int32)
-        self._beta = self.upload_buffer((self.replicas,))
+        self._step = self.upload_buffer("step", (self.replicas, 2))
+        self._take = self.upload_buffer("take", (self.replicas,), wp.int32)
+        self._beta = self.upload_buffer("beta", (self.replicas,))
         field.refresh_neighbors(self.x)
         self.rebuilds_at_start = field.neighbor_rebuilds  # rebuilds during the iterations are reported
         reduced = self.evaluate_at(self.x, self.f)
@@ -298,8 +298,13 @@ class LineSearch:
         self.stopped = self.converged.copy()
         self.reasons = ["converged" if c else "" for c in self.converged]
 
-    def upload_buffer(self, shape: tuple[int, ...], dtype=wp.float64) -> _Upload:
-        return _Upload(shape, dtype, self.device)
+    def upload_buffer(self, name: str, shape: tuple[int, ...], dtype=wp.float64) -> _Upload:
+        """The field's upload buffer ``name``, kept between minimizations (pinned memory is costly to
+        allocate and free)."""
+        uploads = self.field.uploads
+        if name not in uploads or uploads[name].device_array.shape != shape:
+            uploads[name] = _Upload(shape, dtype, self.device)
+        return uploads[name]
 
     def upload(self, buffer: _Upload, values: np.ndarray) -> None:
         """Write ``values`` into a device buffer without allocating (after its previous copy has left
