@@ -551,6 +551,12 @@ def table(results: dict) -> list[str]:
     return lines
 
 
+def replica_scene_name(meta: dict) -> str:
+    """The replicas' scene: a scene file's stem, "ring", or the generated network's size."""
+    scene = meta.get("replica_scene")
+    return Path(scene).stem if scene else f"network of {meta['replica_cylinders']} cylinders"
+
+
 def replica_lines(results: dict) -> list[str]:
     """The replica-scaling table: N separate runs against one batch."""
     meta = results["meta"]
@@ -559,7 +565,7 @@ def replica_lines(results: dict) -> list[str]:
     if reps:
         lines += [
             "",
-            f"Replicas of {meta.get('replica_scene') or str(meta['replica_cylinders']) + '-cylinder network'}, "
+            f"Replicas of {replica_scene_name(meta)}, "
             "the same seeds twice: N separate "
             "`Simulation` objects stepped in lockstep, and one `Batch` (docs/batch.md: every replica's chemistry "
             "launched before any is read back, on its own CUDA stream on a GPU; the mechanics of all N in one set "
@@ -595,12 +601,12 @@ def write_table(results: dict, out: Path) -> None:
         write_block(out, f"scaling:{meta['device']}", table(results))
         return
     # a replicas-only run: its own block per scene and device
-    scene = Path(meta.get("replica_scene") or f"network{meta['replica_cylinders']}").stem
+    scene = replica_scene_name(meta)
     label = meta.get("label") or f"{meta['device_name']} ({meta['device']})"
     heading = [f"### Batched replicas on {label}: {scene}",
-               f"Measured {meta['date']} with `benchmarks/scaling.py`, {meta['windows']} timed windows after "
-               f"{meta['warmup']} untimed ones per measurement, warm (kernels compiled and cached)."]
-    write_block(out, f"replicas-{scene}:{meta['device']}", heading + replica_lines(results))
+               f"Measured {meta['date']} with `benchmarks/scaling.py`, per measurement {meta['windows']} timed "
+               f"windows after {meta['warmup']} untimed, warm (kernels compiled and cached)."]
+    write_block(out, f"replicas-{scene.replace(' ', '-')}:{meta['device']}", heading + replica_lines(results))
 
 
 # ------------------------------------------------------------------------------------------------------
