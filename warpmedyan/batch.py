@@ -68,7 +68,11 @@ def replica_paths(out: str | Path, replicas: int) -> list[Path]:
 class Batch:
     """``replicas`` runs of ``scene`` on one device, seeds from :func:`replica_seed` of ``seed``
     (drawn if None), or the simulations given in ``sims`` (e.g. resumed; same scene, device and
-    precision, at the same time)."""
+    precision, at the same time).
+
+    ``timings`` accumulates the wall seconds of each phase of :meth:`step` (chemistry, gather,
+    minimization, rates); the first three end with a host read, so they include their device work.
+    """
 
     def __init__(self, scene: Scene | None = None, replicas: int = 1, device: str = "auto", precision: str = "float64",
                  seed: int | None = None, engine: str | None = None, tau_epsilon: float | None = None,
