@@ -134,25 +134,35 @@ class Batch:
 
     def _chemistry(self) -> None:
         """One chemistry window of every replica. The engines' advances, the long part, are launched
-        for all replicas before any is read back; on a GPU each replica launches on a stream of its
-        own, so that the replicas' one-thread NRM kernels run side by side."""
+        for all replicas before any is read back, and so are the continuations of those that stalled
+        for lack of rows; on a GPU each replica launches on a stream of its own, so that the replicas'
+        one-thread NRM kernels run side by side."""
         ends = [sim.next_window_end() for sim in self.sims]
         for sim, t_end in zip(self.sims, ends):
             sim.begin_chemistry(t_end)
-        device = wp.get_device(self.device)
-        for r, (sim, t_end) in enumerate(zip(self.sims, ends)):
-            if t_end > sim.time:
-                if device.is_cpu:
-                    sim.engine.launch_advance(t_end)
-                    continue
-                stream = self._stream(r)
-                stream.wait_stream(device.stream)  # after this replica's preparation
-                with wp.ScopedStream(stream):
-                    sim.engine.launch_advance(t_end)
+        running = [r for r, (sim, t_end) in enumerate(zip(self.sims, ends)) if t_end > sim.time]
+        for r in running:
+            self._on_stream(r, lambda engine, t: engine.launch_advance(t), ends[r])
+        while running:  # the first read waits for every stream
+            running = [r for r in running if self.sims[r].engine.stalled()]
+            for r in running:
+                self._on_stream(r, lambda engine, t: engine.relaunch(t), ends[r])
         for sim, t_end in zip(self.sims, ends):
             if t_end > sim.time:
-                sim.engine.complete_advance(t_end)  # the first read waits for every stream
+                sim.engine.complete_advance(t_end)  # nothing stalls any more: sets the clock
             sim.end_chemistry(t_end)
+
+    def _on_stream(self, r: int, launch: Callable, t_end: float) -> None:
+        """``launch(engine, t_end)`` of replica r, on its own stream on a GPU (after the work queued so far)."""
+        device = wp.get_device(self.device)
+        engine = self.sims[r].engine
+        if device.is_cpu:
+            launch(engine, t_end)
+            return
+        stream = self._stream(r)
+        stream.wait_stream(device.stream)
+        with wp.ScopedStream(stream):
+            launch(engine, t_end)
 
     def _stream(self, r: int) -> wp.Stream:
         while len(self._streams) <= r:

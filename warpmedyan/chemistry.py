@@ -303,15 +303,21 @@ class NRMEngine:
         else:
             wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), t_end], device=self.device)
 
+    def stalled(self) -> bool:
+        """After a launch: read the live counts back; whether it stopped for lack of rows (then
+        :meth:`relaunch` continues it, after growing the arrays)."""
+        return bool(self.network.channels) and self._after_launch()
+
+    def relaunch(self, t: float) -> None:
+        """Continue a stalled advance to time t (s), with room made first; no host read."""
+        wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), wp.float64(t)],
+                  device=self.device)
+
     def complete_advance(self, t: float) -> None:
-        """The rest of :meth:`advance_to` after :meth:`launch_advance`: read the live counts back, and
-        launch again after growing the arrays while a launch stopped for lack of rows."""
-        t_end = wp.float64(t)
-        if self.network.channels:
-            while self._after_launch():
-                wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), t_end],
-                          device=self.device)
-        self.clock = float(t_end)
+        """The rest of :meth:`advance_to` after :meth:`launch_advance`: continue while a launch stalls."""
+        while self.stalled():
+            self.relaunch(t)
+        self.clock = float(t)
 
     def _pools(self) -> tuple:
         """(filament pool, binding pool, positions, free flags) for a launch, after making room."""

@@ -56,6 +56,10 @@ class TauLeapEngine(NRMEngine):
         """All of :meth:`advance_to`: a leap's acceptance is checked on the host, so nothing overlaps."""
         self.advance_to(t)
 
+    def stalled(self) -> bool:
+        """Never: :meth:`launch_advance` went all the way."""
+        return False
+
     def complete_advance(self, t: float) -> None:
         """Nothing is left after :meth:`launch_advance`."""
 
