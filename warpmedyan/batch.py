@@ -109,8 +109,14 @@ class Batch:
     # ----------------------------------------------------------------------------------------------
     def step(self) -> list[MinimizeResult | None]:
         """One window of every replica; their minimization results (None for a replica without beads)."""
-        t0 = time.perf_counter()
-        self._chemistry()
+        start = time.perf_counter()
+        self.chemistry()
+        self.timings["chemistry"] += time.perf_counter() - start
+        return self.mechanics()
+
+    def mechanics(self) -> list[MinimizeResult | None]:
+        """The second part of a window: gather, one minimization of every replica, scatter, and each
+        replica's force-dependent rates; the minimization results (None for a replica without beads)."""
         t1 = time.perf_counter()
         offsets = self._gather()
         t2 = time.perf_counter()
@@ -128,19 +134,24 @@ class Batch:
             out.append(sim.count_minimization(result))
             sim.update_rates()
         t4 = time.perf_counter()
-        for key, seconds in zip(self.timings, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+        for key, seconds in zip(("gather", "minimization", "rates"), (t2 - t1, t3 - t2, t4 - t3)):
             self.timings[key] += seconds
         return out
 
-    def _chemistry(self) -> None:
-        """One chemistry window of every replica. The engines' advances, the long part, are launched
-        for all replicas before any is read back, and so are the continuations of those that stalled
-        for lack of rows; on a GPU each replica launches on a stream of its own, so that the replicas'
-        one-thread NRM kernels run side by side."""
+    def chemistry(self, overlap: bool = True) -> None:
+        """The first part of a window: one chemistry window of every replica. The engines' advances,
+        the long part, are launched for all replicas before any is read back, and so are the
+        continuations of those that stalled for lack of rows; on a GPU each replica launches on a
+        stream of its own, so that the replicas' one-thread NRM kernels run side by side.
+        ``overlap=False`` advances them one after another instead (for comparison)."""
         ends = [sim.next_window_end() for sim in self.sims]
         for sim, t_end in zip(self.sims, ends):
             sim.begin_chemistry(t_end)
         running = [r for r, (sim, t_end) in enumerate(zip(self.sims, ends)) if t_end > sim.time]
+        if not overlap:
+            for r in running:
+                self.sims[r].engine.advance_to(ends[r])
+            running = []
         for r in running:
             self._on_stream(r, lambda engine, t: engine.launch_advance(t), ends[r])
         while running:  # the first read waits for every stream
