@@ -203,25 +203,25 @@ def emit(task: dict, out: dict, stage: str) -> None:
     Path(task["progress"]).write_text(json.dumps(out))
 
 
-def timed_windows(sims: list, windows: int) -> dict:
-    """Step every simulation ``windows`` times in lockstep; wall, split and minimizer iterations."""
+def timed_windows(sims: list, windows: int, batch=None) -> dict:
+    """Step every simulation ``windows`` times in lockstep (or the ``batch`` that holds them); wall,
+    the split of its ``timings`` and minimizer iterations, per window and simulation."""
     import warp as wp
 
-    before = [dict(s.timings) for s in sims]
+    timings = [batch.timings] if batch is not None else [s.timings for s in sims]
+    step = batch.step if batch is not None else lambda: [s.step() for s in sims]
+    before = [dict(t) for t in timings]
     iterations = 0
     wp.synchronize_device(sims[0].device)
     start = time.perf_counter()
     for _ in range(windows):
-        for s in sims:
-            result = s.step()
-            iterations += result.iterations if result is not None else 0
+        iterations += sum(r.iterations for r in step() if r is not None)
     wp.synchronize_device(sims[0].device)
     wall = time.perf_counter() - start
-    chem = sum(s.timings["chemistry"] - b["chemistry"] for s, b in zip(sims, before))
-    mini = sum(s.timings["minimization"] - b["minimization"] for s, b in zip(sims, before))
     n = windows * len(sims)
-    return {"wall_per_window_s": wall / n, "chemistry_per_window_s": chem / n, "minimization_per_window_s": mini / n,
-            "iterations_per_window": iterations / n, "window_s": sims[0].chemistry.window}
+    split = {f"{k}_per_window_s": sum(t[k] - b[k] for t, b in zip(timings, before)) / n for k in timings[0]}
+    return {"wall_per_window_s": wall / n, **split, "iterations_per_window": iterations / n,
+            "window_s": sims[0].chemistry.window}
 
 
 def iteration_cost(sim, iterations: int) -> dict:
@@ -359,17 +359,8 @@ def measure_replicas(task: dict) -> dict:
     for _ in range(task["warmup"]):
         batch.step()
     emit(task, out, "batch warmed up")
-    before = dict(batch.timings)
-    wp.synchronize_device(device)
-    start = time.perf_counter()
-    iterations = 0
-    for _ in range(task["windows"]):
-        iterations += sum(r.iterations for r in batch.step() if r is not None)
-    wp.synchronize_device(device)
-    n = task["windows"] * task["n"]
-    out["window_s"] = batch.scene.chemistry.window
-    out["batch"] = {"wall_per_window_s": (time.perf_counter() - start) / n, "iterations_per_window": iterations / n,
-                    **{f"{k}_per_window_s": (batch.timings[k] - before[k]) / n for k in batch.timings}}
+    out["batch"] = timed_windows(batch.sims, task["windows"], batch)
+    out["window_s"] = out["batch"]["window_s"]
     return out
 
 

@@ -36,7 +36,7 @@ __all__ = ["Batch", "check_resumable", "replica_seed", "replica_paths"]
 _MECHANICS_COLUMNS = {
     "beads": ("x", "free"),
     "cylinders": ("bead0", "bead1", "monomers", "filament", "position", "next"),
-    "filaments": ("alive",),
+    "filaments": (),  # only the count (whether bending is present)
     "linkers": ("end_cyl", "end_frac", "stiffness", "rest_length"),
     "motors": ("end_cyl", "end_frac", "stiffness", "rest_length"),
     "loads": ("bead", "force", "reference"),
@@ -153,27 +153,27 @@ class Batch:
                 self.sims[r].engine.advance_to(ends[r])
             running = []
         for r in running:
-            self._on_stream(r, lambda engine, t: engine.launch_advance(t), ends[r])
+            self._on_stream(r, self.sims[r].engine.launch_advance, ends[r])
         while running:  # the first read waits for every stream
-            running = [r for r in running if self.sims[r].engine.stalled()]
-            for r in running:
-                self._on_stream(r, lambda engine, t: engine.relaunch(t), ends[r])
+            stalled = [r for r in running if self.sims[r].engine.stalled()]
+            for r in set(running) - set(stalled):
+                self.sims[r].engine.arrive(ends[r])
+            for r in stalled:
+                self._on_stream(r, self.sims[r].engine.relaunch, ends[r])
+            running = stalled
         for sim, t_end in zip(self.sims, ends):
-            if t_end > sim.time:
-                sim.engine.complete_advance(t_end)  # nothing stalls any more: sets the clock
             sim.end_chemistry(t_end)
 
-    def _on_stream(self, r: int, launch: Callable, t_end: float) -> None:
-        """``launch(engine, t_end)`` of replica r, on its own stream on a GPU (after the work queued so far)."""
+    def _on_stream(self, r: int, launch: Callable[[float], None], t_end: float) -> None:
+        """``launch(t_end)`` for replica r, on its own stream on a GPU (after the work queued so far)."""
         device = wp.get_device(self.device)
-        engine = self.sims[r].engine
         if device.is_cpu:
-            launch(engine, t_end)
+            launch(t_end)
             return
         stream = self._stream(r)
         stream.wait_stream(device.stream)
         with wp.ScopedStream(stream):
-            launch(engine, t_end)
+            launch(t_end)
 
     def _stream(self, r: int) -> wp.Stream:
         while len(self._streams) <= r:
@@ -262,9 +262,9 @@ class Batch:
             raise
 
 
-def check_resumable(paths: list[str | Path]) -> float:
+def check_resumable(paths: list[str | Path]) -> tuple[str, float]:
     """Raise ValueError unless ``paths`` are distinct trajectories with checkpoints of one scene and
-    precision at one time (read-only); returns that time (s)."""
+    precision at one time (read-only); returns (that scene's text, that time in s)."""
     import h5py
 
     resolved = [Path(p).resolve() for p in paths]
@@ -281,7 +281,8 @@ def check_resumable(paths: list[str | Path]) -> float:
     if len(seen) > 1:
         raise ValueError("the trajectories of a batch need one scene and precision, checkpointed at one time; "
                          f"these have {len(seen)} different combinations")
-    return next(iter(seen))[2]
+    scene, _, at = next(iter(seen))
+    return scene, at
 
 
 def _empty_state(like: State) -> State:

@@ -290,7 +290,9 @@ class NRMEngine:
     def advance_to(self, t: float) -> None:
         """Advance every replica exactly to time t (s)."""
         self.launch_advance(t)
-        self.complete_advance(t)
+        while self.stalled():
+            self.relaunch(t)
+        self.arrive(t)
 
     def launch_advance(self, t: float) -> None:
         """The first launches of :meth:`advance_to`, with no host read: on a GPU they run while the host
@@ -313,10 +315,8 @@ class NRMEngine:
         wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), wp.float64(t)],
                   device=self.device)
 
-    def complete_advance(self, t: float) -> None:
-        """The rest of :meth:`advance_to` after :meth:`launch_advance`: continue while a launch stalls."""
-        while self.stalled():
-            self.relaunch(t)
+    def arrive(self, t: float) -> None:
+        """End an advance to time t (s) whose last launch did not stall."""
         self.clock = float(t)
 
     def _pools(self) -> tuple:

@@ -208,8 +208,7 @@ def _run(args) -> int:
             if not Path(path).is_file():
                 raise UsageError(f"cannot resume: '{path}' does not exist")
         try:  # read-only checks first: a refused resume leaves the files as they were
-            at = check_resumable(args.resume)
-            scene_text = _trajectory_scene(args.resume[0])
+            scene_text, at = check_resumable(args.resume)
         except (OSError, KeyError, ValueError) as err:
             raise UsageError(f"cannot resume {', '.join(repr(p) for p in args.resume)}: {err}") from None
         window = Scene.from_text(scene_text).chemistry.window
@@ -258,8 +257,6 @@ def _run(args) -> int:
     windows = int(round(until / sim.chemistry.window))
     if windows < 1:
         raise UsageError(f"--time {until:g} s is shorter than one chemistry window ({sim.chemistry.window:g} s)")
-    if windows < sim.windows_done:
-        raise UsageError(f"'{outs[0]}' is already at t = {sim.time:g} s, past --time {until:g} s")
     interactive = sys.stderr.isatty()
     what = outs[0] if len(outs) == 1 else f"{len(outs)} replicas ({outs[0]} ... {outs[-1]})"
     seeds = ", ".join(str(s.seed) for s in sims)
@@ -290,14 +287,6 @@ def _run(args) -> int:
           f"{time.perf_counter() - start:.1f} s wall, {unconverged} unconverged minimizations",
           file=sys.stderr)
     return 0
-
-
-def _trajectory_scene(path: str) -> str:
-    """The scene text a trajectory was run from (read-only)."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        return str(f["warpmedyan"].attrs["scene"])
 
 
 def _open_trajectory(path: str):

@@ -60,8 +60,8 @@ class TauLeapEngine(NRMEngine):
         """Never: :meth:`launch_advance` went all the way."""
         return False
 
-    def complete_advance(self, t: float) -> None:
-        """Nothing is left after :meth:`launch_advance`."""
+    def arrive(self, t: float) -> None:
+        """Nothing is left after :meth:`launch_advance`, which set the clock."""
 
     def advance_to(self, t: float) -> None:
         """Advance every replica to time t (s) in leaps."""
