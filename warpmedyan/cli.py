@@ -282,9 +282,8 @@ def _run(args) -> int:
         return 128 + err.signum
     if interactive:
         print(file=sys.stderr)
-    unconverged = sum(s.unconverged_minimizations for s in sims)
     print(f"warpmedyan run: done, t = {sim.time:g} s, {result.snapshots} snapshots, "
-          f"{time.perf_counter() - start:.1f} s wall, {unconverged} unconverged minimizations",
+          f"{time.perf_counter() - start:.1f} s wall, {result.unconverged_minimizations} unconverged minimizations",
           file=sys.stderr)
     return 0
 
