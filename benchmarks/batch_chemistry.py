@@ -1,6 +1,7 @@
-"""How much of a batch's chemistry the CUDA streams overlap: one chemistry window of every replica,
-the engines' advances on one stream per replica, against one after another (ring scene at
-steady-state composition).
+"""A batch's chemistry window, by where the NRM's event loop runs and how the replicas are launched:
+on the host CPU (warpmedyan/host_launch.py), or on the device with the engines' advances on one CUDA
+stream per replica or one after another (ring scene at steady-state composition). Two batches with
+the same seeds, one per loop, stepped alternately.
 
     python benchmarks/batch_chemistry.py --device cuda --replicas 8 --windows 2
 
@@ -29,24 +30,32 @@ def main() -> None:
     parser.add_argument("--replicas", type=int, default=8)
     parser.add_argument("--windows", type=int, default=2, help="timed windows per mode")
     parser.add_argument("--warmup", type=int, default=2, help="untimed full windows first")
+    parser.add_argument("--loops", nargs="+", choices=("host", "device"), default=["host", "device"],
+                        help="where the NRM event loop runs, one batch each")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
-    start = time.perf_counter()
     scene = ring_scene("nrm")
-    batch = Batch(sims=[Simulation(scene, device=args.device, seed=1 + r) for r in range(args.replicas)])
-    device = wp.get_device(batch.device)
-    print(f"{args.replicas} ring replicas on {device.name}, built in {time.perf_counter() - start:.1f} s", flush=True)
-    for _ in range(args.warmup):
-        batch.step()
+    batches = {}
+    for loop in args.loops:
+        start = time.perf_counter()
+        batches[loop] = Batch(sims=[Simulation(scene, device=args.device, seed=1 + r, nrm_host=loop == "host")
+                                    for r in range(args.replicas)])
+        device = wp.get_device(batches[loop].device)
+        print(f"{args.replicas} ring replicas on {device.name}, NRM on the {loop}, built in "
+              f"{time.perf_counter() - start:.1f} s", flush=True)
+        for _ in range(args.warmup):
+            batches[loop].step()
     for _ in range(args.windows):
-        for overlap in (True, False):
-            wp.synchronize_device(device)
-            start = time.perf_counter()
-            batch.chemistry(overlap)
-            wp.synchronize_device(device)
-            ms = 1e3 * (time.perf_counter() - start) / batch.replicas
-            print(f"{'streams' if overlap else 'one after another'}: {ms:.1f} ms per replica", flush=True)
-            batch.mechanics()
+        for loop, batch in batches.items():
+            for overlap in (True, False) if loop == "device" else (True,):
+                wp.synchronize_device(device)
+                start = time.perf_counter()
+                batch.chemistry(overlap)
+                wp.synchronize_device(device)
+                ms = 1e3 * (time.perf_counter() - start) / batch.replicas
+                how = "streams" if overlap else "one after another"
+                print(f"NRM on the {loop}, {how}: {ms:.1f} ms per replica", flush=True)
+                batch.mechanics()
 
 
 if __name__ == "__main__":

@@ -259,7 +259,8 @@ def measure_size(task: dict) -> dict:
         base = device_memory(device)
         start = time.perf_counter()
         sim = Simulation(Scene.from_dict(network_scene(task["cylinders"], task["actin"], task["alpha_actinin"],
-                                                       task["myosin"])), device=device, seed=1)
+                                                       task["myosin"])), device=device, seed=1,
+                         nrm_host=task.get("nrm_host"))
         wp.synchronize_device(device)
         out["build_s"] = time.perf_counter() - start
         out["device_name"] = wp.get_device(device).name
@@ -303,7 +304,7 @@ def measure_ring(task: dict) -> dict:
 
     with wp.ScopedMemoryTracker("ring", print=False) as tracker:
         base = device_memory(device)
-        sim = Simulation(ring_scene("nrm"), device=device, seed=1)
+        sim = Simulation(ring_scene("nrm"), device=device, seed=1, nrm_host=task.get("nrm_host"))
         out["device_name"] = wp.get_device(device).name
         record("after the build")
         start = time.perf_counter()
@@ -342,7 +343,8 @@ def measure_replicas(task: dict) -> dict:
     out["device_name"] = wp.get_device(device).name
     if not task.get("batch_only"):
         with wp.ScopedMemoryTracker("replicas", print=False) as tracker:
-            sims = [Simulation(scene, device=device, seed=1 + r) for r in range(task["n"])]
+            sims = [Simulation(scene, device=device, seed=1 + r, nrm_host=task.get("nrm_host"))
+                    for r in range(task["n"])]
             for s in sims:
                 s.minimize()
             for _ in range(task["warmup"]):
@@ -352,8 +354,10 @@ def measure_replicas(task: dict) -> dict:
             out["memory"] = tracker_numbers(tracker, device)
         del sims
         emit(task, out, "separate runs timed")
-    batch = Batch(sims=[Simulation(scene, device=device, seed=1 + r) for r in range(task["n"])])
+    batch = Batch(sims=[Simulation(scene, device=device, seed=1 + r, nrm_host=task.get("nrm_host"))
+                        for r in range(task["n"])])
     out["cylinders"] = sum(s.state.cylinders.count for s in batch.sims) / task["n"]
+    out["nrm_host"] = batch.sims[0].engine.host
     for s in batch.sims:
         s.minimize()
     for _ in range(task["warmup"]):
@@ -548,6 +552,15 @@ def replica_scene_name(meta: dict) -> str:
     return Path(scene).stem if scene else f"network of {meta['replica_cylinders']} cylinders"
 
 
+def nrm_loop_sentence(reps: list[dict]) -> str:
+    """Where the replicas' NRM event loops ran (warpmedyan/host_launch.py)."""
+    where = {r["nrm_host"] for r in reps if "nrm_host" in r}
+    if not where:
+        return ""
+    return "The NRM event loop ran " + " and ".join(
+        "on the host CPU" if host else "on the device" for host in sorted(where)) + "."
+
+
 def replica_lines(results: dict) -> list[str]:
     """The replica-scaling table: N separate runs against one batch."""
     meta = results["meta"]
@@ -560,7 +573,7 @@ def replica_lines(results: dict) -> list[str]:
             "the same seeds twice: N separate "
             "`Simulation` objects stepped in lockstep, and one `Batch` (docs/batch.md: every replica's chemistry "
             "launched before any is read back, on its own CUDA stream on a GPU; the mechanics of all N in one set "
-            "of launches). Times are per window and replica.", "",
+            "of launches). Times are per window and replica. " + nrm_loop_sentence(reps), "",
             "| N | separate (ms) | batch (ms) | separate / batch | batch: chemistry, gather, minimization, rates (ms) "
             "| minimizer iterations per window and replica | batch: wall s per simulated s and replica "
             "| live per replica, separate (MB) |",
@@ -622,6 +635,8 @@ def main() -> None:
                         help="a scene file for the replicas instead of the generated network ('ring': "
                              "benchmarks/chemistry.py's steady-state ring scene)")
     parser.add_argument("--batch-only", action="store_true", help="time only the batch, not N separate runs")
+    parser.add_argument("--nrm-loop", choices=("auto", "host", "device"), default="auto",
+                        help="where the NRM event loop runs (auto: the host CPU when the device is a GPU)")
     parser.add_argument("--ring-chemistry-windows", type=int, default=30)
     parser.add_argument("--no-ring", action="store_true")
     parser.add_argument("--timeout", type=float, default=300.0, help="s per measurement before it is given up")
@@ -639,7 +654,8 @@ def main() -> None:
     if args.quick:
         args.sizes, args.windows, args.iterations, args.replicas = [1000, 3000, 10000, 30000], 3, 20, [1, 4]
     device = "cuda:0" if args.device == "cuda" else args.device
-    common = {"device": device, "actin": args.actin, "alpha_actinin": args.alpha_actinin, "myosin": args.myosin,
+    common = {"device": device, "nrm_host": {"auto": None, "host": True, "device": False}[args.nrm_loop],
+              "actin": args.actin, "alpha_actinin": args.alpha_actinin, "myosin": args.myosin,
               "warmup": args.warmup, "windows": args.windows}
     results = {"sizes": [], "replicas": []}
     start_all = time.perf_counter()
@@ -675,7 +691,7 @@ def main() -> None:
                        "date": time.strftime("%Y-%m-%d"), "windows": args.windows, "warmup": args.warmup,
                        "iterations": args.iterations, "actin": args.actin, "alpha_actinin": args.alpha_actinin,
                        "myosin": args.myosin, "replica_cylinders": args.replica_cylinders,
-                       "replica_scene": args.replica_scene,
+                       "replica_scene": args.replica_scene, "nrm_loop": args.nrm_loop,
                        "ring_chemistry_windows": args.ring_chemistry_windows,
                        "method": ", ".join(sorted(methods)) or "default", "elapsed_s": time.perf_counter() - start_all,
                        "load_average": [load0, os.getloadavg()[0]], "cpu_count": os.cpu_count()}

@@ -15,6 +15,7 @@ import warp as wp
 
 from .binding import empty_binding_pool
 from .filament_chemistry import empty_pool
+from .host_launch import HostMirror
 from .kernels import reactions as kr
 from .scene import Boundary
 
@@ -233,11 +234,23 @@ class NRMEngine:
     replica r's stream with ``rand_init(seed, window × replicas + r)``; ``window`` is part of the state,
     so a copy of the engine's arrays and ``window`` is a checkpoint. A network with filament actions needs
     ``filaments`` (warpmedyan/filament_chemistry.py) and runs one replica.
+
+    host: run the event loop on the host CPU (warpmedyan/host_launch.py) while the filaments, linkers
+    and motors stay on ``device``; the schedule and the network then live on the host. One GPU thread
+    fires events about 20 times slower than one CPU core, so on a GPU the host is the faster place for
+    a serial loop; the same kernels run there, drawing the same random numbers.
     """
 
+    # arrays the NRM launches only read: not copied back from the host
+    HOST_READ_ONLY = frozenset({"net", "weights", "fs.home", "fs.nucleation_point", "bp.site_start", "bp.site_first",
+                                "bp.site_cyl", "bp.site_m", "bp.lpair", "bp.lpair_start", "bp.mpair",
+                                "bp.mpair_start"})
+
     def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1,
-                 filaments=None, binding=None):
+                 filaments=None, binding=None, host: bool = False):
         self.network, self.device, self.seed, self.replicas = network, device, int(seed) & 0x7FFFFFFF, replicas
+        self.mirror = HostMirror(device, self.HOST_READ_ONLY) if host else None
+        device = "cpu" if host else device  # where the network and the schedule live
         if network.has_actions and (filaments is None or replicas != 1):
             raise ValueError("a network with filament reactions needs its FilamentChemistry and one replica")
         self.filaments, self.binding = filaments, binding
@@ -263,20 +276,32 @@ class NRMEngine:
         self._no_filaments = (empty_pool(device), wp.zeros(1, dtype=wp.vec3d, device=device),
                               wp.zeros(1, dtype=wp.float64, device=device)) if filaments is None else None
         self._no_binding = empty_binding_pool(device) if binding is None else None
+        self.schedule_device = device
         self._reseed()
         self._start(fresh=True)
 
     def _weights(self) -> wp.array:
         return (self.filaments.pool if self.filaments is not None else self._no_filaments[0]).weights
 
+    @property
+    def host(self) -> bool:
+        """Whether the event loop runs on the host CPU."""
+        return self.mirror is not None
+
     def _reseed(self) -> None:
         wp.launch(kr.reseed, self.replicas, [self.seed, self.window, self.replicas], [self.schedule.rng],
-                  device=self.device)
+                  device=self.schedule_device)
+
+    def _launch(self, kernel, **inputs) -> None:
+        """One NRM kernel, a thread per replica: on the device, or on the host over mirrored arrays."""
+        if self.mirror is None:
+            wp.launch(kernel, self.replicas, list(inputs.values()), device=self.device)
+        else:
+            self.mirror.launch(kernel, self.replicas, inputs)
 
     def _start(self, fresh: bool) -> None:
         if self.network.channels:
-            wp.launch(kr.nrm_start, self.replicas, [self.net, self.schedule, self._weights(), int(fresh)],
-                      device=self.device)
+            self._launch(kr.nrm_start, net=self.net, sc=self.schedule, weights=self._weights(), fresh=int(fresh))
 
     def refresh(self) -> None:
         """Recompute every propensity after copy numbers or weights changed from outside (exact: the
@@ -296,14 +321,15 @@ class NRMEngine:
 
     def launch_advance(self, t: float) -> None:
         """The first launches of :meth:`advance_to`, with no host read: on a GPU they run while the host
-        goes on, e.g. to launch other replicas' chemistry on other streams (warpmedyan/batch.py)."""
+        goes on, e.g. to launch other replicas' chemistry on other streams (warpmedyan/batch.py). With the
+        event loop on the host, the host waits for the device's queued work and runs the loop itself."""
         t_end = wp.float64(t)
         self.window += 1
         self._reseed()
         if not self.network.channels:
-            wp.launch(kr.advance_clock, self.replicas, [t_end], [self.schedule.time], device=self.device)
+            wp.launch(kr.advance_clock, self.replicas, [t_end], [self.schedule.time], device=self.schedule_device)
         else:
-            wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), t_end], device=self.device)
+            self._advance_launch(t_end)
 
     def stalled(self) -> bool:
         """After a launch: read the live counts back; whether it stopped for lack of rows (then
@@ -312,8 +338,11 @@ class NRMEngine:
 
     def relaunch(self, t: float) -> None:
         """Continue a stalled advance to time t (s), with room made first; no host read."""
-        wp.launch(kr.nrm_advance, self.replicas, [self.net, self.schedule, *self._pools(), wp.float64(t)],
-                  device=self.device)
+        self._advance_launch(wp.float64(t))
+
+    def _advance_launch(self, t_end: wp.float64) -> None:
+        fs, bp, x, free = self._pools()
+        self._launch(kr.nrm_advance, net=self.net, sc=self.schedule, fs=fs, bp=bp, x=x, free=free, t_end=t_end)
 
     def arrive(self, t: float) -> None:
         """End an advance to time t (s) whose last launch did not stall."""

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
 from .binding import BindingChemistry
 from .chemistry import CompartmentGrid, NRMEngine
@@ -49,11 +50,14 @@ class Simulation:
 
     precision: "float64" (default) or "float32" for positions, forces and constants (energies are
     always accumulated in float64). seed: an integer; None draws one, recorded in ``self.seed``.
-    engine ("nrm" or "tau") and tau_epsilon override the scene's chemistry settings.
+    engine ("nrm" or "tau") and tau_epsilon override the scene's chemistry settings. nrm_host: whether
+    the NRM's event loop runs on the host CPU (warpmedyan/chemistry.py, NRMEngine); None: on the host
+    when the device is a GPU (and Warp has its CPU compiler), where it is several times faster
+    (docs/performance.md).
     """
 
     def __init__(self, scene: Scene, device: str = "auto", precision: str = "float64", seed: int | None = None,
-                 engine: str | None = None, tau_epsilon: float | None = None):
+                 engine: str | None = None, tau_epsilon: float | None = None, nrm_host: bool | None = None):
         precision_types(precision)  # validates
         self.scene = scene
         self.device = resolve_device(device)
@@ -86,8 +90,10 @@ class Simulation:
                 self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
                                             filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon)
             else:
+                host = bool(nrm_host) if nrm_host is not None else (wp.get_device(self.device).is_cuda
+                                                                    and wp.is_cpu_available())
                 self.engine = NRMEngine(self.network, counts, self.device, self.seed,
-                                        filaments=self.filament_chemistry, binding=self.binding)
+                                        filaments=self.filament_chemistry, binding=self.binding, host=host)
             self._pending_events = list(self.chemistry.events)
 
     # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,69 @@
+"""The NRM's event loop on the host: the same kernels over mirrored copies of the device's arrays give
+the same run as the loop on the device (warpmedyan/host_launch.py)."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warpmedyan import Scene, Simulation
+from warpmedyan.host_launch import HostMirror
+
+from test_batch import assert_same, observables
+
+
+def test_a_mirrored_launch_writes_back_what_the_kernel_wrote_and_only_that(device):
+    """Two arrays shared by two struct fields, one read-only: the kernel's writes reach the device,
+    and the read-only one is not copied back (its device value changed behind the mirror's back stays)."""
+    from warpmedyan.kernels import reactions as kr
+
+    rng = wp.zeros(3, dtype=wp.uint32, device=device)
+    mirror = HostMirror(device, frozenset({"rng"}))
+    mirror.launch(kr.reseed, 3, {"seed": 5, "window": 2, "replicas": 3, "rng": rng})
+    assert not rng.numpy().any(), "a read-only array was copied back"
+    expected = wp.zeros(3, dtype=wp.uint32, device="cpu")
+    wp.launch(kr.reseed, 3, [5, 2, 3, expected], device="cpu")
+    mirror = HostMirror(device)
+    mirror.launch(kr.reseed, 3, {"seed": 5, "window": 2, "replicas": 3, "rng": rng})
+    np.testing.assert_array_equal(rng.numpy(), expected.numpy())
+
+
+def busy_scene() -> Scene:
+    """A 1 µm box in which every kind of filament, linker and motor event fires within 0.3 s."""
+    return Scene.from_dict({
+        "boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
+        "random_filaments": {"count": 20, "monomers": 60},
+        "chemistry": {"window": 0.1, "actin": {"concentration": 5.0},
+                      "formin": {"concentration": 0.05, "nucleation": 0.5},
+                      "alpha_actinin": {"concentration": 5.0}, "myosin": {"concentration": 1.0}}})
+
+
+def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_the_cpu():
+    """On the CPU device the mirror still copies every array out and back, so a field the loop writes
+    and the mirror failed to return would part the two runs: polymerization and depolymerization,
+    nucleation (rows grow through stalled launches), binding, unbinding and walking, three windows."""
+    direct = Simulation(busy_scene(), device="cpu", seed=7, nrm_host=False)
+    hosted = Simulation(busy_scene(), device="cpu", seed=7, nrm_host=True)
+    assert hosted.engine.host and not direct.engine.host
+    for window in range(3):
+        a, b = direct.step(), hosted.step()
+        assert a.energy == b.energy, f"window {window}"
+        assert_same(observables(direct), observables(hosted), f"window {window}")
+    fired = direct.engine.events()[0]
+    kinds = {direct.network.kind[j] for j in np.flatnonzero(fired)}
+    assert {"nucleation", "barbed_polymerization", "barbed_depolymerization", "linker_binding", "motor_binding",
+            "motor_unbinding", "motor_walking"} <= kinds, kinds
+
+
+@pytest.mark.skipif("cuda:0" not in {d.alias for d in wp.get_devices()} or not wp.is_cpu_available(),
+                    reason="needs a CUDA device and Warp's CPU compiler")
+def test_on_a_gpu_the_host_loop_fires_the_events_the_device_loop_fires():
+    """The same random streams drive both loops; their floating point differs only in the last bit of
+    a logarithm, far too little to reorder two events in a window: chemistry alone (no minimization,
+    whose float atomics sum in a different order in every launch) gives the same firings."""
+    runs = [Simulation(busy_scene(), device="cuda:0", seed=7, nrm_host=host) for host in (False, True)]
+    for sim in runs:
+        sim.advance_chemistry(0.2)
+    device_loop, host_loop = (observables(sim) for sim in runs)
+    assert device_loop["events"].sum() > 100
+    for key in ("events", "lengths", "actin", "linkers", "motors"):
+        np.testing.assert_array_equal(device_loop[key], host_loop[key], err_msg=key)
