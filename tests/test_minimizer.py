@@ -231,3 +231,57 @@ def test_nan_stops_with_a_clear_error():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sim.minimize()
+
+
+def test_a_replayed_launch_follows_its_arguments(device):
+    """LaunchCache (warpmedyan/launches.py) replays a launch only while the kernel, dim and every
+    argument are the same: a changed scalar or another array records anew, never writes a stale one."""
+    import warp as wp
+
+    from warpmedyan.kernels import reactions as kr
+    from warpmedyan.launches import LaunchCache
+
+    def reference(seed, window):  # rng[r] = rand_init(seed, window × replicas + r), launched directly
+        out = wp.zeros(4, dtype=wp.uint32, device=device)
+        wp.launch(kr.reseed, 4, [seed, window, 4], [out], device=device)
+        return out.numpy()
+
+    cache = LaunchCache(device)
+    a, b = (wp.zeros(4, dtype=wp.uint32, device=device) for _ in range(2))
+    cache(kr.reseed, 4, [5, 1, 4], [a])
+    np.testing.assert_array_equal(a.numpy(), reference(5, 1))
+    cache(kr.reseed, 4, [5, 2, 4], [a])
+    np.testing.assert_array_equal(a.numpy(), reference(5, 2))
+    cache(kr.reseed, 4, [5, 1, 4], [b])
+    np.testing.assert_array_equal(b.numpy(), reference(5, 1))
+    a.zero_()
+    cache(kr.reseed, 4, [5, 1, 4], [a])  # a replay of the first record
+    np.testing.assert_array_equal(a.numpy(), reference(5, 1))
+    assert len(cache._records) == 3
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
+    """The minimizer with every launch packed anew (plain wp.launch) and with replays: on the CPU the same
+    iterations and energies, bit for bit."""
+    import warp as wp
+
+    class Fresh:
+        def __call__(self, kernel, dim, inputs, outputs=()):
+            wp.launch(kernel, dim, inputs, outputs, device="cpu")
+
+        def clear(self):
+            pass
+
+    results = []
+    for fresh in (False, True):
+        sim = Simulation(random_network_scene(40, box=800.0, method=method), device="cpu", seed=5)
+        rng = np.random.default_rng(0)
+        sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=1.5, size=sim.bead_positions().shape))
+        if fresh:
+            sim.forcefield.launches = Fresh()
+        results.append((sim.minimize(trace=True), sim.bead_positions()))
+    (replayed, x_replayed), (fresh, x_fresh) = results
+    assert replayed.iterations == fresh.iterations > 10
+    assert replayed.energy_trace == fresh.energy_trace
+    np.testing.assert_array_equal(x_replayed, x_fresh)

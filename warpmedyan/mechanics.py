@@ -29,6 +29,7 @@ from .kernels import springs as ks
 from .kernels import volume_exclusion as kv
 from .kernels.precision import for_precision
 from .kernels.reduction import REDUCTION_BINS as BINS
+from .launches import LaunchCache
 from .neighbors import CandidatePairs
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings, Scene
 from .state import State
@@ -60,6 +61,7 @@ class ForceField:
         mech = scene.mechanics
         self.pairs = None
         self._load = None
+        self.launches = LaunchCache(state.device)  # the minimizer's launches, replayed while unchanged
         self.replica = wp.zeros(state.beads.capacity, dtype=wp.int32, device=state.device)
         self.first = {name: wp.zeros(self.replicas, dtype=wp.int32, device=state.device) for name in ENTITIES}
         self.refresh_terms()
@@ -138,39 +140,39 @@ class ForceField:
     def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:
         """Accumulate the energy of every present term (or of those of ``terms`` present) into the stats
         buffer and, if asked, its forces into ``forces`` (which must be zeroed by the caller)."""
-        st, dev, wf = self.state, self.state.device, int(with_forces)
+        st, wf = self.state, int(with_forces)
         self._cover_beads()
         cyl = st.cylinders
         out = lambda entity: [self.stats, self.replica, self.first[entity], self.stride]  # noqa: E731
         active = self.terms if terms is None else tuple(t for t in self.terms if t in terms)
         if "stretching" in active:
-            wp.launch(self.kernels["filament"], cyl.count,
-                      [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, *self._filament_constants, wf],
-                      [forces, *out("cylinders"), self.slot["stretching"], self.slot["bending"]], device=dev)
+            self.launches(self.kernels["filament"], cyl.count,
+                          [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, *self._filament_constants, wf],
+                          [forces, *out("cylinders"), self.slot["stretching"], self.slot["bending"]])
         if "volume_exclusion" in active and self.pairs.count:
             mech = self.scene.mechanics
-            wp.launch(self.kernels["exclusion"], self.pairs.count,
-                      [x, cyl.bead0, cyl.bead1, self.pairs.pairs, wp.float64(mech.volume_k),
-                       wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wf],
-                      [forces, *out("cylinders"), self.slot["volume_exclusion"]], device=dev)
+            self.launches(self.kernels["exclusion"], self.pairs.count,
+                          [x, cyl.bead0, cyl.bead1, self.pairs.pairs, wp.float64(mech.volume_k),
+                           wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wf],
+                          [forces, *out("cylinders"), self.slot["volume_exclusion"]])
         for term, group in (("linkers", st.linkers), ("motors", st.motors)):
             if term in active:
-                wp.launch(self.kernels["springs"], group.count,
-                          [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
-                           group.rest_length, wf], [forces, *out(term), self.slot[term]], device=dev)
+                self.launches(self.kernels["springs"], group.count,
+                              [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
+                               group.rest_length, wf], [forces, *out(term), self.slot[term]])
         if "boundary" in active:
-            wp.launch(self.kernels["boundary"], st.beads.count, [x, *self._boundary, wf],
-                      [forces, *out("beads"), self.slot["boundary"]], device=dev)
+            self.launches(self.kernels["boundary"], st.beads.count, [x, *self._boundary, wf],
+                          [forces, *out("beads"), self.slot["boundary"]])
         if "external" in active:
             ld = st.loads
-            wp.launch(self.kernels["external"], ld.count, [x, ld.bead, ld.force, ld.reference, wf],
-                      [forces, *out("loads"), self.slot["external"]], device=dev)
+            self.launches(self.kernels["external"], ld.count, [x, ld.bead, ld.force, ld.reference, wf],
+                          [forces, *out("loads"), self.slot["external"]])
 
     def fold(self) -> None:
         """Fold the bins of ``stats`` into ``summary``: per replica the term energies and max |f|, Σ f·f,
         Σ f·f_old, Σ f·p (max |p| and λ are left as they are)."""
-        wp.launch(km.fold_blocks, (self.replicas, len(TERMS) + 4),
-                  [self.stats, BINS, self.stride, len(TERMS), 0, self.WIDTH], [self.summary], device=self.state.device)
+        self.launches(km.fold_blocks, (self.replicas, len(TERMS) + 4),
+                      [self.stats, BINS, self.stride, len(TERMS), 0, self.WIDTH], [self.summary])
 
     def read_summary(self) -> np.ndarray:
         """A host copy of ``summary``, (replicas, WIDTH)."""

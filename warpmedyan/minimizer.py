@@ -80,6 +80,7 @@ def minimize(field: ForceField, settings: MinimizerSettings, trace: bool = False
     if settings.method not in MINIMIZER_METHODS or settings.history < 1:
         raise ValueError(f"minimizer method must be one of {MINIMIZER_METHODS} with history >= 1 "
                          f"(got {settings.method!r}, history {settings.history})")
+    field.launches.clear()  # the arrays of the last minimization are gone or resized
     search = LineSearch(field, settings)
     if search.active().any():
         if settings.method == "lbfgs":
@@ -153,9 +154,9 @@ def _lbfgs(search: LineSearch) -> None:
             c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
         search.upload(coefficients, c)
         search.pstats.zero_()
-        wp.launch(field.kernels["lbfgs_direction"], st.beads.count,
-                  [search.f, s_hist, y_hist, field.replica, field.first["beads"], coefficients.device_array, used],
-                  [search.p, search.pstats], device=st.device)
+        field.launches(field.kernels["lbfgs_direction"], st.beads.count,
+                       [search.f, s_hist, y_hist, field.replica, field.first["beads"], coefficients.device_array,
+                        used], [search.p, search.pstats])
         search.fold_direction()
         quasi_newton = np.array([bool(o) for o in order])
         found = search.line_search(fp, LBFGS_ARMIJO, quasi_newton, active)
@@ -174,12 +175,10 @@ def _lbfgs(search: LineSearch) -> None:
         used = max(used, int(slot.max()) + 1)
         search.upload(slots, slot)
         dots.zero_()
-        wp.launch(field.kernels["lbfgs_history"], st.beads.count,
-                  [search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"],
-                   slots.device_array, used, bins,
-                   s_hist, y_hist], [dots], device=st.device)
-        wp.launch(km.fold_blocks, (n, 5 * used), [dots, bins, 5 * used * bins, -1, 0, 5 * used], [folded],
-                  device=st.device)
+        field.launches(field.kernels["lbfgs_history"], st.beads.count,
+                       [search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"],
+                        slots.device_array, used, bins, s_hist, y_hist], [dots])
+        field.launches(km.fold_blocks, (n, 5 * used), [dots, bins, 5 * used * bins, -1, 0, 5 * used], [folded])
         h_all = folded.numpy()[: n * 5 * used].reshape(n, used, 5)  # per slot: s_j·f, y_j·f, s·y_j, y·y_j, s_j·y
         for r in np.flatnonzero(ok):
             h = np.zeros((m, 5))
@@ -325,9 +324,9 @@ class LineSearch:
         field.stats.zero_()
         out.zero_()
         field.launch(positions, out, True)
-        wp.launch(field.kernels["finish"], self.n, [out, field.state.beads.free, self.f, self.p, field.replica,
-                                                    field.first["beads"], field.stride, field.stat], [field.stats],
-                  device=self.device)
+        field.launches(field.kernels["finish"], self.n, [out, field.state.beads.free, self.f, self.p, field.replica,
+                                                         field.first["beads"], field.stride, field.stat],
+                       [field.stats])
         field.fold()
         reduced = field.read_summary()
         total = field.totals(reduced)
@@ -362,25 +361,26 @@ class LineSearch:
 
     def fold_direction(self) -> None:
         """max |p| per replica from ``pstats`` into the summary's MAX_P column."""
-        wp.launch(km.fold_blocks, (self.replicas, 1), [self.pstats, BINS, BINS, 0, ForceField.MAX_P, ForceField.WIDTH],
-                  [self.field.summary], device=self.device)
+        self.field.launches(km.fold_blocks, (self.replicas, 1),
+                            [self.pstats, BINS, BINS, 0, ForceField.MAX_P, ForceField.WIDTH], [self.field.summary])
 
     def direction(self, beta: np.ndarray) -> None:
         """p ← f + β_r p per replica, with max |p| folded into the summary on the device."""
         self.upload(self._beta, beta)
         self.pstats.zero_()
-        wp.launch(self.field.kernels["direction"], self.n,
-                  [self.f, self._beta.device_array, self.field.replica, self.field.first["beads"]],
-                  [self.p, self.pstats], device=self.device)
+        self.field.launches(self.field.kernels["direction"], self.n,
+                            [self.f, self._beta.device_array, self.field.replica, self.field.first["beads"]],
+                            [self.p, self.pstats])
         self.fold_direction()
 
     def trial_step(self, cap: np.ndarray, factor: np.ndarray, out: wp.array) -> None:
         """out = x + λ_r p with λ_r = factor_r · min(cap_r, max_displacement / max|p|_r), λ_r recorded in
         the summary (factor 0 leaves a replica where it is)."""
         self.upload(self._step, np.stack([cap, factor], axis=1))
-        wp.launch(self.field.kernels["trial"], self.n,
-                  [self.x, self.p, self.field.replica, self._step.device_array, wp.float64(self.settings.max_displacement),
-                   self.field.summary, ForceField.WIDTH, ForceField.MAX_P, ForceField.LAMBDA], [out], device=self.device)
+        self.field.launches(self.field.kernels["trial"], self.n,
+                            [self.x, self.p, self.field.replica, self._step.device_array,
+                             wp.float64(self.settings.max_displacement), self.field.summary, ForceField.WIDTH,
+                             ForceField.MAX_P, ForceField.LAMBDA], [out])
 
     def line_search(self, fp: np.ndarray, armijo: float, quasi_newton: np.ndarray, searching: np.ndarray) -> np.ndarray:
         """Per searching replica, backtrack from λ = min(cap, max_displacement / max|p|) until
@@ -429,8 +429,8 @@ class LineSearch:
 
     def _take_where(self, which: np.ndarray, x_src, f_src, x_dst, f_dst) -> None:
         self.upload(self._take, which.astype(np.int32))
-        wp.launch(self.field.kernels["take"], self.n, [self._take.device_array, self.field.replica, x_src, f_src],
-                  [x_dst, f_dst], device=self.device)
+        self.field.launches(self.field.kernels["take"], self.n,
+                            [self._take.device_array, self.field.replica, x_src, f_src], [x_dst, f_dst])
 
     def accept(self, which: np.ndarray) -> np.ndarray:
         """Move the replicas of ``which`` to their trial points; returns the trial reductions."""

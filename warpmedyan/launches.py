@@ -1,0 +1,66 @@
+"""Kernel launches packed once and replayed.
+
+``wp.launch`` converts every argument into a C parameter block on each call: about 100 µs for a
+dozen arguments in CPython, most of the host time of a minimizer iteration (a dozen launches), and on
+a GPU that host time, not the kernels, bounds the iteration (docs/performance.md). A launch recorded
+with ``record_cmd=True`` replays the packed block for a few µs. :class:`LaunchCache` records each
+distinct launch once and replays it while its arguments are the same.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+__all__ = ["LaunchCache"]
+
+
+_SCALARS = frozenset({bool, int, float, wp.int32, wp.int64, wp.uint32, wp.float32, wp.float64})
+
+
+def _key(value):
+    """What identifies an argument: an array by its memory, shape, strides and type (a reallocated array
+    is a new launch); a scalar by type and value; a vector by its components; a struct is not cached
+    (its fields can change in place): None."""
+    if isinstance(value, wp.array):
+        return value.ptr, value.shape, value.strides, value.dtype
+    kind = type(value)
+    if kind in _SCALARS:
+        return kind, value
+    if wp.types.is_struct(value):
+        return None
+    if wp.types.type_is_vector(kind):
+        return kind, tuple(value)
+    return kind, value
+
+
+class LaunchCache:
+    """``cache(kernel, dim, inputs, outputs)`` does ``wp.launch(kernel, dim, inputs, outputs, device)``,
+    replaying a recorded launch when the kernel, dim and every argument are those of an earlier call.
+
+    A record holds references to its arrays, so none is freed while cached; at ``limit`` records the
+    cache starts afresh (call :meth:`clear` where the arrays of a computation are replaced, e.g. between
+    minimizations). On a GPU a replay launches on the device's current stream, as ``wp.launch`` does.
+    """
+
+    def __init__(self, device, limit: int = 256):
+        self.device = wp.get_device(device)
+        self.limit = limit
+        self._records: dict[tuple, wp.Launch] = {}
+
+    def __call__(self, kernel, dim, inputs, outputs=()) -> None:
+        key = (kernel, dim, *map(_key, inputs), *map(_key, outputs))
+        record = self._records.get(key)
+        if record is None:
+            if None in key:
+                wp.launch(kernel, dim, inputs, outputs, device=self.device)
+                return
+            if len(self._records) >= self.limit:
+                self._records.clear()
+            record = wp.launch(kernel, dim, inputs, outputs, device=self.device, record_cmd=True)
+            if record is None:  # an empty launch: there is nothing to run
+                return
+            self._records[key] = record
+        record.launch()
+
+    def clear(self) -> None:
+        self._records.clear()
