@@ -216,36 +216,28 @@ def lbfgs_coefficients(order: list[list[int]], sy: np.ndarray, yy: np.ndarray, s
     SF = np.take_along_axis(s_f, slot, axis=1)
     YF = np.take_along_axis(y_f, slot, axis=1)
     live = np.arange(memory)[None, :] < count[:, None]  # (replicas, positions)
-    zero = np.zeros(n)
+    used = int(count.max(initial=0))  # positions beyond every replica's count take no part
     alpha = np.zeros((n, memory))
     with np.errstate(divide="ignore", invalid="ignore"):
-        for k in reversed(range(memory)):  # newest first: q ← q − α_k y_k, α_k = ρ_k s_k·q
-            acc = zero
-            for j in reversed(range(k + 1, memory)):
-                acc = acc + np.where(live[:, j], alpha[:, j] * SY[:, k, j], 0.0)
+        for k in reversed(range(used)):  # newest first: q ← q − α_k y_k, α_k = ρ_k s_k·q
+            acc = np.where(live[:, k + 1:], alpha[:, k + 1:] * SY[:, k, k + 1:], 0.0).sum(axis=1)
             alpha[:, k] = np.where(live[:, k], (-SF[:, k] - acc) / SY[:, k, k], 0.0)
         newest = np.maximum(count - 1, 0)
         gamma = np.where(count > 0, SY[np.arange(n), newest, newest] / YY[np.arange(n), newest, newest], 1.0)
         s_coef = np.zeros((n, memory))
-        for k in range(memory):  # oldest first: r ← r + (α_k − β_k) s_k, β_k = ρ_k y_k·r, from r = γ q
-            y_q = zero
-            for j in range(memory):
-                y_q = y_q + np.where(live[:, j], alpha[:, j] * YY[:, k, j], 0.0)
-            y_q = -YF[:, k] - y_q
-            acc = zero
-            for j in range(k):
-                acc = acc + np.where(live[:, j], s_coef[:, j] * SY[:, j, k], 0.0)
+        for k in range(used):  # oldest first: r ← r + (α_k − β_k) s_k, β_k = ρ_k y_k·r, from r = γ q
+            y_q = -YF[:, k] - np.where(live, alpha * YY[:, k, :], 0.0).sum(axis=1)
+            acc = np.where(live[:, :k], s_coef[:, :k] * SY[:, :k, k], 0.0).sum(axis=1)
             y_r = gamma * y_q + acc
             s_coef[:, k] = np.where(live[:, k], alpha[:, k] - y_r / SY[:, k, k], 0.0)
     c = np.zeros((n, 2 * memory + 1))
     c[:, 0] = gamma  # p = −r = γ f + γ Σ α_j y_j − Σ (α_j − β_j) s_j
-    fp = zero
-    for k in range(memory):
-        a, b = np.where(live[:, k], -s_coef[:, k], 0.0), np.where(live[:, k], gamma * alpha[:, k], 0.0)
-        r = np.flatnonzero(live[:, k])
-        c[r, 1 + 2 * slot[r, k]] = a[r]
-        c[r, 2 + 2 * slot[r, k]] = b[r]
-        fp = fp + np.where(live[:, k], a * SF[:, k] + b * YF[:, k], 0.0)
+    a = np.where(live, -s_coef, 0.0)
+    b = np.where(live, gamma[:, None] * alpha, 0.0)
+    r, k = np.nonzero(live)
+    c[r, 1 + 2 * slot[r, k]] = a[r, k]
+    c[r, 2 + 2 * slot[r, k]] = b[r, k]
+    fp = (a * SF + b * YF).sum(axis=1)
     return c, gamma * ff + fp
 
 
