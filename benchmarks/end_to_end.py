@@ -9,7 +9,7 @@ filaments and G-actin of benchmarks/chemistry.py, NMII and α-actinin present) i
 growth phase, which this benchmark cannot afford.
 
     python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20] [--methods lbfgs cg]
-                                    [--out docs/performance.md]
+                                    [--scenes actomyosin_1um ring] [--out docs/performance.md]
 """
 
 from __future__ import annotations
@@ -69,10 +69,14 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=100)
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--methods", nargs="+", default=["lbfgs", "cg"], help="minimizers to compare")
+    parser.add_argument("--scenes", nargs="+", choices=("actomyosin_1um", "ring"), default=["actomyosin_1um", "ring"])
     parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"))
     args = parser.parse_args()
-    base = {"actomyosin_1um": Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml"),
-            "ring_disk (steady-state start)": ring_scene("nrm")}
+    base = {}
+    if "actomyosin_1um" in args.scenes:
+        base["actomyosin_1um"] = Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml")
+    if "ring" in args.scenes:
+        base["ring_disk (steady-state start)"] = ring_scene("nrm")
     scenes = {f"{label}, {method}": dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer, method=method))
               for label, scene in base.items() for method in args.methods}
     for device in args.devices:
