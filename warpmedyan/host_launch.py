@@ -3,8 +3,8 @@
 The NRM's event loop is one serial thread per replica: a CPU core runs it about 20 times faster than
 one GPU thread (docs/performance.md, "Where the NRM runs"). :class:`HostMirror` keeps a host copy of
 every array a launch reads, copies them device → host on the current stream, waits for that stream,
-launches the kernel on ``"cpu"``, and queues the copies host → device of the arrays the kernel may
-write on the same stream, so that later device work sees the result.
+launches the kernel on ``"cpu"``, and copies the arrays the kernel may write back host → device on
+the same stream, waiting for them, so that later device work and host reads see the result.
 """
 
 from __future__ import annotations
@@ -65,3 +65,5 @@ class HostMirror:
         wp.launch(kernel, dim, inputs, device="cpu")
         for a, buf in back:
             wp.copy(a, buf)
+        if self.device.is_cuda:  # the results are on the device before any host read of them
+            wp.synchronize_stream(self.device.stream)
