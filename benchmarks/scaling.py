@@ -592,6 +592,10 @@ def replica_lines(results: dict) -> list[str]:
             lines.append(f"| {n} | {sep_ms} | {1e3 * bat['wall_per_window_s']:.3g} | {ratio} | {split} | "
                          f"{fmt(bat['iterations_per_window'])} | {fmt(bat['wall_per_window_s'] / r['window_s'])} | "
                          f"{mb(live / n if live else None)} |")
+        done = [r for r in reps if "batch" in r and "error" not in r]
+        total = [r["n"] * r["batch"]["wall_per_window_s"] for r in done]
+        lines += ["", "Growth exponent of the batch's wall time per window (all replicas) against N, ± standard "
+                  f"error: {exponent(loglog([r['n'] for r in done], total))} (1: no gain from batching)."]
     else:
         lines += ["", "Replica scaling: not measured."]
     return lines
@@ -609,7 +613,7 @@ def write_table(results: dict, out: Path) -> None:
     label = meta.get("label") or f"{meta['device_name']} ({meta['device']})"
     heading = [f"### Batched replicas on {label}: {scene}",
                f"Measured {meta['date']} with `benchmarks/scaling.py`, per measurement {meta['windows']} timed "
-               f"windows after {meta['warmup']} untimed, warm (kernels compiled and cached)."]
+               "windows after a minimization and 1 untimed window, warm (kernels compiled and cached)."]
     write_block(out, f"replicas-{scene.replace(' ', '-')}:{meta['device']}", heading + replica_lines(results))
 
 
