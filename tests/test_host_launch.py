@@ -12,8 +12,8 @@ from test_batch import assert_same, observables
 
 
 def test_a_mirrored_launch_writes_back_what_the_kernel_wrote_and_only_that(device):
-    """Two arrays shared by two struct fields, one read-only: the kernel's writes reach the device,
-    and the read-only one is not copied back (its device value changed behind the mirror's back stays)."""
+    """The kernel's writes reach the device array, except where the mirror is told the array is
+    read-only: then the device keeps what it had (zeros), though the kernel wrote the host copy."""
     from warpmedyan.kernels import reactions as kr
 
     rng = wp.zeros(3, dtype=wp.uint32, device=device)

@@ -19,9 +19,9 @@ class HostMirror:
 
     A buffer is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument
     ``fs``) and reallocated only when the device array's shape or type changes. ``read_only`` names
-    the arrays (or whole struct arguments) no launch writes; they are not copied back. Arrays that share memory on the device
-    share one host copy. On the CPU device the mirror still copies (tests use it to prove the round
-    trip loses nothing).
+    the arrays (or whole struct arguments) no launch writes; they are not copied back. Arrays that
+    share memory on the device share one host copy. On the CPU device the mirror still copies (tests
+    use it to prove the round trip loses nothing).
     """
 
     def __init__(self, device, read_only: frozenset[str] = frozenset()):
