@@ -6,6 +6,8 @@ import pytest
 import warp as wp
 
 from warpmedyan import Scene, Simulation
+from warpmedyan.chemistry import NRMEngine
+from warpmedyan.filament_chemistry import FilamentChemistry
 from warpmedyan.host_launch import HostMirror
 
 from test_batch import assert_same, observables
@@ -37,10 +39,21 @@ def busy_scene() -> Scene:
                       "alpha_actinin": {"concentration": 5.0}, "myosin": {"concentration": 1.0}}})
 
 
-def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_the_cpu():
+def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_the_cpu(monkeypatch):
     """On the CPU device the mirror still copies every array out and back, so a field the loop writes
     and the mirror failed to return would part the two runs: polymerization and depolymerization,
-    nucleation (rows grow through stalled launches), binding, unbinding and walking, three windows."""
+    nucleation, binding, unbinding and walking, three windows. The filament arrays get one spare row
+    only, so launches stop for lack of rows and continue after the arrays grow (the mirror's buffers
+    with them)."""
+    def tight(self):
+        for group in (self.state.beads, self.state.cylinders, self.state.filaments):
+            group.reserve(group.count + 1)
+        self.pool = self._struct()
+
+    monkeypatch.setattr(FilamentChemistry, "before_launch", tight)
+    relaunches = []
+    relaunch = NRMEngine.relaunch
+    monkeypatch.setattr(NRMEngine, "relaunch", lambda self, t: (relaunches.append(self.host), relaunch(self, t)))
     direct = Simulation(busy_scene(), device="cpu", seed=7, nrm_host=False)
     hosted = Simulation(busy_scene(), device="cpu", seed=7, nrm_host=True)
     assert hosted.engine.host and not direct.engine.host
@@ -48,6 +61,7 @@ def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_t
         a, b = direct.step(), hosted.step()
         assert a.energy == b.energy, f"window {window}"
         assert_same(observables(direct), observables(hosted), f"window {window}")
+    assert relaunches.count(True) == relaunches.count(False) > 0
     fired = direct.engine.events()[0]
     kinds = {direct.network.kind[j] for j in np.flatnonzero(fired)}
     assert {"nucleation", "barbed_polymerization", "barbed_depolymerization", "linker_binding", "motor_binding",
