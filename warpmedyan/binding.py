@@ -105,6 +105,12 @@ class BindingChemistry:
             bp.heads_min, bp.heads_max = 1, 1
         return bp
 
+    def _point_at_lists(self) -> None:
+        """Point the pool at this window's site and pair lists; its bound rows and constants stay (a
+        launch packs the pool when it is made, so earlier launches are not affected)."""
+        for name, arr in {**self.sites, **self.pairs}.items():
+            setattr(self.pool, name, arr)
+
     def _scratch(self, name: str, n: int, dtype) -> wp.array:
         """A device buffer of ``n`` elements (at least one) kept between windows, grown by doubling: the
         per-window site and pair lists reuse their memory instead of allocating it afresh."""
@@ -138,7 +144,7 @@ class BindingChemistry:
             self.sites[name] = self._scratch(name, n_sites, wp.int32)
         points = self._scratch("points", n_sites, wp.vec3f)
         site_fil = self._scratch("site_fil", n_sites, wp.int32)
-        self.pool = self._struct()
+        self._point_at_lists()
         if n_cyl:
             wp.launch(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x], [points, site_fil], device=dev)
         for motor, group in ((0, st.linkers), (1, st.motors)):
@@ -148,7 +154,7 @@ class BindingChemistry:
                           device=dev)
         for prefix, spec in (("l", self.linkers), ("m", self.motors)):
             self._pairs(prefix, spec.range if spec else None, points, site_fil, n_sites, filament_pool)
-        self.pool = self._struct()
+        self._point_at_lists()
         wp.launch(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, st.linkers.count, st.motors.count],
                   device=dev)
 
