@@ -299,3 +299,22 @@ def test_resume_keeps_the_tau_epsilon_and_refuses_other_changes(tmp_path, capsys
     (tmp_path / "junk.txt").write_text("not hdf5")
     assert main(["run", "--resume", str(tmp_path / "junk.txt")]) == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_the_nrm_loop_can_move_between_host_and_device_at_a_resume(tmp_path, capsys):
+    """--nrm-loop: half a run with the event loop on the host, resumed with it on the device, equals the
+    whole run on the device bit for bit (on the CPU both run the same kernels on the same numbers)."""
+    scene = _scene_file(tmp_path, time=0.2, interval=0.05)
+    whole, part = tmp_path / "whole.vtkhdf", tmp_path / "part.vtkhdf"
+    assert main(["run", str(scene), "--out", str(whole), "--device", "cpu", "--seed", "6", "--nrm-loop", "device"]) == 0
+    assert "event loop on the host" not in capsys.readouterr().err
+    assert main(["run", str(scene), "--out", str(part), "--device", "cpu", "--seed", "6", "--nrm-loop", "host",
+                 "--time", "0.1"]) == 0
+    assert "(float64, nrm, event loop on the host CPU)" in capsys.readouterr().err
+    assert main(["run", "--resume", str(part), "--nrm-loop", "device"]) == 0
+    with Trajectory(whole) as a, Trajectory(part) as b:
+        assert a.steps == b.steps == 5
+        for name in ("copy_numbers", "events", "energy", "time"):
+            assert np.array_equal(a.series(name), b.series(name), equal_nan=True)
+        for name in ("filament_plus", "linker_ends", "motor_heads"):
+            assert np.array_equal(a.frame(name, -1), b.frame(name, -1))

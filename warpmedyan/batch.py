@@ -76,7 +76,7 @@ class Batch:
 
     def __init__(self, scene: Scene | None = None, replicas: int = 1, device: str = "auto", precision: str = "float64",
                  seed: int | None = None, engine: str | None = None, tau_epsilon: float | None = None,
-                 sims: list[Simulation] | None = None):
+                 sims: list[Simulation] | None = None, nrm_host: bool | None = None):
         if sims is None:
             if replicas < 1:
                 raise ValueError(f"replicas must be at least 1 (got {replicas})")
@@ -84,7 +84,7 @@ class Batch:
                 seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
             self.seed = int(seed)
             sims = [Simulation(scene, device=device, precision=precision, seed=replica_seed(self.seed, r),
-                               engine=engine, tau_epsilon=tau_epsilon) for r in range(replicas)]
+                               engine=engine, tau_epsilon=tau_epsilon, nrm_host=nrm_host) for r in range(replicas)]
         else:
             self.seed = None  # the simulations' own seeds are in their trajectories
         if len({id(s) for s in sims}) != len(sims):
@@ -244,7 +244,8 @@ class Batch:
         return writers
 
     @classmethod
-    def resume(cls, paths: list[str | Path], device: str | None = None) -> tuple[Batch, list]:
+    def resume(cls, paths: list[str | Path], device: str | None = None,
+               nrm_host: bool | None = None) -> tuple[Batch, list]:
         """A batch continued from the checkpoints of the trajectories ``paths`` (each as
         :meth:`Simulation.resume`), and their writers. The files are checked read-only first (distinct,
         one scene, precision and checkpoint time), so a refused batch leaves them as they were."""
@@ -252,7 +253,7 @@ class Batch:
         sims, writers = [], []
         try:
             for path in paths:
-                sim, writer = Simulation.resume(path, device=device)
+                sim, writer = Simulation.resume(path, device=device, nrm_host=nrm_host)
                 sims.append(sim)
                 writers.append(writer)
             return cls(sims=sims), writers

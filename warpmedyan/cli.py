@@ -56,6 +56,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--time", type=float, default=None, help="simulated end time in s (default: the scene's run.time)")
     run.add_argument("--chemistry", choices=("nrm", "tau"), default=None, help="chemistry engine (default: the scene's)")
     run.add_argument("--tau-epsilon", type=float, default=None, help="tau-leaping accuracy ε (default: the scene's)")
+    run.add_argument("--nrm-loop", choices=("auto", "host", "device"), default="auto",
+                     help="where the exact NRM's serial event loop runs: auto (default) puts it on the host CPU "
+                          "when the device is a GPU; a resume may change it")
     run.add_argument("--force", action="store_true", help="overwrite an existing output")
     info = sub.add_parser("info", help="summarize a trajectory")
     info.add_argument("trajectory")
@@ -195,6 +198,7 @@ def _run(args) -> int:
     if args.replicas is not None and args.replicas < 1:
         raise UsageError(f"--replicas must be at least 1 (got {args.replicas})")
     writers = None
+    nrm_host = {"auto": None, "host": True, "device": False}[args.nrm_loop]
     if args.resume:
         if args.scene:
             raise UsageError("give either a scene or --resume TRAJ, not both")
@@ -203,7 +207,7 @@ def _run(args) -> int:
                  if getattr(args, name) is not None] + (["--force"] if args.force else [])
         if fixed:
             raise UsageError(f"{', '.join(fixed)} cannot change a run being resumed (it keeps its own settings); "
-                             "only --time and --device may be given")
+                             "only --time, --device and --nrm-loop may be given")
         for path in args.resume:
             if not Path(path).is_file():
                 raise UsageError(f"cannot resume: '{path}' does not exist")
@@ -216,10 +220,10 @@ def _run(args) -> int:
             raise UsageError(f"'{args.resume[0]}' is already at t = {at:g} s, past --time {args.time:g} s")
         try:
             if len(args.resume) == 1:
-                sim, writer = Simulation.resume(args.resume[0], device=args.device)
+                sim, writer = Simulation.resume(args.resume[0], device=args.device, nrm_host=nrm_host)
                 sims, writers = [sim], [writer]
             else:
-                batch, writers = Batch.resume(args.resume, device=args.device)
+                batch, writers = Batch.resume(args.resume, device=args.device, nrm_host=nrm_host)
                 sims = batch.sims
         except (OSError, KeyError, ValueError) as err:
             raise UsageError(f"cannot resume {', '.join(repr(p) for p in args.resume)}: {err}") from None
@@ -243,7 +247,7 @@ def _run(args) -> int:
         if not Path(out).resolve().parent.is_dir():
             raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
         settings = dict(device=args.device or "auto", precision=args.precision or "float64", engine=args.chemistry,
-                        tau_epsilon=args.tau_epsilon)
+                        tau_epsilon=args.tau_epsilon, nrm_host=nrm_host)
         try:
             if args.replicas is None:
                 sims = [Simulation(scene, seed=args.seed, **settings)]
@@ -261,7 +265,8 @@ def _run(args) -> int:
     what = outs[0] if len(outs) == 1 else f"{len(outs)} replicas ({outs[0]} ... {outs[-1]})"
     seeds = ", ".join(str(s.seed) for s in sims)
     base = f" (spawned from base seed {batch.seed})" if len(sims) > 1 and batch.seed is not None else ""
-    print(f"warpmedyan run: {what} on {sim.device} ({sim.precision}, {sim.engine_name}), seed{'s' * (len(sims) > 1)} "
+    engine = sim.engine_name + (", event loop on the host CPU" if sim.engine.host else "")
+    print(f"warpmedyan run: {what} on {sim.device} ({sim.precision}, {engine}), seed{'s' * (len(sims) > 1)} "
           f"{seeds}{base}, from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
     start = time.perf_counter()
     if writers is None:

@@ -90,6 +90,9 @@ class Simulation:
                 self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
                                             filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon)
             else:
+                if nrm_host and not wp.is_cpu_available():
+                    raise ValueError("the NRM event loop cannot run on the host: this Warp has no CPU compiler "
+                                     "(warp-clang); leave the choice to 'auto' or run the loop on the device")
                 host = bool(nrm_host) if nrm_host is not None else (wp.get_device(self.device).is_cuda
                                                                     and wp.is_cpu_available())
                 self.engine = NRMEngine(self.network, counts, self.device, self.seed,
@@ -205,9 +208,11 @@ class Simulation:
         return run_windows([self], [writer], lambda: [self.step()], until, progress)
 
     @classmethod
-    def resume(cls, path: str | Path, device: str | None = None) -> tuple[Simulation, object]:
+    def resume(cls, path: str | Path, device: str | None = None,
+               nrm_host: bool | None = None) -> tuple[Simulation, object]:
         """A simulation continued from the checkpoint of trajectory ``path`` (same scene, seed, device
-        and precision as recorded unless ``device`` is given), and the writer to append to it."""
+        and precision as recorded unless ``device`` is given; ``nrm_host`` as for the constructor), and the
+        writer to append to it."""
         from .checkpoint import restore
         from .trajectory import TrajectoryWriter
 
@@ -219,7 +224,7 @@ class Simulation:
             epsilon = float(meta.attrs.get("tau_epsilon", math.nan))
             sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
                       seed=int(meta.attrs["seed"]), engine=engine if engine in ("nrm", "tau") else None,
-                      tau_epsilon=epsilon if math.isfinite(epsilon) else None)
+                      tau_epsilon=epsilon if math.isfinite(epsilon) else None, nrm_host=nrm_host)
             restore(sim, writer.checkpoint_group)
             writer.finish(False)  # until this continuation reaches its own end
         except Exception:
