@@ -142,7 +142,8 @@ class Batch:
         """The first part of a window: one chemistry window of every replica. The engines' advances,
         the long part, are launched for all replicas before any is read back, and so are the
         continuations of those that stalled for lack of rows; on a GPU each replica launches on a
-        stream of its own, so that the replicas' one-thread NRM kernels run side by side.
+        stream of its own, so that the replicas' one-thread NRM kernels run side by side (with the event
+        loop on the host, the default on a GPU, each launch runs the loop there before the next).
         ``overlap=False`` advances them one after another instead (for comparison)."""
         ends = [sim.next_window_end() for sim in self.sims]
         for sim, t_end in zip(self.sims, ends):
