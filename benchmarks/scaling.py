@@ -619,6 +619,8 @@ def write_table(results: dict, out: Path) -> None:
 
 # ------------------------------------------------------------------------------------------------------
 def main() -> None:
+    from warpmedyan.device import NRM_LOOPS
+
     if len(sys.argv) == 4 and sys.argv[1] == "--worker":
         worker_main(sys.argv[2], sys.argv[3])
         return
@@ -639,7 +641,7 @@ def main() -> None:
                         help="a scene file for the replicas instead of the generated network ('ring': "
                              "benchmarks/chemistry.py's steady-state ring scene)")
     parser.add_argument("--batch-only", action="store_true", help="time only the batch, not N separate runs")
-    parser.add_argument("--nrm-loop", choices=("auto", "host", "device"), default="auto",
+    parser.add_argument("--nrm-loop", choices=tuple(NRM_LOOPS), default="auto",
                         help="where the NRM event loop runs (auto: the host CPU when the device is a GPU)")
     parser.add_argument("--ring-chemistry-windows", type=int, default=30)
     parser.add_argument("--no-ring", action="store_true")
@@ -658,7 +660,7 @@ def main() -> None:
     if args.quick:
         args.sizes, args.windows, args.iterations, args.replicas = [1000, 3000, 10000, 30000], 3, 20, [1, 4]
     device = "cuda:0" if args.device == "cuda" else args.device
-    common = {"device": device, "nrm_host": {"auto": None, "host": True, "device": False}[args.nrm_loop],
+    common = {"device": device, "nrm_host": NRM_LOOPS[args.nrm_loop],
               "actin": args.actin, "alpha_actinin": args.alpha_actinin, "myosin": args.myosin,
               "warmup": args.warmup, "windows": args.windows}
     results = {"sizes": [], "replicas": []}

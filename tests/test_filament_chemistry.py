@@ -312,17 +312,20 @@ def test_extremes_zero_copies_fast_rates_and_ends_at_the_wall(engine):
     assert sim.copy_numbers("actin").min() >= 0
 
 
+def with_one_spare_row(self):
+    """FilamentChemistry.before_launch with room for one new row only, so that launches stall."""
+    for group in (self.state.beads, self.state.cylinders, self.state.filaments):
+        group.reserve(group.count + 1)
+    self.pool = self._struct()
+
+
 def test_a_window_split_by_lack_of_rows_is_bit_identical(monkeypatch):
     # growth and nucleation with arrays that have no spare rows: launches stop before each event that
     # needs a row, the host grows the arrays and continues; the stream is per window, so the result
     # must equal the run with room to spare, bit for bit
     def run(tight):
         if tight:
-            def before_launch(self):
-                for group in (self.state.beads, self.state.cylinders, self.state.filaments):
-                    group.reserve(group.count + 1)
-                self.pool = self._struct()
-            monkeypatch.setattr(FilamentChemistry, "before_launch", before_launch)
+            monkeypatch.setattr(FilamentChemistry, "before_launch", with_one_spare_row)
         stalls = []
         original = FilamentChemistry.after_launch
 

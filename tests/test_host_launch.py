@@ -11,6 +11,7 @@ from warpmedyan.filament_chemistry import FilamentChemistry
 from warpmedyan.host_launch import HostMirror
 
 from test_batch import assert_same, observables
+from test_filament_chemistry import with_one_spare_row
 
 
 def test_a_mirrored_launch_writes_back_what_the_kernel_wrote_and_only_that(device):
@@ -45,12 +46,7 @@ def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_t
     nucleation, binding, unbinding and walking, three windows. The filament arrays get one spare row
     only, so launches stop for lack of rows and continue after the arrays grow (the mirror's buffers
     with them)."""
-    def tight(self):
-        for group in (self.state.beads, self.state.cylinders, self.state.filaments):
-            group.reserve(group.count + 1)
-        self.pool = self._struct()
-
-    monkeypatch.setattr(FilamentChemistry, "before_launch", tight)
+    monkeypatch.setattr(FilamentChemistry, "before_launch", with_one_spare_row)
     relaunches = []
     relaunch = NRMEngine.relaunch
     monkeypatch.setattr(NRMEngine, "relaunch", lambda self, t: (relaunches.append(self.host), relaunch(self, t)))

@@ -266,12 +266,11 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     iterations and energies, bit for bit."""
     import warp as wp
 
-    class Fresh:
-        def __call__(self, kernel, dim, inputs, outputs=()):
-            wp.launch(kernel, dim, inputs, outputs, device="cpu")
+    from warpmedyan.launches import LaunchCache
 
-        def clear(self):
-            pass
+    class Fresh(LaunchCache):  # packs every launch anew
+        def __call__(self, kernel, dim, inputs, outputs=()):
+            wp.launch(kernel, dim, inputs, outputs, device=self.device)
 
     results = []
     for fresh in (False, True):
@@ -279,7 +278,7 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
         rng = np.random.default_rng(0)
         sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=1.5, size=sim.bead_positions().shape))
         if fresh:
-            sim.forcefield.launches = Fresh()
+            sim.forcefield.launches = Fresh("cpu")
         results.append((sim.minimize(trace=True), sim.bead_positions()))
     (replayed, x_replayed), (fresh, x_fresh) = results
     assert replayed.iterations == fresh.iterations > 10

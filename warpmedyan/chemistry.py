@@ -250,7 +250,7 @@ class NRMEngine:
                  filaments=None, binding=None, host: bool = False):
         self.network, self.device, self.seed, self.replicas = network, device, int(seed) & 0x7FFFFFFF, replicas
         self.mirror = HostMirror(device, self.HOST_READ_ONLY) if host else None
-        device = "cpu" if host else device  # where the network and the schedule live
+        self.schedule_device = device = "cpu" if host else device  # where the network and the schedule live
         if network.has_actions and (filaments is None or replicas != 1):
             raise ValueError("a network with filament reactions needs its FilamentChemistry and one replica")
         self.filaments, self.binding = filaments, binding
@@ -276,7 +276,6 @@ class NRMEngine:
         self._no_filaments = (empty_pool(device), wp.zeros(1, dtype=wp.vec3d, device=device),
                               wp.zeros(1, dtype=wp.float64, device=device)) if filaments is None else None
         self._no_binding = empty_binding_pool(device) if binding is None else None
-        self.schedule_device = device
         self._reseed()
         self._start(fresh=True)
 

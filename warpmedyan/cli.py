@@ -25,7 +25,7 @@ import time
 import warnings
 from pathlib import Path
 
-from .device import PRECISION_NAMES, DeviceError
+from .device import NRM_LOOPS, PRECISION_NAMES, DeviceError
 from .scene import Scene, SceneError
 
 EXIT_BAD_INPUT = 2
@@ -56,7 +56,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--time", type=float, default=None, help="simulated end time in s (default: the scene's run.time)")
     run.add_argument("--chemistry", choices=("nrm", "tau"), default=None, help="chemistry engine (default: the scene's)")
     run.add_argument("--tau-epsilon", type=float, default=None, help="tau-leaping accuracy ε (default: the scene's)")
-    run.add_argument("--nrm-loop", choices=("auto", "host", "device"), default="auto",
+    run.add_argument("--nrm-loop", choices=tuple(NRM_LOOPS), default="auto",
                      help="where the exact NRM's serial event loop runs: auto (default) puts it on the host CPU "
                           "when the device is a GPU; a resume may change it")
     run.add_argument("--force", action="store_true", help="overwrite an existing output")
@@ -198,7 +198,7 @@ def _run(args) -> int:
     if args.replicas is not None and args.replicas < 1:
         raise UsageError(f"--replicas must be at least 1 (got {args.replicas})")
     writers = None
-    nrm_host = {"auto": None, "host": True, "device": False}[args.nrm_loop]
+    nrm_host = NRM_LOOPS[args.nrm_loop]
     if args.resume:
         if args.scene:
             raise UsageError("give either a scene or --resume TRAJ, not both")

@@ -7,9 +7,13 @@ import os
 
 import warp as wp
 
-__all__ = ["DeviceError", "resolve_device", "precision_types", "PRECISION_NAMES"]
+__all__ = ["DeviceError", "resolve_device", "precision_types", "PRECISION_NAMES", "NRM_LOOPS"]
 
 PRECISION_NAMES = ("float32", "float64")
+
+NRM_LOOPS = {"auto": None, "host": True, "device": False}
+"""Where the exact NRM's event loop runs, by name, as ``Simulation(nrm_host=...)`` takes it (None: the
+host CPU when the device is a GPU)."""
 
 
 class DeviceError(ValueError):

@@ -90,11 +90,11 @@ class Simulation:
                 self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
                                             filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon)
             else:
-                if nrm_host and not wp.is_cpu_available():
+                cpu = wp.is_cpu_available()
+                if nrm_host and not cpu:
                     raise ValueError("the NRM event loop cannot run on the host: this Warp has no CPU compiler "
                                      "(warp-clang); leave the choice to 'auto' or run the loop on the device")
-                host = bool(nrm_host) if nrm_host is not None else (wp.get_device(self.device).is_cuda
-                                                                    and wp.is_cpu_available())
+                host = bool(nrm_host) if nrm_host is not None else wp.get_device(self.device).is_cuda and cpu
                 self.engine = NRMEngine(self.network, counts, self.device, self.seed,
                                         filaments=self.filament_chemistry, binding=self.binding, host=host)
             self._pending_events = list(self.chemistry.events)
