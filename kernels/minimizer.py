@@ -135,19 +135,277 @@ def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new:
 @wp.kernel
 def lbfgs_direction(forces: wp.array(dtype=Any), s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
                     replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
-                    coefficients: wp.array2d(dtype=wp.float64), memory: wp.int32,
+                    coefficients: wp.array2d(dtype=wp.float64), renew: wp.array(dtype=wp.int32),
                     direction: wp.array(dtype=Any), pstats: wp.array(dtype=wp.float64)):
-    """p = c_f f + Σ_j (a_j s_j + b_j y_j) with coefficients[r] = [c_f, a_0, b_0, a_1, b_1, ...] of the
-    bead's replica, from the two-loop recursion (done on the host from the history's inner products);
-    max |p| into the replica's BINS entries of ``pstats``."""
+    """On the beads of the replicas with renew[r] = 1: p = c_f f + Σ_j (a_j s_j + b_j y_j) with
+    coefficients[r] = [c_f, a_0, b_0, a_1, b_1, ...] (``lbfgs_two_loop``); max |p| into the replica's
+    BINS entries of ``pstats``. The other replicas keep their direction."""
     i = wp.tid()
     r = replica[i]
+    if renew[r] == 0:
+        return
     f = forces[i]
     p = type(f[0])(coefficients[r, 0]) * f
-    for j in range(memory):
+    for j in range(s.shape[0]):
         p += type(f[0])(coefficients[r, 1 + 2 * j]) * s[j, i] + type(f[0])(coefficients[r, 2 + 2 * j]) * y[j, i]
     direction[i] = p
     wp.atomic_max(pstats, replica_bin(replica, i, first, BINS, 0, i), wp.length(wp.vec3d(p)))
+
+
+@wp.kernel
+def step_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32),
+                   lam: wp.array(dtype=wp.float64), x_trial: wp.array(dtype=Any)):
+    """x_trial = x + λ_r p (λ in nm/pN, 0 for a replica that has stopped)."""
+    i = wp.tid()
+    xi = x[i]
+    x_trial[i] = xi + type(xi[0])(lam[replica[i]]) * direction[i]
+
+
+# --------------------------------------------------------------------------------------------------
+# L-BFGS on the device (warpmedyan/lbfgs.py): each replica's search is a small state machine, advanced
+# by one thread per replica once per trial, so that the whole minimization is one captured graph.
+
+LBFGS_SEARCHING = wp.constant(0)
+LBFGS_CONVERGED = wp.constant(1)
+LBFGS_NO_DESCENT = wp.constant(2)
+LBFGS_MAX_ITERATIONS = wp.constant(3)
+LBFGS_NOT_FINITE = wp.constant(4)
+
+
+@wp.struct
+class LbfgsReplicas:
+    """Per replica r: the search's state. ``order[r, :count[r]]`` are the slots of the stored (s, y)
+    pairs, oldest first; ``sy[r, i, j]`` = s_i·y_j, ``yy[r, i, j]`` = y_i·y_j, ``s_f[r, j]`` = s_j·f and
+    ``y_f[r, j]`` = y_j·f at the accepted point; energies in pN·nm, λ and caps in nm/pN, forces in pN."""
+
+    status: wp.array(dtype=wp.int32)  # LBFGS_SEARCHING, ..._CONVERGED, ..._NO_DESCENT, ...
+    iterations: wp.array(dtype=wp.int32)
+    count: wp.array(dtype=wp.int32)
+    order: wp.array2d(dtype=wp.int32)
+    accepted: wp.array(dtype=wp.int32)  # 1: this trial was accepted
+    slot: wp.array(dtype=wp.int32)  # the slot of the accepted trial's pair, else −1
+    renew: wp.array(dtype=wp.int32)  # 1: form a new direction after this trial
+    lam: wp.array(dtype=wp.float64)  # the step of the trial
+    factor: wp.array(dtype=wp.float64)  # backtracking factor of the search
+    cap: wp.array(dtype=wp.float64)  # the search's largest λ
+    step_cap: wp.array(dtype=wp.float64)  # 2 × the last accepted λ, at most max_step
+    energy: wp.array(dtype=wp.float64)  # total at the accepted point
+    trial_energy: wp.array(dtype=wp.float64)
+    fp: wp.array(dtype=wp.float64)  # f·p at the accepted point
+    ff: wp.array(dtype=wp.float64)  # f·f at the accepted point
+    max_p: wp.array(dtype=wp.float64)
+    sy: wp.array3d(dtype=wp.float64)
+    yy: wp.array3d(dtype=wp.float64)
+    s_f: wp.array2d(dtype=wp.float64)
+    y_f: wp.array2d(dtype=wp.float64)
+    coefficients: wp.array2d(dtype=wp.float64)  # of p, as lbfgs_direction reads them
+
+
+@wp.kernel
+def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: wp.int32,
+                terms: wp.array(dtype=wp.int32), ff_column: wp.int32, armijo: wp.float64, backtrack: wp.float64,
+                min_step: wp.float64, max_step: wp.float64, failure: wp.array(dtype=wp.float64)):
+    """Thread r: judge replica r's trial from its row of ``summary`` (the present terms' columns
+    ``terms`` summed in order). Accept it if E_trial ≤ E − armijo·λ·f·p and E_trial < E, and choose the
+    slot of the new pair (a free one, else the oldest's); else backtrack, λ ← backtrack·λ. A search ends
+    without a lower energy when λ would fall below ``min_step`` or the trial ties: with a history,
+    drop it and search along the force; without one, stop (LBFGS_NO_DESCENT). A non-finite energy or
+    f·f stops the replica (LBFGS_NOT_FINITE) and keeps its row in ``failure``."""
+    r = wp.tid()
+    st.accepted[r] = 0
+    st.slot[r] = -1
+    if st.status[r] != LBFGS_SEARCHING:
+        return
+    total = wp.float64(0.0)
+    for k in range(terms.shape[0]):
+        total += summary[r * width + terms[k]]
+    if not (wp.isfinite(total) and wp.isfinite(summary[r * width + ff_column])):
+        st.status[r] = LBFGS_NOT_FINITE
+        for c in range(width):
+            failure[r * width + c] = summary[r * width + c]
+        return
+    st.trial_energy[r] = total
+    lam = st.lam[r]
+    sufficient = total <= st.energy[r] - armijo * lam * st.fp[r]
+    if sufficient and total < st.energy[r]:
+        memory = st.order.shape[1]
+        n = st.count[r]
+        slot = int(-1)
+        if n < memory:
+            for j in range(memory):  # the lowest slot not in the order
+                if slot < 0:
+                    free = int(1)
+                    for k in range(n):
+                        if st.order[r, k] == j:
+                            free = 0
+                    if free == 1:
+                        slot = j
+        else:
+            slot = st.order[r, 0]
+            for k in range(memory - 1):
+                st.order[r, k] = st.order[r, k + 1]
+            st.count[r] = n - 1
+        st.accepted[r] = 1
+        st.slot[r] = slot
+        return
+    failed = sufficient
+    if not sufficient:
+        st.factor[r] = st.factor[r] * backtrack
+        failed = lam * backtrack < min_step
+    if failed:
+        if st.count[r] > 0:
+            st.count[r] = 0
+            st.step_cap[r] = max_step
+            st.renew[r] = 1
+        else:
+            st.status[r] = LBFGS_NO_DESCENT
+
+
+@wp.kernel
+def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: wp.array(dtype=wp.float64),
+                width: wp.int32, max_f_column: wp.int32, force_tolerance: wp.float64, max_iterations: wp.int32,
+                max_step: wp.float64, accepted: wp.array(dtype=wp.float64), trace: wp.array2d(dtype=wp.float64),
+                moved: wp.array(dtype=wp.float64)):
+    """Thread r, after an accepted trial: keep the new pair if s·y > 0 (its row and column
+    of sy and yy from ``folded``, lbfgs_history's five products per slot), take s_j·f and y_j·f at the
+    new point, move the energy, count the iteration, record the energy in ``trace`` (if it has a column
+    for it) and the summary row in ``accepted``, and test convergence (max |f| < force_tolerance pN) and
+    max_iterations. λ·max|p| (nm), the largest move of a bead, goes into moved[1] (a max over replicas)."""
+    r = wp.tid()
+    if st.accepted[r] == 0:
+        return
+    k = st.slot[r]
+    memory = st.order.shape[1]
+    base = 5 * memory * r
+    if folded[base + 5 * k + 2] > 0.0:  # the curvature condition s·y > 0 keeps H positive definite
+        for j in range(memory):
+            st.sy[r, k, j] = folded[base + 5 * j + 2]
+            st.sy[r, j, k] = folded[base + 5 * j + 4]
+            st.yy[r, k, j] = folded[base + 5 * j + 3]
+            st.yy[r, j, k] = folded[base + 5 * j + 3]
+        st.order[r, st.count[r]] = k
+        st.count[r] = st.count[r] + 1
+    for j in range(memory):
+        st.s_f[r, j] = folded[base + 5 * j]
+        st.y_f[r, j] = folded[base + 5 * j + 1]
+    lam = st.lam[r]
+    st.energy[r] = st.trial_energy[r]
+    st.step_cap[r] = wp.min(max_step, wp.float64(2.0) * lam)
+    wp.atomic_max(moved, 1, lam * st.max_p[r])
+    for c in range(width):
+        accepted[r * width + c] = summary[r * width + c]
+    st.ff[r] = summary[r * width + max_f_column + 1]
+    it = st.iterations[r] + 1
+    st.iterations[r] = it
+    if it < trace.shape[1]:
+        trace[r, it] = st.energy[r]
+    if summary[r * width + max_f_column] < force_tolerance:
+        st.status[r] = LBFGS_CONVERGED
+    elif it >= max_iterations:
+        st.status[r] = LBFGS_MAX_ITERATIONS
+    else:
+        st.renew[r] = 1
+
+
+@wp.kernel
+def lbfgs_two_loop(st: LbfgsReplicas):
+    """Thread r, if renew[r]: the coefficients of p = −H∇E = γ f + Σ_j (a_j s_j + b_j y_j) and f·p, from
+    inner products only: the two-loop recursion (Nocedal & Wright, Algorithm 7.4) with q = ∇E = −f over
+    the stored pairs k (newest first, then oldest first), γ = s·y / y·y of the newest pair:
+
+        α_k = ρ_k s_k·q,  q ← q − α_k y_k;   r = γ q;   β_k = ρ_k y_k·r,  r ← r + (α_k − β_k) s_k;   p = −r,
+
+    so a_k = −(α_k − β_k), b_k = γ α_k. Without pairs p = f. A p that is not a descent direction
+    (f·p ≤ 0) drops the history. Starts the search: factor 1 and cap 1 (the quasi-Newton step) or, along
+    the force, ``step_cap``."""
+    r = wp.tid()
+    if st.renew[r] == 0 or st.status[r] != LBFGS_SEARCHING:
+        return
+    n = st.count[r]
+    for c in range(st.coefficients.shape[1]):
+        st.coefficients[r, c] = wp.float64(0.0)
+    gamma = wp.float64(1.0)
+    fp = wp.float64(0.0)
+    if n > 0:
+        # α_k kept in b's place, (α_k − β_k) in a's; position k of the order is slot o_k
+        for kk in range(n):
+            k = n - 1 - kk
+            ok = st.order[r, k]
+            acc = wp.float64(0.0)
+            for l in range(k + 1, n):
+                ol = st.order[r, l]
+                acc += st.coefficients[r, 2 + 2 * ol] * st.sy[r, ok, ol]
+            st.coefficients[r, 2 + 2 * ok] = (-st.s_f[r, ok] - acc) / st.sy[r, ok, ok]
+        newest = st.order[r, n - 1]
+        gamma = st.sy[r, newest, newest] / st.yy[r, newest, newest]
+        for k in range(n):
+            ok = st.order[r, k]
+            y_q = -st.y_f[r, ok]
+            for l in range(n):
+                ol = st.order[r, l]
+                y_q -= st.coefficients[r, 2 + 2 * ol] * st.yy[r, ok, ol]
+            acc = wp.float64(0.0)
+            for l in range(k):
+                ol = st.order[r, l]
+                acc += st.coefficients[r, 1 + 2 * ol] * st.sy[r, ol, ok]
+            st.coefficients[r, 1 + 2 * ok] = st.coefficients[r, 2 + 2 * ok] - (gamma * y_q + acc) / st.sy[r, ok, ok]
+        for k in range(n):
+            ok = st.order[r, k]
+            a = -st.coefficients[r, 1 + 2 * ok]
+            b = gamma * st.coefficients[r, 2 + 2 * ok]
+            st.coefficients[r, 1 + 2 * ok] = a
+            st.coefficients[r, 2 + 2 * ok] = b
+            fp += a * st.s_f[r, ok] + b * st.y_f[r, ok]
+        fp += gamma * st.ff[r]
+        if fp <= 0.0:  # not a descent direction: start again from the force
+            n = 0
+            st.count[r] = 0
+            for c in range(st.coefficients.shape[1]):
+                st.coefficients[r, c] = wp.float64(0.0)
+            gamma = wp.float64(1.0)
+    if n == 0:
+        fp = st.ff[r]
+        st.cap[r] = st.step_cap[r]
+    else:
+        st.cap[r] = wp.float64(1.0)
+    st.coefficients[r, 0] = gamma
+    st.fp[r] = fp
+    st.factor[r] = wp.float64(1.0)
+
+
+@wp.kernel
+def lbfgs_fold_direction(st: LbfgsReplicas, pstats: wp.array(dtype=wp.float64)):
+    """Thread r, if renew[r]: max_p[r] = max |p| from the replica's BINS entries of ``pstats`` (which are
+    zeroed for the next direction); the direction is renewed."""
+    r = wp.tid()
+    if st.renew[r] == 0:
+        return
+    v = wp.float64(0.0)
+    for b in range(BINS):
+        v = wp.max(v, pstats[r * BINS + b])
+        pstats[r * BINS + b] = wp.float64(0.0)
+    st.max_p[r] = v
+    st.renew[r] = 0
+
+
+@wp.kernel
+def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float64, move_limit: wp.float64,
+               moved: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.int32)):
+    """One thread: the next trial's λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) for every
+    searching replica (0 for the others); moved[0] += moved[1], the bound on any bead's move since the
+    neighbour list was built (nm); go[0] = 1 while some replica searches and moved[0] ≤ move_limit."""
+    moved[0] = moved[0] + moved[1]
+    moved[1] = wp.float64(0.0)
+    searching = int(0)
+    for r in range(replicas):
+        lam = wp.float64(0.0)
+        if st.status[r] == LBFGS_SEARCHING:
+            lam = st.factor[r] * wp.min(st.cap[r], max_displacement / wp.max(st.max_p[r], wp.float64(1.0e-300)))
+            searching = 1
+        st.lam[r] = lam
+    go[0] = int(0)
+    if searching == 1 and moved[0] <= move_limit:
+        go[0] = 1
 
 
 @wp.kernel
@@ -176,6 +434,8 @@ overload_precisions(
                   "direction": wp.array(dtype=v)},
 )
 overload_precisions(update_direction, lambda s, v: {"forces": wp.array(dtype=v), "direction": wp.array(dtype=v)})
+overload_precisions(step_positions, lambda s, v: {"x": wp.array(dtype=v), "direction": wp.array(dtype=v),
+                                                  "x_trial": wp.array(dtype=v)})
 overload_precisions(trial_positions, lambda s, v: {"x": wp.array(dtype=v), "direction": wp.array(dtype=v),
                                                    "x_trial": wp.array(dtype=v)})
 overload_precisions(take_where, lambda s, v: {"x_src": wp.array(dtype=v), "f_src": wp.array(dtype=v),

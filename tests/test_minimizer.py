@@ -10,7 +10,7 @@ import pytest
 
 from conftest import make_sim
 from warpmedyan import Scene, Simulation
-from warpmedyan.minimizer import MinimizationError, lbfgs_coefficients
+from warpmedyan.minimizer import MinimizationError, lbfgs_replicas
 
 
 def random_network_scene(count, box=2000.0, monomers=100, **minimizer):
@@ -63,24 +63,39 @@ def test_lbfgs_coefficients_equal_the_two_loop_recursion():
         s_f[i], y_f[i] = si @ f, yi @ f
         for j, (sj, yj) in slots.items():
             sy[i, j], yy[i, j] = si @ yj, yi @ yj
-    def one(order_r):  # one replica
-        c, fp = lbfgs_coefficients([order_r], sy[None], yy[None], s_f[None], y_f[None], np.array([f @ f]), m)
-        return c[0], fp[0]
+    def two_loop(orders):  # kernels/minimizer.py lbfgs_two_loop, one replica per history
+        import warp as wp
 
-    c, fp = one(order)
+        from warpmedyan.kernels import minimizer as km
+
+        k = len(orders)
+        st = lbfgs_replicas(k, m, "cpu")
+        padded = np.zeros((k, m), dtype=np.int32)
+        for r, o in enumerate(orders):
+            padded[r, : len(o)] = o
+        st.order.assign(padded)
+        st.count.assign(np.array([len(o) for o in orders], dtype=np.int32))
+        for name, value in (("sy", sy), ("yy", yy), ("s_f", s_f), ("y_f", y_f)):
+            getattr(st, name).assign(np.repeat(value[None], k, 0))
+        st.ff.fill_(f @ f)
+        st.step_cap.fill_(0.5)
+        st.renew.fill_(1)
+        wp.launch(km.lbfgs_two_loop, k, [st], device="cpu")
+        return st.coefficients.numpy(), st.fp.numpy(), st.cap.numpy()
+
+    (c,), (fp,), (cap,) = two_loop([order])
     p = c[0] * f + sum(c[1 + 2 * j] * slots[j][0] + c[2 + 2 * j] * slots[j][1] for j in order)
     np.testing.assert_allclose(p, expected, rtol=1e-12, atol=1e-12)
     assert fp == pytest.approx(f @ expected, rel=1e-12)
     assert c[1 + 2 * 5] == c[2 + 2 * 5] == 0.0
-    c0, fp0 = one([])  # no pairs: along the force
-    assert c0[0] == 1.0 and not c0[1:].any() and fp0 == f @ f
-    # replicas with histories of every length, in one call: each gets exactly its own numbers
+    assert cap == 1.0  # the quasi-Newton step
+    (c0,), (fp0,), (cap0,) = two_loop([[]])  # no pairs: along the force, from the step cap
+    assert c0[0] == 1.0 and not c0[1:].any() and fp0 == f @ f and cap0 == 0.5
+    # replicas with histories of every length, in one launch: each gets exactly its own numbers
     orders = [order, [], order[2:], [order[-1]], order[:3]]
-    k = len(orders)
-    c_all, fp_all = lbfgs_coefficients(orders, np.repeat(sy[None], k, 0), np.repeat(yy[None], k, 0),
-                                       np.repeat(s_f[None], k, 0), np.repeat(y_f[None], k, 0), np.full(k, f @ f), m)
+    c_all, fp_all, _ = two_loop(orders)
     for r, o in enumerate(orders):
-        c_r, fp_r = one(o)
+        (c_r,), (fp_r,), _ = two_loop([o])
         assert np.array_equal(c_all[r], c_r) and fp_all[r] == fp_r
 
 
@@ -284,3 +299,24 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     assert replayed.iterations == fresh.iterations > 10
     assert replayed.energy_trace == fresh.energy_trace
     np.testing.assert_array_equal(x_replayed, x_fresh)
+
+
+def test_captured_lbfgs_equals_host_launched_trials():
+    """The L-BFGS graph (trials looped on the device by wp.capture_while, recaptured after each
+    neighbour-list rebuild) against the same kernels launched one by one from the host, which reads
+    the loop's flag after every trial: on the CPU the same iterations, energies and positions, bit
+    for bit, through several rebuilds."""
+    from warpmedyan.minimizer import minimize
+
+    results = []
+    for capture in (True, False):
+        sim = Simulation(random_network_scene(60, box=800.0), device="cpu", seed=5)
+        rng = np.random.default_rng(0)
+        sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=6.0, size=sim.bead_positions().shape))
+        (result,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=capture)
+        results.append((result, sim.bead_positions()))
+    (graph, x_graph), (host, x_host) = results
+    assert graph.converged and graph.neighbor_rebuilds >= 2
+    assert graph.iterations == host.iterations and graph.neighbor_rebuilds == host.neighbor_rebuilds
+    assert graph.energy_trace == host.energy_trace
+    np.testing.assert_array_equal(x_graph, x_host)

@@ -9,6 +9,8 @@ distinct launch once and replays it while its arguments are the same.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import warp as wp
 
 __all__ = ["LaunchCache"]
@@ -46,8 +48,12 @@ class LaunchCache:
         self.device = wp.get_device(device)
         self.limit = limit
         self._records: dict[tuple, wp.Launch] = {}
+        self._direct = False
 
     def __call__(self, kernel, dim, inputs, outputs=()) -> None:
+        if self._direct:
+            wp.launch(kernel, dim, inputs, outputs, device=self.device)
+            return
         key = (kernel, dim, *map(_key, inputs), *map(_key, outputs))
         record = self._records.get(key)
         if record is None:
@@ -64,3 +70,13 @@ class LaunchCache:
 
     def clear(self) -> None:
         self._records.clear()
+
+    @contextmanager
+    def direct(self):
+        """Plain ``wp.launch`` inside the block, for a graph capture: it records what ``wp.launch`` issues,
+        and on the CPU a replayed record would run at once instead of being recorded."""
+        self._direct = True
+        try:
+            yield
+        finally:
+            self._direct = False

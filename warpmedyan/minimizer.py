@@ -4,23 +4,24 @@ replica of a batch in one set of launches.
 Both relax each replica until the largest force on one of its free beads is below ``force_tolerance``
 pN (``[minimizer] method``):
 
-- ``lbfgs`` (default): limited-memory BFGS with the ``history`` latest pairs (s, y), the pairs on the
-  device and the two-loop recursion on the host from their inner products (one fused reduction per
-  iteration). Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On growth-phase
+- ``lbfgs`` (default): limited-memory BFGS with the ``history`` latest pairs (s, y), entirely on the
+  device (:class:`DeviceLbfgs`): the pairs, their inner products, the two-loop recursion and every
+  decision of the line search, so that a minimization is one captured graph between neighbour-list
+  rebuilds. Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On growth-phase
   states of the paper's disk it needs 4× fewer force evaluations than CG (docs/mechanics.md).
-- ``cg``: Polak–Ribière conjugate gradient. Its search starts from twice the previous accepted step
-  (at most ``max_step``) with the scene's ``armijo`` factor. After an accepted step it tries one
-  secant step on dE/dλ, which makes the search nearly exact on quadratic valleys, as conjugate
-  gradients need.
+- ``cg``: Polak–Ribière conjugate gradient, driven from the host (:class:`LineSearch`). Its search
+  starts from twice the previous accepted step (at most ``max_step``) with the scene's ``armijo``
+  factor. After an accepted step it tries one secant step on dE/dλ, which makes the search nearly
+  exact on quadratic valleys, as conjugate gradients need.
 
 Both searches backtrack, and both cap λ so that no bead moves more than ``max_displacement`` nm.
 
 Replicas are independent: each has its own λ, search, history, iteration count and convergence test,
-and the host runs each replica's decisions exactly as it would for that network alone. The batch
-iterates in lockstep: a replica that has converged (or given up) keeps its positions (its trial step
-is λ = 0) while the others go on, and a replica whose search has succeeded waits, at its accepted
-trial, for those still backtracking. The folded ``summary`` of the force field, (replicas, WIDTH)
-float64, is the only host read per line-search trial.
+decided exactly as it would be for that network alone. For conjugate gradients the batch iterates in
+lockstep: a replica that has converged (or given up) keeps its positions (its trial step is λ = 0)
+while the others go on, and a replica whose search has succeeded waits, at its accepted trial, for
+those still backtracking; the folded ``summary`` of the force field, (replicas, WIDTH) float64, is the
+only host read per line-search trial. L-BFGS replicas do not wait for each other.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from .kernels.reduction import REDUCTION_BINS as BINS
 from .mechanics import TERMS, ForceField
 from .scene import MINIMIZER_METHODS, MinimizerSettings
 
-__all__ = ["ConvergenceWarning", "MinimizeResult", "MinimizationError", "minimize", "lbfgs_coefficients"]
+__all__ = ["ConvergenceWarning", "DeviceLbfgs", "MinimizeResult", "MinimizationError", "lbfgs_replicas", "minimize"]
 
 
 class MinimizationError(RuntimeError):
@@ -72,22 +73,22 @@ is the conjugate-gradient search's."""
 
 
 def minimize(field: ForceField, settings: MinimizerSettings, trace: bool = False,
-             terms: list[tuple[str, ...]] | None = None) -> list[MinimizeResult]:
+             terms: list[tuple[str, ...]] | None = None, capture: bool | None = None) -> list[MinimizeResult]:
     """Relax the state's bead positions in place with ``settings.method``, every replica of the field
     at once; one result per replica. ``terms[r]`` names the terms replica r's own energies report
-    (default: the field's). Whatever happens, the state keeps each replica's last accepted positions
-    (trials only ever write the search's own buffers)."""
+    (default: the field's); ``capture`` is L-BFGS's (:func:`_lbfgs`). Whatever happens, the state keeps
+    each replica's last accepted positions (trials only ever write the search's own buffers)."""
     if settings.method not in MINIMIZER_METHODS or settings.history < 1:
         raise ValueError(f"minimizer method must be one of {MINIMIZER_METHODS} with history >= 1 "
                          f"(got {settings.method!r}, history {settings.history})")
     field.launches.clear()  # the arrays of the last minimization are gone or resized
-    search = LineSearch(field, settings)
+    search = LineSearch(field, settings, trace)
     if search.active().any():
         if settings.method == "lbfgs":
-            _lbfgs(search)
+            _lbfgs(search, capture)
         else:
             _conjugate_gradient(search)
-    return search.results(trace, terms)
+    return search.results(terms)
 
 
 def _conjugate_gradient(search: LineSearch) -> None:
@@ -125,120 +126,176 @@ def _conjugate_gradient(search: LineSearch) -> None:
             search.direction(np.where(active, beta, 0.0))
 
 
-def _lbfgs(search: LineSearch) -> None:
+def _lbfgs(search: LineSearch, capture: bool | None = None) -> None:
     """Limited-memory BFGS (Nocedal & Wright, Algorithm 7.4) with the ``history`` most recent pairs
-    s = Δx, y = Δ(−f) per replica. The pairs live on the device; the two-loop recursion runs on the host
-    from their inner products (``lbfgs_coefficients``), which one fused launch per iteration reduces,
-    and one launch forms p = −H∇E. The search starts at the unit quasi-Newton step (capped so that no
-    bead moves more than ``max_displacement``); a pair with s·y ≤ 0 is not stored; a failed search
-    drops the history and retries along the force."""
-    settings, field = search.settings, search.field
-    st, n, m, bins = field.state, search.replicas, settings.history, HISTORY_BINS
-    s_hist = wp.zeros((m, st.beads.capacity), dtype=st.vec3, device=st.device)
-    y_hist = wp.zeros_like(s_hist)
-    dots = wp.zeros(n * 5 * m * bins, dtype=wp.float64, device=st.device)
-    folded = wp.zeros(n * 5 * m, dtype=wp.float64, device=st.device)
-    coefficients = search.upload_buffer("coefficients", (n, 2 * m + 1))
-    slots = search.upload_buffer("slots", (n,), wp.int32)
-    sy, yy = np.zeros((n, m, m)), np.zeros((n, m, m))
-    s_f, y_f = np.zeros((n, m)), np.zeros((n, m))  # s_j·f, y_j·f at the current positions
-    order: list[list[int]] = [[] for _ in range(n)]  # per replica, slots of the stored pairs, oldest first
-    used = 0  # slots written so far by any replica (unwritten slots hold zeros and get zero coefficients)
-    while search.more():
-        active = search.active()
-        c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
-        uphill = np.flatnonzero(active & (fp <= 0.0))
-        if len(uphill):  # not a descent direction: start again from the force
-            for r in uphill:
-                order[r].clear()
-            c, fp = lbfgs_coefficients(order, sy, yy, s_f, y_f, search.ff, m)
-        search.upload(coefficients, c)
-        search.pstats.zero_()
-        field.launches(field.kernels["lbfgs_direction"], st.beads.count,
-                       [search.f, s_hist, y_hist, field.replica, field.first["beads"], coefficients.device_array,
-                        used], [search.p, search.pstats])
-        search.fold_direction()
-        quasi_newton = np.array([bool(o) for o in order])
-        found = search.line_search(fp, LBFGS_ARMIJO, quasi_newton, active)
-        # a step that does not lower the energy (one below the positions' resolution) counts as failed
-        ok = found & (search.trial_total < search.energy_total)
-        failed = active & ~ok
-        search.give_up(failed & ~quasi_newton, "line search found no lower energy along the force")
-        for r in np.flatnonzero(failed & quasi_newton):
-            order[r].clear()
-            search.step_cap[r] = settings.max_step
-        if not ok.any():
-            continue
-        slot = np.full(n, -1, dtype=np.int32)
-        for r in np.flatnonzero(ok):
-            slot[r] = next(j for j in range(m) if j not in order[r]) if len(order[r]) < m else order[r].pop(0)
-        used = max(used, int(slot.max()) + 1)
-        search.upload(slots, slot)
-        dots.zero_()
-        field.launches(field.kernels["lbfgs_history"], st.beads.count,
-                       [search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"],
-                        slots.device_array, used, bins, s_hist, y_hist], [dots])
-        field.launches(km.fold_blocks, (n, 5 * used), [dots, bins, 5 * used * bins, -1, 0, 5 * used], [folded])
-        h_all = folded.numpy()[: n * 5 * used].reshape(n, used, 5)  # per slot: s_j·f, y_j·f, s·y_j, y·y_j, s_j·y
-        for r in np.flatnonzero(ok):
-            h = np.zeros((m, 5))
-            h[:used] = h_all[r]
-            k = slot[r]
-            if h[k, 2] > 0.0:  # curvature condition s·y > 0 keeps H positive definite
-                sy[r, k, :], sy[r, :, k] = h[:, 2], h[:, 4]
-                yy[r, k, :] = yy[r, :, k] = h[:, 3]
-                order[r].append(int(k))
-            s_f[r], y_f[r] = h[:, 0], h[:, 1]
-        search.accept(ok)
+    s = Δx, y = Δ(−f) per replica, all of it on the device (:class:`DeviceLbfgs`). ``capture`` (default:
+    on the CPU, and on CUDA where graphs have conditional nodes) runs the minimization as one graph
+    between neighbour-list rebuilds; without it the host launches each trial."""
+    DeviceLbfgs(search).run(capture)
 
 
-def lbfgs_coefficients(order: list[list[int]], sy: np.ndarray, yy: np.ndarray, s_f: np.ndarray, y_f: np.ndarray,
-                       ff: np.ndarray, memory: int) -> tuple[np.ndarray, np.ndarray]:
-    """The L-BFGS direction p = −H∇E = γ f + Σ_j (a_j s_j + b_j y_j) of every replica, from inner
-    products only.
+class DeviceLbfgs:
+    """L-BFGS whose every decision is taken on the device, so that a minimization needs no host read
+    between neighbour-list rebuilds.
 
-    The two-loop recursion (Nocedal & Wright, Algorithm 7.4) with q = ∇E = −f, written for vectors
-    kept as combinations of f, s_j and y_j, per replica r: ``sy[r, i, j]`` = s_i·y_j, ``yy[r, i, j]`` =
-    y_i·y_j, ``s_f[r, j]`` = s_j·f, ``y_f[r, j]`` = y_j·f, ``ff[r]`` = f·f, ``order[r]`` the stored slots
-    oldest first, γ = s·y / y·y of the newest pair. Replicas are vectorized along the first axis, each
-    summed in its own order, so a replica's numbers do not depend on the others. Returns
-    ((replicas, 2·memory + 1) coefficients [γ, a_0, b_0, a_1, b_1, ...], (replicas,) f·p); with no
-    pairs, p = f.
+    Each replica's search is a state machine (kernels/minimizer.py ``LbfgsReplicas``) that one thread
+    per replica advances once per *trial*: the trial point x + λp is evaluated for every replica, then
+    ``lbfgs_judge`` accepts it (Armijo factor LBFGS_ARMIJO and a strictly lower energy) or backtracks;
+    an accepted trial stores its pair (``lbfgs_history``, ``lbfgs_store``: a pair with s·y ≤ 0 is not
+    stored), moves the replica, and the two-loop recursion (``lbfgs_two_loop``) gives the next direction
+    p = −H∇E from the pairs' inner products. A search that finds no lower energy drops the history and
+    searches along the force; along the force it stops the replica. The search starts at the unit
+    quasi-Newton step (along the force: twice the last accepted λ, at most ``max_step``), capped so that
+    no bead moves more than ``max_displacement``.
+
+    Replicas search independently: one that accepts a trial starts its next search at the next trial,
+    whatever the others do, so each replica's sequence of trials is the one it would have alone. The
+    trials loop on the device (``wp.capture_while``) while some replica searches and the neighbour list
+    is still complete (moves since its build ≤ skin/2 − max_displacement); the host then rebuilds the
+    list and goes on.
     """
-    n = len(order)
-    count = np.array([len(o) for o in order])
-    slot = np.zeros((n, memory), dtype=int)  # slot at each position of the order, padded with slot 0
-    for r, o in enumerate(order):
-        slot[r, : len(o)] = o
-    rows = np.arange(n)[:, None, None]
-    SY = sy[rows, slot[:, :, None], slot[:, None, :]]  # by position: SY[r, k, l] = s_{order k}·y_{order l}
-    YY = yy[rows, slot[:, :, None], slot[:, None, :]]
-    SF = np.take_along_axis(s_f, slot, axis=1)
-    YF = np.take_along_axis(y_f, slot, axis=1)
-    live = np.arange(memory)[None, :] < count[:, None]  # (replicas, positions)
-    used = int(count.max(initial=0))  # positions beyond every replica's count take no part
-    alpha = np.zeros((n, memory))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in reversed(range(used)):  # newest first: q ← q − α_k y_k, α_k = ρ_k s_k·q
-            acc = np.where(live[:, k + 1:], alpha[:, k + 1:] * SY[:, k, k + 1:], 0.0).sum(axis=1)
-            alpha[:, k] = np.where(live[:, k], (-SF[:, k] - acc) / SY[:, k, k], 0.0)
-        newest = np.maximum(count - 1, 0)
-        gamma = np.where(count > 0, SY[np.arange(n), newest, newest] / YY[np.arange(n), newest, newest], 1.0)
-        s_coef = np.zeros((n, memory))
-        for k in range(used):  # oldest first: r ← r + (α_k − β_k) s_k, β_k = ρ_k y_k·r, from r = γ q
-            y_q = -YF[:, k] - np.where(live, alpha * YY[:, k, :], 0.0).sum(axis=1)
-            acc = np.where(live[:, :k], s_coef[:, :k] * SY[:, :k, k], 0.0).sum(axis=1)
-            y_r = gamma * y_q + acc
-            s_coef[:, k] = np.where(live[:, k], alpha[:, k] - y_r / SY[:, k, k], 0.0)
-    c = np.zeros((n, 2 * memory + 1))
-    c[:, 0] = gamma  # p = −r = γ f + γ Σ α_j y_j − Σ (α_j − β_j) s_j
-    a = np.where(live, -s_coef, 0.0)
-    b = np.where(live, gamma[:, None] * alpha, 0.0)
-    r, k = np.nonzero(live)
-    c[r, 1 + 2 * slot[r, k]] = a[r, k]
-    c[r, 2 + 2 * slot[r, k]] = b[r, k]
-    fp = (a * SF + b * YF).sum(axis=1)
-    return c, gamma * ff + fp
+
+    def __init__(self, search: LineSearch):
+        self.search = search
+        field, settings = search.field, search.settings
+        st, n, m, dev = field.state, search.replicas, settings.history, search.device
+        self.s_hist = wp.zeros((m, st.beads.capacity), dtype=st.vec3, device=dev)
+        self.y_hist = wp.zeros_like(self.s_hist)
+        self.dots = wp.zeros(n * 5 * m * HISTORY_BINS, dtype=wp.float64, device=dev)
+        self.folded = wp.zeros(n * 5 * m, dtype=wp.float64, device=dev)
+        self.accepted = wp.array(search.summary.ravel(), dtype=wp.float64, device=dev)  # rows at the accepted points
+        self.failure = wp.zeros_like(self.accepted)
+        trace = np.zeros((n, settings.max_iterations + 1 if search.tracing else 1))
+        trace[:, 0] = search.energy_total
+        self.trace = wp.array(trace, dtype=wp.float64, device=dev)
+        pairs = field.pairs
+        self.moved = wp.array([pairs.moved_since_build if pairs is not None else 0.0, 0.0], dtype=wp.float64, device=dev)
+        # the list is complete while moved + max_displacement ≤ skin / 2; right after a rebuild one trial always runs
+        self.move_limit = max(0.5 * pairs.skin - settings.max_displacement, 0.0) if pairs is not None else math.inf
+        self.go = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.terms = wp.array([TERMS.index(t) for t in field.terms], dtype=wp.int32, device=dev)
+        self.replicas = lbfgs_replicas(n, m, dev)
+        r = self.replicas
+        searching = ~search.converged
+        r.status.assign(np.where(searching, km.LBFGS_SEARCHING, km.LBFGS_CONVERGED).astype(np.int32))
+        r.renew.assign(searching.astype(np.int32))
+        r.energy.assign(search.energy_total)
+        r.ff.assign(search.ff)
+        r.step_cap.fill_(settings.max_step)
+        field.pstats.zero_()
+
+    def run(self, capture: bool | None) -> None:
+        """Minimize every replica; leaves the outcome in the search (iterations, convergence, reasons,
+        summary rows and traces). Raises MinimizationError where an energy or force became NaN or
+        infinite."""
+        search, field = self.search, self.search.field
+        device = wp.get_device(search.device)
+        if capture is None:
+            capture = device.is_cpu or wp.is_conditional_graph_supported()
+        while True:
+            if capture:
+                with field.launches.direct(), wp.ScopedCapture(device=device) as graph:
+                    self._trials()
+                wp.capture_launch(graph.graph)
+            else:
+                self._trials()
+            status = self.replicas.status.numpy()
+            if not (status == km.LBFGS_SEARCHING).any():
+                break
+            field.refresh_neighbors(search.x)  # the searches stopped for a stale list
+            self.moved.zero_()
+        self._report(status)
+
+    def _trials(self) -> None:
+        """Start the searches of the replicas whose direction is due, then trials while ``go``."""
+        self._direction()
+        wp.capture_while(self.go, self._trial)
+
+    def _trial(self) -> None:
+        """Evaluate x + λp of every replica, judge it and, where accepted, store the pair and move; then
+        the directions that are due."""
+        search, field, settings = self.search, self.search.field, self.search.settings
+        st, r, launch = field.state, self.replicas, field.launches
+        n, m, replicas, width = search.n, settings.history, search.replicas, ForceField.WIDTH
+        launch(field.kernels["step"], n, [search.x, search.p, field.replica, r.lam], [search.x_trial])
+        field.stats.zero_()
+        search.f_trial.zero_()
+        field.launch(search.x_trial, search.f_trial, True)
+        launch(field.kernels["finish"], n, [search.f_trial, st.beads.free, search.f, search.p, field.replica,
+                                            field.first["beads"], field.stride, field.stat], [field.stats])
+        field.fold()
+        launch(km.lbfgs_judge, replicas, [r, field.summary, width, self.terms, ForceField.FF, LBFGS_ARMIJO,
+                                          settings.backtrack, settings.min_step, settings.max_step], [self.failure])
+        self.dots.zero_()
+        launch(field.kernels["lbfgs_history"], n,
+               [search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"], r.slot, m,
+                HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
+        launch(km.fold_blocks, (replicas, 5 * m), [self.dots, HISTORY_BINS, 5 * m * HISTORY_BINS, -1, 0, 5 * m],
+               [self.folded])
+        launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F,
+                                          settings.force_tolerance, settings.max_iterations, settings.max_step],
+               [self.accepted, self.trace, self.moved])
+        launch(field.kernels["take"], n, [r.accepted, field.replica, search.x_trial, search.f_trial],
+               [search.x, search.f])
+        self._direction()
+
+    def _direction(self) -> None:
+        """The due directions p (and max|p|), then the next trial's λ and whether to go on."""
+        search, field = self.search, self.search.field
+        r, launch, replicas = self.replicas, field.launches, search.replicas
+        launch(km.lbfgs_two_loop, replicas, [r])
+        launch(field.kernels["lbfgs_direction"], search.n,
+               [search.f, self.s_hist, self.y_hist, field.replica, field.first["beads"], r.coefficients, r.renew],
+               [search.p, field.pstats])
+        launch(km.lbfgs_fold_direction, replicas, [r, field.pstats])
+        launch(km.lbfgs_next, 1, [r, replicas, wp.float64(search.settings.max_displacement),
+                                  wp.float64(self.move_limit), self.moved], [self.go])
+
+    def _report(self, status: np.ndarray) -> None:
+        search, field = self.search, self.search.field
+        accepted = self.accepted.numpy().reshape(search.replicas, ForceField.WIDTH)
+        for r in np.flatnonzero(status == km.LBFGS_NOT_FINITE):
+            raise _not_finite(field, self.failure.numpy().reshape(search.replicas, ForceField.WIDTH)[r], int(r))
+        if field.pairs is not None:
+            field.pairs.moved_since_build = float(self.moved.numpy()[0])
+        search.iterations = self.replicas.iterations.numpy().astype(np.int64)
+        search.summary, search.max_f = accepted, accepted[:, ForceField.MAX_F].copy()
+        search.energy_total = field.totals(accepted)
+        search.converged = status == km.LBFGS_CONVERGED
+        search.stopped = status != km.LBFGS_SEARCHING
+        for r in np.flatnonzero(status == km.LBFGS_CONVERGED):
+            search.reasons[r] = "converged"
+        for r in np.flatnonzero(status == km.LBFGS_NO_DESCENT):
+            search.reasons[r] = "line search found no lower energy along the force"
+        if search.tracing:
+            trace = self.trace.numpy()
+            search.traces = [list(trace[r, : search.iterations[r] + 1]) for r in range(search.replicas)]
+
+
+def lbfgs_replicas(replicas: int, memory: int, device) -> km.LbfgsReplicas:
+    """A zeroed ``LbfgsReplicas`` (kernels/minimizer.py) for ``replicas`` searches of ``memory`` pairs."""
+    r = km.LbfgsReplicas()
+    for name, var in km.LbfgsReplicas.vars.items():
+        if name in ("sy", "yy"):
+            shape = (replicas, memory, memory)
+        elif name in ("order", "s_f", "y_f"):
+            shape = (replicas, memory)
+        elif name == "coefficients":
+            shape = (replicas, 2 * memory + 1)
+        else:
+            shape = (replicas,)
+        setattr(r, name, wp.zeros(shape, dtype=var.type.dtype, device=device))
+    return r
+
+
+def _not_finite(field: ForceField, row: np.ndarray, replica: int) -> MinimizationError:
+    """The error for a NaN or infinite energy or force in ``row`` (a summary row) of ``replica``."""
+    bad = [t for t in field.terms if not math.isfinite(row[TERMS.index(t)])] or ["forces"]
+    where = f" of replica {replica}" if field.replicas > 1 else ""
+    return MinimizationError(
+        f"the {', '.join(bad)}{where} became NaN or infinite during minimization; look for coincident "
+        "beads, zero-length cylinders or constants far outside their usual range"
+    )
 
 
 class _Upload:
@@ -263,14 +320,14 @@ class LineSearch:
     and reads the field's folded summary once.
     """
 
-    def __init__(self, field: ForceField, settings: MinimizerSettings):
-        self.field, self.settings = field, settings
+    def __init__(self, field: ForceField, settings: MinimizerSettings, tracing: bool = False):
+        self.field, self.settings, self.tracing = field, settings, tracing
         st = field.state
         self.replicas = field.replicas
         self.n, self.device, self.scalar = st.beads.count, st.device, st.scalar
         self.x = st.beads.x
-        self.x_trial, self.x_alt = wp.zeros_like(self.x), wp.zeros_like(self.x)
-        self.f, self.f_trial, self.f_alt = (wp.zeros_like(self.x) for _ in range(3))
+        self.x_trial, self.f, self.f_trial = (wp.zeros_like(self.x) for _ in range(3))
+        self.x_alt = self.f_alt = None  # the secant refinement's point, allocated on first use
         self.p = wp.zeros_like(self.x)
         self.pstats = field.pstats
         self._step = self.upload_buffer("step", (self.replicas, 2))
@@ -324,13 +381,7 @@ class LineSearch:
         total = field.totals(reduced)
         bad_replicas = np.flatnonzero(~(np.isfinite(total) & np.isfinite(reduced[:, ForceField.FF])))
         if len(bad_replicas):
-            r = int(bad_replicas[0])
-            bad = [t for t in field.terms if not math.isfinite(reduced[r, TERMS.index(t)])] or ["forces"]
-            where = f" of replica {r}" if self.replicas > 1 else ""
-            raise MinimizationError(
-                f"the {', '.join(bad)}{where} became NaN or infinite during minimization; look for coincident "
-                "beads, zero-length cylinders or constants far outside their usual range"
-            )
+            raise _not_finite(field, reduced[bad_replicas[0]], int(bad_replicas[0]))
         return reduced
 
     def active(self) -> np.ndarray:
@@ -411,6 +462,8 @@ class LineSearch:
         want &= ~(np.abs(lam_star - lam) <= 0.2 * lam)
         if not want.any():
             return
+        if self.x_alt is None:
+            self.x_alt, self.f_alt = wp.zeros_like(self.x), wp.zeros_like(self.x)
         self.trial_step(np.where(want, lam_star, 0.0), np.where(want, 1.0, 0.0), self.x_alt)
         reduced_alt = self.evaluate_at(self.x_alt, self.f_alt)
         alt_total = self.field.totals(reduced_alt)
@@ -445,7 +498,7 @@ class LineSearch:
             self.reasons[r] = "converged"
         return reduced
 
-    def results(self, trace: bool, terms: list[tuple[str, ...]] | None) -> list[MinimizeResult]:
+    def results(self, terms: list[tuple[str, ...]] | None) -> list[MinimizeResult]:
         field, out = self.field, []
         for r in range(self.replicas):
             own = field.terms if terms is None else terms[r]
@@ -459,5 +512,5 @@ class LineSearch:
             out.append(MinimizeResult(bool(self.converged[r]), int(self.iterations[r]), float(self.max_f[r]),
                                       field.energies(self.before, r, own), field.energies(self.summary, r, own),
                                       self.reasons[r], field.neighbor_rebuilds - self.rebuilds_at_start,
-                                      self.traces[r] if trace else []))
+                                      self.traces[r] if self.tracing else []))
         return out
