@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from chemistry import write_block  # noqa: E402
 
-from warpmedyan import Scene, Simulation, mechanics  # noqa: E402
+from warpmedyan import Scene, Simulation  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
 
 SCENES = {
@@ -48,24 +48,16 @@ def state(path: Path, device: str, windows: int) -> Simulation:
 
 
 def compare(sim: Simulation) -> list[dict]:
-    """Minimize from the same positions with every method; count force-field launches (evaluations)."""
+    """Minimize from the same positions with every method; evaluations are the result's
+    energy-and-force evaluations."""
     x0 = sim.bead_positions().copy()
-    count = [0]
-    launch = mechanics.ForceField.launch
-
-    def counted(self, *args, **kwargs):
-        count[0] += 1
-        return launch(self, *args, **kwargs)
-
     rows = []
-    mechanics.ForceField.launch = counted
     try:
         for method, history in METHODS:
             sim.set_bead_positions(x0)
             settings = dataclasses.replace(sim.scene.minimizer, method=method, history=history)
             sim.forcefield.minimize(settings)  # warm: kernels compiled and loaded
             sim.set_bead_positions(x0)
-            count[0] = 0
             wp.synchronize()
             start = time.perf_counter()
             with warnings.catch_warnings():
@@ -73,10 +65,9 @@ def compare(sim: Simulation) -> list[dict]:
                 result = sim.forcefield.minimize(settings)
             wp.synchronize()
             rows.append({"method": method if method == "cg" else f"lbfgs m={history}", "iterations": result.iterations,
-                         "evaluations": count[0], "wall": time.perf_counter() - start,
+                         "evaluations": result.evaluations, "wall": time.perf_counter() - start,
                          "energy": result.energy["total"], "converged": result.converged})
     finally:
-        mechanics.ForceField.launch = launch
         sim.set_bead_positions(x0)
     return rows
 

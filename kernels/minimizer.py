@@ -180,6 +180,7 @@ class LbfgsReplicas:
 
     status: wp.array(dtype=wp.int32)  # LBFGS_SEARCHING, ..._CONVERGED, ..._NO_DESCENT, ...
     iterations: wp.array(dtype=wp.int32)
+    evaluations: wp.array(dtype=wp.int32)  # trials judged while searching
     count: wp.array(dtype=wp.int32)
     order: wp.array2d(dtype=wp.int32)
     accepted: wp.array(dtype=wp.int32)  # 1: this trial was accepted
@@ -216,6 +217,7 @@ def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: w
     st.slot[r] = -1
     if st.status[r] != LBFGS_SEARCHING:
         return
+    st.evaluations[r] = st.evaluations[r] + 1
     total = wp.float64(0.0)
     for k in range(terms.shape[0]):
         total += summary[r * width + terms[k]]

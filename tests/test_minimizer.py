@@ -306,17 +306,30 @@ def test_captured_lbfgs_equals_host_launched_trials():
     neighbour-list rebuild) against the same kernels launched one by one from the host, which reads
     the loop's flag after every trial: on the CPU the same iterations, energies and positions, bit
     for bit, through several rebuilds."""
+    from warpmedyan import mechanics
     from warpmedyan.minimizer import minimize
 
-    results = []
+    results, launches = [], [0]
+    evaluate = mechanics.ForceField.launch
+
+    def counted(self, *args, **kwargs):  # host-launched trials evaluate once each, as does the start
+        launches[0] += 1
+        return evaluate(self, *args, **kwargs)
+
     for capture in (True, False):
         sim = Simulation(random_network_scene(60, box=800.0), device="cpu", seed=5)
         rng = np.random.default_rng(0)
         sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=6.0, size=sim.bead_positions().shape))
-        (result,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=capture)
+        launches[0] = 0
+        mechanics.ForceField.launch = counted
+        try:
+            (result,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=capture)
+        finally:
+            mechanics.ForceField.launch = evaluate
         results.append((result, sim.bead_positions()))
     (graph, x_graph), (host, x_host) = results
     assert graph.converged and graph.neighbor_rebuilds >= 2
     assert graph.iterations == host.iterations and graph.neighbor_rebuilds == host.neighbor_rebuilds
     assert graph.energy_trace == host.energy_trace
     np.testing.assert_array_equal(x_graph, x_host)
+    assert graph.evaluations == host.evaluations == launches[0] > graph.iterations

@@ -51,7 +51,8 @@ class ConvergenceWarning(RuntimeWarning):
 
 @dataclass
 class MinimizeResult:
-    """Outcome of one minimization: converged, iterations, final max force (pN), energies (pN·nm)."""
+    """Outcome of one minimization: converged, iterations, final max force (pN), energies (pN·nm), and
+    ``evaluations``, the energy-and-force evaluations the replica's searches made (the start's included)."""
 
     converged: bool
     iterations: int
@@ -60,6 +61,7 @@ class MinimizeResult:
     energy: dict[str, float]
     reason: str = ""
     neighbor_rebuilds: int = 0
+    evaluations: int = 0
     energy_trace: list[float] = field(default_factory=list)
 
 
@@ -259,6 +261,7 @@ class DeviceLbfgs:
         if field.pairs is not None:
             field.pairs.moved_since_build = float(self.moved.numpy()[0])
         search.iterations = self.replicas.iterations.numpy().astype(np.int64)
+        search.evaluations = 1 + self.replicas.evaluations.numpy().astype(np.int64)
         search.summary, search.max_f = accepted, accepted[:, ForceField.MAX_F].copy()
         search.energy_total = field.totals(accepted)
         search.converged = status == km.LBFGS_CONVERGED
@@ -341,6 +344,7 @@ class LineSearch:
         self.max_f, self.ff = reduced[:, ForceField.MAX_F].copy(), reduced[:, ForceField.FF].copy()
         self.traces = [[e] for e in self.energy_total]
         self.iterations = np.zeros(self.replicas, dtype=np.int64)
+        self.evaluations = np.ones(self.replicas, dtype=np.int64)  # the start's
         self.step_cap = np.full(self.replicas, settings.max_step)  # a search starts at min(step_cap, max_disp/max|p|)
         self.converged = self.max_f < settings.force_tolerance
         self.stopped = self.converged.copy()
@@ -437,6 +441,7 @@ class LineSearch:
         self.reduced = np.zeros((self.replicas, ForceField.WIDTH))
         self.trial_total = np.full(self.replicas, math.inf)
         while pending.any():
+            self.evaluations += pending
             self.trial_step(cap, factor, self.x_trial)
             reduced = self.evaluate_at(self.x_trial, self.f_trial)
             total = self.field.totals(reduced)
@@ -464,6 +469,7 @@ class LineSearch:
             return
         if self.x_alt is None:
             self.x_alt, self.f_alt = wp.zeros_like(self.x), wp.zeros_like(self.x)
+        self.evaluations += want
         self.trial_step(np.where(want, lam_star, 0.0), np.where(want, 1.0, 0.0), self.x_alt)
         reduced_alt = self.evaluate_at(self.x_alt, self.f_alt)
         alt_total = self.field.totals(reduced_alt)
@@ -512,5 +518,6 @@ class LineSearch:
             out.append(MinimizeResult(bool(self.converged[r]), int(self.iterations[r]), float(self.max_f[r]),
                                       field.energies(self.before, r, own), field.energies(self.summary, r, own),
                                       self.reasons[r], field.neighbor_rebuilds - self.rebuilds_at_start,
+                                      int(self.evaluations[r]),
                                       self.traces[r] if self.tracing else []))
         return out
