@@ -265,7 +265,8 @@ def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: w
 
 @wp.kernel
 def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: wp.array(dtype=wp.float64),
-                width: wp.int32, max_f_column: wp.int32, force_tolerance: wp.float64, max_iterations: wp.int32,
+                width: wp.int32, max_f_column: wp.int32, ff_column: wp.int32, force_tolerance: wp.float64,
+                max_iterations: wp.int32,
                 max_step: wp.float64, accepted: wp.array(dtype=wp.float64), trace: wp.array2d(dtype=wp.float64),
                 moved: wp.array(dtype=wp.float64)):
     """Thread r, after an accepted trial: keep the new pair if s·y > 0 (its row and column
@@ -296,7 +297,7 @@ def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: 
     wp.atomic_max(moved, 1, lam * st.max_p[r])
     for c in range(width):
         accepted[r * width + c] = summary[r * width + c]
-    st.ff[r] = summary[r * width + max_f_column + 1]
+    st.ff[r] = summary[r * width + ff_column]
     it = st.iterations[r] + 1
     st.iterations[r] = it
     if it < trace.shape[1]:
@@ -342,10 +343,11 @@ def lbfgs_two_loop(st: LbfgsReplicas):
         gamma = st.sy[r, newest, newest] / st.yy[r, newest, newest]
         for k in range(n):
             ok = st.order[r, k]
-            y_q = -st.y_f[r, ok]
+            alpha_yy = wp.float64(0.0)
             for l in range(n):
                 ol = st.order[r, l]
-                y_q -= st.coefficients[r, 2 + 2 * ol] * st.yy[r, ok, ol]
+                alpha_yy += st.coefficients[r, 2 + 2 * ol] * st.yy[r, ok, ol]
+            y_q = -st.y_f[r, ok] - alpha_yy
             acc = wp.float64(0.0)
             for l in range(k):
                 ol = st.order[r, l]
@@ -395,18 +397,22 @@ def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float
                moved: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.int32)):
     """One thread: the next trial's λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) for every
     searching replica (0 for the others); moved[0] += moved[1], the bound on any bead's move since the
-    neighbour list was built (nm); go[0] = 1 while some replica searches and moved[0] ≤ move_limit."""
+    neighbour list was built (nm); go[0] = 1 while some replica searches, none has become NaN or
+    infinite, and moved[0] ≤ move_limit."""
     moved[0] = moved[0] + moved[1]
     moved[1] = wp.float64(0.0)
     searching = int(0)
+    failed = int(0)
     for r in range(replicas):
         lam = wp.float64(0.0)
         if st.status[r] == LBFGS_SEARCHING:
             lam = st.factor[r] * wp.min(st.cap[r], max_displacement / wp.max(st.max_p[r], wp.float64(1.0e-300)))
             searching = 1
+        if st.status[r] == LBFGS_NOT_FINITE:
+            failed = 1
         st.lam[r] = lam
     go[0] = int(0)
-    if searching == 1 and moved[0] <= move_limit:
+    if searching == 1 and failed == 0 and moved[0] <= move_limit:
         go[0] = 1
 
 

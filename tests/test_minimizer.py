@@ -7,10 +7,19 @@ import warnings
 
 import numpy as np
 import pytest
+import warp as wp
 
 from conftest import make_sim
 from warpmedyan import Scene, Simulation
 from warpmedyan.minimizer import MinimizationError, lbfgs_replicas
+
+
+@wp.kernel
+def poison_summary(folds: wp.array(dtype=wp.int32), at: wp.int32, summary: wp.array(dtype=wp.float64)):
+    """Count the folds; at fold ``at`` make replica 0's stretching energy NaN."""
+    folds[0] = folds[0] + 1
+    if folds[0] == at:
+        summary[0] = wp.float64(wp.nan)
 
 
 def random_network_scene(count, box=2000.0, monomers=100, **minimizer):
@@ -64,7 +73,6 @@ def test_lbfgs_coefficients_equal_the_two_loop_recursion():
         for j, (sj, yj) in slots.items():
             sy[i, j], yy[i, j] = si @ yj, yi @ yj
     def two_loop(orders):  # kernels/minimizer.py lbfgs_two_loop, one replica per history
-        import warp as wp
 
         from warpmedyan.kernels import minimizer as km
 
@@ -251,7 +259,6 @@ def test_nan_stops_with_a_clear_error():
 def test_a_replayed_launch_follows_its_arguments(device):
     """LaunchCache (warpmedyan/launches.py) replays a launch only while the kernel, dim and every
     argument are the same: a changed scalar or another array records anew, never writes a stale one."""
-    import warp as wp
 
     from warpmedyan.kernels import reactions as kr
     from warpmedyan.launches import LaunchCache
@@ -279,7 +286,6 @@ def test_a_replayed_launch_follows_its_arguments(device):
 def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     """The minimizer with every launch packed anew (plain wp.launch) and with replays: on the CPU the same
     iterations and energies, bit for bit."""
-    import warp as wp
 
     from warpmedyan.launches import LaunchCache
 
@@ -333,3 +339,32 @@ def test_captured_lbfgs_equals_host_launched_trials():
     assert graph.energy_trace == host.energy_trace
     np.testing.assert_array_equal(x_graph, x_host)
     assert graph.evaluations == host.evaluations == launches[0] > graph.iterations
+
+
+@pytest.mark.parametrize("capture", [True, False])
+def test_nan_during_the_trials_stops_at_once(capture):
+    """A NaN that appears in the 12th trial's energies (written into the summary by a kernel, so that
+    the captured graph sees it too) stops the L-BFGS loop right after that trial with a clear error,
+    and the state keeps its last accepted positions."""
+
+    from warpmedyan import mechanics
+    from warpmedyan.minimizer import minimize
+
+    sim = Simulation(random_network_scene(60, box=800.0), device="cpu", seed=5)
+    rng = np.random.default_rng(0)
+    sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=6.0, size=sim.bead_positions().shape))
+    folds = wp.zeros(1, dtype=wp.int32, device="cpu")
+    fold = mechanics.ForceField.fold
+
+    def poisoned(self):
+        fold(self)
+        wp.launch(poison_summary, 1, [folds, 12, self.summary], device="cpu")
+
+    mechanics.ForceField.fold = poisoned
+    try:
+        with pytest.raises(MinimizationError, match="stretching became NaN or infinite"):
+            minimize(sim.forcefield, sim.scene.minimizer, capture=capture)
+    finally:
+        mechanics.ForceField.fold = fold
+    assert folds.numpy()[0] == 12  # the start's evaluation and 11 trials before it, none after
+    assert np.isfinite(sim.bead_positions()).all()

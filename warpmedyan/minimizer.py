@@ -202,7 +202,7 @@ class DeviceLbfgs:
             else:
                 self._trials()
             status = self.replicas.status.numpy()
-            if not (status == km.LBFGS_SEARCHING).any():
+            if not (status == km.LBFGS_SEARCHING).any() or (status == km.LBFGS_NOT_FINITE).any():
                 break
             field.refresh_neighbors(search.x)  # the searches stopped for a stale list
             self.moved.zero_()
@@ -234,7 +234,7 @@ class DeviceLbfgs:
                 HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
         launch(km.fold_blocks, (replicas, 5 * m), [self.dots, HISTORY_BINS, 5 * m * HISTORY_BINS, -1, 0, 5 * m],
                [self.folded])
-        launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F,
+        launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F, ForceField.FF,
                                           settings.force_tolerance, settings.max_iterations, settings.max_step],
                [self.accepted, self.trace, self.moved])
         launch(field.kernels["take"], n, [r.accepted, field.replica, search.x_trial, search.f_trial],
@@ -256,10 +256,10 @@ class DeviceLbfgs:
     def _report(self, status: np.ndarray) -> None:
         search, field = self.search, self.search.field
         accepted = self.accepted.numpy().reshape(search.replicas, ForceField.WIDTH)
-        for r in np.flatnonzero(status == km.LBFGS_NOT_FINITE):
-            raise _not_finite(field, self.failure.numpy().reshape(search.replicas, ForceField.WIDTH)[r], int(r))
         if field.pairs is not None:
             field.pairs.moved_since_build = float(self.moved.numpy()[0])
+        for r in np.flatnonzero(status == km.LBFGS_NOT_FINITE):
+            raise _not_finite(field, self.failure.numpy().reshape(search.replicas, ForceField.WIDTH)[r], int(r))
         search.iterations = self.replicas.iterations.numpy().astype(np.int64)
         search.evaluations = 1 + self.replicas.evaluations.numpy().astype(np.int64)
         search.summary, search.max_f = accepted, accepted[:, ForceField.MAX_F].copy()

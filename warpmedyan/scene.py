@@ -452,7 +452,7 @@ def _read_minimizer(t: _Table) -> MinimizerSettings:
         method=t.string("method", MINIMIZER_METHODS, d.method),
         history=t.integer("history", d.history, minimum=1, maximum=100),
         force_tolerance=t.number("force_tolerance", d.force_tolerance),
-        max_iterations=t.integer("max_iterations", d.max_iterations, minimum=1),
+        max_iterations=t.integer("max_iterations", d.max_iterations, minimum=1, maximum=10**9),
         max_displacement=t.number("max_displacement", d.max_displacement),
         max_step=t.number("max_step", d.max_step),
         armijo=t.number("armijo", d.armijo, maximum=0.999),
