@@ -72,8 +72,8 @@ def test_lbfgs_coefficients_equal_the_two_loop_recursion():
         s_f[i], y_f[i] = si @ f, yi @ f
         for j, (sj, yj) in slots.items():
             sy[i, j], yy[i, j] = si @ yj, yi @ yj
-    def two_loop(orders):  # kernels/minimizer.py lbfgs_two_loop, one replica per history
 
+    def two_loop(orders):  # kernels/minimizer.py lbfgs_two_loop, one replica per history
         from warpmedyan.kernels import minimizer as km
 
         k = len(orders)
