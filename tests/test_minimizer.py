@@ -368,3 +368,30 @@ def test_nan_during_the_trials_stops_at_once(capture):
         mechanics.ForceField.fold = fold
     assert folds.numpy()[0] == 12  # the start's evaluation and 11 trials before it, none after
     assert np.isfinite(sim.bead_positions()).all()
+
+
+def test_a_failed_capture_falls_back_to_host_launched_trials(monkeypatch):
+    """Where a graph cannot be captured (here: capture_while raises while capturing), the minimizer warns
+    and launches the trials from the host, with the same result as asking for that."""
+    from warpmedyan.minimizer import minimize
+
+    def start():
+        sim = Simulation(random_network_scene(40, box=800.0), device="cpu", seed=5)
+        rng = np.random.default_rng(0)
+        sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=1.5, size=sim.bead_positions().shape))
+        return sim
+
+    sim = start()
+    (host,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=False)
+    loop = wp.capture_while
+
+    def refuse_in_capture(condition, body, **kwargs):
+        if wp.get_device("cpu").is_capturing:
+            raise RuntimeError("no conditional nodes here")
+        return loop(condition, body, **kwargs)
+
+    monkeypatch.setattr(wp, "capture_while", refuse_in_capture)
+    sim = start()
+    with pytest.warns(RuntimeWarning, match="graph capture failed on cpu .no conditional nodes here"):
+        (fallback,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True)
+    assert fallback.iterations == host.iterations > 10 and fallback.energy_trace == host.energy_trace

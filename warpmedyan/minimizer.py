@@ -195,11 +195,11 @@ class DeviceLbfgs:
         if capture is None:
             capture = device.is_cpu or wp.is_conditional_graph_supported()
         while True:
-            if capture:
-                with field.launches.direct(), wp.ScopedCapture(device=device) as graph:
-                    self._trials()
-                wp.capture_launch(graph.graph)
+            graph = self._capture(device) if capture else None
+            if graph is not None:
+                wp.capture_launch(graph)
             else:
+                capture = False
                 self._trials()
             status = self.replicas.status.numpy()
             if not (status == km.LBFGS_SEARCHING).any() or (status == km.LBFGS_NOT_FINITE).any():
@@ -207,6 +207,18 @@ class DeviceLbfgs:
             field.refresh_neighbors(search.x)  # the searches stopped for a stale list
             self.moved.zero_()
         self._report(status)
+
+    def _capture(self, device) -> wp.Graph | None:
+        """The trials as one graph, or None (with a warning) where the capture fails: nothing captured
+        has run, so the host can launch the trials instead."""
+        try:
+            with self.search.field.launches.direct(), wp.ScopedCapture(device=device) as capture:
+                self._trials()
+        except Exception as error:  # whatever failed, nothing captured has run
+            warnings.warn(f"L-BFGS graph capture failed on {device} ({error}); launching each trial from the "
+                          "host instead", RuntimeWarning, stacklevel=5)
+            return None
+        return capture.graph
 
     def _trials(self) -> None:
         """Start the searches of the replicas whose direction is due, then trials while ``go``."""
