@@ -266,6 +266,8 @@ class DeviceLbfgs:
                                   wp.float64(self.move_limit), self.moved], [self.go])
 
     def _report(self, status: np.ndarray) -> None:
+        """Copy the outcome into the search (one read of each per-replica array), or raise for a replica
+        whose trial became NaN or infinite."""
         search, field = self.search, self.search.field
         accepted = self.accepted.numpy().reshape(search.replicas, ForceField.WIDTH)
         if field.pairs is not None:
