@@ -1,11 +1,12 @@
 """Vector operations of the minimizers (L-BFGS and Polak–Ribière conjugate gradient), fused so that
-one iteration needs few launches and small host reads, for one network or a batch of replicas.
+one iteration needs few launches, for one network or a batch of replicas.
 
 Every bead carries the index of its replica (``replica``, all 0 for one network), and every per-replica
-quantity lives in that replica's row: the scalars of the line search (step cap and factor, β, the
-L-BFGS coefficients) in small (replicas, k) arrays the host writes, and the reductions in float64
-buffers of ``stride`` entries per replica, each quantity spread over BINS entries (kernels/reduction.py).
-``fold_blocks`` folds the bins into a (replicas, k) summary, the one array the host reads per trial.
+quantity lives in that replica's row. The reductions go into float64 buffers of ``stride`` entries per
+replica, each quantity spread over BINS entries (kernels/reduction.py), and ``fold_blocks`` folds the
+bins into a (replicas, k) summary. Conjugate gradients read that summary on the host once per trial
+and write the line search's scalars (step cap and factor, β) into small (replicas, k) arrays. L-BFGS
+keeps its whole state on the device (``LbfgsReplicas``) and decides with one thread per replica.
 """
 
 from typing import Any
@@ -162,7 +163,7 @@ def step_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), repli
 
 
 # --------------------------------------------------------------------------------------------------
-# L-BFGS on the device (warpmedyan/lbfgs.py): each replica's search is a small state machine, advanced
+# L-BFGS on the device (warpmedyan/minimizer.py DeviceLbfgs): each replica's search is a small state machine, advanced
 # by one thread per replica once per trial, so that the whole minimization is one captured graph.
 
 LBFGS_SEARCHING = wp.constant(0)
