@@ -102,12 +102,11 @@ def take_where(take: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32)
 @wp.kernel
 def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new: wp.array(dtype=Any),
                   f_old: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
-                  slot: wp.array(dtype=wp.int32),
-                  memory: wp.int32, bins: wp.int32, s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
+                  slot: wp.array(dtype=wp.int32), bins: wp.int32, s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
                   dots: wp.array(dtype=wp.float64)):
     """For the replicas r with slot[r] ≥ 0, store the accepted step's pair in that slot: s = x_new − x_old
-    (nm), y = g_new − g_old = f_old − f_new (pN), and reduce, for every slot j < ``memory``, five products
-    into blocks of ``bins`` entries at (5·memory·r + 5j + {0..4})·bins: s_j·f_new, y_j·f_new, s·y_j,
+    (nm), y = g_new − g_old = f_old − f_new (pN), and reduce, for every slot j of the m = s.shape[0], five
+    products into blocks of ``bins`` entries at (5·m·r + 5j + {0..4})·bins: s_j·f_new, y_j·f_new, s·y_j,
     y·y_j, s_j·y (float64)."""
     i = wp.tid()
     r = replica[i]
@@ -122,6 +121,7 @@ def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new:
     yd = wp.vec3d(yi)
     fd = wp.vec3d(f_new[i])
     b = (i - first[r]) % bins  # the bead's row within its replica
+    memory = s.shape[0]
     for j in range(memory):
         sj = wp.vec3d(s[j, i])
         yj = wp.vec3d(y[j, i])

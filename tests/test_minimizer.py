@@ -30,12 +30,18 @@ def random_network_scene(count, box=2000.0, monomers=100, **minimizer):
     })
 
 
+def jiggled_network(count, scale, device="cpu", **minimizer):
+    """A random network in an 800 nm box (seed 5), every bead moved by N(0, scale²) nm (seed 0), so that
+    every term has something to relax."""
+    sim = Simulation(random_network_scene(count, box=800.0, **minimizer), device=device, seed=5)
+    rng = np.random.default_rng(0)
+    sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=scale, size=sim.bead_positions().shape))
+    return sim
+
+
 @pytest.mark.parametrize("method", ["lbfgs", "cg"])
 def test_energy_never_increases(device, method):
-    sim = Simulation(random_network_scene(60, box=800.0, method=method), device=device, seed=5)
-    # perturb the beads so every term has something to relax
-    rng = np.random.default_rng(0)
-    sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=1.5, size=sim.bead_positions().shape))
+    sim = jiggled_network(60, 1.5, device, method=method)
     result = sim.minimize(trace=True)
     assert result.converged
     trace = np.array(result.energy_trace)
@@ -295,9 +301,7 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
 
     results = []
     for fresh in (False, True):
-        sim = Simulation(random_network_scene(40, box=800.0, method=method), device="cpu", seed=5)
-        rng = np.random.default_rng(0)
-        sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=1.5, size=sim.bead_positions().shape))
+        sim = jiggled_network(40, 1.5, method=method)
         if fresh:
             sim.forcefield.launches = Fresh("cpu")
         results.append((sim.minimize(trace=True), sim.bead_positions()))
@@ -323,9 +327,7 @@ def test_captured_lbfgs_equals_host_launched_trials():
         return evaluate(self, *args, **kwargs)
 
     for capture in (True, False):
-        sim = Simulation(random_network_scene(60, box=800.0), device="cpu", seed=5)
-        rng = np.random.default_rng(0)
-        sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=6.0, size=sim.bead_positions().shape))
+        sim = jiggled_network(60, 6.0)
         launches[0] = 0
         mechanics.ForceField.launch = counted
         try:
@@ -346,13 +348,10 @@ def test_nan_during_the_trials_stops_at_once(capture):
     """A NaN that appears in the 12th trial's energies (written into the summary by a kernel, so that
     the captured graph sees it too) stops the L-BFGS loop right after that trial with a clear error,
     and the state keeps its last accepted positions."""
-
     from warpmedyan import mechanics
     from warpmedyan.minimizer import minimize
 
-    sim = Simulation(random_network_scene(60, box=800.0), device="cpu", seed=5)
-    rng = np.random.default_rng(0)
-    sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=6.0, size=sim.bead_positions().shape))
+    sim = jiggled_network(60, 6.0)
     folds = wp.zeros(1, dtype=wp.int32, device="cpu")
     fold = mechanics.ForceField.fold
 
@@ -375,13 +374,7 @@ def test_a_failed_capture_falls_back_to_host_launched_trials(monkeypatch):
     and launches the trials from the host, with the same result as asking for that."""
     from warpmedyan.minimizer import minimize
 
-    def start():
-        sim = Simulation(random_network_scene(40, box=800.0), device="cpu", seed=5)
-        rng = np.random.default_rng(0)
-        sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=1.5, size=sim.bead_positions().shape))
-        return sim
-
-    sim = start()
+    sim = jiggled_network(40, 1.5)
     (host,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=False)
     loop = wp.capture_while
 
@@ -391,7 +384,7 @@ def test_a_failed_capture_falls_back_to_host_launched_trials(monkeypatch):
         return loop(condition, body, **kwargs)
 
     monkeypatch.setattr(wp, "capture_while", refuse_in_capture)
-    sim = start()
+    sim = jiggled_network(40, 1.5)
     with pytest.warns(RuntimeWarning, match="graph capture failed on cpu .no conditional nodes here"):
         (fallback,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True)
     assert fallback.iterations == host.iterations > 10 and fallback.energy_trace == host.energy_trace

@@ -78,7 +78,7 @@ def minimize(field: ForceField, settings: MinimizerSettings, trace: bool = False
              terms: list[tuple[str, ...]] | None = None, capture: bool | None = None) -> list[MinimizeResult]:
     """Relax the state's bead positions in place with ``settings.method``, every replica of the field
     at once; one result per replica. ``terms[r]`` names the terms replica r's own energies report
-    (default: the field's); ``capture`` is L-BFGS's (:func:`_lbfgs`). Whatever happens, the state keeps
+    (default: the field's); ``capture`` is L-BFGS's (:meth:`DeviceLbfgs.run`). Whatever happens, the state keeps
     each replica's last accepted positions (trials only ever write the search's own buffers)."""
     if settings.method not in MINIMIZER_METHODS or settings.history < 1:
         raise ValueError(f"minimizer method must be one of {MINIMIZER_METHODS} with history >= 1 "
@@ -87,7 +87,7 @@ def minimize(field: ForceField, settings: MinimizerSettings, trace: bool = False
     search = LineSearch(field, settings, trace)
     if search.active().any():
         if settings.method == "lbfgs":
-            _lbfgs(search, capture)
+            DeviceLbfgs(search).run(capture)
         else:
             _conjugate_gradient(search)
     return search.results(terms)
@@ -126,14 +126,6 @@ def _conjugate_gradient(search: LineSearch) -> None:
         active = search.active()
         if active.any():  # a stopped replica's direction stays f: a stale β > 1 would grow p without end
             search.direction(np.where(active, beta, 0.0))
-
-
-def _lbfgs(search: LineSearch, capture: bool | None = None) -> None:
-    """Limited-memory BFGS (Nocedal & Wright, Algorithm 7.4) with the ``history`` most recent pairs
-    s = Δx, y = Δ(−f) per replica, all of it on the device (:class:`DeviceLbfgs`). ``capture`` (default:
-    on the CPU, and on CUDA where graphs have conditional nodes) runs the minimization as one graph
-    between neighbour-list rebuilds; without it the host launches each trial."""
-    DeviceLbfgs(search).run(capture)
 
 
 class DeviceLbfgs:
@@ -188,7 +180,9 @@ class DeviceLbfgs:
 
     def run(self, capture: bool | None) -> None:
         """Minimize every replica; leaves the outcome in the search (iterations, convergence, reasons,
-        summary rows and traces). Raises MinimizationError where an energy or force became NaN or
+        summary rows and traces). ``capture`` (default: on the CPU, and on CUDA where graphs have
+        conditional nodes) runs the trials as one graph between neighbour-list rebuilds; without it the
+        host launches each trial. Raises MinimizationError where an energy or force became NaN or
         infinite."""
         search, field = self.search, self.search.field
         device = wp.get_device(search.device)
@@ -242,7 +236,7 @@ class DeviceLbfgs:
                                           settings.backtrack, settings.min_step, settings.max_step], [self.failure])
         self.dots.zero_()
         launch(field.kernels["lbfgs_history"], n,
-               [search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"], r.slot, m,
+               [search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"], r.slot,
                 HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
         launch(km.fold_blocks, (replicas, 5 * m), [self.dots, HISTORY_BINS, 5 * m * HISTORY_BINS, -1, 0, 5 * m],
                [self.folded])
@@ -277,9 +271,7 @@ class DeviceLbfgs:
         search.iterations = self.replicas.iterations.numpy().astype(np.int64)
         search.evaluations = 1 + self.replicas.evaluations.numpy().astype(np.int64)
         search.summary, search.max_f = accepted, accepted[:, ForceField.MAX_F].copy()
-        search.energy_total = field.totals(accepted)
         search.converged = status == km.LBFGS_CONVERGED
-        search.stopped = status != km.LBFGS_SEARCHING
         for r in np.flatnonzero(status == km.LBFGS_CONVERGED):
             search.reasons[r] = "converged"
         for r in np.flatnonzero(status == km.LBFGS_NO_DESCENT):
