@@ -8,7 +8,8 @@ the cylinder holding m. A site holds at most one linker or motor end.
 
 Per window (after each minimization) the host lists every existing site and, from a hash grid on
 site positions, every pair of sites on different filaments whose distance lies in the species' range
-(α-actinin 30–40 nm, NMII 175–225 nm), sorted by the compartment holding the pair's midpoint. The
+(α-actinin 30–40 nm, NMII 175–225 nm), sorted by the compartment holding the pair's midpoint, then
+by the first site. The
 binding channel of compartment c then has
 
     a = k · L_c · P_c      (P_c: pairs listed in c, L_c: free molecules in c)
@@ -443,42 +444,33 @@ def mark_occupied(bp: BindingPool, motor: int, alive: wp.array(dtype=wp.int32), 
 
 
 @wp.kernel
-def count_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
-                r_min: wp.float32, r_max: wp.float32, counts: wp.array(dtype=wp.int32)):
-    """Pairs (i < j) of sites on different filaments with r_min ≤ |p_i − p_j| ≤ r_max, per site i."""
+def list_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
+               r_min: wp.float32, r_max: wp.float32, fs: fc.FilamentPool, capacity: int,
+               counter: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32),
+               order: wp.array(dtype=wp.int32)):
+    """Every pair (i < j) of sites on different filaments with r_min ≤ |p_i − p_j| ≤ r_max, in one
+    hash-grid query per site i: row k = atomic_add(counter) gets pairs[2k], pairs[2k + 1] = i, j and the
+    sort key c · n + i, with c the compartment of the pair's midpoint and n the site count. One thread's
+    rows come out in its query's order (the counter only grows), so a stable sort by key orders the
+    pairs by (c, i, then the query's order of j) whatever order the threads ran in. Rows at or past
+    ``capacity`` are counted but not written (the caller grows the buffers and lists again)."""
     i = wp.tid()
     p = points[i]
-    n = int(0)
+    n = points.shape[0]
     query = wp.hash_grid_query(grid, p, r_max)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         if j > i and site_fil[j] != site_fil[i]:
             d = wp.length(points[j] - p)
             if d >= r_min and d <= r_max:
-                n += 1
-    counts[i] = n
-
-
-@wp.kernel
-def fill_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
-               r_min: wp.float32, r_max: wp.float32, offsets: wp.array(dtype=wp.int32), fs: fc.FilamentPool,
-               pairs: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32)):
-    """The pairs counted by count_pairs at offsets[i]; key = compartment of the pair's midpoint."""
-    i = wp.tid()
-    p = points[i]
-    k = offsets[i]
-    query = wp.hash_grid_query(grid, p, r_max)
-    j = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j > i and site_fil[j] != site_fil[i]:
-            d = wp.length(points[j] - p)
-            if d >= r_min and d <= r_max:
-                pairs[2 * k] = i
-                pairs[2 * k + 1] = j
-                mid = (points[j] + p) * wp.float32(0.5)
-                keys[k] = fc.compartment_of(fs, wp.vec3d(wp.float64(mid[0]), wp.float64(mid[1]), wp.float64(mid[2])))
-                order[k] = k
-                k += 1
+                k = wp.atomic_add(counter, 0, 1)
+                if k < capacity:
+                    pairs[2 * k] = i
+                    pairs[2 * k + 1] = j
+                    mid = (points[j] + p) * wp.float32(0.5)
+                    c = fc.compartment_of(fs, wp.vec3d(wp.float64(mid[0]), wp.float64(mid[1]), wp.float64(mid[2])))
+                    keys[k] = c * n + i
+                    order[k] = k
 
 
 @wp.kernel
@@ -490,14 +482,16 @@ def gather_pairs(order: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32
 
 
 @wp.kernel
-def pair_starts(keys: wp.array(dtype=wp.int32), n: int, start: wp.array(dtype=wp.int32)):
-    """start[c] = first sorted pair with key >= c (a lower bound by bisection), for c = 0..compartments."""
+def pair_starts(keys: wp.array(dtype=wp.int32), n: int, per_compartment: int, start: wp.array(dtype=wp.int32)):
+    """start[c] = first sorted pair with key ≥ c · per_compartment (a lower bound by bisection), for
+    c = 0..compartments."""
     c = wp.tid()
+    bound = c * per_compartment
     lo = int(0)
     hi = n
     while lo < hi:
         mid = (lo + hi) / 2
-        if keys[mid] < c:
+        if keys[mid] < bound:
             lo = mid + 1
         else:
             hi = mid

@@ -231,3 +231,53 @@ def test_motor_rows_beyond_the_linker_capacity_stay_in_bounds():
     for line, engine in zip(proc.stdout.split("\n"), ("nrm", "tau")):
         name, motors, linker_capacity = line.split()
         assert name == engine and int(motors) > int(linker_capacity)  # the case that used to read out of bounds
+
+
+def test_binding_pairs_are_every_pair_in_range_by_compartment_then_site(device):
+    # Random straight filaments in a 600 nm box of 3 × 3 × 3 compartments. The lists the device builds
+    # must hold exactly the pairs a brute-force search over the site lattice finds: sites at monomers
+    # m ≡ 5 (mod 10) of every cylinder, placed at u = m + ½ along it; pairs on different filaments whose
+    # distance is in the species' range; grouped by the compartment of the midpoint, and within a
+    # compartment by first site.
+    rng = np.random.default_rng(7)
+    filaments = []
+    for _ in range(24):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        monomers = int(rng.integers(30, 120))
+        beads, m = straight([0.0, 0.0, 0.0], monomers)
+        rotated = beads[:, :1] * d  # straight() runs along +x from its start
+        filaments.append((rng.uniform(120, 480, 3) + rotated - rotated.mean(axis=0), m))
+    data = scene_dict(filaments, box=600.0, shift=0.0, compartments={"size": [200.0] * 3},
+                      chemistry={"actin": dict(NONE, concentration=0.0), "alpha_actinin": {"concentration": 1.0},
+                                 "myosin": {"concentration": 0.1}})
+    sim = Simulation(Scene.from_dict(data), device=device, seed=1)
+    st, bc = sim.state, sim.binding
+    sim.begin_chemistry(sim.time)  # lists sites and pairs at the start positions, advances nothing
+    for prefix in ("l", "m"):
+        bc._pair_capacity[prefix] = 1  # too small: the listing must grow its buffers and list again
+    sim.begin_chemistry(sim.time)
+    x = st.bead_positions()
+    b0, b1, first, count, fil = (st.cylinders.host(k) for k in ("bead0", "bead1", "first", "monomers", "filament"))
+    sites = [(c, m) for c in range(st.cylinders.count) for m in range(first[c], first[c] + count[c]) if m % 10 == 5]
+    frac = np.array([(m + 0.5 - first[c]) / count[c] for c, m in sites])
+    cyl = np.array([c for c, _ in sites])
+    pos = (1 - frac[:, None]) * x[b0[cyl]] + frac[:, None] * x[b1[cyl]]
+    listed_sites = list(zip(bc.sites["site_cyl"].numpy().tolist(), bc.sites["site_m"].numpy().tolist()))
+    assert listed_sites[: len(sites)] == sites and int(bc.sites["site_start"].numpy()[-1]) == len(sites)
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    cell = np.clip(np.floor(0.5 * (pos[:, None] + pos[None]) / 200.0).astype(int), 0, 2)
+    comp = (cell[..., 0] * 3 + cell[..., 1]) * 3 + cell[..., 2]
+    for prefix, species in (("l", sim.scene.chemistry.linkers), ("m", sim.scene.chemistry.motors)):
+        r_min, r_max = species.range
+        near_bound = (np.abs(dist - r_min) < 1e-3) | (np.abs(dist - r_max) < 1e-3)  # float32 positions on device
+        assert not near_bound.any()
+        i, j = np.nonzero(np.triu((dist >= r_min) & (dist <= r_max) & (fil[cyl][:, None] != fil[cyl][None]), 1))
+        want = sorted(zip(comp[i, j].tolist(), i.tolist(), j.tolist()))
+        assert len(want) > (10 if prefix == "l" else 200)
+        got_pairs = bc.pairs[prefix + "pair"].numpy()[: 2 * len(want)].reshape(-1, 2)
+        starts = bc.pairs[prefix + "pair_start"].numpy()
+        assert starts[-1] == len(want)
+        got = [(int(c), int(a), int(b)) for c in range(27) for a, b in got_pairs[starts[c]: starts[c + 1]]]
+        assert [g[:2] for g in got] == [w[:2] for w in want] and sorted(got) == want
+        assert bc._pair_capacity[prefix] == len(want) + len(want) // 4  # grown from 1 to the count and a quarter

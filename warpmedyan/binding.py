@@ -57,6 +57,7 @@ class BindingChemistry:
         self.pairs = {"lpair": empty(), "lpair_start": starts(), "mpair": empty(), "mpair_start": starts()}
         self.n_cyl = 0
         self._buffers: dict[str, wp.array] = {}
+        self._pair_capacity: dict[str, int] = {}  # pairs the listing buffers hold, per species
         self._unbound = (0, 0)
         self.pool = self._struct()
 
@@ -112,11 +113,11 @@ class BindingChemistry:
             setattr(self.pool, name, arr)
 
     def _scratch(self, name: str, n: int, dtype) -> wp.array:
-        """A device buffer of ``n`` elements (at least one) kept between windows, grown by doubling: the
-        per-window site and pair lists reuse their memory instead of allocating it afresh."""
+        """A device buffer of ``n`` elements (at least one) kept between windows, grown with a quarter
+        to spare: the per-window site and pair lists reuse their memory instead of allocating it afresh."""
         buf = self._buffers.get(name)
         if buf is None or buf.shape[0] < max(n, 1):
-            buf = wp.zeros(max(2 * n, 16), dtype=dtype, device=self.state.device)
+            buf = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.state.device)
             self._buffers[name] = buf
         return buf[: max(n, 1)]
 
@@ -160,7 +161,9 @@ class BindingChemistry:
 
     def _pairs(self, prefix: str, distance: tuple[float, float] | None, points, site_fil, n_sites: int,
                filament_pool) -> None:
-        """Pairs of sites in ``distance`` sorted by compartment, with their CSR starts."""
+        """Pairs of sites in ``distance`` sorted by compartment (then by first site), with their CSR
+        starts: one listing pass into buffers sized from the last window's count (a second pass only
+        when the pairs outgrew them), one host read of the count, a radix sort by key."""
         dev = self.state.device
         start = self._scratch(prefix + "pair_start", self.grid.count + 1, wp.int32)
         key = prefix + "pair"
@@ -168,22 +171,31 @@ class BindingChemistry:
             start.zero_()
             self.pairs[key], self.pairs[key + "_start"] = self._scratch(key, 2, wp.int32), start
             return
+        if self.grid.count * n_sites >= 2**31:
+            raise ValueError(f"{n_sites} binding sites in {self.grid.count} compartments overflow the pair sort key; "
+                             "use fewer or larger compartments")
         r_min, r_max = (wp.float32(r) for r in distance)
         grid = self.hash[prefix]
         grid.build(points[:n_sites], float(distance[1]))
-        counts = self._scratch(key + "_counts", n_sites, wp.int32)
-        wp.launch(kb.count_pairs, n_sites, [grid.id, points, site_fil, r_min, r_max], [counts], device=dev)
-        offsets, n = self._prefix_sum(key + "_offsets", counts, n_sites)
-        pairs = self._scratch(key + "_unsorted", 2 * n, wp.int32)
-        keys = self._scratch(key + "_keys", 2 * n, wp.int32)  # radix sort needs twice the length
-        order = self._scratch(key + "_order", 2 * n, wp.int32)
-        wp.launch(kb.fill_pairs, n_sites, [grid.id, points, site_fil, r_min, r_max, offsets, filament_pool],
-                  [pairs, keys, order], device=dev)
+        counter = self._scratch(key + "_counter", 1, wp.int32)
+        capacity = self._pair_capacity.get(prefix, 4 * n_sites)
+        while True:
+            pairs = self._scratch(key + "_unsorted", 2 * capacity, wp.int32)
+            keys = self._scratch(key + "_keys", 2 * capacity, wp.int32)  # radix sort needs twice the length
+            order = self._scratch(key + "_order", 2 * capacity, wp.int32)
+            counter.zero_()
+            wp.launch(kb.list_pairs, n_sites, [grid.id, points[:n_sites], site_fil, r_min, r_max, filament_pool,
+                                               capacity, counter, pairs, keys, order], device=dev)
+            n = int(counter.numpy()[0])
+            if n <= capacity:
+                break
+            capacity = n + n // 4
+        self._pair_capacity[prefix] = max(capacity, n + n // 4)
         sorted_pairs = self._scratch(key, 2 * n, wp.int32)
         if n:
             wp.utils.radix_sort_pairs(keys, order, n)
             wp.launch(kb.gather_pairs, n, [order, pairs], [sorted_pairs], device=dev)
-        wp.launch(kb.pair_starts, self.grid.count + 1, [keys, n], [start], device=dev)
+        wp.launch(kb.pair_starts, self.grid.count + 1, [keys, n, n_sites], [start], device=dev)
         self.pairs[key], self.pairs[key + "_start"] = sorted_pairs, start
 
     # ----------------------------------------------------------------------------------------------
