@@ -235,6 +235,7 @@ def exclusion_forces(
     cyl_bead0: wp.array(dtype=wp.int32),
     cyl_bead1: wp.array(dtype=wp.int32),
     pairs: wp.array2d(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
     k: wp.float64,
     delta: wp.float64,
     cutoff: wp.float64,
@@ -246,13 +247,17 @@ def exclusion_forces(
     stride: wp.int32,
     slot: wp.int32,
 ):
-    """One thread per candidate pair (pairs: (capacity, 2) cylinder indices; launched over the count).
+    """One thread per row of the candidate list (pairs: (capacity, 2) cylinder indices, of which the
+    first count[0] are pairs; launched over the capacity, so that a captured graph stays valid when the
+    list is rebuilt in place).
 
     A pair contributes only while its midpoints are closer than ``cutoff`` (nm), so the energy does not
     depend on when the candidate list was built. The cutoff makes the energy jump by the pair's value
     at the cutoff (~1e-3 pN·nm for two full cylinders at 135 nm), which the line search tolerates.
     """
     t = wp.tid()
+    if t >= count[0]:
+        return
     ci = pairs[t, 0]
     cj = pairs[t, 1]
     xi = x[cyl_bead0[ci]]

@@ -12,6 +12,7 @@ import warp as wp
 from conftest import make_sim
 from warpmedyan import Scene, Simulation
 from warpmedyan.minimizer import MinimizationError, lbfgs_replicas
+from warpmedyan.neighbors import CandidatePairs
 
 
 @wp.kernel
@@ -312,31 +313,45 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
 
 
 def test_captured_lbfgs_equals_host_launched_trials():
-    """The L-BFGS graph (trials looped on the device by wp.capture_while, recaptured after each
-    neighbour-list rebuild) against the same kernels launched one by one from the host, which reads
-    the loop's flag after every trial: on the CPU the same iterations, energies and positions, bit
-    for bit, through several rebuilds."""
-    from warpmedyan import mechanics
+    """The L-BFGS graph (trials looped on the device by wp.capture_while, relaunched after each
+    neighbour-list rebuild, captured again only where the list outgrew its arrays) against the same
+    kernels launched one by one from the host, which reads the loop's flag after every trial: on the
+    CPU the same iterations, energies and positions, bit for bit, through several rebuilds."""
+    from warpmedyan import mechanics, minimizer
     from warpmedyan.minimizer import minimize
 
-    results, launches = [], [0]
-    evaluate = mechanics.ForceField.launch
+    results, launches, captures, grown = [], [0], [0], [0]
+    evaluate, capture_trials, build = mechanics.ForceField.launch, minimizer.DeviceLbfgs._capture, CandidatePairs.build
 
     def counted(self, *args, **kwargs):  # host-launched trials evaluate once each, as does the start
         launches[0] += 1
         return evaluate(self, *args, **kwargs)
 
+    def counted_capture(self, device):
+        captures[0] += 1
+        return capture_trials(self, device)
+
+    def watched_build(self, *args):
+        before = (id(self.pairs), self.count > 0)
+        build(self, *args)
+        grown[0] += before != (id(self.pairs), self.count > 0)
+
     for capture in (True, False):
         sim = jiggled_network(60, 6.0)
-        launches[0] = 0
-        mechanics.ForceField.launch = counted
+        launches[0] = captures[0] = grown[0] = 0
+        mechanics.ForceField.launch, minimizer.DeviceLbfgs._capture = counted, counted_capture
+        CandidatePairs.build = watched_build
         try:
             (result,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=capture)
         finally:
-            mechanics.ForceField.launch = evaluate
-        results.append((result, sim.bead_positions()))
-    (graph, x_graph), (host, x_host) = results
+            mechanics.ForceField.launch, minimizer.DeviceLbfgs._capture = evaluate, capture_trials
+            CandidatePairs.build = build
+        results.append((result, sim.bead_positions(), captures[0], grown[0]))
+    (graph, x_graph, graph_captures, graph_grown), (host, x_host, host_captures, _) = results
     assert graph.converged and graph.neighbor_rebuilds >= 2
+    # one capture, and one more at most for each rebuild that replaced the list's array: the other
+    # rebuilds relaunched the graph
+    assert graph_captures <= 1 + graph_grown < 1 + graph.neighbor_rebuilds and host_captures == 0
     assert graph.iterations == host.iterations and graph.neighbor_rebuilds == host.neighbor_rebuilds
     assert graph.energy_trace == host.energy_trace
     np.testing.assert_array_equal(x_graph, x_host)

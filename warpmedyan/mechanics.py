@@ -151,8 +151,8 @@ class ForceField:
                           [forces, *out("cylinders"), self.slot["stretching"], self.slot["bending"]])
         if "volume_exclusion" in active and self.pairs.count:
             mech = self.scene.mechanics
-            self.launches(self.kernels["exclusion"], self.pairs.count,
-                          [x, cyl.bead0, cyl.bead1, self.pairs.pairs, wp.float64(mech.volume_k),
+            self.launches(self.kernels["exclusion"], self.pairs.capacity,
+                          [x, cyl.bead0, cyl.bead1, self.pairs.pairs, self.pairs.counter, wp.float64(mech.volume_k),
                            wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wf],
                           [forces, *out("cylinders"), self.slot["volume_exclusion"]])
         for term, group in (("linkers", st.linkers), ("motors", st.motors)):

@@ -181,19 +181,21 @@ class DeviceLbfgs:
     def run(self, capture: bool | None) -> None:
         """Minimize every replica; leaves the outcome in the search (iterations, convergence, reasons,
         summary rows and traces). ``capture`` (default: on the CPU, and on CUDA where graphs have
-        conditional nodes) runs the trials as one graph between neighbour-list rebuilds; without it the
-        host launches each trial. Raises MinimizationError where an energy or force became NaN or
+        conditional nodes) runs the trials as one graph between neighbour-list rebuilds, captured again
+        only where a rebuild outgrew the list's arrays; without it the host launches each trial. Raises MinimizationError where an energy or force became NaN or
         infinite."""
         search, field = self.search, self.search.field
         device = wp.get_device(search.device)
         if capture is None:
             capture = device.is_cpu or wp.is_conditional_graph_supported()
+        graph, captured_for = None, None
         while True:
-            graph = self._capture(device) if capture else None
-            if graph is not None:
+            if capture and (graph is None or captured_for != self._launch_layout()):
+                graph, captured_for = self._capture(device), self._launch_layout()
+                capture = graph is not None
+            if capture:
                 wp.capture_launch(graph)
             else:
-                capture = False
                 self._trials()
             status = self.replicas.status.numpy()
             if not (status == km.LBFGS_SEARCHING).any() or (status == km.LBFGS_NOT_FINITE).any():
@@ -201,6 +203,13 @@ class DeviceLbfgs:
             field.refresh_neighbors(search.x)  # the searches stopped for a stale list
             self.moved.zero_()
         self._report(status)
+
+    def _launch_layout(self) -> tuple | None:
+        """What of the trials' launches a neighbour-list rebuild can change: the list's array and
+        capacity (its kernel runs over the capacity and reads the count on the device) and whether it
+        has pairs at all. While this stays the same, a captured graph of the trials stays valid."""
+        pairs = self.search.field.pairs
+        return None if pairs is None else (id(pairs.pairs), pairs.capacity, pairs.count > 0)
 
     def _capture(self, device) -> wp.Graph | None:
         """The trials as one graph, or None (with a warning) where the capture fails: nothing captured

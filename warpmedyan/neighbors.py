@@ -22,7 +22,9 @@ SAME_FILAMENT_SKIP = 2
 
 
 class CandidatePairs:
-    """Pairs (i < j) of cylinders that may interact, on the state's device."""
+    """Pairs (i < j) of cylinders that may interact, on the state's device: the first ``count`` rows of
+    ``pairs`` ((capacity, 2), with the count also in ``counter`` on the device). A rebuild writes the
+    same arrays unless the pairs outgrow the capacity, so graphs that read them stay valid."""
 
     def __init__(self, device: str, cutoff: float, skin: float = 20.0):
         self.device = device
@@ -34,7 +36,7 @@ class CandidatePairs:
         self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
         self.midpoints = self.grid_points = None
-        self._keys = self._order = self._sorted = None  # the sort's buffers
+        self._keys = self._order = self._unsorted = None  # the sort's buffers
         self.count = 0
         self.moved_since_build = np.inf  # an upper bound on any bead's displacement (nm)
 
@@ -73,10 +75,10 @@ class CandidatePairs:
             self._order = wp.zeros(2 * self.capacity, dtype=wp.int32, device=dev)
         wp.launch(kn.pair_keys, count, [self.pairs, wp.int64(cylinders)], [self._keys, self._order], device=dev)
         wp.utils.radix_sort_pairs(self._keys, self._order, count)
-        if self._sorted is None or self._sorted.shape[0] != self.capacity:
-            self._sorted = wp.zeros_like(self.pairs)
-        wp.launch(kn.gather_pairs, count, [self.pairs, self._order], [self._sorted], device=dev)
-        self.pairs, self._sorted = self._sorted, self.pairs
+        if self._unsorted is None or self._unsorted.shape[0] != self.capacity:
+            self._unsorted = wp.zeros_like(self.pairs)
+        wp.copy(self._unsorted, self.pairs, count=2 * count)
+        wp.launch(kn.gather_pairs, count, [self._unsorted, self._order], [self.pairs], device=dev)
 
     def lay_out(self, replicas: int, extent: tuple[float, float, float]) -> None:
         """Place the replicas of a batch in a lattice for the grid: ``extent`` (nm, the boundary's) plus
