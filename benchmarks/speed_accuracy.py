@@ -3,7 +3,8 @@
 The reference is the exact NRM engine in float64 with 10 ms chemistry windows and the 1 pN minimizer
 tolerance. Each variant changes one of these settings:
 
-- tau-leaping at ε = 0.01, 0.03, 0.1;
+- tau-leaping at ε = 0.01, 0.03, 0.1 (each window exact where its leaps would fire fewer than
+  ``tau_exact_below`` events, the default), and at ε = 0.03 always leaping;
 - float32;
 - chemistry windows of 0.02 and 0.05 s;
 - minimizer tolerances of 2 and 5 pN.
@@ -100,6 +101,8 @@ VARIANTS = {
     "tau_0.01": ("tau-leaping ε = 0.01", "engine", {"engine": "tau", "tau_epsilon": 0.01}),
     "tau_0.03": ("tau-leaping ε = 0.03", "engine", {"engine": "tau", "tau_epsilon": 0.03}),
     "tau_0.1": ("tau-leaping ε = 0.1", "engine", {"engine": "tau", "tau_epsilon": 0.1}),
+    "tau_0.03_leap": ("tau-leaping ε = 0.03, always leaping", "engine",
+                      {"engine": "tau", "tau_epsilon": 0.03, "tau_exact_below": 0.0}),
     "float32": ("float32", "precision", {"precision": "float32"}),
     "window_0.02": ("window 0.02 s", "window", {"window": 0.02}),
     "window_0.05": ("window 0.05 s", "window", {"window": 0.05}),
@@ -173,6 +176,8 @@ def variant_scene(base: dict, overrides: dict) -> dict:
         scene["chemistry"]["window"] = overrides["window"]
     if "force_tolerance" in overrides:
         scene.setdefault("minimizer", {})["force_tolerance"] = overrides["force_tolerance"]
+    if "tau_exact_below" in overrides:
+        scene["chemistry"]["tau_exact_below"] = overrides["tau_exact_below"]
     return scene
 
 
@@ -257,7 +262,7 @@ def run_replica(task: dict) -> dict:
                    minimization_s=sim.timings["minimization"], cg_iterations=cg["iterations"],
                    minimizations=cg["minimizations"], unconverged=sim.unconverged_minimizations,
                    cylinders=sim.state.cylinders.count, linkers=sim.state.linkers.count,
-                   motors=sim.state.motors.count)
+                   motors=sim.state.motors.count, exact_windows=getattr(sim.engine, "exact_windows", None))
     for w in caught:
         key = w.category.__name__
         entry = out["warnings"].setdefault(key, {"count": 0, "first": str(w.message)[:200]})

@@ -117,21 +117,12 @@ def leap_rates(net: kr.Network, sc: kr.Schedule, weights: wp.array(dtype=wp.floa
         add_slot(sigma2, cbase, net.aux[j], a)
 
 
-@wp.kernel
-def leap_size(net: kr.Network, sc: kr.Schedule, order: wp.array(dtype=wp.int32), epsilon: wp.float64,
-              t_end: wp.float64, flag: wp.array(dtype=wp.int32), mu: wp.array(dtype=wp.float64),
-              sigma2: wp.array(dtype=wp.float64), scale: wp.array(dtype=wp.float64),
-              leap: wp.array(dtype=wp.float64), chosen: wp.array(dtype=wp.int32)):
-    """Thread r: the leap length and the critical channel that fires (−1 for none); order[s] is 1, 2
-    or 3 (second order in two copies of s) for g_s, and 0 for a slot no channel reads (Cao et al.
-    bound only the reactant species)."""
-    r = wp.tid()
-    t = sc.time[r]
-    if t >= t_end:
-        return
-    cbase = r * net.slots
-    base = r * net.channels
-    rng = sc.rng[r]
+@wp.func
+def noncritical_bound(net: kr.Network, sc: kr.Schedule, order: wp.array(dtype=wp.int32), epsilon: wp.float64,
+                      mu: wp.array(dtype=wp.float64), sigma2: wp.array(dtype=wp.float64), cbase: int):
+    """τ' of Cao et al. 2006 (module docstring, step 2) for the replica whose slots start at cbase;
+    order[s] is 1, 2 or 3 (second order in two copies of s) for g_s, and 0 for a slot no channel reads
+    (Cao et al. bound only the reactant species)."""
     bound = wp.float64(kr.NEVER)
     for s in range(net.slots):
         m = wp.abs(mu[cbase + s])
@@ -148,6 +139,23 @@ def leap_size(net: kr.Network, sc: kr.Schedule, order: wp.array(dtype=wp.int32),
                 bound = wp.min(bound, allowed / m)
             if v > wp.float64(0.0):
                 bound = wp.min(bound, allowed * allowed / v)
+    return bound
+
+
+@wp.kernel
+def leap_size(net: kr.Network, sc: kr.Schedule, order: wp.array(dtype=wp.int32), epsilon: wp.float64,
+              t_end: wp.float64, flag: wp.array(dtype=wp.int32), mu: wp.array(dtype=wp.float64),
+              sigma2: wp.array(dtype=wp.float64), scale: wp.array(dtype=wp.float64),
+              leap: wp.array(dtype=wp.float64), chosen: wp.array(dtype=wp.int32)):
+    """Thread r: the leap length and the critical channel that fires (−1 for none)."""
+    r = wp.tid()
+    t = sc.time[r]
+    if t >= t_end:
+        return
+    cbase = r * net.slots
+    base = r * net.channels
+    rng = sc.rng[r]
+    bound = noncritical_bound(net, sc, order, epsilon, mu, sigma2, cbase)
     tau = wp.min(bound * scale[r], t_end - t)
     a_crit = wp.float64(0.0)
     for j in range(net.channels):
@@ -169,6 +177,36 @@ def leap_size(net: kr.Network, sc: kr.Schedule, order: wp.array(dtype=wp.int32),
     leap[r] = tau
     chosen[r] = pick
     sc.rng[r] = rng
+
+
+@wp.kernel
+def events_per_leap(net: kr.Network, sc: kr.Schedule, order: wp.array(dtype=wp.int32), epsilon: wp.float64,
+                    t_end: wp.float64, flag: wp.array(dtype=wp.int32), mu: wp.array(dtype=wp.float64),
+                    sigma2: wp.array(dtype=wp.float64), gain: wp.array(dtype=wp.float64)):
+    """Thread r, after leap_rates: the expected number of firings in the next leap,
+
+        a0 · E[min(τ', T_c)] = a0 (1 − exp(−a_c τ')) / a_c     (a0 τ' where a_c = 0),
+
+    with a0 = Σ_j a_j, a_c the critical channels' part of it, T_c ~ Exp(a_c) the next critical firing
+    and τ' the non-critical bound (capped at the window's end). Cao, Gillespie & Petzold (2006) leave
+    leaping for exact steps where a leap would fire only a few events."""
+    r = wp.tid()
+    t = sc.time[r]
+    gain[r] = wp.float64(0.0)
+    if t >= t_end:
+        return
+    base = r * net.channels
+    a0 = wp.float64(0.0)
+    a_crit = wp.float64(0.0)
+    for j in range(net.channels):
+        a0 = a0 + sc.prop[base + j]
+        if flag[base + j] != 0:
+            a_crit = a_crit + sc.prop[base + j]
+    tau = wp.min(noncritical_bound(net, sc, order, epsilon, mu, sigma2, r * net.slots), t_end - t)
+    if a_crit * tau > wp.float64(1.0e-12):
+        gain[r] = a0 * (wp.float64(1.0) - wp.exp(-a_crit * tau)) / a_crit
+    else:
+        gain[r] = a0 * tau
 
 
 @wp.kernel

@@ -70,14 +70,16 @@ def test_linkers_bind_in_range_between_different_filaments(device):
     assert lk.count + sim.copy_numbers("alpha_actinin").sum() == round(2.0 * 6.02214076e-7 * 1e9)
 
 
-def test_binding_occupancy_is_the_two_state_closed_form():
+@pytest.mark.parametrize("engine", ["nrm", "tau"])
+def test_binding_occupancy_is_the_two_state_closed_form(engine):
     # 20 isolated pairs of single sites (filaments of 10 monomers, 35 nm apart). A pair is unbound ->
     # bound at a = k_on/(N V) · L (L = all copies while it is unbound) and bound -> unbound at k_off, so
     # it is bound with probability a / (a + k_off); with 1 µM in 1 µm³, a = k_on · 1 µM = 0.7 /s and
     # k_off = 0.3 /s give 0.7. Samples 0.5 s apart over 400 s (relaxation time 1 s): about 20 x 200
-    # independent pair states, standard error 0.007.
+    # independent pair states, standard error 0.007. With tau-leaping, a leap here would fire a few
+    # events, so every window runs with the exact NRM and the same bound holds.
     scene = pair_scene(20, 35.0, linkers={"concentration": 1.0, "binding": 0.7, "unbinding": 0.3})
-    sim = Simulation(scene, device="cpu", seed=5)
+    sim = Simulation(scene, device="cpu", seed=5, engine=engine)
     copies = sim.copy_numbers("alpha_actinin").sum()
     a = 0.7 * copies / (6.02214076e-7 * 1e9)
     for _ in range(10):
@@ -89,6 +91,8 @@ def test_binding_occupancy_is_the_two_state_closed_form():
         assert sim.state.linkers.count + sim.copy_numbers("alpha_actinin").sum() == copies
     p = a / (a + 0.3)
     assert np.mean(bound) / 20 == pytest.approx(p, abs=4 * 0.007)
+    if engine == "tau":
+        assert sim.engine.exact_windows == 810 and sim.engine.leaps().sum() == 0
 
 
 def test_a_vanishing_site_unbinds_its_linker():
@@ -212,11 +216,12 @@ from warpmedyan import Scene, Simulation
 for engine in ("nrm", "tau"):
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3},
                              "random_filaments": {"count": 100, "monomers": 160},
-                             "chemistry": {"engine": engine, "actin": {"concentration": 0.2},
+                             "chemistry": {"engine": engine, "tau_exact_below": 0.0, "actin": {"concentration": 0.2},
                                            "alpha_actinin": {"concentration": 0.05}, "myosin": {"concentration": 0.4}}})
     sim = Simulation(scene, device="cpu", seed=1)
     for _ in range(3):
         sim.advance_chemistry(0.01)
+    assert getattr(sim.engine, "exact_windows", 0) == 0  # tau leapt every window (tau_exact_below = 0)
     print(engine, sim.state.motors.count, sim.state.linkers.capacity)
 """
 

@@ -1,6 +1,7 @@
 """Tau-leaping against closed forms and against the exact engine's known answers, with stated bounds:
 the Poisson sampler in its three regimes, birth–death and A ⇌ B, copy numbers that stay non-negative
-at a few molecules per compartment, a compartment of 1e6 copies, and the treadmilling steady state."""
+at a few molecules per compartment, a compartment of 1e6 copies, the treadmilling steady state, and
+the exact windows that replace leaps too short to pay (their estimate, choice and distribution)."""
 
 import math
 
@@ -43,7 +44,7 @@ def test_birth_death_matches_poisson_within_the_leap_bias(device):
     net = ReactionNetwork(["X"], 1)
     net.add_reaction([], ["X"], 200.0, "birth")
     net.add_reaction(["X"], [], 1.0, "death")
-    eng = TauLeapEngine(net, np.array([0]), device, seed=5, replicas=2000, epsilon=0.03)
+    eng = TauLeapEngine(net, np.array([0]), device, seed=5, replicas=2000, epsilon=0.03, exact_below=0.0)
     for _ in range(10):
         eng.advance(1.0)
     x = eng.copy_numbers()[:, 0]
@@ -57,7 +58,7 @@ def test_a_to_b_transient_mean(device):
     net = ReactionNetwork(["A", "B"], 1)
     net.add_reaction(["A"], ["B"], 2.5, "test")
     net.add_reaction(["B"], ["A"], 2.5, "test")
-    eng = TauLeapEngine(net, np.array([100, 0]), device, seed=11, replicas=4000, epsilon=0.03)
+    eng = TauLeapEngine(net, np.array([100, 0]), device, seed=11, replicas=4000, epsilon=0.03, exact_below=0.0)
     eng.advance(0.24)
     eng.advance(0.24)
     counts = eng.copy_numbers()
@@ -76,7 +77,7 @@ def test_few_molecules_per_compartment_never_go_negative(device):
     grid = CompartmentGrid(scene.boundary, scene.compartment_size)
     net = ReactionNetwork(["G"], grid.count)
     net.add_diffusion("G", 2.0e7, grid)  # 20 µm²/s: 80 jumps/s per face
-    eng = TauLeapEngine(net, np.full(grid.count, 3), device, seed=3, replicas=100, epsilon=0.03)
+    eng = TauLeapEngine(net, np.full(grid.count, 3), device, seed=3, replicas=100, epsilon=0.03, exact_below=0.0)
     for _ in range(20):
         eng.advance(0.01)
         counts = eng.copy_numbers()
@@ -92,7 +93,7 @@ def test_a_million_copies_in_one_compartment(device):
     # E[B] = 1e6 (1 - 0.97³ · 0.99) = 96428, a 1.3% bias (≈ kτ/2) that is the price of ε = 0.03
     net = ReactionNetwork(["A", "B"], 1)
     net.add_reaction(["A"], ["B"], 1.0, "decay")
-    eng = TauLeapEngine(net, np.array([1_000_000, 0]), device, seed=2, replicas=16, epsilon=0.03)
+    eng = TauLeapEngine(net, np.array([1_000_000, 0]), device, seed=2, replicas=16, epsilon=0.03)  # leaps by itself
     eng.advance(0.1)
     counts = eng.copy_numbers()
     assert (counts.sum(axis=1) == 1_000_000).all() and counts.min() >= 0
@@ -108,6 +109,7 @@ def test_treadmilling_steady_state_with_tau_leaping():
     F, T = 200, 100.0
     scene = chemistry_sim(F, 300, dict(PAPER, concentration=1.0, destruction=0.0), seed=7).scene
     sim = Simulation(scene, device="cpu", seed=7, engine="tau", tau_epsilon=0.03)
+    sim.engine.exact_below = 0.0  # leap every window (by default most of these would run exactly)
     total = int(sim.copy_numbers("actin").sum() + sim.filament_lengths().sum())
     for _ in range(10):
         sim.advance_chemistry(0.5)
@@ -123,3 +125,32 @@ def test_treadmilling_steady_state_with_tau_leaping():
     assert np.mean(g) == pytest.approx(c_ss * nv, abs=4 * math.sqrt(c_ss * nv / 215) + 0.03 * c_ss * nv)
     rate = (sim.state.filaments.host("plus") - plus0).mean() / T
     assert rate == pytest.approx((11.6 * 0.8 - 1.3 * 1.4) / 12.9, abs=4 * 0.018 + 0.03 * 0.578)
+
+
+def test_short_leaps_give_way_to_exact_windows(device):
+    # Birth–death, 0 -> X at 200 /s and X -> 0 at 1 /s, from X = 150 with ε = 0.03: no channel is
+    # critical, μ = 200 − 150 = 50 /s and σ² = 200 + 150 = 350 /s on X (first order, g = 1), so Cao's
+    # bound is τ' = min(max(εX, 1) / |μ|, max(εX, 1)² / σ²) = min(4.5 / 50, 4.5² / 350) = 0.0579 s and the
+    # first leap of a 1 s window would fire a0 τ' = 350 · 0.0579 = 20.25 events. Below exact_below the
+    # window runs with the NRM, whose copy number at t is exact: from X0 = 150 the law of X(t) is
+    # Poisson(200 (1 − e^−t)) plus Binomial(150, e^−t), mean 200 − 50 e^−t, variance
+    # 200 (1 − e^−t) + 150 e^−t (1 − e^−t). Tau-leaping would add a bias of order τ/2 to the variance.
+    net = ReactionNetwork(["X"], 1)
+    net.add_reaction([], ["X"], 200.0, "birth")
+    net.add_reaction(["X"], [], 1.0, "death")
+    n = 4000
+    eng = TauLeapEngine(net, np.array([150]), device, seed=9, replicas=n, epsilon=0.03, exact_below=25.0)
+    assert not eng._leaping_pays(wp.float64(1.0))
+    allowed = 0.03 * 150
+    assert eng.gain.numpy() == pytest.approx(350 * min(allowed / 50, allowed**2 / 350), rel=1e-12)
+    eng.advance(0.5)
+    assert eng.exact_windows == 1 and eng.leaps().max() == 0
+    x = eng.copy_numbers()[:, 0]
+    q = math.exp(-0.5)
+    mean, var = 200 - 50 * q, 200 * (1 - q) + 150 * q * (1 - q)
+    assert x.mean() == pytest.approx(mean, abs=4 * math.sqrt(var / n))
+    assert x.var() == pytest.approx(var, rel=4 * math.sqrt(2 / n))  # sd of a sample variance ≈ σ² √(2/n)
+    # with a threshold under the estimate the same engine leaps
+    eng.exact_below = 10.0
+    eng.advance(0.5)
+    assert eng.exact_windows == 1 and eng.leaps().min() > 0

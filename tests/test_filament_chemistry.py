@@ -299,8 +299,8 @@ def test_extremes_zero_copies_fast_rates_and_ends_at_the_wall(engine):
     # until the filaments buckle; nothing becomes NaN, leaves the box or goes negative
     filaments = [straight([12.0, 300.0 + 50 * i, 500.0], 361) for i in range(8)]
     data = scene_dict(filaments, box=1000.0, compartments={"size": [500.0] * 3},
-                      chemistry={"engine": engine, "actin": dict(NONE, barbed_on=1e3, pointed_on=1e3,
-                                                                 concentration=5.0, clamped=True)})
+                      chemistry={"engine": engine, "tau_exact_below": 0.0,  # tau: leaps, never exact windows
+                                 "actin": dict(NONE, barbed_on=1e3, pointed_on=1e3, concentration=5.0, clamped=True)})
     sim = Simulation(Scene.from_dict(data), device="cpu", seed=3)
     for _ in range(3):
         sim.step()

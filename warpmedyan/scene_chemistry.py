@@ -101,6 +101,7 @@ class Chemistry:
     motors: Motors | None
     binding_sites: int  # per full 40-monomer cylinder
     events: tuple[TimedEvent, ...]
+    tau_exact_below: float | None = None  # tau: a window whose leap would fire fewer events runs exactly (None: by device)
 
     def diffusing(self) -> dict:
         """Each diffusing species of the scene, in slot order, with its table (every one has
@@ -125,6 +126,7 @@ def read_chemistry(t, error) -> Chemistry:
     engine = t.string("engine", ("nrm", "tau"), "nrm")
     window = t.number("window", 0.01)
     tau_epsilon = t.number("tau_epsilon", 0.03, maximum=1.0)
+    tau_exact_below = t.number("tau_exact_below", None, positive=False, minimum=0.0)  # None: the device's default
     a = t.table("actin")
     factor = a.number("treadmilling_factor", 1.0)
     actin = Actin(
@@ -190,7 +192,8 @@ def read_chemistry(t, error) -> Chemistry:
     if 40 % binding_sites:
         raise error(f"'{t.key('binding_sites')}' = {binding_sites} must divide the 40 monomers of a cylinder "
                     "(1, 2, 4, 5, 8, 10, 20 or 40)")
-    chemistry = Chemistry(engine, window, tau_epsilon, actin, formin, linkers, motors, binding_sites, ())
+    chemistry = Chemistry(engine, window, tau_epsilon, actin, formin, linkers, motors, binding_sites, (),
+                          tau_exact_below)
     species = chemistry.species
     events = []
     for e in t.tables("events"):

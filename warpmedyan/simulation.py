@@ -88,7 +88,8 @@ class Simulation:
             if self.engine_name == "tau":
                 epsilon = tau_epsilon if tau_epsilon is not None else self.chemistry.tau_epsilon
                 self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
-                                            filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon)
+                                            filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon,
+                                            exact_below=self.chemistry.tau_exact_below)
             else:
                 cpu = wp.is_cpu_available()
                 if nrm_host and not cpu:

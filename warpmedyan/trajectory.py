@@ -90,6 +90,7 @@ class TrajectoryWriter:
             "version": __version__, "scene": sim.scene.source, "seed": str(sim.seed), "device": sim.device,
             "precision": sim.precision, "engine": getattr(sim, "engine_name", "none"), "finished": False,
             "tau_epsilon": float(getattr(sim.engine, "epsilon", np.nan)) if sim.chemistry else np.nan,
+            "tau_exact_below": float(getattr(sim.engine, "exact_below", np.nan)) if sim.chemistry else np.nan,
             "species": json.dumps(list(sim.network.species) if sim.chemistry else []),
             "channel_kinds": json.dumps(sorted(set(sim.network.kind)) if sim.chemistry else []),
             "terms": json.dumps(list(TERMS)),
