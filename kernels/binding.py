@@ -446,7 +446,7 @@ def mark_occupied(bp: BindingPool, motor: int, alive: wp.array(dtype=wp.int32), 
 @wp.kernel
 def list_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
                r_min: wp.float32, r_max: wp.float32, fs: fc.FilamentPool, capacity: int,
-               counter: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int32),
+               counter: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
                order: wp.array(dtype=wp.int32)):
     """Every pair (i < j) of sites on different filaments with r_min ≤ |p_i − p_j| ≤ r_max, in one
     hash-grid query per site i: row k = atomic_add(counter) gets pairs[2k], pairs[2k + 1] = i, j and the
@@ -456,7 +456,7 @@ def list_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.a
     ``capacity`` are counted but not written (the caller grows the buffers and lists again)."""
     i = wp.tid()
     p = points[i]
-    n = points.shape[0]
+    n = wp.int64(points.shape[0])
     query = wp.hash_grid_query(grid, p, r_max)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
@@ -469,7 +469,7 @@ def list_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.a
                     pairs[2 * k + 1] = j
                     mid = (points[j] + p) * wp.float32(0.5)
                     c = fc.compartment_of(fs, wp.vec3d(wp.float64(mid[0]), wp.float64(mid[1]), wp.float64(mid[2])))
-                    keys[k] = c * n + i
+                    keys[k] = wp.int64(c) * n + wp.int64(i)
                     order[k] = k
 
 
@@ -482,11 +482,11 @@ def gather_pairs(order: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32
 
 
 @wp.kernel
-def pair_starts(keys: wp.array(dtype=wp.int32), n: int, per_compartment: int, start: wp.array(dtype=wp.int32)):
+def pair_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int64, start: wp.array(dtype=wp.int32)):
     """start[c] = first sorted pair with key ≥ c · per_compartment (a lower bound by bisection), for
     c = 0..compartments."""
     c = wp.tid()
-    bound = c * per_compartment
+    bound = wp.int64(c) * per_compartment
     lo = int(0)
     hi = n
     while lo < hi:

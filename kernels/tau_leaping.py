@@ -20,6 +20,10 @@ One leap of length τ, per replica r:
    actions fire their k_j events one at a time, each chosen by the current weights (so an end never
    loses monomers it lacks; firings left without a reactant or a weight are dropped and counted).
 
+Before a window, ``events_per_leap`` (one thread per replica, after ``leap_rates``) estimates the events
+the first leap would fire; warpmedyan/tau_leaping.py runs the window with the exact NRM where that is
+too few to pay for a leap.
+
 Poisson draws: inversion (exact) below a mean of 10, ``wp.poisson`` from 10 to 1e4, and above 1e4 a
 normal approximation round(λ + √λ z), whose error in probability is O(λ^-1/2) ≤ 1%.
 """

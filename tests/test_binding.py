@@ -261,6 +261,7 @@ def test_binding_pairs_are_every_pair_in_range_by_compartment_then_site(device):
     sim.begin_chemistry(sim.time)  # lists sites and pairs at the start positions, advances nothing
     for prefix in ("l", "m"):
         bc._pair_capacity[prefix] = 1  # too small: the listing must grow its buffers and list again
+    bc._buffers.clear()  # and allocate them afresh
     sim.begin_chemistry(sim.time)
     x = st.bead_positions()
     b0, b1, first, count, fil = (st.cylinders.host(k) for k in ("bead0", "bead1", "first", "monomers", "filament"))

@@ -132,9 +132,11 @@ def test_short_leaps_give_way_to_exact_windows(device):
     # critical, μ = 200 − 150 = 50 /s and σ² = 200 + 150 = 350 /s on X (first order, g = 1), so Cao's
     # bound is τ' = min(max(εX, 1) / |μ|, max(εX, 1)² / σ²) = min(4.5 / 50, 4.5² / 350) = 0.0579 s and the
     # first leap of a 1 s window would fire a0 τ' = 350 · 0.0579 = 20.25 events. Below exact_below the
-    # window runs with the NRM, whose copy number at t is exact: from X0 = 150 the law of X(t) is
-    # Poisson(200 (1 − e^−t)) plus Binomial(150, e^−t), mean 200 − 50 e^−t, variance
-    # 200 (1 − e^−t) + 150 e^−t (1 − e^−t). Tau-leaping would add a bias of order τ/2 to the variance.
+    # window runs with the NRM (no leap is taken), whose copy number at t follows the law of the
+    # immigration–death process: from X0 = 150, Poisson(200 (1 − e^−t)) plus Binomial(150, e^−t), mean
+    # 200 − 50 e^−t, variance 200 (1 − e^−t) + 150 e^−t (1 − e^−t). From X0 = 5 the death channel is
+    # critical (5 < 10 copies): a_c = 5, and the birth channel alone bounds τ' = max(εX, 1)/200 =
+    # 0.005 s, so the estimate is a0 (1 − e^(−a_c τ')) / a_c with a0 = 205.
     net = ReactionNetwork(["X"], 1)
     net.add_reaction([], ["X"], 200.0, "birth")
     net.add_reaction(["X"], [], 1.0, "death")
@@ -154,3 +156,6 @@ def test_short_leaps_give_way_to_exact_windows(device):
     eng.exact_below = 10.0
     eng.advance(0.5)
     assert eng.exact_windows == 1 and eng.leaps().min() > 0
+    few = TauLeapEngine(net, np.array([5]), device, seed=9, replicas=4, epsilon=0.03)
+    assert not few._leaping_pays(wp.float64(1.0))
+    assert few.gain.numpy() == pytest.approx(205 * (1 - math.exp(-5 * 0.005)) / 5, rel=1e-12)

@@ -287,10 +287,11 @@ def test_resume_after_a_kill_between_snapshot_and_checkpoint_and_chained_resumes
 
 
 def test_resume_keeps_the_tau_epsilon_and_refuses_other_changes(tmp_path, capsys):
-    sim = Simulation(small_scene(), device="cpu", seed=3, engine="tau", tau_epsilon=0.01)
+    # tau_exact_below 50 is a GPU's default: a resume on the CPU keeps it rather than taking the CPU's
+    sim = Simulation(small_scene(), device="cpu", seed=3, engine="tau", tau_epsilon=0.01, tau_exact_below=50.0)
     sim.run(until=0.1, out=tmp_path / "t.vtkhdf")
     resumed, writer = Simulation.resume(tmp_path / "t.vtkhdf")
-    assert resumed.engine_name == "tau" and resumed.engine.epsilon == 0.01
+    assert resumed.engine_name == "tau" and resumed.engine.epsilon == 0.01 and resumed.engine.exact_below == 50.0
     writer.close()
     path = str(tmp_path / "t.vtkhdf")
     for extra in (["--seed", "2"], ["--chemistry", "nrm"], ["--time", "inf"], ["--time", "0.05"], ["--force"]):

@@ -171,9 +171,6 @@ class BindingChemistry:
             start.zero_()
             self.pairs[key], self.pairs[key + "_start"] = self._scratch(key, 2, wp.int32), start
             return
-        if self.grid.count * n_sites >= 2**31:
-            raise ValueError(f"{n_sites} binding sites in {self.grid.count} compartments overflow the pair sort key; "
-                             "use fewer or larger compartments")
         r_min, r_max = (wp.float32(r) for r in distance)
         grid = self.hash[prefix]
         grid.build(points[:n_sites], float(distance[1]))
@@ -181,7 +178,7 @@ class BindingChemistry:
         capacity = self._pair_capacity.get(prefix, 4 * n_sites)
         while True:
             pairs = self._scratch(key + "_unsorted", 2 * capacity, wp.int32)
-            keys = self._scratch(key + "_keys", 2 * capacity, wp.int32)  # radix sort needs twice the length
+            keys = self._scratch(key + "_keys", 2 * capacity, wp.int64)  # radix sort needs twice the length
             order = self._scratch(key + "_order", 2 * capacity, wp.int32)
             counter.zero_()
             wp.launch(kb.list_pairs, n_sites, [grid.id, points[:n_sites], site_fil, r_min, r_max, filament_pool,
@@ -193,9 +190,10 @@ class BindingChemistry:
         self._pair_capacity[prefix] = max(capacity, n + n // 4)
         sorted_pairs = self._scratch(key, 2 * n, wp.int32)
         if n:
-            wp.utils.radix_sort_pairs(keys, order, n)
+            # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
+            wp.utils.radix_sort_pairs(keys, order, n, end_bit=max(1, (self.grid.count * n_sites).bit_length()))
             wp.launch(kb.gather_pairs, n, [order, pairs], [sorted_pairs], device=dev)
-        wp.launch(kb.pair_starts, self.grid.count + 1, [keys, n, n_sites], [start], device=dev)
+        wp.launch(kb.pair_starts, self.grid.count + 1, [keys, n, wp.int64(n_sites)], [start], device=dev)
         self.pairs[key], self.pairs[key + "_start"] = sorted_pairs, start
 
     # ----------------------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ def capture(sim) -> tuple[dict[str, np.ndarray], dict]:
         if hasattr(eng, "accepted"):
             for key in TAU_EXTRA:
                 payload[f"engine/{key}"] = getattr(eng, key).numpy()
+            attrs["exact_windows"] = eng.exact_windows
         payload["filament_counters"] = sim.filament_chemistry.counters.numpy()
         if sim.binding is not None:
             payload["binding_counters"] = sim.binding.counters.numpy()
@@ -65,6 +66,7 @@ def restore(sim, group) -> None:
         if hasattr(eng, "accepted"):
             for key in TAU_EXTRA:
                 getattr(eng, key).assign(group[f"engine/{key}"][()])
+            eng.exact_windows = int(a.get("exact_windows", 0))
         eng.window, eng.clock = int(a["engine_window"]), float(a["engine_clock"])
         sim.filament_chemistry.counters.assign(group["filament_counters"][()])
         sim.filament_chemistry.rebuild_pool()

@@ -6,8 +6,8 @@ pN (``[minimizer] method``):
 
 - ``lbfgs`` (default): limited-memory BFGS with the ``history`` latest pairs (s, y), entirely on the
   device (:class:`DeviceLbfgs`): the pairs, their inner products, the two-loop recursion and every
-  decision of the line search, so that a minimization is one captured graph between neighbour-list
-  rebuilds. Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On growth-phase
+  decision of the line search, so that a minimization is one captured graph, relaunched after each
+  neighbour-list rebuild. Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On growth-phase
   states of the paper's disk it needs 4× fewer force evaluations than CG (docs/mechanics.md).
 - ``cg``: Polak–Ribière conjugate gradient, driven from the host (:class:`LineSearch`). Its search
   starts from twice the previous accepted step (at most ``max_step``) with the scene's ``armijo``
@@ -205,11 +205,13 @@ class DeviceLbfgs:
         self._report(status)
 
     def _launch_layout(self) -> tuple | None:
-        """What of the trials' launches a neighbour-list rebuild can change: the list's array and
-        capacity (its kernel runs over the capacity and reads the count on the device) and whether it
-        has pairs at all. While this stays the same, a captured graph of the trials stays valid."""
-        pairs = self.search.field.pairs
-        return None if pairs is None else (id(pairs.pairs), pairs.capacity, pairs.count > 0)
+        """What of the trials' launches a neighbour-list rebuild can change: the per-bead replica array
+        (reallocated if the beads outgrew it), the list's array and capacity (its kernel runs over the
+        capacity and reads the count on the device) and whether it has pairs at all. While this stays
+        the same, a captured graph of the trials stays valid."""
+        field = self.search.field
+        pairs = field.pairs
+        return id(field.replica), None if pairs is None else (id(pairs.pairs), pairs.capacity, pairs.count > 0)
 
     def _capture(self, device) -> wp.Graph | None:
         """The trials as one graph, or None (with a warning) where the capture fails: nothing captured

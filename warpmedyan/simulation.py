@@ -50,14 +50,16 @@ class Simulation:
 
     precision: "float64" (default) or "float32" for positions, forces and constants (energies are
     always accumulated in float64). seed: an integer; None draws one, recorded in ``self.seed``.
-    engine ("nrm" or "tau") and tau_epsilon override the scene's chemistry settings. nrm_host: whether
+    engine ("nrm" or "tau"), tau_epsilon and tau_exact_below override the scene's chemistry settings
+    (a resume restores the values recorded in the trajectory, whatever the device). nrm_host: whether
     the NRM's event loop runs on the host CPU (warpmedyan/chemistry.py, NRMEngine); None: on the host
     when the device is a GPU (and Warp has its CPU compiler), where it is several times faster
     (docs/performance.md).
     """
 
     def __init__(self, scene: Scene, device: str = "auto", precision: str = "float64", seed: int | None = None,
-                 engine: str | None = None, tau_epsilon: float | None = None, nrm_host: bool | None = None):
+                 engine: str | None = None, tau_epsilon: float | None = None, nrm_host: bool | None = None,
+                 tau_exact_below: float | None = None):
         precision_types(precision)  # validates
         self.scene = scene
         self.device = resolve_device(device)
@@ -89,7 +91,8 @@ class Simulation:
                 epsilon = tau_epsilon if tau_epsilon is not None else self.chemistry.tau_epsilon
                 self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
                                             filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon,
-                                            exact_below=self.chemistry.tau_exact_below)
+                                            exact_below=self.chemistry.tau_exact_below if tau_exact_below is None
+                                            else tau_exact_below)
             else:
                 cpu = wp.is_cpu_available()
                 if nrm_host and not cpu:
@@ -223,9 +226,11 @@ class Simulation:
             scene = Scene.from_text(str(meta.attrs["scene"]))
             engine = str(meta.attrs["engine"])
             epsilon = float(meta.attrs.get("tau_epsilon", math.nan))
+            exact_below = float(meta.attrs.get("tau_exact_below", math.nan))  # the device's default when recorded
             sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
                       seed=int(meta.attrs["seed"]), engine=engine if engine in ("nrm", "tau") else None,
-                      tau_epsilon=epsilon if math.isfinite(epsilon) else None, nrm_host=nrm_host)
+                      tau_epsilon=epsilon if math.isfinite(epsilon) else None, nrm_host=nrm_host,
+                      tau_exact_below=exact_below if math.isfinite(exact_below) else None)
             restore(sim, writer.checkpoint_group)
             writer.finish(False)  # until this continuation reaches its own end
         except Exception:
