@@ -163,8 +163,8 @@ def step_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), repli
 
 
 # --------------------------------------------------------------------------------------------------
-# L-BFGS on the device (warpmedyan/minimizer.py DeviceLbfgs): each replica's search is a small state machine, advanced
-# by one thread per replica once per trial, so that the whole minimization is one captured graph.
+# L-BFGS on the device (warpmedyan/minimizer.py DeviceLbfgs): each replica's search is a small state
+# machine, advanced by one thread per replica once per trial, so that the minimization is one captured graph.
 
 LBFGS_SEARCHING = wp.constant(0)
 LBFGS_CONVERGED = wp.constant(1)

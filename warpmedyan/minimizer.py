@@ -7,8 +7,8 @@ pN (``[minimizer] method``):
 - ``lbfgs`` (default): limited-memory BFGS with the ``history`` latest pairs (s, y), entirely on the
   device (:class:`DeviceLbfgs`): the pairs, their inner products, the two-loop recursion and every
   decision of the line search, so that a minimization is one captured graph, relaunched after each
-  neighbour-list rebuild. Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On growth-phase
-  states of the paper's disk it needs 4× fewer force evaluations than CG (docs/mechanics.md).
+  neighbour-list rebuild. Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On
+  growth-phase states of the paper's disk it needs 4× fewer force evaluations than CG (docs/mechanics.md).
 - ``cg``: Polak–Ribière conjugate gradient, driven from the host (:class:`LineSearch`). Its search
   starts from twice the previous accepted step (at most ``max_step``) with the scene's ``armijo``
   factor. After an accepted step it tries one secant step on dE/dλ, which makes the search nearly
@@ -182,16 +182,17 @@ class DeviceLbfgs:
         """Minimize every replica; leaves the outcome in the search (iterations, convergence, reasons,
         summary rows and traces). ``capture`` (default: on the CPU, and on CUDA where graphs have
         conditional nodes) runs the trials as one graph between neighbour-list rebuilds, captured again
-        only where a rebuild outgrew the list's arrays; without it the host launches each trial. Raises MinimizationError where an energy or force became NaN or
-        infinite."""
+        only where a rebuild outgrew the list's arrays; without it the host launches each trial. Raises
+        MinimizationError where an energy or force became NaN or infinite."""
         search, field = self.search, self.search.field
         device = wp.get_device(search.device)
         if capture is None:
             capture = device.is_cpu or wp.is_conditional_graph_supported()
         graph, captured_for = None, None
         while True:
-            if capture and (graph is None or captured_for != self._launch_layout()):
-                graph, captured_for = self._capture(device), self._launch_layout()
+            layout = self._launch_layout() if capture else None
+            if capture and (graph is None or layout != captured_for):
+                graph, captured_for = self._capture(device), layout
                 capture = graph is not None
             if capture:
                 wp.capture_launch(graph)

@@ -101,7 +101,8 @@ class Chemistry:
     motors: Motors | None
     binding_sites: int  # per full 40-monomer cylinder
     events: tuple[TimedEvent, ...]
-    tau_exact_below: float | None = None  # tau: a window whose leap would fire fewer events runs exactly (None: by device)
+    # tau-leaping: a window whose leap would fire fewer events than this runs exactly (None: the device's default)
+    tau_exact_below: float | None = None
 
     def diffusing(self) -> dict:
         """Each diffusing species of the scene, in slot order, with its table (every one has

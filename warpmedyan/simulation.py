@@ -89,10 +89,10 @@ class Simulation:
                 raise ValueError(f"engine must be 'nrm' or 'tau' (got {self.engine_name!r})")
             if self.engine_name == "tau":
                 epsilon = tau_epsilon if tau_epsilon is not None else self.chemistry.tau_epsilon
+                exact_below = tau_exact_below if tau_exact_below is not None else self.chemistry.tau_exact_below
                 self.engine = TauLeapEngine(self.network, counts, self.device, self.seed,
                                             filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon,
-                                            exact_below=self.chemistry.tau_exact_below if tau_exact_below is None
-                                            else tau_exact_below)
+                                            exact_below=exact_below)
             else:
                 cpu = wp.is_cpu_available()
                 if nrm_host and not cpu:
