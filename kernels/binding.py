@@ -1,22 +1,24 @@
 """Linker (α-actinin) and motor (NMII minifilament) chemistry on device: binding sites, the binding
-pairs of a window, binding, unbinding, walking, and the force-dependent rates.
+candidates of a window, binding, unbinding, walking, and the force-dependent rates.
 
 Binding sites sit on a lattice of filament monomer indices, m ≡ offset (mod spacing), spacing =
 40 / sites per cylinder (MEDYAN: 4 sites, spacing 10 monomers = 27 nm), offset = spacing / 2; an
 attachment at site m sits at monomer coordinate u = m + ½, i.e. at fraction (u − first)/monomers of
 the cylinder holding m. A site holds at most one linker or motor end.
 
-Per window (after each minimization) the host lists every existing site and, from a hash grid on
-site positions, every pair of sites on different filaments whose distance lies in the species' range
-(α-actinin 30–40 nm, NMII 175–225 nm), sorted by the compartment holding the pair's midpoint, then
-by the first site. The
-binding channel of compartment c then has
+A pair is two sites on different filaments whose distance lies in the species' range (α-actinin
+30–40 nm, NMII 175–225 nm); it belongs to the compartment holding its midpoint. Per window (after
+each minimization) the host lists every existing site, counts each site's partners j > i from a hash
+grid on site positions, and enters each site in the compartments its pairs' midpoints can lie in
+(its *near sites*, sorted by compartment, then site, with cumulative partner counts). No pair is
+stored. The binding channel of compartment c then has
 
-    a = k · L_c · P_c      (P_c: pairs listed in c, L_c: free molecules in c)
+    a = k · L_c · B_c      (B_c = Σ partners of c's near sites ≥ the pairs of c; L_c: free molecules)
 
-and a firing picks one of the P_c pairs uniformly; if either site is taken (or lost to
-depolymerization) the event is a null event. This is exact thinning: each *free* pair binds at
-k · L_c, as if it were its own channel. New sites made by polymerization join at the next window.
+and a firing draws one of the B_c candidates uniformly (:func:`pick_pair`); a candidate that is not a
+pair of c, or a pair with a site taken (or lost to depolymerization), is a null event. This is exact
+thinning: each *free* pair of c binds at k · L_c, as if it were its own channel. New sites made by
+polymerization join at the next window.
 
 A bound linker or motor belongs to the compartment of its midpoint (re-assigned each window); its
 unbinding rate (and a motor's walking rate per end) is fixed between minimizations by
@@ -58,7 +60,7 @@ COUNTERS = 4
 
 @wp.struct
 class BindingPool:
-    """Sites and pairs of the current window and the bound linker and motor rows."""
+    """Sites and binding candidates of the current window and the bound linker and motor rows."""
 
     spacing: wp.int32
     offset: wp.int32
@@ -68,10 +70,19 @@ class BindingPool:
     site_cyl: wp.array(dtype=wp.int32)
     site_m: wp.array(dtype=wp.int32)
     occupant: wp.array(dtype=wp.int32)  # FREE, LOST, 2i (linker i) or 2i + 1 (motor i)
-    lpair: wp.array(dtype=wp.int32)  # (2 × pairs,) site indices, sorted by compartment
-    lpair_start: wp.array(dtype=wp.int32)  # (compartments + 1,)
-    mpair: wp.array(dtype=wp.int32)
-    mpair_start: wp.array(dtype=wp.int32)
+    site_x: wp.array(dtype=wp.vec3f)  # (sites,) positions at the start of the window (nm)
+    site_fil: wp.array(dtype=wp.int32)  # (sites,) filament of each site
+    # per species (l_: linkers, m_: motors): each compartment's near sites (kernels: pick_pair)
+    l_near: wp.array(dtype=wp.int32)  # (entries,) site indices, sorted by compartment, then site
+    l_near_start: wp.array(dtype=wp.int32)  # (compartments + 1,) CSR starts into l_near
+    l_near_cum: wp.array(dtype=wp.int64)  # (entries + 1,) partners before each entry, summed along l_near
+    m_near: wp.array(dtype=wp.int32)
+    m_near_start: wp.array(dtype=wp.int32)
+    m_near_cum: wp.array(dtype=wp.int64)
+    l_r_min: wp.float32  # binding range (nm)
+    l_r_max: wp.float32
+    m_r_min: wp.float32
+    m_r_max: wp.float32
     # linkers
     l_cyl: wp.array(dtype=wp.int32)  # (2 × capacity,) flattened end_cyl
     l_frac: wp.array(dtype=wp.float64)
@@ -178,27 +189,91 @@ def linker_rate(bp: BindingPool, force: wp.float64):
 
 
 @wp.func
-def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: int, c: int, rng: wp.uint32):
-    """Bind one molecule of compartment c to a uniformly chosen pair of c; returns (bound?, rng)."""
-    start = int(0)
-    n = int(0)
+def within(p: wp.vec3f, q: wp.vec3f, r_min: wp.float32, r_max: wp.float32):
+    """r_min ≤ |q − p| ≤ r_max in float32: the one distance test of the listing and the choice."""
+    d = wp.length(q - p)
+    return d >= r_min and d <= r_max
+
+
+@wp.func
+def in_range(bp: BindingPool, motor: int, i: int, j: int):
+    """Whether sites i and j lie on different filaments within the binding range of linkers (motor =
+    0) or motors."""
+    if bp.site_fil[j] == bp.site_fil[i]:
+        return False
     if motor != 0:
-        start = bp.mpair_start[c]
-        n = bp.mpair_start[c + 1] - start
-    else:
-        start = bp.lpair_start[c]
-        n = bp.lpair_start[c + 1] - start
-    if n <= 0:
+        return within(bp.site_x[i], bp.site_x[j], bp.m_r_min, bp.m_r_max)
+    return within(bp.site_x[i], bp.site_x[j], bp.l_r_min, bp.l_r_max)
+
+
+@wp.func
+def near_slice(bp: BindingPool, motor: int, c: int):
+    """(first entry, end entry) of compartment c's first sites."""
+    if motor != 0:
+        return bp.m_near_start[c], bp.m_near_start[c + 1]
+    return bp.l_near_start[c], bp.l_near_start[c + 1]
+
+
+@wp.func
+def near_site(bp: BindingPool, motor: int, e: int):
+    if motor != 0:
+        return bp.m_near[e]
+    return bp.l_near[e]
+
+
+@wp.func
+def near_cum(bp: BindingPool, motor: int, e: int):
+    if motor != 0:
+        return bp.m_near_cum[e]
+    return bp.l_near_cum[e]
+
+
+@wp.func
+def pick_pair(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, rng: wp.uint32):
+    """A pair of compartment c by thinning: (first site, second site, rng), or sites −1 for a null event.
+
+    The candidates are (i, k) for every near site i of c (a site within half the range's maximum, plus
+    1 nm, of c along every axis) and k < n_i, its partners j > i in range anywhere; there are
+    B_c = Σ n_i of them. One is drawn uniformly from 32 random bits: i with probability n_i / B_c
+    (bisection on the cumulative counts), then k. Candidate k is the k-th partner of i among c's near
+    sites after i, in site order; where there is none, or the pair's midpoint is not in c, the event
+    is null. Both sites of a pair of c are near sites of c, so each such pair is drawn with
+    probability 1 / B_c, which makes the binding rate of each pair k · L_c exactly."""
+    start, end = near_slice(bp, motor, c)
+    base = near_cum(bp, motor, start)
+    total = near_cum(bp, motor, end) - base
+    if total <= wp.int64(0):
+        return -1, -1, rng
+    t = base + wp.int64((wp.uint64(wp.randu(rng)) * wp.uint64(total)) >> wp.uint64(32))  # uniform in [0, B_c)
+    lo = start
+    hi = end - 1
+    while lo < hi:  # the last entry e with cum[e] <= t
+        mid = (lo + hi + 1) / 2
+        if near_cum(bp, motor, mid) <= t:
+            lo = mid
+        else:
+            hi = mid - 1
+    i = near_site(bp, motor, lo)
+    k = t - near_cum(bp, motor, lo)
+    for e in range(lo + 1, end):
+        j = near_site(bp, motor, e)
+        if in_range(bp, motor, i, j):
+            if k == wp.int64(0):
+                m = (bp.site_x[i] + bp.site_x[j]) * wp.float32(0.5)
+                if fc.compartment_of(fs, wp.vec3d(wp.float64(m[0]), wp.float64(m[1]), wp.float64(m[2]))) != c:
+                    return -1, -1, rng
+                return i, j, rng
+            k = k - wp.int64(1)
+    return -1, -1, rng
+
+
+@wp.func
+def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: int, c: int, rng: wp.uint32):
+    """Bind one molecule of compartment c to a pair of c drawn by :func:`pick_pair`; returns (bound?,
+    rng). A null draw, or a pair with a site taken (or lost to depolymerization), binds nothing."""
+    si, sj, rng = pick_pair(bp, fs, motor, c, rng)
+    if si < 0:
         return False, rng
-    k = start + wp.min(int(wp.randf(rng) * float(n)), n - 1)
-    si = int(0)
-    sj = int(0)
-    if motor != 0:  # k indexes the motor pairs only: never read the linker list with it
-        si = bp.mpair[2 * k]
-        sj = bp.mpair[2 * k + 1]
-    else:
-        si = bp.lpair[2 * k]
-        sj = bp.lpair[2 * k + 1]
     if bp.occupant[si] != FREE or bp.occupant[sj] != FREE:
         return False, rng  # a null event: one of the sites is taken or gone
     ci = bp.site_cyl[si]
@@ -415,9 +490,8 @@ def count_sites(bp: BindingPool, fs: fc.FilamentPool, n_cyl: int, counts: wp.arr
 
 
 @wp.kernel
-def fill_sites(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), points: wp.array(dtype=wp.vec3f),
-               site_fil: wp.array(dtype=wp.int32)):
-    """Site rows of cylinder c: cylinder, monomer, position (float32 for the hash grid), filament."""
+def fill_sites(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any)):
+    """Site rows of cylinder c: cylinder, monomer, position (float32, for the hash grid), filament."""
     c = wp.tid()
     for k in range(bp.site_start[c + 1] - bp.site_start[c]):
         s = bp.site_start[c] + k
@@ -425,9 +499,9 @@ def fill_sites(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), poi
         bp.site_cyl[s] = c
         bp.site_m[s] = m
         bp.occupant[s] = FREE
-        site_fil[s] = fs.cyl_filament[c]
+        bp.site_fil[s] = fs.cyl_filament[c]
         p, frac = attachment(fs, x, c, wp.float64(m) + wp.float64(0.5))
-        points[s] = wp.vec3f(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2]))
+        bp.site_x[s] = wp.vec3f(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2]))
 
 
 @wp.kernel
@@ -444,46 +518,62 @@ def mark_occupied(bp: BindingPool, motor: int, alive: wp.array(dtype=wp.int32), 
 
 
 @wp.kernel
-def list_pairs(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
-               r_min: wp.float32, r_max: wp.float32, fs: fc.FilamentPool, capacity: int,
-               counter: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64),
-               order: wp.array(dtype=wp.int32)):
-    """Every pair (i < j) of sites on different filaments with r_min ≤ |p_i − p_j| ≤ r_max, in one
-    hash-grid query per site i: row k = atomic_add(counter) gets pairs[2k], pairs[2k + 1] = i, j and the
-    sort key c · n + i, with c the compartment of the pair's midpoint and n the site count. One thread's
-    rows come out in its query's order (the counter only grows), so a stable sort by key orders the
-    pairs by (c, i, then the query's order of j) whatever order the threads ran in. Rows at or past
-    ``capacity`` are counted but not written (the caller grows the buffers and lists again)."""
+def count_partners(grid: wp.uint64, site_x: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
+                   r_min: wp.float32, r_max: wp.float32, partners: wp.array(dtype=wp.int32)):
+    """partners[i] = the sites j > i on other filaments within range of site i (:func:`in_range`),
+    from one hash-grid query."""
     i = wp.tid()
-    p = points[i]
-    n = wp.int64(points.shape[0])
+    p = site_x[i]
+    f = site_fil[i]
     query = wp.hash_grid_query(grid, p, r_max)
     j = int(0)
+    n = int(0)
     while wp.hash_grid_query_next(query, j):
-        if j > i and site_fil[j] != site_fil[i]:
-            d = wp.length(points[j] - p)
-            if d >= r_min and d <= r_max:
-                k = wp.atomic_add(counter, 0, 1)
-                if k < capacity:
-                    pairs[2 * k] = i
-                    pairs[2 * k + 1] = j
-                    mid = (points[j] + p) * wp.float32(0.5)
-                    c = fc.compartment_of(fs, wp.vec3d(wp.float64(mid[0]), wp.float64(mid[1]), wp.float64(mid[2])))
-                    keys[k] = wp.int64(c) * n + wp.int64(i)
-                    order[k] = k
+        if j > i and site_fil[j] != f:
+            if within(p, site_x[j], r_min, r_max):
+                n += 1
+    partners[i] = n
 
 
 @wp.kernel
-def gather_pairs(order: wp.array(dtype=wp.int32), pairs: wp.array(dtype=wp.int32),
-                 sorted_pairs: wp.array(dtype=wp.int32)):
-    k = wp.tid()
-    sorted_pairs[2 * k] = pairs[2 * order[k]]
-    sorted_pairs[2 * k + 1] = pairs[2 * order[k] + 1]
+def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots: int,
+                 keys: wp.array(dtype=wp.int64), sites: wp.array(dtype=wp.int32)):
+    """The compartments site i is a near site of: those holding a point within ``reach`` of it along
+    every axis (half the range's maximum, plus a margin), where the midpoint of any of its pairs lies,
+    each once. Entry i · slots + q gets the key c · n + i (n sites) and the site i; unused entries get
+    the key compartments · n, past every compartment, and the site −1. A site without partners j > i
+    is entered too: it may be the second site of a pair."""
+    i = wp.tid()
+    n = wp.int64(bp.site_x.shape[0])
+    past = wp.int64(fs.compartments) * n
+    for q in range(slots):
+        keys[i * slots + q] = past
+        sites[i * slots + q] = -1
+    p = bp.site_x[i]
+    g = fs.grid_shape
+    lo = wp.vec3i(0, 0, 0)
+    hi = wp.vec3i(0, 0, 0)
+    for a in range(3):
+        lo[a] = wp.clamp(int(wp.floor((wp.float64(p[a]) - reach) / fs.grid_size[a])), 0, g[a] - 1)
+        hi[a] = wp.clamp(int(wp.floor((wp.float64(p[a]) + reach) / fs.grid_size[a])), 0, g[a] - 1)
+    used = int(0)
+    for ix in range(lo[0], hi[0] + 1):
+        for iy in range(lo[1], hi[1] + 1):
+            for iz in range(lo[2], hi[2] + 1):
+                key = wp.int64(fs.home[(ix * g[1] + iy) * g[2] + iz]) * n + wp.int64(i)
+                seen = int(0)
+                for q in range(used):
+                    if keys[i * slots + q] == key:
+                        seen = 1
+                if seen == 0 and used < slots:
+                    keys[i * slots + used] = key
+                    sites[i * slots + used] = i
+                    used += 1
 
 
 @wp.kernel
-def pair_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int64, start: wp.array(dtype=wp.int32)):
-    """start[c] = first sorted pair with key ≥ c · per_compartment (a lower bound by bisection), for
+def compartment_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int64, start: wp.array(dtype=wp.int32)):
+    """start[c] = first sorted entry with key ≥ c · per_compartment (a lower bound by bisection), for
     c = 0..compartments."""
     c = wp.tid()
     bound = wp.int64(c) * per_compartment
@@ -498,6 +588,15 @@ def pair_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int6
     start[c] = lo
 
 
+@wp.kernel
+def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int64)):
+    """out[e] = the partners of entry e's site (0 for an unused entry), for the cumulative sum."""
+    e = wp.tid()
+    out[e] = wp.int64(0)
+    if sites[e] >= 0:
+        out[e] = wp.int64(partners[sites[e]])
+
+
 @wp.func
 def midpoint_compartment(fs: fc.FilamentPool, x: wp.array(dtype=Any), cyl: wp.array(dtype=wp.int32),
                          u: wp.array(dtype=wp.float64), i: int):
@@ -510,14 +609,16 @@ def midpoint_compartment(fs: fc.FilamentPool, x: wp.array(dtype=Any), cyl: wp.ar
 @wp.kernel
 def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n_linkers: int, n_motors: int):
     """One thread: assign bound chemistry linkers and motors to the compartment of their midpoint,
-    rebuild the lists and the unbinding and walking weights; pair weights from the pair lists."""
+    rebuild the lists and the unbinding and walking weights; pair weights B_c from the first sites."""
     for c in range(fs.compartments):
         bp.l_head[c] = -1
         bp.m_head[c] = -1
         for kind in range(fc.LINKER_PAIRS, fc.KINDS):
             fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
-        fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(bp.lpair_start[c + 1] - bp.lpair_start[c])
-        fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(bp.mpair_start[c + 1] - bp.mpair_start[c])
+        fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(
+            bp.l_near_cum[bp.l_near_start[c + 1]] - bp.l_near_cum[bp.l_near_start[c]])
+        fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(
+            bp.m_near_cum[bp.m_near_start[c + 1]] - bp.m_near_cum[bp.m_near_start[c]])
     for k in range(n_linkers):
         i = n_linkers - 1 - k
         if bp.l_alive[i] != 0 and bp.l_comp[i] >= 0:

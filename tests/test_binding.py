@@ -18,6 +18,7 @@ from test_filament_chemistry import NONE, straight
 from warpmedyan import Scene, Simulation
 from warpmedyan.binding import empty_binding_pool
 from warpmedyan.kernels import binding as kb
+from warpmedyan.kernels import filament_chemistry as kfc
 
 
 def pair_scene(pairs, separation, monomers=10, actin=None, linkers=None, motors=None, box=1000.0):
@@ -238,12 +239,23 @@ def test_motor_rows_beyond_the_linker_capacity_stay_in_bounds():
         assert name == engine and int(motors) > int(linker_capacity)  # the case that used to read out of bounds
 
 
-def test_binding_pairs_are_every_pair_in_range_by_compartment_then_site(device):
-    # Random straight filaments in a 600 nm box of 3 × 3 × 3 compartments. The lists the device builds
-    # must hold exactly the pairs a brute-force search over the site lattice finds: sites at monomers
-    # m ≡ 5 (mod 10) of every cylinder, placed at u = m + ½ along it; pairs on different filaments whose
-    # distance is in the species' range; grouped by the compartment of the midpoint, and within a
-    # compartment by first site.
+@wp.kernel
+def draw_pairs(bp: kb.BindingPool, fs: kfc.FilamentPool, motor: int, c: int, seed: int,
+               out: wp.array2d(dtype=wp.int32)):
+    """pick_pair's draws for compartment c, one per thread, from independent streams."""
+    t = wp.tid()
+    rng = wp.rand_init(seed, t)
+    si, sj, rng = kb.pick_pair(bp, fs, motor, c, rng)
+    out[t, 0] = si
+    out[t, 1] = sj
+
+
+def test_binding_draws_every_pair_of_a_compartment_uniformly(device):
+    # Random straight filaments in a 600 nm box of 3 × 3 × 3 compartments. Brute force over the site
+    # lattice (sites at monomers m ≡ 5 (mod 10) of every cylinder, at u = m + ½ along it) gives the
+    # pairs: sites on different filaments whose distance is in the species' range, in the compartment
+    # of their midpoint. The device lists no pair; it must still draw each pair of a compartment c with
+    # probability 1 / B_c, B_c being its channel weight: B_c = Σ partners j > i of c's near sites i.
     rng = np.random.default_rng(7)
     filaments = []
     for _ in range(24):
@@ -258,11 +270,7 @@ def test_binding_pairs_are_every_pair_in_range_by_compartment_then_site(device):
                                  "myosin": {"concentration": 0.1}})
     sim = Simulation(Scene.from_dict(data), device=device, seed=1)
     st, bc = sim.state, sim.binding
-    sim.begin_chemistry(sim.time)  # lists sites and pairs at the start positions, advances nothing
-    for prefix in ("l", "m"):
-        bc._pair_capacity[prefix] = 1  # too small: the listing must grow its buffers and list again
-    bc._buffers.clear()  # and allocate them afresh
-    sim.begin_chemistry(sim.time)
+    sim.begin_chemistry(sim.time)  # lists sites at the start positions, advances nothing
     x = st.bead_positions()
     b0, b1, first, count, fil = (st.cylinders.host(k) for k in ("bead0", "bead1", "first", "monomers", "filament"))
     sites = [(c, m) for c in range(st.cylinders.count) for m in range(first[c], first[c] + count[c]) if m % 10 == 5]
@@ -274,16 +282,37 @@ def test_binding_pairs_are_every_pair_in_range_by_compartment_then_site(device):
     dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
     cell = np.clip(np.floor(0.5 * (pos[:, None] + pos[None]) / 200.0).astype(int), 0, 2)
     comp = (cell[..., 0] * 3 + cell[..., 1]) * 3 + cell[..., 2]
-    for prefix, species in (("l", sim.scene.chemistry.linkers), ("m", sim.scene.chemistry.motors)):
+    weights = sim.filament_chemistry.pool.weights.numpy().reshape(-1, 27)
+    for motor, (prefix, species) in enumerate((("l_", sim.scene.chemistry.linkers), ("m_", sim.scene.chemistry.motors))):
         r_min, r_max = species.range
         near_bound = (np.abs(dist - r_min) < 1e-3) | (np.abs(dist - r_max) < 1e-3)  # float32 positions on device
         assert not near_bound.any()
-        i, j = np.nonzero(np.triu((dist >= r_min) & (dist <= r_max) & (fil[cyl][:, None] != fil[cyl][None]), 1))
-        want = sorted(zip(comp[i, j].tolist(), i.tolist(), j.tolist()))
-        assert len(want) > (10 if prefix == "l" else 200)
-        got_pairs = bc.pairs[prefix + "pair"].numpy()[: 2 * len(want)].reshape(-1, 2)
-        starts = bc.pairs[prefix + "pair_start"].numpy()
-        assert starts[-1] == len(want)
-        got = [(int(c), int(a), int(b)) for c in range(27) for a, b in got_pairs[starts[c]: starts[c + 1]]]
-        assert [g[:2] for g in got] == [w[:2] for w in want] and sorted(got) == want
-        assert bc._pair_capacity[prefix] == len(want) + len(want) // 4  # grown from 1 to the count and a quarter
+        in_range = np.triu((dist >= r_min) & (dist <= r_max) & (fil[cyl][:, None] != fil[cyl][None]), 1)
+        partners = in_range.sum(axis=1)
+        starts, near = bc.near[prefix + "near_start"].numpy(), bc.near[prefix + "near"].numpy()
+        i, j = np.nonzero(in_range)
+        for c in range(27):
+            members = near[starts[c]: starts[c + 1]]
+            assert (np.diff(members) > 0).all()  # by site, each once
+            mine = comp[i, j] == c
+            assert set(i[mine]) | set(j[mine]) <= set(members.tolist())  # both sites of every pair of c
+            lo = np.array(np.unravel_index(c, (3, 3, 3))) * 200.0  # and only sites within reach of c's box
+            gap = np.maximum(lo - pos[members], pos[members] - (lo + 200.0)).max(axis=1)
+            assert (gap <= 0.5 * r_max + 1.0 + 1e-3).all()
+            assert weights[6 + motor, c] == partners[members].sum()  # B_c (LINKER_PAIRS = 6, MOTOR_PAIRS = 7)
+        # the draws in the compartment with the most pairs
+        c = int(np.bincount(comp[i, j], minlength=27).argmax())
+        want = sorted(zip(i[comp[i, j] == c].tolist(), j[comp[i, j] == c].tolist()))
+        n_pairs, b_c, draws = len(want), weights[6 + motor, c], 200 * len(want)
+        assert n_pairs >= (5 if motor == 0 else 100) and b_c >= n_pairs and (motor == 0 or b_c > n_pairs)  # motors: nulls too
+        out = wp.zeros((draws, 2), dtype=wp.int32, device=device)
+        wp.launch(draw_pairs, draws, [bc.pool, sim.filament_chemistry.pool, motor, c, 11], [out], device=device)
+        got = out.numpy()
+        drawn = got[got[:, 0] >= 0]
+        index = {pair: k for k, pair in enumerate(want)}
+        assert all((a, b) in index for a, b in drawn.tolist())  # only pairs of c
+        p = n_pairs / b_c  # the fraction of draws that bind: Binomial(draws, p), 5 standard deviations
+        assert abs(len(drawn) - draws * p) <= 5 * np.sqrt(draws * p * (1 - p))
+        hits = np.bincount([index[(a, b)] for a, b in drawn.tolist()], minlength=n_pairs)
+        chi2 = ((hits - len(drawn) / n_pairs) ** 2 / (len(drawn) / n_pairs)).sum()  # uniform: chi² with n − 1 dof
+        assert abs(chi2 - (n_pairs - 1)) < 5 * np.sqrt(2 * (n_pairs - 1))

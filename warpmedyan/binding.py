@@ -1,8 +1,8 @@
-"""Host side of the linker and motor chemistry: the device pool, the sites and pairs of each window,
+"""Host side of the linker and motor chemistry: the device pool, the sites and near sites of each window,
 capacity, compaction of unbound rows, and the force-dependent rates (kernels/binding.py has the model).
 
-Per window: :meth:`BindingChemistry.prepare` lists the sites and the pairs in range (after the
-filament pool was prepared), the engine's launches run (each preceded by :meth:`before_launch` and
+Per window: :meth:`BindingChemistry.prepare` lists the sites, their partner counts and each
+compartment's near sites (after the filament pool was prepared), the engine's launches run (each preceded by :meth:`before_launch` and
 followed by :meth:`after_launch`), then :meth:`finish_window` refreshes attachment fractions and drops
 unbound rows. After each minimization :meth:`update_rates` sets the rates from the relaxed tensions.
 """
@@ -25,6 +25,10 @@ __all__ = ["BindingChemistry", "empty_binding_pool"]
 
 SPARE_ROWS = 64
 """Linker and motor rows kept free before each launch (beyond 1/8 of the live count)."""
+
+NEAR_MARGIN = 1.0
+"""nm added to half the binding range where sites are entered in the compartments of their pairs'
+midpoints: far above the float32 rounding of site positions and midpoints."""
 
 MAX_HASH_CELLS = 256
 """Hash-grid cells per axis at most; below that the grid spans the boundary with cells of the binding
@@ -52,12 +56,13 @@ class BindingChemistry:
                 self.hash[prefix] = wp.HashGrid(*dims, device=dev)
         empty = lambda: wp.zeros(1, dtype=wp.int32, device=dev)  # noqa: E731
         self.sites = {"site_start": empty(), "site_first": empty(), "site_cyl": empty(), "site_m": empty(),
-                      "occupant": empty()}
+                      "occupant": empty(), "site_x": wp.zeros(1, dtype=wp.vec3f, device=dev), "site_fil": empty()}
         starts = lambda: wp.zeros(grid.count + 1, dtype=wp.int32, device=dev)  # noqa: E731
-        self.pairs = {"lpair": empty(), "lpair_start": starts(), "mpair": empty(), "mpair_start": starts()}
+        cum = lambda: wp.zeros(1, dtype=wp.int64, device=dev)  # noqa: E731
+        self.near = {"l_near": empty(), "l_near_start": starts(), "l_near_cum": cum(),
+                     "m_near": empty(), "m_near_start": starts(), "m_near_cum": cum()}
         self.n_cyl = 0
         self._buffers: dict[str, wp.array] = {}
-        self._pair_capacity: dict[str, int] = {}  # pairs the listing buffers hold, per species
         self._unbound = (0, 0)
         self.pool = self._struct()
 
@@ -70,7 +75,7 @@ class BindingChemistry:
         st, mech = self.state, self.scene.mechanics
         bp = kb.BindingPool()
         bp.spacing, bp.offset, bp.n_cyl = self.spacing, self.spacing // 2, self.n_cyl
-        for name, arr in {**self.sites, **self.pairs}.items():
+        for name, arr in {**self.sites, **self.near}.items():
             setattr(bp, name, arr)
         for prefix, group in (("l_", st.linkers), ("m_", st.motors)):
             setattr(bp, prefix + "cyl", group.end_cyl.flatten())
@@ -84,6 +89,10 @@ class BindingChemistry:
             setattr(bp, prefix + "rate", group.unbinding)
         bp.m_heads, bp.m_bound, bp.m_walk = st.motors.heads, st.motors.bound_heads, st.motors.walking.flatten()
         bp.l_head, bp.m_head = self.heads
+        for prefix, spec in (("l_", self.linkers), ("m_", self.motors)):
+            r_min, r_max = spec.range if spec else (0.0, 0.0)
+            setattr(bp, prefix + "r_min", r_min)
+            setattr(bp, prefix + "r_max", r_max)
         bp.counters = self.counters
         bp.linker_capacity, bp.motor_capacity = st.linkers.capacity, st.motors.capacity
         bp.linker_slot0 = self.species_slot0.get("alpha_actinin", -1)
@@ -107,14 +116,14 @@ class BindingChemistry:
         return bp
 
     def _point_at_lists(self) -> None:
-        """Point the pool at this window's site and pair lists; its bound rows and constants stay (a
+        """Point the pool at this window's site and near-site lists; its bound rows and constants stay (a
         launch packs the pool when it is made, so earlier launches are not affected)."""
-        for name, arr in {**self.sites, **self.pairs}.items():
+        for name, arr in {**self.sites, **self.near}.items():
             setattr(self.pool, name, arr)
 
     def _scratch(self, name: str, n: int, dtype) -> wp.array:
         """A device buffer of ``n`` elements (at least one) kept between windows, grown with a quarter
-        to spare: the per-window site and pair lists reuse their memory instead of allocating it afresh."""
+        to spare: the per-window site and near-site lists reuse their memory instead of allocating it afresh."""
         buf = self._buffers.get(name)
         if buf is None or buf.shape[0] < max(n, 1):
             buf = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.state.device)
@@ -130,8 +139,9 @@ class BindingChemistry:
         return start, int(start[n:].numpy()[0])
 
     def prepare(self, filament_pool) -> None:
-        """List the sites and the pairs in range at the current positions, mark the occupied sites,
-        and rebuild the compartment lists and weights of the bound molecules."""
+        """List the sites at the current positions and each compartment's near sites (the binding
+        candidates), mark the occupied sites, and rebuild the compartment lists and weights of the
+        bound molecules."""
         st, dev = self.state, self.state.device
         n_cyl = st.cylinders.count
         counts = self._scratch("site_counts", n_cyl, wp.int32)
@@ -141,60 +151,59 @@ class BindingChemistry:
         if n_cyl:
             wp.launch(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts], device=dev)
         self.sites["site_start"], n_sites = self._prefix_sum("site_start", counts, n_cyl)
-        for name in ("site_cyl", "site_m", "occupant"):
-            self.sites[name] = self._scratch(name, n_sites, wp.int32)
-        points = self._scratch("points", n_sites, wp.vec3f)
-        site_fil = self._scratch("site_fil", n_sites, wp.int32)
+        for name, dtype in (("site_cyl", wp.int32), ("site_m", wp.int32), ("occupant", wp.int32),
+                            ("site_x", wp.vec3f), ("site_fil", wp.int32)):
+            self.sites[name] = self._scratch(name, n_sites, dtype)
         self._point_at_lists()
         if n_cyl:
-            wp.launch(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x], [points, site_fil], device=dev)
+            wp.launch(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x], device=dev)
         for motor, group in ((0, st.linkers), (1, st.motors)):
             if group.count:
                 wp.launch(kb.mark_occupied, group.count, [self.pool, motor, group.alive, group.comp,
                                                           group.end_cyl.flatten(), group.end_monomer.flatten()],
                           device=dev)
-        for prefix, spec in (("l", self.linkers), ("m", self.motors)):
-            self._pairs(prefix, spec.range if spec else None, points, site_fil, n_sites, filament_pool)
+        for prefix, spec in (("l_", self.linkers), ("m_", self.motors)):
+            self._near(prefix, spec.range if spec else None, n_sites, filament_pool)
         self._point_at_lists()
         wp.launch(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, st.linkers.count, st.motors.count],
                   device=dev)
 
-    def _pairs(self, prefix: str, distance: tuple[float, float] | None, points, site_fil, n_sites: int,
-               filament_pool) -> None:
-        """Pairs of sites in ``distance`` sorted by compartment (then by first site), with their CSR
-        starts: one listing pass into buffers sized from the last window's count (a second pass only
-        when the pairs outgrew them), one host read of the count, a radix sort by key."""
-        dev = self.state.device
-        start = self._scratch(prefix + "pair_start", self.grid.count + 1, wp.int32)
-        key = prefix + "pair"
+    def _near(self, prefix: str, distance: tuple[float, float] | None, n_sites: int, filament_pool) -> None:
+        """Each compartment's first sites (:func:`kernels.binding.pick_pair`) sorted by compartment, then
+        site, with their CSR starts and cumulative partner counts. One hash-grid query per site counts
+        its partners; each site then enters the compartments its pairs' midpoints can lie in, and a
+        radix sort orders the entries. No pair is stored, and nothing is read back to the host."""
+        dev, comps = self.state.device, self.grid.count
+        start = self._scratch(prefix + "near_start", comps + 1, wp.int32)
         if distance is None or n_sites < 2:
             start.zero_()
-            self.pairs[key], self.pairs[key + "_start"] = self._scratch(key, 2, wp.int32), start
+            cum = self._scratch(prefix + "near_cum", 1, wp.int64)
+            cum.zero_()
+            self.near.update({prefix + "near": self._scratch(prefix + "near", 1, wp.int32), prefix + "near_start": start,
+                              prefix + "near_cum": cum})
             return
-        r_min, r_max = (wp.float32(r) for r in distance)
-        grid = self.hash[prefix]
-        grid.build(points[:n_sites], float(distance[1]))
-        counter = self._scratch(key + "_counter", 1, wp.int32)
-        capacity = self._pair_capacity.get(prefix, 4 * n_sites)
-        while True:
-            pairs = self._scratch(key + "_unsorted", 2 * capacity, wp.int32)
-            keys = self._scratch(key + "_keys", 2 * capacity, wp.int64)  # radix sort needs twice the length
-            order = self._scratch(key + "_order", 2 * capacity, wp.int32)
-            counter.zero_()
-            wp.launch(kb.list_pairs, n_sites, [grid.id, points[:n_sites], site_fil, r_min, r_max, filament_pool,
-                                               capacity, counter, pairs, keys, order], device=dev)
-            n = int(counter.numpy()[0])
-            if n <= capacity:
-                break
-            capacity = n + n // 4
-        self._pair_capacity[prefix] = max(capacity, n + n // 4)
-        sorted_pairs = self._scratch(key, 2 * n, wp.int32)
-        if n:
-            # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
-            wp.utils.radix_sort_pairs(keys, order, n, end_bit=max(1, (self.grid.count * n_sites).bit_length()))
-            wp.launch(kb.gather_pairs, n, [order, pairs], [sorted_pairs], device=dev)
-        wp.launch(kb.pair_starts, self.grid.count + 1, [keys, n, wp.int64(n_sites)], [start], device=dev)
-        self.pairs[key], self.pairs[key + "_start"] = sorted_pairs, start
+        r_min, r_max = distance
+        grid = self.hash[prefix[0]]
+        grid.build(self.sites["site_x"], float(r_max))
+        partners = self._scratch(prefix + "partners", n_sites, wp.int32)
+        wp.launch(kb.count_partners, n_sites, [grid.id, self.sites["site_x"], self.sites["site_fil"], wp.float32(r_min),
+                                               wp.float32(r_max)], [partners], device=dev)
+        reach = 0.5 * r_max + NEAR_MARGIN
+        slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1) for n, h in zip(self.grid.shape, self.grid.size)]))
+        entries = n_sites * slots
+        keys = self._scratch(prefix + "near_keys", 2 * entries, wp.int64)  # the radix sort needs twice the length
+        sites = self._scratch(prefix + "near", 2 * entries, wp.int32)
+        wp.launch(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots],
+                  [keys, sites], device=dev)
+        # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
+        wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (comps * n_sites).bit_length()))
+        wp.launch(kb.compartment_starts, comps + 1, [keys, entries, wp.int64(n_sites)], [start], device=dev)
+        counts = self._scratch(prefix + "near_partners", entries, wp.int64)
+        wp.launch(kb.entry_partners, entries, [sites, partners], [counts], device=dev)
+        cum = self._scratch(prefix + "near_cum", entries + 1, wp.int64)
+        cum[:1].zero_()
+        wp.utils.array_scan(counts, cum[1:], inclusive=True)
+        self.near.update({prefix + "near": sites[:entries], prefix + "near_start": start, prefix + "near_cum": cum})
 
     # ----------------------------------------------------------------------------------------------
     def before_launch(self) -> None:
@@ -246,13 +255,16 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
     bp = kb.BindingPool()
     one_i = lambda: wp.zeros(2, dtype=wp.int32, device=device)  # noqa: E731
     one_f = lambda: wp.zeros(2, dtype=wp.float64, device=device)  # noqa: E731
-    for name in ("site_start", "site_first", "site_cyl", "site_m", "occupant", "lpair", "lpair_start", "mpair",
-                 "mpair_start", "l_cyl", "l_alive", "l_comp", "l_next", "l_head", "m_cyl", "m_alive", "m_comp",
+    for name in ("site_start", "site_first", "site_cyl", "site_m", "occupant", "site_fil", "l_near", "l_near_start",
+                 "m_near", "m_near_start", "l_cyl", "l_alive", "l_comp", "l_next", "l_head", "m_cyl", "m_alive", "m_comp",
                  "m_next", "m_heads", "m_head"):
         setattr(bp, name, one_i())
     for name in ("l_frac", "l_u", "l_k", "l_rest", "l_rate", "m_frac", "m_u", "m_k", "m_rest", "m_rate", "m_bound",
                  "m_walk"):
         setattr(bp, name, one_f())
+    bp.site_x = wp.zeros(2, dtype=wp.vec3f, device=device)
+    bp.l_near_cum = wp.zeros(2, dtype=wp.int64, device=device)
+    bp.m_near_cum = wp.zeros(2, dtype=wp.int64, device=device)
     bp.counters = wp.zeros(kb.COUNTERS, dtype=wp.int32, device=device)
     bp.spacing, bp.offset = 10, 5
     bp.linker_slot0 = bp.motor_slot0 = -1
