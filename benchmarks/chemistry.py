@@ -3,7 +3,7 @@
 and ≈ 40 µM total actin), G-actin at its steady-state 0.17 µM, 0.1 µM formin, 4 µM α-actinin and
 0.06 µM NMII, all channels of the full network. Measured: exact NRM events per second and the wall
 time of one 10 ms window for NRM and tau-leaping (ε = 0.03), chemistry only (the per-window site,
-pair and weight preparation included), after a warm-up that lets linkers and motors bind. A second
+near-site and weight preparation included), after a warm-up that lets linkers and motors bind. A second
 table times the NRM engine alone on G-actin diffusion for 1 and 64 replicas in one launch (filament
 networks run one replica per engine so far).
 

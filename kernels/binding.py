@@ -79,10 +79,10 @@ class BindingPool:
     m_near: wp.array(dtype=wp.int32)
     m_near_start: wp.array(dtype=wp.int32)
     m_near_cum: wp.array(dtype=wp.int64)
-    l_r_min: wp.float32  # binding range (nm)
-    l_r_max: wp.float32
-    m_r_min: wp.float32
-    m_r_max: wp.float32
+    l_d2_min: wp.float64  # binding range, squared (nm²)
+    l_d2_max: wp.float64
+    m_d2_min: wp.float64
+    m_d2_max: wp.float64
     # linkers
     l_cyl: wp.array(dtype=wp.int32)  # (2 × capacity,) flattened end_cyl
     l_frac: wp.array(dtype=wp.float64)
@@ -189,10 +189,17 @@ def linker_rate(bp: BindingPool, force: wp.float64):
 
 
 @wp.func
-def within(p: wp.vec3f, q: wp.vec3f, r_min: wp.float32, r_max: wp.float32):
-    """r_min ≤ |q − p| ≤ r_max in float32: the one distance test of the listing and the choice."""
-    d = wp.length(q - p)
-    return d >= r_min and d <= r_max
+def within(p: wp.vec3f, q: wp.vec3f, d2_min: wp.float64, d2_max: wp.float64):
+    """d2_min ≤ |q − p|² ≤ d2_max for float32 site positions p, q (nm): the one range test of the
+    listing and the choice, and the same on every device. The float32 difference rounds the same
+    everywhere; the square of a float32 is exact in float64, so the sum of squares does not depend on
+    whether the compiler fuses multiply-adds (a GPU does, the CPU does not)."""
+    d = q - p
+    dx = wp.float64(d[0])
+    dy = wp.float64(d[1])
+    dz = wp.float64(d[2])
+    d2 = dx * dx + dy * dy + dz * dz
+    return d2 >= d2_min and d2 <= d2_max
 
 
 @wp.func
@@ -202,13 +209,22 @@ def in_range(bp: BindingPool, motor: int, i: int, j: int):
     if bp.site_fil[j] == bp.site_fil[i]:
         return False
     if motor != 0:
-        return within(bp.site_x[i], bp.site_x[j], bp.m_r_min, bp.m_r_max)
-    return within(bp.site_x[i], bp.site_x[j], bp.l_r_min, bp.l_r_max)
+        return within(bp.site_x[i], bp.site_x[j], bp.m_d2_min, bp.m_d2_max)
+    return within(bp.site_x[i], bp.site_x[j], bp.l_d2_min, bp.l_d2_max)
+
+
+@wp.func
+def midpoint(bp: BindingPool, i: int, j: int):
+    """The midpoint of sites i and j (nm), in float64: the same on every device."""
+    p = bp.site_x[i]
+    q = bp.site_x[j]
+    return (wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+            + wp.vec3d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]))) * wp.float64(0.5)
 
 
 @wp.func
 def near_slice(bp: BindingPool, motor: int, c: int):
-    """(first entry, end entry) of compartment c's first sites."""
+    """(first entry, end entry) of compartment c's near sites."""
     if motor != 0:
         return bp.m_near_start[c], bp.m_near_start[c + 1]
     return bp.l_near_start[c], bp.l_near_start[c + 1]
@@ -229,22 +245,38 @@ def near_cum(bp: BindingPool, motor: int, e: int):
 
 
 @wp.func
-def pick_pair(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, rng: wp.uint32):
-    """A pair of compartment c by thinning: (first site, second site, rng), or sites −1 for a null event.
+def uniform_below(n: wp.int64, rng: wp.uint32):
+    """(t, rng) with t uniform on 0..n − 1 (n ≥ 1): 64 random bits, rejected above the largest multiple
+    of n below 2⁶⁴ so that no t is favoured."""
+    span = wp.uint64(n)
+    excess = (wp.uint64(0) - span) % span  # 2⁶⁴ mod n
+    r = wp.uint64(0)
+    while True:
+        r = (wp.uint64(wp.randu(rng)) << wp.uint64(32)) | wp.uint64(wp.randu(rng))
+        if excess == wp.uint64(0) or r < wp.uint64(0) - excess:
+            break
+    return wp.int64(r % span), rng
+
+
+@wp.func
+def candidates(bp: BindingPool, motor: int, c: int):
+    """B_c, the binding candidates of compartment c: the partners of its near sites, summed."""
+    start, end = near_slice(bp, motor, c)
+    return near_cum(bp, motor, end) - near_cum(bp, motor, start)
+
+
+@wp.func
+def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.int64):
+    """Candidate t (0 ≤ t < B_c) of compartment c: (first site, second site) of a pair of c, or −1, −1.
 
     The candidates are (i, k) for every near site i of c (a site within half the range's maximum, plus
-    1 nm, of c along every axis) and k < n_i, its partners j > i in range anywhere; there are
-    B_c = Σ n_i of them. One is drawn uniformly from 32 random bits: i with probability n_i / B_c
-    (bisection on the cumulative counts), then k. Candidate k is the k-th partner of i among c's near
-    sites after i, in site order; where there is none, or the pair's midpoint is not in c, the event
-    is null. Both sites of a pair of c are near sites of c, so each such pair is drawn with
-    probability 1 / B_c, which makes the binding rate of each pair k · L_c exactly."""
+    1 nm, of c along every axis) and k < n_i, its partners j > i in range anywhere, in the order of the
+    near sites: i by bisection on the cumulative counts, then k. Candidate (i, k) is the k-th partner
+    of i among c's near sites after i, in site order; where there is none, or the pair's midpoint is not
+    in c, it is no pair. Both sites of a pair of c are near sites of c, so each pair of c is exactly one
+    candidate."""
     start, end = near_slice(bp, motor, c)
-    base = near_cum(bp, motor, start)
-    total = near_cum(bp, motor, end) - base
-    if total <= wp.int64(0):
-        return -1, -1, rng
-    t = base + wp.int64((wp.uint64(wp.randu(rng)) * wp.uint64(total)) >> wp.uint64(32))  # uniform in [0, B_c)
+    t = near_cum(bp, motor, start) + t
     lo = start
     hi = end - 1
     while lo < hi:  # the last entry e with cum[e] <= t
@@ -259,12 +291,24 @@ def pick_pair(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, rng: wp.
         j = near_site(bp, motor, e)
         if in_range(bp, motor, i, j):
             if k == wp.int64(0):
-                m = (bp.site_x[i] + bp.site_x[j]) * wp.float32(0.5)
-                if fc.compartment_of(fs, wp.vec3d(wp.float64(m[0]), wp.float64(m[1]), wp.float64(m[2]))) != c:
-                    return -1, -1, rng
-                return i, j, rng
+                if fc.compartment_of(fs, midpoint(bp, i, j)) != c:
+                    return -1, -1
+                return i, j
             k = k - wp.int64(1)
-    return -1, -1, rng
+    return -1, -1
+
+
+@wp.func
+def pick_pair(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, rng: wp.uint32):
+    """A pair of compartment c by thinning: one of its B_c candidates uniformly (:func:`candidate`),
+    as (first site, second site, rng), or sites −1 for a null event. Each pair of c is drawn with
+    probability 1 / B_c, which makes the binding rate of each pair k · L_c exactly."""
+    total = candidates(bp, motor, c)
+    if total <= wp.int64(0):
+        return -1, -1, rng
+    t, rng = uniform_below(total, rng)
+    i, j = candidate(bp, fs, motor, c, t)
+    return i, j, rng
 
 
 @wp.func
@@ -491,7 +535,7 @@ def count_sites(bp: BindingPool, fs: fc.FilamentPool, n_cyl: int, counts: wp.arr
 
 @wp.kernel
 def fill_sites(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any)):
-    """Site rows of cylinder c: cylinder, monomer, position (float32, for the hash grid), filament."""
+    """Site rows of cylinder c: cylinder, monomer, position (float32), filament."""
     c = wp.tid()
     for k in range(bp.site_start[c + 1] - bp.site_start[c]):
         s = bp.site_start[c] + k
@@ -518,19 +562,20 @@ def mark_occupied(bp: BindingPool, motor: int, alive: wp.array(dtype=wp.int32), 
 
 
 @wp.kernel
-def count_partners(grid: wp.uint64, site_x: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
-                   r_min: wp.float32, r_max: wp.float32, partners: wp.array(dtype=wp.int32)):
-    """partners[i] = the sites j > i on other filaments within range of site i (:func:`in_range`),
-    from one hash-grid query."""
+def count_partners(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
+                   radius: wp.float32, d2_min: wp.float64, d2_max: wp.float64, partners: wp.array(dtype=wp.int32)):
+    """partners[i] = the sites j > i on other filaments in range of site i (the test of
+    :func:`in_range`), among the hash grid's points within ``radius`` (a little more than the range,
+    so that the grid's float32 arithmetic loses none)."""
     i = wp.tid()
-    p = site_x[i]
+    p = points[i]
     f = site_fil[i]
-    query = wp.hash_grid_query(grid, p, r_max)
+    query = wp.hash_grid_query(grid, p, radius)
     j = int(0)
     n = int(0)
     while wp.hash_grid_query_next(query, j):
         if j > i and site_fil[j] != f:
-            if within(p, site_x[j], r_min, r_max):
+            if within(p, points[j], d2_min, d2_max):
                 n += 1
     partners[i] = n
 
@@ -549,13 +594,14 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots:
     for q in range(slots):
         keys[i * slots + q] = past
         sites[i * slots + q] = -1
-    p = bp.site_x[i]
+    x = bp.site_x[i]
+    p = wp.vec3d(wp.float64(x[0]), wp.float64(x[1]), wp.float64(x[2]))
     g = fs.grid_shape
     lo = wp.vec3i(0, 0, 0)
     hi = wp.vec3i(0, 0, 0)
     for a in range(3):
-        lo[a] = wp.clamp(int(wp.floor((wp.float64(p[a]) - reach) / fs.grid_size[a])), 0, g[a] - 1)
-        hi[a] = wp.clamp(int(wp.floor((wp.float64(p[a]) + reach) / fs.grid_size[a])), 0, g[a] - 1)
+        lo[a] = wp.clamp(int(wp.floor((p[a] - reach) / fs.grid_size[a])), 0, g[a] - 1)
+        hi[a] = wp.clamp(int(wp.floor((p[a] + reach) / fs.grid_size[a])), 0, g[a] - 1)
     used = int(0)
     for ix in range(lo[0], hi[0] + 1):
         for iy in range(lo[1], hi[1] + 1):
@@ -609,16 +655,14 @@ def midpoint_compartment(fs: fc.FilamentPool, x: wp.array(dtype=Any), cyl: wp.ar
 @wp.kernel
 def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n_linkers: int, n_motors: int):
     """One thread: assign bound chemistry linkers and motors to the compartment of their midpoint,
-    rebuild the lists and the unbinding and walking weights; pair weights B_c from the first sites."""
+    rebuild the lists and the unbinding and walking weights; the pair weights are the candidates B_c."""
     for c in range(fs.compartments):
         bp.l_head[c] = -1
         bp.m_head[c] = -1
         for kind in range(fc.LINKER_PAIRS, fc.KINDS):
             fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
-        fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(
-            bp.l_near_cum[bp.l_near_start[c + 1]] - bp.l_near_cum[bp.l_near_start[c]])
-        fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(
-            bp.m_near_cum[bp.m_near_start[c + 1]] - bp.m_near_cum[bp.m_near_start[c]])
+        fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 0, c))
+        fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 1, c))
     for k in range(n_linkers):
         i = n_linkers - 1 - k
         if bp.l_alive[i] != 0 and bp.l_comp[i] >= 0:

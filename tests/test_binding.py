@@ -250,27 +250,33 @@ def draw_pairs(bp: kb.BindingPool, fs: kfc.FilamentPool, motor: int, c: int, see
     out[t, 1] = sj
 
 
-def test_binding_draws_every_pair_of_a_compartment_uniformly(device):
-    # Random straight filaments in a 600 nm box of 3 × 3 × 3 compartments. Brute force over the site
-    # lattice (sites at monomers m ≡ 5 (mod 10) of every cylinder, at u = m + ½ along it) gives the
-    # pairs: sites on different filaments whose distance is in the species' range, in the compartment
-    # of their midpoint. The device lists no pair; it must still draw each pair of a compartment c with
-    # probability 1 / B_c, B_c being its channel weight: B_c = Σ partners j > i of c's near sites i.
-    rng = np.random.default_rng(7)
+@wp.kernel
+def every_candidate(bp: kb.BindingPool, fs: kfc.FilamentPool, motor: int, c: int, out: wp.array2d(dtype=wp.int32)):
+    """Candidate t of compartment c, for every t < B_c."""
+    t = wp.tid()
+    si, sj = kb.candidate(bp, fs, motor, c, wp.int64(t))
+    out[t, 0] = si
+    out[t, 1] = sj
+
+
+def random_filaments(rng, count, centre, spread):
+    """``count`` straight filaments of 30–120 monomers, centred uniformly in a cube of half-width
+    ``spread`` around ``centre``, in random directions."""
     filaments = []
-    for _ in range(24):
+    for _ in range(count):
         d = rng.normal(size=3)
         d /= np.linalg.norm(d)
-        monomers = int(rng.integers(30, 120))
-        beads, m = straight([0.0, 0.0, 0.0], monomers)
+        beads, m = straight([0.0, 0.0, 0.0], int(rng.integers(30, 120)))
         rotated = beads[:, :1] * d  # straight() runs along +x from its start
-        filaments.append((rng.uniform(120, 480, 3) + rotated - rotated.mean(axis=0), m))
-    data = scene_dict(filaments, box=600.0, shift=0.0, compartments={"size": [200.0] * 3},
-                      chemistry={"actin": dict(NONE, concentration=0.0), "alpha_actinin": {"concentration": 1.0},
-                                 "myosin": {"concentration": 0.1}})
-    sim = Simulation(Scene.from_dict(data), device=device, seed=1)
-    st, bc = sim.state, sim.binding
-    sim.begin_chemistry(sim.time)  # lists sites at the start positions, advances nothing
+        filaments.append((centre + rng.uniform(-spread, spread, 3) + rotated - rotated.mean(axis=0), m))
+    return filaments
+
+
+def lattice_pairs(sim):
+    """Brute force over the site lattice: sites at monomers m ≡ 5 (mod 10) of every cylinder, at
+    u = m + ½ along it. Returns (positions (sites, 3) nm, filament per site, distances, compartment of
+    each pair's midpoint (sites, sites)), after checking that the device listed these sites."""
+    st, bc, grid = sim.state, sim.binding, sim.grid
     x = st.bead_positions()
     b0, b1, first, count, fil = (st.cylinders.host(k) for k in ("bead0", "bead1", "first", "monomers", "filament"))
     sites = [(c, m) for c in range(st.cylinders.count) for m in range(first[c], first[c] + count[c]) if m % 10 == 5]
@@ -280,39 +286,104 @@ def test_binding_draws_every_pair_of_a_compartment_uniformly(device):
     listed_sites = list(zip(bc.sites["site_cyl"].numpy().tolist(), bc.sites["site_m"].numpy().tolist()))
     assert listed_sites[: len(sites)] == sites and int(bc.sites["site_start"].numpy()[-1]) == len(sites)
     dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-    cell = np.clip(np.floor(0.5 * (pos[:, None] + pos[None]) / 200.0).astype(int), 0, 2)
-    comp = (cell[..., 0] * 3 + cell[..., 1]) * 3 + cell[..., 2]
-    weights = sim.filament_chemistry.pool.weights.numpy().reshape(-1, 27)
+    scaled = 0.5 * (pos[:, None] + pos[None]) / grid.size
+    face = (np.abs(scaled - np.round(scaled)) * grid.size).min(axis=-1)  # nm from the nearest compartment face
+    cell = np.clip(np.floor(scaled).astype(int), 0, np.array(grid.shape) - 1)
+    comp = grid.home()[(cell[..., 0] * grid.shape[1] + cell[..., 1]) * grid.shape[2] + cell[..., 2]]
+    return pos, fil[cyl], dist, (comp, face)
+
+
+def pairs_in_range(species, fil, dist, midpoints):
+    """(i, j) with i < j of every pair in the species' range on different filaments; none within 1e-3 nm
+    of a bound, or with its midpoint within 1e-3 nm of a compartment face, where the rounding of the
+    site positions could decide."""
+    r_min, r_max = species.range
+    assert not ((np.abs(dist - r_min) < 1e-3) | (np.abs(dist - r_max) < 1e-3)).any()
+    i, j = np.nonzero(np.triu((dist >= r_min) & (dist <= r_max) & (fil[:, None] != fil[None]), 1))
+    assert (midpoints[1][i, j] > 1e-3).all()
+    return i, j
+
+
+def binding_scene(boundary, compartment, filaments):
+    data = scene_dict(filaments, shift=0.0, compartments={"size": [compartment] * 3},
+                      chemistry={"actin": dict(NONE, concentration=0.0), "alpha_actinin": {"concentration": 1.0},
+                                 "myosin": {"concentration": 0.1}})
+    data["boundary"] = boundary
+    return Scene.from_dict(data)
+
+
+BINDING_SCENES = {  # a box of 3 × 3 × 3 compartments; a ball in 6 × 6 × 6, its corners mapped to live ones
+    "box": lambda rng: binding_scene({"shape": "box", "size": [600.0] * 3, "shift": 0.0}, 200.0,
+                                     random_filaments(rng, 24, 300.0, 180.0)),
+    "sphere": lambda rng: binding_scene({"shape": "sphere", "radius": 300.0, "shift": 0.0}, 100.0,
+                                        random_filaments(rng, 24, 300.0, 65.0)),
+}
+
+
+@pytest.mark.parametrize("shape", sorted(BINDING_SCENES))
+def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, shape):
+    # No pair is listed. Each compartment c has B_c candidates, its channel weight: B_c = Σ partners
+    # j > i over c's near sites i. Enumerating every candidate t < B_c of every compartment must give
+    # each pair of c (brute force: in range, on different filaments, midpoint in c) exactly once and
+    # nothing else; the rest are null. In the ball, cells outside it belong to the nearest live
+    # compartment, so a site's cells can name one compartment twice.
+    sim = Simulation(BINDING_SCENES[shape](np.random.default_rng(7)), device=device, seed=1)
+    sim.begin_chemistry(sim.time)  # lists sites and candidates at the start positions, advances nothing
+    pos, fil, dist, midpoints = lattice_pairs(sim)
+    comp, count = midpoints[0], sim.grid.count
+    assert shape == "box" or (sim.grid.home() != np.arange(count)).any()
+    weights = sim.filament_chemistry.pool.weights.numpy().reshape(-1, count)
     for motor, (prefix, species) in enumerate((("l_", sim.scene.chemistry.linkers), ("m_", sim.scene.chemistry.motors))):
-        r_min, r_max = species.range
-        near_bound = (np.abs(dist - r_min) < 1e-3) | (np.abs(dist - r_max) < 1e-3)  # float32 positions on device
-        assert not near_bound.any()
-        in_range = np.triu((dist >= r_min) & (dist <= r_max) & (fil[cyl][:, None] != fil[cyl][None]), 1)
-        partners = in_range.sum(axis=1)
-        starts, near = bc.near[prefix + "near_start"].numpy(), bc.near[prefix + "near"].numpy()
-        i, j = np.nonzero(in_range)
-        for c in range(27):
+        i, j = pairs_in_range(species, fil, dist, midpoints)
+        assert len(i) > (10 if motor == 0 else 300)
+        partners = np.bincount(i, minlength=len(pos))
+        starts, near = sim.binding.near[prefix + "near_start"].numpy(), sim.binding.near[prefix + "near"].numpy()
+        kind = kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS
+        nulls = 0
+        for c in range(count):
             members = near[starts[c]: starts[c + 1]]
             assert (np.diff(members) > 0).all()  # by site, each once
-            mine = comp[i, j] == c
-            assert set(i[mine]) | set(j[mine]) <= set(members.tolist())  # both sites of every pair of c
-            lo = np.array(np.unravel_index(c, (3, 3, 3))) * 200.0  # and only sites within reach of c's box
-            gap = np.maximum(lo - pos[members], pos[members] - (lo + 200.0)).max(axis=1)
-            assert (gap <= 0.5 * r_max + 1.0 + 1e-3).all()
-            assert weights[6 + motor, c] == partners[members].sum()  # B_c (LINKER_PAIRS = 6, MOTOR_PAIRS = 7)
-        # the draws in the compartment with the most pairs
-        c = int(np.bincount(comp[i, j], minlength=27).argmax())
+            b_c = int(weights[kind, c])
+            assert b_c == partners[members].sum()
+            want = sorted(zip(i[comp[i, j] == c].tolist(), j[comp[i, j] == c].tolist()))
+            if b_c == 0:
+                assert not want
+                continue
+            out = wp.zeros((b_c, 2), dtype=wp.int32, device=device)
+            wp.launch(every_candidate, b_c, [sim.binding.pool, sim.filament_chemistry.pool, motor, c], [out],
+                      device=device)
+            got = out.numpy()
+            assert sorted(map(tuple, got[got[:, 0] >= 0].tolist())) == want, f"compartment {c}"
+            nulls += int((got[:, 0] < 0).sum())
+        assert nulls > 0  # near sites reach past their compartment, so some candidates are not pairs
+
+
+def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
+    # pick_pair draws a candidate t < B_c from 64 random bits (with rejection, so no t is favoured) and
+    # maps it to a pair (previous test). 200 draws per pair of the compartment with the most pairs:
+    # only its pairs come out, at the rate P_c / B_c (binomial, 5 standard deviations), each of them
+    # (an unreachable pair would have 0 of about 85 expected hits), uniformly (χ², 5 standard deviations).
+    sim = Simulation(BINDING_SCENES["box"](np.random.default_rng(7)), device=device, seed=1)
+    sim.begin_chemistry(sim.time)
+    pos, fil, dist, midpoints = lattice_pairs(sim)
+    comp = midpoints[0]
+    weights = sim.filament_chemistry.pool.weights.numpy().reshape(-1, sim.grid.count)
+    for motor, species in enumerate((sim.scene.chemistry.linkers, sim.scene.chemistry.motors)):
+        i, j = pairs_in_range(species, fil, dist, midpoints)
+        c = int(np.bincount(comp[i, j], minlength=sim.grid.count).argmax())
         want = sorted(zip(i[comp[i, j] == c].tolist(), j[comp[i, j] == c].tolist()))
-        n_pairs, b_c, draws = len(want), weights[6 + motor, c], 200 * len(want)
-        assert n_pairs >= (5 if motor == 0 else 100) and b_c >= n_pairs and (motor == 0 or b_c > n_pairs)  # motors: nulls too
+        n_pairs, draws = len(want), 200 * len(want)
+        b_c = weights[kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS, c]
+        assert n_pairs >= (5 if motor == 0 else 100) and b_c >= n_pairs and (motor == 0 or b_c > n_pairs)
         out = wp.zeros((draws, 2), dtype=wp.int32, device=device)
-        wp.launch(draw_pairs, draws, [bc.pool, sim.filament_chemistry.pool, motor, c, 11], [out], device=device)
+        wp.launch(draw_pairs, draws, [sim.binding.pool, sim.filament_chemistry.pool, motor, c, 11], [out], device=device)
         got = out.numpy()
         drawn = got[got[:, 0] >= 0]
         index = {pair: k for k, pair in enumerate(want)}
         assert all((a, b) in index for a, b in drawn.tolist())  # only pairs of c
-        p = n_pairs / b_c  # the fraction of draws that bind: Binomial(draws, p), 5 standard deviations
+        p = n_pairs / b_c
         assert abs(len(drawn) - draws * p) <= 5 * np.sqrt(draws * p * (1 - p))
         hits = np.bincount([index[(a, b)] for a, b in drawn.tolist()], minlength=n_pairs)
+        assert (hits > 0).all()
         chi2 = ((hits - len(drawn) / n_pairs) ** 2 / (len(drawn) / n_pairs)).sum()  # uniform: chi² with n − 1 dof
         assert abs(chi2 - (n_pairs - 1)) < 5 * np.sqrt(2 * (n_pairs - 1))

@@ -1,11 +1,14 @@
 """The NRM's event loop on the host: the same kernels over mirrored copies of the device's arrays give
-the same run as the loop on the device (warpmedyan/host_launch.py)."""
+the same run as the loop on the device, and a batch's host loops run side by side on threads give the
+runs of its replicas alone (warpmedyan/host_launch.py)."""
 
 import numpy as np
 import pytest
 import warp as wp
 
 from warpmedyan import Scene, Simulation
+from warpmedyan import batch as batch_module
+from warpmedyan.batch import Batch
 from warpmedyan.chemistry import NRMEngine
 from warpmedyan.filament_chemistry import FilamentChemistry
 from warpmedyan.host_launch import HostMirror
@@ -62,6 +65,29 @@ def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_t
     kinds = {direct.network.kind[j] for j in np.flatnonzero(fired)}
     assert {"nucleation", "barbed_polymerization", "barbed_depolymerization", "linker_binding", "motor_binding",
             "motor_unbinding", "motor_walking"} <= kinds, kinds
+
+
+@pytest.mark.parametrize("host", [False, True])
+def test_a_batch_runs_its_host_loops_on_threads_as_each_replica_alone(monkeypatch, host):
+    """Three replicas' event loops, staged and run on a pool of three threads (as direct CPU launches,
+    and mirrored), give each replica's run alone, bit for bit. With one spare filament row the loops
+    stall for lack of rows, so the continuations are staged and threaded too."""
+    monkeypatch.setattr(FilamentChemistry, "before_launch", with_one_spare_row)
+    monkeypatch.setattr(batch_module, "host_threads", lambda: 3)
+    pooled = []
+    run = batch_module.run_host_launches
+    monkeypatch.setattr(batch_module, "run_host_launches",
+                        lambda launches, pool: (pooled.append((len(launches), pool is not None)), run(launches, pool)))
+    batch = Batch(sims=[Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)])
+    alone = [Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)]
+    for window in range(2):
+        batch.step()
+        for r, sim in enumerate(alone):
+            sim.step()
+            assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
+    assert (3, True) in pooled  # the first launches of all three, on the pool
+    assert any(n > 0 for n, _ in pooled[1:] if (n, _) != (3, True)) or pooled.count((3, True)) > 2  # and continuations
+    assert len({int(s.engine.events().sum()) for s in alone}) == 3
 
 
 @pytest.mark.skipif("cuda:0" not in {d.alias for d in wp.get_devices()} or not wp.is_cpu_available(),

@@ -57,6 +57,7 @@ def vtk_steps(path):
 
 FIRING = {  # reaction kinds that fire within the short test runs (the others need longer: formin
     # dissociation at 0.01 /s, destruction of 2-monomer filaments, NMII and α-actinin added at 50 or 301 s)
+    # actomyosin_1um runs 25 windows: its motor ends walk at about 0.4 /s each, a few steps in 10 windows
     "actin_treadmilling": ["diffusion", "barbed_polymerization", "barbed_depolymerization", "pointed_depolymerization"],
     "actomyosin_1um": ["diffusion", "barbed_polymerization", "pointed_polymerization", "motor_binding", "motor_walking"],
     "ring_disk": ["diffusion", "barbed_polymerization", "nucleation"],
@@ -64,7 +65,7 @@ FIRING = {  # reaction kinds that fire within the short test runs (the others ne
 }
 
 
-@pytest.mark.parametrize("name,windows", [("actin_treadmilling", 20), ("actomyosin_1um", 10), ("ring_disk", 2),
+@pytest.mark.parametrize("name,windows", [("actin_treadmilling", 20), ("actomyosin_1um", 25), ("ring_disk", 2),
                                           ("cortex_sphere", 1)])
 def test_examples_run_and_write_readable_trajectories(tmp_path, name, windows):
     scene = Scene.from_toml(EXAMPLES / f"{name}.toml")

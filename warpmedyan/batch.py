@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import warp as wp
 
+from .host_launch import HostLaunch, host_threads, run_host_launches
 from .kernels import minimizer as km
 from .mechanics import ENTITIES, ForceField
 from .minimizer import MinimizeResult, minimize
@@ -101,6 +103,7 @@ class Batch:
         self.forcefield = ForceField(self.scene, self.state, replicas=len(sims))
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
         self._streams: list[wp.Stream] = []
+        self._pool: ThreadPoolExecutor | None = None
 
     @property
     def replicas(self) -> int:
@@ -142,9 +145,11 @@ class Batch:
         """The first part of a window: one chemistry window of every replica. The engines' advances,
         the long part, are launched for all replicas before any is read back, and so are the
         continuations of those that stalled for lack of rows; on a GPU each replica launches on a
-        stream of its own, so that the replicas' one-thread NRM kernels run side by side (with the event
-        loop on the host, the default on a GPU, each launch runs the loop there before the next).
-        ``overlap=False`` advances them one after another instead (for comparison)."""
+        stream of its own, so that the replicas' one-thread NRM kernels run side by side. Event loops
+        that run on the host CPU (the default on a GPU, and every loop on the CPU device) are staged
+        for all replicas and then run on a pool of threads, one replica per core at a time
+        (warpmedyan/host_launch.py). ``overlap=False`` advances them one after another instead (for
+        comparison)."""
         ends = [sim.next_window_end() for sim in self.sims]
         for sim, t_end in zip(self.sims, ends):
             sim.begin_chemistry(t_end)
@@ -153,17 +158,30 @@ class Batch:
             for r in running:
                 self.sims[r].engine.advance_to(ends[r])
             running = []
+        deferred: list[HostLaunch] = []
         for r in running:
-            self._on_stream(r, self.sims[r].engine.launch_advance, ends[r])
+            self._on_stream(r, lambda t, r=r: self.sims[r].engine.launch_advance(t, deferred), ends[r])
+        run_host_launches(deferred, self._threads(len(deferred)))
         while running:  # the first read waits for every stream
             stalled = [r for r in running if self.sims[r].engine.stalled()]
             for r in set(running) - set(stalled):
                 self.sims[r].engine.arrive(ends[r])
+            deferred = []
             for r in stalled:
-                self._on_stream(r, self.sims[r].engine.relaunch, ends[r])
+                self._on_stream(r, lambda t, r=r: self.sims[r].engine.relaunch(t, deferred), ends[r])
+            run_host_launches(deferred, self._threads(len(deferred)))
             running = stalled
         for sim, t_end in zip(self.sims, ends):
             sim.end_chemistry(t_end)
+
+    def _threads(self, launches: int) -> ThreadPoolExecutor | None:
+        """The pool that runs staged host launches (None where one core, or one launch, is all)."""
+        if launches < 2 or host_threads() < 2:
+            return None
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=min(host_threads(), self.replicas),
+                                            thread_name_prefix="warpmedyan-host")
+        return self._pool
 
     def _on_stream(self, r: int, launch: Callable[[float], None], t_end: float) -> None:
         """``launch(t_end)`` for replica r, on its own stream on a GPU (after the work queued so far)."""

@@ -30,13 +30,17 @@ NEAR_MARGIN = 1.0
 """nm added to half the binding range where sites are entered in the compartments of their pairs'
 midpoints: far above the float32 rounding of site positions and midpoints."""
 
+GRID_SLACK = 0.01
+"""nm added to the range where the hash grid (float32 arithmetic) looks for partners, so that its
+rounding loses none; the range test itself decides (kernels/binding.py ``within``)."""
+
 MAX_HASH_CELLS = 256
 """Hash-grid cells per axis at most; below that the grid spans the boundary with cells of the binding
 range, so that no two cells of the domain share a hash bucket."""
 
 
 class BindingChemistry:
-    """Sites, pairs and bound rows of one state; ``species_slot0`` maps "alpha_actinin" and "myosin" to
+    """Sites, near sites and bound rows of one state; ``species_slot0`` maps "alpha_actinin" and "myosin" to
     the slot of their compartment 0."""
 
     def __init__(self, scene: Scene, state: State, grid: CompartmentGrid, species_slot0: dict[str, int]):
@@ -91,8 +95,8 @@ class BindingChemistry:
         bp.l_head, bp.m_head = self.heads
         for prefix, spec in (("l_", self.linkers), ("m_", self.motors)):
             r_min, r_max = spec.range if spec else (0.0, 0.0)
-            setattr(bp, prefix + "r_min", r_min)
-            setattr(bp, prefix + "r_max", r_max)
+            setattr(bp, prefix + "d2_min", r_min * r_min)
+            setattr(bp, prefix + "d2_max", r_max * r_max)
         bp.counters = self.counters
         bp.linker_capacity, bp.motor_capacity = st.linkers.capacity, st.motors.capacity
         bp.linker_slot0 = self.species_slot0.get("alpha_actinin", -1)
@@ -169,7 +173,7 @@ class BindingChemistry:
                   device=dev)
 
     def _near(self, prefix: str, distance: tuple[float, float] | None, n_sites: int, filament_pool) -> None:
-        """Each compartment's first sites (:func:`kernels.binding.pick_pair`) sorted by compartment, then
+        """Each compartment's near sites (:func:`kernels.binding.candidate`) sorted by compartment, then
         site, with their CSR starts and cumulative partner counts. One hash-grid query per site counts
         its partners; each site then enters the compartments its pairs' midpoints can lie in, and a
         radix sort orders the entries. No pair is stored, and nothing is read back to the host."""
@@ -183,11 +187,12 @@ class BindingChemistry:
                               prefix + "near_cum": cum})
             return
         r_min, r_max = distance
+        radius, points = r_max + GRID_SLACK, self.sites["site_x"]
         grid = self.hash[prefix[0]]
-        grid.build(self.sites["site_x"], float(r_max))
+        grid.build(points, radius)  # cells as wide as the query: 3 × 3 × 3 of them
         partners = self._scratch(prefix + "partners", n_sites, wp.int32)
-        wp.launch(kb.count_partners, n_sites, [grid.id, self.sites["site_x"], self.sites["site_fil"], wp.float32(r_min),
-                                               wp.float32(r_max)], [partners], device=dev)
+        wp.launch(kb.count_partners, n_sites, [grid.id, points, self.sites["site_fil"], wp.float32(radius),
+                                               r_min * r_min, r_max * r_max], [partners], device=dev)
         reach = 0.5 * r_max + NEAR_MARGIN
         slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1) for n, h in zip(self.grid.shape, self.grid.size)]))
         entries = n_sites * slots
@@ -271,3 +276,4 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
     bp.linker_force = bp.xi = bp.stall = bp.motor_force = bp.beta = 1.0
     bp.heads_min = bp.heads_max = 1
     return bp
+

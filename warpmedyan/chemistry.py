@@ -15,7 +15,7 @@ import warp as wp
 
 from .binding import empty_binding_pool
 from .filament_chemistry import empty_pool
-from .host_launch import HostMirror
+from .host_launch import HostLaunch, HostMirror, record_cpu_launch
 from .kernels import reactions as kr
 from .scene import Boundary
 
@@ -291,9 +291,15 @@ class NRMEngine:
         wp.launch(kr.reseed, self.replicas, [self.seed, self.window, self.replicas], [self.schedule.rng],
                   device=self.schedule_device)
 
-    def _launch(self, kernel, **inputs) -> None:
-        """One NRM kernel, a thread per replica: on the device, or on the host over mirrored arrays."""
-        if self.mirror is None:
+    def _launch(self, kernel, deferred: list[HostLaunch] | None = None, **inputs) -> None:
+        """One NRM kernel, a thread per replica: on the device, or on the host over mirrored arrays.
+        Given a ``deferred`` list, a launch that would run on the host CPU is staged and appended to it
+        instead, for the caller to complete (warpmedyan/host_launch.py)."""
+        on_host = self.mirror is not None or wp.get_device(self.device).is_cpu
+        if deferred is not None and on_host:
+            deferred.append(self.mirror.stage(kernel, self.replicas, inputs) if self.mirror is not None
+                            else record_cpu_launch(kernel, self.replicas, list(inputs.values())))
+        elif self.mirror is None:
             wp.launch(kernel, self.replicas, list(inputs.values()), device=self.device)
         else:
             self.mirror.launch(kernel, self.replicas, inputs)
@@ -318,30 +324,32 @@ class NRMEngine:
             self.relaunch(t)
         self.arrive(t)
 
-    def launch_advance(self, t: float) -> None:
+    def launch_advance(self, t: float, deferred: list[HostLaunch] | None = None) -> None:
         """The first launches of :meth:`advance_to`, with no host read: on a GPU they run while the host
         goes on, e.g. to launch other replicas' chemistry on other streams (warpmedyan/batch.py). With the
-        event loop on the host, the host waits for the device's queued work and runs the loop itself."""
+        event loop on the host, the host waits for the device's queued work and runs the loop itself,
+        or, given a ``deferred`` list, stages it there (:meth:`_launch`)."""
         t_end = wp.float64(t)
         self.window += 1
         self._reseed()
         if not self.network.channels:
             wp.launch(kr.advance_clock, self.replicas, [t_end], [self.schedule.time], device=self.schedule_device)
         else:
-            self._advance_launch(t_end)
+            self._advance_launch(t_end, deferred)
 
     def stalled(self) -> bool:
         """After a launch: read the live counts back; whether it stopped for lack of rows (then
         :meth:`relaunch` continues it, after growing the arrays)."""
         return bool(self.network.channels) and self._after_launch()
 
-    def relaunch(self, t: float) -> None:
+    def relaunch(self, t: float, deferred: list[HostLaunch] | None = None) -> None:
         """Continue a stalled advance to time t (s), with room made first; no host read."""
-        self._advance_launch(wp.float64(t))
+        self._advance_launch(wp.float64(t), deferred)
 
-    def _advance_launch(self, t_end: wp.float64) -> None:
+    def _advance_launch(self, t_end: wp.float64, deferred: list[HostLaunch] | None = None) -> None:
         fs, bp, x, free = self._pools()
-        self._launch(kr.nrm_advance, net=self.net, sc=self.schedule, fs=fs, bp=bp, x=x, free=free, t_end=t_end)
+        self._launch(kr.nrm_advance, deferred, net=self.net, sc=self.schedule, fs=fs, bp=bp, x=x, free=free,
+                     t_end=t_end)
 
     def arrive(self, t: float) -> None:
         """End an advance to time t (s) whose last launch did not stall."""

@@ -1,24 +1,89 @@
-"""Launching a kernel on the host CPU over arrays that live on a GPU.
+"""Launching a kernel on the host CPU over arrays that live on a GPU, and host launches that run side
+by side on several CPU cores.
 
 The NRM's event loop is one serial thread per replica: a CPU core runs it about 20 times faster than
 one GPU thread (docs/performance.md, "Where the NRM runs"). :class:`HostMirror` keeps a host copy of
 every array a launch reads, copies them device → host on the current stream, waits for that stream,
 launches the kernel on ``"cpu"``, and copies the arrays the kernel may write back host → device on
 the same stream, waiting for them, so that later device work and host reads see the result.
+
+A :class:`HostLaunch` is such a launch in its three steps. A batch stages the launches of all its
+replicas, then runs them on a pool of threads (:func:`run_host_launches`): Warp calls a CPU kernel
+through ctypes, which releases Python's GIL while the kernel runs, so the replicas' event loops run
+on as many cores as there are threads. The launches write disjoint arrays (each replica's own), so
+the results are those of running them one after another.
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import warp as wp
 
-__all__ = ["HostMirror"]
+__all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
+
+
+class HostLaunch:
+    """A recorded CPU kernel launch, with the copies around it: :meth:`wait` for the copies to the
+    host (queued on ``stream``), :meth:`run` the kernel (from any thread), :meth:`finish` by copying
+    ``back`` (device array, host copy) pairs to the device on ``stream`` and waiting for them."""
+
+    def __init__(self, command, back: list[tuple[wp.array, wp.array]] = (), stream: wp.Stream | None = None):
+        self.command, self.back, self.stream = command, list(back), stream
+
+    def wait(self) -> None:
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
+
+    def run(self) -> None:
+        self.command.launch()
+
+    def finish(self) -> None:
+        for a, buf in self.back:
+            wp.copy(a, buf, stream=self.stream)
+        if self.stream is not None:  # the results are on the device before any host read of them
+            wp.synchronize_stream(self.stream)
+
+    def complete(self) -> None:
+        """All three steps, here and now."""
+        self.wait()
+        self.run()
+        self.finish()
+
+
+def record_cpu_launch(kernel, dim: int, inputs: list) -> HostLaunch:
+    """A launch of ``kernel`` on the CPU device over host arrays, recorded to run later."""
+    return HostLaunch(wp.launch(kernel, dim, inputs, device="cpu", record_cmd=True))
+
+
+def host_threads() -> int:
+    """CPU cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def run_host_launches(launches: list[HostLaunch], pool: ThreadPoolExecutor | None) -> None:
+    """Complete staged launches: wait for all their copies, run the kernels on ``pool`` (in order
+    when None or only one), then finish them in order."""
+    for launch in launches:
+        launch.wait()
+    if pool is None or len(launches) < 2:
+        for launch in launches:
+            launch.run()
+    else:
+        for future in [pool.submit(launch.run) for launch in launches]:
+            future.result()
+    for launch in launches:
+        launch.finish()
 
 
 class HostMirror:
     """Host copies (pinned where the device is a GPU) of the arrays of one engine's launches.
 
     A buffer is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument
-    ``fs``) and reallocated only when the device array's shape or type changes. ``read_only`` names
+    ``fs``). A one-dimensional one is reallocated, a quarter longer, only when the device array
+    outgrows it (launches use a view of its first rows); another only when its shape or type changes
+    (pinned allocations are slow). ``read_only`` names
     the arrays (or whole struct arguments) no launch writes; they are not copied back. Arrays that
     share memory on the device share one host copy. On the CPU device the mirror still copies (tests
     use it to prove the round trip loses nothing).
@@ -33,8 +98,14 @@ class HostMirror:
         """``wp.launch(kernel, dim, inputs)`` on the host, ``inputs`` the values of ``named_inputs``
         in order: arrays on the mirror's device and struct instances holding them are mirrored; other
         arrays (already on the host) and scalars are passed as they are."""
+        self.stage(kernel, dim, named_inputs).complete()
+
+    def stage(self, kernel, dim: int, named_inputs: dict) -> HostLaunch:
+        """The launch of :meth:`launch` with its copies to the host queued on the current stream, to
+        be completed by the caller (:class:`HostLaunch`)."""
         copies: dict[int, wp.array] = {}  # device pointer → host copy, within this launch
         back: list[tuple[wp.array, wp.array]] = []
+        stream = self.device.stream if self.device.is_cuda else None
 
         def host(name: str, a):
             if not isinstance(a, wp.array) or a.device != self.device:
@@ -42,10 +113,15 @@ class HostMirror:
             if a.ptr in copies:
                 return copies[a.ptr]
             buf = self._buffers.get(name)
-            if buf is None or buf.shape != a.shape or buf.dtype != a.dtype:
+            if a.ndim == 1:  # per-window lists change length every window: keep room, copy into a view
+                if buf is None or buf.dtype != a.dtype or buf.shape[0] < a.shape[0]:
+                    buf = wp.empty(a.shape[0] + a.shape[0] // 4, dtype=a.dtype, device="cpu", pinned=self.device.is_cuda)
+                    self._buffers[name] = buf
+                buf = buf[: a.shape[0]]
+            elif buf is None or buf.shape != a.shape or buf.dtype != a.dtype:
                 buf = wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=self.device.is_cuda)
                 self._buffers[name] = buf
-            wp.copy(buf, a)
+            wp.copy(buf, a, stream=stream)
             copies[a.ptr] = buf
             if name not in self.read_only and name.split(".")[0] not in self.read_only:
                 back.append((a, buf))
@@ -60,10 +136,6 @@ class HostMirror:
                 inputs.append(mirrored)
             else:
                 inputs.append(host(name, value))
-        if self.device.is_cuda:
-            wp.synchronize_stream(self.device.stream)
-        wp.launch(kernel, dim, inputs, device="cpu")
-        for a, buf in back:
-            wp.copy(a, buf)
-        if self.device.is_cuda:  # the results are on the device before any host read of them
-            wp.synchronize_stream(self.device.stream)
+        launch = record_cpu_launch(kernel, dim, inputs)
+        launch.back, launch.stream = back, stream
+        return launch

@@ -8,8 +8,8 @@ Per compartment c with inside volume V_c (nm³) and N = 6.022e-7 copies per µM 
     destruction                  a = k_d · #(2-monomer filaments), releasing 2 G-actin (and a formin)
     formin dissociation          a = k_fd · #(formin-bound barbed ends), releasing the formin
     formin nucleation            a = k_nu · (V_ref/V_c) · F_c · G_c  when G_c ≥ 2, consuming 2 G-actin
-    α-actinin binding            a = k_on/(N V_c) · L_c · P_c        P_c: site pairs in range listed in c
-    NMII binding                 a = k_b · (V_ref/V_c) · M_c · P_c   k_b in MEDYAN's copy-number units
+    α-actinin binding            a = k_on/(N V_c) · L_c · B_c        B_c: binding candidates of c (kernels/binding.py)
+    NMII binding                 a = k_b · (V_ref/V_c) · M_c · B_c   k_b in MEDYAN's copy-number units
     unbinding, walking           a = Σ over the bound molecules of c of their force-dependent rates
 
 k_nu (1/s) is read as MEDYAN states it, per (formin, G-actin) pair in a compartment of the paper's

@@ -70,8 +70,9 @@ class TauLeapEngine(NRMEngine):
     def _start(self, fresh: bool) -> None:
         """Leaps keep no schedule: propensities are recomputed at every leap."""
 
-    def launch_advance(self, t: float) -> None:
-        """All of :meth:`advance_to`: a leap's acceptance is checked on the host, so nothing overlaps."""
+    def launch_advance(self, t: float, deferred: list | None = None) -> None:
+        """All of :meth:`advance_to`: a leap's acceptance is checked on the host, so nothing overlaps
+        (and nothing is deferred)."""
         self.advance_to(t)
 
     def stalled(self) -> bool:
