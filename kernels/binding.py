@@ -618,7 +618,8 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots:
 
 
 @wp.kernel
-def compartment_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int64, start: wp.array(dtype=wp.int32)):
+def compartment_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int64,
+                       start: wp.array(dtype=wp.int32)):
     """start[c] = first sorted entry with key ≥ c · per_compartment (a lower bound by bisection), for
     c = 0..compartments."""
     c = wp.tid()

@@ -333,7 +333,8 @@ def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, sh
     comp, count = midpoints[0], sim.grid.count
     assert shape == "box" or (sim.grid.home() != np.arange(count)).any()
     weights = sim.filament_chemistry.pool.weights.numpy().reshape(-1, count)
-    for motor, (prefix, species) in enumerate((("l_", sim.scene.chemistry.linkers), ("m_", sim.scene.chemistry.motors))):
+    chem = sim.scene.chemistry
+    for motor, (prefix, species) in enumerate((("l_", chem.linkers), ("m_", chem.motors))):
         i, j = pairs_in_range(species, fil, dist, midpoints)
         assert len(i) > (10 if motor == 0 else 300)
         partners = np.bincount(i, minlength=len(pos))
@@ -376,7 +377,8 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
         b_c = weights[kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS, c]
         assert n_pairs >= (5 if motor == 0 else 100) and b_c >= n_pairs and (motor == 0 or b_c > n_pairs)
         out = wp.zeros((draws, 2), dtype=wp.int32, device=device)
-        wp.launch(draw_pairs, draws, [sim.binding.pool, sim.filament_chemistry.pool, motor, c, 11], [out], device=device)
+        wp.launch(draw_pairs, draws, [sim.binding.pool, sim.filament_chemistry.pool, motor, c, 11], [out],
+                  device=device)
         got = out.numpy()
         drawn = got[got[:, 0] >= 0]
         index = {pair: k for k, pair in enumerate(want)}

@@ -1,10 +1,11 @@
-"""Host side of the linker and motor chemistry: the device pool, the sites and near sites of each window,
-capacity, compaction of unbound rows, and the force-dependent rates (kernels/binding.py has the model).
+"""Host side of the linker and motor chemistry: the device pool, the sites and near sites of each
+window, capacity, compaction of unbound rows, and the force-dependent rates (kernels/binding.py has
+the model).
 
 Per window: :meth:`BindingChemistry.prepare` lists the sites, their partner counts and each
-compartment's near sites (after the filament pool was prepared), the engine's launches run (each preceded by :meth:`before_launch` and
-followed by :meth:`after_launch`), then :meth:`finish_window` refreshes attachment fractions and drops
-unbound rows. After each minimization :meth:`update_rates` sets the rates from the relaxed tensions.
+compartment's near sites (after the filament pool was prepared), the engine's launches run (each
+preceded by :meth:`before_launch` and followed by :meth:`after_launch`), then :meth:`finish_window`
+refreshes attachment fractions and drops unbound rows. After each minimization :meth:`update_rates` sets the rates from the relaxed tensions.
 """
 
 from __future__ import annotations
@@ -183,8 +184,8 @@ class BindingChemistry:
             start.zero_()
             cum = self._scratch(prefix + "near_cum", 1, wp.int64)
             cum.zero_()
-            self.near.update({prefix + "near": self._scratch(prefix + "near", 1, wp.int32), prefix + "near_start": start,
-                              prefix + "near_cum": cum})
+            self.near.update({prefix + "near": self._scratch(prefix + "near", 1, wp.int32),
+                              prefix + "near_start": start, prefix + "near_cum": cum})
             return
         r_min, r_max = distance
         radius, points = r_max + GRID_SLACK, self.sites["site_x"]
@@ -194,7 +195,8 @@ class BindingChemistry:
         wp.launch(kb.count_partners, n_sites, [grid.id, points, self.sites["site_fil"], wp.float32(radius),
                                                r_min * r_min, r_max * r_max], [partners], device=dev)
         reach = 0.5 * r_max + NEAR_MARGIN
-        slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1) for n, h in zip(self.grid.shape, self.grid.size)]))
+        slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1)  # compartments per site at most
+                             for n, h in zip(self.grid.shape, self.grid.size)]))
         entries = n_sites * slots
         keys = self._scratch(prefix + "near_keys", 2 * entries, wp.int64)  # the radix sort needs twice the length
         sites = self._scratch(prefix + "near", 2 * entries, wp.int32)
@@ -260,8 +262,8 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
     bp = kb.BindingPool()
     one_i = lambda: wp.zeros(2, dtype=wp.int32, device=device)  # noqa: E731
     one_f = lambda: wp.zeros(2, dtype=wp.float64, device=device)  # noqa: E731
-    for name in ("site_start", "site_first", "site_cyl", "site_m", "occupant", "site_fil", "l_near", "l_near_start",
-                 "m_near", "m_near_start", "l_cyl", "l_alive", "l_comp", "l_next", "l_head", "m_cyl", "m_alive", "m_comp",
+    for name in ("site_start", "site_first", "site_cyl", "site_m", "occupant", "site_fil", "l_near",
+                 "l_near_start", "m_near", "m_near_start", "l_cyl", "l_alive", "l_comp", "l_next", "l_head", "m_cyl", "m_alive", "m_comp",
                  "m_next", "m_heads", "m_head"):
         setattr(bp, name, one_i())
     for name in ("l_frac", "l_u", "l_k", "l_rest", "l_rate", "m_frac", "m_u", "m_k", "m_rest", "m_rate", "m_bound",

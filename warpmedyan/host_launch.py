@@ -115,7 +115,8 @@ class HostMirror:
             buf = self._buffers.get(name)
             if a.ndim == 1:  # per-window lists change length every window: keep room, copy into a view
                 if buf is None or buf.dtype != a.dtype or buf.shape[0] < a.shape[0]:
-                    buf = wp.empty(a.shape[0] + a.shape[0] // 4, dtype=a.dtype, device="cpu", pinned=self.device.is_cuda)
+                    buf = wp.empty(a.shape[0] + a.shape[0] // 4, dtype=a.dtype, device="cpu",
+                                   pinned=self.device.is_cuda)
                     self._buffers[name] = buf
                 buf = buf[: a.shape[0]]
             elif buf is None or buf.shape != a.shape or buf.dtype != a.dtype:
