@@ -193,7 +193,8 @@ def within(p: wp.vec3f, q: wp.vec3f, d2_min: wp.float64, d2_max: wp.float64):
     """d2_min ≤ |q − p|² ≤ d2_max for float32 site positions p, q (nm): the one range test of the
     listing and the choice, and the same on every device. The float32 difference rounds the same
     everywhere; the square of a float32 is exact in float64, so the sum of squares does not depend on
-    whether the compiler fuses multiply-adds (a GPU does, the CPU does not)."""
+    whether the compiler fuses multiply-adds (a GPU does; the CPU may, compiled for the host's own
+    instruction set)."""
     d = q - p
     dx = wp.float64(d[0])
     dy = wp.float64(d[1])

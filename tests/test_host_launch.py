@@ -2,6 +2,9 @@
 the same run as the loop on the device, and a batch's host loops run side by side on threads give the
 runs of its replicas alone (warpmedyan/host_launch.py)."""
 
+import time
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 import warp as wp
@@ -11,7 +14,7 @@ from warpmedyan import batch as batch_module
 from warpmedyan.batch import Batch
 from warpmedyan.chemistry import NRMEngine
 from warpmedyan.filament_chemistry import FilamentChemistry
-from warpmedyan.host_launch import HostMirror
+from warpmedyan.host_launch import HostMirror, run_host_launches
 
 from test_batch import assert_same, observables
 from test_filament_chemistry import with_one_spare_row
@@ -70,24 +73,57 @@ def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_t
 @pytest.mark.parametrize("host", [False, True])
 def test_a_batch_runs_its_host_loops_on_threads_as_each_replica_alone(monkeypatch, host):
     """Three replicas' event loops, staged and run on a pool of three threads (as direct CPU launches,
-    and mirrored), give each replica's run alone, bit for bit. With one spare filament row the loops
-    stall for lack of rows, so the continuations are staged and threaded too."""
-    monkeypatch.setattr(FilamentChemistry, "before_launch", with_one_spare_row)
+    and mirrored), give each replica's run alone, bit for bit. The first replica's filament arrays get
+    one spare row only, so its loops stall for lack of rows while the others finish: its continuations
+    are staged and run alone, after the three first launches ran together."""
     monkeypatch.setattr(batch_module, "host_threads", lambda: 3)
-    pooled = []
+    rounds = []  # (launches, on the pool) of each call
     run = batch_module.run_host_launches
     monkeypatch.setattr(batch_module, "run_host_launches",
-                        lambda launches, pool: (pooled.append((len(launches), pool is not None)), run(launches, pool)))
+                        lambda launches, pool: (rounds.append((len(launches), pool is not None)), run(launches, pool)))
     batch = Batch(sims=[Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)])
+    tight = batch.sims[0].filament_chemistry
+    roomy = FilamentChemistry.before_launch
+    monkeypatch.setattr(FilamentChemistry, "before_launch",
+                        lambda self: with_one_spare_row(self) if self is tight else roomy(self))
     alone = [Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)]
-    for window in range(2):
+    windows = 2
+    for window in range(windows):
         batch.step()
         for r, sim in enumerate(alone):
             sim.step()
             assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
-    assert (3, True) in pooled  # the first launches of all three, on the pool
-    assert any(n > 0 for n, _ in pooled[1:] if (n, _) != (3, True)) or pooled.count((3, True)) > 2  # and continuations
+    assert rounds.count((3, True)) == windows  # each window's first launches, all three on the pool
+    assert (1, False) in rounds  # continuations of the tight replica alone
     assert len({int(s.engine.events().sum()) for s in alone}) == 3
+
+
+def test_a_failing_host_launch_raises_once_every_launch_has_run():
+    """An error in one worker is raised after the other launches ran to their end, and no launch is
+    finished (copied back) then: nothing runs on while the caller handles the error."""
+    class Launch:
+        def __init__(self, fails):
+            self.fails, self.ran, self.finished = fails, False, False
+
+        def wait(self):
+            pass
+
+        def run(self):
+            if self.fails:
+                raise RuntimeError("kernel failed")
+            time.sleep(0.05)
+            self.ran = True
+
+        def finish(self):
+            self.finished = True
+
+    launches = [Launch(fails=r == 0) for r in range(3)]
+    pool = ThreadPoolExecutor(3)
+    with pytest.raises(RuntimeError, match="kernel failed"):
+        run_host_launches(launches, pool)
+    ran = [launch.ran for launch in launches]  # at the moment of the error
+    pool.shutdown()
+    assert all(ran[1:]) and not any(launch.finished for launch in launches)
 
 
 @pytest.mark.skipif("cuda:0" not in {d.alias for d in wp.get_devices()} or not wp.is_cpu_available(),

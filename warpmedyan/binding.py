@@ -121,8 +121,9 @@ class BindingChemistry:
         return bp
 
     def _point_at_lists(self) -> None:
-        """Point the pool at this window's site and near-site lists; its bound rows and constants stay (a
-        launch packs the pool when it is made, so earlier launches are not affected)."""
+        """Point the pool at this window's site and near-site lists; its bound rows and constants stay.
+        A launch made with the pool packs it then, but a recorded one (warpmedyan/host_launch.py) packs
+        it when it runs: the NRM engine's launches get a fresh pool from :meth:`before_launch`."""
         for name, arr in {**self.sites, **self.near}.items():
             setattr(self.pool, name, arr)
 

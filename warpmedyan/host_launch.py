@@ -17,7 +17,7 @@ the results are those of running them one after another.
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import warp as wp
 
@@ -27,7 +27,13 @@ __all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
 class HostLaunch:
     """A recorded CPU kernel launch, with the copies around it: :meth:`wait` for the copies to the
     host (queued on ``stream``), :meth:`run` the kernel (from any thread), :meth:`finish` by copying
-    ``back`` (device array, host copy) pairs to the device on ``stream`` and waiting for them."""
+    ``back`` (device array, host copy) pairs to the device on ``stream`` and waiting for them.
+
+    A recorded launch holds its struct arguments by reference (Warp packs them when it runs): nothing
+    may change a struct instance it was given between recording and :meth:`run`. The engines build
+    a fresh pool struct before every launch, and the mirror a fresh host struct. Its kernel must not
+    use tiles either: Warp's CPU kernels keep their tile storage in a module-level static, which
+    threads would share."""
 
     def __init__(self, command, back: list[tuple[wp.array, wp.array]] = (), stream: wp.Stream | None = None):
         self.command, self.back, self.stream = command, list(back), stream
@@ -71,8 +77,10 @@ def run_host_launches(launches: list[HostLaunch], pool: ThreadPoolExecutor | Non
         for launch in launches:
             launch.run()
     else:
-        for future in [pool.submit(launch.run) for launch in launches]:
-            future.result()
+        futures = [pool.submit(launch.run) for launch in launches]
+        wait(futures)  # all of them, so that none still runs when an error is raised
+        for future in futures:
+            future.result()  # the first error, if any: the launches are then not finished
     for launch in launches:
         launch.finish()
 
@@ -84,8 +92,8 @@ class HostMirror:
     ``fs``). A one-dimensional one is reallocated, a quarter longer, only when the device array
     outgrows it (launches use a view of its first rows); another only when its shape or type changes
     (pinned allocations are slow). ``read_only`` names
-    the arrays (or whole struct arguments) no launch writes; they are not copied back. Arrays that
-    share memory on the device share one host copy. On the CPU device the mirror still copies (tests
+    the arrays (or whole struct arguments) no launch writes; they are not copied back. The same device
+    array given twice (same address, shape and type) shares one host copy. On the CPU device the mirror still copies (tests
     use it to prove the round trip loses nothing).
     """
 
@@ -103,15 +111,16 @@ class HostMirror:
     def stage(self, kernel, dim: int, named_inputs: dict) -> HostLaunch:
         """The launch of :meth:`launch` with its copies to the host queued on the current stream, to
         be completed by the caller (:class:`HostLaunch`)."""
-        copies: dict[int, wp.array] = {}  # device pointer → host copy, within this launch
+        copies: dict[tuple, wp.array] = {}  # (device pointer, shape, type) → host copy, within this launch
         back: list[tuple[wp.array, wp.array]] = []
         stream = self.device.stream if self.device.is_cuda else None
 
         def host(name: str, a):
             if not isinstance(a, wp.array) or a.device != self.device:
                 return a
-            if a.ptr in copies:
-                return copies[a.ptr]
+            key = (a.ptr, a.shape, a.dtype)
+            if key in copies:
+                return copies[key]
             buf = self._buffers.get(name)
             if a.ndim == 1:  # per-window lists change length every window: keep room, copy into a view
                 if buf is None or buf.dtype != a.dtype or buf.shape[0] < a.shape[0]:
@@ -123,7 +132,7 @@ class HostMirror:
                 buf = wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=self.device.is_cuda)
                 self._buffers[name] = buf
             wp.copy(buf, a, stream=stream)
-            copies[a.ptr] = buf
+            copies[key] = buf
             if name not in self.read_only and name.split(".")[0] not in self.read_only:
                 back.append((a, buf))
             return buf
