@@ -217,10 +217,7 @@ def in_range(bp: BindingPool, motor: int, i: int, j: int):
 @wp.func
 def midpoint(bp: BindingPool, i: int, j: int):
     """The midpoint of sites i and j (nm), in float64: the same on every device."""
-    p = bp.site_x[i]
-    q = bp.site_x[j]
-    return (wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-            + wp.vec3d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]))) * wp.float64(0.5)
+    return (wp.vec3d(bp.site_x[i]) + wp.vec3d(bp.site_x[j])) * wp.float64(0.5)
 
 
 @wp.func
@@ -546,7 +543,7 @@ def fill_sites(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any)):
         bp.occupant[s] = FREE
         bp.site_fil[s] = fs.cyl_filament[c]
         p, frac = attachment(fs, x, c, wp.float64(m) + wp.float64(0.5))
-        bp.site_x[s] = wp.vec3f(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2]))
+        bp.site_x[s] = wp.vec3f(p)
 
 
 @wp.kernel
@@ -595,8 +592,7 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots:
     for q in range(slots):
         keys[i * slots + q] = past
         sites[i * slots + q] = -1
-    x = bp.site_x[i]
-    p = wp.vec3d(wp.float64(x[0]), wp.float64(x[1]), wp.float64(x[2]))
+    p = wp.vec3d(bp.site_x[i])
     g = fs.grid_shape
     lo = wp.vec3i(0, 0, 0)
     hi = wp.vec3i(0, 0, 0)

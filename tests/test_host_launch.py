@@ -106,7 +106,7 @@ def test_a_failing_host_launch_raises_once_every_launch_has_run():
             self.fails, self.ran, self.finished = fails, False, False
 
         def wait(self):
-            pass
+            """No copies to wait for."""
 
         def run(self):
             if self.fails:

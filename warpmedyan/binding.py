@@ -5,7 +5,8 @@ the model).
 Per window: :meth:`BindingChemistry.prepare` lists the sites, their partner counts and each
 compartment's near sites (after the filament pool was prepared), the engine's launches run (each
 preceded by :meth:`before_launch` and followed by :meth:`after_launch`), then :meth:`finish_window`
-refreshes attachment fractions and drops unbound rows. After each minimization :meth:`update_rates` sets the rates from the relaxed tensions.
+refreshes attachment fractions and drops unbound rows. After each minimization :meth:`update_rates`
+sets the rates from the relaxed tensions.
 """
 
 from __future__ import annotations
@@ -264,7 +265,8 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
     one_i = lambda: wp.zeros(2, dtype=wp.int32, device=device)  # noqa: E731
     one_f = lambda: wp.zeros(2, dtype=wp.float64, device=device)  # noqa: E731
     for name in ("site_start", "site_first", "site_cyl", "site_m", "occupant", "site_fil", "l_near",
-                 "l_near_start", "m_near", "m_near_start", "l_cyl", "l_alive", "l_comp", "l_next", "l_head", "m_cyl", "m_alive", "m_comp",
+                 "l_near_start", "m_near", "m_near_start", "l_cyl", "l_alive", "l_comp", "l_next", "l_head",
+                 "m_cyl", "m_alive", "m_comp",
                  "m_next", "m_heads", "m_head"):
         setattr(bp, name, one_i())
     for name in ("l_frac", "l_u", "l_k", "l_rest", "l_rate", "m_frac", "m_u", "m_k", "m_rest", "m_rate", "m_bound",
