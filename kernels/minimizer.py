@@ -134,19 +134,21 @@ def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new:
 
 
 @wp.kernel
-def lbfgs_direction(forces: wp.array(dtype=Any), s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
-                    replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
-                    coefficients: wp.array2d(dtype=wp.float64), renew: wp.array(dtype=wp.int32),
-                    direction: wp.array(dtype=Any), pstats: wp.array(dtype=wp.float64)):
-    """On the beads of the replicas with renew[r] = 1: p = c_f f + Σ_j (a_j s_j + b_j y_j) with
-    coefficients[r] = [c_f, a_0, b_0, a_1, b_1, ...] (``lbfgs_two_loop``); max |p| into the replica's
-    BINS entries of ``pstats``. The other replicas keep their direction."""
+def lbfgs_direction(forces: wp.array(dtype=Any), base: wp.array(dtype=Any), s: wp.array2d(dtype=Any),
+                    y: wp.array2d(dtype=Any), replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
+                    coefficients: wp.array2d(dtype=wp.float64), base_weight: wp.array(dtype=wp.float64),
+                    renew: wp.array(dtype=wp.int32), direction: wp.array(dtype=Any),
+                    pstats: wp.array(dtype=wp.float64)):
+    """On the beads of the replicas with renew[r] = 1: p = c_f f + w base + Σ_j (a_j s_j + b_j y_j) with
+    coefficients[r] = [c_f, a_0, b_0, a_1, b_1, ...] and w = base_weight[r] (``lbfgs_two_loop``, or
+    ``lbfgs_second_loop`` with base = P⁻¹q); max |p| into the replica's BINS entries of ``pstats``. The
+    other replicas keep their direction."""
     i = wp.tid()
     r = replica[i]
     if renew[r] == 0:
         return
     f = forces[i]
-    p = type(f[0])(coefficients[r, 0]) * f
+    p = type(f[0])(coefficients[r, 0]) * f + type(f[0])(base_weight[r]) * base[i]
     for j in range(s.shape[0]):
         p += type(f[0])(coefficients[r, 1 + 2 * j]) * s[j, i] + type(f[0])(coefficients[r, 2 + 2 * j]) * y[j, i]
     direction[i] = p
@@ -187,6 +189,8 @@ class LbfgsReplicas:
     accepted: wp.array(dtype=wp.int32)  # 1: this trial was accepted
     slot: wp.array(dtype=wp.int32)  # the slot of the accepted trial's pair, else −1
     renew: wp.array(dtype=wp.int32)  # 1: form a new direction after this trial
+    refresh: wp.array(dtype=wp.int32)  # 1: rebuild the preconditioner before the next direction
+    base_weight: wp.array(dtype=wp.float64)  # weight of the preconditioned vector P⁻¹q in the direction
     lam: wp.array(dtype=wp.float64)  # the step of the trial
     factor: wp.array(dtype=wp.float64)  # backtracking factor of the search
     cap: wp.array(dtype=wp.float64)  # the search's largest λ
@@ -260,6 +264,7 @@ def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: w
             st.count[r] = 0
             st.step_cap[r] = max_step
             st.renew[r] = 1
+            st.refresh[r] = 1
         else:
             st.status[r] = LBFGS_NO_DESCENT
 
@@ -267,14 +272,15 @@ def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: w
 @wp.kernel
 def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: wp.array(dtype=wp.float64),
                 width: wp.int32, max_f_column: wp.int32, ff_column: wp.int32, force_tolerance: wp.float64,
-                max_iterations: wp.int32,
-                max_step: wp.float64, accepted: wp.array(dtype=wp.float64), trace: wp.array2d(dtype=wp.float64),
+                max_iterations: wp.int32, refresh_every: wp.int32, max_step: wp.float64,
+                accepted: wp.array(dtype=wp.float64), trace: wp.array2d(dtype=wp.float64),
                 moved: wp.array(dtype=wp.float64)):
     """Thread r, after an accepted trial: keep the new pair if s·y > 0 (its row and column
     of sy and yy from ``folded``, lbfgs_history's five products per slot), take s_j·f and y_j·f at the
     new point, move the energy, count the iteration, record the energy in ``trace`` (if it has a column
     for it) and the summary row in ``accepted``, and test convergence (max |f| < force_tolerance pN) and
-    max_iterations. λ·max|p| (nm), the largest move of a bead, goes into moved[1] (a max over replicas)."""
+    max_iterations. λ·max|p| (nm), the largest move of a bead, goes into moved[1] (a max over replicas).
+    Every ``refresh_every`` iterations (0: never) it flags the preconditioner for a rebuild."""
     r = wp.tid()
     if st.accepted[r] == 0:
         return
@@ -309,6 +315,39 @@ def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: 
         st.status[r] = LBFGS_MAX_ITERATIONS
     else:
         st.renew[r] = 1
+        if refresh_every > 0 and it % refresh_every == 0:
+            st.refresh[r] = 1
+
+
+@wp.func
+def first_loop(st: LbfgsReplicas, r: int):
+    """Zero replica r's coefficients and put α_k = ρ_k s_k·q (q = ∇E − Σ_l>k α_l y_l, newest pair first)
+    in coefficients[r, 2 + 2 o_k], from the inner products alone; returns the pair count."""
+    n = st.count[r]
+    for c in range(st.coefficients.shape[1]):
+        st.coefficients[r, c] = wp.float64(0.0)
+    for kk in range(n):
+        k = n - 1 - kk
+        ok = st.order[r, k]
+        acc = wp.float64(0.0)
+        for l in range(k + 1, n):
+            ol = st.order[r, l]
+            acc += st.coefficients[r, 2 + 2 * ol] * st.sy[r, ok, ol]
+        st.coefficients[r, 2 + 2 * ok] = (-st.s_f[r, ok] - acc) / st.sy[r, ok, ok]
+    return n
+
+
+@wp.func
+def along_force(st: LbfgsReplicas, r: int):
+    """Drop replica r's history and search along the force from ``step_cap``: p = f, f·p = f·f."""
+    st.count[r] = 0
+    for c in range(st.coefficients.shape[1]):
+        st.coefficients[r, c] = wp.float64(0.0)
+    st.coefficients[r, 0] = wp.float64(1.0)
+    st.base_weight[r] = wp.float64(0.0)
+    st.fp[r] = st.ff[r]
+    st.cap[r] = st.step_cap[r]
+    st.factor[r] = wp.float64(1.0)
 
 
 @wp.kernel
@@ -325,56 +364,93 @@ def lbfgs_two_loop(st: LbfgsReplicas):
     r = wp.tid()
     if st.renew[r] == 0 or st.status[r] != LBFGS_SEARCHING:
         return
-    n = st.count[r]
-    for c in range(st.coefficients.shape[1]):
-        st.coefficients[r, c] = wp.float64(0.0)
-    gamma = wp.float64(1.0)
-    fp = wp.float64(0.0)
-    if n > 0:
-        # α_k kept in b's place, (α_k − β_k) in a's; position k of the order is slot o_k
-        for kk in range(n):
-            k = n - 1 - kk
-            ok = st.order[r, k]
-            acc = wp.float64(0.0)
-            for l in range(k + 1, n):
-                ol = st.order[r, l]
-                acc += st.coefficients[r, 2 + 2 * ol] * st.sy[r, ok, ol]
-            st.coefficients[r, 2 + 2 * ok] = (-st.s_f[r, ok] - acc) / st.sy[r, ok, ok]
-        newest = st.order[r, n - 1]
-        gamma = st.sy[r, newest, newest] / st.yy[r, newest, newest]
-        for k in range(n):
-            ok = st.order[r, k]
-            alpha_yy = wp.float64(0.0)
-            for l in range(n):
-                ol = st.order[r, l]
-                alpha_yy += st.coefficients[r, 2 + 2 * ol] * st.yy[r, ok, ol]
-            y_q = -st.y_f[r, ok] - alpha_yy
-            acc = wp.float64(0.0)
-            for l in range(k):
-                ol = st.order[r, l]
-                acc += st.coefficients[r, 1 + 2 * ol] * st.sy[r, ol, ok]
-            st.coefficients[r, 1 + 2 * ok] = st.coefficients[r, 2 + 2 * ok] - (gamma * y_q + acc) / st.sy[r, ok, ok]
-        for k in range(n):
-            ok = st.order[r, k]
-            a = -st.coefficients[r, 1 + 2 * ok]
-            b = gamma * st.coefficients[r, 2 + 2 * ok]
-            st.coefficients[r, 1 + 2 * ok] = a
-            st.coefficients[r, 2 + 2 * ok] = b
-            fp += a * st.s_f[r, ok] + b * st.y_f[r, ok]
-        fp += gamma * st.ff[r]
-        if fp <= 0.0:  # not a descent direction: start again from the force
-            n = 0
-            st.count[r] = 0
-            for c in range(st.coefficients.shape[1]):
-                st.coefficients[r, c] = wp.float64(0.0)
-            gamma = wp.float64(1.0)
+    n = first_loop(st, r)
     if n == 0:
-        fp = st.ff[r]
-        st.cap[r] = st.step_cap[r]
-    else:
-        st.cap[r] = wp.float64(1.0)
+        along_force(st, r)
+        return
+    newest = st.order[r, n - 1]
+    gamma = st.sy[r, newest, newest] / st.yy[r, newest, newest]
+    # α_k is in b's place; (α_k − β_k) goes into a's; position k of the order is slot o_k
+    for k in range(n):
+        ok = st.order[r, k]
+        alpha_yy = wp.float64(0.0)
+        for l in range(n):
+            ol = st.order[r, l]
+            alpha_yy += st.coefficients[r, 2 + 2 * ol] * st.yy[r, ok, ol]
+        y_q = -st.y_f[r, ok] - alpha_yy
+        acc = wp.float64(0.0)
+        for l in range(k):
+            ol = st.order[r, l]
+            acc += st.coefficients[r, 1 + 2 * ol] * st.sy[r, ol, ok]
+        st.coefficients[r, 1 + 2 * ok] = st.coefficients[r, 2 + 2 * ok] - (gamma * y_q + acc) / st.sy[r, ok, ok]
+    fp = wp.float64(0.0)
+    for k in range(n):
+        ok = st.order[r, k]
+        a = -st.coefficients[r, 1 + 2 * ok]
+        b = gamma * st.coefficients[r, 2 + 2 * ok]
+        st.coefficients[r, 1 + 2 * ok] = a
+        st.coefficients[r, 2 + 2 * ok] = b
+        fp += a * st.s_f[r, ok] + b * st.y_f[r, ok]
+    fp += gamma * st.ff[r]
+    if fp <= 0.0:  # not a descent direction: start again from the force
+        along_force(st, r)
+        return
     st.coefficients[r, 0] = gamma
+    st.base_weight[r] = wp.float64(0.0)
     st.fp[r] = fp
+    st.cap[r] = wp.float64(1.0)
+    st.factor[r] = wp.float64(1.0)
+
+
+@wp.kernel
+def lbfgs_first_loop(st: LbfgsReplicas):
+    """Thread r, if renew[r], with the filament preconditioner: the first loop's α_k (``first_loop``),
+    which kernels/preconditioner.py precondition turns into P⁻¹q; clears ``refresh`` (the rebuild of
+    the preconditioner, launched before, has run)."""
+    r = wp.tid()
+    st.refresh[r] = 0
+    if st.renew[r] == 0 or st.status[r] != LBFGS_SEARCHING:
+        return
+    first_loop(st, r)
+
+
+@wp.kernel
+def lbfgs_second_loop(st: LbfgsReplicas, products: wp.array(dtype=wp.float64)):
+    """Thread r, if renew[r]: the second loop of the recursion with H0 = P⁻¹, from z = P⁻¹q and
+    ``products`` ((replicas, m + 1): y_j·z, then f·z):
+
+        β_k = ρ_k y_k·(z + Σ_l<k (α_l − β_l) s_l),   p = −z − Σ_k (α_k − β_k) s_k,
+
+    so the direction has base weight −1 on z, a_k = −(α_k − β_k) and b_k = 0, and
+    f·p = −f·z + Σ_k a_k s_k·f. With P positive definite that is a descent direction; where rounding
+    makes f·p ≤ 0 the replica searches along the force instead. Starts the search at factor 1, cap 1."""
+    r = wp.tid()
+    if st.renew[r] == 0 or st.status[r] != LBFGS_SEARCHING:
+        return
+    n = st.count[r]
+    memory = st.order.shape[1]
+    row = (memory + 1) * r
+    for k in range(n):
+        ok = st.order[r, k]
+        acc = wp.float64(0.0)
+        for l in range(k):
+            ol = st.order[r, l]
+            acc += st.coefficients[r, 1 + 2 * ol] * st.sy[r, ol, ok]
+        st.coefficients[r, 1 + 2 * ok] = st.coefficients[r, 2 + 2 * ok] - (products[row + ok] + acc) / st.sy[r, ok, ok]
+    fp = -products[row + memory]
+    for k in range(n):
+        ok = st.order[r, k]
+        a = -st.coefficients[r, 1 + 2 * ok]
+        st.coefficients[r, 1 + 2 * ok] = a
+        st.coefficients[r, 2 + 2 * ok] = wp.float64(0.0)
+        fp += a * st.s_f[r, ok]
+    if not (fp > 0.0):
+        along_force(st, r)
+        return
+    st.coefficients[r, 0] = wp.float64(0.0)
+    st.base_weight[r] = wp.float64(-1.0)
+    st.fp[r] = fp
+    st.cap[r] = wp.float64(1.0)
     st.factor[r] = wp.float64(1.0)
 
 
@@ -434,8 +510,8 @@ overload_precisions(
 )
 overload_precisions(
     lbfgs_direction,
-    lambda s, v: {"forces": wp.array(dtype=v), "s": wp.array2d(dtype=v), "y": wp.array2d(dtype=v),
-                  "direction": wp.array(dtype=v)},
+    lambda s, v: {"forces": wp.array(dtype=v), "base": wp.array(dtype=v), "s": wp.array2d(dtype=v),
+                  "y": wp.array2d(dtype=v), "direction": wp.array(dtype=v)},
 )
 overload_precisions(
     finish_forces,

@@ -23,6 +23,17 @@ def poison_summary(folds: wp.array(dtype=wp.int32), at: wp.int32, summary: wp.ar
         summary[0] = wp.float64(wp.nan)
 
 
+METHODS = ["lbfgs", "lbfgs-unpreconditioned", "cg"]
+
+
+def options(method):
+    """The [minimizer] keys of a test's method: L-BFGS with its default filament preconditioner or
+    without one, or conjugate gradients."""
+    if method == "lbfgs-unpreconditioned":
+        return {"method": "lbfgs", "preconditioner": "none"}
+    return {"method": method}
+
+
 def random_network_scene(count, box=2000.0, monomers=100, **minimizer):
     return Scene.from_dict({
         "boundary": {"shape": "box", "size": [box] * 3, "shift": 100.0},
@@ -40,9 +51,9 @@ def jiggled_network(count, scale, device="cpu", **minimizer):
     return sim
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+@pytest.mark.parametrize("method", METHODS)
 def test_energy_never_increases(device, method):
-    sim = jiggled_network(60, 1.5, device, method=method)
+    sim = jiggled_network(60, 1.5, device, **options(method))
     result = sim.minimize(trace=True)
     assert result.converged
     trace = np.array(result.energy_trace)
@@ -114,7 +125,7 @@ def test_lbfgs_coefficients_equal_the_two_loop_recursion():
         assert np.array_equal(c_all[r], c_r) and fp_all[r] == fp_r
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+@pytest.mark.parametrize("method", METHODS)
 def test_both_methods_find_the_straight_clamped_chain(device, method):
     # three chains of 5 cylinders, each clamped by its first two beads, start bent and stretched at
     # random; the only minimum is the straight chain along the clamped cylinder at rest lengths
@@ -130,7 +141,7 @@ def test_both_methods_find_the_straight_clamped_chain(device, method):
         expected.append(rest)
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1500.0] * 3, "shift": 10.0},
                              "filaments": filaments,
-                             "minimizer": {"method": method, "force_tolerance": 1e-4}})
+                             "minimizer": {**options(method), "force_tolerance": 1e-4}})
     sim = Simulation(scene, device=device, seed=0)
     result = sim.minimize()
     assert result.converged, result.reason
@@ -141,9 +152,9 @@ def test_both_methods_find_the_straight_clamped_chain(device, method):
     np.testing.assert_allclose(sim.bead_positions(), np.concatenate(expected), atol=3e-2)
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+@pytest.mark.parametrize("method", METHODS)
 def test_converges_on_500_filament_network(device, method):
-    sim = Simulation(random_network_scene(500, method=method), device=device, seed=2)
+    sim = Simulation(random_network_scene(500, **options(method)), device=device, seed=2)
     assert sim.state.cylinders.count == 1500
     # jiggle every bead by ~1 nm so that stretching, bending and exclusion all start far from balance
     x = sim.bead_positions()
@@ -186,7 +197,7 @@ def buckling_sim(load, device, method="lbfgs"):
     data = {
         "boundary": {"shape": "box", "size": [2000.0] * 3, "shift": 10.0},
         "mechanics": {"volume_k": 0.0},
-        "minimizer": {"force_tolerance": 1e-4, "max_iterations": 20000, "method": method},
+        "minimizer": {"force_tolerance": 1e-4, "max_iterations": 20000, **options(method)},
         "filaments": [{"beads": beads.tolist(), "monomers": 10, "pinned": [0, 1],
                        "forces": [{"bead": N_CYL, "force": [-load, 0.0, 0.0]}]}],
     }
@@ -205,7 +216,7 @@ def test_critical_load_derivation():
     assert critical_load(m, compressed=False) == pytest.approx(continuum, rel=5e-3)
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("ratio", [0.9, 1.1])
 def test_clamped_chain_buckles_above_the_critical_load(device, ratio, method):
     fc = critical_load()
@@ -220,9 +231,9 @@ def test_clamped_chain_buckles_above_the_critical_load(device, ratio, method):
         assert tip_deflection(sim) > 0.1 * N_CYL * L0  # buckled
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+@pytest.mark.parametrize("method", METHODS)
 def test_non_convergence_is_reported(method):
-    sim = Simulation(random_network_scene(30, box=800.0, method=method), device="cpu", seed=1)
+    sim = Simulation(random_network_scene(30, box=800.0, **options(method)), device="cpu", seed=1)
     sim.set_bead_positions(sim.bead_positions() + np.random.default_rng(1).normal(scale=3.0, size=(
         sim.state.beads.count, 3)))
     object.__setattr__(sim.scene.minimizer, "max_iterations", 2)
@@ -289,7 +300,7 @@ def test_a_replayed_launch_follows_its_arguments(device):
     assert len(cache._records) == 3
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+@pytest.mark.parametrize("method", METHODS)
 def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     """The minimizer with every launch packed anew (plain wp.launch) and with replays: on the CPU the same
     iterations and energies, bit for bit."""
@@ -302,7 +313,7 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
 
     results = []
     for fresh in (False, True):
-        sim = jiggled_network(40, 1.5, method=method)
+        sim = jiggled_network(40, 1.5, **options(method))
         if fresh:
             sim.forcefield.launches = Fresh("cpu")
         results.append((sim.minimize(trace=True), sim.bead_positions()))

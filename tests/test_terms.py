@@ -117,12 +117,14 @@ def test_external_force_and_pinning_energy(device):
 
     data = {"boundary": {"shape": "box", "size": [2000.0] * 3, "shift": 10.0},
             "filaments": [{"beads": line(2, 27.0).tolist(), "monomers": 10, "pinned": [0],
-                           "forces": [{"bead": 1, "force": [5.0, 0.0, 0.0]}]}]}
+                           "forces": [{"bead": 1, "force": [5.0, 0.0, 0.0]}]}],
+            "minimizer": {"force_tolerance": 1e-3}}
     sim = Simulation(Scene.from_dict(data), device=device, seed=0)
     assert sim.energy()["external"] == pytest.approx(0.0, abs=1e-12)
     assert sim.forces()[1] == pytest.approx([5.0, 0, 0], abs=1e-9)
     result = sim.minimize()
-    # the pinned bead stays put; the spring stretches by F / K_eff, K_eff = 100 * 108 / 27 = 400 pN/nm
+    # the pinned bead stays put; the spring stretches by F / K_eff, K_eff = 100 * 108 / 27 = 400 pN/nm, to
+    # within the residual force over K_eff: 1e-3 pN / 400 pN/nm
     x = sim.bead_positions()
     assert x[0] == pytest.approx(line(1, 0)[0], abs=1e-12)
     assert x[1, 0] - x[0, 0] == pytest.approx(27.0 + 5.0 / 400.0, abs=1e-3 / 400.0)

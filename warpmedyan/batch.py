@@ -37,8 +37,8 @@ __all__ = ["Batch", "check_resumable", "replica_seed", "replica_paths"]
 
 _MECHANICS_COLUMNS = {
     "beads": ("x", "free"),
-    "cylinders": ("bead0", "bead1", "monomers", "filament", "position", "next"),
-    "filaments": (),  # only the count (whether bending is present)
+    "cylinders": ("bead0", "bead1", "monomers", "filament", "position", "next", "prev"),
+    "filaments": ("pointed", "barbed", "alive"),  # the chains of the filament preconditioner
     "linkers": ("end_cyl", "end_frac", "stiffness", "rest_length"),
     "motors": ("end_cyl", "end_frac", "stiffness", "rest_length"),
     "loads": ("bead", "force", "reference"),
@@ -47,6 +47,8 @@ _MECHANICS_COLUMNS = {
 
 _INDEX_COLUMNS = {("cylinders", "bead0"): "beads", ("cylinders", "bead1"): "beads", ("loads", "bead"): "beads",
                   ("cylinders", "filament"): "filaments", ("cylinders", "next"): "cylinders",
+                  ("cylinders", "prev"): "cylinders", ("filaments", "pointed"): "cylinders",
+                  ("filaments", "barbed"): "cylinders",
                   ("linkers", "end_cyl"): "cylinders", ("motors", "end_cyl"): "cylinders"}
 """Columns that hold row indices, and the entity whose rows they index."""
 

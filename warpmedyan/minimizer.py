@@ -9,6 +9,8 @@ pN (``[minimizer] method``):
   decision of the line search, so that a minimization is one captured graph, relaunched after each
   neighbour-list rebuild. Its search starts at the unit quasi-Newton step with Armijo factor 1e-4. On
   growth-phase states of the paper's disk it needs 4× fewer force evaluations than CG (docs/mechanics.md).
+  Its recursion starts from H0 = P⁻¹, the filament preconditioner (warpmedyan/preconditioner.py), unless
+  ``preconditioner = "none"`` (H0 = γ I).
 - ``cg``: Polak–Ribière conjugate gradient, driven from the host (:class:`LineSearch`). Its search
   starts from twice the previous accepted step (at most ``max_step``) with the scene's ``armijo``
   factor. After an accepted step it tries one secant step on dE/dλ, which makes the search nearly
@@ -36,6 +38,7 @@ import warp as wp
 from .kernels import minimizer as km
 from .kernels.reduction import REDUCTION_BINS as BINS
 from .mechanics import TERMS, ForceField
+from .preconditioner import FilamentPreconditioner
 from .scene import MINIMIZER_METHODS, MinimizerSettings
 
 __all__ = ["ConvergenceWarning", "DeviceLbfgs", "MinimizeResult", "MinimizationError", "lbfgs_replicas", "minimize"]
@@ -137,7 +140,8 @@ class DeviceLbfgs:
     ``lbfgs_judge`` accepts it (Armijo factor LBFGS_ARMIJO and a strictly lower energy) or backtracks;
     an accepted trial stores its pair (``lbfgs_history``, ``lbfgs_store``: a pair with s·y ≤ 0 is not
     stored), moves the replica, and the two-loop recursion (``lbfgs_two_loop``) gives the next direction
-    p = −H∇E from the pairs' inner products. A search that finds no lower energy drops the history and
+    p = −H∇E from the pairs' inner products (with the preconditioner: ``lbfgs_first_loop``, its solve and
+    ``lbfgs_second_loop``, after its rebuild where one is due). A search that finds no lower energy drops the history and
     searches along the force; along the force it stops the replica. The search starts at the unit
     quasi-Newton step (along the force: twice the last accepted λ, at most ``max_step``), capped so that
     no bead moves more than ``max_displacement``.
@@ -173,10 +177,14 @@ class DeviceLbfgs:
         searching = ~search.converged
         r.status.assign(np.where(searching, km.LBFGS_SEARCHING, km.LBFGS_CONVERGED).astype(np.int32))
         r.renew.assign(searching.astype(np.int32))
+        r.refresh.assign(searching.astype(np.int32))
         r.energy.assign(search.energy_total)
         r.ff.assign(search.ff)
         r.step_cap.fill_(settings.max_step)
         field.pstats.zero_()
+        self.preconditioner = None
+        if settings.preconditioner == "filament" and st.filaments.count:
+            self.preconditioner = FilamentPreconditioner(field, settings, HISTORY_BINS)
 
     def run(self, capture: bool | None) -> None:
         """Minimize every replica; leaves the outcome in the search (iterations, convergence, reasons,
@@ -252,21 +260,30 @@ class DeviceLbfgs:
                 HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
         launch(km.fold_blocks, (replicas, 5 * m), [self.dots, HISTORY_BINS, 5 * m * HISTORY_BINS, -1, 0, 5 * m],
                [self.folded])
+        refresh_every = settings.preconditioner_refresh if self.preconditioner is not None else 0
         launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F, ForceField.FF,
-                                          settings.force_tolerance, settings.max_iterations, settings.max_step],
-               [self.accepted, self.trace, self.moved])
+                                          settings.force_tolerance, settings.max_iterations, refresh_every,
+                                          settings.max_step], [self.accepted, self.trace, self.moved])
         launch(field.kernels["take"], n, [r.accepted, field.replica, search.x_trial, search.f_trial],
                [search.x, search.f])
         self._direction()
 
     def _direction(self) -> None:
-        """The due directions p (and max|p|), then the next trial's λ and whether to go on."""
+        """The due directions p (and max|p|), then the next trial's λ and whether to go on. With the
+        filament preconditioner: its rebuild where due, the first loop, the solve and the second loop."""
         search, field = self.search, self.search.field
-        r, launch, replicas = self.replicas, field.launches, search.replicas
-        launch(km.lbfgs_two_loop, replicas, [r])
+        r, launch, replicas, pre = self.replicas, field.launches, search.replicas, self.preconditioner
+        if pre is None:
+            launch(km.lbfgs_two_loop, replicas, [r])
+        else:
+            pre.rebuild(search.x, r.refresh)
+            launch(km.lbfgs_first_loop, replicas, [r])
+            pre.solve(search.f, self.y_hist, r.coefficients, r.renew)
+            launch(km.lbfgs_second_loop, replicas, [r, pre.products])
+        base = search.f if pre is None else pre.solved
         launch(field.kernels["lbfgs_direction"], search.n,
-               [search.f, self.s_hist, self.y_hist, field.replica, field.first["beads"], r.coefficients, r.renew],
-               [search.p, field.pstats])
+               [search.f, base, self.s_hist, self.y_hist, field.replica, field.first["beads"], r.coefficients,
+                r.base_weight, r.renew], [search.p, field.pstats])
         launch(km.lbfgs_fold_direction, replicas, [r, field.pstats])
         launch(km.lbfgs_next, 1, [r, replicas, wp.float64(search.settings.max_displacement),
                                   wp.float64(self.move_limit), self.moved], [self.go])

@@ -41,6 +41,8 @@ __all__ = [
 MONOMER_LENGTH_NM = 2.7
 """Length added to a cylinder by one actin monomer (nm)."""
 MINIMIZER_METHODS = ("lbfgs", "cg")
+PRECONDITIONERS = ("filament", "none")
+"""L-BFGS's initial inverse Hessian: the filament preconditioner (warpmedyan/preconditioner.py), or γ I."""
 MAX_MONOMERS_PER_CYLINDER = 40
 """A full cylinder: 40 monomers = 108 nm."""
 
@@ -236,6 +238,9 @@ class MinimizerSettings:
     armijo: float = 0.4  # sufficient-decrease factor of the CG search (L-BFGS uses 1e-4)
     backtrack: float = 0.5  # λ ← backtrack·λ on rejection
     min_step: float = 1.0e-10  # nm/pN, the search gives up below this
+    preconditioner: str = "filament"  # L-BFGS: "filament" (per-filament Gauss–Newton Hessian) or "none"
+    preconditioner_shift: float = 1.0  # pN/nm, μ added to the preconditioner's diagonal
+    preconditioner_refresh: int = 30  # L-BFGS iterations between rebuilds of the preconditioner
 
 
 @dataclass(frozen=True)
@@ -458,6 +463,9 @@ def _read_minimizer(t: _Table) -> MinimizerSettings:
         armijo=t.number("armijo", d.armijo, maximum=0.999),
         backtrack=t.number("backtrack", d.backtrack, maximum=0.999),
         min_step=t.number("min_step", d.min_step),
+        preconditioner=t.string("preconditioner", PRECONDITIONERS, d.preconditioner),
+        preconditioner_shift=t.number("preconditioner_shift", d.preconditioner_shift),
+        preconditioner_refresh=t.integer("preconditioner_refresh", d.preconditioner_refresh, minimum=1),
     )
     t.finish()
     return s

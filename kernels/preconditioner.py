@@ -1,0 +1,252 @@
+"""The filament preconditioner of L-BFGS: P = the Gauss–Newton Hessian of every filament's stretching and
+bending and of the spring ends on it, plus μ I, factored per filament (warpmedyan/preconditioner.py).
+
+A filament's beads b_0 … b_n form a chain (pointed → barbed). Its stretching and bending couple beads at
+most two apart, and a spring end on a cylinder couples the cylinder's two beads, so the filament's block
+of P is block pentadiagonal in 3 × 3 blocks: per bead ``diag`` (A_kk), ``lower1`` (A_k,k−1) and ``lower2``
+(A_k,k−2). Couplings between filaments (a spring's two ends) are left out: P is the block-Jacobi part of
+the Gauss–Newton Hessian over filaments.
+
+Gauss–Newton blocks (positive semidefinite; pN/nm):
+
+- a spring ½ k (|d| − r0)² along d: B = k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ); stretching is the
+  spring of a cylinder (k = K·108/l0, r0 = l0), and a spring end at P = (1 − a) x0 + a x1 gives its
+  beads (1 − a)² B, a² B and the coupling a(1 − a) B;
+- bending k (1 − cos θ) = ½ k |t2 − t1|² (exact for unit tangents t1, t2 of the cylinders x0 → x1 and
+  x1 → x2), with Jacobian blocks J0 = Π1, J1 = −Π1 − Π2, J2 = Π2, Π_i = (I − t_i t_iᵀ)/l_i:
+  A_ij += k J_i J_j.
+
+The factorization is block LDLᵀ along the chain, one thread per filament:
+
+    D_k = A_kk − L_k,k−2 D_k−2 L_k,k−2ᵀ − L_k,k−1 D_k−1 L_k,k−1ᵀ,
+    L_k,k−2 = A_k,k−2 D_k−2⁻¹,   L_k,k−1 = (A_k,k−1 − A_k,k−2 L_k−1,k−2ᵀ) D_k−1⁻¹,
+
+stored in place (``diag`` ← D_k⁻¹, ``lower1`` ← L_k,k−1, ``lower2`` ← L_k,k−2). A pinned bead's row and
+column are the identity's. Every kernel works only on the replicas whose ``refresh`` flag is set.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from .precision import overload_precisions
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def spring_block(d: wp.vec3d, k: wp.float64, r0: wp.float64):
+    """Gauss–Newton block of ½ k (|d| − r0)²: k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ) (pN/nm)."""
+    length = wp.length(d)
+    if length <= wp.float64(0.0):
+        return wp.mat33d()
+    t = d / length
+    tt = wp.outer(t, t)
+    tension = wp.max(wp.float64(0.0), wp.float64(1.0) - r0 / length)
+    return k * tt + (k * tension) * (wp.identity(3, dtype=wp.float64) - tt)
+
+
+@wp.func
+def tangent_projector(d: wp.vec3d):
+    """Π = (I − t tᵀ)/|d|, t = d/|d| (1/nm): the derivative of the unit tangent t with respect to d."""
+    length = wp.length(d)
+    t = d / length
+    return (wp.identity(3, dtype=wp.float64) - wp.outer(t, t)) / length
+
+
+@wp.kernel
+def reset_blocks(refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32), shift: wp.float64,
+                 diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
+                 lower2: wp.array(dtype=wp.mat33d)):
+    """One thread per bead of a refreshed replica: diag = μ I (``shift``, pN/nm), no couplings."""
+    i = wp.tid()
+    if refresh[replica[i]] == 0:
+        return
+    diag[i] = shift * wp.identity(3, dtype=wp.float64)
+    lower1[i] = wp.mat33d()
+    lower2[i] = wp.mat33d()
+
+
+@wp.kernel
+def filament_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
+                    cyl_monomers: wp.array(dtype=wp.int32), cyl_next: wp.array(dtype=wp.int32), k_stretch: wp.float64,
+                    k_bend: wp.float64, monomer_length: wp.float64, full_length: wp.float64,
+                    refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+                    diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
+                    lower2: wp.array(dtype=wp.mat33d)):
+    """One thread per cylinder: its stretching block, and the bending blocks with the next cylinder (the
+    constants of kernels/filament.py filament_forces)."""
+    c = wp.tid()
+    i0 = cyl_bead0[c]
+    if refresh[replica[i0]] == 0:
+        return
+    i1 = cyl_bead1[c]
+    x0 = wp.vec3d(x[i0])
+    x1 = wp.vec3d(x[i1])
+    l0 = monomer_length * wp.float64(cyl_monomers[c])
+    b = spring_block(x1 - x0, k_stretch * full_length / l0, l0)
+    wp.atomic_add(diag, i0, b)
+    wp.atomic_add(diag, i1, b)
+    wp.atomic_sub(lower1, i1, b)
+    n = cyl_next[c]
+    if n >= 0:
+        i2 = cyl_bead1[n]
+        kb = k_bend * full_length / (monomer_length * wp.float64(cyl_monomers[n]))
+        j0 = tangent_projector(x1 - x0)
+        j2 = tangent_projector(wp.vec3d(x[i2]) - x1)
+        j1 = -j0 - j2
+        wp.atomic_add(diag, i0, kb * j0 * j0)
+        wp.atomic_add(diag, i1, kb * j1 * j1)
+        wp.atomic_add(diag, i2, kb * j2 * j2)
+        wp.atomic_add(lower1, i1, kb * j1 * j0)
+        wp.atomic_add(lower1, i2, kb * j2 * j1)
+        wp.atomic_add(lower2, i2, kb * j2 * j0)
+
+
+@wp.kernel
+def spring_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
+                  end_cyl: wp.array2d(dtype=wp.int32), end_frac: wp.array2d(dtype=wp.float64),
+                  stiffness: wp.array(dtype=wp.float64), rest_length: wp.array(dtype=wp.float64),
+                  refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+                  diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d)):
+    """One thread per linker or motor: the Gauss–Newton block of its spring on each end's cylinder."""
+    i = wp.tid()
+    c0 = end_cyl[i, 0]
+    c1 = end_cyl[i, 1]
+    if refresh[replica[cyl_bead0[c0]]] == 0:
+        return
+    one = wp.float64(1.0)
+    s0 = end_frac[i, 0]
+    s1 = end_frac[i, 1]
+    p = (one - s0) * wp.vec3d(x[cyl_bead0[c0]]) + s0 * wp.vec3d(x[cyl_bead1[c0]])
+    q = (one - s1) * wp.vec3d(x[cyl_bead0[c1]]) + s1 * wp.vec3d(x[cyl_bead1[c1]])
+    b = spring_block(p - q, stiffness[i], rest_length[i])
+    for e in range(2):
+        c = end_cyl[i, e]
+        a = end_frac[i, e]
+        wp.atomic_add(diag, cyl_bead0[c], (one - a) * (one - a) * b)
+        wp.atomic_add(diag, cyl_bead1[c], a * a * b)
+        wp.atomic_add(lower1, cyl_bead1[c], a * (one - a) * b)
+
+
+@wp.func
+def chain_next(bead: int, cyl: int, cyl_bead1: wp.array(dtype=wp.int32), cyl_link: wp.array(dtype=wp.int32)):
+    """The bead after ``bead`` along a chain walked through cylinder ``cyl`` (−1 past the end), and the
+    cylinder after it (``cyl_link``: next toward the barbed end, or prev toward the pointed end)."""
+    if cyl < 0:
+        return int(-1), int(-1)
+    return cyl_bead1[cyl], cyl_link[cyl]
+
+
+@wp.kernel
+def factor_filaments(pointed: wp.array(dtype=wp.int32), alive: wp.array(dtype=wp.int32),
+                     cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
+                     cyl_next: wp.array(dtype=wp.int32), free: wp.array(dtype=Any),
+                     refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+                     diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
+                     lower2: wp.array(dtype=wp.mat33d)):
+    """One thread per filament: block LDLᵀ of its chain in place (module docstring)."""
+    f = wp.tid()
+    if alive[f] == 0:
+        return
+    c = pointed[f]
+    k = cyl_bead0[c]
+    if refresh[replica[k]] == 0:
+        return
+    p1 = int(-1)
+    p2 = int(-1)
+    zero = wp.mat33d()
+    while k >= 0:
+        if free[k] == type(free[k])(0.0):
+            diag[k] = wp.identity(3, dtype=wp.float64)
+            lower1[k] = zero
+            lower2[k] = zero
+        else:
+            dk = diag[k]
+            a2 = zero
+            if p2 >= 0:
+                if free[p2] != type(free[p2])(0.0):
+                    a2 = lower2[k]
+            a1 = zero
+            if p1 >= 0:
+                if free[p1] != type(free[p1])(0.0):
+                    a1 = lower1[k] - a2 * wp.transpose(lower1[p1])
+            l2 = zero
+            if p2 >= 0:
+                l2 = a2 * diag[p2]
+            l1 = zero
+            if p1 >= 0:
+                l1 = a1 * diag[p1]
+            dk = dk - l2 * wp.transpose(a2) - l1 * wp.transpose(a1)
+            diag[k] = wp.inverse(dk)
+            lower1[k] = l1
+            lower2[k] = l2
+        p2 = p1
+        p1 = k
+        k, c = chain_next(k, c, cyl_bead1, cyl_next)
+
+
+@wp.kernel
+def precondition(forces: wp.array(dtype=Any), y: wp.array2d(dtype=Any), coefficients: wp.array2d(dtype=wp.float64),
+                 renew: wp.array(dtype=wp.int32), pointed: wp.array(dtype=wp.int32), barbed: wp.array(dtype=wp.int32),
+                 alive: wp.array(dtype=wp.int32), cyl_bead0: wp.array(dtype=wp.int32),
+                 cyl_bead1: wp.array(dtype=wp.int32), cyl_next: wp.array(dtype=wp.int32),
+                 cyl_prev: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+                 first: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
+                 lower2: wp.array(dtype=wp.mat33d), bins: wp.int32, solved: wp.array(dtype=Any),
+                 dots: wp.array(dtype=wp.float64)):
+    """One thread per filament of a replica whose direction is renewed: solved = P⁻¹ q on its beads, with
+    q = −f − Σ_j α_j y_j (α_j = coefficients[r, 2 + 2j], the first loop's), by forward and back
+    substitution along the chain; then the products y_j·P⁻¹q (j < m) and f·P⁻¹q into blocks of ``bins``
+    entries at ((m + 1) r + j)·bins, the bin that of the filament's first bead within its replica."""
+    f = wp.tid()
+    if alive[f] == 0:
+        return
+    c = pointed[f]
+    k = cyl_bead0[c]
+    r = replica[k]
+    if renew[r] == 0:
+        return
+    memory = y.shape[0]
+    head = k
+    y1 = wp.vec3d(0.0, 0.0, 0.0)
+    y2 = wp.vec3d(0.0, 0.0, 0.0)
+    while k >= 0:  # forward: y_k = q_k − L_k,k−1 y_k−1 − L_k,k−2 y_k−2, then z_k = D_k⁻¹ y_k
+        q = -wp.vec3d(forces[k])
+        for j in range(memory):
+            q = q - coefficients[r, 2 + 2 * j] * wp.vec3d(y[j, k])
+        yk = q - lower1[k] * y1 - lower2[k] * y2
+        solved[k] = type(forces[k])(diag[k] * yk)
+        y2 = y1
+        y1 = yk
+        k, c = chain_next(k, c, cyl_bead1, cyl_next)
+    c = barbed[f]
+    k = cyl_bead1[c]
+    n1 = int(-1)
+    n2 = int(-1)
+    x1 = wp.vec3d(0.0, 0.0, 0.0)
+    x2 = wp.vec3d(0.0, 0.0, 0.0)
+    fz = wp.float64(0.0)
+    base = (memory + 1) * r * bins + (head - first[r]) % bins
+    while k >= 0:  # back: x_k = z_k − L_k+1,kᵀ x_k+1 − L_k+2,kᵀ x_k+2
+        xk = wp.vec3d(solved[k])
+        if n1 >= 0:
+            xk = xk - wp.transpose(lower1[n1]) * x1
+        if n2 >= 0:
+            xk = xk - wp.transpose(lower2[n2]) * x2
+        solved[k] = type(forces[k])(xk)
+        for j in range(memory):
+            wp.atomic_add(dots, base + j * bins, wp.dot(wp.vec3d(y[j, k]), xk))
+        fz += wp.dot(wp.vec3d(forces[k]), xk)
+        n2 = n1
+        n1 = k
+        x2 = x1
+        x1 = xk
+        k, c = chain_next(k, c, cyl_bead0, cyl_prev)
+    wp.atomic_add(dots, base + memory * bins, fz)
+
+
+overload_precisions(filament_blocks, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(spring_blocks, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(factor_filaments, lambda s, v: {"free": wp.array(dtype=s)})
+overload_precisions(precondition, lambda s, v: {"forces": wp.array(dtype=v), "y": wp.array2d(dtype=v),
+                                                 "solved": wp.array(dtype=v)})

@@ -1,0 +1,93 @@
+"""The filament preconditioner of the device L-BFGS (``[minimizer] preconditioner = "filament"``).
+
+Unpreconditioned L-BFGS scales its steps by γ = s·y / y·y, set by the stiffest modes: the stretching
+of short cylinders (K·108/l0 reaches thousands of pN/nm) and the bending of the short cylinders at growing
+ends. Along the soft modes, filaments that slide or turn as a whole under motors and linkers, it then
+creeps at a fraction of a nm per iteration, which took 300–600 iterations per window on the paper's
+scenes. With the initial inverse Hessian H0 = P⁻¹ instead, P the Gauss–Newton Hessian of each
+filament's stretching and bending and of the spring ends on it, plus μ I (kernels/preconditioner.py),
+the stiff modes of every filament are solved for exactly and the soft ones see stiffness μ.
+
+P is built at the start of a minimization and again every ``preconditioner_refresh`` iterations (and
+after a failed search), only for the replicas that need it, inside the captured graph; a solve with it
+is one thread per filament walking its chain.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .kernels import minimizer as km
+from .kernels import preconditioner as kp
+from .kernels.precision import for_precision
+from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings
+
+__all__ = ["FilamentPreconditioner"]
+
+
+class FilamentPreconditioner:
+    """P and its factors for every bead of a force field's state (three (beads,) mat33d arrays, 216 bytes
+    a bead), the solved vector ``solved`` (beads, vec3 of the run's precision) and the per-replica
+    products of a solve, ``products`` ((replicas, m + 1) float64: y_j·P⁻¹q, then f·P⁻¹q)."""
+
+    def __init__(self, field, settings: MinimizerSettings, bins: int):
+        st, dev = field.state, field.state.device
+        self.field, self.settings, self.bins = field, settings, int(bins)
+        cap = st.beads.capacity
+        self.diag = wp.zeros(cap, dtype=wp.mat33d, device=dev)
+        self.lower1 = wp.zeros_like(self.diag)
+        self.lower2 = wp.zeros_like(self.diag)
+        self.solved = wp.zeros(cap, dtype=st.vec3, device=dev)
+        width = settings.history + 1
+        self.dots = wp.zeros(field.replicas * width * self.bins, dtype=wp.float64, device=dev)
+        self.products = wp.zeros(field.replicas * width, dtype=wp.float64, device=dev)
+        s = st.scalar
+        self.kernels = {name: for_precision(kernel, s) for name, kernel in (
+            ("filament", kp.filament_blocks), ("springs", kp.spring_blocks), ("factor", kp.factor_filaments),
+            ("solve", kp.precondition))}
+        mech = field.scene.mechanics
+        self._filament_constants = [wp.float64(mech.stretching_k), wp.float64(mech.bending_k),
+                                    wp.float64(MONOMER_LENGTH_NM),
+                                    wp.float64(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
+
+    def rebuild(self, x: wp.array, refresh: wp.array) -> None:
+        """Assemble and factor P at positions ``x`` for the replicas r with refresh[r] = 1."""
+        self.assemble(x, refresh)
+        self.factor(refresh)
+
+    def assemble(self, x: wp.array, refresh: wp.array) -> None:
+        """The blocks of P at positions ``x`` (``diag``, ``lower1``, ``lower2``: A_kk, A_k,k−1, A_k,k−2 at
+        bead k) for the replicas r with refresh[r] = 1."""
+        field, st = self.field, self.field.state
+        launch, cyl = field.launches, st.cylinders
+        blocks = [self.diag, self.lower1, self.lower2]
+        launch(kp.reset_blocks, st.beads.count,
+               [refresh, field.replica, wp.float64(self.settings.preconditioner_shift)], blocks)
+        launch(self.kernels["filament"], cyl.count, [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next,
+                                                     *self._filament_constants, refresh, field.replica], blocks)
+        for group in (st.linkers, st.motors):
+            if group.count:
+                launch(self.kernels["springs"], group.count,
+                       [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness, group.rest_length,
+                        refresh, field.replica], blocks[:2])
+
+    def factor(self, refresh: wp.array) -> None:
+        """Factor the assembled blocks in place (block LDLᵀ per filament) for the replicas to refresh."""
+        field, st = self.field, self.field.state
+        launch, cyl, fil = field.launches, st.cylinders, st.filaments
+        blocks = [self.diag, self.lower1, self.lower2]
+        launch(self.kernels["factor"], fil.count, [fil.pointed, fil.alive, cyl.bead0, cyl.bead1, cyl.next,
+                                                   st.beads.free, refresh, field.replica], blocks)
+
+    def solve(self, forces: wp.array, y: wp.array, coefficients: wp.array, renew: wp.array) -> None:
+        """``solved`` = P⁻¹q, q = −f − Σ_j α_j y_j, on the replicas with renew[r] = 1, and ``products``."""
+        field, st = self.field, self.field.state
+        launch, cyl, fil = field.launches, st.cylinders, st.filaments
+        width = self.settings.history + 1
+        self.dots.zero_()
+        launch(self.kernels["solve"], fil.count,
+               [forces, y, coefficients, renew, fil.pointed, fil.barbed, fil.alive, cyl.bead0, cyl.bead1, cyl.next,
+                cyl.prev, field.replica, field.first["beads"], self.diag, self.lower1, self.lower2, self.bins],
+               [self.solved, self.dots])
+        launch(km.fold_blocks, (field.replicas, width), [self.dots, self.bins, width * self.bins, -1, 0, width],
+               [self.products])
