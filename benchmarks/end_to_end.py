@@ -8,7 +8,8 @@ snapshot every 10 windows. The ring scene is started at the paper's steady-state
 filaments and G-actin of benchmarks/chemistry.py, NMII and α-actinin present) instead of the 300 s
 growth phase, which this benchmark cannot afford.
 
-    python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20] [--methods lbfgs cg]
+    python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20]
+                                    [--methods lbfgs lbfgs-unpreconditioned cg]
                                     [--scenes actomyosin_1um ring] [--out docs/performance.md]
 """
 
@@ -32,6 +33,11 @@ from chemistry import ring_scene, write_block  # noqa: E402
 from warpmedyan import Scene, Simulation  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
 from warpmedyan.trajectory import TrajectoryWriter  # noqa: E402
+
+MINIMIZERS = {"lbfgs": {"method": "lbfgs"},
+              "lbfgs-unpreconditioned": {"method": "lbfgs", "preconditioner": "none"},
+              "cg": {"method": "cg"}}
+"""The ``--methods``: L-BFGS with its default filament preconditioner, plain L-BFGS, conjugate gradients."""
 
 MEDYAN = {  # wall seconds per simulated second (LITERATURE.md 2.2, issue 4)
     "actomyosin_1um": ("MEDYAN 4.0, one CPU core: 2.5 h per 1000 s", 9.0),
@@ -68,7 +74,8 @@ def main() -> None:
     parser.add_argument("--devices", nargs="+", default=["cpu"])
     parser.add_argument("--windows", type=int, default=100)
     parser.add_argument("--warmup", type=int, default=20)
-    parser.add_argument("--methods", nargs="+", default=["lbfgs", "cg"], help="minimizers to compare")
+    parser.add_argument("--methods", nargs="+", choices=tuple(MINIMIZERS), default=list(MINIMIZERS),
+                        help="minimizers to compare")
     parser.add_argument("--scenes", nargs="+", choices=("actomyosin_1um", "ring"), default=["actomyosin_1um", "ring"])
     parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"))
     args = parser.parse_args()
@@ -77,8 +84,9 @@ def main() -> None:
         base["actomyosin_1um"] = Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml")
     if "ring" in args.scenes:
         base["ring_disk (steady-state start)"] = ring_scene("nrm")
-    scenes = {f"{label}, {method}": dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer, method=method))
-              for label, scene in base.items() for method in args.methods}
+    scenes = {f"{label}, {method}": dataclasses.replace(
+        scene, minimizer=dataclasses.replace(scene.minimizer, **MINIMIZERS[method]))
+        for label, scene in base.items() for method in args.methods}
     for device in args.devices:
         device = resolve_device(device)
         name = wp.get_device(device).name if device.startswith("cuda") else "CPU, one thread"

@@ -7,7 +7,8 @@ tolerance. Each variant changes one of these settings:
   ``tau_exact_below`` events, the default), and at ε = 0.03 always leaping;
 - float32;
 - chemistry windows of 0.02 and 0.05 s;
-- minimizer tolerances of 2 and 5 pN.
+- minimizer tolerances of 2 and 5 pN;
+- L-BFGS without its filament preconditioner (the default before 2026-12-17).
 
 Every variant runs the same R replicas with the same seeds, so replica r starts from the same random
 network in every variant.
@@ -108,6 +109,7 @@ VARIANTS = {
     "window_0.05": ("window 0.05 s", "window", {"window": 0.05}),
     "tolerance_2": ("tolerance 2 pN", "tolerance", {"force_tolerance": 2.0}),
     "tolerance_5": ("tolerance 5 pN", "tolerance", {"force_tolerance": 5.0}),
+    "unpreconditioned": ("L-BFGS without the filament preconditioner", "preconditioner", {"preconditioner": "none"}),
 }
 
 OBSERVABLES = {  # summarize() key → (table label, unit)
@@ -174,8 +176,9 @@ def variant_scene(base: dict, overrides: dict) -> dict:
     scene = copy.deepcopy(base)
     if "window" in overrides:
         scene["chemistry"]["window"] = overrides["window"]
-    if "force_tolerance" in overrides:
-        scene.setdefault("minimizer", {})["force_tolerance"] = overrides["force_tolerance"]
+    for key in ("force_tolerance", "preconditioner"):
+        if key in overrides:
+            scene.setdefault("minimizer", {})[key] = overrides[key]
     if "tau_exact_below" in overrides:
         scene["chemistry"]["tau_exact_below"] = overrides["tau_exact_below"]
     return scene
@@ -427,7 +430,7 @@ def recommendation(results: dict, threshold: float) -> list[str]:
         if knob != "reference" and name in summ:
             knobs.setdefault(knob, []).append(name)
     defaults = {"engine": "`engine = \"nrm\"`", "precision": "float64", "window": "`window = 0.01`",
-                "tolerance": "`force_tolerance = 1`"}
+                "tolerance": "`force_tolerance = 1`", "preconditioner": "`preconditioner = \"filament\"`"}
     per_knob = []
     for knob, names in knobs.items():
         cands = [n for n in names if n in good]
@@ -564,8 +567,9 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     summ = results["summary"]
     ref = summ["reference"]
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.8), constrained_layout=True)
-    colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*"))
+    colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
+              "preconditioner": "tab:red"}
+    markers = dict(zip(VARIANTS, "o^sDvPXph*d"))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)

@@ -87,6 +87,7 @@ def boundary_energy_force(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius
 
 @wp.kernel
 def boundary_forces(
+    count: wp.array(dtype=wp.int32),
     x: wp.array(dtype=Any),
     shape: wp.int32,
     extent: wp.vec3d,
@@ -104,6 +105,8 @@ def boundary_forces(
 ):
     """One thread per bead. x, forces: (beads,) vec3; energy: float64 bins at ``slot`` of each bead's replica."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     xi = x[i]
     u, f = boundary_energy_force(wp.vec3d(xi), shape, extent, radius, eps, lam, a0)
     wp.atomic_add(energy, replica_bin(replica, i, first, stride, slot, i), u)

@@ -17,6 +17,7 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.kernel
 def external_forces(
+    count: wp.array(dtype=wp.int32),
     x: wp.array(dtype=Any),
     bead: wp.array(dtype=wp.int32),
     force: wp.array(dtype=Any),
@@ -31,6 +32,8 @@ def external_forces(
 ):
     """One thread per loaded bead; bead, force, reference: (loads,) index, pN and nm."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     b = bead[i]
     f = force[i]
     wp.atomic_add(energy, replica_bin(replica, b, first, stride, slot, i), -wp.float64(wp.dot(f, x[b] - reference[i])))

@@ -36,6 +36,7 @@ def bending(x0: Any, x1: Any, x2: Any, k: Any):
 
 @wp.kernel
 def filament_forces(
+    count: wp.array(dtype=wp.int32),
     x: wp.array(dtype=Any),
     cyl_bead0: wp.array(dtype=wp.int32),
     cyl_bead1: wp.array(dtype=wp.int32),
@@ -62,6 +63,8 @@ def filament_forces(
     x, forces: (beads,) vec3 nm / pN; energy: float64 bins (pN·nm); each term's bins start at its slot (kernels/reduction.py).
     """
     c = wp.tid()
+    if c >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     i0 = cyl_bead0[c]
     i1 = cyl_bead1[c]
     l0 = monomer_length * type(k_stretch)(cyl_monomers[c])

@@ -7,6 +7,10 @@ replica, each quantity spread over BINS entries (kernels/reduction.py), and ``fo
 bins into a (replicas, k) summary. Conjugate gradients read that summary on the host once per trial
 and write the line search's scalars (step cap and factor, β) into small (replicas, k) arrays. L-BFGS
 keeps its whole state on the device (``LbfgsReplicas``) and decides with one thread per replica.
+
+The kernels over beads take ``count`` first, a one-element device array holding the live rows
+(``ForceField.count``), and are launched over the capacity, as are the force kernels over their entities
+and those of kernels/preconditioner.py: a captured graph then stays valid while the counts change.
 """
 
 from typing import Any
@@ -37,6 +41,7 @@ def fold_blocks(bins_buffer: wp.array(dtype=wp.float64), bins: wp.int32, stride:
 
 @wp.kernel
 def finish_forces(
+    count: wp.array(dtype=wp.int32),
     forces: wp.array(dtype=Any),
     free: wp.array(dtype=Any),
     forces_old: wp.array(dtype=Any),
@@ -50,6 +55,8 @@ def finish_forces(
     """Zero the forces on pinned beads (free = 0) and reduce, over each replica's beads, into four blocks
     of BINS entries from ``offset``: max |f|, Σ f·f, Σ f·f_old, Σ f·p (pN, pN²)."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     f = forces[i] * free[i]
     forces[i] = f
     fd = wp.vec3d(f)  # products in float64: wall forces near 1e19 pN would overflow float32 squares
@@ -62,10 +69,13 @@ def finish_forces(
 
 
 @wp.kernel
-def update_direction(forces: wp.array(dtype=Any), beta: wp.array(dtype=wp.float64), replica: wp.array(dtype=wp.int32),
-                     first: wp.array(dtype=wp.int32), direction: wp.array(dtype=Any), pstats: wp.array(dtype=wp.float64)):
+def update_direction(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), beta: wp.array(dtype=wp.float64),
+                     replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
+                     direction: wp.array(dtype=Any), pstats: wp.array(dtype=wp.float64)):
     """p ← f + β_r p (β per replica); max |p| (pN) into the replica's BINS entries of ``pstats``."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     f = forces[i]
     p = f + type(f[0])(beta[replica[i]]) * direction[i]
     direction[i] = p
@@ -73,14 +83,17 @@ def update_direction(forces: wp.array(dtype=Any), beta: wp.array(dtype=wp.float6
 
 
 @wp.kernel
-def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32),
-                    step: wp.array2d(dtype=wp.float64), max_displacement: wp.float64, summary: wp.array(dtype=wp.float64),
-                    width: wp.int32, max_p: wp.int32, lam_out: wp.int32, x_trial: wp.array(dtype=Any)):
+def trial_positions(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), direction: wp.array(dtype=Any),
+                    replica: wp.array(dtype=wp.int32), step: wp.array2d(dtype=wp.float64),
+                    max_displacement: wp.float64, summary: wp.array(dtype=wp.float64), width: wp.int32,
+                    max_p: wp.int32, lam_out: wp.int32, x_trial: wp.array(dtype=Any)):
     """x_trial = x + λ_r p with λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) (nm/pN), where
     step[r] = (cap_r, factor_r) and max |p|_r is entry ``max_p`` of the replica's row (``width`` entries)
     of ``summary``; λ_r is recorded in its entry ``lam_out`` (every bead of the replica writes the same
     value)."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     r = replica[i]
     row = r * width
     lam = step[r, 1] * wp.min(step[r, 0], max_displacement / wp.max(summary[row + max_p], wp.float64(1.0e-300)))
@@ -90,25 +103,30 @@ def trial_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), repl
 
 
 @wp.kernel
-def take_where(take: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32), x_src: wp.array(dtype=Any),
-               f_src: wp.array(dtype=Any), x_dst: wp.array(dtype=Any), f_dst: wp.array(dtype=Any)):
+def take_where(count: wp.array(dtype=wp.int32), take: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+               x_src: wp.array(dtype=Any), f_src: wp.array(dtype=Any), x_dst: wp.array(dtype=Any),
+               f_dst: wp.array(dtype=Any)):
     """x_dst, f_dst ← x_src, f_src on the beads of the replicas with take[r] = 1 (accepting a trial)."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     if take[replica[i]] != 0:
         x_dst[i] = x_src[i]
         f_dst[i] = f_src[i]
 
 
 @wp.kernel
-def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new: wp.array(dtype=Any),
-                  f_old: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
-                  slot: wp.array(dtype=wp.int32), bins: wp.int32, s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any),
-                  dots: wp.array(dtype=wp.float64)):
+def lbfgs_history(count: wp.array(dtype=wp.int32), x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any),
+                  f_new: wp.array(dtype=Any), f_old: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32),
+                  first: wp.array(dtype=wp.int32), slot: wp.array(dtype=wp.int32), bins: wp.int32,
+                  s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any), dots: wp.array(dtype=wp.float64)):
     """For the replicas r with slot[r] ≥ 0, store the accepted step's pair in that slot: s = x_new − x_old
     (nm), y = g_new − g_old = f_old − f_new (pN), and reduce, for every slot j of the m = s.shape[0], five
     products into blocks of ``bins`` entries at (5·m·r + 5j + {0..4})·bins: s_j·f_new, y_j·f_new, s·y_j,
     y·y_j, s_j·y (float64)."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     r = replica[i]
     k = slot[r]
     if k < 0:
@@ -134,16 +152,18 @@ def lbfgs_history(x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any), f_new:
 
 
 @wp.kernel
-def lbfgs_direction(forces: wp.array(dtype=Any), base: wp.array(dtype=Any), s: wp.array2d(dtype=Any),
-                    y: wp.array2d(dtype=Any), replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
-                    coefficients: wp.array2d(dtype=wp.float64), base_weight: wp.array(dtype=wp.float64),
-                    renew: wp.array(dtype=wp.int32), direction: wp.array(dtype=Any),
-                    pstats: wp.array(dtype=wp.float64)):
+def lbfgs_direction(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), base: wp.array(dtype=Any),
+                    s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any), replica: wp.array(dtype=wp.int32),
+                    first: wp.array(dtype=wp.int32), coefficients: wp.array2d(dtype=wp.float64),
+                    base_weight: wp.array(dtype=wp.float64), renew: wp.array(dtype=wp.int32),
+                    direction: wp.array(dtype=Any), pstats: wp.array(dtype=wp.float64)):
     """On the beads of the replicas with renew[r] = 1: p = c_f f + w base + Σ_j (a_j s_j + b_j y_j) with
     coefficients[r] = [c_f, a_0, b_0, a_1, b_1, ...] and w = base_weight[r] (``lbfgs_two_loop``, or
     ``lbfgs_second_loop`` with base = P⁻¹q); max |p| into the replica's BINS entries of ``pstats``. The
     other replicas keep their direction."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     r = replica[i]
     if renew[r] == 0:
         return
@@ -156,10 +176,12 @@ def lbfgs_direction(forces: wp.array(dtype=Any), base: wp.array(dtype=Any), s: w
 
 
 @wp.kernel
-def step_positions(x: wp.array(dtype=Any), direction: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32),
-                   lam: wp.array(dtype=wp.float64), x_trial: wp.array(dtype=Any)):
+def step_positions(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), direction: wp.array(dtype=Any),
+                   replica: wp.array(dtype=wp.int32), lam: wp.array(dtype=wp.float64), x_trial: wp.array(dtype=Any)):
     """x_trial = x + λ_r p (λ in nm/pN, 0 for a replica that has stopped)."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     xi = x[i]
     x_trial[i] = xi + type(xi[0])(lam[replica[i]]) * direction[i]
 

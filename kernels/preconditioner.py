@@ -54,11 +54,13 @@ def tangent_projector(d: wp.vec3d):
 
 
 @wp.kernel
-def reset_blocks(refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32), shift: wp.float64,
-                 diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
-                 lower2: wp.array(dtype=wp.mat33d)):
+def reset_blocks(count: wp.array(dtype=wp.int32), refresh: wp.array(dtype=wp.int32),
+                 replica: wp.array(dtype=wp.int32), shift: wp.float64, diag: wp.array(dtype=wp.mat33d),
+                 lower1: wp.array(dtype=wp.mat33d), lower2: wp.array(dtype=wp.mat33d)):
     """One thread per bead of a refreshed replica: diag = μ I (``shift``, pN/nm), no couplings."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     if refresh[replica[i]] == 0:
         return
     diag[i] = shift * wp.identity(3, dtype=wp.float64)
@@ -67,15 +69,17 @@ def reset_blocks(refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.i
 
 
 @wp.kernel
-def filament_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
-                    cyl_monomers: wp.array(dtype=wp.int32), cyl_next: wp.array(dtype=wp.int32), k_stretch: wp.float64,
-                    k_bend: wp.float64, monomer_length: wp.float64, full_length: wp.float64,
-                    refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
-                    diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
-                    lower2: wp.array(dtype=wp.mat33d)):
+def filament_blocks(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32),
+                    cyl_bead1: wp.array(dtype=wp.int32), cyl_monomers: wp.array(dtype=wp.int32),
+                    cyl_next: wp.array(dtype=wp.int32), k_stretch: wp.float64, k_bend: wp.float64,
+                    monomer_length: wp.float64, full_length: wp.float64, refresh: wp.array(dtype=wp.int32),
+                    replica: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d),
+                    lower1: wp.array(dtype=wp.mat33d), lower2: wp.array(dtype=wp.mat33d)):
     """One thread per cylinder: its stretching block, and the bending blocks with the next cylinder (the
     constants of kernels/filament.py filament_forces)."""
     c = wp.tid()
+    if c >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     i0 = cyl_bead0[c]
     if refresh[replica[i0]] == 0:
         return
@@ -103,13 +107,16 @@ def filament_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32),
 
 
 @wp.kernel
-def spring_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
-                  end_cyl: wp.array2d(dtype=wp.int32), end_frac: wp.array2d(dtype=wp.float64),
-                  stiffness: wp.array(dtype=wp.float64), rest_length: wp.array(dtype=wp.float64),
-                  refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
-                  diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d)):
+def spring_blocks(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32),
+                  cyl_bead1: wp.array(dtype=wp.int32), end_cyl: wp.array2d(dtype=wp.int32),
+                  end_frac: wp.array2d(dtype=wp.float64), stiffness: wp.array(dtype=wp.float64),
+                  rest_length: wp.array(dtype=wp.float64), refresh: wp.array(dtype=wp.int32),
+                  replica: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d),
+                  lower1: wp.array(dtype=wp.mat33d)):
     """One thread per linker or motor: the Gauss–Newton block of its spring on each end's cylinder."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     c0 = end_cyl[i, 0]
     c1 = end_cyl[i, 1]
     if refresh[replica[cyl_bead0[c0]]] == 0:
@@ -138,14 +145,16 @@ def chain_next(bead: int, cyl: int, cyl_bead1: wp.array(dtype=wp.int32), cyl_lin
 
 
 @wp.kernel
-def factor_filaments(pointed: wp.array(dtype=wp.int32), alive: wp.array(dtype=wp.int32),
-                     cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
-                     cyl_next: wp.array(dtype=wp.int32), free: wp.array(dtype=Any),
-                     refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+def factor_filaments(count: wp.array(dtype=wp.int32), pointed: wp.array(dtype=wp.int32),
+                     alive: wp.array(dtype=wp.int32), cyl_bead0: wp.array(dtype=wp.int32),
+                     cyl_bead1: wp.array(dtype=wp.int32), cyl_next: wp.array(dtype=wp.int32),
+                     free: wp.array(dtype=Any), refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
                      diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
                      lower2: wp.array(dtype=wp.mat33d)):
     """One thread per filament: block LDLᵀ of its chain in place (module docstring)."""
     f = wp.tid()
+    if f >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     if alive[f] == 0:
         return
     c = pointed[f]
@@ -186,19 +195,21 @@ def factor_filaments(pointed: wp.array(dtype=wp.int32), alive: wp.array(dtype=wp
 
 
 @wp.kernel
-def precondition(forces: wp.array(dtype=Any), y: wp.array2d(dtype=Any), coefficients: wp.array2d(dtype=wp.float64),
-                 renew: wp.array(dtype=wp.int32), pointed: wp.array(dtype=wp.int32), barbed: wp.array(dtype=wp.int32),
-                 alive: wp.array(dtype=wp.int32), cyl_bead0: wp.array(dtype=wp.int32),
-                 cyl_bead1: wp.array(dtype=wp.int32), cyl_next: wp.array(dtype=wp.int32),
-                 cyl_prev: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
-                 first: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d),
-                 lower2: wp.array(dtype=wp.mat33d), bins: wp.int32, solved: wp.array(dtype=Any),
-                 dots: wp.array(dtype=wp.float64)):
+def precondition(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), y: wp.array2d(dtype=Any),
+                 coefficients: wp.array2d(dtype=wp.float64), renew: wp.array(dtype=wp.int32),
+                 pointed: wp.array(dtype=wp.int32), barbed: wp.array(dtype=wp.int32), alive: wp.array(dtype=wp.int32),
+                 cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
+                 cyl_next: wp.array(dtype=wp.int32), cyl_prev: wp.array(dtype=wp.int32),
+                 replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d),
+                 lower1: wp.array(dtype=wp.mat33d), lower2: wp.array(dtype=wp.mat33d), bins: wp.int32,
+                 solved: wp.array(dtype=Any), dots: wp.array(dtype=wp.float64)):
     """One thread per filament of a replica whose direction is renewed: solved = P⁻¹ q on its beads, with
     q = −f − Σ_j α_j y_j (α_j = coefficients[r, 2 + 2j], the first loop's), by forward and back
     substitution along the chain; then the products y_j·P⁻¹q (j < m) and f·P⁻¹q into blocks of ``bins``
     entries at ((m + 1) r + j)·bins, the bin that of the filament's first bead within its replica."""
     f = wp.tid()
+    if f >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     if alive[f] == 0:
         return
     c = pointed[f]

@@ -32,6 +32,7 @@ def spring(p: Any, q: Any, k: Any, r0: Any):
 
 @wp.kernel
 def spring_forces(
+    count: wp.array(dtype=wp.int32),
     x: wp.array(dtype=Any),
     cyl_bead0: wp.array(dtype=wp.int32),
     cyl_bead1: wp.array(dtype=wp.int32),
@@ -50,6 +51,8 @@ def spring_forces(
     """One thread per spring. end_cyl, end_frac: (springs, 2) cylinder index and fraction of each end;
     the spring parameters are float64 (chemistry writes them) and used in the positions' precision."""
     i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
     c0 = end_cyl[i, 0]
     c1 = end_cyl[i, 1]
     zero = x[cyl_bead0[c0]][0] * type(x[cyl_bead0[c0]][0])(0.0)

@@ -4,6 +4,7 @@ buckling of a clamped chain at the load derived from its discrete energy, and ho
 
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,8 @@ from conftest import make_sim
 from warpmedyan import Scene, Simulation
 from warpmedyan.minimizer import MinimizationError, lbfgs_replicas
 from warpmedyan.neighbors import CandidatePairs
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 @wp.kernel
@@ -367,6 +370,32 @@ def test_captured_lbfgs_equals_host_launched_trials():
     assert graph.energy_trace == host.energy_trace
     np.testing.assert_array_equal(x_graph, x_host)
     assert graph.evaluations == host.evaluations == launches[0] > graph.iterations
+
+
+def test_the_graph_is_launched_again_across_windows_bit_for_bit():
+    """Windows of chemistry change the row counts; the kernels read them on the device, so the L-BFGS
+    graph of one window is launched again in the next. A run that reuses it must equal, bit for bit,
+    one that captures afresh for every window (its graph forgotten), and capture far less often."""
+    runs = []
+    for reuse in (True, False):
+        sim = Simulation(Scene.from_toml(EXAMPLES / "actomyosin_1um.toml"), device="cpu", seed=4)
+        for _ in range(15):  # past the first windows, in which the motors' and pairs' arrays grow
+            sim.step()
+        captures = sim.forcefield.graph_captures
+        counts = set()
+        for _ in range(8):
+            sim.step_chemistry()
+            counts.add((sim.state.beads.count, sim.state.motors.count))
+            if not reuse:
+                sim.forcefield.graph = None
+            assert sim.minimize().converged
+            sim.update_rates()
+        runs.append((sim.bead_positions(), sim.forcefield.graph_captures - captures, len(counts)))
+    (x_reused, reused_captures, distinct_counts), (x_fresh, fresh_captures, _) = runs
+    # the counts changed between windows; without reuse every minimization that searched captured once
+    assert distinct_counts > 1 and fresh_captures >= 6
+    assert reused_captures < fresh_captures / 2
+    np.testing.assert_array_equal(x_reused, x_fresh)
 
 
 @pytest.mark.parametrize("capture", [True, False])

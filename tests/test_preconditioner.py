@@ -32,6 +32,7 @@ def assembled(sim, device):
     (3n, 3n) matrix: the blocks of each filament's chain, nothing between filaments."""
     field = sim.forcefield
     field._cover_beads()
+    field.sync_counts()
     pre = FilamentPreconditioner(field, sim.scene.minimizer, BINS)
     refresh = wp.ones(1, dtype=wp.int32, device=device)
     pre.assemble(sim.state.beads.x, refresh)

@@ -41,6 +41,10 @@ TERMS = ("stretching", "bending", "volume_exclusion", "linkers", "motors", "boun
 ENTITIES = ("beads", "cylinders", "linkers", "motors", "loads")
 """The entities whose rows the energy and force kernels bin by their row within the replica."""
 
+COUNTED = ("beads", "cylinders", "filaments", "linkers", "motors", "loads")
+"""The entities whose row counts the kernels read on the device (``ForceField.count``): they are launched
+over their entity's capacity, so that a captured minimization stays valid while the counts change."""
+
 class ForceField:
     """The energy terms present in a state, evaluated for ``replicas`` networks held in one state.
 
@@ -74,6 +78,12 @@ class ForceField:
         self.summary = wp.zeros(self.replicas * self.WIDTH, dtype=wp.float64, device=dev)
         self.neighbor_rebuilds = 0
         self.uploads: dict = {}  # small host-written arrays of the minimizers (warpmedyan/minimizer.py)
+        self.buffers: dict[str, wp.array] = {}  # the minimizers' work arrays, kept between minimizations
+        self.graph = None  # the last captured L-BFGS graph and what it was captured for (warpmedyan/minimizer.py)
+        self.graph_captures = 0
+        self.counts = wp.zeros(len(COUNTED), dtype=wp.int32, device=state.device)
+        self.count = {name: self.counts[k: k + 1] for k, name in enumerate(COUNTED)}
+        self._synced_counts = None
         s = state.scalar
         self.kernels = {name: for_precision(kernel, s) for name, kernel in (
             ("filament", kf.filament_forces), ("exclusion", kv.exclusion_forces), ("springs", ks.spring_forces),
@@ -100,6 +110,24 @@ class ForceField:
                 self.replica[starts[r]: starts[r + 1]].fill_(r)
         for name in ENTITIES:
             self.first[name].assign(np.asarray(first[name], dtype=np.int32))
+
+    def sync_counts(self) -> None:
+        """Copy the state's row counts to ``counts`` on the device where they changed (call before
+        launching the force kernels after chemistry; never inside a graph capture)."""
+        counts = tuple(getattr(self.state, name).count for name in COUNTED)
+        if counts != self._synced_counts:
+            self.counts.assign(np.array(counts, dtype=np.int32))
+            self._synced_counts = counts
+
+    def buffer(self, name: str, shape: tuple[int, ...], dtype) -> wp.array:
+        """The work array ``name`` of a minimizer, kept between minimizations while its shape and type
+        stay the same (so that a captured graph that uses it stays valid); its contents are the last
+        user's, zeros when new."""
+        shape = tuple(int(k) for k in shape)
+        array = self.buffers.get(name)
+        if array is None or array.shape != shape or array.dtype != dtype:
+            array = self.buffers[name] = wp.zeros(shape, dtype=dtype, device=self.state.device)
+        return array
 
     def refresh_terms(self) -> None:
         """Decide which terms are present from the state's current contents (call after chemistry has
@@ -139,15 +167,17 @@ class ForceField:
 
     def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:
         """Accumulate the energy of every present term (or of those of ``terms`` present) into the stats
-        buffer and, if asked, its forces into ``forces`` (which must be zeroed by the caller)."""
+        buffer and, if asked, its forces into ``forces`` (which must be zeroed by the caller). The kernels
+        run over the capacities and read the row counts from ``counts`` (see :meth:`sync_counts`)."""
         st, wf = self.state, int(with_forces)
         self._cover_beads()
         cyl = st.cylinders
         out = lambda entity: [self.stats, self.replica, self.first[entity], self.stride]  # noqa: E731
         active = self.terms if terms is None else tuple(t for t in self.terms if t in terms)
         if "stretching" in active:
-            self.launches(self.kernels["filament"], cyl.count,
-                          [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, *self._filament_constants, wf],
+            self.launches(self.kernels["filament"], cyl.capacity,
+                          [self.count["cylinders"], x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next,
+                           *self._filament_constants, wf],
                           [forces, *out("cylinders"), self.slot["stretching"], self.slot["bending"]])
         if "volume_exclusion" in active and self.pairs.count:
             mech = self.scene.mechanics
@@ -157,15 +187,16 @@ class ForceField:
                           [forces, *out("cylinders"), self.slot["volume_exclusion"]])
         for term, group in (("linkers", st.linkers), ("motors", st.motors)):
             if term in active:
-                self.launches(self.kernels["springs"], group.count,
-                              [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
-                               group.rest_length, wf], [forces, *out(term), self.slot[term]])
+                self.launches(self.kernels["springs"], group.capacity,
+                              [self.count[term], x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac,
+                               group.stiffness, group.rest_length, wf], [forces, *out(term), self.slot[term]])
         if "boundary" in active:
-            self.launches(self.kernels["boundary"], st.beads.count, [x, *self._boundary, wf],
+            self.launches(self.kernels["boundary"], st.beads.capacity, [self.count["beads"], x, *self._boundary, wf],
                           [forces, *out("beads"), self.slot["boundary"]])
         if "external" in active:
             ld = st.loads
-            self.launches(self.kernels["external"], ld.count, [x, ld.bead, ld.force, ld.reference, wf],
+            self.launches(self.kernels["external"], ld.capacity,
+                          [self.count["loads"], x, ld.bead, ld.force, ld.reference, wf],
                           [forces, *out("loads"), self.slot["external"]])
 
     def fold(self) -> None:
@@ -195,6 +226,7 @@ class ForceField:
         """Energy per term and the (beads, 3) forces at the state's current positions (pinned beads
         included, unmasked); for a batch, the energies are replica 0's."""
         st = self.state
+        self.sync_counts()
         self.refresh_neighbors(st.beads.x)
         forces = wp.zeros(st.beads.capacity, dtype=st.vec3, device=st.device)
         self.stats.zero_()
@@ -208,6 +240,7 @@ class ForceField:
         bending): the load that boundaries, neighbours, springs and external forces put on each bead. The
         array is reused by the next call."""
         st = self.state
+        self.sync_counts()
         if self.pairs is not None and self.pairs.stale_after(0.0):  # the minimizer's list is usually still good
             self.refresh_neighbors(st.beads.x)
         if self._load is None or self._load.shape[0] != st.beads.capacity:  # kept between windows

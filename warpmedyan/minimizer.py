@@ -37,7 +37,7 @@ import warp as wp
 
 from .kernels import minimizer as km
 from .kernels.reduction import REDUCTION_BINS as BINS
-from .mechanics import TERMS, ForceField
+from .mechanics import COUNTED, TERMS, ForceField
 from .preconditioner import FilamentPreconditioner
 from .scene import MINIMIZER_METHODS, MinimizerSettings
 
@@ -157,22 +157,31 @@ class DeviceLbfgs:
         self.search = search
         field, settings = search.field, search.settings
         st, n, m, dev = field.state, search.replicas, settings.history, search.device
-        self.s_hist = wp.zeros((m, st.beads.capacity), dtype=st.vec3, device=dev)
-        self.y_hist = wp.zeros_like(self.s_hist)
-        self.dots = wp.zeros(n * 5 * m * HISTORY_BINS, dtype=wp.float64, device=dev)
-        self.folded = wp.zeros(n * 5 * m, dtype=wp.float64, device=dev)
-        self.accepted = wp.array(search.summary.ravel(), dtype=wp.float64, device=dev)  # rows at the accepted points
-        self.failure = wp.zeros_like(self.accepted)
-        trace = np.zeros((n, settings.max_iterations + 1 if search.tracing else 1))
+        # every array the trials use is one of the field's buffers, so that a graph captured for one
+        # minimization can be launched again for the next (``run``)
+        buffer = field.buffer
+        self.s_hist = buffer("lbfgs.s", (m, st.beads.capacity), st.vec3)
+        self.y_hist = buffer("lbfgs.y", (m, st.beads.capacity), st.vec3)
+        self.dots = buffer("lbfgs.dots", (n * 5 * m * HISTORY_BINS,), wp.float64)
+        self.folded = buffer("lbfgs.folded", (n * 5 * m,), wp.float64)
+        self.accepted = buffer("lbfgs.accepted", (search.summary.size,), wp.float64)  # rows at the accepted points
+        self.failure = buffer("lbfgs.failure", (search.summary.size,), wp.float64)
+        self.trace = buffer("lbfgs.trace", (n, settings.max_iterations + 1 if search.tracing else 1), wp.float64)
+        self.moved = buffer("lbfgs.moved", (2,), wp.float64)
+        self.go = buffer("lbfgs.go", (1,), wp.int32)
+        self.terms = buffer("lbfgs.terms", (len(field.terms),), wp.int32)
+        for array in (self.s_hist, self.y_hist, self.failure, self.trace, self.go):
+            array.zero_()
+        self.accepted.assign(search.summary.ravel())
+        trace = self.trace.numpy()
         trace[:, 0] = search.energy_total
-        self.trace = wp.array(trace, dtype=wp.float64, device=dev)
+        self.trace.assign(trace)
         pairs = field.pairs
-        self.moved = wp.array([pairs.moved_since_build if pairs is not None else 0.0, 0.0], dtype=wp.float64, device=dev)
+        self.moved.assign(np.array([pairs.moved_since_build if pairs is not None else 0.0, 0.0]))
         # the list is complete while moved + max_displacement ≤ skin / 2; right after a rebuild one trial always runs
         self.move_limit = max(0.5 * pairs.skin - settings.max_displacement, 0.0) if pairs is not None else math.inf
-        self.go = wp.zeros(1, dtype=wp.int32, device=dev)
-        self.terms = wp.array([TERMS.index(t) for t in field.terms], dtype=wp.int32, device=dev)
-        self.replicas = lbfgs_replicas(n, m, dev)
+        self.terms.assign(np.array([TERMS.index(t) for t in field.terms], dtype=np.int32))
+        self.replicas = lbfgs_replicas(n, m, dev, buffer)
         r = self.replicas
         searching = ~search.converged
         r.status.assign(np.where(searching, km.LBFGS_SEARCHING, km.LBFGS_CONVERGED).astype(np.int32))
@@ -196,12 +205,13 @@ class DeviceLbfgs:
         device = wp.get_device(search.device)
         if capture is None:
             capture = device.is_cpu or wp.is_conditional_graph_supported()
-        graph, captured_for = None, None
+        graph, captured_for = field.graph or (None, None)  # the last minimization's graph, if still valid
         while True:
             layout = self._launch_layout() if capture else None
             if capture and (graph is None or layout != captured_for):
                 graph, captured_for = self._capture(device), layout
                 capture = graph is not None
+                field.graph = (graph, captured_for) if capture else None
             if capture:
                 wp.capture_launch(graph)
             else:
@@ -213,18 +223,27 @@ class DeviceLbfgs:
             self.moved.zero_()
         self._report(status)
 
-    def _launch_layout(self) -> tuple | None:
-        """What of the trials' launches a neighbour-list rebuild can change: the per-bead replica array
-        (reallocated if the beads outgrew it), the list's array and capacity (its kernel runs over the
-        capacity and reads the count on the device) and whether it has pairs at all. While this stays
-        the same, a captured graph of the trials stays valid."""
-        field = self.search.field
-        pairs = field.pairs
-        return id(field.replica), None if pairs is None else (id(pairs.pairs), pairs.capacity, pairs.count > 0)
+    def _launch_layout(self) -> tuple:
+        """Everything a captured graph of the trials depends on but the contents of its arrays: the
+        address and shape of every array it uses (the state's, the field's, the candidate list's and the
+        minimizer's kept buffers: a reallocation changes them), the terms present, whether the list has
+        pairs, the settings and the trace. The kernels run over capacities and read the row counts on the
+        device, so while this stays the same the graph stays valid, from one minimization to the next."""
+        search, field = self.search, self.search.field
+        st, pairs = field.state, field.pairs
+        arrays = [field.replica, field.counts, field.stats, field.pstats, field.summary, *field.first.values(),
+                  *field.buffers.values()]
+        for name in COUNTED:
+            arrays.extend(getattr(st, name).arrays.values())
+        if pairs is not None:
+            arrays.extend((pairs.pairs, pairs.counter))
+        return (tuple((a.ptr, a.shape) for a in arrays), field.terms, search.settings, search.tracing,
+                None if pairs is None else pairs.count > 0)
 
     def _capture(self, device) -> wp.Graph | None:
         """The trials as one graph, or None (with a warning) where the capture fails: nothing captured
         has run, so the host can launch the trials instead."""
+        self.search.field.graph_captures += 1
         try:
             with self.search.field.launches.direct(), wp.ScopedCapture(device=device) as capture:
                 self._trials()
@@ -245,26 +264,27 @@ class DeviceLbfgs:
         search, field, settings = self.search, self.search.field, self.search.settings
         st, r, launch = field.state, self.replicas, field.launches
         n, m, replicas, width = search.n, settings.history, search.replicas, ForceField.WIDTH
-        launch(field.kernels["step"], n, [search.x, search.p, field.replica, r.lam], [search.x_trial])
+        launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam], [search.x_trial])
         field.stats.zero_()
         search.f_trial.zero_()
         field.launch(search.x_trial, search.f_trial, True)
-        launch(field.kernels["finish"], n, [search.f_trial, st.beads.free, search.f, search.p, field.replica,
-                                            field.first["beads"], field.stride, field.stat], [field.stats])
+        launch(field.kernels["finish"], n, [search.beads, search.f_trial, st.beads.free, search.f, search.p,
+                                            field.replica, field.first["beads"], field.stride, field.stat],
+               [field.stats])
         field.fold()
         launch(km.lbfgs_judge, replicas, [r, field.summary, width, self.terms, ForceField.FF, LBFGS_ARMIJO,
                                           settings.backtrack, settings.min_step, settings.max_step], [self.failure])
         self.dots.zero_()
         launch(field.kernels["lbfgs_history"], n,
-               [search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"], r.slot,
-                HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
+               [search.beads, search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"],
+                r.slot, HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
         launch(km.fold_blocks, (replicas, 5 * m), [self.dots, HISTORY_BINS, 5 * m * HISTORY_BINS, -1, 0, 5 * m],
                [self.folded])
         refresh_every = settings.preconditioner_refresh if self.preconditioner is not None else 0
         launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F, ForceField.FF,
                                           settings.force_tolerance, settings.max_iterations, refresh_every,
                                           settings.max_step], [self.accepted, self.trace, self.moved])
-        launch(field.kernels["take"], n, [r.accepted, field.replica, search.x_trial, search.f_trial],
+        launch(field.kernels["take"], n, [search.beads, r.accepted, field.replica, search.x_trial, search.f_trial],
                [search.x, search.f])
         self._direction()
 
@@ -282,8 +302,8 @@ class DeviceLbfgs:
             launch(km.lbfgs_second_loop, replicas, [r, pre.products])
         base = search.f if pre is None else pre.solved
         launch(field.kernels["lbfgs_direction"], search.n,
-               [search.f, base, self.s_hist, self.y_hist, field.replica, field.first["beads"], r.coefficients,
-                r.base_weight, r.renew], [search.p, field.pstats])
+               [search.beads, search.f, base, self.s_hist, self.y_hist, field.replica, field.first["beads"],
+                r.coefficients, r.base_weight, r.renew], [search.p, field.pstats])
         launch(km.lbfgs_fold_direction, replicas, [r, field.pstats])
         launch(km.lbfgs_next, 1, [r, replicas, wp.float64(search.settings.max_displacement),
                                   wp.float64(self.move_limit), self.moved], [self.go])
@@ -310,8 +330,9 @@ class DeviceLbfgs:
             search.traces = [list(trace[r, : search.iterations[r] + 1]) for r in range(search.replicas)]
 
 
-def lbfgs_replicas(replicas: int, memory: int, device) -> km.LbfgsReplicas:
-    """A zeroed ``LbfgsReplicas`` (kernels/minimizer.py) for ``replicas`` searches of ``memory`` pairs."""
+def lbfgs_replicas(replicas: int, memory: int, device, buffer=None) -> km.LbfgsReplicas:
+    """A zeroed ``LbfgsReplicas`` (kernels/minimizer.py) for ``replicas`` searches of ``memory`` pairs;
+    its arrays come from ``buffer(name, shape, dtype)`` (a force field's kept buffers) where given."""
     r = km.LbfgsReplicas()
     for name, var in km.LbfgsReplicas.vars.items():
         if name in ("sy", "yy"):
@@ -322,7 +343,13 @@ def lbfgs_replicas(replicas: int, memory: int, device) -> km.LbfgsReplicas:
             shape = (replicas, 2 * memory + 1)
         else:
             shape = (replicas,)
-        setattr(r, name, wp.zeros(shape, dtype=var.type.dtype, device=device))
+        dtype = var.type.dtype
+        if buffer is None:
+            array = wp.zeros(shape, dtype=dtype, device=device)
+        else:
+            array = buffer(f"lbfgs.replicas.{name}", shape, dtype)
+            array.zero_()
+        setattr(r, name, array)
     return r
 
 
@@ -362,11 +389,15 @@ class LineSearch:
         self.field, self.settings, self.tracing = field, settings, tracing
         st = field.state
         self.replicas = field.replicas
-        self.n, self.device, self.scalar = st.beads.count, st.device, st.scalar
+        # kernels over beads run over the capacity and read the count on the device (ForceField.count)
+        self.n, self.beads, self.device, self.scalar = st.beads.capacity, field.count["beads"], st.device, st.scalar
+        field.sync_counts()
         self.x = st.beads.x
-        self.x_trial, self.f, self.f_trial = (wp.zeros_like(self.x) for _ in range(3))
+        self.x_trial, self.f, self.f_trial, self.p = (field.buffer(name, self.x.shape, self.x.dtype)
+                                                      for name in ("x_trial", "f", "f_trial", "p"))
+        for array in (self.x_trial, self.f, self.f_trial, self.p):
+            array.zero_()
         self.x_alt = self.f_alt = None  # the secant refinement's point, allocated on first use
-        self.p = wp.zeros_like(self.x)
         self.pstats = field.pstats
         self._step = self.upload_buffer("step", (self.replicas, 2))
         self._take = self.upload_buffer("take", (self.replicas,), wp.int32)
@@ -412,8 +443,8 @@ class LineSearch:
         field.stats.zero_()
         out.zero_()
         field.launch(positions, out, True)
-        field.launches(field.kernels["finish"], self.n, [out, field.state.beads.free, self.f, self.p, field.replica,
-                                                         field.first["beads"], field.stride, field.stat],
+        field.launches(field.kernels["finish"], self.n, [self.beads, out, field.state.beads.free, self.f, self.p,
+                                                         field.replica, field.first["beads"], field.stride, field.stat],
                        [field.stats])
         field.fold()
         reduced = field.read_summary()
@@ -451,8 +482,8 @@ class LineSearch:
         self.upload(self._beta, beta)
         self.pstats.zero_()
         self.field.launches(self.field.kernels["direction"], self.n,
-                            [self.f, self._beta.device_array, self.field.replica, self.field.first["beads"]],
-                            [self.p, self.pstats])
+                            [self.beads, self.f, self._beta.device_array, self.field.replica,
+                             self.field.first["beads"]], [self.p, self.pstats])
         self.fold_direction()
 
     def trial_step(self, cap: np.ndarray, factor: np.ndarray, out: wp.array) -> None:
@@ -460,7 +491,7 @@ class LineSearch:
         the summary (factor 0 leaves a replica where it is)."""
         self.upload(self._step, np.stack([cap, factor], axis=1))
         self.field.launches(self.field.kernels["trial"], self.n,
-                            [self.x, self.p, self.field.replica, self._step.device_array,
+                            [self.beads, self.x, self.p, self.field.replica, self._step.device_array,
                              wp.float64(self.settings.max_displacement), self.field.summary, ForceField.WIDTH,
                              ForceField.MAX_P, ForceField.LAMBDA], [out])
 
@@ -516,7 +547,7 @@ class LineSearch:
     def _take_where(self, which: np.ndarray, x_src, f_src, x_dst, f_dst) -> None:
         self.upload(self._take, which.astype(np.int32))
         self.field.launches(self.field.kernels["take"], self.n,
-                            [self._take.device_array, self.field.replica, x_src, f_src], [x_dst, f_dst])
+                            [self.beads, self._take.device_array, self.field.replica, x_src, f_src], [x_dst, f_dst])
 
     def accept(self, which: np.ndarray) -> np.ndarray:
         """Move the replicas of ``which`` to their trial points; returns the trial reductions."""

@@ -31,16 +31,15 @@ class FilamentPreconditioner:
     products of a solve, ``products`` ((replicas, m + 1) float64: y_j·P⁻¹q, then f·P⁻¹q)."""
 
     def __init__(self, field, settings: MinimizerSettings, bins: int):
-        st, dev = field.state, field.state.device
+        st = field.state
         self.field, self.settings, self.bins = field, settings, int(bins)
         cap = st.beads.capacity
-        self.diag = wp.zeros(cap, dtype=wp.mat33d, device=dev)
-        self.lower1 = wp.zeros_like(self.diag)
-        self.lower2 = wp.zeros_like(self.diag)
-        self.solved = wp.zeros(cap, dtype=st.vec3, device=dev)
+        self.diag, self.lower1, self.lower2 = (field.buffer(f"preconditioner.{name}", (cap,), wp.mat33d)
+                                               for name in ("diag", "lower1", "lower2"))
+        self.solved = field.buffer("preconditioner.solved", (cap,), st.vec3)
         width = settings.history + 1
-        self.dots = wp.zeros(field.replicas * width * self.bins, dtype=wp.float64, device=dev)
-        self.products = wp.zeros(field.replicas * width, dtype=wp.float64, device=dev)
+        self.dots = field.buffer("preconditioner.dots", (field.replicas * width * self.bins,), wp.float64)
+        self.products = field.buffer("preconditioner.products", (field.replicas * width,), wp.float64)
         s = st.scalar
         self.kernels = {name: for_precision(kernel, s) for name, kernel in (
             ("filament", kp.filament_blocks), ("springs", kp.spring_blocks), ("factor", kp.factor_filaments),
@@ -61,23 +60,25 @@ class FilamentPreconditioner:
         field, st = self.field, self.field.state
         launch, cyl = field.launches, st.cylinders
         blocks = [self.diag, self.lower1, self.lower2]
-        launch(kp.reset_blocks, st.beads.count,
-               [refresh, field.replica, wp.float64(self.settings.preconditioner_shift)], blocks)
-        launch(self.kernels["filament"], cyl.count, [x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next,
-                                                     *self._filament_constants, refresh, field.replica], blocks)
-        for group in (st.linkers, st.motors):
-            if group.count:
-                launch(self.kernels["springs"], group.count,
-                       [x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness, group.rest_length,
-                        refresh, field.replica], blocks[:2])
+        launch(kp.reset_blocks, st.beads.capacity,
+               [field.count["beads"], refresh, field.replica, wp.float64(self.settings.preconditioner_shift)], blocks)
+        launch(self.kernels["filament"], cyl.capacity,
+               [field.count["cylinders"], x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next, *self._filament_constants,
+                refresh, field.replica], blocks)
+        for term, group in (("linkers", st.linkers), ("motors", st.motors)):
+            if term in field.terms:
+                launch(self.kernels["springs"], group.capacity,
+                       [field.count[term], x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
+                        group.rest_length, refresh, field.replica], blocks[:2])
 
     def factor(self, refresh: wp.array) -> None:
         """Factor the assembled blocks in place (block LDLᵀ per filament) for the replicas to refresh."""
         field, st = self.field, self.field.state
         launch, cyl, fil = field.launches, st.cylinders, st.filaments
         blocks = [self.diag, self.lower1, self.lower2]
-        launch(self.kernels["factor"], fil.count, [fil.pointed, fil.alive, cyl.bead0, cyl.bead1, cyl.next,
-                                                   st.beads.free, refresh, field.replica], blocks)
+        launch(self.kernels["factor"], fil.capacity,
+               [field.count["filaments"], fil.pointed, fil.alive, cyl.bead0, cyl.bead1, cyl.next, st.beads.free,
+                refresh, field.replica], blocks)
 
     def solve(self, forces: wp.array, y: wp.array, coefficients: wp.array, renew: wp.array) -> None:
         """``solved`` = P⁻¹q, q = −f − Σ_j α_j y_j, on the replicas with renew[r] = 1, and ``products``."""
@@ -85,9 +86,9 @@ class FilamentPreconditioner:
         launch, cyl, fil = field.launches, st.cylinders, st.filaments
         width = self.settings.history + 1
         self.dots.zero_()
-        launch(self.kernels["solve"], fil.count,
-               [forces, y, coefficients, renew, fil.pointed, fil.barbed, fil.alive, cyl.bead0, cyl.bead1, cyl.next,
-                cyl.prev, field.replica, field.first["beads"], self.diag, self.lower1, self.lower2, self.bins],
-               [self.solved, self.dots])
+        launch(self.kernels["solve"], fil.capacity,
+               [field.count["filaments"], forces, y, coefficients, renew, fil.pointed, fil.barbed, fil.alive,
+                cyl.bead0, cyl.bead1, cyl.next, cyl.prev, field.replica, field.first["beads"], self.diag, self.lower1,
+                self.lower2, self.bins], [self.solved, self.dots])
         launch(km.fold_blocks, (field.replicas, width), [self.dots, self.bins, width * self.bins, -1, 0, width],
                [self.products])
