@@ -39,6 +39,7 @@ def network(cylinders: int, device: str, precision: str, volume_k: float = 1e5 /
         "boundary": {"shape": "box", "size": [edge] * 3, "shift": 50.0},
         "random_filaments": {"count": cylinders // 4, "monomers": 160},
         "mechanics": {"volume_k": volume_k},
+        "minimizer": {"method": "cg"},  # time_cg_iteration times conjugate gradients
     })
     sim = Simulation(scene, device=device, precision=precision, seed=1)
     x = sim.bead_positions()

@@ -7,7 +7,8 @@ tolerance. Each variant changes one of these settings:
   ``tau_exact_below`` events, the default), and at ε = 0.03 always leaping;
 - float32;
 - chemistry windows of 0.02 and 0.05 s;
-- minimizer tolerances of 2 and 5 pN;
+- minimizer tolerances of 0.2 pN (tighter: how far the reference's mechanics is from converged), 2 and
+  5 pN;
 - L-BFGS without its filament preconditioner (the default before 2026-12-17).
 
 Every variant runs the same R replicas with the same seeds, so replica r starts from the same random
@@ -107,6 +108,7 @@ VARIANTS = {
     "float32": ("float32", "precision", {"precision": "float32"}),
     "window_0.02": ("window 0.02 s", "window", {"window": 0.02}),
     "window_0.05": ("window 0.05 s", "window", {"window": 0.05}),
+    "tolerance_0.2": ("tolerance 0.2 pN", "tolerance", {"force_tolerance": 0.2}),
     "tolerance_2": ("tolerance 2 pN", "tolerance", {"force_tolerance": 2.0}),
     "tolerance_5": ("tolerance 5 pN", "tolerance", {"force_tolerance": 5.0}),
     "unpreconditioned": ("L-BFGS without the filament preconditioner", "preconditioner", {"preconditioner": "none"}),
@@ -569,7 +571,7 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.8), constrained_layout=True)
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
               "preconditioner": "tab:red"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*d"))
+    markers = dict(zip(VARIANTS, "o^sDvPXph*d<"))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)

@@ -168,7 +168,9 @@ def lbfgs_direction(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any)
     if renew[r] == 0:
         return
     f = forces[i]
-    p = type(f[0])(coefficients[r, 0]) * f + type(f[0])(base_weight[r]) * base[i]
+    p = type(f[0])(coefficients[r, 0]) * f
+    if base_weight[r] != 0.0:  # a NaN in an unused base must not reach p
+        p += type(f[0])(base_weight[r]) * base[i]
     for j in range(s.shape[0]):
         p += type(f[0])(coefficients[r, 1 + 2 * j]) * s[j, i] + type(f[0])(coefficients[r, 2 + 2 * j]) * y[j, i]
     direction[i] = p
@@ -212,6 +214,7 @@ class LbfgsReplicas:
     slot: wp.array(dtype=wp.int32)  # the slot of the accepted trial's pair, else −1
     renew: wp.array(dtype=wp.int32)  # 1: form a new direction after this trial
     refresh: wp.array(dtype=wp.int32)  # 1: rebuild the preconditioner before the next direction
+    plain: wp.array(dtype=wp.int32)  # 1: search along f itself (a preconditioned search along P⁻¹f failed)
     base_weight: wp.array(dtype=wp.float64)  # weight of the preconditioned vector P⁻¹q in the direction
     lam: wp.array(dtype=wp.float64)  # the step of the trial
     factor: wp.array(dtype=wp.float64)  # backtracking factor of the search
@@ -232,12 +235,15 @@ class LbfgsReplicas:
 @wp.kernel
 def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: wp.int32,
                 terms: wp.array(dtype=wp.int32), ff_column: wp.int32, armijo: wp.float64, backtrack: wp.float64,
-                min_step: wp.float64, max_step: wp.float64, failure: wp.array(dtype=wp.float64)):
+                min_step: wp.float64, max_step: wp.float64, preconditioned: wp.int32,
+                failure: wp.array(dtype=wp.float64)):
     """Thread r: judge replica r's trial from its row of ``summary`` (the present terms' columns
     ``terms`` summed in order). Accept it if E_trial ≤ E − armijo·λ·f·p and E_trial < E, and choose the
     slot of the new pair (a free one, else the oldest's); else backtrack, λ ← backtrack·λ. A search ends
     without a lower energy when λ would fall below ``min_step`` or the trial ties: with a history,
-    drop it and search along the force; without one, stop (LBFGS_NO_DESCENT). A non-finite energy or
+    drop it (and, if ``preconditioned``, rebuild P) and search again without one, along f or P⁻¹f;
+    after a failed search along P⁻¹f, search along f itself (``plain``); after one along f, stop
+    (LBFGS_NO_DESCENT). A non-finite energy or
     f·f stops the replica (LBFGS_NOT_FINITE) and keeps its row in ``failure``."""
     r = wp.tid()
     st.accepted[r] = 0
@@ -287,6 +293,10 @@ def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: w
             st.step_cap[r] = max_step
             st.renew[r] = 1
             st.refresh[r] = 1
+        elif preconditioned != 0 and st.plain[r] == 0:
+            st.plain[r] = 1
+            st.step_cap[r] = max_step
+            st.renew[r] = 1
         else:
             st.status[r] = LBFGS_NO_DESCENT
 
@@ -321,6 +331,7 @@ def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: 
         st.s_f[r, j] = folded[base + 5 * j]
         st.y_f[r, j] = folded[base + 5 * j + 1]
     lam = st.lam[r]
+    st.plain[r] = 0
     st.energy[r] = st.trial_energy[r]
     st.step_cap[r] = wp.min(max_step, wp.float64(2.0) * lam)
     wp.atomic_max(moved, 1, lam * st.max_p[r])
@@ -445,9 +456,13 @@ def lbfgs_second_loop(st: LbfgsReplicas, products: wp.array(dtype=wp.float64)):
 
     so the direction has base weight −1 on z, a_k = −(α_k − β_k) and b_k = 0, and
     f·p = −f·z + Σ_k a_k s_k·f. With P positive definite that is a descent direction; where rounding
-    makes f·p ≤ 0 the replica searches along the force instead. Starts the search at factor 1, cap 1."""
+    makes f·p ≤ 0, or where a search along P⁻¹f has failed (``plain``), the replica searches along the
+    force instead. Starts the search at factor 1, cap 1."""
     r = wp.tid()
     if st.renew[r] == 0 or st.status[r] != LBFGS_SEARCHING:
+        return
+    if st.plain[r] == 1:
+        along_force(st, r)
         return
     n = st.count[r]
     memory = st.order.shape[1]

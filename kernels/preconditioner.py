@@ -4,16 +4,17 @@ bending and of the spring ends on it, plus μ I, factored per filament (warpmedy
 A filament's beads b_0 … b_n form a chain (pointed → barbed). Its stretching and bending couple beads at
 most two apart, and a spring end on a cylinder couples the cylinder's two beads, so the filament's block
 of P is block pentadiagonal in 3 × 3 blocks: per bead ``diag`` (A_kk), ``lower1`` (A_k,k−1) and ``lower2``
-(A_k,k−2). Couplings between filaments (a spring's two ends) are left out: P is the block-Jacobi part of
-the Gauss–Newton Hessian over filaments.
+(A_k,k−2). The coupling between a spring's two ends is left out (whether they lie on two filaments or
+on one): P is the block-Jacobi part of that Hessian over filaments.
 
-Gauss–Newton blocks (positive semidefinite; pN/nm):
+Blocks (positive semidefinite; pN/nm):
 
-- a spring ½ k (|d| − r0)² along d: B = k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ); stretching is the
+- a spring ½ k (|d| − r0)² along d: its exact Hessian with the negative part clipped,
+  B = k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ); stretching is the
   spring of a cylinder (k = K·108/l0, r0 = l0), and a spring end at P = (1 − a) x0 + a x1 gives its
   beads (1 − a)² B, a² B and the coupling a(1 − a) B;
 - bending k (1 − cos θ) = ½ k |t2 − t1|² (exact for unit tangents t1, t2 of the cylinders x0 → x1 and
-  x1 → x2), with Jacobian blocks J0 = Π1, J1 = −Π1 − Π2, J2 = Π2, Π_i = (I − t_i t_iᵀ)/l_i:
+  x1 → x2): its Gauss–Newton part, with Jacobian blocks J0 = Π1, J1 = −Π1 − Π2, J2 = Π2, Π_i = (I − t_i t_iᵀ)/l_i:
   A_ij += k J_i J_j.
 
 The factorization is block LDLᵀ along the chain, one thread per filament:
@@ -22,7 +23,8 @@ The factorization is block LDLᵀ along the chain, one thread per filament:
     L_k,k−2 = A_k,k−2 D_k−2⁻¹,   L_k,k−1 = (A_k,k−1 − A_k,k−2 L_k−1,k−2ᵀ) D_k−1⁻¹,
 
 stored in place (``diag`` ← D_k⁻¹, ``lower1`` ← L_k,k−1, ``lower2`` ← L_k,k−2). A pinned bead's row and
-column are the identity's. Every kernel works only on the replicas whose ``refresh`` flag is set.
+column are the identity's. The kernels that build P work only on the replicas whose ``refresh`` flag is
+set; the solve, on those whose direction is renewed.
 """
 
 from typing import Any
@@ -49,6 +51,8 @@ def spring_block(d: wp.vec3d, k: wp.float64, r0: wp.float64):
 def tangent_projector(d: wp.vec3d):
     """Π = (I − t tᵀ)/|d|, t = d/|d| (1/nm): the derivative of the unit tangent t with respect to d."""
     length = wp.length(d)
+    if length <= wp.float64(0.0):
+        return wp.mat33d()
     t = d / length
     return (wp.identity(3, dtype=wp.float64) - wp.outer(t, t)) / length
 

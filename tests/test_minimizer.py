@@ -372,6 +372,18 @@ def test_captured_lbfgs_equals_host_launched_trials():
     assert graph.evaluations == host.evaluations == launches[0] > graph.iterations
 
 
+def test_settings_changed_in_place_are_not_run_with_the_old_graph():
+    # the graph bakes the settings in; a frozen MinimizerSettings can still be changed in place
+    sim = jiggled_network(30, 3.0)
+    assert sim.minimize().converged
+    sim.set_bead_positions(sim.bead_positions() + np.random.default_rng(2).normal(scale=3.0, size=(
+        sim.state.beads.count, 3)))
+    object.__setattr__(sim.scene.minimizer, "max_iterations", 2)
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        result = sim.minimize()
+    assert result.iterations == 2 and not result.converged
+
+
 def test_the_graph_is_launched_again_across_windows_bit_for_bit():
     """Windows of chemistry change the row counts; the kernels read them on the device, so the L-BFGS
     graph of one window is launched again in the next. A run that reuses it must equal, bit for bit,

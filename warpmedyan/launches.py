@@ -71,6 +71,11 @@ class LaunchCache:
     def clear(self) -> None:
         self._records.clear()
 
+    @property
+    def capturing(self) -> bool:
+        """Whether launches go straight to ``wp.launch`` for a graph capture (:meth:`direct`)."""
+        return self._direct
+
     @contextmanager
     def direct(self):
         """Plain ``wp.launch`` inside the block, for a graph capture: it records what ``wp.launch`` issues,

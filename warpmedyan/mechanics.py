@@ -168,9 +168,12 @@ class ForceField:
     def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:
         """Accumulate the energy of every present term (or of those of ``terms`` present) into the stats
         buffer and, if asked, its forces into ``forces`` (which must be zeroed by the caller). The kernels
-        run over the capacities and read the row counts from ``counts`` (see :meth:`sync_counts`)."""
+        run over the capacities and read the row counts from ``counts``, synced here unless a graph is
+        being captured (:meth:`sync_counts`)."""
         st, wf = self.state, int(with_forces)
         self._cover_beads()
+        if not self.launches.capturing:  # inside a capture the counts were synced before it began
+            self.sync_counts()
         cyl = st.cylinders
         out = lambda entity: [self.stats, self.replica, self.first[entity], self.stride]  # noqa: E731
         active = self.terms if terms is None else tuple(t for t in self.terms if t in terms)

@@ -28,6 +28,7 @@ only host read per line-search trial. L-BFGS replicas do not wait for each other
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -86,7 +87,7 @@ def minimize(field: ForceField, settings: MinimizerSettings, trace: bool = False
     if settings.method not in MINIMIZER_METHODS or settings.history < 1:
         raise ValueError(f"minimizer method must be one of {MINIMIZER_METHODS} with history >= 1 "
                          f"(got {settings.method!r}, history {settings.history})")
-    field.launches.clear()  # the arrays of the last minimization are gone or resized
+    field.launches.clear()  # the replayed launches of the last minimization may hold arrays since resized
     search = LineSearch(field, settings, trace)
     if search.active().any():
         if settings.method == "lbfgs":
@@ -141,10 +142,11 @@ class DeviceLbfgs:
     an accepted trial stores its pair (``lbfgs_history``, ``lbfgs_store``: a pair with s·y ≤ 0 is not
     stored), moves the replica, and the two-loop recursion (``lbfgs_two_loop``) gives the next direction
     p = −H∇E from the pairs' inner products (with the preconditioner: ``lbfgs_first_loop``, its solve and
-    ``lbfgs_second_loop``, after its rebuild where one is due). A search that finds no lower energy drops the history and
-    searches along the force; along the force it stops the replica. The search starts at the unit
-    quasi-Newton step (along the force: twice the last accepted λ, at most ``max_step``), capped so that
-    no bead moves more than ``max_displacement``.
+    ``lbfgs_second_loop``, after its rebuild where one is due). A search that finds no lower energy drops
+    the history and searches again without one: along P⁻¹f with the preconditioner, then, if that fails
+    too, along the force; along the force it stops the replica. The search starts at the unit
+    quasi-Newton step (also along P⁻¹f; along the force: twice the last accepted λ, at most
+    ``max_step``), capped so that no bead moves more than ``max_displacement``.
 
     Replicas search independently: one that accepts a trial starts its next search at the next trial,
     whatever the others do, so each replica's sequence of trials is the one it would have alone. The
@@ -227,7 +229,7 @@ class DeviceLbfgs:
         """Everything a captured graph of the trials depends on but the contents of its arrays: the
         address and shape of every array it uses (the state's, the field's, the candidate list's and the
         minimizer's kept buffers: a reallocation changes them), the terms present, whether the list has
-        pairs, the settings and the trace. The kernels run over capacities and read the row counts on the
+        pairs, the settings' values (a frozen settings object can still be changed in place) and the trace. The kernels run over capacities and read the row counts on the
         device, so while this stays the same the graph stays valid, from one minimization to the next."""
         search, field = self.search, self.search.field
         st, pairs = field.state, field.pairs
@@ -237,8 +239,8 @@ class DeviceLbfgs:
             arrays.extend(getattr(st, name).arrays.values())
         if pairs is not None:
             arrays.extend((pairs.pairs, pairs.counter))
-        return (tuple((a.ptr, a.shape) for a in arrays), field.terms, search.settings, search.tracing,
-                None if pairs is None else pairs.count > 0)
+        return (tuple((a.ptr, a.shape) for a in arrays), field.terms, dataclasses.astuple(search.settings),
+                search.tracing, None if pairs is None else pairs.count > 0)
 
     def _capture(self, device) -> wp.Graph | None:
         """The trials as one graph, or None (with a warning) where the capture fails: nothing captured
@@ -273,7 +275,8 @@ class DeviceLbfgs:
                [field.stats])
         field.fold()
         launch(km.lbfgs_judge, replicas, [r, field.summary, width, self.terms, ForceField.FF, LBFGS_ARMIJO,
-                                          settings.backtrack, settings.min_step, settings.max_step], [self.failure])
+                                          settings.backtrack, settings.min_step, settings.max_step,
+                                          int(self.preconditioner is not None)], [self.failure])
         self.dots.zero_()
         launch(field.kernels["lbfgs_history"], n,
                [search.beads, search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"],

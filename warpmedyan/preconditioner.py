@@ -28,7 +28,8 @@ __all__ = ["FilamentPreconditioner"]
 class FilamentPreconditioner:
     """P and its factors for every bead of a force field's state (three (beads,) mat33d arrays, 216 bytes
     a bead), the solved vector ``solved`` (beads, vec3 of the run's precision) and the per-replica
-    products of a solve, ``products`` ((replicas, m + 1) float64: y_j·P⁻¹q, then f·P⁻¹q)."""
+    products of a solve, ``products`` (replicas · (m + 1) float64, replica-major: y_j·P⁻¹q, then f·P⁻¹q).
+    All are the force field's kept buffers (``ForceField.buffer``)."""
 
     def __init__(self, field, settings: MinimizerSettings, bins: int):
         st = field.state
