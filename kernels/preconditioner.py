@@ -140,6 +140,18 @@ def spring_blocks(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), cyl_b
 
 
 @wp.func
+def chain_head(f: int, count: wp.array(dtype=wp.int32), alive: wp.array(dtype=wp.int32),
+               pointed: wp.array(dtype=wp.int32), cyl_bead0: wp.array(dtype=wp.int32)):
+    """The first bead (pointed end) of filament f's chain, or −1 for a row past the count (the kernels
+    run over the capacity) or a destroyed filament."""
+    if f >= count[0]:
+        return int(-1)
+    if alive[f] == 0:
+        return int(-1)
+    return cyl_bead0[pointed[f]]
+
+
+@wp.func
 def chain_next(bead: int, cyl: int, cyl_bead1: wp.array(dtype=wp.int32), cyl_link: wp.array(dtype=wp.int32)):
     """The bead after ``bead`` along a chain walked through cylinder ``cyl`` (−1 past the end), and the
     cylinder after it (``cyl_link``: next toward the barbed end, or prev toward the pointed end)."""
@@ -157,14 +169,12 @@ def factor_filaments(count: wp.array(dtype=wp.int32), pointed: wp.array(dtype=wp
                      lower2: wp.array(dtype=wp.mat33d)):
     """One thread per filament: block LDLᵀ of its chain in place (module docstring)."""
     f = wp.tid()
-    if f >= count[0]:  # launched over the capacity: rows past the count are idle
+    k = chain_head(f, count, alive, pointed, cyl_bead0)
+    if k < 0:
         return
-    if alive[f] == 0:
-        return
-    c = pointed[f]
-    k = cyl_bead0[c]
     if refresh[replica[k]] == 0:
         return
+    c = pointed[f]
     p1 = int(-1)
     p2 = int(-1)
     zero = wp.mat33d()
@@ -212,15 +222,13 @@ def precondition(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), y
     substitution along the chain; then the products y_j·P⁻¹q (j < m) and f·P⁻¹q into blocks of ``bins``
     entries at ((m + 1) r + j)·bins, the bin that of the filament's first bead within its replica."""
     f = wp.tid()
-    if f >= count[0]:  # launched over the capacity: rows past the count are idle
+    k = chain_head(f, count, alive, pointed, cyl_bead0)
+    if k < 0:
         return
-    if alive[f] == 0:
-        return
-    c = pointed[f]
-    k = cyl_bead0[c]
     r = replica[k]
     if renew[r] == 0:
         return
+    c = pointed[f]
     memory = y.shape[0]
     head = k
     y1 = wp.vec3d(0.0, 0.0, 0.0)
