@@ -1,5 +1,6 @@
-"""The filament preconditioner of L-BFGS: P = the Gauss–Newton Hessian of every filament's stretching and
-bending and of the spring ends on it, plus μ I, factored per filament (warpmedyan/preconditioner.py).
+"""The filament preconditioner of L-BFGS: P = the Hessian, made positive semidefinite, of every filament's
+stretching and bending and of the spring ends on it, plus μ I, factored per filament
+(warpmedyan/preconditioner.py).
 
 A filament's beads b_0 … b_n form a chain (pointed → barbed). Its stretching and bending couple beads at
 most two apart, and a spring end on a cylinder couples the cylinder's two beads, so the filament's block
@@ -10,12 +11,12 @@ on one): P is the block-Jacobi part of that Hessian over filaments.
 Blocks (positive semidefinite; pN/nm):
 
 - a spring ½ k (|d| − r0)² along d: its exact Hessian with the negative part clipped,
-  B = k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ); stretching is the
-  spring of a cylinder (k = K·108/l0, r0 = l0), and a spring end at P = (1 − a) x0 + a x1 gives its
-  beads (1 − a)² B, a² B and the coupling a(1 − a) B;
+  B = k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ). Stretching is the spring of a cylinder (k = K·108/l0,
+  r0 = l0), and a spring end at P = (1 − a) x0 + a x1 gives its beads (1 − a)² B, a² B and the coupling
+  a(1 − a) B;
 - bending k (1 − cos θ) = ½ k |t2 − t1|² (exact for unit tangents t1, t2 of the cylinders x0 → x1 and
-  x1 → x2): its Gauss–Newton part, with Jacobian blocks J0 = Π1, J1 = −Π1 − Π2, J2 = Π2, Π_i = (I − t_i t_iᵀ)/l_i:
-  A_ij += k J_i J_j.
+  x1 → x2): its Gauss–Newton part, with Jacobian blocks J0 = Π1, J1 = −Π1 − Π2, J2 = Π2 and
+  Π_i = (I − t_i t_iᵀ)/l_i: A_ij += k J_i J_j.
 
 The factorization is block LDLᵀ along the chain, one thread per filament:
 
@@ -32,12 +33,14 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+
 wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
 def spring_block(d: wp.vec3d, k: wp.float64, r0: wp.float64):
-    """Gauss–Newton block of ½ k (|d| − r0)²: k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ) (pN/nm)."""
+    """The Hessian of ½ k (|d| − r0)² with its negative part clipped (pN/nm):
+    k d̂d̂ᵀ + k max(0, 1 − r0/|d|)(I − d̂d̂ᵀ)."""
     length = wp.length(d)
     if length <= wp.float64(0.0):
         return wp.mat33d()

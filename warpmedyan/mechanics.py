@@ -45,6 +45,7 @@ COUNTED = ("beads", "cylinders", "filaments", "linkers", "motors", "loads")
 """The entities whose row counts the kernels read on the device (``ForceField.count``): they are launched
 over their entity's capacity, so that a captured minimization stays valid while the counts change."""
 
+
 class ForceField:
     """The energy terms present in a state, evaluated for ``replicas`` networks held in one state.
 
@@ -112,8 +113,8 @@ class ForceField:
             self.first[name].assign(np.asarray(first[name], dtype=np.int32))
 
     def sync_counts(self) -> None:
-        """Copy the state's row counts to ``counts`` on the device where they changed (call before
-        launching the force kernels after chemistry; never inside a graph capture)."""
+        """Copy the state's row counts to ``counts`` on the device where they changed (:meth:`launch`
+        does, outside a graph capture; a minimization does before it captures)."""
         counts = tuple(getattr(self.state, name).count for name in COUNTED)
         if counts != self._synced_counts:
             self.counts.assign(np.array(counts, dtype=np.int32))
@@ -229,7 +230,6 @@ class ForceField:
         """Energy per term and the (beads, 3) forces at the state's current positions (pinned beads
         included, unmasked); for a batch, the energies are replica 0's."""
         st = self.state
-        self.sync_counts()
         self.refresh_neighbors(st.beads.x)
         forces = wp.zeros(st.beads.capacity, dtype=st.vec3, device=st.device)
         self.stats.zero_()
@@ -243,7 +243,6 @@ class ForceField:
         bending): the load that boundaries, neighbours, springs and external forces put on each bead. The
         array is reused by the next call."""
         st = self.state
-        self.sync_counts()
         if self.pairs is not None and self.pairs.stale_after(0.0):  # the minimizer's list is usually still good
             self.refresh_neighbors(st.beads.x)
         if self._load is None or self._load.shape[0] != st.beads.capacity:  # kept between windows

@@ -1,12 +1,13 @@
 """The filament preconditioner of the device L-BFGS (``[minimizer] preconditioner = "filament"``).
 
 Unpreconditioned L-BFGS scales its steps by γ = s·y / y·y, set by the stiffest modes: the stretching
-of short cylinders (K·108/l0 reaches thousands of pN/nm) and the bending of the short cylinders at growing
-ends. Along the soft modes, filaments that slide or turn as a whole under motors and linkers, it then
-creeps at a fraction of a nm per iteration, which took 300–600 iterations per window on the paper's
-scenes. With the initial inverse Hessian H0 = P⁻¹ instead, P the Gauss–Newton Hessian of each
-filament's stretching and bending and of the spring ends on it, plus μ I (kernels/preconditioner.py),
-the stiff modes of every filament are solved for exactly and the soft ones see stiffness μ.
+of short cylinders (K·108/l0 reaches thousands of pN/nm) and the bending of the short cylinders at
+growing ends. Along the soft modes, filaments that slide or turn as a whole under motors and linkers, it
+then creeps at a fraction of a nm per iteration, which took 300–700 iterations per window on the
+paper's scenes. With the initial inverse Hessian H0 = P⁻¹ instead, P the Hessian (made positive
+semidefinite) of each filament's stretching and bending and of the spring ends on it, plus μ I
+(kernels/preconditioner.py), the stiff modes of every filament are solved for exactly and the soft ones
+see stiffness μ.
 
 P is built at the start of a minimization and again every ``preconditioner_refresh`` iterations (and
 after a failed search), only for the replicas that need it, inside the captured graph; a solve with it
