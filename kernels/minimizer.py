@@ -305,14 +305,13 @@ def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: w
 def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: wp.array(dtype=wp.float64),
                 width: wp.int32, max_f_column: wp.int32, ff_column: wp.int32, force_tolerance: wp.float64,
                 max_iterations: wp.int32, refresh_every: wp.int32, max_step: wp.float64,
-                accepted: wp.array(dtype=wp.float64), trace: wp.array2d(dtype=wp.float64),
-                moved: wp.array(dtype=wp.float64)):
+                accepted: wp.array(dtype=wp.float64), trace: wp.array2d(dtype=wp.float64)):
     """Thread r, after an accepted trial: keep the new pair if s·y > 0 (its row and column
     of sy and yy from ``folded``, lbfgs_history's five products per slot), take s_j·f and y_j·f at the
     new point, move the energy, count the iteration, record the energy in ``trace`` (if it has a column
     for it) and the summary row in ``accepted``, and test convergence (max |f| < force_tolerance pN) and
-    max_iterations. λ·max|p| (nm), the largest move of a bead, goes into moved[1] (a max over replicas).
-    Every ``refresh_every`` iterations (0: never) it flags the preconditioner for a rebuild."""
+    max_iterations. Every ``refresh_every`` iterations (0: never) it flags the preconditioner for a
+    rebuild."""
     r = wp.tid()
     if st.accepted[r] == 0:
         return
@@ -334,7 +333,6 @@ def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: 
     st.plain[r] = 0
     st.energy[r] = st.trial_energy[r]
     st.step_cap[r] = wp.min(max_step, wp.float64(2.0) * lam)
-    wp.atomic_max(moved, 1, lam * st.max_p[r])
     for c in range(width):
         accepted[r * width + c] = summary[r * width + c]
     st.ff[r] = summary[r * width + ff_column]
@@ -510,11 +508,9 @@ def lbfgs_fold_direction(st: LbfgsReplicas, pstats: wp.array(dtype=wp.float64)):
 def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float64, move_limit: wp.float64,
                moved: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.int32)):
     """One thread: the next trial's λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) for every
-    searching replica (0 for the others); moved[0] += moved[1], the bound on any bead's move since the
-    neighbour list was built (nm); go[0] = 1 while some replica searches, none has become NaN or
-    infinite, and moved[0] ≤ move_limit."""
-    moved[0] = moved[0] + moved[1]
-    moved[1] = wp.float64(0.0)
+    searching replica (0 for the others); go[0] = 1 while some replica searches, none has become NaN or
+    infinite, and moved[0] ≤ move_limit, moved[0] being the largest move of a bead since the neighbour
+    list was built (nm, ``track_moves``)."""
     searching = int(0)
     failed = int(0)
     for r in range(replicas):
@@ -528,6 +524,17 @@ def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float
     go[0] = int(0)
     if searching == 1 and failed == 0 and moved[0] <= move_limit:
         go[0] = 1
+
+
+@wp.kernel
+def track_moves(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), reference: wp.array(dtype=Any),
+                moved: wp.array(dtype=wp.float64)):
+    """moved[0] = max(moved[0], |x_i − reference_i|) over the beads (nm), reference being the positions
+    at the neighbour list's build: the running maximum bounds every bead's present distance from there."""
+    i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
+    wp.atomic_max(moved, 0, wp.length(wp.vec3d(x[i]) - wp.vec3d(reference[i])))
 
 
 @wp.kernel
@@ -562,3 +569,4 @@ overload_precisions(trial_positions, lambda s, v: {"x": wp.array(dtype=v), "dire
                                                    "x_trial": wp.array(dtype=v)})
 overload_precisions(take_where, lambda s, v: {"x_src": wp.array(dtype=v), "f_src": wp.array(dtype=v),
                                               "x_dst": wp.array(dtype=v), "f_dst": wp.array(dtype=v)})
+overload_precisions(track_moves, lambda s, v: {"x": wp.array(dtype=v), "reference": wp.array(dtype=v)})

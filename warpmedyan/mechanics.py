@@ -90,7 +90,8 @@ class ForceField:
             ("filament", kf.filament_forces), ("exclusion", kv.exclusion_forces), ("springs", ks.spring_forces),
             ("boundary", kb.boundary_forces), ("external", ke.external_forces), ("finish", km.finish_forces),
             ("direction", km.update_direction), ("trial", km.trial_positions), ("step", km.step_positions),
-            ("take", km.take_where), ("lbfgs_history", km.lbfgs_history), ("lbfgs_direction", km.lbfgs_direction))}
+            ("take", km.take_where), ("lbfgs_history", km.lbfgs_history), ("lbfgs_direction", km.lbfgs_direction),
+            ("track_moves", km.track_moves))}
         self._filament_constants = [s(mech.stretching_k), s(mech.bending_k), s(MONOMER_LENGTH_NM),
                                     s(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
         b = scene.boundary

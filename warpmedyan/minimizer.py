@@ -169,7 +169,7 @@ class DeviceLbfgs:
         self.accepted = buffer("lbfgs.accepted", (search.summary.size,), wp.float64)  # rows at the accepted points
         self.failure = buffer("lbfgs.failure", (search.summary.size,), wp.float64)
         self.trace = buffer("lbfgs.trace", (n, settings.max_iterations + 1 if search.tracing else 1), wp.float64)
-        self.moved = buffer("lbfgs.moved", (2,), wp.float64)
+        self.moved = buffer("lbfgs.moved", (1,), wp.float64)
         self.go = buffer("lbfgs.go", (1,), wp.int32)
         self.terms = buffer("lbfgs.terms", (len(field.terms),), wp.int32)
         for array in (self.s_hist, self.y_hist, self.failure, self.trace, self.go):
@@ -179,7 +179,7 @@ class DeviceLbfgs:
         trace[:, 0] = search.energy_total
         self.trace.assign(trace)
         pairs = field.pairs
-        self.moved.assign(np.array([pairs.moved_since_build if pairs is not None else 0.0, 0.0]))
+        self.moved.assign(np.array([pairs.moved_since_build if pairs is not None else 0.0]))
         # the list is complete while moved + max_displacement ≤ skin / 2; right after a rebuild one trial always runs
         self.move_limit = max(0.5 * pairs.skin - settings.max_displacement, 0.0) if pairs is not None else math.inf
         self.terms.assign(np.array([TERMS.index(t) for t in field.terms], dtype=np.int32))
@@ -238,7 +238,7 @@ class DeviceLbfgs:
         for name in COUNTED:
             arrays.extend(getattr(st, name).arrays.values())
         if pairs is not None:
-            arrays.extend((pairs.pairs, pairs.counter))
+            arrays.extend((pairs.pairs, pairs.counter, pairs.reference))
         return (tuple((a.ptr, a.shape) for a in arrays), field.terms, dataclasses.astuple(search.settings),
                 search.tracing, None if pairs is None else pairs.count > 0)
 
@@ -286,9 +286,11 @@ class DeviceLbfgs:
         refresh_every = settings.preconditioner_refresh if self.preconditioner is not None else 0
         launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F, ForceField.FF,
                                           settings.force_tolerance, settings.max_iterations, refresh_every,
-                                          settings.max_step], [self.accepted, self.trace, self.moved])
+                                          settings.max_step], [self.accepted, self.trace])
         launch(field.kernels["take"], n, [search.beads, r.accepted, field.replica, search.x_trial, search.f_trial],
                [search.x, search.f])
+        if field.pairs is not None:
+            launch(field.kernels["track_moves"], n, [search.beads, search.x, field.pairs.reference], [self.moved])
         self._direction()
 
     def _direction(self) -> None:

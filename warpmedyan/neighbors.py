@@ -36,6 +36,7 @@ class CandidatePairs:
         self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
         self.midpoints = self.grid_points = None
+        self.reference = None  # the bead positions at the last build (the device L-BFGS measures moves from them)
         self._keys = self._order = self._unsorted = None  # the sort's buffers
         self.count = 0
         self.moved_since_build = np.inf  # an upper bound on any bead's displacement (nm)
@@ -50,6 +51,9 @@ class CandidatePairs:
             self.grid_points = wp.zeros_like(self.midpoints)
         wp.launch(kn.cylinder_midpoints, n, [x, cylinders.bead0, cylinders.bead1, replica, self.pitch, self.lattice],
                   [self.midpoints, self.grid_points], device=dev)
+        if self.reference is None or self.reference.shape != x.shape or self.reference.dtype != x.dtype:
+            self.reference = wp.empty_like(x)
+        wp.copy(self.reference, x)
         radius = self.cutoff + self.skin
         self.grid.build(self.grid_points[:n], radius)
         while True:
