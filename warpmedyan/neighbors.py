@@ -17,6 +17,12 @@ __all__ = ["CandidatePairs"]
 MAX_GRID_CELLS = 1 << 21
 """Cells of the hashed grid of a batch at most (two int32 per cell: 16 MB)."""
 
+SKIN_NM = 40.0
+"""Default skin (nm). The device L-BFGS rebuilds the list once a bead has moved skin/2 − max_displacement
+since the build. With 20 nm, actomyosin_1um windows rebuilt 2.5 times per window on average, since the
+minimizer moves some beads 50–230 nm in one window; 40 nm halved the rebuilds and cut the minimization
+by 10–20% there, and left the ring scene's unchanged (1.3× the candidate pairs, a third of the rebuilds)."""
+
 SAME_FILAMENT_SKIP = 2
 """Cylinders of one filament within this many positions of each other do not exclude each other."""
 
@@ -26,7 +32,7 @@ class CandidatePairs:
     ``pairs`` ((capacity, 2), with the count also in ``counter`` on the device). A rebuild writes the
     same arrays unless the pairs outgrow the capacity, so graphs that read them stay valid."""
 
-    def __init__(self, device: str, cutoff: float, skin: float = 20.0):
+    def __init__(self, device: str, cutoff: float, skin: float = SKIN_NM):
         self.device = device
         self.cutoff = float(cutoff)
         self.skin = float(skin)
