@@ -229,8 +229,9 @@ class DeviceLbfgs:
         """Everything a captured graph of the trials depends on but the contents of its arrays: the
         address and shape of every array it uses (the state's, the field's, the candidate list's and the
         minimizer's kept buffers: a reallocation changes them), the terms present, whether the list has
-        pairs, the settings' values (a frozen settings object can still be changed in place) and the trace. The kernels run over capacities and read the row counts on the
-        device, so while this stays the same the graph stays valid, from one minimization to the next."""
+        pairs, the settings' values (a frozen settings object can still be changed in place) and the
+        trace. The kernels run over capacities and read the row counts on the device, so while this
+        stays the same the graph stays valid, from one minimization to the next."""
         search, field = self.search, self.search.field
         st, pairs = field.state, field.pairs
         arrays = [field.replica, field.counts, field.stats, field.pstats, field.summary, *field.first.values(),
