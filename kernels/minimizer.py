@@ -369,6 +369,31 @@ def first_loop(st: LbfgsReplicas, r: int):
 
 
 @wp.func
+def beta_step(st: LbfgsReplicas, r: int, k: int, y_dot_r0: wp.float64):
+    """Step k (oldest pair first) of the second loop of replica r, r = r0 + Σ_l<k (α_l − β_l) s_l:
+    β_k = ρ_k y_k·r = ρ_k (y_k·r0 + Σ_l<k (α_l − β_l) s_l·y_k), from y_k·r0 (``y_dot_r0``) and the inner
+    products; puts α_k − β_k into coefficients[r, 1 + 2 o_k] (α_k is in coefficients[r, 2 + 2 o_k])."""
+    ok = st.order[r, k]
+    acc = wp.float64(0.0)
+    for l in range(k):
+        ol = st.order[r, l]
+        acc += st.coefficients[r, 1 + 2 * ol] * st.sy[r, ol, ok]
+    st.coefficients[r, 1 + 2 * ok] = st.coefficients[r, 2 + 2 * ok] - (y_dot_r0 + acc) / st.sy[r, ok, ok]
+
+
+@wp.func
+def start_search(st: LbfgsReplicas, r: int, force_weight: wp.float64, base_weight: wp.float64,
+                 fp: wp.float64):
+    """Start replica r's search along its new quasi-Newton direction: the weights of f and of the base
+    vector in p (the rest of its coefficients set), f·p, and λ from factor 1 and cap 1."""
+    st.coefficients[r, 0] = force_weight
+    st.base_weight[r] = base_weight
+    st.fp[r] = fp
+    st.cap[r] = wp.float64(1.0)
+    st.factor[r] = wp.float64(1.0)
+
+
+@wp.func
 def along_force(st: LbfgsReplicas, r: int):
     """Drop replica r's history and search along the force from ``step_cap``: p = f, f·p = f·f."""
     st.count[r] = 0
@@ -409,11 +434,7 @@ def lbfgs_two_loop(st: LbfgsReplicas):
             ol = st.order[r, l]
             alpha_yy += st.coefficients[r, 2 + 2 * ol] * st.yy[r, ok, ol]
         y_q = -st.y_f[r, ok] - alpha_yy
-        acc = wp.float64(0.0)
-        for l in range(k):
-            ol = st.order[r, l]
-            acc += st.coefficients[r, 1 + 2 * ol] * st.sy[r, ol, ok]
-        st.coefficients[r, 1 + 2 * ok] = st.coefficients[r, 2 + 2 * ok] - (gamma * y_q + acc) / st.sy[r, ok, ok]
+        beta_step(st, r, k, gamma * y_q)
     fp = wp.float64(0.0)
     for k in range(n):
         ok = st.order[r, k]
@@ -426,11 +447,7 @@ def lbfgs_two_loop(st: LbfgsReplicas):
     if fp <= 0.0:  # not a descent direction: start again from the force
         along_force(st, r)
         return
-    st.coefficients[r, 0] = gamma
-    st.base_weight[r] = wp.float64(0.0)
-    st.fp[r] = fp
-    st.cap[r] = wp.float64(1.0)
-    st.factor[r] = wp.float64(1.0)
+    start_search(st, r, gamma, wp.float64(0.0), fp)
 
 
 @wp.kernel
@@ -466,12 +483,7 @@ def lbfgs_second_loop(st: LbfgsReplicas, products: wp.array(dtype=wp.float64)):
     memory = st.order.shape[1]
     row = (memory + 1) * r
     for k in range(n):
-        ok = st.order[r, k]
-        acc = wp.float64(0.0)
-        for l in range(k):
-            ol = st.order[r, l]
-            acc += st.coefficients[r, 1 + 2 * ol] * st.sy[r, ol, ok]
-        st.coefficients[r, 1 + 2 * ok] = st.coefficients[r, 2 + 2 * ok] - (products[row + ok] + acc) / st.sy[r, ok, ok]
+        beta_step(st, r, k, products[row + st.order[r, k]])
     fp = -products[row + memory]
     for k in range(n):
         ok = st.order[r, k]
@@ -482,11 +494,7 @@ def lbfgs_second_loop(st: LbfgsReplicas, products: wp.array(dtype=wp.float64)):
     if not (fp > 0.0):
         along_force(st, r)
         return
-    st.coefficients[r, 0] = wp.float64(0.0)
-    st.base_weight[r] = wp.float64(-1.0)
-    st.fp[r] = fp
-    st.cap[r] = wp.float64(1.0)
-    st.factor[r] = wp.float64(1.0)
+    start_search(st, r, wp.float64(0.0), wp.float64(-1.0), fp)
 
 
 @wp.kernel

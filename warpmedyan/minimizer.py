@@ -172,16 +172,17 @@ class DeviceLbfgs:
         self.moved = buffer("lbfgs.moved", (1,), wp.float64)
         self.go = buffer("lbfgs.go", (1,), wp.int32)
         self.terms = buffer("lbfgs.terms", (len(field.terms),), wp.int32)
-        for array in (self.s_hist, self.y_hist, self.failure, self.trace, self.go):
+        for array in (self.s_hist, self.y_hist, self.failure, self.go):
             array.zero_()
         self.accepted.assign(search.summary.ravel())
-        trace = self.trace.numpy()
+        trace = np.zeros(self.trace.shape)  # written from the host: no read of the last minimization's
         trace[:, 0] = search.energy_total
         self.trace.assign(trace)
         pairs = field.pairs
         self.moved.assign(np.array([pairs.moved_since_build if pairs is not None else 0.0]))
         # the list is complete while moved + max_displacement ≤ skin / 2; right after a rebuild one trial always runs
         self.move_limit = max(0.5 * pairs.skin - settings.max_displacement, 0.0) if pairs is not None else math.inf
+        self.settings_key = dataclasses.astuple(settings)  # the settings' values, for the graph's layout key
         self.terms.assign(np.array([TERMS.index(t) for t in field.terms], dtype=np.int32))
         self.replicas = lbfgs_replicas(n, m, dev, buffer)
         r = self.replicas
@@ -240,8 +241,8 @@ class DeviceLbfgs:
             arrays.extend(getattr(st, name).arrays.values())
         if pairs is not None:
             arrays.extend((pairs.pairs, pairs.counter, pairs.reference))
-        return (tuple((a.ptr, a.shape) for a in arrays), field.terms, dataclasses.astuple(search.settings),
-                search.tracing, None if pairs is None else pairs.count > 0)
+        return (tuple((a.ptr, a.shape) for a in arrays), field.terms, self.settings_key, search.tracing,
+                None if pairs is None else pairs.count > 0)
 
     def _capture(self, device) -> wp.Graph | None:
         """The trials as one graph, or None (with a warning) where the capture fails: nothing captured
