@@ -9,7 +9,9 @@ tolerance. Each variant changes one of these settings:
 - chemistry windows of 0.02 and 0.05 s;
 - minimizer tolerances of 0.2 pN (tighter: how far the reference's mechanics is from converged), 2 and
   5 pN;
-- L-BFGS without its filament preconditioner (the default before 2026-12-17).
+- L-BFGS without its filament preconditioner (the default before 2026-12-17);
+- diffusion split from the reactions every 0.002 and 0.01 s (``diffusion_step``,
+  warpmedyan/diffusion_split.py) instead of every jump an event.
 
 Every variant runs the same R replicas with the same seeds, so replica r starts from the same random
 network in every variant.
@@ -112,6 +114,8 @@ VARIANTS = {
     "tolerance_2": ("tolerance 2 pN", "tolerance", {"force_tolerance": 2.0}),
     "tolerance_5": ("tolerance 5 pN", "tolerance", {"force_tolerance": 5.0}),
     "unpreconditioned": ("L-BFGS without the filament preconditioner", "preconditioner", {"preconditioner": "none"}),
+    "split_0.002": ("diffusion split every 0.002 s", "diffusion", {"diffusion_step": 0.002}),
+    "split_0.01": ("diffusion split every 0.01 s", "diffusion", {"diffusion_step": 0.01}),
 }
 
 OBSERVABLES = {  # summarize() key → (table label, unit)
@@ -181,8 +185,9 @@ def variant_scene(base: dict, overrides: dict) -> dict:
     for key in ("force_tolerance", "preconditioner"):
         if key in overrides:
             scene.setdefault("minimizer", {})[key] = overrides[key]
-    if "tau_exact_below" in overrides:
-        scene["chemistry"]["tau_exact_below"] = overrides["tau_exact_below"]
+    for key in ("tau_exact_below", "diffusion_step"):
+        if key in overrides:
+            scene["chemistry"][key] = overrides[key]
     return scene
 
 

@@ -155,7 +155,19 @@ class Batch:
         ends = [sim.next_window_end() for sim in self.sims]
         for sim, t_end in zip(self.sims, ends):
             sim.begin_chemistry(t_end)
-        running = [r for r, (sim, t_end) in enumerate(zip(self.sims, ends)) if t_end > sim.time]
+        stops = [sim.engine_stops(t_end) if t_end > sim.time else [] for sim, t_end in zip(self.sims, ends)]
+        for k in range(max(map(len, stops), default=0)):  # one round per stop of a diffusion split, else one
+            targets = {r: at[k] for r, at in enumerate(stops) if k < len(at)}
+            self._advance_engines(targets, overlap)
+            for r, t in targets.items():
+                self.sims[r].transport_at(t)
+        for sim, t_end in zip(self.sims, ends):
+            sim.end_chemistry(t_end)
+
+    def _advance_engines(self, ends: dict[int, float], overlap: bool) -> None:
+        """Advance the engine of each replica r in ``ends`` to ends[r] (s), overlapped as :meth:`chemistry`
+        describes."""
+        running = list(ends)
         if not overlap:
             for r in running:
                 self.sims[r].engine.advance_to(ends[r])
@@ -173,8 +185,6 @@ class Batch:
                 self._on_stream(r, lambda t, r=r: self.sims[r].engine.relaunch(t, deferred), ends[r])
             run_host_launches(deferred, self._threads(len(deferred)))
             running = stalled
-        for sim, t_end in zip(self.sims, ends):
-            sim.end_chemistry(t_end)
 
     def _threads(self, launches: int) -> ThreadPoolExecutor | None:
         """The pool that runs staged host launches (None where one core, or one launch, is all)."""

@@ -63,6 +63,17 @@ class CompartmentGrid:
                     faces.append((c, j, axis, open_fraction))
         self.faces = faces
 
+    def face_rates(self, diffusion: float) -> list[tuple[int, int, float, float]]:
+        """(i, j, k_ij, k_ji) per open face: one molecule's jump rates (1/s) across it for a diffusion
+        constant ``diffusion`` (nm²/s), k_ij = (D/h²)·σ_ij/φ_i with σ the face's open fraction and φ_i the
+        inside fraction of the source. Then V_i k_ij = V_j k_ji, so the stationary occupancy is
+        proportional to the inside volume (a finite-volume flux D·A·Δc/h)."""
+        rates = []
+        for i, j, axis, open_fraction in self.faces:
+            base = diffusion / self.size[axis] ** 2 * open_fraction
+            rates.append((i, j, base / self.fraction[i], base / self.fraction[j]))
+        return rates
+
     @property
     def volume(self) -> np.ndarray:
         """Volume inside the boundary of each compartment (nm³), shape (count,)."""
@@ -142,15 +153,10 @@ class ReactionNetwork:
             self.add_channel(kind, rate, r[:2], p[:2], compartment=c)
 
     def add_diffusion(self, species: str, diffusion: float, grid: CompartmentGrid) -> None:
-        """Jumps i → j and j → i across each open face at (D/h²)·σ_ij/φ_i, σ the open fraction of the
-        face and φ the inside fraction of the source compartment. Then V_i k_ij = V_j k_ji, so the
-        stationary occupancy is proportional to the inside volume (a finite-volume flux D·A·Δc/h)."""
-        for i, j, axis, open_fraction in grid.faces:
-            base = diffusion / grid.size[axis] ** 2 * open_fraction
-            self.add_channel("diffusion", base / grid.fraction[i], [self.slot(species, i)], [self.slot(species, j)],
-                             compartment=i)
-            self.add_channel("diffusion", base / grid.fraction[j], [self.slot(species, j)], [self.slot(species, i)],
-                             compartment=j)
+        """Jumps i → j and j → i across each open face at the rates of CompartmentGrid.face_rates."""
+        for i, j, k_ij, k_ji in grid.face_rates(diffusion):
+            self.add_channel("diffusion", k_ij, [self.slot(species, i)], [self.slot(species, j)], compartment=i)
+            self.add_channel("diffusion", k_ji, [self.slot(species, j)], [self.slot(species, i)], compartment=j)
 
     def add_channel(self, kind: str, rate: float, reactants=(), products=(), *, weight: int = -1, action: int = 0,
                     compartment: int = -1, aux: int = -1) -> None:

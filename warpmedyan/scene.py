@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .scene_chemistry import Chemistry, read_chemistry
+from .scene_chemistry import MAX_SPLIT_COMPARTMENTS, Chemistry, read_chemistry
 
 __all__ = [
     "Boundary",
@@ -362,6 +362,11 @@ class Scene:
         linkers = tuple(_read_linker(t, filaments, mechanics) for t in root.tables("linkers"))
         motors = tuple(_read_motor(t, filaments, mechanics) for t in root.tables("motors"))
         chemistry = read_chemistry(root.table("chemistry"), SceneError) if root.has("chemistry") else None
+        compartments = math.prod(int(math.ceil(e / h - 1e-9)) for e, h in zip(boundary.extent, compartment_size))
+        if chemistry is not None and chemistry.diffusion_step > 0 and compartments > MAX_SPLIT_COMPARTMENTS:
+            raise SceneError(f"'chemistry.diffusion_step' splits diffusion on at most {MAX_SPLIT_COMPARTMENTS} "
+                             f"compartments; this scene has {compartments}. Give larger 'compartments.size' or "
+                             "'chemistry.diffusion_step' = 0")
         run = _read_run(root.table("run"), chemistry)
         root.finish()
         return cls(boundary, compartment_size, mechanics, minimizer, filaments, random_filaments, linkers,

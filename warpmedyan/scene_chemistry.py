@@ -103,6 +103,8 @@ class Chemistry:
     events: tuple[TimedEvent, ...]
     # tau-leaping: a window whose leap would fire fewer events than this runs exactly (None: the device's default)
     tau_exact_below: float | None = None
+    # s; > 0: diffusion split from the reactions, moved every step by its exact law (warpmedyan/diffusion_split.py)
+    diffusion_step: float = 0.0
 
     def diffusing(self) -> dict:
         """Each diffusing species of the scene, in slot order, with its table (every one has
@@ -117,6 +119,11 @@ class Chemistry:
         return tuple(self.diffusing())
 
 
+MAX_SPLIT_COMPARTMENTS = 4096
+"""Most compartments a diffusion split takes (its transition matrices are dense: 128 MiB per species at
+4096, warpmedyan/diffusion_split.py)."""
+
+
 def _rate(t, name: str, default: float) -> float:
     """A rate, concentration or diffusion constant: a number >= 0."""
     return t.number(name, default, positive=False, minimum=0.0)
@@ -128,6 +135,10 @@ def read_chemistry(t, error) -> Chemistry:
     window = t.number("window", 0.01)
     tau_epsilon = t.number("tau_epsilon", 0.03, maximum=1.0)
     tau_exact_below = t.number("tau_exact_below", None, positive=False, minimum=0.0)  # None: the device's default
+    diffusion_step = t.number("diffusion_step", 0.0, positive=False, minimum=0.0)
+    if diffusion_step > window * (1.0 + 1e-9):
+        raise error(f"'{t.key('diffusion_step')}' = {diffusion_step} s must not exceed '{t.key('window')}' = {window} s; "
+                    "give a step <= the window, or 0 for diffusion jumps as events")
     a = t.table("actin")
     factor = a.number("treadmilling_factor", 1.0)
     actin = Actin(
@@ -194,7 +205,7 @@ def read_chemistry(t, error) -> Chemistry:
         raise error(f"'{t.key('binding_sites')}' = {binding_sites} must divide the 40 monomers of a cylinder "
                     "(1, 2, 4, 5, 8, 10, 20 or 40)")
     chemistry = Chemistry(engine, window, tau_epsilon, actin, formin, linkers, motors, binding_sites, (),
-                          tau_exact_below)
+                          tau_exact_below, diffusion_step)
     species = chemistry.species
     events = []
     for e in t.tables("events"):

@@ -17,10 +17,11 @@ import warp as wp
 from .binding import BindingChemistry
 from .chemistry import CompartmentGrid, NRMEngine
 from .device import precision_types, resolve_device
+from .diffusion_split import DiffusionPropagator
 from .filament_chemistry import FilamentChemistry
 from .mechanics import ForceField
 from .minimizer import MinimizeResult
-from .network import build_network, copies, initial_counts, total_copies
+from .network import UM2_PER_S_TO_NM2, build_network, copies, initial_counts, total_copies
 from .scene import Scene
 from .state import build_state
 from .tau_leaping import TauLeapEngine
@@ -101,6 +102,11 @@ class Simulation:
                 host = bool(nrm_host) if nrm_host is not None else wp.get_device(self.device).is_cuda and cpu
                 self.engine = NRMEngine(self.network, counts, self.device, self.seed,
                                         filaments=self.filament_chemistry, binding=self.binding, host=host)
+            self.transport = None  # the transport of a diffusion split, if the scene splits it
+            if self.chemistry.diffusion_step > 0:
+                constants = {name: part.diffusion * UM2_PER_S_TO_NM2 for name, part in self.chemistry.diffusing().items()}
+                self.transport = DiffusionPropagator(self.network, self.grid, constants, self.chemistry.diffusion_step,
+                                                     self.seed)
             self._pending_events = list(self.chemistry.events)
 
     # ----------------------------------------------------------------------------------------------
@@ -114,8 +120,24 @@ class Simulation:
     def _advance_chemistry_to(self, t_end: float) -> None:
         self.begin_chemistry(t_end)
         if t_end > self.time:
-            self.engine.advance_to(t_end)
+            self._engine_to(t_end)
         self.end_chemistry(t_end)
+
+    def engine_stops(self, t: float) -> list[float]:
+        """Where the engine's advance from its clock to t (s) stops: at t, and before it at every grid time
+        of a diffusion split, where :meth:`transport_at` moves the free molecules."""
+        return self.transport.stops(self.engine.clock, t) if self.transport is not None else [t]
+
+    def transport_at(self, t: float) -> None:
+        """A diffusion split's transport (warpmedyan/diffusion_split.py) if t (s) is one of its grid times."""
+        k = self.transport.index(t) if self.transport is not None else None
+        if k is not None:
+            self.engine.set_copy_numbers(self.transport.apply(self.engine.copy_numbers()[0], k))
+
+    def _engine_to(self, t: float) -> None:
+        for stop in self.engine_stops(t):
+            self.engine.advance_to(stop)
+            self.transport_at(stop)
 
     def begin_chemistry(self, t_end: float) -> None:
         """The start of a chemistry advance to ``t_end``: compartments and weights, then every timed event
@@ -128,7 +150,7 @@ class Simulation:
         while self._pending_events and self._pending_events[0].time <= t_end:
             event = self._pending_events.pop(0)
             if event.time > self.time:
-                self.engine.advance_to(event.time)
+                self._engine_to(event.time)
                 self.time = event.time
             self._apply_event(event)
 
