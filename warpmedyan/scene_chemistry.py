@@ -137,8 +137,8 @@ def read_chemistry(t, error) -> Chemistry:
     tau_exact_below = t.number("tau_exact_below", None, positive=False, minimum=0.0)  # None: the device's default
     diffusion_step = t.number("diffusion_step", 0.0, positive=False, minimum=0.0)
     if diffusion_step > window * (1.0 + 1e-9):
-        raise error(f"'{t.key('diffusion_step')}' = {diffusion_step} s must not exceed '{t.key('window')}' = {window} s; "
-                    "give a step <= the window, or 0 for diffusion jumps as events")
+        raise error(f"'{t.key('diffusion_step')}' = {diffusion_step} s must not exceed '{t.key('window')}' = "
+                    f"{window} s; give a step <= the window, or 0 for diffusion jumps as events")
     a = t.table("actin")
     factor = a.number("treadmilling_factor", 1.0)
     actin = Actin(

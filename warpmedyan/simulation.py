@@ -104,7 +104,8 @@ class Simulation:
                                         filaments=self.filament_chemistry, binding=self.binding, host=host)
             self.transport = None  # the transport of a diffusion split, if the scene splits it
             if self.chemistry.diffusion_step > 0:
-                constants = {name: part.diffusion * UM2_PER_S_TO_NM2 for name, part in self.chemistry.diffusing().items()}
+                constants = {name: part.diffusion * UM2_PER_S_TO_NM2
+                             for name, part in self.chemistry.diffusing().items()}
                 self.transport = DiffusionPropagator(self.network, self.grid, constants, self.chemistry.diffusion_step,
                                                      self.seed)
             self._pending_events = list(self.chemistry.events)
