@@ -1,7 +1,7 @@
 """End-to-end speed: simulated seconds per wall hour of the protocol (chemistry windows, minimization,
 rate updates, snapshots) for examples/actomyosin_1um.toml and examples/ring_disk.toml, with each
-minimizer (``--methods``), the wall time split between chemistry, minimization (with the rate update)
-and output, against MEDYAN's published figures.
+minimizer (``--methods``) and diffusion step (``--diffusion-steps``), the wall time split between chemistry,
+minimization (with the rate update) and output, against MEDYAN's published figures.
 
 Each scene runs a warm-up (compilation, first binding) and then a timed stretch of windows with a
 snapshot every 10 windows. The ring scene is started at the paper's steady-state composition (the
@@ -10,7 +10,8 @@ growth phase, which this benchmark cannot afford.
 
     python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20]
                                     [--methods lbfgs lbfgs-unpreconditioned cg]
-                                    [--scenes actomyosin_1um ring] [--out docs/performance.md]
+                                    [--scenes actomyosin_1um ring] [--diffusion-steps 0 0.01]
+                                    [--out docs/performance.md]
 """
 
 from __future__ import annotations
@@ -77,6 +78,8 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", choices=tuple(MINIMIZERS), default=list(MINIMIZERS),
                         help="minimizers to compare")
     parser.add_argument("--scenes", nargs="+", choices=("actomyosin_1um", "ring"), default=["actomyosin_1um", "ring"])
+    parser.add_argument("--diffusion-steps", nargs="+", type=float, default=[0.0],
+                        help="[chemistry] diffusion_step values (s; 0: every jump an event, the exact default)")
     parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"))
     args = parser.parse_args()
     base = {}
@@ -84,9 +87,10 @@ def main() -> None:
         base["actomyosin_1um"] = Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml")
     if "ring" in args.scenes:
         base["ring_disk (steady-state start)"] = ring_scene("nrm")
-    scenes = {f"{label}, {method}": dataclasses.replace(
-        scene, minimizer=dataclasses.replace(scene.minimizer, **MINIMIZERS[method]))
-        for label, scene in base.items() for method in args.methods}
+    scenes = {f"{label}, {method}" + (f", diffusion split {step:g} s" if step else ""): dataclasses.replace(
+        scene, minimizer=dataclasses.replace(scene.minimizer, **MINIMIZERS[method]),
+        chemistry=dataclasses.replace(scene.chemistry, diffusion_step=step))
+        for label, scene in base.items() for method in args.methods for step in args.diffusion_steps}
     for device in args.devices:
         device = resolve_device(device)
         name = wp.get_device(device).name if device.startswith("cuda") else "CPU, one thread"

@@ -437,7 +437,8 @@ def recommendation(results: dict, threshold: float) -> list[str]:
         if knob != "reference" and name in summ:
             knobs.setdefault(knob, []).append(name)
     defaults = {"engine": "`engine = \"nrm\"`", "precision": "float64", "window": "`window = 0.01`",
-                "tolerance": "`force_tolerance = 1`", "preconditioner": "`preconditioner = \"filament\"`"}
+                "tolerance": "`force_tolerance = 1`", "preconditioner": "`preconditioner = \"filament\"`",
+                "diffusion": "`diffusion_step = 0`"}
     per_knob = []
     for knob, names in knobs.items():
         cands = [n for n in names if n in good]
@@ -720,6 +721,8 @@ def main() -> None:
                                "paired Student interval also given"},
         "runs": runs,
     }
+    if args.json:  # the runs first, so that a failure below loses no measurement (--table-from redoes the rest)
+        Path(args.json).write_text(json.dumps(results, indent=1))
     results["summary"] = {name: summarize_variant(name, runs[name], runs.get("reference")) for name in variants}
     results["assessment"] = assess(results, args.threshold)
     results["recommendation"] = recommendation(results, args.threshold)
