@@ -681,6 +681,49 @@ def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), 
 
 
 @wp.kernel
+def assign_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n_linkers: int, n_motors: int):
+    """One thread per row up to max(n_linkers, n_motors): the compartment of each bound chemistry linker's
+    and motor's midpoint, the first half of ``prepare_bound`` split for a GPU (``link_bound`` is the
+    second)."""
+    i = wp.tid()
+    if i < n_linkers:
+        if bp.l_alive[i] != 0 and bp.l_comp[i] >= 0:
+            bp.l_comp[i] = midpoint_compartment(fs, x, bp.l_cyl, bp.l_u, i)
+    if i < n_motors:
+        if bp.m_alive[i] != 0 and bp.m_comp[i] >= 0:
+            bp.m_comp[i] = midpoint_compartment(fs, x, bp.m_cyl, bp.m_u, i)
+
+
+@wp.kernel
+def link_bound(bp: BindingPool, fs: fc.FilamentPool, n_linkers: int, n_motors: int):
+    """One thread per compartment c: its lists of bound linkers and motors and their weights, walking
+    the rows in the order ``prepare_bound`` does (from the last), so that lists and sums are the same,
+    bit for bit."""
+    c = wp.tid()
+    for kind in range(fc.LINKER_PAIRS, fc.KINDS):
+        fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
+    fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 0, c))
+    fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 1, c))
+    head = int(-1)
+    for k in range(n_linkers):
+        i = n_linkers - 1 - k
+        if bp.l_alive[i] != 0 and bp.l_comp[i] == c:
+            bp.l_next[i] = head
+            head = i
+            add_weight(fs, fc.LINKER_UNBIND, c, bp.l_rate[i])
+    bp.l_head[c] = head
+    head = int(-1)
+    for k in range(n_motors):
+        i = n_motors - 1 - k
+        if bp.m_alive[i] != 0 and bp.m_comp[i] == c:
+            bp.m_next[i] = head
+            head = i
+            add_weight(fs, fc.MOTOR_UNBIND, c, bp.m_rate[i])
+            add_weight(fs, fc.MOTOR_WALK, c, bp.m_walk[2 * i] + bp.m_walk[2 * i + 1])
+    bp.m_head[c] = head
+
+
+@wp.kernel
 def refresh_attachments(fs: fc.FilamentPool, cyl: wp.array(dtype=wp.int32), u: wp.array(dtype=wp.float64),
                         frac: wp.array(dtype=wp.float64), alive: wp.array(dtype=wp.int32),
                         removed: wp.array(dtype=wp.int32), slot: int):
@@ -740,5 +783,5 @@ def rate_laws(bp: BindingPool, heads: wp.array(dtype=wp.float64), force: wp.arra
 
 
 for _vec3 in (wp.vec3f, wp.vec3d):
-    for _kernel in (fill_sites, prepare_bound, update_rates):
+    for _kernel in (fill_sites, prepare_bound, assign_bound, update_rates):
         wp.overload(_kernel, {"x": wp.array(dtype=_vec3)})

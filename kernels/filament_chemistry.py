@@ -404,6 +404,43 @@ def prepare_ends(fs: FilamentPool, x: wp.array(dtype=Any)):
 
 
 @wp.kernel
+def assign_ends(fs: FilamentPool, x: wp.array(dtype=Any)):
+    """One thread per filament row (launched over the capacity): the compartment of each live end's
+    bead, the first half of ``prepare_ends`` split for a GPU (``link_ends`` is the second)."""
+    f = wp.tid()
+    if f >= fs.counters[FILAMENTS]:
+        return
+    if fs.fil_alive[f] != 0:
+        fs.end_comp[2 * f] = compartment_of(fs, to3d(x[fs.cyl_bead0[fs.fil_pointed[f]]]))
+        fs.end_comp[2 * f + 1] = compartment_of(fs, to3d(x[fs.cyl_bead1[fs.fil_barbed[f]]]))
+
+
+@wp.kernel
+def link_ends(fs: FilamentPool):
+    """One thread per (compartment c, end e): the list of the e ends in c and the weights W[K, c] of
+    the kinds at that end, walking the filaments in the order ``prepare_ends`` does (from the last),
+    so that lists and sums are the same, bit for bit."""
+    t = wp.tid()
+    c = t // 2
+    e = t - 2 * c
+    head = int(-1)
+    for kind in range(FILAMENT_KINDS):
+        if kind_end(kind) == e:
+            fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
+    n = fs.counters[FILAMENTS]
+    for k in range(n):
+        f = n - 1 - k
+        if fs.fil_alive[f] != 0 and fs.end_comp[2 * f + e] == c:
+            fs.end_next[2 * f + e] = head
+            head = f
+            for kind in range(FILAMENT_KINDS):
+                if kind_end(kind) == e:
+                    i = kind * fs.compartments + c
+                    fs.weights[i] = fs.weights[i] + contribution(fs, f, kind)
+    fs.end_head[2 * c + e] = head
+
+
+@wp.kernel
 def ratchet_factors(fs: FilamentPool, x: wp.array(dtype=Any), load: wp.array(dtype=Any), f0: wp.float64):
     """Per filament: exp(−F/F0) at each end, F = max(0, −f_load · n) the load against growth along the
     outward end direction n (load: the force on each bead from everything but its own backbone)."""
@@ -422,4 +459,5 @@ def ratchet_factors(fs: FilamentPool, x: wp.array(dtype=Any), load: wp.array(dty
 
 for _vec3 in (wp.vec3f, wp.vec3d):
     wp.overload(prepare_ends, {"x": wp.array(dtype=_vec3)})
+    wp.overload(assign_ends, {"x": wp.array(dtype=_vec3)})
     wp.overload(ratchet_factors, {"x": wp.array(dtype=_vec3), "load": wp.array(dtype=_vec3)})

@@ -389,3 +389,42 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
         assert (hits > 0).all()
         chi2 = ((hits - len(drawn) / n_pairs) ** 2 / (len(drawn) / n_pairs)).sum()  # uniform: chi² with n − 1 dof
         assert abs(chi2 - (n_pairs - 1)) < 5 * np.sqrt(2 * (n_pairs - 1))
+
+
+def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels():
+    # prepare_ends and prepare_bound are one serial thread each (the CPU's path); a GPU runs them as a
+    # thread per filament (per bound row), then one per compartment (and end). Launched on the CPU over
+    # the same state they must give the same lists, compartments and weights, bit for bit: each
+    # compartment's thread walks the rows in the serial kernel's order
+    from warpmedyan.kernels import filament_chemistry as kfc
+
+    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [250.0] * 3},
+                             "random_filaments": {"count": 100, "monomers": 120},
+                             "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
+                                           "myosin": {"concentration": 0.2}}})
+    sim = Simulation(scene, device="cpu", seed=4)
+    for _ in range(5):
+        sim.step()
+    st, fil, bind = sim.state, sim.filament_chemistry, sim.binding
+    assert st.linkers.count > 20 and st.motors.count > 3
+    fil.prepare()
+    bind.prepare(fil.pool)
+    fs, bp = fil.pool, bind.pool
+    fields = {"fs": (fs, ("end_head", "end_next", "end_comp", "weights")),
+              "bp": (bp, ("l_head", "l_next", "l_comp", "m_head", "m_next", "m_comp"))}
+    serial = {(k, name): getattr(pool, name).numpy().copy() for k, (pool, names) in fields.items() for name in names}
+    for pool, names in fields.values():  # spoil every output that is not an input as well
+        for name in names:
+            if name not in ("l_comp", "m_comp", "end_comp"):
+                getattr(pool, name).fill_(-7)
+    rows = (st.linkers.count, st.motors.count)
+    wp.launch(kfc.assign_ends, st.filaments.capacity, [fs, st.beads.x], device="cpu")
+    wp.launch(kfc.link_ends, 2 * sim.grid.count, [fs], device="cpu")
+    wp.launch(kb.assign_bound, max(rows), [bp, fs, st.beads.x, *rows], device="cpu")
+    wp.launch(kb.link_bound, sim.grid.count, [bp, fs, *rows], device="cpu")
+    live = {"end_next": 2 * st.filaments.count, "l_next": st.linkers.count, "m_next": st.motors.count}
+    for (k, name), expected in serial.items():
+        got = getattr(fields[k][0], name).numpy()
+        n = live.get(name, len(expected))  # rows past the live ones hold stale links in both
+        np.testing.assert_array_equal(got[:n], expected[:n], err_msg=name)
+    assert (serial[("fs", "weights")] > 0).any() and (serial[("bp", "l_head")] >= 0).sum() > 1

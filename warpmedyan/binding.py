@@ -172,8 +172,12 @@ class BindingChemistry:
         for prefix, spec in (("l_", self.linkers), ("m_", self.motors)):
             self._near(prefix, spec.range if spec else None, n_sites, filament_pool)
         self._point_at_lists()
-        wp.launch(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, st.linkers.count, st.motors.count],
-                  device=dev)
+        rows = (st.linkers.count, st.motors.count)
+        if wp.get_device(dev).is_cpu:  # one thread; on a GPU a thread per row, then per compartment (same result)
+            wp.launch(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, *rows], device=dev)
+        else:
+            wp.launch(kb.assign_bound, max(rows), [self.pool, filament_pool, st.beads.x, *rows], device=dev)
+            wp.launch(kb.link_bound, self.grid.count, [self.pool, filament_pool, *rows], device=dev)
 
     def _near(self, prefix: str, distance: tuple[float, float] | None, n_sites: int, filament_pool) -> None:
         """Each compartment's near sites (:func:`kernels.binding.candidate`) sorted by compartment, then

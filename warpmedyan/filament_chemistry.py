@@ -78,8 +78,15 @@ class FilamentChemistry:
 
     # ----------------------------------------------------------------------------------------------
     def prepare(self) -> None:
-        """Assign every end to the compartment holding its bead and recompute every weight."""
-        wp.launch(kfc.prepare_ends, 1, [self.pool, self.state.beads.x], device=self.state.device)
+        """Assign every end to the compartment holding its bead and recompute every weight: one thread
+        on the CPU; on a GPU a thread per filament, then one per compartment and end (the same lists
+        and sums, tested)."""
+        st = self.state
+        if wp.get_device(st.device).is_cpu:
+            wp.launch(kfc.prepare_ends, 1, [self.pool, st.beads.x], device=st.device)
+        else:
+            wp.launch(kfc.assign_ends, st.filaments.capacity, [self.pool, st.beads.x], device=st.device)
+            wp.launch(kfc.link_ends, 2 * self.grid.count, [self.pool], device=st.device)
 
     def before_launch(self) -> None:
         """Keep SPARE_ROWS + 1/8 of the live rows free in every filament array (growing on the host)."""
