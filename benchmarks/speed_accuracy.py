@@ -576,8 +576,8 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     ref = summ["reference"]
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.8), constrained_layout=True)
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
-              "preconditioner": "tab:red"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*d<"))
+              "preconditioner": "tab:red", "diffusion": "tab:brown"}
+    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H"))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)
