@@ -3,6 +3,7 @@ transition matrices against closed forms, the multinomial transport against its 
 bounds, pure diffusion through a Simulation against the closed form, conservation of actin with
 reactions, a batch against separate runs, and the scene keys."""
 
+import json
 import math
 
 import numpy as np
@@ -169,3 +170,19 @@ def test_resume_with_a_split_equals_the_uninterrupted_run(tmp_path):
     resumed.run(until=0.2, writer=writer)
     np.testing.assert_array_equal(resumed.engine.copy_numbers(), whole.engine.copy_numbers())
     np.testing.assert_array_equal(resumed.state.bead_positions(), whole.state.bead_positions())
+
+
+def test_the_cli_rejects_a_bad_step_and_check_reports_a_good_one(tmp_path):
+    from test_cli import run_cli
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[boundary]\nshape = "box"\nsize = [1000.0, 1000.0, 1000.0]\n'
+                   "[chemistry]\nwindow = 0.01\ndiffusion_step = 0.05\n[chemistry.actin]\nconcentration = 1.0\n")
+    result = run_cli("run", bad, "--out", tmp_path / "bad.vtkhdf", "--device", "cpu")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "chemistry.diffusion_step" in result.stderr and not (tmp_path / "bad.vtkhdf").exists()
+    good = tmp_path / "good.toml"
+    good.write_text(bad.read_text().replace("diffusion_step = 0.05", "diffusion_step = 0.004"))
+    result = run_cli("check", good, "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["chemistry"]["diffusion_step_s"] == 0.004

@@ -387,7 +387,8 @@ class Scene:
             "linkers": len(self.linkers),
             "motors": len(self.motors),
             "chemistry": None if self.chemistry is None else {"engine": self.chemistry.engine,
-                                                             "species": list(self.chemistry.species)},
+                                                             "species": list(self.chemistry.species),
+                                                             "diffusion_step_s": self.chemistry.diffusion_step},
             "pinned_beads": int(sum(len(f.pinned) for f in self.filaments)),
             "external_forces": int(sum(len(f.forces) for f in self.filaments)),
             "beads_within_shift": int(sum(np.count_nonzero(b.wall_distance(f.beads) < b.shift)
