@@ -628,7 +628,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1000, help="replica r uses seed + r in every variant")
     parser.add_argument("--warmup", type=int, default=2, help="untimed windows of a throwaway run per replica")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--scene", help="a scene TOML to use instead of the built-in one")
+    parser.add_argument("--scene", help="a scene TOML (or JSON) to use instead of the built-in one")
     parser.add_argument("--budget", type=float, default=150.0,
                         help="wall s per replica; a replica past it stops and counts as failed (default 150)")
     parser.add_argument("--quick", action="store_true", help="3 replicas of 0.3 s, budget 25 s")
@@ -656,7 +656,9 @@ def main() -> None:
 
     if args.quick:
         args.replicas, args.time, args.budget = 3, 0.3, 25.0
-    if args.scene is not None:
+    if args.scene is not None and args.scene.endswith(".json"):  # e.g. a generated scene's Scene.source
+        base = json.loads(Path(args.scene).read_text())
+    elif args.scene is not None:
         import tomllib  # Python ≥ 3.11
 
         base = tomllib.loads(Path(args.scene).read_text())
