@@ -613,7 +613,8 @@ def write_table(results: dict, out: Path) -> None:
     label = meta.get("label") or f"{meta['device_name']} ({meta['device']})"
     heading = [f"### Batched replicas on {label}: {scene}",
                f"Measured {meta['date']} with `benchmarks/scaling.py`, per measurement {meta['windows']} timed "
-               f"windows after a minimization and {meta['warmup']} untimed windows, warm (kernels compiled and cached)."]
+               f"windows after a minimization and {meta['warmup']} untimed windows, warm (kernels compiled and "
+               "cached)."]
     write_block(out, f"replicas-{scene.replace(' ', '-')}:{meta['device']}", heading + replica_lines(results))
 
 

@@ -3,6 +3,7 @@ transition matrices against closed forms, the multinomial transport against its 
 bounds, pure diffusion through a Simulation against the closed form, conservation of actin with
 reactions, a batch against separate runs, and the scene keys."""
 
+import dataclasses
 import json
 import math
 
@@ -120,8 +121,11 @@ def total_actin(sim: Simulation) -> int:
     return int(sim.copy_numbers("actin").sum() + cyl.host("monomers")[cyl.host("filament") >= 0].sum())
 
 
-def test_split_conserves_actin_and_batches_like_separate_runs():
+@pytest.mark.parametrize("engine", ["nrm", "tau"])
+def test_split_conserves_actin_and_batches_like_separate_runs(engine):
     scene = actomyosin(0.005)
+    scene = dataclasses.replace(scene, chemistry=dataclasses.replace(scene.chemistry, engine=engine,
+                                                                     tau_exact_below=0.0))  # tau: always leap
     batch = Batch(scene, replicas=2, device="cpu", seed=21)
     alone = [Simulation(scene, device="cpu", seed=replica_seed(21, r)) for r in range(2)]
     before = [total_actin(s) for s in alone]

@@ -1,11 +1,12 @@
 """Diffusion split from the reactions (``[chemistry] diffusion_step`` = h > 0).
 
 By default every diffusion jump of a free molecule is an event of the engine (ReactionNetwork
-.add_diffusion): on the paper's scenes most events are jumps (95% of the ring scene's 23,000 per window,
-most of them α-actinin's). Free molecules diffuse independently of each other, so their transport over
-an interval h has an exact law of its own: each molecule of species s in compartment i ends in j with
-probability T_ij = [exp(G h)]_ij, G the generator of one molecule's jumps (k_ij = (D/Δx²)·σ_ij/φ_i,
-the rates of add_diffusion), and the molecules of a compartment are spread by a multinomial draw.
+.add_diffusion): on the paper's scenes nearly all events are jumps (20,017 of the ring scene's 20,087
+per window, 17,851 of them α-actinin's; docs/chemistry.md §8). Free molecules diffuse independently of
+each other, so their transport over an interval h has an exact law of its own: each molecule of species
+s in compartment i ends in j with probability T_ij = [exp(G h)]_ij, G the generator of one molecule's
+jumps (k_ij = (D/Δx²)·σ_ij/φ_i, the rates of add_diffusion), and the molecules of a compartment are
+spread by a multinomial draw.
 
 With a split, the network has no diffusion channels; the engine advances the reactions exactly (or by
 leaps) over each interval [k h, (k + 1) h] of an absolute grid, and the transport moves the free
