@@ -190,3 +190,20 @@ def test_the_cli_rejects_a_bad_step_and_check_reports_a_good_one(tmp_path):
     result = run_cli("check", good, "--json")
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["chemistry"]["diffusion_step_s"] == 0.004
+
+
+def test_a_clamped_species_is_not_moved():
+    # clamped G-actin is a buffered reservoir: its copy numbers never change, transport included
+    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [3 * H, H, H]}, "compartments": {"size": [H] * 3},
+                             "chemistry": {"diffusion_step": 0.005,
+                                           "actin": {"concentration": 1.0, "clamped": True},
+                                           "alpha_actinin": {"concentration": 0.5}}})
+    sim = Simulation(scene, device="cpu", seed=2)  # no filaments: nothing binds, the α-actinin only moves
+    assert [sim.network.species[slots[0] // sim.grid.count] for slots, _ in sim.transport.blocks] == ["alpha_actinin"]
+    before = sim.copy_numbers("actin").copy()
+    linkers = sim.copy_numbers("alpha_actinin").copy()
+    for _ in range(5):
+        sim.advance_chemistry(0.01)
+    np.testing.assert_array_equal(sim.copy_numbers("actin"), before)
+    moved = sim.copy_numbers("alpha_actinin")
+    assert moved.sum() == linkers.sum() and not np.array_equal(moved, linkers)
