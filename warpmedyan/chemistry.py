@@ -17,7 +17,7 @@ from .binding import empty_binding_pool
 from .filament_chemistry import empty_pool
 from .host_launch import HostLaunch, HostMirror, record_cpu_launch
 from .kernels import reactions as kr
-from .scene import Boundary
+from .scene import Boundary, compartment_shape
 
 __all__ = ["COPIES_PER_UM_NM3", "CompartmentGrid", "ReactionNetwork", "NRMEngine"]
 
@@ -36,7 +36,7 @@ class CompartmentGrid:
 
     def __init__(self, boundary: Boundary, size: tuple[float, float, float], samples: int = 12):
         self.size = np.asarray(size, dtype=float)
-        self.shape = tuple(int(math.ceil(e / h - 1e-9)) for e, h in zip(boundary.extent, self.size))
+        self.shape = compartment_shape(boundary.extent, self.size)
         self.count = int(np.prod(self.shape))
         u = (np.arange(samples) + 0.5) / samples
         cube = np.stack(np.meshgrid(u, u, u, indexing="ij"), axis=-1).reshape(-1, 3)

@@ -36,6 +36,7 @@ __all__ = [
     "SceneError",
     "MONOMER_LENGTH_NM",
     "MAX_MONOMERS_PER_CYLINDER",
+    "compartment_shape",
 ]
 
 MONOMER_LENGTH_NM = 2.7
@@ -362,7 +363,7 @@ class Scene:
         linkers = tuple(_read_linker(t, filaments, mechanics) for t in root.tables("linkers"))
         motors = tuple(_read_motor(t, filaments, mechanics) for t in root.tables("motors"))
         chemistry = read_chemistry(root.table("chemistry"), SceneError) if root.has("chemistry") else None
-        compartments = math.prod(int(math.ceil(e / h - 1e-9)) for e, h in zip(boundary.extent, compartment_size))
+        compartments = math.prod(compartment_shape(boundary.extent, compartment_size))
         if chemistry is not None and chemistry.diffusion_step > 0 and compartments > MAX_SPLIT_COMPARTMENTS:
             raise SceneError(f"'chemistry.diffusion_step' splits diffusion on at most {MAX_SPLIT_COMPARTMENTS} "
                              f"compartments; this scene has {compartments}. Give larger 'compartments.size' or "
@@ -380,7 +381,7 @@ class Scene:
             "boundary": b.shape,
             "extent_nm": [float(x) for x in b.extent],
             "compartment_size_nm": list(self.compartment_size),
-            "compartments": [int(math.ceil(e / h - 1e-9)) for e, h in zip(b.extent, self.compartment_size)],
+            "compartments": list(compartment_shape(b.extent, self.compartment_size)),
             "explicit_filaments": len(self.filaments),
             "random_filaments": n_random,
             "cylinders_explicit": int(sum(len(f.monomers) for f in self.filaments)),
@@ -475,6 +476,11 @@ def _read_minimizer(t: _Table) -> MinimizerSettings:
     )
     t.finish()
     return s
+
+
+def compartment_shape(extent, size) -> tuple[int, ...]:
+    """Compartments along each axis covering a bounding box ``extent`` with edges ``size`` (nm)."""
+    return tuple(int(math.ceil(e / h - 1e-9)) for e, h in zip(extent, size))
 
 
 def _check_inside(boundary: Boundary, points: np.ndarray, key: str) -> None:
