@@ -33,8 +33,9 @@ from warpmedyan.state import split_monomers  # noqa: E402
 FILAMENTS, MONOMERS = 820, 148
 
 
-def ring_scene(engine: str) -> Scene:
-    """The ring scene at steady-state composition, filaments flat in the shifted disk (z in 150..250 nm)."""
+def ring_scene(engine: str, diffusion_step: float = 0.0) -> Scene:
+    """The ring scene at steady-state composition, filaments flat in the shifted disk (z in 150..250 nm);
+    ``diffusion_step`` (s) is the scene's [chemistry] diffusion_step (0: exact, the default)."""
     rng = np.random.default_rng(0)
     m = split_monomers(MONOMERS)
     offsets = np.concatenate([[0.0], np.cumsum(m)]) * 2.7
@@ -50,7 +51,8 @@ def ring_scene(engine: str) -> Scene:
         "boundary": {"shape": "cylinder", "radius": 2000.0, "height": 400.0},
         "filaments": filaments,
         "chemistry": {"engine": engine, "actin": {"concentration": 0.17}, "formin": {"concentration": 0.1},
-                      "alpha_actinin": {"concentration": 4.0}, "myosin": {"concentration": 0.06}},
+                      "alpha_actinin": {"concentration": 4.0}, "myosin": {"concentration": 0.06},
+                      "diffusion_step": diffusion_step},
     })
 
 

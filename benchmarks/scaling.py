@@ -304,7 +304,7 @@ def measure_ring(task: dict) -> dict:
 
     with wp.ScopedMemoryTracker("ring", print=False) as tracker:
         base = device_memory(device)
-        sim = Simulation(ring_scene("nrm"), device=device, seed=1, nrm_host=task.get("nrm_host"))
+        sim = Simulation(ring_scene("nrm", task.get("diffusion_step", 0.0)), device=device, seed=1, nrm_host=task.get("nrm_host"))
         out["device_name"] = wp.get_device(device).name
         record("after the build")
         start = time.perf_counter()
@@ -335,7 +335,7 @@ def measure_replicas(task: dict) -> dict:
     if task.get("scene") == "ring":
         from chemistry import ring_scene
 
-        scene = ring_scene("nrm")
+        scene = ring_scene("nrm", task.get("diffusion_step", 0.0))
     elif task.get("scene"):
         scene = Scene.from_toml(task["scene"])
     else:
@@ -549,7 +549,9 @@ def table(results: dict) -> list[str]:
 def replica_scene_name(meta: dict) -> str:
     """The replicas' scene: a scene file's stem, "ring", or the generated network's size."""
     scene = meta.get("replica_scene")
-    return Path(scene).stem if scene else f"network of {meta['replica_cylinders']} cylinders"
+    name = Path(scene).stem if scene else f"network of {meta['replica_cylinders']} cylinders"
+    step = meta.get("diffusion_step", 0.0)
+    return f"{name} (diffusion split at {step:g} s)" if scene == "ring" and step else name
 
 
 def nrm_loop_sentence(reps: list[dict]) -> str:
@@ -645,6 +647,8 @@ def main() -> None:
     parser.add_argument("--nrm-loop", choices=tuple(NRM_LOOPS), default="auto",
                         help="where the NRM event loop runs (auto: the host CPU when the device is a GPU)")
     parser.add_argument("--ring-chemistry-windows", type=int, default=30)
+    parser.add_argument("--diffusion-step", type=float, default=0.0,
+                        help="the ring scene's [chemistry] diffusion_step, s (default 0: exact)")
     parser.add_argument("--no-ring", action="store_true")
     parser.add_argument("--timeout", type=float, default=300.0, help="s per measurement before it is given up")
     parser.add_argument("--quick", action="store_true", help="sizes 1e3–3e4, 3 windows, replicas 1 and 4")
@@ -663,7 +667,7 @@ def main() -> None:
     device = "cuda:0" if args.device == "cuda" else args.device
     common = {"device": device, "nrm_host": NRM_LOOPS[args.nrm_loop],
               "actin": args.actin, "alpha_actinin": args.alpha_actinin, "myosin": args.myosin,
-              "warmup": args.warmup, "windows": args.windows}
+              "warmup": args.warmup, "windows": args.windows, "diffusion_step": args.diffusion_step}
     results = {"sizes": [], "replicas": []}
     start_all = time.perf_counter()
     load0 = os.getloadavg()[0]
@@ -699,7 +703,7 @@ def main() -> None:
                        "iterations": args.iterations, "actin": args.actin, "alpha_actinin": args.alpha_actinin,
                        "myosin": args.myosin, "replica_cylinders": args.replica_cylinders,
                        "replica_scene": args.replica_scene, "nrm_loop": args.nrm_loop,
-                       "ring_chemistry_windows": args.ring_chemistry_windows,
+                       "ring_chemistry_windows": args.ring_chemistry_windows, "diffusion_step": args.diffusion_step,
                        "method": ", ".join(sorted(methods)) or "default", "elapsed_s": time.perf_counter() - start_all,
                        "load_average": [load0, os.getloadavg()[0]], "cpu_count": os.cpu_count()}
     results["fits"] = fits(results)

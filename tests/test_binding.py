@@ -391,10 +391,10 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
         assert abs(chi2 - (n_pairs - 1)) < 5 * np.sqrt(2 * (n_pairs - 1))
 
 
-def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels():
+def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(device):
     # prepare_ends and prepare_bound are one serial thread each (the CPU's path); a GPU runs them as a
-    # thread per filament (per bound row), then one per compartment (and end). Launched on the CPU over
-    # the same state they must give the same lists, compartments and weights, bit for bit: each
+    # thread per filament (per bound row), then one per compartment (and end). Launched on one device
+    # over the same state they must give the same lists, compartments and weights, bit for bit: each
     # compartment's thread walks the rows in the serial kernel's order
     from warpmedyan.kernels import filament_chemistry as kfc
 
@@ -402,7 +402,7 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels():
                              "random_filaments": {"count": 100, "monomers": 120},
                              "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
                                            "myosin": {"concentration": 0.2}}})
-    sim = Simulation(scene, device="cpu", seed=4)
+    sim = Simulation(scene, device=device, seed=4)
     for _ in range(5):
         sim.step()
     st, fil, bind = sim.state, sim.filament_chemistry, sim.binding
@@ -412,16 +412,23 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels():
     fs, bp = fil.pool, bind.pool
     fields = {"fs": (fs, ("end_head", "end_next", "end_comp", "weights")),
               "bp": (bp, ("l_head", "l_next", "l_comp", "m_head", "m_next", "m_comp"))}
-    serial = {(k, name): getattr(pool, name).numpy().copy() for k, (pool, names) in fields.items() for name in names}
-    for pool, names in fields.values():  # spoil every output that is not an input as well
-        for name in names:
-            if name not in ("l_comp", "m_comp", "end_comp"):
-                getattr(pool, name).fill_(-7)
     rows = (st.linkers.count, st.motors.count)
-    wp.launch(kfc.assign_ends, st.filaments.capacity, [fs, st.beads.x], device="cpu")
-    wp.launch(kfc.link_ends, 2 * sim.grid.count, [fs], device="cpu")
-    wp.launch(kb.assign_bound, max(rows), [bp, fs, st.beads.x, *rows], device="cpu")
-    wp.launch(kb.link_bound, sim.grid.count, [bp, fs, *rows], device="cpu")
+
+    def spoil():  # every output that is not an input as well
+        for pool, names in fields.values():
+            for name in names:
+                if name not in ("l_comp", "m_comp", "end_comp"):
+                    getattr(pool, name).fill_(-7)
+
+    spoil()
+    wp.launch(kfc.prepare_ends, 1, [fs, st.beads.x], device=device)
+    wp.launch(kb.prepare_bound, 1, [bp, fs, st.beads.x, *rows], device=device)
+    serial = {(k, name): getattr(pool, name).numpy().copy() for k, (pool, names) in fields.items() for name in names}
+    spoil()
+    wp.launch(kfc.assign_ends, st.filaments.capacity, [fs, st.beads.x], device=device)
+    wp.launch(kfc.link_ends, 2 * sim.grid.count, [fs], device=device)
+    wp.launch(kb.assign_bound, max(rows), [bp, fs, st.beads.x, *rows], device=device)
+    wp.launch(kb.link_bound, sim.grid.count, [bp, fs, *rows], device=device)
     live = {"end_next": 2 * st.filaments.count, "l_next": st.linkers.count, "m_next": st.motors.count}
     for (k, name), expected in serial.items():
         got = getattr(fields[k][0], name).numpy()
