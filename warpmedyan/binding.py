@@ -18,7 +18,7 @@ import warp as wp
 
 from .kernels import binding as kb
 from .scene import MAX_MONOMERS_PER_CYLINDER, Scene
-from .state import State
+from .state import State, array_layout
 
 if TYPE_CHECKING:  # the grid's module builds engines that use this one
     from .chemistry import CompartmentGrid
@@ -70,15 +70,25 @@ class BindingChemistry:
         self.n_cyl = 0
         self._buffers: dict[str, wp.array] = {}
         self._unbound = (0, 0)
+        self._pool_layout = None
         self.pool = self._struct()
 
     # ----------------------------------------------------------------------------------------------
     def rebuild_pool(self) -> None:
         """Point the device pool at the state's current arrays (after they were replaced or grown)."""
+        self._pool_layout = None
         self.pool = self._struct()
 
     def _struct(self) -> kb.BindingPool:
+        """The device pool over the state's linker and motor arrays. Filling a Warp struct costs several
+        µs a field (about 0.5 ms for this one, on the host, per call), so the pool is built anew only
+        where a row array was reallocated (:func:`array_layout`); otherwise the same instance is
+        returned, which only :meth:`_point_at_lists` changes, at the start of a window."""
         st, mech = self.state, self.scene.mechanics
+        layout = array_layout(st.linkers, st.motors)
+        if layout == self._pool_layout:
+            return self.pool
+        self._pool_layout = layout
         bp = kb.BindingPool()
         bp.spacing, bp.offset, bp.n_cyl = self.spacing, self.spacing // 2, self.n_cyl
         for name, arr in {**self.sites, **self.near}.items():
@@ -122,9 +132,11 @@ class BindingChemistry:
         return bp
 
     def _point_at_lists(self) -> None:
-        """Point the pool at this window's site and near-site lists; its bound rows and constants stay.
-        A launch made with the pool packs it then, but a recorded one (warpmedyan/host_launch.py) packs
-        it when it runs: the NRM engine's launches get a fresh pool from :meth:`before_launch`."""
+        """Point the pool at this window's cylinders, site and near-site lists; its bound rows and
+        constants stay. A launch made with the pool packs it then, but a recorded one
+        (warpmedyan/host_launch.py) packs it when it runs: this runs only in :meth:`prepare`, before the
+        window's engine launches are recorded and after the last window's have run."""
+        self.pool.n_cyl = self.n_cyl
         for name, arr in {**self.sites, **self.near}.items():
             setattr(self.pool, name, arr)
 
@@ -155,6 +167,7 @@ class BindingChemistry:
         self.sites["site_first"] = self._scratch("site_first", n_cyl, wp.int32)
         self.n_cyl = n_cyl
         self.pool = self._struct()
+        self._point_at_lists()
         if n_cyl:
             wp.launch(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts], device=dev)
         self.sites["site_start"], n_sites = self._prefix_sum("site_start", counts, n_cyl)

@@ -16,7 +16,7 @@ import warp as wp
 
 from .kernels import filament_chemistry as kfc
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, Boundary
-from .state import State
+from .state import State, array_layout
 
 if TYPE_CHECKING:  # the grid's module builds engines that use this one
     from .chemistry import CompartmentGrid
@@ -44,14 +44,24 @@ class FilamentChemistry:
         self.home = wp.array(grid.home(), dtype=wp.int32, device=dev)
         points, self.can_nucleate = grid.interior_points(boundary, boundary.shift + 2.0 * MONOMER_LENGTH_NM)
         self.nucleation_point = wp.array(points, dtype=wp.vec3d, device=dev)
+        self._pool_layout = None
         self.pool = self._struct()
 
     def rebuild_pool(self) -> None:
         """Point the device pool at the state's current arrays (after they were replaced or grown)."""
+        self._pool_layout = None
         self.pool = self._struct()
 
     def _struct(self) -> kfc.FilamentPool:
+        """The device pool over the state's current arrays. Filling a Warp struct costs several µs a
+        field (about 0.3 ms for this one, on the host, per call), so the pool is built anew only where
+        an array was reallocated (:func:`array_layout`); otherwise the same instance, unchanged, is
+        returned (a recorded launch may hold it: nothing changes it in place)."""
         st, g, b = self.state, self.grid, self.boundary
+        layout = array_layout(st.cylinders, st.filaments, st.beads.capacity)
+        if layout == self._pool_layout:
+            return self.pool
+        self._pool_layout = layout
         fs = kfc.FilamentPool()
         for name in ("bead0", "bead1", "monomers", "filament", "position", "next", "prev", "first"):
             setattr(fs, "cyl_" + name, getattr(st.cylinders, name))

@@ -21,6 +21,8 @@ from concurrent.futures import ThreadPoolExecutor, wait
 
 import warp as wp
 
+from .launches import launch_key
+
 __all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
 
 
@@ -30,8 +32,9 @@ class HostLaunch:
     ``back`` (device array, host copy) pairs to the device on ``stream`` and waiting for them.
 
     A recorded launch holds its struct arguments by reference (Warp packs them when it runs): nothing
-    may change a struct instance it was given between recording and :meth:`run`. The engines build
-    a fresh pool struct before every launch, and the mirror a fresh host struct. Its kernel must not
+    may change a struct instance it was given between recording and :meth:`run`. The engines' pools
+    get a new instance where their arrays are reallocated and change in place only when a window is
+    prepared, before its launches are recorded; the mirror builds a fresh host struct. Its kernel must not
     use tiles either: Warp's CPU kernels keep their tile storage in a module-level static, which
     threads would share."""
 
@@ -95,12 +98,18 @@ class HostMirror:
     the arrays (or whole struct arguments) no launch writes; they are not copied back. The same device
     array given twice (same address, shape and type) shares one host copy. On the CPU device the mirror still copies (tests
     use it to prove the round trip loses nothing).
+
+    A struct argument's host instance is kept per argument name too, and only the fields whose host copy
+    or value changed are set again (filling a Warp struct costs several µs a field, about 1 ms for the
+    engines' two pools). That one instance serves each launch, so a launch staged here must have run
+    before the next is staged: an engine completes each launch before it stages another.
     """
 
     def __init__(self, device, read_only: frozenset[str] = frozenset()):
         self.device = wp.get_device(device)
         self.read_only = read_only
         self._buffers: dict[str, wp.array] = {}
+        self._structs: dict[str, tuple[object, dict]] = {}  # name → (host instance, field → key of its value)
 
     def launch(self, kernel, dim: int, named_inputs: dict) -> None:
         """``wp.launch(kernel, dim, inputs)`` on the host, ``inputs`` the values of ``named_inputs``
@@ -140,9 +149,16 @@ class HostMirror:
         inputs = []
         for name, value in named_inputs.items():
             if wp.types.is_struct(value):
-                mirrored = value._cls()
+                kept = self._structs.get(name)
+                if kept is None or type(kept[0]) is not type(value):
+                    kept = self._structs[name] = (value._cls(), {})
+                mirrored, keys = kept
                 for field in value._cls.vars:
-                    setattr(mirrored, field, host(f"{name}.{field}", getattr(value, field)))
+                    copy = host(f"{name}.{field}", getattr(value, field))
+                    key = launch_key(copy)
+                    if key is None or keys.get(field) != key:
+                        setattr(mirrored, field, copy)
+                        keys[field] = key
                 inputs.append(mirrored)
             else:
                 inputs.append(host(name, value))

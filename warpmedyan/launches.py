@@ -13,13 +13,13 @@ from contextlib import contextmanager
 
 import warp as wp
 
-__all__ = ["LaunchCache"]
+__all__ = ["LaunchCache", "launch_key"]
 
 
 _SCALARS = frozenset({bool, int, float, wp.int32, wp.int64, wp.uint32, wp.float32, wp.float64})
 
 
-def _key(value):
+def launch_key(value):
     """What identifies an argument: an array by its memory, shape, strides and type (a reallocated array
     is a new launch); a scalar by type and value; a vector by its components; a struct is not cached
     (its fields can change in place): None."""
@@ -54,7 +54,7 @@ class LaunchCache:
         if self._direct:
             wp.launch(kernel, dim, inputs, outputs, device=self.device)
             return
-        key = (kernel, dim, *map(_key, inputs), *map(_key, outputs))
+        key = (kernel, dim, *map(launch_key, inputs), *map(launch_key, outputs))
         record = self._records.get(key)
         if record is None:
             if None in key:

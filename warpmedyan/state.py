@@ -35,7 +35,7 @@ import warp as wp
 from .device import precision_types
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, Filament, Scene
 
-__all__ = ["EntityArrays", "State", "build_state", "GROWTH_THRESHOLD"]
+__all__ = ["EntityArrays", "State", "array_layout", "build_state", "GROWTH_THRESHOLD"]
 
 GROWTH_THRESHOLD = 0.9
 """Fraction of a capacity at which the arrays of an entity grow."""
@@ -98,6 +98,21 @@ class EntityArrays:
     def host(self, name: str) -> np.ndarray:
         """A host copy of the live rows of one array."""
         return self.arrays[name].numpy()[: self.count]
+
+
+def array_layout(*parts) -> tuple:
+    """What a struct over these arrays depends on: each array's address and shape (those of every column
+    of an :class:`EntityArrays`); other parts (capacities, counts) as they are. Equal layouts mean a
+    struct built over the arrays still points at the live ones (a reallocation changes the address)."""
+    out = []
+    for part in parts:
+        if isinstance(part, EntityArrays):
+            out.extend((a.ptr, a.shape) for a in part.arrays.values())
+        elif isinstance(part, wp.array):
+            out.append((part.ptr, part.shape))
+        else:
+            out.append(part)
+    return tuple(out)
 
 
 @dataclass
