@@ -435,3 +435,28 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(devic
         n = live.get(name, len(expected))  # rows past the live ones hold stale links in both
         np.testing.assert_array_equal(got[:n], expected[:n], err_msg=name)
     assert (serial[("fs", "weights")] > 0).any() and (serial[("bp", "l_head")] >= 0).sum() > 1
+
+
+@pytest.mark.parametrize("pattern", ["random", "none", "all", "last"])
+def test_unbound_rows_are_dropped_on_the_device_as_a_host_filter_would(device, pattern):
+    # the device compaction (a prefix sum of alive, then a gather of every column) against numpy's
+    # boolean filter of the same rows: same rows, same order, every column
+    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
+                             "random_filaments": {"count": 60, "monomers": 120},
+                             "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
+                                           "myosin": {"concentration": 0.2}}})
+    sim = Simulation(scene, device=device, seed=9)
+    for _ in range(3):
+        sim.step()
+    for name in ("linkers", "motors"):
+        group = getattr(sim.state, name)
+        n = group.count
+        assert n >= 3
+        alive = {"random": np.random.default_rng(1).random(n) < 0.6, "none": np.ones(n, bool),
+                 "all": np.zeros(n, bool), "last": np.arange(n) < n - 1}[pattern]
+        group.alive[:n].assign(alive.astype(np.int32))
+        expected = {k: group.host(k)[alive] for k in group.specs}
+        sim.binding._drop_unbound(name, group)
+        assert group.count == alive.sum()
+        for k, rows in expected.items():
+            np.testing.assert_array_equal(group.host(k), rows, err_msg=f"{name}.{k}")

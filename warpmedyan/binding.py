@@ -257,15 +257,32 @@ class BindingChemistry:
                            group.end_frac.flatten(), group.alive, removed, slot], device=dev)
         detached = removed.numpy()
         changed = False
-        for group, unbound, lost in zip((st.linkers, st.motors), self._unbound, detached):
+        for name, group, unbound, lost in zip(("linkers", "motors"), (st.linkers, st.motors), self._unbound, detached):
             if unbound or lost:
-                alive = group.host("alive") != 0
-                group.replace(**{k: group.host(k)[alive] for k in group.specs})
+                self._drop_unbound(name, group)
                 changed = True
         if changed:
             self.counters.assign(np.array([st.linkers.count, st.motors.count, 0, 0], dtype=np.int32))
             self._unbound = (0, 0)
         self.pool = self._struct()
+
+    def _drop_unbound(self, name: str, group) -> None:
+        """Keep the rows of ``group`` (linkers or motors) whose ``alive`` (0 or 1) is 1, in order, on the device:
+        index = the exclusive prefix sum of alive, each column gathered into a scratch copy and copied
+        back (one host read: the new count)."""
+        n, dev = group.count, self.state.device
+        index = self._scratch(name + "_keep", n + 1, wp.int32)
+        index[:1].zero_()
+        wp.utils.array_scan(group.alive[:n], index[1:], inclusive=True)
+        kept = int(index[n:].numpy()[0])
+        for column, (dtype, shape) in group.specs.items():
+            width = int(np.prod(shape, dtype=int))
+            src = group.arrays[column].flatten()
+            out = self._scratch(f"{name}_{column}_kept", n * width, dtype)
+            wp.launch(kb.keep_rows, n * width, [src, width, group.alive, index], [out], device=dev)
+            if kept:
+                wp.copy(src, out, count=kept * width)
+        group.count = kept
 
     def update_rates(self, filament_pool) -> None:
         """Force-dependent unbinding and walking rates (and motor bound heads) at relaxed positions."""
