@@ -116,6 +116,8 @@ VARIANTS = {
     "unpreconditioned": ("L-BFGS without the filament preconditioner", "preconditioner", {"preconditioner": "none"}),
     "split_0.002": ("diffusion split every 0.002 s", "diffusion", {"diffusion_step": 0.002}),
     "split_0.01": ("diffusion split every 0.01 s", "diffusion", {"diffusion_step": 0.01}),
+    "window_0.05_split_0.01": ("window 0.05 s, diffusion split every 0.01 s", "window",
+                               {"window": 0.05, "diffusion_step": 0.01}),
 }
 
 OBSERVABLES = {  # summarize() key → (table label, unit)
@@ -577,7 +579,7 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.8), constrained_layout=True)
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
               "preconditioner": "tab:red", "diffusion": "tab:brown"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H"))
+    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8"))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)
