@@ -304,7 +304,8 @@ def measure_ring(task: dict) -> dict:
 
     with wp.ScopedMemoryTracker("ring", print=False) as tracker:
         base = device_memory(device)
-        sim = Simulation(ring_scene("nrm", task.get("diffusion_step", 0.0)), device=device, seed=1, nrm_host=task.get("nrm_host"))
+        sim = Simulation(ring_scene("nrm", task.get("diffusion_step", 0.0)), device=device, seed=1,
+                         nrm_host=task.get("nrm_host"))
         out["device_name"] = wp.get_device(device).name
         record("after the build")
         start = time.perf_counter()

@@ -257,9 +257,9 @@ class BindingChemistry:
                            group.end_frac.flatten(), group.alive, removed, slot], device=dev)
         detached = removed.numpy()
         changed = False
-        for name, group, unbound, lost in zip(("linkers", "motors"), (st.linkers, st.motors), self._unbound, detached):
+        for name, unbound, lost in zip(("linkers", "motors"), self._unbound, detached):
             if unbound or lost:
-                self._drop_unbound(name, group)
+                self._drop_unbound(name, getattr(st, name))
                 changed = True
         if changed:
             self.counters.assign(np.array([st.linkers.count, st.motors.count, 0, 0], dtype=np.int32))
@@ -267,9 +267,9 @@ class BindingChemistry:
         self.pool = self._struct()
 
     def _drop_unbound(self, name: str, group) -> None:
-        """Keep the rows of ``group`` (linkers or motors) whose ``alive`` (0 or 1) is 1, in order, on the device:
-        index = the exclusive prefix sum of alive, each column gathered into a scratch copy and copied
-        back (one host read: the new count)."""
+        """Keep the rows of ``group`` (linkers or motors) whose ``alive`` (0 or 1) is 1, in order, on the
+        device: index = the exclusive prefix sum of alive, each column gathered into a scratch copy and
+        copied back (one host read: the new count)."""
         n, dev = group.count, self.state.device
         index = self._scratch(name + "_keep", n + 1, wp.int32)
         index[:1].zero_()

@@ -34,7 +34,8 @@ class HostLaunch:
     A recorded launch holds its struct arguments by reference (Warp packs them when it runs): nothing
     may change a struct instance it was given between recording and :meth:`run`. The engines' pools
     get a new instance where their arrays are reallocated and change in place only when a window is
-    prepared, before its launches are recorded; the mirror builds a fresh host struct. Its kernel must not
+    prepared, before its launches are recorded; the mirror sets its kept host instance when it stages a
+    launch, after its previous launch has run (:class:`HostMirror`). Its kernel must not
     use tiles either: Warp's CPU kernels keep their tile storage in a module-level static, which
     threads would share."""
 
@@ -96,8 +97,8 @@ class HostMirror:
     outgrows it (launches use a view of its first rows); another only when its shape or type changes
     (pinned allocations are slow). ``read_only`` names
     the arrays (or whole struct arguments) no launch writes; they are not copied back. The same device
-    array given twice (same address, shape and type) shares one host copy. On the CPU device the mirror still copies (tests
-    use it to prove the round trip loses nothing).
+    array given twice (same address, shape and type) shares one host copy. On the CPU device the mirror
+    still copies (tests use it to prove the round trip loses nothing).
 
     A struct argument's host instance is kept per argument name too, and only the fields whose host copy
     or value changed are set again (filling a Warp struct costs several µs a field, about 1 ms for the
