@@ -4,6 +4,7 @@ SIGKILL and SIGTERM in a subprocess, and the run/info commands."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -221,6 +222,9 @@ def test_run_command_refuses_to_overwrite_and_reports_bad_input(tmp_path, capsys
     scene = _scene_file(tmp_path, time=0.02, interval=0.01)
     out = tmp_path / "o.vtkhdf"
     assert main(["run", str(scene), "--out", str(out), "--device", "cpu", "--seed", "1"]) == 0
+    done = [line for line in capsys.readouterr().err.splitlines() if "run: done" in line]
+    speed = re.search(r"s wall \(([0-9.e+-]+) s per simulated s\)", done[0])  # 0.02 s run, no GPU memory on a CPU
+    assert len(done) == 1 and speed and float(speed.group(1)) > 0, done
     stamp = out.stat().st_mtime_ns
     assert main(["run", str(scene), "--out", str(out), "--device", "cpu"]) == 2
     assert "--force" in capsys.readouterr().err and out.stat().st_mtime_ns == stamp

@@ -268,7 +268,7 @@ def _run(args) -> int:
     engine = sim.engine_name + (", event loop on the host CPU" if sim.engine.host else "")
     print(f"warpmedyan run: {what} on {sim.device} ({sim.precision}, {engine}), seed{'s' * (len(sims) > 1)} "
           f"{seeds}{base}, from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
-    start = time.perf_counter()
+    start, began_at = time.perf_counter(), sim.time
     if writers is None:
         from .trajectory import TrajectoryWriter
 
@@ -287,10 +287,25 @@ def _run(args) -> int:
         return 128 + err.signum
     if interactive:
         print(file=sys.stderr)
+    wall = time.perf_counter() - start
     print(f"warpmedyan run: done, t = {sim.time:g} s, {result.snapshots} snapshots, "
-          f"{time.perf_counter() - start:.1f} s wall, {result.unconverged_minimizations} unconverged minimizations",
-          file=sys.stderr)
+          f"{wall:.1f} s wall ({wall / max(sim.time - began_at, 1e-12):.3g} s per simulated s"
+          f"{' for all replicas' if len(sims) > 1 else ''}){_device_memory(sim.device, len(sims))}, "
+          f"{result.unconverged_minimizations} unconverged minimizations", file=sys.stderr)
     return 0
+
+
+def _device_memory(device: str, replicas: int) -> str:
+    """", peak GPU memory N MB (M MB a replica)" from the device's memory pool, or "" where there is
+    none to ask (the CPU, or a GPU without memory pools)."""
+    import warp as wp
+
+    try:
+        peak = wp.get_mempool_used_mem_high(device)
+    except (ValueError, RuntimeError):
+        return ""
+    each = f", {peak / replicas / 1e6:.0f} MB a replica" if replicas > 1 else ""
+    return f", peak GPU memory {peak / 1e6:.0f} MB{each}"
 
 
 def _open_trajectory(path: str):
