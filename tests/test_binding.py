@@ -440,7 +440,10 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(devic
 @pytest.mark.parametrize("pattern", ["random", "none", "all", "last"])
 def test_unbound_rows_are_dropped_on_the_device_as_a_host_filter_would(device, pattern):
     # the device compaction (a prefix sum of alive, then a gather of every column) against numpy's
-    # boolean filter of the same rows: same rows, same order, every column
+    # boolean filter of the same rows: same rows, same order, every column. Every column but alive is
+    # first given values that differ from row to row, so that a row gathered into the wrong place shows.
+    # On CUDA this caught gathers that read ``alive`` after its own column had been compacted; the
+    # CPU's threads run in order, and there the later, correct write hid the wrong one
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
                              "random_filaments": {"count": 60, "monomers": 120},
                              "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
@@ -454,6 +457,11 @@ def test_unbound_rows_are_dropped_on_the_device_as_a_host_filter_would(device, p
         assert n >= 3
         alive = {"random": np.random.default_rng(1).random(n) < 0.6, "none": np.ones(n, bool),
                  "all": np.zeros(n, bool), "last": np.arange(n) < n - 1}[pattern]
+        for k, (dtype, shape) in group.specs.items():
+            if k != "alive":
+                values = np.arange(n * int(np.prod(shape, dtype=int))).reshape(n, *shape) + 3
+                column = getattr(group, k)
+                column[:n].assign(values.astype(column.numpy().dtype))
         group.alive[:n].assign(alive.astype(np.int32))
         expected = {k: group.host(k)[alive] for k in group.specs}
         sim.binding._drop_unbound(name, group)

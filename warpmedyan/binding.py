@@ -269,17 +269,20 @@ class BindingChemistry:
     def _drop_unbound(self, name: str, group) -> None:
         """Keep the rows of ``group`` (linkers or motors) whose ``alive`` (0 or 1) is 1, in order, on the
         device: index = the exclusive prefix sum of alive, each column gathered into a scratch copy and
-        copied back (one host read: the new count)."""
+        copied back (one host read: the new count). The gathers read a copy of alive, since the
+        ``alive`` column itself is compacted among the others."""
         n, dev = group.count, self.state.device
+        alive = self._scratch(name + "_alive", n, wp.int32)
+        wp.copy(alive, group.alive, count=n)
         index = self._scratch(name + "_keep", n + 1, wp.int32)
         index[:1].zero_()
-        wp.utils.array_scan(group.alive[:n], index[1:], inclusive=True)
+        wp.utils.array_scan(alive, index[1:], inclusive=True)
         kept = int(index[n:].numpy()[0])
         for column, (dtype, shape) in group.specs.items():
             width = int(np.prod(shape, dtype=int))
             src = group.arrays[column].flatten()
             out = self._scratch(f"{name}_{column}_kept", n * width, dtype)
-            wp.launch(kb.keep_rows, n * width, [src, width, group.alive, index], [out], device=dev)
+            wp.launch(kb.keep_rows, n * width, [src, width, alive, index], [out], device=dev)
             if kept:
                 wp.copy(src, out, count=kept * width)
         group.count = kept
