@@ -36,6 +36,42 @@ def test_a_mirrored_launch_writes_back_what_the_kernel_wrote_and_only_that(devic
     np.testing.assert_array_equal(rng.numpy(), expected.numpy())
 
 
+@wp.struct
+class Scaled:
+    values: wp.array(dtype=wp.float64)
+    factor: wp.float64
+
+
+@wp.kernel
+def scale_in_place(s: Scaled):
+    i = wp.tid()
+    s.values[i] = s.values[i] * s.factor
+
+
+def test_the_mirror_keeps_its_host_structs_and_sets_again_what_changed(device):
+    """The mirror's one host instance per struct argument follows the device struct: a changed scalar
+    and a field pointed at another array are set again (the second launch scales by the new factor,
+    the third scales the new array and leaves the old one). Staging twice without running refuses."""
+    first = wp.array([1.0, 2.0, 3.0], dtype=wp.float64, device=device)
+    second = wp.array([1.0, 1.0, 1.0], dtype=wp.float64, device=device)
+    s = Scaled()
+    s.values, s.factor = first, 2.0
+    mirror = HostMirror(device)
+    mirror.launch(scale_in_place, 3, {"s": s})
+    s.factor = 3.0
+    mirror.launch(scale_in_place, 3, {"s": s})
+    np.testing.assert_array_equal(first.numpy(), [6.0, 12.0, 18.0])
+    s.values = second
+    mirror.launch(scale_in_place, 3, {"s": s})
+    np.testing.assert_array_equal(second.numpy(), [3.0, 3.0, 3.0])
+    np.testing.assert_array_equal(first.numpy(), [6.0, 12.0, 18.0])
+    staged = mirror.stage(scale_in_place, 3, {"s": s})
+    with pytest.raises(RuntimeError, match="has not run"):
+        mirror.stage(scale_in_place, 3, {"s": s})
+    staged.complete()
+    np.testing.assert_array_equal(second.numpy(), [9.0, 9.0, 9.0])
+
+
 def busy_scene() -> Scene:
     """A 1 µm box in which every kind of filament, linker and motor event fires within 0.3 s."""
     return Scene.from_dict({

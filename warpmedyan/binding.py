@@ -272,6 +272,8 @@ class BindingChemistry:
         copied back (one host read: the new count). The gathers read a copy of alive, since the
         ``alive`` column itself is compacted among the others."""
         n, dev = group.count, self.state.device
+        if n == 0:
+            return
         alive = self._scratch(name + "_alive", n, wp.int32)
         wp.copy(alive, group.alive, count=n)
         index = self._scratch(name + "_keep", n + 1, wp.int32)
@@ -281,7 +283,7 @@ class BindingChemistry:
         for column, (dtype, shape) in group.specs.items():
             width = int(np.prod(shape, dtype=int))
             src = group.arrays[column].flatten()
-            out = self._scratch(f"{name}_{column}_kept", n * width, dtype)
+            out = self._scratch(f"kept_{dtype.__name__}", n * width, dtype)  # reused: the stream orders it
             wp.launch(kb.keep_rows, n * width, [src, width, alive, index], [out], device=dev)
             if kept:
                 wp.copy(src, out, count=kept * width)

@@ -41,6 +41,7 @@ class HostLaunch:
 
     def __init__(self, command, back: list[tuple[wp.array, wp.array]] = (), stream: wp.Stream | None = None):
         self.command, self.back, self.stream = command, list(back), stream
+        self.ran = False
 
     def wait(self) -> None:
         if self.stream is not None:
@@ -48,6 +49,7 @@ class HostLaunch:
 
     def run(self) -> None:
         self.command.launch()
+        self.ran = True
 
     def finish(self) -> None:
         for a, buf in self.back:
@@ -111,6 +113,7 @@ class HostMirror:
         self.read_only = read_only
         self._buffers: dict[str, wp.array] = {}
         self._structs: dict[str, tuple[object, dict]] = {}  # name → (host instance, field → key of its value)
+        self._staged: HostLaunch | None = None  # the last launch staged, which must run before the next
 
     def launch(self, kernel, dim: int, named_inputs: dict) -> None:
         """``wp.launch(kernel, dim, inputs)`` on the host, ``inputs`` the values of ``named_inputs``
@@ -121,6 +124,9 @@ class HostMirror:
     def stage(self, kernel, dim: int, named_inputs: dict) -> HostLaunch:
         """The launch of :meth:`launch` with its copies to the host queued on the current stream, to
         be completed by the caller (:class:`HostLaunch`)."""
+        if self._staged is not None and not self._staged.ran:
+            raise RuntimeError("a launch staged on this host mirror has not run yet, and the next would change "
+                               "the struct instances it holds; run it first")
         copies: dict[tuple, wp.array] = {}  # (device pointer, shape, type) → host copy, within this launch
         back: list[tuple[wp.array, wp.array]] = []
         stream = self.device.stream if self.device.is_cuda else None
@@ -165,4 +171,5 @@ class HostMirror:
                 inputs.append(host(name, value))
         launch = record_cpu_launch(kernel, dim, inputs)
         launch.back, launch.stream = back, stream
+        self._staged = launch
         return launch
