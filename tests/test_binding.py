@@ -391,6 +391,20 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
         assert abs(chi2 - (n_pairs - 1)) < 5 * np.sqrt(2 * (n_pairs - 1))
 
 
+def bound_network(device, compartment: float, filaments: int, seed: int, windows: int) -> Simulation:
+    """A 1 µm box of random filaments with α-actinin and NMII, stepped ``windows`` windows so that
+    linkers and motors are bound."""
+    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3},
+                             "compartments": {"size": [compartment] * 3},
+                             "random_filaments": {"count": filaments, "monomers": 120},
+                             "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
+                                           "myosin": {"concentration": 0.2}}})
+    sim = Simulation(scene, device=device, seed=seed)
+    for _ in range(windows):
+        sim.step()
+    return sim
+
+
 def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(device):
     # prepare_ends and prepare_bound are one serial thread each (the CPU's path); a GPU runs them as a
     # thread per filament (per bound row), then one per compartment (and end). Launched on one device
@@ -398,13 +412,7 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(devic
     # compartment's thread walks the rows in the serial kernel's order
     from warpmedyan.kernels import filament_chemistry as kfc
 
-    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [250.0] * 3},
-                             "random_filaments": {"count": 100, "monomers": 120},
-                             "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
-                                           "myosin": {"concentration": 0.2}}})
-    sim = Simulation(scene, device=device, seed=4)
-    for _ in range(5):
-        sim.step()
+    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=5)
     st, fil, bind = sim.state, sim.filament_chemistry, sim.binding
     assert st.linkers.count > 20 and st.motors.count > 3
     fil.prepare()
@@ -444,13 +452,7 @@ def test_unbound_rows_are_dropped_on_the_device_as_a_host_filter_would(device, p
     # first given values that differ from row to row, so that a row gathered into the wrong place shows.
     # On CUDA this caught gathers that read ``alive`` after its own column had been compacted; the
     # CPU's threads run in order, and there the later, correct write hid the wrong one
-    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
-                             "random_filaments": {"count": 60, "monomers": 120},
-                             "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
-                                           "myosin": {"concentration": 0.2}}})
-    sim = Simulation(scene, device=device, seed=9)
-    for _ in range(3):
-        sim.step()
+    sim = bound_network(device, compartment=500.0, filaments=60, seed=9, windows=3)
     for name in ("linkers", "motors"):
         group = getattr(sim.state, name)
         n = group.count

@@ -28,7 +28,7 @@ from .kernels import filament_chemistry as kfc
 from .scene import Scene
 from .scene_chemistry import REFERENCE_COMPARTMENT_NM3
 
-__all__ = ["build_network", "initial_counts", "copies", "total_copies"]
+__all__ = ["build_network", "diffusion_constants", "initial_counts", "copies", "total_copies"]
 
 UM2_PER_S_TO_NM2 = 1.0e6
 """1 µm²/s in nm²/s."""
@@ -41,9 +41,9 @@ def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray 
     net = ReactionNetwork(list(chem.species), grid.count)
     n = grid.count
     live = [c for c in range(n) if grid.fraction[c] > 0]
-    for name, part in chem.diffusing().items():
-        if part.diffusion > 0 and n > 1 and chem.diffusion_step == 0:  # else split (warpmedyan/diffusion_split.py)
-            net.add_diffusion(name, part.diffusion * UM2_PER_S_TO_NM2, grid)
+    for name, d in diffusion_constants(scene).items():
+        if d > 0 and n > 1 and chem.diffusion_step == 0:  # else split (warpmedyan/diffusion_split.py)
+            net.add_diffusion(name, d, grid)
     a = chem.actin
     for c in live:
         g = net.slot("actin", c)
@@ -80,6 +80,11 @@ def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray 
     if a.clamped:
         net.clamped.update(net.slot("actin", c) for c in range(n))
     return net
+
+
+def diffusion_constants(scene: Scene) -> dict[str, float]:
+    """Each diffusing species' D in nm²/s (the scene gives µm²/s), in slot order."""
+    return {name: part.diffusion * UM2_PER_S_TO_NM2 for name, part in scene.chemistry.diffusing().items()}
 
 
 def total_copies(concentration: float, grid: CompartmentGrid) -> int:

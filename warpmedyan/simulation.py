@@ -21,7 +21,7 @@ from .diffusion_split import DiffusionPropagator
 from .filament_chemistry import FilamentChemistry
 from .mechanics import ForceField
 from .minimizer import MinimizeResult
-from .network import UM2_PER_S_TO_NM2, build_network, copies, initial_counts, total_copies
+from .network import build_network, copies, diffusion_constants, initial_counts, total_copies
 from .scene import Scene
 from .state import build_state
 from .tau_leaping import TauLeapEngine
@@ -104,10 +104,8 @@ class Simulation:
                                         filaments=self.filament_chemistry, binding=self.binding, host=host)
             self.transport = None  # the transport of a diffusion split, if the scene splits it
             if self.chemistry.diffusion_step > 0:
-                constants = {name: part.diffusion * UM2_PER_S_TO_NM2
-                             for name, part in self.chemistry.diffusing().items()}
-                self.transport = DiffusionPropagator(self.network, self.grid, constants, self.chemistry.diffusion_step,
-                                                     self.seed)
+                self.transport = DiffusionPropagator(self.network, self.grid, diffusion_constants(scene),
+                                                     self.chemistry.diffusion_step, self.seed)
             self._pending_events = list(self.chemistry.events)
 
     # ----------------------------------------------------------------------------------------------

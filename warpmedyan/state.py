@@ -108,8 +108,6 @@ def array_layout(*parts) -> tuple:
     for part in parts:
         if isinstance(part, EntityArrays):
             out.extend((a.ptr, a.shape) for a in part.arrays.values())
-        elif isinstance(part, wp.array):
-            out.append((part.ptr, part.shape))
         else:
             out.append(part)
     return tuple(out)
