@@ -782,21 +782,6 @@ def rate_laws(bp: BindingPool, heads: wp.array(dtype=wp.float64), force: wp.arra
     out[i, 3] = walk_rate_end
 
 
-@wp.kernel
-def keep_rows(src: wp.array(dtype=Any), width: int, alive: wp.array(dtype=wp.int32),
-              index: wp.array(dtype=wp.int32), dst: wp.array(dtype=Any)):
-    """One scalar of a row-major column of ``width`` scalars a row: row r = e / width goes to row
-    index[r] of ``dst`` where alive[r] != 0 (index: the exclusive prefix sum of alive, so the kept rows
-    stay in order)."""
-    e = wp.tid()
-    r = e // width
-    if alive[r] != 0:
-        dst[index[r] * width + e - r * width] = src[e]
-
-
-for _dtype in (wp.int32, wp.float64):
-    wp.overload(keep_rows, {"src": wp.array(dtype=_dtype), "dst": wp.array(dtype=_dtype)})
-
 for _vec3 in (wp.vec3f, wp.vec3d):
     for _kernel in (fill_sites, prepare_bound, assign_bound, update_rates):
         wp.overload(_kernel, {"x": wp.array(dtype=_vec3)})

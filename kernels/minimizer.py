@@ -545,16 +545,6 @@ def track_moves(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), referen
     wp.atomic_max(moved, 0, wp.length(wp.vec3d(x[i]) - wp.vec3d(reference[i])))
 
 
-@wp.kernel
-def offset_indices(values: wp.array(dtype=wp.int32), offset: wp.int32):
-    """values[i] += offset where values[i] ≥ 0 (−1, "none", stays): a replica's row indices renumbered
-    when its rows are gathered into a batch's state (warpmedyan/batch.py)."""
-    i = wp.tid()
-    v = values[i]
-    if v >= 0:
-        values[i] = v + offset
-
-
 overload_precisions(
     lbfgs_history,
     lambda s, v: {"x_new": wp.array(dtype=v), "x_old": wp.array(dtype=v), "f_new": wp.array(dtype=v),

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from .copies import CopyTable
 from .host_launch import HostLaunch, host_threads, run_host_launches
-from .kernels import minimizer as km
 from .mechanics import ENTITIES, ForceField
 from .minimizer import MinimizeResult, minimize
 from .scene import Scene
@@ -104,6 +104,7 @@ class Batch:
         self.state = _empty_state(lead.state)
         self.forcefield = ForceField(self.scene, self.state, replicas=len(sims))
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
+        self._copies = CopyTable(self.device)
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
 
@@ -128,8 +129,8 @@ class Batch:
         results = minimize(self.forcefield, self.scene.minimizer,
                            terms=[sim.forcefield.terms for sim in self.sims])
         for sim, (start, count) in zip(self.sims, offsets["beads"]):
-            if count:
-                wp.copy(sim.state.beads.x, self.state.beads.x, src_offset=start, count=count)
+            self._copies.copy(sim.state.beads.x, self.state.beads.x, count, src_row=start)
+        self._copies.launch()
         t3 = time.perf_counter()
         out: list[MinimizeResult | None] = []
         for sim, result, (_, count) in zip(self.sims, results, offsets["beads"]):
@@ -212,8 +213,8 @@ class Batch:
         return self._streams[r]
 
     def _gather(self) -> dict[str, list[tuple[int, int]]]:
-        """Copy every replica's mechanical rows into the batch state on the device (index columns offset,
-        ``replica`` set; no host read); returns, per entity, each replica's (first row, rows)."""
+        """Copy every replica's mechanical rows into the batch state on the device, in one launch (index
+        columns offset, ``replica`` set; no host read); returns, per entity, each replica's (first row, rows)."""
         offsets: dict[str, list[tuple[int, int]]] = {name: [] for name in _MECHANICS_COLUMNS}
         for name in _MECHANICS_COLUMNS:
             start = 0
@@ -225,19 +226,15 @@ class Batch:
             group.count = 0  # nothing to keep: reserve() then only reallocates
             group.reserve(start)
             group.count = start
-        for r, sim in enumerate(self.sims):
+        for r, sim in enumerate(self.sims):  # one launch for every column of every replica
             for name, columns in _MECHANICS_COLUMNS.items():
                 src, dst = getattr(sim.state, name), getattr(self.state, name)
                 first, count = offsets[name][r]
-                if count == 0:
-                    continue
                 for column in columns:
-                    width = int(np.prod(src.specs[column][1], dtype=int))  # scalars per row
-                    to = dst.arrays[column].flatten()[first * width: (first + count) * width]
-                    wp.copy(to, src.arrays[column].flatten()[: count * width])
                     shift = _INDEX_COLUMNS.get((name, column))
-                    if shift is not None and offsets[shift][r][0]:
-                        wp.launch(km.offset_indices, count * width, [to, offsets[shift][r][0]], device=self.device)
+                    self._copies.copy(dst.arrays[column], src.arrays[column], count, dst_row=first,
+                                      shift=offsets[shift][r][0] if shift is not None else 0)
+        self._copies.launch()
         self.forcefield.set_replicas({name: [row for row, _ in offsets[name]] for name in ENTITIES})
         self.forcefield.refresh_terms()
         return offsets

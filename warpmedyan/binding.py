@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import warp as wp
 
+from .copies import CopyTable
 from .kernels import binding as kb
 from .scene import MAX_MONOMERS_PER_CYLINDER, Scene
 from .state import State, array_layout
@@ -69,6 +70,7 @@ class BindingChemistry:
                      "m_near": empty(), "m_near_start": starts(), "m_near_cum": cum()}
         self.n_cyl = 0
         self._buffers: dict[str, wp.array] = {}
+        self._copies = CopyTable(state.device)
         self._unbound = (0, 0)
         self._pool_layout = None
         self.pool = self._struct()
@@ -268,10 +270,10 @@ class BindingChemistry:
 
     def _drop_unbound(self, name: str, group) -> None:
         """Keep the rows of ``group`` (linkers or motors) whose ``alive`` (0 or 1) is 1, in order, on the
-        device: index = the exclusive prefix sum of alive, each column gathered into a scratch copy and
-        copied back (one host read: the new count). The gathers read a copy of alive, since the
-        ``alive`` column itself is compacted among the others."""
-        n, dev = group.count, self.state.device
+        device: index = the exclusive prefix sum of alive; one launch gathers the kept rows of every
+        column into scratch columns, one copies them back (warpmedyan/copies.py), and one host read
+        gives the new count. The gather reads a copy of alive, since ``alive`` is among the columns."""
+        n = group.count
         if n == 0:
             return
         alive = self._scratch(name + "_alive", n, wp.int32)
@@ -280,14 +282,22 @@ class BindingChemistry:
         index[:1].zero_()
         wp.utils.array_scan(alive, index[1:], inclusive=True)
         kept = int(index[n:].numpy()[0])
-        for column, (dtype, shape) in group.specs.items():
-            width = int(np.prod(shape, dtype=int))
-            src = group.arrays[column].flatten()
-            out = self._scratch(f"kept_{dtype.__name__}", n * width, dtype)  # reused: the stream orders it
-            wp.launch(kb.keep_rows, n * width, [src, width, alive, index], [out], device=dev)
-            if kept:
-                wp.copy(src, out, count=kept * width)
+        scratch = {column: self._column_scratch(f"{name}_{column}", n, *spec) for column, spec in group.specs.items()}
+        for column, out in scratch.items():
+            self._copies.copy(out, group.arrays[column], n)
+        self._copies.launch(alive, index)
+        for column, out in scratch.items():
+            self._copies.copy(group.arrays[column], out, kept)
+        self._copies.launch()
         group.count = kept
+
+    def _column_scratch(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:
+        """A device array of at least ``n`` rows of ``shape`` (a column's), kept between windows."""
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape[0] < n:
+            buf = wp.empty((n + n // 4 + 16, *shape), dtype=dtype, device=self.state.device)
+            self._buffers[name] = buf
+        return buf
 
     def update_rates(self, filament_pool) -> None:
         """Force-dependent unbinding and walking rates (and motor bound heads) at relaxed positions."""

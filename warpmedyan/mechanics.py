@@ -21,6 +21,7 @@ import math
 import numpy as np
 import warp as wp
 
+from .copies import CopyTable
 from .kernels import boundary as kb
 from .kernels import external as ke
 from .kernels import filament as kf
@@ -68,7 +69,9 @@ class ForceField:
         self._load = None
         self.launches = LaunchCache(state.device)  # the minimizer's launches, replayed while unchanged
         self.replica = wp.zeros(state.beads.capacity, dtype=wp.int32, device=state.device)
-        self.first = {name: wp.zeros(self.replicas, dtype=wp.int32, device=state.device) for name in ENTITIES}
+        self._first = wp.zeros((len(ENTITIES), self.replicas), dtype=wp.int32, device=state.device)
+        self.first = {name: self._first[k] for k, name in enumerate(ENTITIES)}  # views: one upload for all
+        self._fills = CopyTable(state.device)
         self.refresh_terms()
         self.slot = {t: i * BINS for i, t in enumerate(TERMS)}
         self.stat = len(TERMS) * BINS  # blocks of max|f|, Σf·f, Σf·f_old, Σf·p
@@ -108,10 +111,9 @@ class ForceField:
         if self.replica.shape[0] < st.beads.capacity:
             self.replica = wp.zeros(st.beads.capacity, dtype=wp.int32, device=st.device)
         for r in range(self.replicas):
-            if starts[r + 1] > starts[r]:
-                self.replica[starts[r]: starts[r + 1]].fill_(r)
-        for name in ENTITIES:
-            self.first[name].assign(np.asarray(first[name], dtype=np.int32))
+            self._fills.fill(self.replica, starts[r + 1] - starts[r], r, dst_row=starts[r])
+        self._fills.launch()
+        self._first.assign(np.asarray([first[name] for name in ENTITIES], dtype=np.int32))
 
     def sync_counts(self) -> None:
         """Copy the state's row counts to ``counts`` on the device where they changed (:meth:`launch`

@@ -97,7 +97,7 @@ class EntityArrays:
 
     def host(self, name: str) -> np.ndarray:
         """A host copy of the live rows of one array."""
-        return self.arrays[name].numpy()[: self.count]
+        return self.arrays[name][: self.count].numpy()
 
 
 def array_layout(*parts) -> tuple:

@@ -1,0 +1,83 @@
+"""Batched device copies (warpmedyan/copies.py): one launch gives what numpy's slicing gives, column by
+column, for every dtype of the state, with index shifts, fills and a row filter."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warpmedyan.copies import CopyTable
+
+DTYPES = [(wp.int32, (), np.int32), (wp.int32, (2,), np.int32), (wp.float64, (), np.float64),
+          (wp.float32, (), np.float32), (wp.vec3d, (), np.float64), (wp.vec3f, (), np.float32)]
+
+
+def column(rng, n, dtype, shape, np_dtype, device):
+    """A device column of n rows with distinct values, and its host copy."""
+    width = 3 if dtype in (wp.vec3d, wp.vec3f) else int(np.prod(shape, dtype=int))
+    values = (rng.permutation(n * width) + 7).astype(np_dtype).reshape(n, *((width,) if width > 1 else ()))
+    if shape:
+        values = values.reshape(n, *shape)
+    return wp.array(values, dtype=dtype, device=device), values
+
+
+def test_many_copies_in_one_launch_equal_numpy_slicing(device):
+    # 60 jobs of every dtype, with offsets on both sides and lengths 1..40, so that the bisection over
+    # the jobs' first words meets jobs of every size next to each other
+    rng = np.random.default_rng(3)
+    table, expected, outputs = CopyTable(device), [], []
+    for j in range(60):
+        dtype, shape, np_dtype = DTYPES[j % len(DTYPES)]
+        src, src_host = column(rng, 50, dtype, shape, np_dtype, device)
+        dst, dst_host = column(rng, 60, dtype, shape, np_dtype, device)
+        rows, src_row, dst_row = int(rng.integers(1, 41)), int(rng.integers(0, 10)), int(rng.integers(0, 20))
+        table.copy(dst, src, rows, dst_row=dst_row, src_row=src_row)
+        dst_host[dst_row: dst_row + rows] = src_host[src_row: src_row + rows]
+        expected.append(dst_host)
+        outputs.append(dst)
+    assert len(table) == 60
+    table.launch()
+    assert len(table) == 0
+    for j, (dst, want) in enumerate(zip(outputs, expected)):
+        np.testing.assert_array_equal(dst.numpy(), want, err_msg=f"job {j}")
+
+
+def test_index_columns_are_shifted_and_none_stays(device):
+    src = wp.array(np.array([[0, -1], [4, 2], [-1, -1]], dtype=np.int32), device=device)
+    dst = wp.full((5, 2), 9, dtype=wp.int32, device=device)
+    replica = wp.zeros(6, dtype=wp.int32, device=device)
+    table = CopyTable(device)
+    table.copy(dst, src, 3, dst_row=1, shift=10)
+    table.fill(replica, 4, 2, dst_row=1)
+    table.fill(replica, 0, 5)  # no rows: nothing queued
+    assert len(table) == 2
+    table.launch()
+    np.testing.assert_array_equal(dst.numpy(), [[9, 9], [10, -1], [14, 12], [-1, -1], [9, 9]])
+    np.testing.assert_array_equal(replica.numpy(), [0, 2, 2, 2, 2, 0])
+
+
+def test_a_row_filter_keeps_the_alive_rows_in_order(device):
+    rng = np.random.default_rng(5)
+    n = 37
+    alive = (rng.random(n) < 0.5).astype(np.int32)
+    index = np.concatenate([[0], np.cumsum(alive)]).astype(np.int32)
+    table, cases = CopyTable(device), []
+    for dtype, shape, np_dtype in DTYPES:
+        src, host = column(rng, n, dtype, shape, np_dtype, device)
+        dst = wp.zeros((n, *shape), dtype=dtype, device=device)
+        table.copy(dst, src, n)
+        cases.append((dst, host[alive == 1]))
+    table.launch(wp.array(alive, device=device), wp.array(index, device=device))
+    for dst, kept in cases:
+        np.testing.assert_array_equal(dst.numpy()[: len(kept)], kept)
+
+
+def test_mismatched_or_outside_rows_are_refused():
+    table = CopyTable("cpu")
+    a = wp.zeros(4, dtype=wp.float64, device="cpu")
+    with pytest.raises(ValueError, match="bytes cannot be copied"):
+        table.copy(a, wp.zeros(4, dtype=wp.int32, device="cpu"), 2)
+    with pytest.raises(ValueError, match="outside an array of 4"):
+        table.copy(a, a, 3, dst_row=2)
+    with pytest.raises(ValueError, match="outside"):
+        table.fill(wp.zeros(4, dtype=wp.int32, device="cpu"), 5, 1)
+    assert len(table) == 0
