@@ -39,10 +39,11 @@ bytes are the memory of one ring-scene replica, against the target of ≤ 100 MB
 recorded after the build and after every 5 chemistry windows, so a run that crashes still reports
 the last stage it reached.
 
-**Replicas.** Batched replicas (one set of launches for N seeds) do not exist yet. What is measured
-instead is N independent Simulation objects of the 1e3-cylinder network in one process, on one
-device, stepped one after another in lockstep (``--replicas 1 4 16``): wall per window per replica
-and live memory per replica. This is the baseline that batching has to beat, not batching.
+**Replicas.** N replicas of one network (the 1e3-cylinder one, or ``--replica-scene``, e.g. the ring
+scene) with seeds 1..N, stepped twice: as N separate Simulation objects in one process, one after
+another in lockstep (the baseline), and as one ``Batch`` (warpmedyan/batch.py: the chemistry replica by
+replica, one minimization for all). Reported: wall per window per replica, its split, minimizer
+iterations per window, and live memory per replica (``--replicas 1 4 16``).
 
 Each measurement runs in its own Python process: the tracker starts clean, and a crash loses only
 that measurement (it is recorded). The measurements run one after another.

@@ -10,6 +10,7 @@ tolerance. Each variant changes one of these settings:
 - minimizer tolerances of 0.2 pN (tighter: how far the reference's mechanics is from converged), 2 and
   5 pN;
 - L-BFGS without its filament preconditioner (the default before 2026-12-17);
+- a bead's move per line-search step capped at 2 and 4 nm instead of 1 nm (``max_displacement``);
 - diffusion split from the reactions every 0.002 and 0.01 s (``diffusion_step``,
   warpmedyan/diffusion_split.py) instead of every jump an event.
 
@@ -114,6 +115,8 @@ VARIANTS = {
     "tolerance_2": ("tolerance 2 pN", "tolerance", {"force_tolerance": 2.0}),
     "tolerance_5": ("tolerance 5 pN", "tolerance", {"force_tolerance": 5.0}),
     "unpreconditioned": ("L-BFGS without the filament preconditioner", "preconditioner", {"preconditioner": "none"}),
+    "displacement_2": ("bead move per step ≤ 2 nm", "displacement", {"max_displacement": 2.0}),
+    "displacement_4": ("bead move per step ≤ 4 nm", "displacement", {"max_displacement": 4.0}),
     "split_0.002": ("diffusion split every 0.002 s", "diffusion", {"diffusion_step": 0.002}),
     "split_0.01": ("diffusion split every 0.01 s", "diffusion", {"diffusion_step": 0.01}),
     "window_0.05_split_0.01": ("window 0.05 s, diffusion split every 0.01 s", "window",
@@ -184,7 +187,7 @@ def variant_scene(base: dict, overrides: dict) -> dict:
     scene = copy.deepcopy(base)
     if "window" in overrides:
         scene["chemistry"]["window"] = overrides["window"]
-    for key in ("force_tolerance", "preconditioner"):
+    for key in ("force_tolerance", "preconditioner", "max_displacement"):
         if key in overrides:
             scene.setdefault("minimizer", {})[key] = overrides[key]
     for key in ("tau_exact_below", "diffusion_step"):
@@ -440,7 +443,7 @@ def recommendation(results: dict, threshold: float) -> list[str]:
             knobs.setdefault(knob, []).append(name)
     defaults = {"engine": "`engine = \"nrm\"`", "precision": "float64", "window": "`window = 0.01`",
                 "tolerance": "`force_tolerance = 1`", "preconditioner": "`preconditioner = \"filament\"`",
-                "diffusion": "`diffusion_step = 0`"}
+                "diffusion": "`diffusion_step = 0`", "displacement": "`max_displacement = 1`"}
     per_knob = []
     for knob, names in knobs.items():
         cands = [n for n in names if n in good]
@@ -578,8 +581,8 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     ref = summ["reference"]
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.8), constrained_layout=True)
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
-              "preconditioner": "tab:red", "diffusion": "tab:brown"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8"))
+              "preconditioner": "tab:red", "diffusion": "tab:brown", "displacement": "tab:olive"}
+    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8+x"))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)
