@@ -457,6 +457,69 @@ def ratchet_factors(fs: FilamentPool, x: wp.array(dtype=Any), load: wp.array(dty
     fs.ratchet[2 * f] = wp.exp(-force / f0)
 
 
+
+# ---- compaction of removed rows (warpmedyan/filament_chemistry.py compact) ----------------------------
+# keep[i] = 1 for a row that stays, 0 for one that goes; the exclusive prefix sum of keep over n + 1
+# entries gives each kept row its new index, and the kept count at [n].
+LOST_ENDS = wp.constant(4)  # totals[LOST_ENDS]: linker and motor ends on removed cylinders
+
+
+@wp.kernel
+def removal_masks(alive: wp.array(dtype=wp.int32), n_fil: int, n_bead: int, keep_fil: wp.array(dtype=wp.int32),
+                  keep_bead: wp.array(dtype=wp.int32), totals: wp.array(dtype=wp.int32)):
+    """keep_fil[f] = 1 for a filament still alive, else 0; every bead 0 (kept_cylinders marks the kept
+    ones); totals[LOST_ENDS] = 0. Over max(n_fil, n_bead, 1) threads."""
+    i = wp.tid()
+    if i < n_fil:
+        keep_fil[i] = wp.where(alive[i] != 0, 1, 0)
+    if i < n_bead:
+        keep_bead[i] = 0
+    if i == 0:
+        totals[LOST_ENDS] = 0
+
+
+@wp.kernel
+def kept_cylinders(filament: wp.array(dtype=wp.int32), bead0: wp.array(dtype=wp.int32),
+                   bead1: wp.array(dtype=wp.int32), keep_cyl: wp.array(dtype=wp.int32),
+                   keep_bead: wp.array(dtype=wp.int32)):
+    """A cylinder stays while it belongs to a filament (filament ≥ 0), and its two beads with it."""
+    i = wp.tid()
+    keep_cyl[i] = 0
+    if filament[i] >= 0:
+        keep_cyl[i] = 1
+        keep_bead[bead0[i]] = 1
+        keep_bead[bead1[i]] = 1
+
+
+@wp.kernel
+def kept_loads(bead: wp.array(dtype=wp.int32), keep_bead: wp.array(dtype=wp.int32),
+               keep_load: wp.array(dtype=wp.int32)):
+    """A load stays with its bead."""
+    i = wp.tid()
+    keep_load[i] = keep_bead[bead[i]]
+
+
+@wp.kernel
+def lost_ends(end_cyl: wp.array(dtype=wp.int32), keep_cyl: wp.array(dtype=wp.int32),
+              totals: wp.array(dtype=wp.int32)):
+    """Count the linker or motor ends bound to a cylinder that goes (there should be none)."""
+    e = wp.tid()
+    c = end_cyl[e]
+    if c >= 0:
+        if keep_cyl[c] == 0:
+            wp.atomic_add(totals, LOST_ENDS, 1)
+
+
+@wp.kernel
+def kept_totals(index_fil: wp.array(dtype=wp.int32), n_fil: int, index_cyl: wp.array(dtype=wp.int32), n_cyl: int,
+                index_bead: wp.array(dtype=wp.int32), n_bead: int, index_load: wp.array(dtype=wp.int32),
+                n_load: int, totals: wp.array(dtype=wp.int32)):
+    """The kept counts of filaments, cylinders, beads and loads into totals[0..3] (one thread)."""
+    totals[0] = index_fil[n_fil]
+    totals[1] = index_cyl[n_cyl]
+    totals[2] = index_bead[n_bead]
+    totals[3] = index_load[n_load]
+
 for _vec3 in (wp.vec3f, wp.vec3d):
     wp.overload(prepare_ends, {"x": wp.array(dtype=_vec3)})
     wp.overload(assign_ends, {"x": wp.array(dtype=_vec3)})

@@ -60,13 +60,14 @@ def test_a_row_filter_keeps_the_alive_rows_in_order(device):
     n = 37
     alive = (rng.random(n) < 0.5).astype(np.int32)
     index = np.concatenate([[0], np.cumsum(alive)]).astype(np.int32)
+    keep, prefix = wp.array(alive, device=device), wp.array(index, device=device)
     table, cases = CopyTable(device), []
     for dtype, shape, np_dtype in DTYPES:
         src, host = column(rng, n, dtype, shape, np_dtype, device)
         dst = wp.zeros((n, *shape), dtype=dtype, device=device)
-        table.copy(dst, src, n)
+        table.copy(dst, src, n, keep=keep, index=prefix)
         cases.append((dst, host[alive == 1]))
-    table.launch(wp.array(alive, device=device), wp.array(index, device=device))
+    table.launch()
     for dst, kept in cases:
         np.testing.assert_array_equal(dst.numpy()[: len(kept)], kept)
 
@@ -81,3 +82,23 @@ def test_mismatched_or_outside_rows_are_refused():
     with pytest.raises(ValueError, match="outside"):
         table.fill(wp.zeros(4, dtype=wp.int32, device="cpu"), 5, 1)
     assert len(table) == 0
+
+
+def test_filtered_rows_of_indices_are_renumbered_through_a_map(device):
+    # the compaction of removed filaments: kept cylinder rows, their bead indices renumbered to the
+    # kept beads (map = exclusive prefix sum of the kept beads), −1 kept as "none"
+    rng = np.random.default_rng(8)
+    n, beads = 40, 25
+    values = rng.integers(-1, beads, size=(n, 2)).astype(np.int32)
+    keep = (rng.random(n) < 0.6).astype(np.int32)
+    index = np.concatenate([[0], np.cumsum(keep)]).astype(np.int32)
+    renumber = np.cumsum(rng.random(beads) < 0.7).astype(np.int32) - 1
+    dst = wp.full((n, 2), 7, dtype=wp.int32, device=device)
+    table = CopyTable(device)
+    table.copy(dst, wp.array(values, device=device), n, keep=wp.array(keep, device=device),
+               index=wp.array(index, device=device), remap=wp.array(renumber, device=device))
+    table.launch()
+    kept = values[keep == 1]
+    expected = np.where(kept >= 0, renumber[np.maximum(kept, 0)], -1)
+    np.testing.assert_array_equal(dst.numpy()[: len(kept)], expected)
+    np.testing.assert_array_equal(dst.numpy()[len(kept):], 7)

@@ -356,3 +356,83 @@ def test_step_after_advance_chemistry_goes_to_the_next_window():
     assert sim.time == pytest.approx(0.02) and sim.windows_done == 2
     with pytest.raises(ValueError, match="backwards"):
         sim.advance_chemistry(-0.01)
+
+
+def removal_scene_state(device):
+    """A bound network (linkers and motors) with loads on random beads, in which some filaments free
+    of linker and motor ends are destroyed and others lose their barbed-end cylinder, marked as the
+    kernels mark them (cylinder filament −1, filament alive 0, the links cut)."""
+    from test_binding import bound_network
+
+    sim = bound_network(device, compartment=500.0, filaments=40, seed=3, windows=3)
+    st, rng = sim.state, np.random.default_rng(11)
+    cyl = {k: st.cylinders.host(k) for k in st.cylinders.specs}
+    fil = {k: st.filaments.host(k) for k in st.filaments.specs}
+    held = set(np.concatenate([g.host("end_cyl").ravel() for g in (st.linkers, st.motors)]))
+    free = [f for f in range(st.filaments.count) if not held & set(np.flatnonzero(cyl["filament"] == f))]
+    shorten = [f for f in range(st.filaments.count) if f not in free[:3] and fil["barbed"][f] not in held
+               and fil["barbed"][f] != fil["pointed"][f]]
+    assert len(free) >= 3 and len(shorten) >= 3
+    beads = np.concatenate([rng.choice(st.beads.count, 8, replace=False), cyl["bead0"][fil["pointed"][free[:3]]]])
+    st.loads.append(bead=beads, force=rng.normal(size=(len(beads), 3)), reference=st.bead_positions()[beads])
+    for f in free[:3]:  # destroyed
+        cyl["filament"][cyl["filament"] == f] = -1
+        fil["alive"][f] = 0
+    for f in shorten[:3]:  # the barbed-end cylinder depolymerized away
+        c = fil["barbed"][f]
+        cyl["filament"][c], fil["barbed"][f] = -1, cyl["prev"][c]
+        cyl["next"][cyl["prev"][c]] = -1
+    for k in ("filament", "next"):
+        st.cylinders.arrays[k][: st.cylinders.count].assign(cyl[k])
+    for k in ("alive", "barbed"):
+        st.filaments.arrays[k][: st.filaments.count].assign(fil[k])
+    sim.filament_chemistry._removed = 6
+    return sim
+
+
+def test_removed_rows_are_compacted_on_the_device_as_a_host_filter_would(device):
+    # the device compaction against numpy: kept rows in order, every index renumbered to the kept rows
+    # (cylinder beads and filament, chain links, filament ends, loads' beads, linker and motor cylinders)
+    sim = removal_scene_state(device)
+    st = sim.state
+    before = {name: {k: getattr(st, name).host(k) for k in getattr(st, name).specs}
+              for name in ("beads", "cylinders", "filaments", "loads", "linkers", "motors")}
+    cyl, fil = before["cylinders"], before["filaments"]
+    keep_c, keep_f = cyl["filament"] >= 0, fil["alive"] != 0
+    keep_b = np.zeros(st.beads.count, bool)
+    keep_b[cyl["bead0"][keep_c]] = keep_b[cyl["bead1"][keep_c]] = True
+    keep_l = keep_b[before["loads"]["bead"]]
+    new_c, new_f, new_b = (np.cumsum(k) - 1 for k in (keep_c, keep_f, keep_b))
+    relink = lambda a: np.where(a >= 0, new_c[np.maximum(a, 0)], -1)  # noqa: E731
+    expected = {
+        "beads": {k: v[keep_b] for k, v in before["beads"].items()},
+        "cylinders": {**{k: v[keep_c] for k, v in cyl.items()}, "bead0": new_b[cyl["bead0"][keep_c]],
+                      "bead1": new_b[cyl["bead1"][keep_c]], "filament": new_f[cyl["filament"][keep_c]],
+                      "next": relink(cyl["next"][keep_c]), "prev": relink(cyl["prev"][keep_c])},
+        "filaments": {**{k: v[keep_f] for k, v in fil.items()}, "pointed": new_c[fil["pointed"][keep_f]],
+                      "barbed": new_c[fil["barbed"][keep_f]], "end_next": np.full((keep_f.sum(), 2), -1)},
+        "loads": {**{k: v[keep_l] for k, v in before["loads"].items()},
+                  "bead": new_b[before["loads"]["bead"][keep_l]]},
+        "linkers": {**before["linkers"], "end_cyl": new_c[before["linkers"]["end_cyl"]]},
+        "motors": {**before["motors"], "end_cyl": new_c[before["motors"]["end_cyl"]]},
+    }
+    assert 0 < keep_l.sum() < len(keep_l) and (~keep_c).sum() > 3
+    assert sim.filament_chemistry.compact()
+    for name, columns in expected.items():
+        assert getattr(st, name).count == len(next(iter(columns.values()))), name
+        for k, rows in columns.items():
+            np.testing.assert_array_equal(getattr(st, name).host(k), rows, err_msg=f"{name}.{k}")
+    counters = sim.filament_chemistry.counters.numpy()
+    assert tuple(counters[:3]) == (st.beads.count, st.cylinders.count, st.filaments.count) and counters[4] == 0
+    sim.step()  # the compacted network runs on
+
+
+def test_a_linker_on_a_removed_cylinder_is_refused():
+    sim = removal_scene_state("cpu")
+    st = sim.state
+    cyl = st.cylinders.host("filament")
+    ends = st.linkers.host("end_cyl")
+    ends[0, 0] = int(np.flatnonzero(cyl < 0)[0])
+    st.linkers.end_cyl[: st.linkers.count].assign(ends)
+    with pytest.raises(RuntimeError, match="bound to a removed cylinder"):
+        sim.filament_chemistry.compact()

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import warp as wp
 
-from .copies import CopyTable
+from .copies import CopyTable, Scratch
 from .kernels import binding as kb
 from .scene import MAX_MONOMERS_PER_CYLINDER, Scene
 from .state import State, array_layout
@@ -69,7 +69,7 @@ class BindingChemistry:
         self.near = {"l_near": empty(), "l_near_start": starts(), "l_near_cum": cum(),
                      "m_near": empty(), "m_near_start": starts(), "m_near_cum": cum()}
         self.n_cyl = 0
-        self._buffers: dict[str, wp.array] = {}
+        self._scratch = Scratch(state.device)
         self._copies = CopyTable(state.device)
         self._unbound = (0, 0)
         self._pool_layout = None
@@ -142,18 +142,9 @@ class BindingChemistry:
         for name, arr in {**self.sites, **self.near}.items():
             setattr(self.pool, name, arr)
 
-    def _scratch(self, name: str, n: int, dtype) -> wp.array:
-        """A device buffer of ``n`` elements (at least one) kept between windows, grown with a quarter
-        to spare: the per-window site and near-site lists reuse their memory instead of allocating it afresh."""
-        buf = self._buffers.get(name)
-        if buf is None or buf.shape[0] < max(n, 1):
-            buf = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.state.device)
-            self._buffers[name] = buf
-        return buf[: max(n, 1)]
-
     def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
         """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total)."""
-        start = self._scratch(name, n + 1, wp.int32)
+        start = self._scratch.array(name, n + 1, wp.int32)
         start[:1].zero_()
         if n:
             wp.utils.array_scan(counts[:n], start[1:], inclusive=True)
@@ -165,8 +156,8 @@ class BindingChemistry:
         bound molecules."""
         st, dev = self.state, self.state.device
         n_cyl = st.cylinders.count
-        counts = self._scratch("site_counts", n_cyl, wp.int32)
-        self.sites["site_first"] = self._scratch("site_first", n_cyl, wp.int32)
+        counts = self._scratch.array("site_counts", n_cyl, wp.int32)
+        self.sites["site_first"] = self._scratch.array("site_first", n_cyl, wp.int32)
         self.n_cyl = n_cyl
         self.pool = self._struct()
         self._point_at_lists()
@@ -175,7 +166,7 @@ class BindingChemistry:
         self.sites["site_start"], n_sites = self._prefix_sum("site_start", counts, n_cyl)
         for name, dtype in (("site_cyl", wp.int32), ("site_m", wp.int32), ("occupant", wp.int32),
                             ("site_x", wp.vec3f), ("site_fil", wp.int32)):
-            self.sites[name] = self._scratch(name, n_sites, dtype)
+            self.sites[name] = self._scratch.array(name, n_sites, dtype)
         self._point_at_lists()
         if n_cyl:
             wp.launch(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x], device=dev)
@@ -200,35 +191,35 @@ class BindingChemistry:
         its partners; each site then enters the compartments its pairs' midpoints can lie in, and a
         radix sort orders the entries. No pair is stored, and nothing is read back to the host."""
         dev, comps = self.state.device, self.grid.count
-        start = self._scratch(prefix + "near_start", comps + 1, wp.int32)
+        start = self._scratch.array(prefix + "near_start", comps + 1, wp.int32)
         if distance is None or n_sites < 2:
             start.zero_()
-            cum = self._scratch(prefix + "near_cum", 1, wp.int64)
+            cum = self._scratch.array(prefix + "near_cum", 1, wp.int64)
             cum.zero_()
-            self.near.update({prefix + "near": self._scratch(prefix + "near", 1, wp.int32),
+            self.near.update({prefix + "near": self._scratch.array(prefix + "near", 1, wp.int32),
                               prefix + "near_start": start, prefix + "near_cum": cum})
             return
         r_min, r_max = distance
         radius, points = r_max + GRID_SLACK, self.sites["site_x"]
         grid = self.hash[prefix[0]]
         grid.build(points, radius)  # cells as wide as the query: 3 × 3 × 3 of them
-        partners = self._scratch(prefix + "partners", n_sites, wp.int32)
+        partners = self._scratch.array(prefix + "partners", n_sites, wp.int32)
         wp.launch(kb.count_partners, n_sites, [grid.id, points, self.sites["site_fil"], wp.float32(radius),
                                                r_min * r_min, r_max * r_max], [partners], device=dev)
         reach = 0.5 * r_max + NEAR_MARGIN
         slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1)  # compartments per site at most
                              for n, h in zip(self.grid.shape, self.grid.size)]))
         entries = n_sites * slots
-        keys = self._scratch(prefix + "near_keys", 2 * entries, wp.int64)  # the radix sort needs twice the length
-        sites = self._scratch(prefix + "near", 2 * entries, wp.int32)
+        keys = self._scratch.array(prefix + "near_keys", 2 * entries, wp.int64)  # the radix sort needs twice the length
+        sites = self._scratch.array(prefix + "near", 2 * entries, wp.int32)
         wp.launch(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots],
                   [keys, sites], device=dev)
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
         wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (comps * n_sites).bit_length()))
         wp.launch(kb.compartment_starts, comps + 1, [keys, entries, wp.int64(n_sites)], [start], device=dev)
-        counts = self._scratch(prefix + "near_partners", entries, wp.int64)
+        counts = self._scratch.array(prefix + "near_partners", entries, wp.int64)
         wp.launch(kb.entry_partners, entries, [sites, partners], [counts], device=dev)
-        cum = self._scratch(prefix + "near_cum", entries + 1, wp.int64)
+        cum = self._scratch.array(prefix + "near_cum", entries + 1, wp.int64)
         cum[:1].zero_()
         wp.utils.array_scan(counts, cum[1:], inclusive=True)
         self.near.update({prefix + "near": sites[:entries], prefix + "near_start": start, prefix + "near_cum": cum})
@@ -250,7 +241,7 @@ class BindingChemistry:
         """Attachment fractions on the (grown or shrunk) cylinders, then drop unbound rows (only where
         the window unbound something or a permanent spring lost its monomer)."""
         st, dev = self.state, self.state.device
-        removed = self._scratch("detached", 2, wp.int32)
+        removed = self._scratch.array("detached", 2, wp.int32)
         removed.zero_()
         for slot, group in ((0, st.linkers), (1, st.motors)):
             if group.count:
@@ -276,28 +267,20 @@ class BindingChemistry:
         n = group.count
         if n == 0:
             return
-        alive = self._scratch(name + "_alive", n, wp.int32)
+        alive = self._scratch.array(name + "_alive", n, wp.int32)
         wp.copy(alive, group.alive, count=n)
-        index = self._scratch(name + "_keep", n + 1, wp.int32)
+        index = self._scratch.array(name + "_keep", n + 1, wp.int32)
         index[:1].zero_()
         wp.utils.array_scan(alive, index[1:], inclusive=True)
         kept = int(index[n:].numpy()[0])
-        scratch = {column: self._column_scratch(f"{name}_{column}", n, *spec) for column, spec in group.specs.items()}
+        scratch = {column: self._scratch.rows(f"{name}_{column}", n, *spec) for column, spec in group.specs.items()}
         for column, out in scratch.items():
-            self._copies.copy(out, group.arrays[column], n)
-        self._copies.launch(alive, index)
+            self._copies.copy(out, group.arrays[column], n, keep=alive, index=index)
+        self._copies.launch()
         for column, out in scratch.items():
             self._copies.copy(group.arrays[column], out, kept)
         self._copies.launch()
         group.count = kept
-
-    def _column_scratch(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:
-        """A device array of at least ``n`` rows of ``shape`` (a column's), kept between windows."""
-        buf = self._buffers.get(name)
-        if buf is None or buf.shape[0] < n:
-            buf = wp.empty((n + n // 4 + 16, *shape), dtype=dtype, device=self.state.device)
-            self._buffers[name] = buf
-        return buf
 
     def update_rates(self, filament_pool) -> None:
         """Force-dependent unbinding and walking rates (and motor bound heads) at relaxed positions."""

@@ -14,7 +14,7 @@ import warp as wp
 
 from .kernels import copies as kc
 
-__all__ = ["CopyTable"]
+__all__ = ["CopyTable", "Scratch"]
 
 
 def _row_bytes(array: wp.array) -> int:
@@ -33,33 +33,45 @@ class CopyTable:
 
     def __init__(self, device: str):
         self.device = device
-        self._rows: list[tuple[int, int, int, int, int]] = []  # (src, dst, words, shift, words per row)
+        self._rows: list[list[int]] = []  # per job: the table's columns, words in place of first word
         self._arrays: list[wp.array] = []  # the jobs' arrays, alive until their launch is queued
         self._buffer: wp.array | None = None
 
     def __len__(self) -> int:
         return len(self._rows)
 
-    def copy(self, dst: wp.array, src: wp.array, rows: int, dst_row: int = 0, src_row: int = 0,
-             shift: int = 0) -> None:
-        """dst[dst_row : dst_row + rows] = src[src_row : src_row + rows] (rows of equal size); with a
-        nonzero ``shift`` (an int32 index column), every copied index ≥ 0 is raised by it."""
+    def copy(self, dst: wp.array, src: wp.array, rows: int, dst_row: int = 0, src_row: int = 0, shift: int = 0,
+             keep: wp.array | None = None, index: wp.array | None = None, remap: wp.array | None = None) -> None:
+        """dst[dst_row : dst_row + rows] = src[src_row : src_row + rows] (rows of equal size).
+
+        - ``shift`` ≠ 0 (an int32 index column): every copied index ≥ 0 is raised by it;
+        - ``remap`` (int32): every copied index v ≥ 0 becomes remap[v] instead;
+        - ``keep`` and ``index`` (int32, from source row src_row on): only the rows r with keep[r] != 0
+          are copied, to dst_row + index[r] (index: the exclusive prefix sum of keep, rows + 1 long)."""
         step = _row_bytes(dst)
         if _row_bytes(src) != step:
             raise ValueError(f"rows of {_row_bytes(src)} and {step} bytes cannot be copied into each other")
         self._check(dst, dst_row, rows)
         self._check(src, src_row, rows)
-        if rows:
-            self._rows.append((src.ptr + src_row * step, dst.ptr + dst_row * step, rows * step // 4, shift,
-                               step // 4))
-            self._arrays += [src, dst]
+        if (keep is None) != (index is None):
+            raise ValueError("a row filter needs both keep and index")
+        if keep is not None:
+            self._check(keep, src_row, rows)
+            self._check(index, src_row, rows + 1)
+        if rows == 0:
+            return
+        filter_at = (keep.ptr + 4 * src_row, index.ptr + 4 * src_row) if keep is not None else (0, 0)
+        self._rows.append([src.ptr + src_row * step, dst.ptr + dst_row * step, rows * step // 4, shift, step // 4,
+                           *filter_at, remap.ptr if remap is not None else 0,
+                           remap.shape[0] if remap is not None else 0])
+        self._arrays += [a for a in (src, dst, keep, index, remap) if a is not None]
 
     def fill(self, dst: wp.array, rows: int, value: int, dst_row: int = 0) -> None:
         """dst[dst_row : dst_row + rows] = value (int32 words)."""
         self._check(dst, dst_row, rows)
         if rows:
             step = _row_bytes(dst)
-            self._rows.append((0, dst.ptr + dst_row * step, rows * step // 4, value, step // 4))
+            self._rows.append([0, dst.ptr + dst_row * step, rows * step // 4, value, step // 4, 0, 0, 0, 0])
             self._arrays.append(dst)
 
     @staticmethod
@@ -67,24 +79,44 @@ class CopyTable:
         if first < 0 or rows < 0 or first + rows > array.shape[0]:
             raise ValueError(f"rows {first}..{first + rows} lie outside an array of {array.shape[0]}")
 
-    def launch(self, alive: wp.array | None = None, index: wp.array | None = None) -> None:
-        """Run every job queued so far in one launch, then forget them. With ``alive`` and ``index``
-        (kernels/copies.py keep_words), only rows r with alive[r] != 0 are copied, to row index[r]."""
+    def launch(self) -> None:
+        """Run every job queued so far in one launch, then forget them."""
         if not self._rows:
             return
-        rows = np.asarray(self._rows, dtype=np.int64)
+        table = np.zeros((len(self._rows) + 1, kc.COLUMNS), dtype=np.int64)
+        table[:-1] = self._rows
+        table[1:, kc.FIRST] = np.cumsum(table[:-1, kc.FIRST])  # words per job → first words
+        table[0, kc.FIRST] = 0
+        jobs, words = len(self._rows), int(table[-1, kc.FIRST])
         self._rows = []
         arrays, self._arrays = self._arrays, []  # kept to the end: a CUDA free after the launch is stream-ordered
-        table = np.zeros((len(rows) + 1, kc.COLUMNS), dtype=np.int64)
-        table[:-1, [0, 1, 3, 4]] = rows[:, [0, 1, 3, 4]]
-        table[1:, 2] = np.cumsum(rows[:, 2])
         if self._buffer is None or self._buffer.shape[0] < table.shape[0]:
             self._buffer = wp.zeros((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
         view.assign(table)
-        words, jobs = int(table[-1, 2]), len(rows)
-        if alive is None:
-            wp.launch(kc.copy_words, words, [view, jobs], device=self.device)
-        else:
-            wp.launch(kc.keep_words, words, [view, jobs, alive, index], device=self.device)
+        wp.launch(kc.copy_words, words, [view, jobs], device=self.device)
         del arrays
+
+
+class Scratch:
+    """Device work arrays kept between windows by name (the per-window lists and compaction buffers
+    reuse their memory instead of allocating it afresh), grown with a quarter to spare."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self._arrays: dict[str, wp.array] = {}
+
+    def array(self, name: str, n: int, dtype) -> wp.array:
+        """``n`` elements (at least one) of ``dtype``: a view of the kept buffer."""
+        buf = self._arrays.get(name)
+        if buf is None or buf.shape[0] < max(n, 1) or buf.ndim != 1:
+            buf = self._arrays[name] = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.device)
+        return buf[: max(n, 1)]
+
+    def rows(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:
+        """At least ``n`` rows of ``shape`` (a column's), the whole kept buffer."""
+        buf = self._arrays.get(name)
+        if buf is None or buf.shape[0] < n:
+            buf = self._arrays[name] = wp.empty((n + n // 4 + 16, *shape), dtype=dtype, device=self.device)
+        return buf
+

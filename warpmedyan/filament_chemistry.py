@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import numpy as np
 import warp as wp
 
+from .copies import CopyTable, Scratch
 from .kernels import filament_chemistry as kfc
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, Boundary
 from .state import State, array_layout
@@ -39,6 +39,8 @@ class FilamentChemistry:
         self.counters = wp.array([state.beads.count, state.cylinders.count, fil.count, 0, 0, next_ident],
                                  dtype=wp.int32, device=dev)
         self._removed = 0
+        self._scratch = Scratch(dev)
+        self._copies = CopyTable(dev)
         self.end_head = wp.full(2 * grid.count, -1, dtype=wp.int32, device=dev)
         self.weights = wp.zeros(kfc.KINDS * grid.count, dtype=wp.float64, device=dev)
         self.home = wp.array(grid.home(), dtype=wp.int32, device=dev)
@@ -118,46 +120,63 @@ class FilamentChemistry:
         return False
 
     def compact(self) -> bool:
-        """Drop destroyed filaments, removed cylinders and their orphaned beads, renumbering every
-        reference (cylinders, filament ends, loads, linkers, motors); returns whether anything changed."""
+        """Drop destroyed filaments, removed cylinders and their orphaned beads (and those beads' loads),
+        renumbering every reference (cylinders, filament ends, loads, linkers, motors); returns whether
+        anything changed. On the device: a keep mask per entity and its exclusive prefix sum (the new
+        row of each kept row), one host read of the kept counts, then one launch gathers every kept row
+        into scratch columns with its indices renumbered through the prefix sums, and one copies them
+        back (warpmedyan/copies.py)."""
         if self._removed == 0:
             return False
-        counters = self.counters.numpy()
-        st = self.state
-        cyl = {k: st.cylinders.host(k) for k in st.cylinders.specs}
-        fil = {k: st.filaments.host(k) for k in st.filaments.specs}
-        bead = {k: st.beads.host(k) for k in st.beads.specs}
-        keep_f = fil["alive"] != 0
-        keep_c = cyl["filament"] >= 0
-        keep_b = np.zeros(st.beads.count, dtype=bool)
-        keep_b[cyl["bead0"][keep_c]] = True
-        keep_b[cyl["bead1"][keep_c]] = True
-        fmap, cmap, bmap = (np.cumsum(k) - 1 for k in (keep_f, keep_c, keep_b))
-        relink = lambda a: np.where(a >= 0, cmap[np.maximum(a, 0)], -1)  # noqa: E731
-        cyl_rows = {k: v[keep_c] for k, v in cyl.items()}
-        cyl_rows.update(bead0=bmap[cyl_rows["bead0"]], bead1=bmap[cyl_rows["bead1"]],
-                        filament=fmap[cyl_rows["filament"]], next=relink(cyl_rows["next"]),
-                        prev=relink(cyl_rows["prev"]))
-        fil_rows = {k: v[keep_f] for k, v in fil.items()}
-        fil_rows.update(pointed=cmap[fil_rows["pointed"]], barbed=cmap[fil_rows["barbed"]],
-                        end_next=np.full((int(keep_f.sum()), 2), -1))
-        st.beads.replace(**{k: v[keep_b] for k, v in bead.items()})
-        st.cylinders.replace(**cyl_rows)
-        st.filaments.replace(**fil_rows)
-        if st.loads.count:
-            loads = {k: st.loads.host(k) for k in st.loads.specs}
-            rows = {k: v[keep_b[loads["bead"]]] for k, v in loads.items()}
-            rows["bead"] = bmap[rows["bead"]]
-            st.loads.replace(**rows)
+        st, dev, scratch = self.state, self.state.device, self._scratch
+        entities = {"fil": st.filaments, "cyl": st.cylinders, "bead": st.beads, "load": st.loads}
+        rows = {k: group.count for k, group in entities.items()}
+        keep = {k: scratch.array(f"keep_{k}", n + 1, wp.int32) for k, n in rows.items()}
+        index = {k: scratch.array(f"index_{k}", n + 1, wp.int32) for k, n in rows.items()}
+        totals = scratch.array("totals", 5, wp.int32)
+        wp.launch(kfc.removal_masks, max(rows["fil"], rows["bead"], 1), [st.filaments.alive, rows["fil"], rows["bead"]],
+                  [keep["fil"], keep["bead"], totals], device=dev)
+        if rows["cyl"]:
+            wp.launch(kfc.kept_cylinders, rows["cyl"], [st.cylinders.filament, st.cylinders.bead0,
+                                                       st.cylinders.bead1], [keep["cyl"], keep["bead"]], device=dev)
+        if rows["load"]:
+            wp.launch(kfc.kept_loads, rows["load"], [st.loads.bead, keep["bead"]], [keep["load"]], device=dev)
         for group in (st.linkers, st.motors):
             if group.count:
-                ends = group.host("end_cyl")
-                if not keep_c[ends].all():
-                    raise RuntimeError("a linker or motor is bound to a removed cylinder")
-                group.end_cyl[: group.count].assign(cmap[ends].astype(np.int32))
-        counters[:3] = st.beads.count, st.cylinders.count, st.filaments.count
-        counters[kfc.REMOVED] = 0
-        self.counters.assign(counters)
+                wp.launch(kfc.lost_ends, 2 * group.count, [group.end_cyl.flatten(), keep["cyl"]], [totals], device=dev)
+        for k, n in rows.items():
+            wp.utils.array_scan(keep[k], index[k], inclusive=False)
+        wp.launch(kfc.kept_totals, 1, [index["fil"], rows["fil"], index["cyl"], rows["cyl"], index["bead"],
+                                       rows["bead"], index["load"], rows["load"]], [totals], device=dev)
+        counted = totals.numpy()
+        kept = dict(zip(entities, (int(v) for v in counted[:4])))
+        if counted[kfc.LOST_ENDS]:
+            raise RuntimeError("a linker or motor is bound to a removed cylinder")
+        renumber = {("cyl", "bead0"): "bead", ("cyl", "bead1"): "bead", ("cyl", "filament"): "fil",
+                    ("cyl", "next"): "cyl", ("cyl", "prev"): "cyl", ("fil", "pointed"): "cyl",
+                    ("fil", "barbed"): "cyl", ("load", "bead"): "bead"}
+        table, moved = self._copies, []
+        for k, group in entities.items():
+            for column, spec in group.specs.items():
+                if column == "end_next":  # filled below: the compartment lists are rebuilt at prepare
+                    continue
+                out = scratch.rows(f"{k}_{column}", rows[k], *spec)
+                remap = renumber.get((k, column))
+                table.copy(out, group.arrays[column], rows[k], keep=keep[k], index=index[k],
+                           remap=index[remap] if remap else None)
+                moved.append((group.arrays[column], out, kept[k]))
+        for group in (st.linkers, st.motors):  # every row stays; the cylinders they hold are renumbered
+            table.copy(group.end_cyl, group.end_cyl, group.count, remap=index["cyl"])
+        table.launch()
+        for column, out, n in moved:
+            table.copy(column, out, n)
+        table.fill(st.filaments.end_next, kept["fil"], -1)
+        for row, value in ((kfc.BEADS, kept["bead"]), (kfc.CYLINDERS, kept["cyl"]), (kfc.FILAMENTS, kept["fil"]),
+                           (kfc.REMOVED, 0)):
+            table.fill(self.counters, 1, value, dst_row=row)
+        table.launch()
+        for k, group in entities.items():
+            group.count = kept[k]
         self._removed = 0
         self.pool = self._struct()
         return True
