@@ -210,7 +210,8 @@ class BindingChemistry:
         slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1)  # compartments per site at most
                              for n, h in zip(self.grid.shape, self.grid.size)]))
         entries = n_sites * slots
-        keys = self._scratch.array(prefix + "near_keys", 2 * entries, wp.int64)  # the radix sort needs twice the length
+        # the radix sort needs twice the length
+        keys = self._scratch.array(prefix + "near_keys", 2 * entries, wp.int64)
         sites = self._scratch.array(prefix + "near", 2 * entries, wp.int32)
         wp.launch(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots],
                   [keys, sites], device=dev)
@@ -273,7 +274,8 @@ class BindingChemistry:
         index[:1].zero_()
         wp.utils.array_scan(alive, index[1:], inclusive=True)
         kept = int(index[n:].numpy()[0])
-        scratch = {column: self._scratch.rows(f"{name}_{column}", n, *spec) for column, spec in group.specs.items()}
+        scratch = {column: self._scratch.rows(f"{name}_{column}", n, *spec)
+                   for column, spec in group.specs.items()}
         for column, out in scratch.items():
             self._copies.copy(out, group.arrays[column], n, keep=alive, index=index)
         self._copies.launch()

@@ -1,10 +1,10 @@
 """Batched device copies: rows of many columns moved by one launch (kernels/copies.py).
 
-A :class:`CopyTable` collects jobs (copy rows of one array into another, optionally adding an offset to
-row indices; fill rows with a value), then :meth:`CopyTable.launch` writes their table to the device
-and copies every word in one launch. The host work per job is a few integer operations, against one
-launch or ``wp.copy`` per column before: on a GPU the host's cost per launch, not the bytes, is what a
-batch of small columns pays.
+A :class:`CopyTable` collects jobs (copy rows of one array into another, optionally only the rows a
+mask keeps, and with row indices offset or renumbered through a map; fill rows with a value), then
+:meth:`CopyTable.launch` writes their table to the device and copies every word in one launch. The
+host work per job is a few integer operations, against one launch or ``wp.copy`` per column before: on
+a GPU the host's cost per launch, not the bytes, is what a batch of small columns pays.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ class Scratch:
     def array(self, name: str, n: int, dtype) -> wp.array:
         """``n`` elements (at least one) of ``dtype``: a view of the kept buffer."""
         buf = self._arrays.get(name)
-        if buf is None or buf.shape[0] < max(n, 1) or buf.ndim != 1:
+        if buf is None or buf.shape[0] < max(n, 1):
             buf = self._arrays[name] = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.device)
         return buf[: max(n, 1)]
 
@@ -119,4 +119,3 @@ class Scratch:
         if buf is None or buf.shape[0] < n:
             buf = self._arrays[name] = wp.empty((n + n // 4 + 16, *shape), dtype=dtype, device=self.device)
         return buf
-
