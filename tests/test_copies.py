@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpmedyan.copies import CopyTable
+from warpmedyan.copies import CopyTable, Scratch
 
 DTYPES = [(wp.int32, (), np.int32), (wp.int32, (2,), np.int32), (wp.float64, (), np.float64),
           (wp.float32, (), np.float32), (wp.vec3d, (), np.float64), (wp.vec3f, (), np.float32)]
@@ -102,3 +102,13 @@ def test_filtered_rows_of_indices_are_renumbered_through_a_map(device):
     expected = np.where(kept >= 0, renumber[np.maximum(kept, 0)], -1)
     np.testing.assert_array_equal(dst.numpy()[: len(kept)], expected)
     np.testing.assert_array_equal(dst.numpy()[len(kept):], 7)
+
+
+def test_a_list_and_a_column_copy_of_one_name_never_share_memory():
+    # the compaction of unbound rows keeps a copy of ``alive`` (a list) and gathers every column,
+    # alive among them, into column copies: when both were named "motors_alive" they were one buffer,
+    # and on CUDA the gather overwrote the mask it was reading (the CPU's in-order threads hid it)
+    scratch = Scratch("cpu")
+    a = scratch.array("motors_alive", 10, wp.int32)
+    b = scratch.rows("motors_alive", 10, wp.int32, ())
+    assert a.ptr != b.ptr and scratch.array("motors_alive", 8, wp.int32).ptr == a.ptr

@@ -100,22 +100,25 @@ class CopyTable:
 
 class Scratch:
     """Device work arrays kept between windows by name (the per-window lists and compaction buffers
-    reuse their memory instead of allocating it afresh), grown with a quarter to spare."""
+    reuse their memory instead of allocating it afresh), grown with a quarter to spare. Lists
+    (:meth:`array`) and column copies (:meth:`rows`) have separate names, so that a column's copy never
+    shares memory with a list of the same name (such as a mask read while the copy is written)."""
 
     def __init__(self, device: str):
         self.device = device
-        self._arrays: dict[str, wp.array] = {}
+        self._lists: dict[str, wp.array] = {}
+        self._columns: dict[str, wp.array] = {}
 
     def array(self, name: str, n: int, dtype) -> wp.array:
         """``n`` elements (at least one) of ``dtype``: a view of the kept buffer."""
-        buf = self._arrays.get(name)
+        buf = self._lists.get(name)
         if buf is None or buf.shape[0] < max(n, 1):
-            buf = self._arrays[name] = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.device)
+            buf = self._lists[name] = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.device)
         return buf[: max(n, 1)]
 
     def rows(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:
         """At least ``n`` rows of ``shape`` (a column's), the whole kept buffer."""
-        buf = self._arrays.get(name)
+        buf = self._columns.get(name)
         if buf is None or buf.shape[0] < n:
-            buf = self._arrays[name] = wp.empty((n + n // 4 + 16, *shape), dtype=dtype, device=self.device)
+            buf = self._columns[name] = wp.empty((n + n // 4 + 16, *shape), dtype=dtype, device=self.device)
         return buf
