@@ -231,8 +231,9 @@ def test_motor_rows_beyond_the_linker_capacity_stay_in_bounds():
     # Many more NMII than α-actinin: motor rows and motor pair indices run past the linker arrays'
     # lengths. Binding and unbinding once read the linker arrays at motor indices (out of bounds: a
     # crash on the paper's disk); under Warp's bounds-checked build any such read aborts the process.
+    path = [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]  # the repository first
     proc = subprocess.run([sys.executable, "-c", BOUNDS_CHECKED_RUN], capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+                          env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in path if p)})
     assert proc.returncode == 0, proc.stderr[-2000:]
     for line, engine in zip(proc.stdout.split("\n"), ("nrm", "tau")):
         name, motors, linker_capacity = line.split()
