@@ -64,6 +64,12 @@ def copy_words(table: wp.array2d(dtype=wp.int64), jobs: int):
     k = int(w - table[j, FIRST])
     n = int(table[j + 1, FIRST] - table[j, FIRST])
     width = int(table[j, ROW_WORDS])
+    out = k
+    if table[j, KEEP] != wp.int64(0):  # a dropped row is not read at all: its indices may be stale
+        r = k // width
+        if int32_at(table[j, KEEP], n // width)[r] == 0:
+            return
+        out = int32_at(table[j, INDEX], n // width + 1)[r] * width + k - r * width
     shift = wp.int32(table[j, SHIFT])
     v = shift
     if table[j, SRC] != wp.int64(0):
@@ -73,9 +79,4 @@ def copy_words(table: wp.array2d(dtype=wp.int64), jobs: int):
                 v = int32_at(table[j, MAP], int(table[j, MAP_ROWS]))[v]
             else:
                 v += shift
-    if table[j, KEEP] != wp.int64(0):
-        r = k // width
-        if int32_at(table[j, KEEP], n // width)[r] == 0:
-            return
-        k = int32_at(table[j, INDEX], n // width + 1)[r] * width + k - r * width
-    int32_at(table[j, DST], n)[k] = v
+    int32_at(table[j, DST], n)[out] = v

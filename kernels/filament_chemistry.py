@@ -26,7 +26,8 @@ Edits (one monomer is 2.7 nm; a cylinder holds at most 40):
 - destruction marks a 2-monomer filament and its cylinders dead;
 - nucleation appends a 2-monomer filament with a formin-bound barbed end, centred at a uniform point of
   the compartment at least a0 + 5.4 nm inside the wall, with an isotropic orientation.
-Removed rows stay until the host compacts the arrays after the window (``counters[REMOVED]`` > 0);
+Removed rows stay until the arrays are compacted after the window (``counters[REMOVED]`` > 0; the
+kernels at the end of this module);
 appended rows take the next free row (``counters`` hold the live counts) and the NRM kernel checks
 capacity before each event that may append (``room``), stopping the window early if it is short.
 """
@@ -457,7 +458,6 @@ def ratchet_factors(fs: FilamentPool, x: wp.array(dtype=Any), load: wp.array(dty
     fs.ratchet[2 * f] = wp.exp(-force / f0)
 
 
-
 # ---- compaction of removed rows (warpmedyan/filament_chemistry.py compact) ----------------------------
 # keep[i] = 1 for a row that stays, 0 for one that goes; the exclusive prefix sum of keep over n + 1
 # entries gives each kept row its new index, and the kept count at [n].
@@ -519,6 +519,7 @@ def kept_totals(index_fil: wp.array(dtype=wp.int32), n_fil: int, index_cyl: wp.a
     totals[1] = index_cyl[n_cyl]
     totals[2] = index_bead[n_bead]
     totals[3] = index_load[n_load]
+
 
 for _vec3 in (wp.vec3f, wp.vec3d):
     wp.overload(prepare_ends, {"x": wp.array(dtype=_vec3)})

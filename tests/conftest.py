@@ -9,9 +9,11 @@ import warp as wp
 os.environ.setdefault("WARP_CACHE_PATH", os.path.join(os.path.dirname(__file__), "..", ".warp-cache"))
 
 from warpmedyan import Scene, Simulation  # noqa: E402
+from warpmedyan import copies  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
 
 resolve_device("auto")  # initialise Warp quietly
+copies.CHECK_OVERLAPS = True  # every batched copy of the tests is checked for jobs that race on a GPU
 # CPU always in CI; CUDA where present (the CUDA machine's Warp may lack the CPU compiler)
 DEVICES = [d for d in ("cpu", "cuda:0") if d in {dev.alias for dev in wp.get_devices()}]
 

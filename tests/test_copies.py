@@ -112,3 +112,28 @@ def test_a_list_and_a_column_copy_of_one_name_never_share_memory():
     a = scratch.array("motors_alive", 10, wp.int32)
     b = scratch.rows("motors_alive", 10, wp.int32, ())
     assert a.ptr != b.ptr and scratch.array("motors_alive", 8, wp.int32).ptr == a.ptr
+
+
+def test_jobs_that_would_race_on_a_gpu_are_refused():
+    # within one launch every job runs at once on a GPU: a job may not write what another reads or
+    # writes (the conftest turns the check on for every test); a copy of an array onto itself may
+    a = wp.zeros(8, dtype=wp.int32, device="cpu")
+    b = wp.zeros(8, dtype=wp.int32, device="cpu")
+    keep, index = wp.ones(8, dtype=wp.int32, device="cpu"), wp.zeros(9, dtype=wp.int32, device="cpu")
+    table = CopyTable("cpu")
+    table.copy(a, a, 8, shift=1)
+    table.copy(b[:4], a[:4], 4, remap=wp.zeros(8, dtype=wp.int32, device="cpu"))
+    with pytest.raises(ValueError, match="reads memory"):
+        table.launch()  # the second job reads what the first writes
+    table.copy(b, a, 8)
+    table.fill(b, 2, 5, dst_row=6)
+    with pytest.raises(ValueError, match="write the same memory"):
+        table.launch()
+    table.copy(b, a, 8, keep=keep, index=index)
+    table.copy(keep, a, 8)
+    with pytest.raises(ValueError, match="reads memory"):
+        table.launch()  # the mask of the first job is the destination of the second
+    table.copy(a, a, 8, shift=1)
+    table.copy(b, keep, 8)
+    table.launch()
+    np.testing.assert_array_equal(b.numpy(), 1)

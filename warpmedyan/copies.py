@@ -14,7 +14,12 @@ import warp as wp
 
 from .kernels import copies as kc
 
-__all__ = ["CopyTable", "Scratch"]
+__all__ = ["CopyTable", "Scratch", "CHECK_OVERLAPS"]
+
+CHECK_OVERLAPS = False
+"""Check each launch's jobs for memory that one job writes while another reads or writes it (an
+unfiltered copy of an array onto itself excepted), and raise ValueError. The CPU runs a launch's
+threads in order, which hides such races; a GPU does not. The tests turn it on (tests/conftest.py)."""
 
 
 def _row_bytes(array: wp.array) -> int:
@@ -28,8 +33,9 @@ def _row_bytes(array: wp.array) -> int:
 
 
 class CopyTable:
-    """Jobs for one launch on ``device``; the table's device buffer is kept between launches (jobs
-    queue on one stream, so a launch reads its table before the next upload overwrites it)."""
+    """Jobs for one launch on ``device``. Every launch of one table must go to one stream: the
+    table's device buffer is kept between launches, and only the stream's order makes a launch read
+    its table before the next upload overwrites it."""
 
     def __init__(self, device: str):
         self.device = device
@@ -80,22 +86,48 @@ class CopyTable:
             raise ValueError(f"rows {first}..{first + rows} lie outside an array of {array.shape[0]}")
 
     def launch(self) -> None:
-        """Run every job queued so far in one launch, then forget them."""
+        """Run every job queued so far in one launch, then forget them (a refused launch forgets them
+        too)."""
         if not self._rows:
             return
-        table = np.zeros((len(self._rows) + 1, kc.COLUMNS), dtype=np.int64)
-        table[:-1] = self._rows
+        rows, self._rows = self._rows, []
+        arrays, self._arrays = self._arrays, []  # kept to the end: a CUDA free after the launch is stream-ordered
+        table = np.zeros((len(rows) + 1, kc.COLUMNS), dtype=np.int64)
+        table[:-1] = rows
         table[1:, kc.FIRST] = np.cumsum(table[:-1, kc.FIRST])  # words per job → first words
         table[0, kc.FIRST] = 0
-        jobs, words = len(self._rows), int(table[-1, kc.FIRST])
-        self._rows = []
-        arrays, self._arrays = self._arrays, []  # kept to the end: a CUDA free after the launch is stream-ordered
+        if CHECK_OVERLAPS:
+            _check_overlaps(table)
         if self._buffer is None or self._buffer.shape[0] < table.shape[0]:
             self._buffer = wp.zeros((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
         view.assign(table)
-        wp.launch(kc.copy_words, words, [view, jobs], device=self.device)
+        wp.launch(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)], device=self.device)
         del arrays
+
+
+def _check_overlaps(table: np.ndarray) -> None:
+    """Raise ValueError where a job of ``table`` (kernels/copies.py's layout) writes bytes that another
+    job writes, or that any job reads (source, keep, index, map), but a job's own unfiltered copy of an
+    array onto itself."""
+    jobs, words = table[:-1], np.diff(table[:, kc.FIRST])
+    lo = jobs[:, kc.DST]
+    hi = lo + 4 * words
+    order = np.argsort(lo, kind="stable")
+    lo, hi = lo[order], hi[order]
+    if np.any(lo[1:] < hi[:-1]):
+        raise ValueError("two jobs of one launch write the same memory")
+    rows = words // np.maximum(jobs[:, kc.ROW_WORDS], 1)
+    reads = [(jobs[:, kc.SRC], 4 * words, True), (jobs[:, kc.KEEP], 4 * rows, False),
+             (jobs[:, kc.INDEX], 4 * (rows + 1), False), (jobs[:, kc.MAP], 4 * jobs[:, kc.MAP_ROWS], False)]
+    in_place = (jobs[:, kc.SRC] == jobs[:, kc.DST]) & (jobs[:, kc.KEEP] == 0)
+    for start, size, is_source in reads:
+        used = start != 0
+        at = np.searchsorted(lo, start + size, side="left") - 1  # the last write starting before the read ends
+        hit = used & (at >= 0) & (hi[np.maximum(at, 0)] > start)
+        own = order[np.maximum(at, 0)] == np.arange(len(jobs))
+        if np.any(hit & ~(is_source & own & in_place)):
+            raise ValueError("a job of one launch reads memory that a job of the same launch writes")
 
 
 class Scratch:

@@ -131,6 +131,8 @@ class FilamentChemistry:
         st, dev, scratch = self.state, self.state.device, self._scratch
         entities = {"fil": st.filaments, "cyl": st.cylinders, "bead": st.beads, "load": st.loads}
         rows = {k: group.count for k, group in entities.items()}
+        if rows["cyl"] == 0 and (st.linkers.count or st.motors.count):
+            raise RuntimeError("a linker or motor is bound to a removed cylinder")
         keep = {k: scratch.array(f"keep_{k}", n + 1, wp.int32) for k, n in rows.items()}
         index = {k: scratch.array(f"index_{k}", n + 1, wp.int32) for k, n in rows.items()}
         totals = scratch.array("totals", 5, wp.int32)
