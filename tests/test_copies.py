@@ -81,6 +81,13 @@ def test_mismatched_or_outside_rows_are_refused():
         table.copy(a, a, 3, dst_row=2)
     with pytest.raises(ValueError, match="outside"):
         table.fill(wp.zeros(4, dtype=wp.int32, device="cpu"), 5, 1)
+    with pytest.raises(ValueError, match="apply to int32 columns"):
+        table.copy(a, a, 2, shift=3)
+    i = wp.zeros(4, dtype=wp.int32, device="cpu")
+    with pytest.raises(ValueError, match="contiguous int32"):
+        table.copy(i, i, 2, remap=a)
+    with pytest.raises(ValueError, match="both keep and index"):
+        table.copy(i, i, 2, keep=i)
     assert len(table) == 0
 
 

@@ -434,5 +434,10 @@ def test_a_linker_on_a_removed_cylinder_is_refused():
     ends = st.linkers.host("end_cyl")
     ends[0, 0] = int(np.flatnonzero(cyl < 0)[0])
     st.linkers.end_cyl[: st.linkers.count].assign(ends)
+    columns = {"beads": "x", "cylinders": "bead0", "filaments": "pointed", "loads": "bead"}
+    before = {name: (getattr(st, name).count, getattr(st, name).host(k)) for name, k in columns.items()}
     with pytest.raises(RuntimeError, match="bound to a removed cylinder"):
         sim.filament_chemistry.compact()
+    for name, (count, column) in before.items():  # refused before anything was changed
+        assert getattr(st, name).count == count
+        np.testing.assert_array_equal(getattr(st, name).host(columns[name]), column)

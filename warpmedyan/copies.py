@@ -59,6 +59,10 @@ class CopyTable:
             raise ValueError(f"rows of {_row_bytes(src)} and {step} bytes cannot be copied into each other")
         self._check(dst, dst_row, rows)
         self._check(src, src_row, rows)
+        if (shift or remap is not None) and src.dtype != wp.int32:
+            raise ValueError(f"index shifts and maps apply to int32 columns, not {src.dtype.__name__}")
+        if any(a is not None and (a.dtype != wp.int32 or not a.is_contiguous) for a in (keep, index, remap)):
+            raise ValueError("keep, index and remap must be contiguous int32 arrays")
         if (keep is None) != (index is None):
             raise ValueError("a row filter needs both keep and index")
         if keep is not None:
@@ -151,6 +155,6 @@ class Scratch:
     def rows(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:
         """At least ``n`` rows of ``shape`` (a column's), the whole kept buffer."""
         buf = self._columns.get(name)
-        if buf is None or buf.shape[0] < n:
+        if buf is None or buf.shape[0] < n or buf.dtype != dtype or buf.shape[1:] != tuple(shape):
             buf = self._columns[name] = wp.empty((n + n // 4 + 16, *shape), dtype=dtype, device=self.device)
         return buf
