@@ -1,0 +1,120 @@
+"""Replicas over processes: P processes on one device, each stepping a Batch of R ring replicas, timed
+together.
+
+A batch waits for its slowest replica's minimization and prepares its replicas' chemistry one after
+another on one CPU core; separate processes overlap both (on a GPU, their launches share the card).
+This measures which split of P × R replicas gives the most replica-windows per second.
+
+Each process builds its batch (benchmarks/chemistry.py's ring_scene, the diffusion split at
+``--diffusion-step``; process p uses base seed 1000 p + 1), relaxes it, runs ``--warmup`` untimed
+windows, then waits at a barrier (a file) until every process is ready, and times ``--windows``
+windows. Reported per layout: each process's wall per window, and ms per replica-window =
+the slowest process's wall per window / (P R), with the largest minimizer iteration count of each
+window in each process.
+
+    python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
+        [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def worker(task: dict) -> None:
+    """One process: a batch of task["replicas"] ring replicas, timed after the barrier opens."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import warp as wp
+    from chemistry import ring_scene
+
+    from warpmedyan.batch import Batch
+
+    scene = ring_scene("nrm", task["diffusion_step"])
+    scene = dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer,
+                                                                    max_displacement=task["max_displacement"]))
+    batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=1000 * task["process"] + 1)
+    for sim in batch.sims:
+        sim.minimize()
+    for _ in range(task["warmup"]):
+        batch.step()
+    wp.synchronize_device(task["device"])
+    Path(task["ready"]).touch()
+    while not Path(task["go"]).exists():
+        time.sleep(0.01)
+    start = time.perf_counter()
+    slowest = []
+    for _ in range(task["windows"]):
+        slowest.append(max((r.iterations for r in batch.step() if r is not None), default=0))
+    wp.synchronize_device(task["device"])
+    wall = time.perf_counter() - start
+    Path(task["out"]).write_text(json.dumps({"per_window_ms": 1e3 * wall / task["windows"],
+                                             "slowest_iterations": slowest}))
+
+
+def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) -> dict:
+    """P processes × R replicas at once; their results and the throughput."""
+    processes, replicas = layout
+    tasks = []
+    for p in range(processes):
+        task = {"process": p, "replicas": replicas, "device": args.device, "warmup": args.warmup,
+                "windows": args.windows, "diffusion_step": args.diffusion_step,
+                "max_displacement": args.max_displacement, "ready": str(workdir / f"ready{p}"),
+                "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
+        Path(workdir / f"task{p}.json").write_text(json.dumps(task))
+        tasks.append(task)
+    procs = [subprocess.Popen([sys.executable, __file__, "--worker", str(workdir / f"task{p}.json")])
+             for p in range(processes)]
+    while not all(Path(t["ready"]).exists() for t in tasks):
+        if any(p.poll() not in (None, 0) for p in procs):
+            break
+        time.sleep(0.05)
+    Path(tasks[0]["go"]).touch()
+    for p in procs:
+        p.wait()
+    results = [json.loads(Path(t["out"]).read_text()) for t in tasks if Path(t["out"]).exists()]
+    if len(results) < processes:
+        return {"processes": processes, "replicas": replicas, "error": "a process failed"}
+    slowest = max(r["per_window_ms"] for r in results)
+    return {"processes": processes, "replicas": replicas,
+            "per_window_ms": [round(r["per_window_ms"], 2) for r in results],
+            "ms_per_replica_window": slowest / (processes * replicas),
+            "slowest_iterations": [r["slowest_iterations"] for r in results]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--layouts", nargs="+", default=["1x15", "3x5", "5x3", "15x1"],
+                        help="PxR: P processes of R replicas each")
+    parser.add_argument("--windows", type=int, default=8)
+    parser.add_argument("--warmup", type=int, default=6)
+    parser.add_argument("--diffusion-step", type=float, default=0.01)
+    parser.add_argument("--max-displacement", type=float, default=1.0)
+    parser.add_argument("--json")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        worker(json.loads(Path(args.worker).read_text()))
+        return
+    out = []
+    for text in args.layouts:
+        layout = tuple(int(v) for v in text.lower().split("x"))
+        with tempfile.TemporaryDirectory() as workdir:
+            result = measure(layout, args, Path(workdir))
+        print(json.dumps(result), flush=True)
+        out.append(result)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "layouts": out}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
