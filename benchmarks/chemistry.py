@@ -33,9 +33,10 @@ from warpmedyan.state import split_monomers  # noqa: E402
 FILAMENTS, MONOMERS = 820, 148
 
 
-def ring_scene(engine: str, diffusion_step: float = 0.0) -> Scene:
+def ring_scene(engine: str, diffusion_step: float = 0.0, max_displacement: float = 1.0) -> Scene:
     """The ring scene at steady-state composition, filaments flat in the shifted disk (z in 150..250 nm);
-    ``diffusion_step`` (s) is the scene's [chemistry] diffusion_step (0: exact, the default)."""
+    ``diffusion_step`` (s) is the scene's [chemistry] diffusion_step (0: exact, the default) and
+    ``max_displacement`` (nm) its [minimizer] max_displacement (1, the default)."""
     rng = np.random.default_rng(0)
     m = split_monomers(MONOMERS)
     offsets = np.concatenate([[0.0], np.cumsum(m)]) * 2.7
@@ -50,6 +51,7 @@ def ring_scene(engine: str, diffusion_step: float = 0.0) -> Scene:
     return Scene.from_dict({
         "boundary": {"shape": "cylinder", "radius": 2000.0, "height": 400.0},
         "filaments": filaments,
+        "minimizer": {"max_displacement": max_displacement},
         "chemistry": {"engine": engine, "actin": {"concentration": 0.17}, "formin": {"concentration": 0.1},
                       "alpha_actinin": {"concentration": 4.0}, "myosin": {"concentration": 0.06},
                       "diffusion_step": diffusion_step},

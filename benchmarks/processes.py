@@ -19,7 +19,6 @@ window in each process.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import subprocess
 import sys
@@ -38,9 +37,7 @@ def worker(task: dict) -> None:
 
     from warpmedyan.batch import Batch
 
-    scene = ring_scene("nrm", task["diffusion_step"])
-    scene = dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer,
-                                                                    max_displacement=task["max_displacement"]))
+    scene = ring_scene("nrm", task["diffusion_step"], task["max_displacement"])
     batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=1000 * task["process"] + 1)
     for sim in batch.sims:
         sim.minimize()

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import json
 import sys
 import time
@@ -74,9 +73,7 @@ class Phases:
 
 
 def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
-    scene = ring_scene("nrm", args.diffusion_step)
-    scene = dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer,
-                                                                    max_displacement=args.max_displacement))
+    scene = ring_scene("nrm", args.diffusion_step, args.max_displacement)
     batch = Batch(scene, replicas=replicas, device=args.device, seed=1)
     for sim in batch.sims:
         sim.minimize()

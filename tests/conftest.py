@@ -8,8 +8,7 @@ import warp as wp
 
 os.environ.setdefault("WARP_CACHE_PATH", os.path.join(os.path.dirname(__file__), "..", ".warp-cache"))
 
-from warpmedyan import Scene, Simulation  # noqa: E402
-from warpmedyan import copies  # noqa: E402
+from warpmedyan import Scene, Simulation, copies  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
 
 resolve_device("auto")  # initialise Warp quietly

@@ -262,22 +262,17 @@ class BindingChemistry:
 
     def _drop_unbound(self, name: str, group) -> None:
         """Keep the rows of ``group`` (linkers or motors) whose ``alive`` (0 or 1) is 1, in order, on the
-        device: index = the exclusive prefix sum of alive; one launch gathers the kept rows of every
-        column into scratch columns, one copies them back (warpmedyan/copies.py), and one host read
-        gives the new count. The gather reads a copy of alive, since ``alive`` is among the columns."""
+        device: index = the exclusive prefix sum of alive (one host read: the new count); one launch
+        gathers the kept rows of every column into scratch columns, one copies them back
+        (warpmedyan/copies.py). ``alive`` itself is written only by the second."""
         n = group.count
         if n == 0:
             return
-        alive = self._scratch.array(name + "_alive", n, wp.int32)
-        wp.copy(alive, group.alive, count=n)
-        index = self._scratch.array(name + "_keep", n + 1, wp.int32)
-        index[:1].zero_()
-        wp.utils.array_scan(alive, index[1:], inclusive=True)
-        kept = int(index[n:].numpy()[0])
+        index, kept = self._prefix_sum(name + "_keep", group.alive, n)
         scratch = {column: self._scratch.rows(f"{name}_{column}", n, *spec)
                    for column, spec in group.specs.items()}
         for column, out in scratch.items():
-            self._copies.copy(out, group.arrays[column], n, keep=alive, index=index)
+            self._copies.copy(out, group.arrays[column], n, keep=group.alive, index=index)
         self._copies.launch()
         for column, out in scratch.items():
             self._copies.copy(group.arrays[column], out, kept)
