@@ -9,7 +9,8 @@ and trajectory, so a replica of a batch is the run that ``warpmedyan run --seed 
    replicas < r, with its bead, cylinder and filament indices offset, and ``replica[bead] = r``;
 3. one minimization of that state, in which every reduction, line search, L-BFGS history and
    convergence test is per replica (warpmedyan/minimizer.py), so the launches cover all replicas;
-4. the relaxed positions go back to each replica, which updates its force-dependent rates.
+4. the relaxed positions go back to each replica, and the loads on their beads are evaluated for all
+   replicas at once; from its slice of them each replica updates its force-dependent rates.
 
 Replica seeds come from the base seed with numpy's SeedSequence: replica r's seed is
 ``SeedSequence(seed, spawn_key=(r,))`` as 31 bits (:func:`replica_seed`), recorded in its trajectory.
@@ -132,13 +133,14 @@ class Batch:
             self._copies.copy(sim.state.beads.x, self.state.beads.x, count, src_row=start)
         self._copies.launch()
         t3 = time.perf_counter()
+        load = self.forcefield.load_forces()  # every replica's, in one evaluation with the batch's fresh pair list
         out: list[MinimizeResult | None] = []
-        for sim, result, (_, count) in zip(self.sims, results, offsets["beads"]):
+        for sim, result, (start, count) in zip(self.sims, results, offsets["beads"]):
             if count == 0:
                 out.append(None)
                 continue
             out.append(sim.count_minimization(result))
-            sim.update_rates()
+            sim.update_rates(load[start:start + count])
         t4 = time.perf_counter()
         for key, seconds in zip(("gather", "minimization", "rates"), (t2 - t1, t3 - t2, t4 - t3)):
             self.timings[key] += seconds

@@ -209,9 +209,12 @@ class Simulation:
         self.windows_done = max(self.windows_done, int(math.floor(self.time / self.chemistry.window + 1e-9))) + 1
         return self.windows_done * self.chemistry.window
 
-    def update_rates(self) -> None:
-        """The force-dependent rates (ratchet factors, unbinding, walking) from the relaxed forces."""
-        load = self.forcefield.load_forces()
+    def update_rates(self, load: wp.array | None = None) -> None:
+        """The force-dependent rates (ratchet factors, unbinding, walking) from the relaxed forces: ``load``,
+        the (beads,) force of every term but the filament backbone on each bead (pN; a batch evaluates it
+        for all its replicas at once), or, if None, this network's own (ForceField.load_forces)."""
+        if load is None:
+            load = self.forcefield.load_forces()
         self.filament_chemistry.update_ratchet(load, self.chemistry.actin.ratchet_force)
         if self.binding is not None:
             self.binding.update_rates(self.filament_chemistry.pool)
