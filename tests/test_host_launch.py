@@ -72,6 +72,27 @@ def test_the_mirror_keeps_its_host_structs_and_sets_again_what_changed(device):
     np.testing.assert_array_equal(second.numpy(), [9.0, 9.0, 9.0])
 
 
+def test_the_mirror_lays_out_its_slots_again_when_an_array_outgrows_its_own(device):
+    """Arrays move in one staging buffer with a slot per name and a quarter to spare: a list that
+    grows past its slot makes a new layout, and every array still round-trips (the scaled values come
+    back, a read-only array keeps its device contents). An array of bytes, not 4-byte words, is
+    refused with its name."""
+    mirror = HostMirror(device, frozenset({"s.values"}))
+    s = Scaled()
+    for n in (4, 5, 40, 6):  # 5 fits 4's slot (4 + 1), 40 does not; 6 fits 40's
+        s.values, s.factor = wp.array(np.arange(n, dtype=np.float64), device=device), 2.0
+        other = wp.array(np.arange(n, dtype=np.float64), device=device)
+        mirror.launch(scale_in_place, n, {"s": s})  # read-only: the device keeps its values
+        np.testing.assert_array_equal(s.values.numpy(), np.arange(n))
+        t = Scaled()
+        t.values, t.factor = other, 3.0
+        mirror.launch(scale_in_place, n, {"t": t})
+        np.testing.assert_array_equal(other.numpy(), 3.0 * np.arange(n))
+    assert mirror._slots["t.values"][1] >= 2 * 40  # float64: two words a value, with room to spare
+    with pytest.raises(ValueError, match="4-byte words; flags"):
+        mirror.launch(scale_in_place, 3, {"s": s, "flags": wp.zeros(3, dtype=wp.uint8, device=device)})
+
+
 def busy_scene() -> Scene:
     """A 1 µm box in which every kind of filament, linker and motor event fires within 0.3 s."""
     return Scene.from_dict({

@@ -76,6 +76,17 @@ class CopyTable:
                            remap.shape[0] if remap is not None else 0])
         self._arrays += [a for a in (src, dst, keep, index, remap) if a is not None]
 
+    def copy_words(self, dst: wp.array, src: wp.array, words: int, dst_word: int = 0, src_word: int = 0) -> None:
+        """Words dst_word … dst_word + words of ``dst`` = words src_word … of ``src``: contiguous arrays of
+        any types, seen as flat runs of 4-byte words (e.g. columns packed into one staging buffer)."""
+        for a, first in ((dst, dst_word), (src, src_word)):
+            size = _row_bytes(a) * a.shape[0] // 4 if a.ndim else 0
+            if first < 0 or words < 0 or first + words > size:
+                raise ValueError(f"words {first}..{first + words} lie outside an array of {size}")
+        if words:
+            self._rows.append([src.ptr + 4 * src_word, dst.ptr + 4 * dst_word, words, 0, words, 0, 0, 0, 0])
+            self._arrays += [src, dst]
+
     def fill(self, dst: wp.array, rows: int, value: int, dst_row: int = 0) -> None:
         """dst[dst_row : dst_row + rows] = value (int32 words)."""
         self._check(dst, dst_row, rows)
@@ -89,9 +100,9 @@ class CopyTable:
         if first < 0 or rows < 0 or first + rows > array.shape[0]:
             raise ValueError(f"rows {first}..{first + rows} lie outside an array of {array.shape[0]}")
 
-    def launch(self) -> None:
-        """Run every job queued so far in one launch, then forget them (a refused launch forgets them
-        too)."""
+    def launch(self, stream: wp.Stream | None = None) -> None:
+        """Run every job queued so far in one launch (on ``stream``, default the device's current one),
+        then forget them (a refused launch forgets them too)."""
         if not self._rows:
             return
         rows, self._rows = self._rows, []
@@ -105,8 +116,11 @@ class CopyTable:
         if self._buffer is None or self._buffer.shape[0] < table.shape[0]:
             self._buffer = wp.zeros((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
-        view.assign(table)
-        wp.launch(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)], device=self.device)
+        if stream is None:
+            view.assign(table)
+        else:
+            wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu"), stream=stream)
+        wp.launch(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)], device=self.device, stream=stream)
         del arrays
 
 

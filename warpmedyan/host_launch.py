@@ -17,10 +17,12 @@ the results are those of running them one after another.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, wait
 
 import warp as wp
 
+from .copies import CopyTable
 from .launches import launch_key
 
 __all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
@@ -28,8 +30,9 @@ __all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
 
 class HostLaunch:
     """A recorded CPU kernel launch, with the copies around it: :meth:`wait` for the copies to the
-    host (queued on ``stream``), :meth:`run` the kernel (from any thread), :meth:`finish` by copying
-    ``back`` (device array, host copy) pairs to the device on ``stream`` and waiting for them.
+    host (queued on ``stream``), :meth:`run` the kernel (from any thread), :meth:`finish` by queueing
+    ``back`` (a callable that copies the kernel's results to the device on ``stream``; None: nothing to
+    copy) and waiting for it.
 
     A recorded launch holds its struct arguments by reference (Warp packs them when it runs): nothing
     may change a struct instance it was given between recording and :meth:`run`. The engines' pools
@@ -39,8 +42,8 @@ class HostLaunch:
     use tiles either: Warp's CPU kernels keep their tile storage in a module-level static, which
     threads would share."""
 
-    def __init__(self, command, back: list[tuple[wp.array, wp.array]] = (), stream: wp.Stream | None = None):
-        self.command, self.back, self.stream = command, list(back), stream
+    def __init__(self, command, back: Callable[[], None] | None = None, stream: wp.Stream | None = None):
+        self.command, self.back, self.stream = command, back, stream
         self.ran = False
 
     def wait(self) -> None:
@@ -52,8 +55,8 @@ class HostLaunch:
         self.ran = True
 
     def finish(self) -> None:
-        for a, buf in self.back:
-            wp.copy(a, buf, stream=self.stream)
+        if self.back is not None:
+            self.back()
         if self.stream is not None:  # the results are on the device before any host read of them
             wp.synchronize_stream(self.stream)
 
@@ -92,15 +95,23 @@ def run_host_launches(launches: list[HostLaunch], pool: ThreadPoolExecutor | Non
 
 
 class HostMirror:
-    """Host copies (pinned where the device is a GPU) of the arrays of one engine's launches.
+    """Host copies of the device arrays of one engine's launches, moved in one transfer each way.
 
-    A buffer is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument
-    ``fs``). A one-dimensional one is reallocated, a quarter longer, only when the device array
-    outgrows it (launches use a view of its first rows); another only when its shape or type changes
-    (pinned allocations are slow). ``read_only`` names
-    the arrays (or whole struct arguments) no launch writes; they are not copied back. The same device
-    array given twice (same address, shape and type) shares one host copy. On the CPU device the mirror
-    still copies (tests use it to prove the round trip loses nothing).
+    Every mirrored array has a slot in one staging buffer of 4-byte words, kept on the device and on the
+    host (pinned where the device is a GPU), and its host copy is a view of its slot. Staging a launch
+    packs the arrays into the device buffer (one launch of a :class:`~warpmedyan.copies.CopyTable`),
+    then copies the used words to the host in one transfer; finishing it copies the slots of the arrays
+    the kernel may write (laid out first) back in one transfer and unpacks them in one launch: per
+    launch two table launches and two transfers, instead of one copy per array each way (140 out and
+    76 back per ring-scene window), whose host cost on a GPU is per copy, not per byte.
+
+    A slot is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument ``fs``),
+    with a quarter to spare; the layout is redone, every slot a quarter larger than its array, only when
+    an array outgrows its slot or a new name comes. A host view is kept while its array's shape and type
+    stay. ``read_only`` names the arrays (or whole struct arguments) no launch writes; they are not
+    copied back. The same device array given twice (same address, shape and type) shares one host
+    copy. Every array must be contiguous and made of 4-byte words (as the state's columns are). On the
+    CPU device the mirror still copies (tests use it to prove the round trip loses nothing).
 
     A struct argument's host instance is kept per argument name too, and only the fields whose host copy
     or value changed are set again (filling a Warp struct costs several µs a field, about 1 ms for the
@@ -108,12 +119,20 @@ class HostMirror:
     before the next is staged: an engine completes each launch before it stages another.
     """
 
+    ALIGN = 4
+    """Words each slot starts on a multiple of (16 bytes)."""
+
     def __init__(self, device, read_only: frozenset[str] = frozenset()):
         self.device = wp.get_device(device)
         self.read_only = read_only
-        self._buffers: dict[str, wp.array] = {}
+        self._slots: dict[str, tuple[int, int]] = {}  # name → (first word, words) in the staging buffers
+        self._device_stage: wp.array | None = None
+        self._host_stage: wp.array | None = None
+        self._views: dict[str, tuple[tuple, wp.array]] = {}  # name → ((shape, dtype), host view of its slot)
         self._structs: dict[str, tuple[object, dict]] = {}  # name → (host instance, field → key of its value)
         self._staged: HostLaunch | None = None  # the last launch staged, which must run before the next
+        self._pack = CopyTable(self.device.alias)
+        self._unpack = CopyTable(self.device.alias)
 
     def launch(self, kernel, dim: int, named_inputs: dict) -> None:
         """``wp.launch(kernel, dim, inputs)`` on the host, ``inputs`` the values of ``named_inputs``
@@ -127,31 +146,32 @@ class HostMirror:
         if self._staged is not None and not self._staged.ran:
             raise RuntimeError("a launch staged on this host mirror has not run yet, and the next would change "
                                "the struct instances it holds; run it first")
-        copies: dict[tuple, wp.array] = {}  # (device pointer, shape, type) → host copy, within this launch
-        back: list[tuple[wp.array, wp.array]] = []
+        mirrored = self._mirrored(named_inputs)
+        if any(self._slots.get(name, (0, -1))[1] < _words(a) for name, a in mirrored.items()):
+            self._lay_out(mirrored)
         stream = self.device.stream if self.device.is_cuda else None
+        views: dict[tuple, wp.array] = {}  # (device pointer, shape, type) → host copy, within this launch
+        writes = []
+        used = 0
+        for name, a in mirrored.items():
+            key = (a.ptr, a.shape, a.dtype)
+            if key in views:
+                continue
+            first, _ = self._slots[name]
+            words = _words(a)
+            views[key] = self._view(name, a)
+            self._pack.copy_words(self._device_stage, a, words, dst_word=first)
+            used = max(used, first + words)
+            if not self._is_read_only(name):
+                writes.append((a, first, words))
+        self._pack.launch()
+        if used:
+            wp.copy(self._host_stage, self._device_stage, count=used, stream=stream)
 
-        def host(name: str, a):
+        def host(a):
             if not isinstance(a, wp.array) or a.device != self.device:
                 return a
-            key = (a.ptr, a.shape, a.dtype)
-            if key in copies:
-                return copies[key]
-            buf = self._buffers.get(name)
-            if a.ndim == 1:  # per-window lists change length every window: keep room, copy into a view
-                if buf is None or buf.dtype != a.dtype or buf.shape[0] < a.shape[0]:
-                    buf = wp.empty(a.shape[0] + a.shape[0] // 4, dtype=a.dtype, device="cpu",
-                                   pinned=self.device.is_cuda)
-                    self._buffers[name] = buf
-                buf = buf[: a.shape[0]]
-            elif buf is None or buf.shape != a.shape or buf.dtype != a.dtype:
-                buf = wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=self.device.is_cuda)
-                self._buffers[name] = buf
-            wp.copy(buf, a, stream=stream)
-            copies[key] = buf
-            if name not in self.read_only and name.split(".")[0] not in self.read_only:
-                back.append((a, buf))
-            return buf
+            return views[(a.ptr, a.shape, a.dtype)]
 
         inputs = []
         for name, value in named_inputs.items():
@@ -159,17 +179,77 @@ class HostMirror:
                 kept = self._structs.get(name)
                 if kept is None or type(kept[0]) is not type(value):
                     kept = self._structs[name] = (value._cls(), {})
-                mirrored, keys = kept
+                instance, keys = kept
                 for field in value._cls.vars:
-                    copy = host(f"{name}.{field}", getattr(value, field))
+                    copy = host(getattr(value, field))
                     key = launch_key(copy)
                     if key is None or keys.get(field) != key:
-                        setattr(mirrored, field, copy)
+                        setattr(instance, field, copy)
                         keys[field] = key
-                inputs.append(mirrored)
+                inputs.append(instance)
             else:
-                inputs.append(host(name, value))
+                inputs.append(host(value))
         launch = record_cpu_launch(kernel, dim, inputs)
-        launch.back, launch.stream = back, stream
+        if writes:
+            launch.back = lambda: self._copy_back(writes, stream)
+        launch.stream = stream
         self._staged = launch
         return launch
+
+    def _mirrored(self, named_inputs: dict) -> dict[str, wp.array]:
+        """name → device array, for every array argument and struct field on the mirror's device."""
+        out = {}
+        for name, value in named_inputs.items():
+            fields = ({f"{name}.{f}": getattr(value, f) for f in value._cls.vars} if wp.types.is_struct(value)
+                      else {name: value})
+            for key, a in fields.items():
+                if isinstance(a, wp.array) and a.device == self.device:
+                    if not a.is_contiguous or (a.size * wp.types.type_size_in_bytes(a.dtype)) % 4:
+                        raise ValueError(f"the host mirror moves contiguous arrays of 4-byte words; {key} "
+                                         f"({a.dtype.__name__}, {a.size * wp.types.type_size_in_bytes(a.dtype)} "
+                                         "bytes) is not one")
+                    out[key] = a
+        return out
+
+    def _is_read_only(self, name: str) -> bool:
+        return name in self.read_only or name.split(".")[0] in self.read_only
+
+    def _lay_out(self, mirrored: dict[str, wp.array]) -> None:
+        """New staging buffers with a slot for every name seen so far, the writable ones first, each a
+        quarter larger than its array (or its old slot)."""
+        need = {name: words for name, (_, words) in self._slots.items()}
+        for name, a in mirrored.items():
+            need[name] = max(need.get(name, 0), _words(a) + _words(a) // 4)
+        self._slots, first = {}, 0
+        for writable in (True, False):
+            for name in sorted(n for n in need if self._is_read_only(n) != writable):
+                self._slots[name] = (first, need[name])
+                first += -(-need[name] // self.ALIGN) * self.ALIGN
+        total = max(first, 1)
+        self._device_stage = wp.empty(total, dtype=wp.int32, device=self.device)
+        self._host_stage = wp.empty(total, dtype=wp.int32, device="cpu", pinned=self.device.is_cuda)
+        self._views.clear()
+
+    def _view(self, name: str, a: wp.array) -> wp.array:
+        """The host copy of ``a``: a view of its slot in the host staging buffer, kept while ``a``'s
+        shape and type stay."""
+        kept = self._views.get(name)
+        if kept is not None and kept[0] == (a.shape, a.dtype):
+            return kept[1]
+        view = wp.array(ptr=self._host_stage.ptr + 4 * self._slots[name][0], dtype=a.dtype, shape=a.shape,
+                        device="cpu", pinned=self.device.is_cuda)
+        self._views[name] = ((a.shape, a.dtype), view)
+        return view
+
+    def _copy_back(self, writes: list[tuple[wp.array, int, int]], stream) -> None:
+        """The writable slots to the device in one transfer, then into their arrays in one launch."""
+        words = max(first + n for _, first, n in writes)
+        wp.copy(self._device_stage, self._host_stage, count=words, stream=stream)
+        for a, first, n in writes:
+            self._unpack.copy_words(a, self._device_stage, n, src_word=first)
+        self._unpack.launch(stream=stream)
+
+
+def _words(a: wp.array) -> int:
+    """4-byte words of array ``a``."""
+    return a.size * wp.types.type_size_in_bytes(a.dtype) // 4

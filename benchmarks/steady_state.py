@@ -1,0 +1,166 @@
+"""Steady state from a checkpoint: wall time per simulated second of R replicas continued from a
+trajectory past its growth phase, extrapolated to the paper's 2000 s.
+
+Make the checkpoint once (any device; the paper's ring scene adds NMII and α-actinin at 301 s):
+
+    warpmedyan run examples/ring_disk.toml --out ring.vtkhdf --time 360
+
+Each of the R replicas of a measurement is built from the trajectory's recorded scene with the seed
+``replica_seed(--seed, r)`` and restored from its last checkpoint: the replicas start from one state and
+part from their first window on, since the NRM and the diffusion split reseed every window from the
+seed, and the host generator is reseeded from it too. The trajectory itself is only read.
+
+For each R of ``--replicas`` and each ``--max-displacement`` (nm; the minimizer's bead move per step):
+``--warmup`` untimed windows (compilation, graph capture), then ``--windows`` timed ones with one
+device synchronization at each end. Reported: ms per window and per replica-window, wall seconds per
+simulated second per replica, hours for 2000 s of every replica of the batch, the mean and the slowest
+replica's minimizer iterations per window, and the share of :class:`~warpmedyan.batch.Batch`'s own
+phase timers (chemistry, gather, minimization, rates; their ends are host reads, so each includes its
+device work). ``--phases`` then runs as many windows again with every phase of
+benchmarks/ring_phases.py bracketed by device synchronizations (ms per replica-window; the brackets add
+their own cost). ``--out`` writes the table into docs/performance.md.
+
+    python benchmarks/steady_state.py ring.vtkhdf [--device cuda:0] [--replicas 1 15] [--windows 30]
+        [--warmup 5] [--max-displacement 1 2] [--seed 1] [--phases] [--json out.json] [--out docs/performance.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from chemistry import write_block  # noqa: E402
+from ring_phases import Phases  # noqa: E402
+
+from warpmedyan.batch import Batch, replica_seed  # noqa: E402
+from warpmedyan.checkpoint import restore  # noqa: E402
+from warpmedyan.device import resolve_device  # noqa: E402
+from warpmedyan.simulation import Simulation  # noqa: E402
+from warpmedyan.trajectory import Trajectory  # noqa: E402
+
+PAPER_TIME = 2000.0
+"""Simulated seconds of one trajectory of the paper's ring scene."""
+
+
+def branch(path: str | Path, seeds: list[int], device: str, max_displacement: float) -> list[Simulation]:
+    """Simulations restored from the last checkpoint of trajectory ``path``, one per seed, on ``device``,
+    the scene's minimizer bead move set to ``max_displacement`` nm."""
+    with Trajectory(path) as trajectory:  # read only; a run may still be writing it
+        meta = trajectory.meta
+        if "checkpoint" not in meta:
+            raise SystemExit(f"{path} has no checkpoint to branch from")
+        scene = trajectory.scene
+        scene = dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer,
+                                                                         max_displacement=max_displacement))
+        sims = []
+        for seed in seeds:
+            sim = Simulation(scene, device=device, precision=str(meta.attrs["precision"]), seed=seed,
+                             engine=str(meta.attrs["engine"]))
+            restore(sim, meta["checkpoint"])
+            sim.rng = np.random.default_rng(seed)
+            sims.append(sim)
+    return sims
+
+
+def measure(path: str, device: str, replicas: int, max_displacement: float, args: argparse.Namespace,
+            phases: Phases | None) -> dict:
+    sims = branch(path, [replica_seed(args.seed, r) for r in range(replicas)], device, max_displacement)
+    start_time = sims[0].time
+    batch = Batch(sims=sims)
+    for _ in range(args.warmup):
+        batch.step()
+    for key in batch.timings:
+        batch.timings[key] = 0.0
+    iterations, slowest = 0, 0
+    wp.synchronize_device(device)
+    start = time.perf_counter()
+    for _ in range(args.windows):
+        done = [r.iterations for r in batch.step() if r is not None]
+        iterations, slowest = iterations + sum(done), slowest + max(done, default=0)
+    wp.synchronize_device(device)
+    wall = (time.perf_counter() - start) / args.windows
+    window = batch.scene.chemistry.window
+    per_replica = wall / replicas
+    timed = sum(batch.timings.values())
+    phase_ms = {}
+    if phases is not None:
+        phases.seconds.clear()
+        phases.on = True
+        for _ in range(args.windows):
+            batch.step()
+        phases.on = False
+        phase_ms = {k: 1e3 * v / (args.windows * replicas) for k, v in phases.seconds.items()}
+    lead = sims[0].state
+    return {"replicas": replicas, "max_displacement": max_displacement, "from_time": start_time,
+            "ms_per_window": 1e3 * wall, "ms_per_replica_window": 1e3 * per_replica,
+            "s_per_simulated_s_per_replica": per_replica / window,
+            "hours_for_2000_s": wall / window * PAPER_TIME / 3600.0,
+            "iterations_per_window": iterations / (args.windows * replicas),
+            "slowest_iterations_per_window": slowest / args.windows,
+            "phase_shares": {k: v / timed for k, v in batch.timings.items()},
+            "phases_ms_per_replica_window": phase_ms,
+            "first_replica": {"filaments": lead.filaments.count, "cylinders": lead.cylinders.count,
+                              "linkers": lead.linkers.count, "motors": lead.motors.count}}
+
+
+def table(results: list[dict], device: str, args: argparse.Namespace) -> list[str]:
+    name = wp.get_device(device).name if device.startswith("cuda") else "CPU"
+    first = results[0]
+    state = first["first_replica"]
+    lines = [f"### Steady state from a checkpoint ({device})",
+             f"Measured {time.strftime('%Y-%m-%d')} with `benchmarks/steady_state.py` on {name}, warm: replicas "
+             f"branched at t = {first['from_time']:.0f} s from the checkpoint of `{Path(args.trajectory).name}` "
+             f"(first replica at the end: {state['filaments']} filaments, {state['cylinders']} cylinders, "
+             f"{state['linkers']} linkers and {state['motors']} motors bound); {args.windows} timed windows "
+             f"after {args.warmup}.", "",
+             "| replicas | max_displacement (nm) | ms per window | ms per replica-window | s per simulated s "
+             "per replica | h for 2000 s of all | iterations mean / slowest | chemistry / minimization |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in results:
+        shares = r["phase_shares"]
+        lines.append(f"| {r['replicas']} | {r['max_displacement']:g} | {r['ms_per_window']:.1f} | "
+                     f"{r['ms_per_replica_window']:.2f} | {r['s_per_simulated_s_per_replica']:.2f} | "
+                     f"{r['hours_for_2000_s']:.2f} | {r['iterations_per_window']:.1f} / "
+                     f"{r['slowest_iterations_per_window']:.1f} | {shares['chemistry']:.0%} / "
+                     f"{shares['minimization']:.0%} |")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("trajectory")
+    parser.add_argument("--device", default="cuda:0")
+    parser.add_argument("--replicas", nargs="+", type=int, default=[1, 15])
+    parser.add_argument("--windows", type=int, default=30)
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--max-displacement", nargs="+", type=float, default=[1.0, 2.0])
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--phases", action="store_true")
+    parser.add_argument("--json")
+    parser.add_argument("--out", help="write the table into this markdown file (docs/performance.md)")
+    args = parser.parse_args()
+    device = resolve_device(args.device)
+    phases = Phases(device) if args.phases else None
+    results = []
+    for replicas in args.replicas:
+        for cap in args.max_displacement:
+            results.append(measure(args.trajectory, device, replicas, cap, args, phases))
+            print(json.dumps(results[-1]), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
+    if args.out:
+        write_block(Path(args.out), f"steady_state:{device}", table(results, device, args))
+
+
+if __name__ == "__main__":
+    main()
