@@ -72,11 +72,14 @@ def test_the_mirror_keeps_its_host_structs_and_sets_again_what_changed(device):
     np.testing.assert_array_equal(second.numpy(), [9.0, 9.0, 9.0])
 
 
-def test_the_mirror_lays_out_its_slots_again_when_an_array_outgrows_its_own(device):
+@pytest.mark.parametrize("direct", [0, 4])
+def test_the_mirror_lays_out_its_slots_again_when_an_array_outgrows_its_own(device, direct, monkeypatch):
     """Arrays move in one staging buffer with a slot per name and a quarter to spare: a list that
     grows past its slot makes a new layout, and every array still round-trips (the scaled values come
-    back, a read-only array keeps its device contents). An array of bytes, not 4-byte words, is
-    refused with its name."""
+    back, a read-only array keeps its device contents), packed into one transfer or (a launch of at
+    most ``DIRECT_COPIES`` arrays) copied one by one. An array of bytes, not 4-byte words, is refused
+    with its name."""
+    monkeypatch.setattr(HostMirror, "DIRECT_COPIES", direct)
     mirror = HostMirror(device, frozenset({"s.values"}))
     s = Scaled()
     for n in (4, 5, 40, 6):  # 5 fits 4's slot (4 + 1), 40 does not; 6 fits 40's

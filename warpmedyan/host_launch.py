@@ -103,7 +103,8 @@ class HostMirror:
     then copies the used words to the host in one transfer; finishing it copies the slots of the arrays
     the kernel may write (laid out first) back in one transfer and unpacks them in one launch: per
     launch two table launches and two transfers, instead of one copy per array each way (140 out and
-    76 back per ring-scene window), whose host cost on a GPU is per copy, not per byte.
+    76 back per ring-scene window), whose host cost on a GPU is per copy, not per byte. A launch of
+    a few arrays (``DIRECT_COPIES``) copies them one by one, to and from their slots.
 
     A slot is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument ``fs``),
     with a quarter to spare; the layout is redone, every slot a quarter larger than its array, only when
@@ -121,6 +122,11 @@ class HostMirror:
 
     ALIGN = 4
     """Words each slot starts on a multiple of (16 bytes)."""
+
+    DIRECT_COPIES = 4
+    """A launch that mirrors this many arrays or fewer copies each one on its own, to and from its slot:
+    a packing launch and its table upload cost the host more than a few copies (NRMEngine.refresh
+    mirrors one array)."""
 
     def __init__(self, device, read_only: frozenset[str] = frozenset()):
         self.device = wp.get_device(device)
@@ -151,22 +157,23 @@ class HostMirror:
             self._lay_out(mirrored)
         stream = self.device.stream if self.device.is_cuda else None
         views: dict[tuple, wp.array] = {}  # (device pointer, shape, type) → host copy, within this launch
-        writes = []
-        used = 0
+        moves = []  # (device array, host view, first word, words, whether the kernel may write it)
         for name, a in mirrored.items():
             key = (a.ptr, a.shape, a.dtype)
-            if key in views:
-                continue
-            first, _ = self._slots[name]
-            words = _words(a)
-            views[key] = self._view(name, a)
-            self._pack.copy_words(self._device_stage, a, words, dst_word=first)
-            used = max(used, first + words)
-            if not self._is_read_only(name):
-                writes.append((a, first, words))
-        self._pack.launch()
-        if used:
+            if key not in views:
+                views[key] = self._view(name, a)
+                moves.append((a, views[key], self._slots[name][0], _words(a), not self._is_read_only(name)))
+        direct = len(moves) <= self.DIRECT_COPIES
+        for a, view, first, words, _ in moves:
+            if direct:
+                wp.copy(view, a, stream=stream)
+            else:
+                self._pack.copy_words(self._device_stage, a, words, dst_word=first)
+        if not direct and moves:
+            self._pack.launch()
+            used = max(first + words for _, _, first, words, _ in moves)
             wp.copy(self._host_stage, self._device_stage, count=used, stream=stream)
+        writes = [move for move in moves if move[4]]
 
         def host(a):
             if not isinstance(a, wp.array) or a.device != self.device:
@@ -191,7 +198,7 @@ class HostMirror:
                 inputs.append(host(value))
         launch = record_cpu_launch(kernel, dim, inputs)
         if writes:
-            launch.back = lambda: self._copy_back(writes, stream)
+            launch.back = lambda: self._copy_back(writes, direct, stream)
         launch.stream = stream
         self._staged = launch
         return launch
@@ -241,11 +248,16 @@ class HostMirror:
         self._views[name] = ((a.shape, a.dtype), view)
         return view
 
-    def _copy_back(self, writes: list[tuple[wp.array, int, int]], stream) -> None:
-        """The writable slots to the device in one transfer, then into their arrays in one launch."""
-        words = max(first + n for _, first, n in writes)
+    def _copy_back(self, writes: list[tuple], direct: bool, stream) -> None:
+        """The writable arrays back to the device: one copy each (``direct``), or their slots in one
+        transfer and into their arrays in one launch."""
+        if direct:
+            for a, view, *_ in writes:
+                wp.copy(a, view, stream=stream)
+            return
+        words = max(first + n for _, _, first, n, _ in writes)
         wp.copy(self._device_stage, self._host_stage, count=words, stream=stream)
-        for a, first, n in writes:
+        for a, _, first, n, _ in writes:
             self._unpack.copy_words(a, self._device_stage, n, src_word=first)
         self._unpack.launch(stream=stream)
 
