@@ -92,6 +92,7 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, args
     window = batch.scene.chemistry.window
     per_replica = wall / replicas
     timed = sum(batch.timings.values())
+    shares = {k: v / timed for k, v in batch.timings.items()}  # before the bracketed windows add to them
     phase_ms = {}
     if phases is not None:
         phases.seconds.clear()
@@ -107,7 +108,7 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, args
             "hours_for_2000_s": wall / window * PAPER_TIME / 3600.0,
             "iterations_per_window": iterations / (args.windows * replicas),
             "slowest_iterations_per_window": slowest / args.windows,
-            "phase_shares": {k: v / timed for k, v in batch.timings.items()},
+            "phase_shares": shares,
             "phases_ms_per_replica_window": phase_ms,
             "first_replica": {"filaments": lead.filaments.count, "cylinders": lead.cylinders.count,
                               "linkers": lead.linkers.count, "motors": lead.motors.count}}
