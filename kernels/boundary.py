@@ -101,14 +101,11 @@ def boundary_forces(
     replica: wp.array(dtype=wp.int32),
     first: wp.array(dtype=wp.int32),
     stride: wp.int32,
-    idle: wp.array(dtype=wp.int32),
     slot: wp.int32,
 ):
     """One thread per bead. x, forces: (beads,) vec3; energy: float64 bins at ``slot`` of each bead's replica."""
     i = wp.tid()
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
-        return
-    if idle[replica[i]] != 0:  # a replica whose minimization has stopped
         return
     xi = x[i]
     u, f = boundary_energy_force(wp.vec3d(xi), shape, extent, radius, eps, lam, a0)

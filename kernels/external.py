@@ -28,7 +28,6 @@ def external_forces(
     replica: wp.array(dtype=wp.int32),
     first: wp.array(dtype=wp.int32),
     stride: wp.int32,
-    idle: wp.array(dtype=wp.int32),
     slot: wp.int32,
 ):
     """One thread per loaded bead; bead, force, reference: (loads,) index, pN and nm."""
@@ -36,8 +35,6 @@ def external_forces(
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
         return
     b = bead[i]
-    if idle[replica[b]] != 0:  # a replica whose minimization has stopped
-        return
     f = force[i]
     wp.atomic_add(energy, replica_bin(replica, b, first, stride, slot, i), -wp.float64(wp.dot(f, x[b] - reference[i])))
     if with_forces != 0:

@@ -52,7 +52,6 @@ def filament_forces(
     replica: wp.array(dtype=wp.int32),
     first: wp.array(dtype=wp.int32),
     stride: wp.int32,
-    idle: wp.array(dtype=wp.int32),
     stretch_slot: wp.int32,
     bend_slot: wp.int32,
 ):
@@ -67,8 +66,6 @@ def filament_forces(
     if c >= count[0]:  # launched over the capacity: rows past the count are idle
         return
     i0 = cyl_bead0[c]
-    if idle[replica[i0]] != 0:  # a replica whose minimization has stopped
-        return
     i1 = cyl_bead1[c]
     l0 = monomer_length * type(k_stretch)(cyl_monomers[c])
     e_s, f1 = spring(x[i1], x[i0], k_stretch * full_length / l0, l0)  # F on bead1; bead0 gets −F

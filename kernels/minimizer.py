@@ -50,16 +50,12 @@ def finish_forces(
     first: wp.array(dtype=wp.int32),
     stride: wp.int32,
     offset: wp.int32,
-    idle: wp.array(dtype=wp.int32),
     stats: wp.array(dtype=wp.float64),
 ):
     """Zero the forces on pinned beads (free = 0) and reduce, over each replica's beads, into four blocks
-    of BINS entries from ``offset``: max |f|, Σ f·f, Σ f·f_old, Σ f·p (pN, pN²); nothing for the beads of
-    a replica with idle[r] ≠ 0."""
+    of BINS entries from ``offset``: max |f|, Σ f·f, Σ f·f_old, Σ f·p (pN, pN²)."""
     i = wp.tid()
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
-        return
-    if idle[replica[i]] != 0:
         return
     f = forces[i] * free[i]
     forces[i] = f

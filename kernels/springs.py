@@ -46,7 +46,6 @@ def spring_forces(
     replica: wp.array(dtype=wp.int32),
     first: wp.array(dtype=wp.int32),
     stride: wp.int32,
-    idle: wp.array(dtype=wp.int32),
     slot: wp.int32,
 ):
     """One thread per spring. end_cyl, end_frac: (springs, 2) cylinder index and fraction of each end;
@@ -55,8 +54,6 @@ def spring_forces(
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
         return
     c0 = end_cyl[i, 0]
-    if idle[replica[cyl_bead0[c0]]] != 0:  # a replica whose minimization has stopped
-        return
     c1 = end_cyl[i, 1]
     zero = x[cyl_bead0[c0]][0] * type(x[cyl_bead0[c0]][0])(0.0)
     s0 = type(zero)(end_frac[i, 0])

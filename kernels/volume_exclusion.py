@@ -245,7 +245,6 @@ def exclusion_forces(
     replica: wp.array(dtype=wp.int32),
     first: wp.array(dtype=wp.int32),
     stride: wp.int32,
-    idle: wp.array(dtype=wp.int32),
     slot: wp.int32,
 ):
     """One thread per row of the candidate list (pairs: (capacity, 2) cylinder indices, of which the
@@ -260,8 +259,6 @@ def exclusion_forces(
     if t >= count[0]:
         return
     ci = pairs[t, 0]
-    if idle[replica[cyl_bead0[ci]]] != 0:  # a replica whose minimization has stopped
-        return
     cj = pairs[t, 1]
     xi = x[cyl_bead0[ci]]
     x1 = wp.vec3d(xi)

@@ -10,8 +10,6 @@ import pytest
 
 from warpmedyan import Scene, Simulation
 from warpmedyan.batch import Batch, replica_paths, replica_seed
-from warpmedyan.kernels.reduction import REDUCTION_BINS as BINS
-from warpmedyan.minimizer import minimize
 from warpmedyan.minimizer import ConvergenceWarning
 from warpmedyan.trajectory import Trajectory
 
@@ -75,25 +73,6 @@ def test_a_batch_equals_separate_runs_with_the_same_seeds(device, method):
     finals = [observables(s) for s in alone]
     assert not np.array_equal(finals[0]["events"], finals[1]["events"])
     assert sum(int(f["motors"]) + int(f["linkers"]) for f in finals) > 0, "no linker or motor bound: a weak test"
-
-
-def test_the_trials_skip_the_replicas_that_have_stopped(device):
-    """L-BFGS replicas stop at different trials; from then on the force kernels skip them (ForceField
-    .launch's ``idle``): after a minimization, the energy bins of the last trial hold nothing for a
-    replica that stopped before it, and the full ones of the replica still searching. The results
-    are still each replica's own (test_a_batch_equals_separate_runs_with_the_same_seeds)."""
-    batch = Batch(actomyosin_scene(), replicas=2, device=device, seed=3)
-    for sim in batch.sims:  # relax one replica first, so that the two need different numbers of trials
-        sim.minimize()
-    x = batch.sims[1].bead_positions()
-    batch.sims[1].set_bead_positions(x + np.random.default_rng(0).normal(0.0, 3.0, x.shape))
-    batch._gather()
-    results = minimize(batch.forcefield, batch.scene.minimizer, terms=[s.forcefield.terms for s in batch.sims])
-    assert results[0].iterations < results[1].iterations
-    field = batch.forcefield
-    stats = field.stats.numpy().reshape(2, field.stride)
-    assert not stats[0].any(), "the stopped replica was evaluated in the last trial"
-    assert stats[1, field.slot["stretching"]:field.slot["stretching"] + BINS].any()
 
 
 def test_replicas_do_not_interact_through_volume_exclusion(device):

@@ -69,7 +69,6 @@ class ForceField:
         self._load = None
         self.launches = LaunchCache(state.device)  # the minimizer's launches, replayed while unchanged
         self.replica = wp.zeros(state.beads.capacity, dtype=wp.int32, device=state.device)
-        self.none_idle = wp.zeros(self.replicas, dtype=wp.int32, device=state.device)  # every replica evaluated
         self._first = wp.zeros((len(ENTITIES), self.replicas), dtype=wp.int32, device=state.device)
         self.first = {name: self._first[k] for k, name in enumerate(ENTITIES)}  # views: one upload for all
         self._fills = CopyTable(state.device)
@@ -170,21 +169,17 @@ class ForceField:
             self.pairs.build(x, self.state.cylinders, self.replica)
             self.neighbor_rebuilds += 1
 
-    def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None,
-               idle: wp.array | None = None) -> None:
+    def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:
         """Accumulate the energy of every present term (or of those of ``terms`` present) into the stats
         buffer and, if asked, its forces into ``forces`` (which must be zeroed by the caller). The kernels
         run over the capacities and read the row counts from ``counts``, synced here unless a graph is
-        being captured (:meth:`sync_counts`). ``idle`` ((replicas,) int32): the replicas r with idle[r] ≠ 0
-        are skipped, their bins and forces left as they are (L-BFGS passes its status, nonzero for a
-        replica that has stopped); None evaluates every replica."""
+        being captured (:meth:`sync_counts`)."""
         st, wf = self.state, int(with_forces)
         self._cover_beads()
         if not self.launches.capturing:  # inside a capture the counts were synced before it began
             self.sync_counts()
         cyl = st.cylinders
-        idle = self.none_idle if idle is None else idle
-        out = lambda entity: [self.stats, self.replica, self.first[entity], self.stride, idle]  # noqa: E731
+        out = lambda entity: [self.stats, self.replica, self.first[entity], self.stride]  # noqa: E731
         active = self.terms if terms is None else tuple(t for t in self.terms if t in terms)
         if "stretching" in active:
             self.launches(self.kernels["filament"], cyl.capacity,

@@ -271,9 +271,9 @@ class DeviceLbfgs:
         launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam], [search.x_trial])
         field.stats.zero_()
         search.f_trial.zero_()
-        field.launch(search.x_trial, search.f_trial, True, idle=r.status)  # the stopped replicas are skipped
+        field.launch(search.x_trial, search.f_trial, True)
         launch(field.kernels["finish"], n, [search.beads, search.f_trial, st.beads.free, search.f, search.p,
-                                            field.replica, field.first["beads"], field.stride, field.stat, r.status],
+                                            field.replica, field.first["beads"], field.stride, field.stat],
                [field.stats])
         field.fold()
         launch(km.lbfgs_judge, replicas, [r, field.summary, width, self.terms, ForceField.FF, LBFGS_ARMIJO,
@@ -451,8 +451,8 @@ class LineSearch:
         out.zero_()
         field.launch(positions, out, True)
         field.launches(field.kernels["finish"], self.n, [self.beads, out, field.state.beads.free, self.f, self.p,
-                                                         field.replica, field.first["beads"], field.stride, field.stat,
-                                                         field.none_idle], [field.stats])
+                                                         field.replica, field.first["beads"], field.stride, field.stat],
+                       [field.stats])
         field.fold()
         reduced = field.read_summary()
         total = field.totals(reduced)
