@@ -617,19 +617,9 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots:
 @wp.kernel
 def compartment_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int64,
                        start: wp.array(dtype=wp.int32)):
-    """start[c] = first sorted entry with key ≥ c · per_compartment (a lower bound by bisection), for
-    c = 0..compartments."""
+    """start[c] = first sorted entry with key ≥ c · per_compartment, for c = 0..compartments."""
     c = wp.tid()
-    bound = wp.int64(c) * per_compartment
-    lo = int(0)
-    hi = n
-    while lo < hi:
-        mid = (lo + hi) / 2
-        if keys[mid] < bound:
-            lo = mid + 1
-        else:
-            hi = mid
-    start[c] = lo
+    start[c] = fc.lower_bound(keys, n, wp.int64(c) * per_compartment)
 
 
 @wp.kernel
@@ -695,31 +685,49 @@ def assign_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n
 
 
 @wp.kernel
-def link_bound(bp: BindingPool, fs: fc.FilamentPool, n_linkers: int, n_motors: int):
-    """One thread per compartment c: its lists of bound linkers and motors and their weights, walking
-    the rows in the order ``prepare_bound`` does (from the last), so that lists and sums are the same,
-    bit for bit."""
+def bound_keys(alive: wp.array(dtype=wp.int32), comp: wp.array(dtype=wp.int32), n: int, compartments: int,
+               keys: wp.array(dtype=wp.int64), rows: wp.array(dtype=wp.int32)):
+    """One thread per row i < n of the bound linkers or motors: the sort key c·n + i of a bound
+    chemistry row in compartment c, compartments·n + i (after every compartment) for any other row,
+    and rows[i] = i; sorted, each compartment's rows are in row order."""
+    i = wp.tid()
+    c = compartments
+    if alive[i] != 0 and comp[i] >= 0:
+        c = comp[i]
+    keys[i] = wp.int64(c) * wp.int64(n) + wp.int64(i)
+    rows[i] = i
+
+
+@wp.kernel
+def link_bound(bp: BindingPool, fs: fc.FilamentPool, l_keys: wp.array(dtype=wp.int64),
+               l_rows: wp.array(dtype=wp.int32), n_linkers: int, m_keys: wp.array(dtype=wp.int64),
+               m_rows: wp.array(dtype=wp.int32), n_motors: int):
+    """One thread per compartment c: its lists of bound linkers and motors and their weights, walking its
+    rows of the sorted ``bound_keys`` from the last, in the order ``prepare_bound`` does, so that lists
+    and sums are the same, bit for bit. The rows are found by bisection: each thread walks only its own."""
     c = wp.tid()
     for kind in range(fc.LINKER_PAIRS, fc.KINDS):
         fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
     fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 0, c))
     fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 1, c))
+    first = fc.lower_bound(l_keys, n_linkers, wp.int64(c) * wp.int64(n_linkers))
+    last = fc.lower_bound(l_keys, n_linkers, wp.int64(c + 1) * wp.int64(n_linkers))
     head = int(-1)
-    for k in range(n_linkers):
-        i = n_linkers - 1 - k
-        if bp.l_alive[i] != 0 and bp.l_comp[i] == c:
-            bp.l_next[i] = head
-            head = i
-            add_weight(fs, fc.LINKER_UNBIND, c, bp.l_rate[i])
+    for k in range(last - first):
+        i = l_rows[last - 1 - k]
+        bp.l_next[i] = head
+        head = i
+        add_weight(fs, fc.LINKER_UNBIND, c, bp.l_rate[i])
     bp.l_head[c] = head
+    first = fc.lower_bound(m_keys, n_motors, wp.int64(c) * wp.int64(n_motors))
+    last = fc.lower_bound(m_keys, n_motors, wp.int64(c + 1) * wp.int64(n_motors))
     head = int(-1)
-    for k in range(n_motors):
-        i = n_motors - 1 - k
-        if bp.m_alive[i] != 0 and bp.m_comp[i] == c:
-            bp.m_next[i] = head
-            head = i
-            add_weight(fs, fc.MOTOR_UNBIND, c, bp.m_rate[i])
-            add_weight(fs, fc.MOTOR_WALK, c, bp.m_walk[2 * i] + bp.m_walk[2 * i + 1])
+    for k in range(last - first):
+        i = m_rows[last - 1 - k]
+        bp.m_next[i] = head
+        head = i
+        add_weight(fs, fc.MOTOR_UNBIND, c, bp.m_rate[i])
+        add_weight(fs, fc.MOTOR_WALK, c, bp.m_walk[2 * i] + bp.m_walk[2 * i + 1])
     bp.m_head[c] = head
 
 

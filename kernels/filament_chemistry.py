@@ -416,29 +416,59 @@ def assign_ends(fs: FilamentPool, x: wp.array(dtype=Any)):
         fs.end_comp[2 * f + 1] = compartment_of(fs, to3d(x[fs.cyl_bead1[fs.fil_barbed[f]]]))
 
 
+@wp.func
+def lower_bound(keys: wp.array(dtype=wp.int64), n: int, bound: wp.int64):
+    """The first of the n sorted ``keys`` that is ≥ ``bound`` (n if none), by bisection."""
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if keys[mid] < bound:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @wp.kernel
-def link_ends(fs: FilamentPool):
-    """One thread per (compartment c, end e): the list of the e ends in c and the weights W[K, c] of
-    the kinds at that end, walking the filaments in the order ``prepare_ends`` does (from the last),
-    so that lists and sums are the same, bit for bit."""
+def end_keys(fs: FilamentPool, n: int, keys: wp.array(dtype=wp.int64), ends: wp.array(dtype=wp.int32)):
+    """One thread per end t = 2f + e of the n filament rows: the sort key (2c + e)·n + f of a live
+    filament's end e in compartment c (bucket 2c + e), 2·compartments·n + f (after every bucket) for a
+    removed filament's, and ends[t] = t; sorted, each bucket's ends are in filament order."""
     t = wp.tid()
-    c = t // 2
+    f = t / 2
+    bucket = 2 * fs.compartments
+    if f < fs.counters[FILAMENTS] and fs.fil_alive[f] != 0:
+        bucket = 2 * fs.end_comp[t] + t - 2 * f
+    keys[t] = wp.int64(bucket) * wp.int64(n) + wp.int64(f)
+    ends[t] = t
+
+
+@wp.kernel
+def link_ends(fs: FilamentPool, keys: wp.array(dtype=wp.int64), ends: wp.array(dtype=wp.int32), n: int):
+    """One thread per (compartment c, end e), bucket b = 2c + e of the sorted ``end_keys`` of the n
+    filament rows: the list of the e ends in c and the weights W[K, c] of the kinds at that end, walking
+    the bucket from its last filament, as ``prepare_ends`` does, so that lists and sums are the same,
+    bit for bit. The bucket is found by bisection: each thread walks only its own ends."""
+    t = wp.tid()
+    c = t / 2
     e = t - 2 * c
-    head = int(-1)
     for kind in range(FILAMENT_KINDS):
         if kind_end(kind) == e:
             fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
-    n = fs.counters[FILAMENTS]
-    for k in range(n):
-        f = n - 1 - k
-        if fs.fil_alive[f] != 0 and fs.end_comp[2 * f + e] == c:
-            fs.end_next[2 * f + e] = head
-            head = f
-            for kind in range(FILAMENT_KINDS):
-                if kind_end(kind) == e:
-                    i = kind * fs.compartments + c
-                    fs.weights[i] = fs.weights[i] + contribution(fs, f, kind)
-    fs.end_head[2 * c + e] = head
+    first = lower_bound(keys, 2 * n, wp.int64(t) * wp.int64(n))
+    last = lower_bound(keys, 2 * n, wp.int64(t + 1) * wp.int64(n))
+    head = int(-1)
+    for k in range(last - first):
+        end = ends[last - 1 - k]
+        f = end / 2
+        fs.end_next[end] = head
+        head = f
+        for kind in range(FILAMENT_KINDS):
+            if kind_end(kind) == e:
+                i = kind * fs.compartments + c
+                fs.weights[i] = fs.weights[i] + contribution(fs, f, kind)
+    fs.end_head[t] = head
 
 
 @wp.kernel

@@ -408,9 +408,9 @@ def bound_network(device, compartment: float, filaments: int, seed: int, windows
 
 def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(device):
     # prepare_ends and prepare_bound are one serial thread each (the CPU's path); a GPU runs them as a
-    # thread per filament (per bound row), then one per compartment (and end). Launched on one device
-    # over the same state they must give the same lists, compartments and weights, bit for bit: each
-    # compartment's thread walks the rows in the serial kernel's order
+    # thread per filament (per bound row), a sort by compartment, then one thread per compartment (and
+    # end). Launched on one device over the same state they must give the same lists, compartments and
+    # weights, bit for bit: each compartment's thread walks its rows in the serial kernel's order
     from warpmedyan.kernels import filament_chemistry as kfc
 
     sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=5)
@@ -435,9 +435,9 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(devic
     serial = {(k, name): getattr(pool, name).numpy().copy() for k, (pool, names) in fields.items() for name in names}
     spoil()
     wp.launch(kfc.assign_ends, st.filaments.capacity, [fs, st.beads.x], device=device)
-    wp.launch(kfc.link_ends, 2 * sim.grid.count, [fs], device=device)
+    fil.link_ends()
     wp.launch(kb.assign_bound, max(rows), [bp, fs, st.beads.x, *rows], device=device)
-    wp.launch(kb.link_bound, sim.grid.count, [bp, fs, *rows], device=device)
+    bind.link_bound(fs, rows)
     live = {"end_next": 2 * st.filaments.count, "l_next": st.linkers.count, "m_next": st.motors.count}
     for (k, name), expected in serial.items():
         got = getattr(fields[k][0], name).numpy()

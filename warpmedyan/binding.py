@@ -183,7 +183,23 @@ class BindingChemistry:
             wp.launch(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, *rows], device=dev)
         else:
             wp.launch(kb.assign_bound, max(rows), [self.pool, filament_pool, st.beads.x, *rows], device=dev)
-            wp.launch(kb.link_bound, self.grid.count, [self.pool, filament_pool, *rows], device=dev)
+            self.link_bound(filament_pool, rows)
+
+    def link_bound(self, filament_pool, rows: tuple[int, int]) -> None:
+        """The compartments' lists and weights of the bound rows (``rows`` linkers and motors) on a GPU:
+        each group's rows sorted by (compartment, row), then a thread per compartment walks its own
+        (kernels/binding.py ``link_bound``; a thread per compartment over every row took 0.76 ms per
+        ring-scene window on an H100)."""
+        st, dev, comps = self.state, self.state.device, self.grid.count
+        lists = []
+        for name, group, n in (("l", st.linkers, rows[0]), ("m", st.motors, rows[1])):
+            keys = self._scratch.array(name + "_bucket_keys", 2 * n, wp.int64)
+            order = self._scratch.array(name + "_bucket_rows", 2 * n, wp.int32)
+            if n:
+                wp.launch(kb.bound_keys, n, [group.alive, group.comp, n, comps], [keys, order], device=dev)
+                wp.utils.radix_sort_pairs(keys, order, n, end_bit=max(1, ((comps + 1) * n).bit_length()))
+            lists += [keys, order, n]
+        wp.launch(kb.link_bound, comps, [self.pool, filament_pool, *lists], device=dev)
 
     def _near(self, prefix: str, distance: tuple[float, float] | None, n_sites: int, filament_pool) -> None:
         """Each compartment's near sites (:func:`kernels.binding.candidate`) sorted by compartment, then

@@ -98,7 +98,20 @@ class FilamentChemistry:
             wp.launch(kfc.prepare_ends, 1, [self.pool, st.beads.x], device=st.device)
         else:
             wp.launch(kfc.assign_ends, st.filaments.capacity, [self.pool, st.beads.x], device=st.device)
-            wp.launch(kfc.link_ends, 2 * self.grid.count, [self.pool], device=st.device)
+            self.link_ends()
+
+    def link_ends(self) -> None:
+        """The compartments' end lists and weights on a GPU: the live filaments' ends sorted by (compartment,
+        end, filament), then a thread per compartment and end walks its own (kernels/filament_chemistry.py
+        ``link_ends``; a thread per compartment and end over every filament took 0.22 ms per ring-scene
+        window on an H100)."""
+        st, n, buckets = self.state, self.state.filaments.count, 2 * self.grid.count
+        keys = self._scratch.array("end_keys", 4 * n, wp.int64)
+        ends = self._scratch.array("end_order", 4 * n, wp.int32)
+        if n:
+            wp.launch(kfc.end_keys, 2 * n, [self.pool, n], [keys, ends], device=st.device)
+            wp.utils.radix_sort_pairs(keys, ends, 2 * n, end_bit=max(1, ((buckets + 1) * n).bit_length()))
+        wp.launch(kfc.link_ends, buckets, [self.pool, keys, ends, n], device=st.device)
 
     def before_launch(self) -> None:
         """Keep SPARE_ROWS + 1/8 of the live rows free in every filament array (growing on the host)."""
