@@ -406,7 +406,8 @@ def bound_network(device, compartment: float, filaments: int, seed: int, windows
     return sim
 
 
-def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(device):
+@pytest.mark.parametrize("damaged", [False, True])
+def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(device, damaged):
     # prepare_ends and prepare_bound are one serial thread each (the CPU's path); a GPU runs them as a
     # thread per filament (per bound row), a sort by compartment, then one thread per compartment (and
     # end). Launched on one device over the same state they must give the same lists, compartments and
@@ -418,6 +419,18 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(devic
     assert st.linkers.count > 20 and st.motors.count > 3
     fil.prepare()
     bind.prepare(fil.pool)
+    if damaged:  # rows the lists skip: unbound rows, rows outside the chemistry (comp < 0), removed filaments
+        rng = np.random.default_rng(1)
+        for group in (st.linkers, st.motors):
+            alive, comp = group.alive.numpy(), group.comp.numpy()
+            chosen = rng.choice(group.count, max(2, group.count // 5), replace=False)
+            alive[chosen[: len(chosen) // 2]] = 0
+            comp[chosen[len(chosen) // 2:]] = -1
+            group.alive.assign(alive)
+            group.comp.assign(comp)
+        alive = st.filaments.alive.numpy()
+        alive[[0, st.filaments.count - 1, *rng.choice(st.filaments.count, 10, replace=False)]] = 0
+        st.filaments.alive.assign(alive)
     fs, bp = fil.pool, bind.pool
     fields = {"fs": (fs, ("end_head", "end_next", "end_comp", "weights")),
               "bp": (bp, ("l_head", "l_next", "l_comp", "m_head", "m_next", "m_comp"))}

@@ -48,6 +48,12 @@ def scale_in_place(s: Scaled):
     s.values[i] = s.values[i] * s.factor
 
 
+@wp.kernel
+def scale_second(s: Scaled, t: Scaled):
+    i = wp.tid()
+    t.values[i] = t.values[i] * t.factor
+
+
 def test_the_mirror_keeps_its_host_structs_and_sets_again_what_changed(device):
     """The mirror's one host instance per struct argument follows the device struct: a changed scalar
     and a field pointed at another array are set again (the second launch scales by the new factor,
@@ -66,9 +72,13 @@ def test_the_mirror_keeps_its_host_structs_and_sets_again_what_changed(device):
     np.testing.assert_array_equal(second.numpy(), [3.0, 3.0, 3.0])
     np.testing.assert_array_equal(first.numpy(), [6.0, 12.0, 18.0])
     staged = mirror.stage(scale_in_place, 3, {"s": s})
-    with pytest.raises(RuntimeError, match="has not run"):
+    with pytest.raises(RuntimeError, match="has not finished"):
         mirror.stage(scale_in_place, 3, {"s": s})
-    staged.complete()
+    staged.wait()
+    staged.run()  # run but not yet copied back: staging again would overwrite its results
+    with pytest.raises(RuntimeError, match="has not finished"):
+        mirror.stage(scale_in_place, 3, {"s": s})
+    staged.finish()
     np.testing.assert_array_equal(second.numpy(), [9.0, 9.0, 9.0])
 
 
@@ -92,6 +102,10 @@ def test_the_mirror_lays_out_its_slots_again_when_an_array_outgrows_its_own(devi
         mirror.launch(scale_in_place, n, {"t": t})
         np.testing.assert_array_equal(other.numpy(), 3.0 * np.arange(n))
     assert mirror._slots["t.values"][1] >= 2 * 40  # float64: two words a value, with room to spare
+    shared = Scaled()  # one device array under a read-only name and a writable one: written back
+    shared.values, shared.factor = wp.array([1.0, 2.0], dtype=wp.float64, device=device), 5.0
+    mirror.launch(scale_second, 2, {"s": shared, "t": shared})
+    np.testing.assert_array_equal(shared.values.numpy(), [5.0, 10.0])
     with pytest.raises(ValueError, match="4-byte words; flags"):
         mirror.launch(scale_in_place, 3, {"s": s, "flags": wp.zeros(3, dtype=wp.uint8, device=device)})
 

@@ -119,7 +119,7 @@ class CopyTable:
         if stream is None:
             view.assign(table)
         else:
-            wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu"), stream=stream)
+            wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu", copy=False), stream=stream)
         wp.launch(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)], device=self.device, stream=stream)
         del arrays
 

@@ -105,6 +105,8 @@ class FilamentChemistry:
         end, filament), then a thread per compartment and end walks its own (kernels/filament_chemistry.py
         ``link_ends``; a thread per compartment and end over every filament took 0.22 ms per ring-scene
         window on an H100)."""
+        # the host's filament count, which the last launch's read, the compaction or a restore left equal to
+        # the device counter (end_keys also puts rows past the counter after every bucket)
         st, n, buckets = self.state, self.state.filaments.count, 2 * self.grid.count
         keys = self._scratch.array("end_keys", 4 * n, wp.int64)
         ends = self._scratch.array("end_order", 4 * n, wp.int32)

@@ -44,7 +44,7 @@ class HostLaunch:
 
     def __init__(self, command, back: Callable[[], None] | None = None, stream: wp.Stream | None = None):
         self.command, self.back, self.stream = command, back, stream
-        self.ran = False
+        self.ran = self.finished = False
 
     def wait(self) -> None:
         if self.stream is not None:
@@ -59,6 +59,7 @@ class HostLaunch:
             self.back()
         if self.stream is not None:  # the results are on the device before any host read of them
             wp.synchronize_stream(self.stream)
+        self.finished = True
 
     def complete(self) -> None:
         """All three steps, here and now."""
@@ -106,18 +107,23 @@ class HostMirror:
     76 back per ring-scene window), whose host cost on a GPU is per copy, not per byte. A launch of
     a few arrays (``DIRECT_COPIES``) copies them one by one, to and from their slots.
 
-    A slot is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument ``fs``),
-    with a quarter to spare; the layout is redone, every slot a quarter larger than its array, only when
-    an array outgrows its slot or a new name comes. A host view is kept while its array's shape and type
-    stay. ``read_only`` names the arrays (or whole struct arguments) no launch writes; they are not
-    copied back. The same device array given twice (same address, shape and type) shares one host
-    copy. Every array must be contiguous and made of 4-byte words (as the state's columns are). On the
-    CPU device the mirror still copies (tests use it to prove the round trip loses nothing).
+    A slot is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument ``fs``);
+    the layout is redone only when an array outgrows its slot or a new name comes, the slots of that
+    launch's arrays then a quarter larger than the arrays. Each transfer covers the span of the launch's
+    own slots. A host view is kept while its array's shape and type stay. ``read_only`` names the arrays
+    (or whole struct arguments) no launch writes; they are not copied back. The same device array given
+    twice (same address, shape and type) shares one host copy, copied back if either name may be
+    written. Every array must be contiguous and made of 4-byte words (as the state's columns are). On
+    the CPU device the mirror still copies (tests use it to prove the round trip loses nothing).
+
+    The packing tables are used on whichever stream a launch is staged on (the default one, or a batch
+    replica's); that is safe because every launch synchronizes its stream before the next is staged.
 
     A struct argument's host instance is kept per argument name too, and only the fields whose host copy
     or value changed are set again (filling a Warp struct costs several µs a field, about 1 ms for the
-    engines' two pools). That one instance serves each launch, so a launch staged here must have run
-    before the next is staged: an engine completes each launch before it stages another.
+    engines' two pools). That one instance, and the staging buffers, serve each launch, so a launch
+    staged here must have finished before the next is staged: an engine completes each launch before it
+    stages another.
     """
 
     ALIGN = 4
@@ -149,20 +155,21 @@ class HostMirror:
     def stage(self, kernel, dim: int, named_inputs: dict) -> HostLaunch:
         """The launch of :meth:`launch` with its copies to the host queued on the current stream, to
         be completed by the caller (:class:`HostLaunch`)."""
-        if self._staged is not None and not self._staged.ran:
-            raise RuntimeError("a launch staged on this host mirror has not run yet, and the next would change "
-                               "the struct instances it holds; run it first")
+        if self._staged is not None and not self._staged.finished:
+            raise RuntimeError("a launch staged on this host mirror has not finished yet, and the next would change "
+                               "the struct instances and staging buffers it holds; run and finish it first")
         mirrored = self._mirrored(named_inputs)
         if any(self._slots.get(name, (0, -1))[1] < _words(a) for name, a in mirrored.items()):
             self._lay_out(mirrored)
         stream = self.device.stream if self.device.is_cuda else None
-        views: dict[tuple, wp.array] = {}  # (device pointer, shape, type) → host copy, within this launch
-        moves = []  # (device array, host view, first word, words, whether the kernel may write it)
+        moves = {}  # (device pointer, shape, type) → [device array, host view, first word, words, writable]
         for name, a in mirrored.items():
             key = (a.ptr, a.shape, a.dtype)
-            if key not in views:
-                views[key] = self._view(name, a)
-                moves.append((a, views[key], self._slots[name][0], _words(a), not self._is_read_only(name)))
+            if key not in moves:
+                moves[key] = [a, self._view(name, a), self._slots[name][0], _words(a), False]
+            moves[key][4] |= not self._is_read_only(name)  # written back if any of its names may be written
+        views = {key: move[1] for key, move in moves.items()}
+        moves = list(moves.values())
         direct = len(moves) <= self.DIRECT_COPIES
         for a, view, first, words, _ in moves:
             if direct:
@@ -170,9 +177,9 @@ class HostMirror:
             else:
                 self._pack.copy_words(self._device_stage, a, words, dst_word=first)
         if not direct and moves:
-            self._pack.launch()
-            used = max(first + words for _, _, first, words, _ in moves)
-            wp.copy(self._host_stage, self._device_stage, count=used, stream=stream)
+            self._pack.launch(stream=stream)
+            lo, hi = _span(moves)
+            wp.copy(self._host_stage, self._device_stage, dest_offset=lo, src_offset=lo, count=hi - lo, stream=stream)
         writes = [move for move in moves if move[4]]
 
         def host(a):
@@ -198,7 +205,8 @@ class HostMirror:
                 inputs.append(host(value))
         launch = record_cpu_launch(kernel, dim, inputs)
         if writes:
-            launch.back = lambda: self._copy_back(writes, direct, stream)
+            stages = (self._device_stage, self._host_stage)  # held by the launch, whatever a later layout does
+            launch.back = lambda: self._copy_back(writes, direct, stream, *stages)
         launch.stream = stream
         self._staged = launch
         return launch
@@ -248,18 +256,23 @@ class HostMirror:
         self._views[name] = ((a.shape, a.dtype), view)
         return view
 
-    def _copy_back(self, writes: list[tuple], direct: bool, stream) -> None:
-        """The writable arrays back to the device: one copy each (``direct``), or their slots in one
-        transfer and into their arrays in one launch."""
+    def _copy_back(self, writes: list, direct: bool, stream, device_stage: wp.array, host_stage: wp.array) -> None:
+        """The writable arrays back to the device: one copy each (``direct``), or the span of their slots
+        in one transfer and into their arrays in one launch."""
         if direct:
             for a, view, *_ in writes:
                 wp.copy(a, view, stream=stream)
             return
-        words = max(first + n for _, _, first, n, _ in writes)
-        wp.copy(self._device_stage, self._host_stage, count=words, stream=stream)
+        lo, hi = _span(writes)
+        wp.copy(device_stage, host_stage, dest_offset=lo, src_offset=lo, count=hi - lo, stream=stream)
         for a, _, first, n, _ in writes:
-            self._unpack.copy_words(a, self._device_stage, n, src_word=first)
+            self._unpack.copy_words(a, device_stage, n, src_word=first)
         self._unpack.launch(stream=stream)
+
+
+def _span(moves: list) -> tuple[int, int]:
+    """(first, last + 1) word of the staging buffer that the slots of ``moves`` cover."""
+    return min(first for _, _, first, _, _ in moves), max(first + n for _, _, first, n, _ in moves)
 
 
 def _words(a: wp.array) -> int:
