@@ -188,8 +188,8 @@ class BindingChemistry:
     def link_bound(self, filament_pool, rows: tuple[int, int]) -> None:
         """The compartments' lists and weights of the bound rows (``rows`` linkers and motors) on a GPU:
         each group's rows sorted by (compartment, row), then a thread per compartment walks its own
-        (kernels/binding.py ``link_bound``; a thread per compartment over every row took 0.76 ms per
-        ring-scene window on an H100)."""
+        (kernels/binding.py ``link_bound``). On an H100, at the ring scene's steady state, a thread per
+        compartment over every row took 0.76 ms of device time per replica-window, the sorted walk 0.08."""
         st, dev, comps = self.state, self.state.device, self.grid.count
         lists = []
         for name, group, n in (("l", st.linkers, rows[0]), ("m", st.motors, rows[1])):

@@ -91,7 +91,7 @@ class FilamentChemistry:
     # ----------------------------------------------------------------------------------------------
     def prepare(self) -> None:
         """Assign every end to the compartment holding its bead and recompute every weight: one thread
-        on the CPU; on a GPU a thread per filament, then one per compartment and end (the same lists
+        on the CPU; on a GPU a thread per filament, a sort, then one per compartment and end (the same lists
         and sums, tested)."""
         st = self.state
         if wp.get_device(st.device).is_cpu:
@@ -103,8 +103,8 @@ class FilamentChemistry:
     def link_ends(self) -> None:
         """The compartments' end lists and weights on a GPU: the live filaments' ends sorted by (compartment,
         end, filament), then a thread per compartment and end walks its own (kernels/filament_chemistry.py
-        ``link_ends``; a thread per compartment and end over every filament took 0.22 ms per ring-scene
-        window on an H100)."""
+        ``link_ends``). On an H100, at the ring scene's steady state, a thread per compartment and end over
+        every filament took 0.22 ms of device time per replica-window, the sorted walk 0.04."""
         # the host's filament count, which the last launch's read, the compaction or a restore left equal to
         # the device counter (end_keys also puts rows past the counter after every bucket)
         st, n, buckets = self.state, self.state.filaments.count, 2 * self.grid.count
