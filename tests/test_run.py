@@ -187,6 +187,7 @@ def test_sigkill_keeps_every_finished_snapshot(tmp_path):
     proc.wait()
     with Trajectory(out) as traj:
         assert traj.steps >= 3 and not traj.meta.attrs["finished"]
+        assert float(traj.meta.attrs["wall_s"]) > 0  # recorded with each checkpoint, up to the last
         for k in range(traj.steps):
             traj.frame("filament_plus", k)
             traj.frame("cylinder_monomers", k)

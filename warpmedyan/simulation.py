@@ -316,8 +316,17 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
     window = lead.chemistry.window
     total = int(round(until / window))
     per_snapshot = max(1, int(round(lead.scene.run.snapshot_interval / window)))
-    began = time.perf_counter()
     written = 0
+
+    recorded = time.perf_counter()  # the wall time up to here is in the trajectories
+
+    def record_wall_time():  # with each checkpoint, and when the run ends, whichever way
+        nonlocal recorded
+        now = time.perf_counter()
+        for writer in writers:
+            if writer is not None:
+                writer.add_wall_time(now - recorded)
+        recorded = now
 
     def snapshot(results):
         nonlocal written
@@ -326,16 +335,7 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
                 writer.write(sim, result)
                 writer.checkpoint(*capture(sim))
         written += any(w is not None for w in writers)
-
-    unrecorded = True
-
-    def record_wall_time():  # once per call, whichever way the run ends
-        nonlocal unrecorded
-        if unrecorded:
-            unrecorded = False
-            for writer in writers:
-                if writer is not None:
-                    writer.add_wall_time(time.perf_counter() - began)
+        record_wall_time()  # a run killed outright (or a copy of its file) keeps the time up to here
 
     stop: dict[str, int | None] = {"signum": None}
     previous = {}
