@@ -5,10 +5,9 @@ Make the checkpoint once (any device; the paper's ring scene adds NMII and α-ac
 
     warpmedyan run examples/ring_disk.toml --out ring.vtkhdf --time 360
 
-Each of the R replicas of a measurement is built from the trajectory's recorded scene with the seed
-``replica_seed(--seed, r)`` and restored from its last checkpoint: the replicas start from one state and
-part from their first window on, since the NRM and the diffusion split reseed every window from the
-seed, and the host generator is reseeded from it too. The trajectory itself is only read.
+The R replicas of a measurement are ``Batch.branch`` of the trajectory with base seed ``--seed``
+(``warpmedyan run --branch``): they start from its last checkpoint and part from their first window on.
+The batch's minimizer settings get the measurement's ``max_displacement``. The trajectory is only read.
 
 For each R of ``--replicas`` and each ``--max-displacement`` (nm; the minimizer's bead move per step):
 ``--warmup`` untimed windows (compilation, graph capture), then ``--windows`` timed ones with one
@@ -33,7 +32,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import warp as wp
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,41 +40,19 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from chemistry import write_block  # noqa: E402
 from ring_phases import Phases  # noqa: E402
 
-from warpmedyan.batch import Batch, replica_seed  # noqa: E402
-from warpmedyan.checkpoint import restore  # noqa: E402
+from warpmedyan.batch import Batch  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
-from warpmedyan.simulation import Simulation  # noqa: E402
-from warpmedyan.trajectory import Trajectory  # noqa: E402
 
 PAPER_TIME = 2000.0
 """Simulated seconds of one trajectory of the paper's ring scene."""
 
 
-def branch(path: str | Path, seeds: list[int], device: str, max_displacement: float) -> list[Simulation]:
-    """Simulations restored from the last checkpoint of trajectory ``path``, one per seed, on ``device``,
-    the scene's minimizer bead move set to ``max_displacement`` nm."""
-    with Trajectory(path) as trajectory:  # read only; a run may still be writing it
-        meta = trajectory.meta
-        if "checkpoint" not in meta:
-            raise SystemExit(f"{path} has no checkpoint to branch from")
-        scene = trajectory.scene
-        scene = dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer,
-                                                                         max_displacement=max_displacement))
-        sims = []
-        for seed in seeds:
-            sim = Simulation(scene, device=device, precision=str(meta.attrs["precision"]), seed=seed,
-                             engine=str(meta.attrs["engine"]))
-            restore(sim, meta["checkpoint"])
-            sim.rng = np.random.default_rng(seed)
-            sims.append(sim)
-    return sims
-
-
 def measure(path: str, device: str, replicas: int, max_displacement: float, args: argparse.Namespace,
             phases: Phases | None) -> dict:
-    sims = branch(path, [replica_seed(args.seed, r) for r in range(replicas)], device, max_displacement)
-    start_time = sims[0].time
-    batch = Batch(sims=sims)
+    batch = Batch.branch(path, replicas, seed=args.seed, device=device)
+    batch.scene = dataclasses.replace(batch.scene, minimizer=dataclasses.replace(batch.scene.minimizer,
+                                                                             max_displacement=max_displacement))
+    sims, start_time = batch.sims, batch.sims[0].time
     for _ in range(args.warmup):
         batch.step()
     for key in batch.timings:

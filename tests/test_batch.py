@@ -190,6 +190,67 @@ def test_run_command_with_replicas_writes_one_trajectory_each_and_resumes_them(t
         np.testing.assert_array_equal(a.cells(2)[0], b.cells(2)[0])
 
 
+def test_branched_replicas_start_from_the_checkpoint_and_part(tmp_path):
+    """Batch.branch: every replica starts from the source's checkpointed state and time, the replicas
+    part from their first window on (their own seeds), branching again with the same base seed gives the
+    same runs bit for bit, the source is only read, and each branched trajectory records its source and
+    resumes like any other."""
+    scene = actomyosin_scene(time=0.2, snapshot_interval=0.1)
+    source = tmp_path / "source.vtkhdf"
+    Simulation(scene, device="cpu", seed=2).run(until=0.1, out=source)
+    before = source.read_bytes()
+    with Trajectory(source) as traj:  # the run that the source's own resume would continue
+        recorded = Simulation.from_checkpoint(traj.meta, traj.meta["checkpoint"], device="cpu")
+    batch = Batch.branch(source, 3, seed=4, device="cpu")
+    assert [s.seed for s in batch.sims] == [replica_seed(4, r) for r in range(3)]
+    for sim in batch.sims:
+        assert sim.time == pytest.approx(0.1) and sim.windows_done == recorded.windows_done
+        np.testing.assert_array_equal(sim.bead_positions(), recorded.bead_positions())
+        np.testing.assert_array_equal(sim.engine.copy_numbers(), recorded.engine.copy_numbers())
+    out = tmp_path / "branch.vtkhdf"
+    batch.run(until=0.2, out=out)
+    again = Batch.branch(source, 3, seed=4, device="cpu")
+    again.run(until=0.2, out=tmp_path / "again.vtkhdf")
+    assert source.read_bytes() == before
+    finals = []
+    for r, (path, twin) in enumerate(zip(replica_paths(out, 3), replica_paths(tmp_path / "again.vtkhdf", 3))):
+        with Trajectory(path) as a, Trajectory(twin) as b:
+            assert a.times[0] == pytest.approx(0.1) and a.times[-1] == pytest.approx(0.2)
+            assert a.meta.attrs["branched_from"] == str(source.resolve())
+            assert float(a.meta.attrs["branched_at"]) == pytest.approx(0.1) and int(a.meta.attrs["replica"]) == r
+            np.testing.assert_array_equal(a.series("copy_numbers"), b.series("copy_numbers"))
+            finals.append(a.series("events")[-1])
+    assert not np.array_equal(finals[0], finals[1]), "two branched replicas ran the same chemistry"
+    sim, writer = Simulation.resume(replica_paths(out, 3)[0])
+    sim.run(until=0.3, writer=writer)
+    assert sim.time == pytest.approx(0.3)
+
+
+def test_run_command_branches_a_trajectory_and_refuses_what_it_cannot(tmp_path, capsys):
+    from warpmedyan.cli import main
+
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE_TOML)
+    source = tmp_path / "grown.vtkhdf"
+    assert main(["run", str(scene), "--seed", "3", "--time", "0.1", "--out", str(source), "--device", "cpu"]) == 0
+    files = sorted(tmp_path.iterdir())
+    capsys.readouterr()
+    for extra, message in (([str(scene)], "one of a scene"), (["--precision", "float32"], "cannot change a branched"),
+                           (["--time", "0.1"], "not before --time"), (["--out", str(source)], "being branched"),
+                           (["--out", str(tmp_path / "nowhere" / "x.vtkhdf")], "does not exist")):
+        assert main(["run", "--branch", str(source), *extra]) == 2, extra
+        assert message in capsys.readouterr().err
+    assert main(["run", "--branch", str(tmp_path / "missing.vtkhdf")]) == 2
+    assert sorted(tmp_path.iterdir()) == files  # nothing created, the source as it was
+    assert main(["run", "--branch", str(source), "--replicas", "2", "--seed", "8", "--time", "0.2",
+                 "--out", str(tmp_path / "b.vtkhdf")]) == 0
+    assert "branched from" in capsys.readouterr().err
+    for r, path in enumerate(replica_paths(tmp_path / "b.vtkhdf", 2)):
+        with Trajectory(path) as traj:
+            assert traj.times[0] == pytest.approx(0.1) and traj.times[-1] == pytest.approx(0.2)
+            assert int(traj.meta.attrs["seed"]) == replica_seed(8, r) and int(traj.meta.attrs["batch_seed"]) == 8
+
+
 def test_replicas_without_beads_wait_while_the_others_minimize():
     """No filaments at the start, only nucleation: for a while some replicas have beads and some have
     none (their result is None, as for a run alone), and every replica still equals its run alone."""

@@ -108,6 +108,7 @@ class Batch:
         self._copies = CopyTable(self.device)
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
+        self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
 
     @property
     def replicas(self) -> int:
@@ -255,8 +256,8 @@ class Batch:
 
     def create_writers(self, paths: list[str | Path]) -> list:
         """New trajectories for the replicas. A batch spawned from a base seed records it and each
-        replica's index (``/warpmedyan@batch_seed``, ``@replica``). If one cannot be created, none is
-        left behind."""
+        replica's index (``/warpmedyan@batch_seed``, ``@replica``), a branched one its source as well
+        (:meth:`branch`). If one cannot be created, none is left behind."""
         from .trajectory import TrajectoryWriter
 
         writers = []
@@ -266,12 +267,40 @@ class Batch:
                 writers.append(writer)
                 if self.seed is not None:
                     writer.data.attrs.update({"batch_seed": str(self.seed), "replica": r})
+                if self.branched is not None:
+                    writer.data.attrs.update({"branched_from": self.branched[0], "branched_at": self.branched[1]})
         except Exception:
             for writer, path in zip(writers, paths):
                 writer.close()
                 Path(path).unlink(missing_ok=True)
             raise
         return writers
+
+    @classmethod
+    def branch(cls, path: str | Path, replicas: int, seed: int | None = None, device: str | None = None,
+               nrm_host: bool | None = None) -> Batch:
+        """``replicas`` new runs from the last checkpoint of trajectory ``path``, which is only read:
+        replica r has the seed :func:`replica_seed` (``seed``, r) (``seed`` drawn if None) and starts
+        from the checkpointed state and time (Simulation.from_checkpoint), so the replicas share that
+        state and part from their first window on. For an ensemble after a shared growth phase. Their
+        trajectories (:meth:`create_writers`) record the base seed, each replica's index and the source
+        (``/warpmedyan@branched_from``, ``@branched_at`` in s)."""
+        from .trajectory import Trajectory
+
+        if replicas < 1:
+            raise ValueError(f"replicas must be at least 1 (got {replicas})")
+        _, at = check_resumable([path])
+        if seed is None:
+            seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
+        with Trajectory(path) as source:
+            meta = source.meta
+            group = meta.get("checkpoint") or meta.get("checkpoint_new")
+            sims = [Simulation.from_checkpoint(meta, group, device=device, nrm_host=nrm_host,
+                                               seed=replica_seed(seed, r)) for r in range(replicas)]
+        batch = cls(sims=sims)
+        batch.seed = int(seed)
+        batch.branched = (str(Path(path).resolve()), at)
+        return batch
 
     @classmethod
     def resume(cls, paths: list[str | Path], device: str | None = None,

@@ -48,6 +48,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", help="trajectory to write (default: the scene's name with .vtkhdf)")
     run.add_argument("--resume", metavar="TRAJ", nargs="+",
                      help="continue TRAJ from its last checkpoint (several: as one batch of replicas)")
+    run.add_argument("--branch", metavar="TRAJ",
+                     help="new runs from TRAJ's last checkpoint, which is only read: the shared state, own seeds "
+                          "(spawned from --seed); writes --out (default TRAJ_branch.vtkhdf), or with --replicas N "
+                          "OUT_r00.vtkhdf, ...")
     run.add_argument("--replicas", type=int, default=None,
                      help="run N replicas as one batch, seeds spawned from --seed; writes OUT_r00.vtkhdf, ...")
     run.add_argument("--device", default=None, help="cpu, cuda, cuda:N or auto (default; a resume keeps its own)")
@@ -197,11 +201,14 @@ def _run(args) -> int:
         raise UsageError(f"--time must be a positive, finite number of seconds (got {args.time})")
     if args.replicas is not None and args.replicas < 1:
         raise UsageError(f"--replicas must be at least 1 (got {args.replicas})")
-    writers = None
+    writers, batch = None, None
     nrm_host = NRM_LOOPS[args.nrm_loop]
-    if args.resume:
-        if args.scene:
-            raise UsageError("give either a scene or --resume TRAJ, not both")
+    if sum(map(bool, (args.scene, args.resume, args.branch))) > 1:
+        raise UsageError("give one of a scene, --resume TRAJ or --branch TRAJ")
+    if args.branch:
+        batch, outs = _branch(args, nrm_host)
+        sims = batch.sims
+    elif args.resume:
         fixed = [f"--{name.replace('_', '-')}" for name in ("seed", "precision", "chemistry", "tau_epsilon", "out",
                                                             "replicas")
                  if getattr(args, name) is not None] + (["--force"] if args.force else [])
@@ -230,7 +237,7 @@ def _run(args) -> int:
         outs = list(args.resume)
     else:
         if not args.scene:
-            raise UsageError("give a scene file (or --resume TRAJ)")
+            raise UsageError("give a scene file (or --resume TRAJ, or --branch TRAJ)")
         scene = Scene.from_toml(args.scene)
         if scene.chemistry is None:
             raise UsageError(f"'{args.scene}' has no [chemistry] table, so there is nothing to run; "
@@ -264,7 +271,9 @@ def _run(args) -> int:
     interactive = sys.stderr.isatty()
     what = outs[0] if len(outs) == 1 else f"{len(outs)} replicas ({outs[0]} ... {outs[-1]})"
     seeds = ", ".join(str(s.seed) for s in sims)
-    base = f" (spawned from base seed {batch.seed})" if len(sims) > 1 and batch.seed is not None else ""
+    base = f" (spawned from base seed {batch.seed})" if batch is not None and batch.seed is not None else ""
+    if batch is not None and batch.branched is not None:
+        base += f", branched from {args.branch} at t = {batch.branched[1]:g} s"
     engine = sim.engine_name + (", event loop on the host CPU" if sim.engine.host else "")
     print(f"warpmedyan run: {what} on {sim.device} ({sim.precision}, {engine}), seed{'s' * (len(sims) > 1)} "
           f"{seeds}{base}, from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
@@ -273,7 +282,7 @@ def _run(args) -> int:
         from .trajectory import TrajectoryWriter
 
         try:
-            writers = [TrajectoryWriter.create(outs[0], sim)] if args.replicas is None else batch.create_writers(outs)
+            writers = batch.create_writers(outs) if batch is not None else [TrajectoryWriter.create(outs[0], sim)]
         except OSError as err:
             raise UsageError(f"cannot create the output: {err}") from None
     try:
@@ -293,6 +302,42 @@ def _run(args) -> int:
           f"{' for all replicas' if len(sims) > 1 else ''}){_device_memory(sim.device, len(sims))}, "
           f"{result.unconverged_minimizations} unconverged minimizations", file=sys.stderr)
     return 0
+
+
+def _branch(args, nrm_host: bool | None):
+    """The batch of ``run --branch`` and its output paths, after read-only checks (a refused branch
+    creates nothing and leaves the source as it was)."""
+    from .batch import Batch, check_resumable, replica_paths
+
+    fixed = [f"--{name.replace('_', '-')}" for name in ("precision", "chemistry", "tau_epsilon")
+             if getattr(args, name) is not None]
+    if fixed:
+        raise UsageError(f"{', '.join(fixed)} cannot change a branched run (it keeps the trajectory's settings); "
+                         "--replicas, --seed, --out, --time, --device, --nrm-loop and --force may be given")
+    source = Path(args.branch)
+    if not source.is_file():
+        raise UsageError(f"cannot branch: '{source}' does not exist")
+    try:
+        scene_text, at = check_resumable([source])
+    except (OSError, KeyError, ValueError) as err:
+        raise UsageError(f"cannot branch '{source}': {err}") from None
+    window = Scene.from_text(scene_text).chemistry.window
+    if args.time is not None and int(round(args.time / window)) <= int(round(at / window)):
+        raise UsageError(f"'{source}' is checkpointed at t = {at:g} s, not before --time {args.time:g} s")
+    out = args.out or str(source.with_name(source.stem + "_branch.vtkhdf"))
+    outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
+    for path in outs:
+        if Path(path).resolve() == source.resolve():
+            raise UsageError(f"--out '{path}' is the trajectory being branched; choose another output")
+        if Path(path).exists() and not args.force:
+            raise UsageError(f"'{path}' exists; choose another --out or pass --force to overwrite it")
+    if not Path(out).resolve().parent.is_dir():
+        raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
+    try:
+        batch = Batch.branch(source, args.replicas or 1, seed=args.seed, device=args.device, nrm_host=nrm_host)
+    except (OSError, KeyError, ValueError) as err:
+        raise UsageError(f"cannot branch '{source}': {err}") from None
+    return batch, outs
 
 
 def _device_memory(device: str, replicas: int) -> str:

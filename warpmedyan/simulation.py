@@ -241,26 +241,40 @@ class Simulation:
         """A simulation continued from the checkpoint of trajectory ``path`` (same scene, seed, device
         and precision as recorded unless ``device`` is given; ``nrm_host`` as for the constructor), and the
         writer to append to it."""
-        from .checkpoint import restore
         from .trajectory import TrajectoryWriter
 
         writer = TrajectoryWriter.open(path)
         try:
-            meta = writer.data
-            scene = Scene.from_text(str(meta.attrs["scene"]))
-            engine = str(meta.attrs["engine"])
-            epsilon = float(meta.attrs.get("tau_epsilon", math.nan))
-            exact_below = float(meta.attrs.get("tau_exact_below", math.nan))  # the device's default when recorded
-            sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
-                      seed=int(meta.attrs["seed"]), engine=engine if engine in ("nrm", "tau") else None,
-                      tau_epsilon=epsilon if math.isfinite(epsilon) else None, nrm_host=nrm_host,
-                      tau_exact_below=exact_below if math.isfinite(exact_below) else None)
-            restore(sim, writer.checkpoint_group)
+            sim = cls.from_checkpoint(writer.data, writer.checkpoint_group, device=device, nrm_host=nrm_host)
             writer.finish(False)  # until this continuation reaches its own end
         except Exception:
             writer.close()
             raise
         return sim, writer
+
+    @classmethod
+    def from_checkpoint(cls, meta, checkpoint, device: str | None = None, nrm_host: bool | None = None,
+                        seed: int | None = None) -> Simulation:
+        """A simulation in the state of ``checkpoint`` (an h5py group) of the trajectory whose
+        ``/warpmedyan`` group is ``meta``: its scene, engine and precision, on its device unless ``device``
+        is given. With ``seed`` it is a new run from that state (:meth:`Batch.branch`): the chemistry and
+        the diffusion split draw from ``seed`` from the next window on, and the host generator is reseeded
+        from it; without, the recorded run goes on exactly."""
+        from .checkpoint import restore
+
+        scene = Scene.from_text(str(meta.attrs["scene"]))
+        engine = str(meta.attrs["engine"])
+        epsilon = float(meta.attrs.get("tau_epsilon", math.nan))
+        exact_below = float(meta.attrs.get("tau_exact_below", math.nan))  # the device's default when recorded
+        sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
+                  seed=int(meta.attrs["seed"]) if seed is None else int(seed),
+                  engine=engine if engine in ("nrm", "tau") else None,
+                  tau_epsilon=epsilon if math.isfinite(epsilon) else None, nrm_host=nrm_host,
+                  tau_exact_below=exact_below if math.isfinite(exact_below) else None)
+        restore(sim, checkpoint)
+        if seed is not None:
+            sim.rng = np.random.default_rng(sim.seed)
+        return sim
 
     def copy_numbers(self, species: str) -> np.ndarray:
         """(compartments,) copies of a diffusing species."""
