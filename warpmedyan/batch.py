@@ -293,10 +293,8 @@ class Batch:
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
         with Trajectory(path) as source:
-            meta = source.meta
-            group = meta.get("checkpoint") or meta.get("checkpoint_new")
-            sims = [Simulation.from_checkpoint(meta, group, device=device, nrm_host=nrm_host,
-                                               seed=replica_seed(seed, r)) for r in range(replicas)]
+            sims = [Simulation.from_checkpoint(source.meta, _checkpoint_group(source.meta), device=device,
+                                               nrm_host=nrm_host, seed=replica_seed(seed, r)) for r in range(replicas)]
         batch = cls(sims=sims)
         batch.seed = int(seed)
         batch.branched = (str(Path(path).resolve()), at)
@@ -334,7 +332,7 @@ def check_resumable(paths: list[str | Path]) -> tuple[str, float]:
     for path in paths:
         with h5py.File(path, "r") as f:
             meta = f["warpmedyan"]
-            group = meta.get("checkpoint") or meta.get("checkpoint_new")
+            group = _checkpoint_group(meta)
             if group is None:
                 raise ValueError(f"'{path}' has no checkpoint to resume from")
             seen.add((str(meta.attrs["scene"]), str(meta.attrs["precision"]), float(group.attrs["time"])))
@@ -343,6 +341,12 @@ def check_resumable(paths: list[str | Path]) -> tuple[str, float]:
                          f"these have {len(seen)} different combinations")
     scene, _, at = next(iter(seen))
     return scene, at
+
+
+def _checkpoint_group(meta):
+    """The checkpoint of a trajectory's ``/warpmedyan`` group, or the new one of a run killed while
+    swapping them (TrajectoryWriter.open completes the swap); None if it has neither."""
+    return meta.get("checkpoint") or meta.get("checkpoint_new")
 
 
 def _empty_state(like: State) -> State:

@@ -116,10 +116,7 @@ class CopyTable:
         if self._buffer is None or self._buffer.shape[0] < table.shape[0]:
             self._buffer = wp.zeros((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
-        if stream is None:
-            view.assign(table)
-        else:
-            wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu", copy=False), stream=stream)
+        wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu", copy=False), stream=stream)
         wp.launch(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)], device=self.device, stream=stream)
         del arrays
 
