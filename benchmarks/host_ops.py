@@ -5,7 +5,7 @@ On a GPU a small launch or copy costs the host about the same time whatever its 
 waits for the device, so these counts are what a replica's window costs the host there. They do not
 depend on the machine's load: this benchmark counts, it does not time.
 
-A batch of ``--replicas`` ring replicas (benchmarks/chemistry.py's ring_scene, with the diffusion split
+A batch of ``--replicas`` ring replicas minimizing together (as on a GPU, also on the CPU) (benchmarks/chemistry.py's ring_scene, with the diffusion split
 at ``--diffusion-step``) runs ``--warmup`` windows, then ``--windows`` counted windows. Counted:
 
 - *launch*: ``wp.launch``; *copy*: ``wp.copy`` (also those inside ``assign``);
@@ -76,7 +76,7 @@ def caller() -> str:
 
 def measure(device: str, replicas: int, windows: int, warmup: int, diffusion_step: float) -> dict:
     counter = Counter()
-    batch = Batch(ring_scene("nrm", diffusion_step), replicas=replicas, device=device, seed=1)
+    batch = Batch(ring_scene("nrm", diffusion_step), replicas=replicas, device=device, seed=1, together=True)
     for sim in batch.sims:
         sim.minimize()
     for _ in range(warmup):

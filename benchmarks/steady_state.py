@@ -7,11 +7,12 @@ Make the checkpoint once (any device; the paper's ring scene adds NMII and α-ac
 
 The R replicas of a measurement are ``Batch.branch`` of the trajectory with base seed ``--seed``
 (``warpmedyan run --branch``): they start from its last checkpoint and part from their first window on.
-The batch's minimizer settings get the measurement's ``max_displacement``. The trajectory is only read.
+The minimizer settings of the batch and of its replicas get the measurement's ``max_displacement``. The trajectory is only read.
 
 For each R of ``--replicas`` and each ``--max-displacement`` (nm; the minimizer's bead move per step):
 ``--warmup`` untimed windows (compilation, graph capture), then ``--windows`` timed ones with one
-device synchronization at each end. Reported: ms per window and per replica-window, wall seconds per
+device synchronization at each end (on the CPU each replica steps alone unless ``--minimize together``,
+warpmedyan/batch.py). Reported: ms per window and per replica-window, wall seconds per
 simulated second per replica, hours for 2000 s of every replica of the batch, the mean and the slowest
 replica's minimizer iterations per window, and the share of :class:`~warpmedyan.batch.Batch`'s own
 phase timers (chemistry, gather, minimization, rates; their ends are host reads, so each includes its
@@ -20,7 +21,8 @@ benchmarks/ring_phases.py bracketed by device synchronizations (ms per replica-w
 their own cost). ``--out`` writes the table into docs/performance.md.
 
     python benchmarks/steady_state.py ring.vtkhdf [--device cuda:0] [--replicas 1 15] [--windows 30]
-        [--warmup 5] [--max-displacement 1 2] [--seed 1] [--phases] [--json out.json] [--out docs/performance.md]
+        [--warmup 5] [--max-displacement 1 2] [--seed 1] [--minimize default together] [--phases]
+        [--json out.json] [--out docs/performance.md]
 """
 
 from __future__ import annotations
@@ -47,11 +49,12 @@ PAPER_TIME = 2000.0
 """Simulated seconds of one trajectory of the paper's ring scene."""
 
 
-def measure(path: str, device: str, replicas: int, max_displacement: float, args: argparse.Namespace,
-            phases: Phases | None) -> dict:
-    batch = Batch.branch(path, replicas, seed=args.seed, device=device)
-    batch.scene = dataclasses.replace(batch.scene, minimizer=dataclasses.replace(batch.scene.minimizer,
-                                                                             max_displacement=max_displacement))
+def measure(path: str, device: str, replicas: int, max_displacement: float, together: bool | None,
+            args: argparse.Namespace, phases: Phases | None) -> dict:
+    batch = Batch.branch(path, replicas, seed=args.seed, device=device, together=together)
+    minimizer = dataclasses.replace(batch.scene.minimizer, max_displacement=max_displacement)
+    for holder in (batch, *batch.sims):  # the batch's minimizes replicas together, a replica's alone
+        holder.scene = dataclasses.replace(holder.scene, minimizer=minimizer)
     sims, start_time = batch.sims, batch.sims[0].time
     for _ in range(args.warmup):
         batch.step()
@@ -78,7 +81,8 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, args
         phases.on = False
         phase_ms = {k: 1e3 * v / (args.windows * replicas) for k, v in phases.seconds.items()}
     lead = sims[0].state
-    return {"replicas": replicas, "max_displacement": max_displacement, "from_time": start_time,
+    return {"replicas": replicas, "together": batch.together, "max_displacement": max_displacement,
+            "from_time": start_time,
             "ms_per_window": 1e3 * wall, "ms_per_replica_window": 1e3 * per_replica,
             "s_per_simulated_s_per_replica": per_replica / window,
             "hours_for_2000_s": wall / window * PAPER_TIME / 3600.0,
@@ -100,12 +104,13 @@ def table(results: list[dict], device: str, args: argparse.Namespace) -> list[st
              f"(first replica at the end: {state['filaments']} filaments, {state['cylinders']} cylinders, "
              f"{state['linkers']} linkers and {state['motors']} motors bound); {args.windows} timed windows "
              f"after {args.warmup}.", "",
-             "| replicas | max_displacement (nm) | ms per window | ms per replica-window | s per simulated s "
+             "| replicas | minimized | max_displacement (nm) | ms per window | ms per replica-window | s per simulated s "
              "per replica | h for 2000 s of all | iterations mean / slowest | chemistry / minimization |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         shares = r["phase_shares"]
-        lines.append(f"| {r['replicas']} | {r['max_displacement']:g} | {r['ms_per_window']:.1f} | "
+        steps = "together" if r["together"] else "alone"
+        lines.append(f"| {r['replicas']} | {steps} | {r['max_displacement']:g} | {r['ms_per_window']:.1f} | "
                      f"{r['ms_per_replica_window']:.2f} | {r['s_per_simulated_s_per_replica']:.2f} | "
                      f"{r['hours_for_2000_s']:.2f} | {r['iterations_per_window']:.1f} / "
                      f"{r['slowest_iterations_per_window']:.1f} | {shares['chemistry']:.0%} / "
@@ -122,6 +127,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--max-displacement", nargs="+", type=float, default=[1.0, 2.0])
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--minimize", nargs="+", choices=("default", "together"), default=["default"],
+                        help="'together': one minimization of all replicas, on the CPU too (where by default each "
+                             "replica steps alone)")
     parser.add_argument("--phases", action="store_true")
     parser.add_argument("--json")
     parser.add_argument("--out", help="write the table into this markdown file (docs/performance.md)")
@@ -130,9 +138,11 @@ def main() -> None:
     phases = Phases(device) if args.phases else None
     results = []
     for replicas in args.replicas:
-        for cap in args.max_displacement:
-            results.append(measure(args.trajectory, device, replicas, cap, args, phases))
-            print(json.dumps(results[-1]), flush=True)
+        for mode in args.minimize:
+            for cap in args.max_displacement:
+                together = True if mode == "together" else None
+                results.append(measure(args.trajectory, device, replicas, cap, together, args, phases))
+                print(json.dumps(results[-1]), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
     if args.out:

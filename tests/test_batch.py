@@ -38,10 +38,12 @@ def assert_same(a: dict, b: dict, what: str) -> None:
     np.testing.assert_array_equal(a["positions"], b["positions"], err_msg=what)
 
 
-@pytest.mark.parametrize("method", ["lbfgs", "cg"])
-def test_a_batch_equals_separate_runs_with_the_same_seeds(device, method):
+@pytest.mark.parametrize("method, together", [("lbfgs", True), ("cg", True), ("lbfgs", None)])
+def test_a_batch_equals_separate_runs_with_the_same_seeds(device, method, together):
+    """Minimizing together (a GPU's default) and, by default on the CPU, each replica alone."""
     scene = actomyosin_scene(method)
-    batch = Batch(scene, replicas=3, device=device, seed=11)
+    batch = Batch(scene, replicas=3, device=device, seed=11, together=together)
+    assert batch.together == (together or device != "cpu")
     alone = [Simulation(scene, device=device, seed=replica_seed(11, r)) for r in range(3)]
     assert [s.seed for s in batch.sims] == [s.seed for s in alone]
     assert len({s.seed for s in alone}) == 3
@@ -258,7 +260,7 @@ def test_replicas_without_beads_wait_while_the_others_minimize():
         "boundary": {"shape": "box", "size": [600.0] * 3}, "compartments": {"size": [300.0] * 3},
         "chemistry": {"actin": {"concentration": 2.0}, "formin": {"concentration": 0.02, "nucleation": 0.05}},
         "run": {"time": 0.3, "snapshot_interval": 0.1}})
-    batch = Batch(scene, replicas=4, device="cpu", seed=1)
+    batch = Batch(scene, replicas=4, device="cpu", seed=1, together=True)
     alone = [Simulation(scene, device="cpu", seed=replica_seed(1, r)) for r in range(4)]
     mixed = False
     for window in range(8):

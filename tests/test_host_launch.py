@@ -155,7 +155,8 @@ def test_a_batch_runs_its_host_loops_on_threads_as_each_replica_alone(monkeypatc
     run = batch_module.run_host_launches
     monkeypatch.setattr(batch_module, "run_host_launches",
                         lambda launches, pool: (rounds.append((len(launches), pool is not None)), run(launches, pool)))
-    batch = Batch(sims=[Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)])
+    batch = Batch(sims=[Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)],
+                  together=True)  # a GPU's way: on the CPU each replica steps alone by default
     tight = batch.sims[0].filament_chemistry
     roomy = FilamentChemistry.before_launch
     monkeypatch.setattr(FilamentChemistry, "before_launch",

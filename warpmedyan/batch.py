@@ -12,6 +12,11 @@ and trajectory, so a replica of a batch is the run that ``warpmedyan run --seed 
 4. the relaxed positions go back to each replica, and the loads on their beads are evaluated for all
    replicas at once; from its slice of them each replica updates its force-dependent rates.
 
+That is how a GPU runs a batch, where a launch costs about the same whatever its rows. On the CPU a
+kernel costs per row, and one minimization of all replicas iterates over all of them until the
+slowest has converged; so there, by default, each replica steps its own window (``Simulation.step``),
+one after another: the same results, sooner (docs/batch.md, "On the CPU").
+
 Replica seeds come from the base seed with numpy's SeedSequence: replica r's seed is
 ``SeedSequence(seed, spawn_key=(r,))`` as 31 bits (:func:`replica_seed`), recorded in its trajectory.
 """
@@ -75,13 +80,17 @@ class Batch:
     (drawn if None), or the simulations given in ``sims`` (e.g. resumed; same scene, device and
     precision, at the same time).
 
+    ``together``: whether the replicas minimize together, in one set of launches, or each steps alone
+    (module docstring); None: together on a GPU, alone on the CPU.
+
     ``timings`` accumulates the wall seconds of each phase of :meth:`step` (chemistry, gather,
     minimization, rates); the first three end with a host read, so they include their device work.
+    Replicas that step alone add their own timers (their minimization includes their rates).
     """
 
     def __init__(self, scene: Scene | None = None, replicas: int = 1, device: str = "auto", precision: str = "float64",
                  seed: int | None = None, engine: str | None = None, tau_epsilon: float | None = None,
-                 sims: list[Simulation] | None = None, nrm_host: bool | None = None):
+                 sims: list[Simulation] | None = None, nrm_host: bool | None = None, together: bool | None = None):
         if sims is None:
             if replicas < 1:
                 raise ValueError(f"replicas must be at least 1 (got {replicas})")
@@ -102,6 +111,7 @@ class Batch:
         if lead.chemistry is None:
             raise ValueError("the scene has no [chemistry] table, so there is nothing to run")
         self.scene, self.device = lead.scene, lead.device
+        self.together = not wp.get_device(self.device).is_cpu if together is None else bool(together)
         self.state = _empty_state(lead.state)
         self.forcefield = ForceField(self.scene, self.state, replicas=len(sims))
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
@@ -117,10 +127,20 @@ class Batch:
     # ----------------------------------------------------------------------------------------------
     def step(self) -> list[MinimizeResult | None]:
         """One window of every replica; their minimization results (None for a replica without beads)."""
+        if not self.together:
+            return self._step_alone()
         start = time.perf_counter()
         self.chemistry()
         self.timings["chemistry"] += time.perf_counter() - start
         return self.mechanics()
+
+    def _step_alone(self) -> list[MinimizeResult | None]:
+        """Each replica's own window (``Simulation.step``), one after another."""
+        before = [dict(sim.timings) for sim in self.sims]
+        results = [sim.step() for sim in self.sims]
+        for key in ("chemistry", "minimization"):
+            self.timings[key] += sum(sim.timings[key] - b[key] for sim, b in zip(self.sims, before))
+        return results
 
     def mechanics(self) -> list[MinimizeResult | None]:
         """The second part of a window: gather, one minimization of every replica, scatter, and each
@@ -278,13 +298,13 @@ class Batch:
 
     @classmethod
     def branch(cls, path: str | Path, replicas: int, seed: int | None = None, device: str | None = None,
-               nrm_host: bool | None = None) -> Batch:
+               nrm_host: bool | None = None, together: bool | None = None) -> Batch:
         """``replicas`` new runs from the last checkpoint of trajectory ``path``, which is only read:
         replica r has the seed :func:`replica_seed` (``seed``, r) (``seed`` drawn if None) and starts
         from the checkpointed state and time (Simulation.from_checkpoint), so the replicas share that
         state and part from their first window on. For an ensemble after a shared growth phase. Their
         trajectories (:meth:`create_writers`) record the base seed, each replica's index and the source
-        (``/warpmedyan@branched_from``, ``@branched_at`` in s)."""
+        (``/warpmedyan@branched_from``, ``@branched_at`` in s). ``together`` as for the constructor."""
         from .trajectory import Trajectory
 
         if replicas < 1:
@@ -295,7 +315,7 @@ class Batch:
         with Trajectory(path) as source:
             sims = [Simulation.from_checkpoint(source.meta, _checkpoint_group(source.meta), device=device,
                                                nrm_host=nrm_host, seed=replica_seed(seed, r)) for r in range(replicas)]
-        batch = cls(sims=sims)
+        batch = cls(sims=sims, together=together)
         batch.seed = int(seed)
         batch.branched = (str(Path(path).resolve()), at)
         return batch
