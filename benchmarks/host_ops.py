@@ -5,8 +5,9 @@ On a GPU a small launch or copy costs the host about the same time whatever its 
 waits for the device, so these counts are what a replica's window costs the host there. They do not
 depend on the machine's load: this benchmark counts, it does not time.
 
-A batch of ``--replicas`` ring replicas minimizing together (as on a GPU, also on the CPU) (benchmarks/chemistry.py's ring_scene, with the diffusion split
-at ``--diffusion-step``) runs ``--warmup`` windows, then ``--windows`` counted windows. Counted:
+A batch of ``--replicas`` ring replicas (benchmarks/chemistry.py's ring_scene, with the diffusion split
+at ``--diffusion-step``), minimizing together as on a GPU also on the CPU, runs ``--warmup`` windows, then
+``--windows`` counted windows. Counted:
 
 - *launch*: ``wp.launch``; *copy*: ``wp.copy`` (also those inside ``assign``);
 - *read*: ``wp.array.numpy`` (a device-to-host copy, which waits for the device);

@@ -7,7 +7,8 @@ Make the checkpoint once (any device; the paper's ring scene adds NMII and α-ac
 
 The R replicas of a measurement are ``Batch.branch`` of the trajectory with base seed ``--seed``
 (``warpmedyan run --branch``): they start from its last checkpoint and part from their first window on.
-The minimizer settings of the batch and of its replicas get the measurement's ``max_displacement``. The trajectory is only read.
+The minimizer settings of the batch and of its replicas get the measurement's ``max_displacement``.
+The trajectory is only read.
 
 For each R of ``--replicas`` and each ``--max-displacement`` (nm; the minimizer's bead move per step):
 ``--warmup`` untimed windows (compilation, graph capture), then ``--windows`` timed ones with one
@@ -53,7 +54,7 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, toge
             args: argparse.Namespace, phases: Phases | None) -> dict:
     batch = Batch.branch(path, replicas, seed=args.seed, device=device, together=together)
     minimizer = dataclasses.replace(batch.scene.minimizer, max_displacement=max_displacement)
-    for holder in (batch, *batch.sims):  # the batch's minimizes replicas together, a replica's alone
+    for holder in (batch, *batch.sims):  # the batch's settings serve replicas together, a replica's alone
         holder.scene = dataclasses.replace(holder.scene, minimizer=minimizer)
     sims, start_time = batch.sims, batch.sims[0].time
     for _ in range(args.warmup):
@@ -104,8 +105,8 @@ def table(results: list[dict], device: str, args: argparse.Namespace) -> list[st
              f"(first replica at the end: {state['filaments']} filaments, {state['cylinders']} cylinders, "
              f"{state['linkers']} linkers and {state['motors']} motors bound); {args.windows} timed windows "
              f"after {args.warmup}.", "",
-             "| replicas | minimized | max_displacement (nm) | ms per window | ms per replica-window | s per simulated s "
-             "per replica | h for 2000 s of all | iterations mean / slowest | chemistry / minimization |",
+             "| replicas | minimized | max_displacement (nm) | ms per window | ms per replica-window | s per "
+             "simulated s per replica | h for 2000 s of all | iterations mean / slowest | chemistry / minimization |",
              "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         shares = r["phase_shares"]
