@@ -357,7 +357,7 @@ def measure_replicas(task: dict) -> dict:
         del sims
         emit(task, out, "separate runs timed")
     batch = Batch(sims=[Simulation(scene, device=device, seed=1 + r, nrm_host=task.get("nrm_host"))
-                        for r in range(task["n"])])
+                        for r in range(task["n"])], together=True)  # one minimization of all, on the CPU too
     out["cylinders"] = sum(s.state.cylinders.count for s in batch.sims) / task["n"]
     out["nrm_host"] = batch.sims[0].engine.host
     for s in batch.sims:
