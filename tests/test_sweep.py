@@ -158,6 +158,9 @@ def test_grid_run_ids_and_seeds(tmp_path):
     assert [run.values for run in sweep.runs[::2]] == [
         {"chemistry.actin.treadmilling_factor": tf, "chemistry.actin.concentration": c}
         for tf in (1.0, 3.0) for c in (2.0, 4.0)]  # the first key varies slowest
+    # a batch (a Dask task) per grid point, or per run (the CPU's tasks: its replicas step alone anyway)
+    assert [[run.run_id for run in batch] for batch in sweep.batches()] == [ids[2 * p: 2 * p + 2] for p in range(4)]
+    assert [[run.run_id for run in batch] for batch in sweep.batches(per_run=True)] == [[i] for i in ids]
     expected = [int(np.random.SeedSequence(7, spawn_key=(i, j, r)).generate_state(1)[0] >> 1)
                 for i in range(2) for j in range(2) for r in range(2)]
     assert [run.seed for run in sweep.runs] == expected
@@ -336,9 +339,10 @@ def test_failed_batches_are_retried_then_reported(cluster, tmp_path):
     log = tmp_path / "attempts"
     rows = run_sweep(path, tmp_path / "out", scheduler=cluster.scheduler_address, retries=1, device="cpu",
                      task=functools.partial(always_fail, log=str(log)))
-    assert sorted(log.read_text().split()) == ["p000_r00"] * 2 + ["p001_r00"] * 2  # one retry each
+    # on the CPU a task per run (Sweep.batches(per_run=True)), each tried once more
+    assert sorted(log.read_text().split()) == sorted(["p000_r00", "p000_r01", "p001_r00", "p001_r01"] * 2)
     assert [row["status"] for row in rows] == ["failed"] * 4
-    assert all(row["error"] == f"RuntimeError: no GPU left for p{row['point']:03d}_r00" for row in rows)
+    assert all(row["error"] == f"RuntimeError: no GPU left for {row['run_id']}" for row in rows)
     assert [row["status"] for row in json.loads((tmp_path / "out" / "results.json").read_text())] == ["failed"] * 4
 
 

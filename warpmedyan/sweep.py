@@ -9,7 +9,7 @@ grid point is applied to the scene and the result re-validated, so a bad value f
 starts, with a :class:`SweepError` naming the key.
 
 Execution goes by *batch*, the replicas of one grid point (:func:`run_batch`): in this process, one
-batch after the other, or one Dask task per batch. A run whose trajectory is finished is not run
+batch after the other, or one Dask task per batch; on Dask with the CPU device, one task per run. A run whose trajectory is finished is not run
 again and one with a checkpoint is resumed, so a killed sweep continues where it stopped when the
 same command is given again.
 """
@@ -154,8 +154,11 @@ class Sweep:
                 runs.append(Run(_run_id(p, r), p, r, values, _seed(seed, indices, r), source))
         return cls(path, scene_path, parameters, replicas, seed, None if end is None else float(end), tuple(runs))
 
-    def batches(self) -> list[list[Run]]:
-        """The runs grouped by grid point: one batch (and one Dask task) per point."""
+    def batches(self, per_run: bool = False) -> list[list[Run]]:
+        """The runs grouped by grid point, one batch (and one Dask task) per point; with ``per_run``, each
+        run a batch of its own."""
+        if per_run:
+            return [[run] for run in self.runs]
         return [list(group) for _, group in itertools.groupby(self.runs, key=lambda run: run.point)]
 
 
@@ -367,7 +370,8 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path, scheduler: str | None 
     run order; a failed run has status "failed" and its error, it is never dropped.
 
     Without ``scheduler`` or ``local_cluster`` the batches run in this process, one after the other.
-    ``scheduler="tcp://host:port"`` submits one Dask task per batch to that cluster; ``local_cluster=N``
+    ``scheduler="tcp://host:port"`` submits one Dask task per batch to that cluster (per run with
+    ``device="cpu"``, where a batch's replicas would step one after another anyway); ``local_cluster=N``
     starts an embedded LocalCluster of N single-threaded worker processes. A batch with a failed run
     is retried up to ``retries`` times (locally, and by Dask); on the embedded cluster a worker that
     dies also counts against ``retries`` (Dask's allowed-failures). Every check of the request comes
@@ -412,7 +416,10 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path, scheduler: str | None 
             if started is not None:
                 started(f"on the Dask cluster at {scheduler}" if scheduler else
                         f"on an embedded Dask cluster of {local_cluster} workers")
-            for batch_rows in _dask_batches(client, task, sweep.batches(), out, device, retries):
+            # on the CPU a batch's replicas step alone, one after another (docs/batch.md), so a task per
+            # run lets the workers run them at once
+            batches = sweep.batches(per_run=device == "cpu")
+            for batch_rows in _dask_batches(client, task, batches, out, device, retries):
                 for row in batch_rows:
                     if progress is not None:
                         progress(row)
