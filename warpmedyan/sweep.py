@@ -9,9 +9,9 @@ grid point is applied to the scene and the result re-validated, so a bad value f
 starts, with a :class:`SweepError` naming the key.
 
 Execution goes by *batch*, the replicas of one grid point (:func:`run_batch`): in this process, one
-batch after the other, or one Dask task per batch; on Dask with the CPU device, one task per run. A run whose trajectory is finished is not run
-again and one with a checkpoint is resumed, so a killed sweep continues where it stopped when the
-same command is given again.
+batch after the other, or one Dask task per batch (on the CPU device, per run). A run whose trajectory
+is finished is not run again and one with a checkpoint is resumed, so a killed sweep continues where
+it stopped when the same command is given again.
 """
 
 from __future__ import annotations
