@@ -23,6 +23,7 @@ Replica seeds come from the base seed with numpy's SeedSequence: replica r's see
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -112,10 +113,7 @@ class Batch:
             raise ValueError("the scene has no [chemistry] table, so there is nothing to run")
         self.scene, self.device = lead.scene, lead.device
         self.together = not wp.get_device(self.device).is_cpu if together is None else bool(together)
-        self.state = _empty_state(lead.state)
-        self.forcefield = ForceField(self.scene, self.state, replicas=len(sims))
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
-        self._copies = CopyTable(self.device)
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
@@ -123,6 +121,20 @@ class Batch:
     @property
     def replicas(self) -> int:
         return len(self.sims)
+
+    # the gathered state of a minimization of all replicas, its force field and copy table: made when
+    # first used, since replicas that step alone never use them
+    @functools.cached_property
+    def state(self) -> State:
+        return _empty_state(self.sims[0].state)
+
+    @functools.cached_property
+    def forcefield(self) -> ForceField:
+        return ForceField(self.scene, self.state, replicas=self.replicas)
+
+    @functools.cached_property
+    def _copies(self) -> CopyTable:
+        return CopyTable(self.device)
 
     # ----------------------------------------------------------------------------------------------
     def step(self) -> list[MinimizeResult | None]:
