@@ -1,7 +1,8 @@
 """Speed–accuracy study: what each speed-up costs in accuracy, against a reference ensemble.
 
-The reference is the exact NRM engine in float64 with 10 ms chemistry windows and the 1 pN minimizer
-tolerance. Each variant changes one of these settings:
+The reference is the exact NRM engine in float64 with 10 ms chemistry windows, the 1 pN minimizer
+tolerance and volume exclusion over every pair within the midpoint cutoff (``volume_range`` at the
+scene's ``volume_cutoff``). Each variant changes one of these settings:
 
 - tau-leaping at ε = 0.01, 0.03, 0.1 (each window exact where its leaps would fire fewer than
   ``tau_exact_below`` events, the default), and at ε = 0.03 always leaping;
@@ -12,7 +13,8 @@ tolerance. Each variant changes one of these settings:
 - L-BFGS without its filament preconditioner (the default before 2026-12-17);
 - a bead's move per line-search step capped at 2 and 4 nm instead of 1 nm (``max_displacement``);
 - diffusion split from the reactions every 0.002 and 0.01 s (``diffusion_step``,
-  warpmedyan/diffusion_split.py) instead of every jump an event.
+  warpmedyan/diffusion_split.py) instead of every jump an event;
+- volume exclusion only between cylinders closer than 27 nm (the default ``volume_range``) or 40 nm.
 
 Every variant runs the same R replicas with the same seeds, so replica r starts from the same random
 network in every variant.
@@ -102,7 +104,7 @@ SCENE_TEXT = ("1 µm box, 100 random filaments of 120 monomers (300 cylinders), 
 
 # name → (label, knob, overrides of the reference). Knob groups the variants for the recommendation.
 VARIANTS = {
-    "reference": ("NRM, float64, window 0.01 s, tolerance 1 pN (reference)", "reference", {}),
+    "reference": ("NRM, float64, window 0.01 s, tolerance 1 pN, exclusion to the cutoff (reference)", "reference", {}),
     "tau_0.01": ("tau-leaping ε = 0.01", "engine", {"engine": "tau", "tau_epsilon": 0.01}),
     "tau_0.03": ("tau-leaping ε = 0.03", "engine", {"engine": "tau", "tau_epsilon": 0.03}),
     "tau_0.1": ("tau-leaping ε = 0.1", "engine", {"engine": "tau", "tau_epsilon": 0.1}),
@@ -121,6 +123,8 @@ VARIANTS = {
     "split_0.01": ("diffusion split every 0.01 s", "diffusion", {"diffusion_step": 0.01}),
     "window_0.05_split_0.01": ("window 0.05 s, diffusion split every 0.01 s", "window",
                                {"window": 0.05, "diffusion_step": 0.01}),
+    "range_27": ("exclusion within 27 nm (the default volume_range)", "exclusion", {"volume_range": 27.0}),
+    "range_40": ("exclusion within 40 nm", "exclusion", {"volume_range": 40.0}),
 }
 
 OBSERVABLES = {  # summarize() key → (table label, unit)
@@ -193,6 +197,8 @@ def variant_scene(base: dict, overrides: dict) -> dict:
     for key in ("tau_exact_below", "diffusion_step"):
         if key in overrides:
             scene["chemistry"][key] = overrides[key]
+    mechanics = scene.setdefault("mechanics", {})  # the reference's range is the whole cutoff
+    mechanics["volume_range"] = overrides.get("volume_range", mechanics.get("volume_cutoff", 135.0))
     return scene
 
 
@@ -443,7 +449,8 @@ def recommendation(results: dict, threshold: float) -> list[str]:
             knobs.setdefault(knob, []).append(name)
     defaults = {"engine": "`engine = \"nrm\"`", "precision": "float64", "window": "`window = 0.01`",
                 "tolerance": "`force_tolerance = 1`", "preconditioner": "`preconditioner = \"filament\"`",
-                "diffusion": "`diffusion_step = 0`", "displacement": "`max_displacement = 1`"}
+                "diffusion": "`diffusion_step = 0`", "displacement": "`max_displacement = 1`",
+                "exclusion": "`volume_range` at `volume_cutoff`"}
     per_knob = []
     for knob, names in knobs.items():
         cands = [n for n in names if n in good]
@@ -581,8 +588,9 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     ref = summ["reference"]
     fig, axes = plt.subplots(2, 3, figsize=(13, 7.8), constrained_layout=True)
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
-              "preconditioner": "tab:red", "diffusion": "tab:brown", "displacement": "tab:olive"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8+x"))
+              "preconditioner": "tab:red", "diffusion": "tab:brown", "displacement": "tab:olive",
+              "exclusion": "tab:cyan"}
+    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8+x12"))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)

@@ -37,6 +37,34 @@ PARALLEL_SIN2 = wp.constant(wp.float64(1.0e-14))
 
 
 @wp.func
+def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
+    """Squared distance of the closest points of the segments x(s) = x1 + s u and y(t) = y1 + t v,
+    s, t ∈ [0, 1], with w = x1 − y1 (nm²). The minimum of the convex |w + s u − t v|² over the unit
+    square (Ericson, Real-Time Collision Detection, §5.1.9): s of the two lines' closest points clamped
+    to [0, 1] (s = 0 for parallel lines), t the best for that s, and if t had to be clamped, s the best
+    for the clamped t. Needs |u|, |v| > 0."""
+    a = wp.dot(u, u)
+    e = wp.dot(v, v)
+    b = wp.dot(u, v)
+    c = wp.dot(u, w)
+    f = wp.dot(v, w)
+    zero, one = wp.float64(0.0), wp.float64(1.0)
+    denom = a * e - b * b
+    s = zero
+    if denom > PARALLEL_SIN2 * a * e:
+        s = wp.clamp((b * f - c * e) / denom, zero, one)
+    t = (b * s + f) / e
+    if t < zero:
+        t = zero
+        s = wp.clamp(-c / a, zero, one)
+    elif t > one:
+        t = one
+        s = wp.clamp((b - c) / a, zero, one)
+    r = w + s * u - t * v
+    return wp.dot(r, r)
+
+
+@wp.func
 def segment_integral(A: wp.float64, B: wp.float64, C: wp.float64):
     """g = ∫₀¹ dλ / (Aλ² + 2Bλ + C) and its partials (g, ∂g/∂A, ∂g/∂B, ∂g/∂C); needs AC > B², A > 0."""
     R = wp.sqrt(A * C - B * B)
@@ -239,6 +267,7 @@ def exclusion_forces(
     k: wp.float64,
     delta: wp.float64,
     cutoff: wp.float64,
+    reach: wp.float64,
     with_forces: wp.int32,
     forces: wp.array(dtype=Any),
     energy: wp.array(dtype=wp.float64),
@@ -251,9 +280,11 @@ def exclusion_forces(
     first count[0] are pairs; launched over the capacity, so that a captured graph stays valid when the
     list is rebuilt in place).
 
-    A pair contributes only while its midpoints are closer than ``cutoff`` (nm), so the energy does not
-    depend on when the candidate list was built. The cutoff makes the energy jump by the pair's value
-    at the cutoff (~1e-3 pN·nm for two full cylinders at 135 nm), which the line search tolerates.
+    A pair contributes only while its midpoints are closer than ``cutoff`` and its closest approach
+    (:func:`closest_approach2`) is below ``reach`` (nm), so the energy does not depend on when the
+    candidate list was built. The closest approach is never more than the midpoints' distance, so it is
+    tested only where reach < cutoff. The energy jumps by the pair's value where a pair crosses either
+    limit (for full cylinders at most ~2e-3 pN·nm at the 135 nm cutoff, 0.062 at a 27 nm reach).
     """
     t = wp.tid()
     if t >= count[0]:
@@ -268,8 +299,11 @@ def exclusion_forces(
     mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
     if wp.dot(mid, mid) >= cutoff * cutoff:
         return
-    u, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
-    wp.atomic_add(energy, replica_bin(replica, cyl_bead0[ci], first, stride, slot, ci), u)
+    if reach < cutoff:
+        if closest_approach2(x2 - x1, y2 - y1, x1 - y1) >= reach * reach:
+            return
+    pair_energy, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
+    wp.atomic_add(energy, replica_bin(replica, cyl_bead0[ci], first, stride, slot, ci), pair_energy)
     if with_forces != 0:
         wp.atomic_add(forces, cyl_bead0[ci], type(xi)(f1))
         wp.atomic_add(forces, cyl_bead1[ci], type(xi)(f2))

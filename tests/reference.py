@@ -92,14 +92,36 @@ def springs(x, b0, b1, end_cyl, end_frac, k, r0):
     return energy.sum(), forces
 
 
-def exclusion_pairs(x, b0, b1, filament, position, cutoff, skip=2):
-    """All pairs i < j with midpoints closer than cutoff, minus same-filament neighbours (brute force)."""
+def exclusion_pairs(x, b0, b1, filament, position, cutoff, skip=2, reach=np.inf):
+    """All pairs i < j with midpoints closer than cutoff and closest approach below reach, minus
+    same-filament neighbours (brute force)."""
     mid = 0.5 * (x[b0] + x[b1])
     i, j = np.triu_indices(len(b0), 1)
     close = np.linalg.norm(mid[i] - mid[j], axis=1) < cutoff
+    close &= closest_approach(x[b0[i]], x[b1[i]], x[b0[j]], x[b1[j]]) < reach
     same = (filament[i] == filament[j]) & (np.abs(position[i] - position[j]) <= skip)
     keep = close & ~same
     return np.stack([i[keep], j[keep]], axis=1)
+
+
+def closest_approach(x1, x2, y1, y2):
+    """Distance of the closest points of segments x1→x2 and y1→y2 (arrays (..., 3)): the minimum of the
+    convex f(s, t) = |w + s u − t v|² over [0, 1]² is at its stationary point if that lies inside the
+    square, else on an edge, where it is the clamped minimum of a convex parabola. All five are formed
+    and the smallest kept."""
+    u, v, w = x2 - x1, y2 - y1, x1 - y1
+    a, b, c = (u * u).sum(-1), (u * v).sum(-1), (v * v).sum(-1)
+    d, e = (u * w).sum(-1), (v * w).sum(-1)
+    f = lambda s, t: ((w + s[..., None] * u - t[..., None] * v) ** 2).sum(-1)  # noqa: E731
+    zero, one = np.zeros_like(a), np.ones_like(a)
+    best = np.minimum.reduce([f(zero, np.clip(e / c, 0, 1)), f(one, np.clip((e + b) / c, 0, 1)),
+                              f(np.clip(-d / a, 0, 1), zero), f(np.clip((b - d) / a, 0, 1), one)])
+    det = a * c - b * b  # ∂f/∂s = 0 = ∂f/∂t:  a s − b t = −d,  −b s + c t = e
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s, t = (b * e - c * d) / det, (a * e - b * d) / det
+    inside = (det > 1e-12 * a * c) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    best = np.where(inside, np.minimum(best, f(np.where(inside, s, 0), np.where(inside, t, 0))), best)
+    return np.sqrt(best)
 
 
 def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96):

@@ -296,8 +296,16 @@ def test_extremes_zero_copies_fast_rates_and_ends_at_the_wall(engine):
     check_topology(sim)
     # (3) 8 filaments spanning the box, every end 2 nm from the barrier, polymerizing fast
     # (1e3 µM⁻¹s⁻¹ at clamped 5 µM) through full protocol steps: the walls load the ends (ratchet < 1)
-    # until the filaments buckle; nothing becomes NaN, leaves the box or goes negative
-    filaments = [straight([12.0, 300.0 + 50 * i, 500.0], 361) for i in range(8)]
+    # until the filaments buckle; nothing becomes NaN, leaves the box or goes negative. The inner beads
+    # are 1 nm off the axis: a perfectly straight rod compressed along its axis feels no sideways force
+    # (an unstable equilibrium that a minimizer does not leave), and 50 nm apart the filaments do not
+    # repel each other (volume_range 27 nm)
+    rng = np.random.default_rng(4)
+    filaments = []
+    for i in range(8):
+        beads, m = straight([12.0, 300.0 + 50 * i, 500.0], 361)
+        beads[1:-1, 1:] += rng.normal(scale=1.0, size=(len(beads) - 2, 2))
+        filaments.append((beads, m))
     data = scene_dict(filaments, box=1000.0, compartments={"size": [500.0] * 3},
                       chemistry={"engine": engine, "tau_exact_below": 0.0,  # tau: leaps, never exact windows
                                  "actin": dict(NONE, barbed_on=1e3, pointed_on=1e3, concentration=5.0, clamped=True)})

@@ -73,7 +73,10 @@ def test_full_cylinder_is_108_nm():
 
 
 def test_mechanics_overrides_are_read():
-    s = Scene.from_dict(scene(mechanics={"bending_k": 100, "volume_k": 0.0, "volume_cutoff": 50.0}))
+    s = Scene.from_dict(scene(mechanics={"bending_k": 100, "volume_k": 0.0, "volume_cutoff": 50.0,
+                                         "volume_range": 12}))
+    assert s.mechanics.volume_range == 12.0
+    assert Scene.from_dict(scene()).mechanics.volume_range == 27.0
     assert s.mechanics.bending_k == 100.0
     assert isinstance(s.mechanics.bending_k, float)
     assert s.mechanics.volume_k == 0.0
@@ -391,6 +394,7 @@ ERRORS = [
     # --- volume exclusion cutoff must exceed a full cylinder (108 nm)
     ("volume-cutoff-108", scene(mechanics={"volume_cutoff": 108.0}), "mechanics.volume_cutoff"),
     ("volume-cutoff-100", scene(mechanics={"volume_cutoff": 100}), "mechanics.volume_cutoff"),
+    ("volume-range-0", scene(mechanics={"volume_range": 0}), "mechanics.volume_range"),
     # --- beads outside the boundary
     ("bead-outside-box", scene(filaments=[{"beads": OUTSIDE_BOX}]), "filaments[0].beads[1]"),
     ("bead-negative-box", scene(filaments=[FIL_A, {"beads": [[500, 500, 500], [500, 500, 450], [-1, 500, 500]],

@@ -1,5 +1,6 @@
 """Volume exclusion: the closed form against adaptive double quadrature (random and near-degenerate
-pairs), additivity when a cylinder is split, gradients, the candidate list and the skip rule."""
+pairs), additivity when a cylinder is split, gradients, the interaction range (closest approach), the
+candidate list and the skip rule."""
 
 import numpy as np
 import pytest
@@ -15,6 +16,9 @@ from conftest import TOLERANCE, make_sim, relative_error
 K = 1.0e5 / 108.0**2
 DELTA = 0.1  # nm, the default regularization
 C = 1000.0
+RANGE = 27.0  # nm, the default volume_range
+NO_RANGE = {"volume_range": 135.0}
+"""A volume_range at the cutoff: the closest-approach test removes nothing (the closed form's own tests)."""
 
 
 needs_scipy = pytest.mark.skipif(integrate is None, reason="scipy is not installed")
@@ -33,15 +37,15 @@ def quadrature(x1, x2, y1, y2, k=K, delta=DELTA):
     return k * np.linalg.norm(u) * np.linalg.norm(v) * val
 
 
-def pair_sim(x1, x2, y1, y2, device="cpu", precision="float64"):
+def pair_sim(x1, x2, y1, y2, device="cpu", precision="float64", mechanics=NO_RANGE):
     """Two one-cylinder filaments; the cylinders' monomer counts do not matter for this term."""
     a = np.array([x1, x2], float) + C
     b = np.array([y1, y2], float) + C
-    return make_sim([(a, 20), (b, 20)], device=device, precision=precision, box=3000.0)
+    return make_sim([(a, 20), (b, 20)], device=device, precision=precision, box=3000.0, mechanics=mechanics)
 
 
-def kernel_energy(x1, x2, y1, y2, device="cpu"):
-    return pair_sim(x1, x2, y1, y2, device).energy()["volume_exclusion"]
+def kernel_energy(x1, x2, y1, y2, device="cpu", mechanics=NO_RANGE):
+    return pair_sim(x1, x2, y1, y2, device, mechanics=mechanics).energy()["volume_exclusion"]
 
 
 DEGENERATE = {
@@ -85,10 +89,11 @@ def test_random_pairs_against_quadrature():
 def test_additivity_when_a_cylinder_is_split(device):
     x = np.array([[0, 0, 0], [100, 10, 0]], float) + C
     y = np.array([[20, -40, 6], [70, 60, -3]], float) + C
-    whole = make_sim([(x, 37), (y, 40)], device=device, box=3000.0).energy()["volume_exclusion"]
+    whole = make_sim([(x, 37), (y, 40)], device=device, box=3000.0, mechanics=NO_RANGE).energy()["volume_exclusion"]
     for frac in (0.5, 0.23):
         mid = y[0] + frac * (y[1] - y[0])
-        split = make_sim([(x, 37), (np.array([y[0], mid, y[1]]), [20, 20])], device=device, box=3000.0)
+        split = make_sim([(x, 37), (np.array([y[0], mid, y[1]]), [20, 20])], device=device, box=3000.0,
+                         mechanics=NO_RANGE)
         assert split.energy()["volume_exclusion"] == pytest.approx(whole, rel=1e-10)
 
 
@@ -120,7 +125,7 @@ def _translation_fd(sim, beads, h=1e-5):
 def test_gradient_in_degenerate_configurations(name, device):
     *ends, _ = DEGENERATE[name]
     sim = make_sim([(np.array(ends[:2], float) + C, 37), (np.array(ends[2:], float) + C, 37)], device=device,
-                   box=3000.0, mechanics={"stretching_k": 1e-12, "bending_k": 1e-12})
+                   box=3000.0, mechanics={"stretching_k": 1e-12, "bending_k": 1e-12, **NO_RANGE})
     f = sim.forces()
     expected = _translation_fd(sim, [2, 3])
     # finite differences resolve forces to ~1e-16 E / h; allow that on top of the relative error
@@ -129,14 +134,53 @@ def test_gradient_in_degenerate_configurations(name, device):
     assert np.abs(f.sum(axis=0)).max() < 1e-8 * max(np.abs(f).max(), 1e-12)
 
 
-def network(device, precision="float64", seed=11):
+# (x1, x2, y1, y2, closest approach in nm, derived by hand), each placed at distances h = 27 ∓ 0.1 nm
+RANGE_CASES = {
+    # skew cylinders crossing at right angles, h apart along z: their midpoints are the closest points
+    "skew_crossing": lambda h: ([0, -50, 0], [0, 50, 0], [-50, 0, h], [50, 0, h]),
+    # parallel, side by side, h apart: every point of the overlap is h from the other axis
+    "parallel": lambda h: ([0, 0, 0], [100, 0, 0], [20, h, 0], [120, h, 0]),
+    # collinear, end to end with a gap h
+    "collinear": lambda h: ([0, 0, 0], [100, 0, 0], [100 + h, 0, 0], [200 + h, 0, 0]),
+    # T: y's end is h from the middle of x
+    "T_junction": lambda h: ([0, 0, 0], [100, 0, 0], [50, h, 0], [50, h + 80, 0]),
+    # end to end off axis: x2 = (100, 0, 0) is closest to y1 = (100 + 0.6h, 0.8h, 0), h away
+    "ends": lambda h: ([0, 0, 0], [100, 0, 0], [100 + 0.6 * h, 0.8 * h, 0], [150 + 0.6 * h, 80 + 0.8 * h, 0]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(RANGE_CASES))
+def test_pairs_interact_only_within_the_range(name):
+    # with the default volume_range, a pair 0.1 nm inside it has the closed form's energy; 0.1 nm outside, none
+    inside, outside = RANGE_CASES[name](RANGE - 0.1), RANGE_CASES[name](RANGE + 0.1)
+    assert ref.closest_approach(*map(np.array, inside)) == pytest.approx(RANGE - 0.1, rel=1e-12)
+    assert kernel_energy(*inside, mechanics={}) == pytest.approx(kernel_energy(*inside), rel=1e-14)
+    assert kernel_energy(*inside) > 0.0
+    assert kernel_energy(*outside, mechanics={}) == 0.0
+    assert kernel_energy(*outside) > 0.0
+
+
+def test_largest_jump_at_the_range():
+    # the energy lost when a pair leaves the range is largest for full cylinders side by side (every point
+    # of one is then as close to the other as the range allows):
+    # k ∬ dξ dη / (h² + δ² + (ξ − η)²)² over [0, 108]², by Gauss–Legendre quadrature
+    g, w = np.polynomial.legendre.leggauss(400)
+    xi, wi = 54.0 * (g + 1.0), 54.0 * w
+    h = RANGE - 1e-6
+    jump = K * np.einsum("i,j,ij->", wi, wi, 1.0 / (h * h + DELTA**2 + (xi[:, None] - xi[None, :]) ** 2) ** 2)
+    ends = ([0, 0, 0], [108, 0, 0], [0, h, 0], [108, h, 0])
+    assert kernel_energy(*ends, mechanics={}) == pytest.approx(jump, rel=1e-6)
+    assert 0.05 < jump < 0.07
+
+
+def network(device, precision="float64", seed=11, mechanics=None):
     rng = np.random.default_rng(seed)
     fils = []
     for _ in range(25):
         start = rng.uniform(800, 1200, size=3)
         d = rng.normal(size=3)
         fils.append((start + np.arange(5)[:, None] * 54.0 * d / np.linalg.norm(d), 20))
-    return make_sim(fils, device=device, precision=precision, box=2000.0)
+    return make_sim(fils, device=device, precision=precision, box=2000.0, mechanics=mechanics or {})
 
 
 def test_candidate_list_matches_brute_force(device):
@@ -151,13 +195,18 @@ def test_candidate_list_matches_brute_force(device):
     assert sorted(map(tuple, got)) == sorted(map(tuple, want))
 
 
-def test_network_against_quadrature_reference(device):
-    sim = network(device, seed=12)
+@pytest.mark.parametrize("reach", [RANGE, 135.0])
+def test_network_against_quadrature_reference(device, reach):
+    sim = network(device, seed=12, mechanics={"volume_range": reach})
     st = sim.state
     x = sim.bead_positions()
     b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
     pairs = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
-                                sim.scene.mechanics.volume_cutoff)
+                                sim.scene.mechanics.volume_cutoff, reach=reach)
+    # the pairs are many, and the range leaves out some of those inside the cutoff
+    everything = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
+                                     sim.scene.mechanics.volume_cutoff)
+    assert len(pairs) > 20 and (reach > 100 or len(everything) > 2 * len(pairs))
     e_ref, f_ref = ref.volume_exclusion(x, b0, b1, pairs, K, DELTA, nodes=256)
     e = sim.energy()
     assert e["volume_exclusion"] == pytest.approx(e_ref, rel=1e-7)

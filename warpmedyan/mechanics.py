@@ -5,7 +5,7 @@ Energies (pN·nm), per term:
 
 - ``stretching``  ½ K (108/l0) (l − l0)² per cylinder                       (kernels/filament.py)
 - ``bending``     K (108/l0') (1 − cos θ) per consecutive pair              (kernels/filament.py)
-- ``volume_exclusion``  k ∬ dl_i dl_j / (r² + δ²)² per cylinder pair        (kernels/volume_exclusion.py)
+- ``volume_exclusion``  k ∬ dl_i dl_j / (r² + δ²)² per cylinder pair in range (kernels/volume_exclusion.py)
 - ``linkers``, ``motors``  ½ k (|P − Q| − r0)²                              (kernels/springs.py)
 - ``boundary``    ε exp(−(d − a0)/λ) per bead and wall                      (kernels/boundary.py)
 - ``external``    −F·(x − x_ref) per loaded bead                            (kernels/external.py)
@@ -190,7 +190,8 @@ class ForceField:
             mech = self.scene.mechanics
             self.launches(self.kernels["exclusion"], self.pairs.capacity,
                           [x, cyl.bead0, cyl.bead1, self.pairs.pairs, self.pairs.counter, wp.float64(mech.volume_k),
-                           wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wf],
+                           wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff),
+                           wp.float64(mech.volume_range), wf],
                           [forces, *out("cylinders"), self.slot["volume_exclusion"]])
         for term, group in (("linkers", st.linkers), ("motors", st.motors)):
             if term in active:

@@ -220,6 +220,7 @@ class Mechanics:
     bending_k: float = 672.0  # pN·nm, for a full cylinder; scaled by 108 nm / l0 of the barbed-side one
     volume_k: float = 1.0e5 / 108.0**2  # pN·nm³, arc-length form U = k ∬ dl_i dl_j / r⁴ (1e5 / 108²)
     volume_cutoff: float = 135.0  # nm, between cylinder midpoints; must exceed the longest cylinder
+    volume_range: float = 27.0  # nm, closest approach of the two cylinders; ≥ volume_cutoff: no such limit
     volume_regularization: float = 0.1  # nm, δ in 1/(r² + δ²)²
     linker_k: float = 8.0  # pN/nm (α-actinin)
     motor_k_per_head: float = 2.5  # pN/nm per bound head (NMII)
@@ -443,6 +444,7 @@ def _read_mechanics(t: _Table) -> Mechanics:
         bending_k=t.number("bending_k", d.bending_k),
         volume_k=t.number("volume_k", d.volume_k, positive=False, minimum=0.0),
         volume_cutoff=t.number("volume_cutoff", d.volume_cutoff),
+        volume_range=t.number("volume_range", d.volume_range),
         volume_regularization=t.number("volume_regularization", d.volume_regularization),
         linker_k=t.number("linker_k", d.linker_k),
         motor_k_per_head=t.number("motor_k_per_head", d.motor_k_per_head),
