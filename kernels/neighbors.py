@@ -1,7 +1,8 @@
 """Candidate cylinder pairs from a ``wp.HashGrid`` on cylinder midpoints (volume exclusion).
 
-Pairs (i < j) of one replica whose midpoints lie within ``radius`` (cutoff + skin, nm) are appended to
-a pair list with an atomic counter; cylinders of one filament within ``skip`` positions of each other
+Pairs (i < j) of one replica whose midpoints lie within ``radius`` (cutoff + skin, nm) and whose
+closest approach is below ``reach`` (range + skin, nm) are appended to a pair list with an atomic
+counter; cylinders of one filament within ``skip`` positions of each other
 are left out (neighbours along a chain are handled by stretching and bending). The counter may exceed
 the capacity: the caller then grows the list and rebuilds, so no pair is ever dropped silently. The
 list is then sorted into (i, j) order, so that its order, and with it the order in which forces and
@@ -13,6 +14,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .volume_exclusion import closest_approach2
 
 wp.set_module_options({"enable_backward": False})
 
@@ -46,21 +48,29 @@ def candidate_pairs(
     grid: wp.uint64,
     grid_points: wp.array(dtype=wp.vec3f),
     midpoints: wp.array(dtype=wp.vec3f),
+    x: wp.array(dtype=Any),
     cyl_bead0: wp.array(dtype=wp.int32),
+    cyl_bead1: wp.array(dtype=wp.int32),
     replica: wp.array(dtype=wp.int32),
     cyl_filament: wp.array(dtype=wp.int32),
     cyl_position: wp.array(dtype=wp.int32),
     radius: wp.float32,
+    reach: wp.float64,
     skip: wp.int32,
     capacity: wp.int32,
     pairs: wp.array2d(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
 ):
     """One thread per cylinder; writes pairs[k] = (i, j) of one replica for k < capacity and counts them
-    all. The distance test uses the unshifted midpoints, so a replica's pairs are those of its own run."""
+    all. The distance test uses the unshifted midpoints, so a replica's pairs are those of its own run.
+    The closest approach of the two segments (float64, bead positions ``x``) is tested only where
+    ``reach`` < ``radius``: it never exceeds the midpoints' distance."""
     i = wp.tid()
     p = midpoints[i]
     r = replica[cyl_bead0[i]]
+    xi = wp.vec3d(x[cyl_bead0[i]])
+    ui = wp.vec3d(x[cyl_bead1[i]]) - xi
+    test_reach = reach < wp.float64(radius)
     query = wp.hash_grid_query(grid, grid_points[i], radius)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
@@ -72,6 +82,10 @@ def candidate_pairs(
             continue
         if wp.length_sq(midpoints[j] - p) >= radius * radius:
             continue
+        if test_reach:
+            xj = wp.vec3d(x[cyl_bead0[j]])
+            if closest_approach2(ui, wp.vec3d(x[cyl_bead1[j]]) - xj, xi - xj) >= reach * reach:
+                continue
         k = wp.atomic_add(count, 0, 1)
         if k < capacity:
             pairs[k, 0] = i
@@ -98,3 +112,4 @@ def gather_pairs(pairs: wp.array2d(dtype=wp.int32), order: wp.array(dtype=wp.int
 
 
 overload_precisions(cylinder_midpoints, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(candidate_pairs, lambda s, v: {"x": wp.array(dtype=v)})

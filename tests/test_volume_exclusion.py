@@ -190,9 +190,24 @@ def test_candidate_list_matches_brute_force(device):
     b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
     x = sim.bead_positions()
     got = sim.forcefield.pairs.pairs.numpy()[: sim.forcefield.pairs.count]
-    cutoff = sim.scene.mechanics.volume_cutoff + sim.forcefield.pairs.skin
-    want = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"), cutoff)
+    skin = sim.forcefield.pairs.skin
+    cutoff, reach = sim.scene.mechanics.volume_cutoff + skin, sim.scene.mechanics.volume_range + skin
+    want = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"), cutoff,
+                               reach=reach)
+    everything = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"), cutoff)
+    assert len(want) > 20 and len(everything) > len(want)  # the closest approach leaves some out
     assert sorted(map(tuple, got)) == sorted(map(tuple, want))
+
+
+def test_candidates_by_closest_approach_change_nothing(device):
+    # the list leaves out pairs farther than volume_range + skin apart; those contribute nothing, so
+    # energies and forces are those of a list by midpoints alone, bit for bit (same pairs, same order)
+    sim = network(device, seed=13)
+    e, f = sim.energy(), sim.forces()
+    listed = sim.forcefield.pairs.count
+    sim.forcefield.pairs.reach = np.inf
+    assert sim.energy() == e and np.array_equal(sim.forces(), f)
+    assert sim.forcefield.pairs.count > listed
 
 
 @pytest.mark.parametrize("reach", [RANGE, 135.0])

@@ -149,7 +149,7 @@ class ForceField:
         }
         self.terms = tuple(t for t in TERMS if present[t])
         if "volume_exclusion" in self.terms and self.pairs is None:
-            self.pairs = CandidatePairs(st.device, mech.volume_cutoff)
+            self.pairs = CandidatePairs(st.device, mech.volume_cutoff, mech.volume_range)
             if self.replicas > 1:
                 self.pairs.lay_out(self.replicas, self.scene.boundary.extent)
         if self.pairs is not None:  # cylinders may have been added, removed or renumbered

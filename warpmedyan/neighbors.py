@@ -1,8 +1,10 @@
 """Candidate cylinder pairs for volume exclusion: a Verlet list built from a ``wp.HashGrid``.
 
-The list holds every pair whose midpoints were within ``cutoff + skin`` when it was built. The energy
-kernel applies the exact ``cutoff`` on current positions, so as long as no midpoint has moved more than
-``skin / 2`` since the build, the list is complete and the energy does not depend on when it was built.
+The list holds every pair whose midpoints were within ``cutoff + skin`` and whose closest approach was
+below ``reach + skin`` (the scene's ``volume_range``) when it was built. The energy kernel applies the
+exact ``cutoff`` and ``reach`` on current positions. As long as no bead has moved more than ``skin / 2``
+since the build, no midpoint and no point of a cylinder has either, so neither distance of a pair has
+changed by more than ``skin``: the list is complete and the energy does not depend on when it was built.
 """
 
 from __future__ import annotations
@@ -32,9 +34,10 @@ class CandidatePairs:
     ``pairs`` ((capacity, 2), with the count also in ``counter`` on the device). A rebuild writes the
     same arrays unless the pairs outgrow the capacity, so graphs that read them stay valid."""
 
-    def __init__(self, device: str, cutoff: float, skin: float = SKIN_NM):
+    def __init__(self, device: str, cutoff: float, reach: float = np.inf, skin: float = SKIN_NM):
         self.device = device
         self.cutoff = float(cutoff)
+        self.reach = float(reach)
         self.skin = float(skin)
         self.grid = wp.HashGrid(64, 64, 64, device=device)
         self.pitch, self.lattice = wp.vec3d(0.0, 0.0, 0.0), wp.vec3i(1, 1, 1)
@@ -65,8 +68,9 @@ class CandidatePairs:
         while True:
             self.counter.zero_()
             wp.launch(kn.candidate_pairs, n,
-                      [self.grid.id, self.grid_points, self.midpoints, cylinders.bead0, replica, cylinders.filament,
-                       cylinders.position, wp.float32(radius), SAME_FILAMENT_SKIP, self.capacity],
+                      [wp.uint64(self.grid.id), self.grid_points, self.midpoints, x, cylinders.bead0, cylinders.bead1, replica,
+                       cylinders.filament, cylinders.position, wp.float32(radius),
+                       wp.float64(min(self.reach + self.skin, radius)), SAME_FILAMENT_SKIP, self.capacity],
                       [self.pairs, self.counter], device=dev)
             self.count = int(self.counter.numpy()[0])
             if self.count <= self.capacity:
