@@ -2,11 +2,11 @@
 
 Pairs (i < j) of one replica whose midpoints lie within ``radius`` (cutoff + skin, nm) and whose
 closest approach is below ``reach`` (range + skin, nm) are appended to a pair list with an atomic
-counter; cylinders of one filament within ``skip`` positions of each other
-are left out (neighbours along a chain are handled by stretching and bending). The counter may exceed
-the capacity: the caller then grows the list and rebuilds, so no pair is ever dropped silently. The
-list is then sorted into (i, j) order, so that its order, and with it the order in which forces and
-energies are summed, depends neither on the threads' timing nor on the other replicas of a batch.
+counter; cylinders of one filament within ``skip`` positions of each other are left out (neighbours
+along a chain are handled by stretching and bending). The counter may exceed the capacity: the
+caller then grows the list and rebuilds, so no pair is ever dropped silently. The list is then sorted
+into (i, j) order, so that its order, and with it the order in which forces and energies are summed,
+depends neither on the threads' timing nor on the other replicas of a batch.
 """
 
 from typing import Any
