@@ -124,7 +124,7 @@ VARIANTS = {
     "window_0.05_split_0.01": ("window 0.05 s, diffusion split every 0.01 s", "window",
                                {"window": 0.05, "diffusion_step": 0.01}),
     "range_27": ("exclusion within 27 nm (the default volume_range)", "exclusion", {"volume_range": 27.0}),
-    "range_40": ("exclusion within 40 nm", "exclusion", {"volume_range": 40.0}),
+    "range_40": ("exclusion within 40 nm", "exclusion", {"volume_range": 40.0, "volume_cutoff": 148.0}),
 }
 
 OBSERVABLES = {  # summarize() key → (table label, unit)
@@ -198,6 +198,8 @@ def variant_scene(base: dict, overrides: dict) -> dict:
         if key in overrides:
             scene["chemistry"][key] = overrides[key]
     mechanics = scene.setdefault("mechanics", {})  # the reference's range is the whole cutoff
+    if "volume_cutoff" in overrides:
+        mechanics["volume_cutoff"] = overrides["volume_cutoff"]
     mechanics["volume_range"] = overrides.get("volume_range", mechanics.get("volume_cutoff", 135.0))
     return scene
 

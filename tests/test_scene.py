@@ -77,6 +77,9 @@ def test_mechanics_overrides_are_read():
                                          "volume_range": 12}))
     assert s.mechanics.volume_range == 12.0
     assert Scene.from_dict(scene()).mechanics.volume_range == 27.0
+    # a range beyond cutoff − 108 nm needs a larger cutoff; at or above the cutoff it is no limit
+    assert Scene.from_dict(scene(mechanics={"volume_range": 40, "volume_cutoff": 148})).mechanics.volume_range == 40
+    assert Scene.from_dict(scene(mechanics={"volume_range": 135})).mechanics.volume_range == 135
     assert s.mechanics.bending_k == 100.0
     assert isinstance(s.mechanics.bending_k, float)
     assert s.mechanics.volume_k == 0.0
@@ -395,6 +398,7 @@ ERRORS = [
     ("volume-cutoff-108", scene(mechanics={"volume_cutoff": 108.0}), "mechanics.volume_cutoff"),
     ("volume-cutoff-100", scene(mechanics={"volume_cutoff": 100}), "mechanics.volume_cutoff"),
     ("volume-range-0", scene(mechanics={"volume_range": 0}), "mechanics.volume_range"),
+    ("volume-range-past-cutoff", scene(mechanics={"volume_range": 40}), "mechanics.volume_range"),
     # --- beads outside the boundary
     ("bead-outside-box", scene(filaments=[{"beads": OUTSIDE_BOX}]), "filaments[0].beads[1]"),
     ("bead-negative-box", scene(filaments=[FIL_A, {"beads": [[500, 500, 500], [500, 500, 450], [-1, 500, 500]],

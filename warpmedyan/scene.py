@@ -457,6 +457,13 @@ def _read_mechanics(t: _Table) -> Mechanics:
             f"'{t.key('volume_cutoff')}' = {m.volume_cutoff} nm must exceed the longest cylinder ({full} nm) "
             "so that no overlapping pair is missed; the default is 135"
         )
+    if m.volume_k > 0.0 and m.volume_cutoff - full < m.volume_range < m.volume_cutoff:
+        raise SceneError(
+            f"'{t.key('volume_range')}' = {m.volume_range:g} nm needs '{t.key('volume_cutoff')}' of at least "
+            f"{m.volume_range + full:g} nm (the range plus the longest cylinder, {full:g} nm), so that the midpoint "
+            f"cutoff leaves out no pair within range; raise volume_cutoff, or give volume_range >= volume_cutoff "
+            "for no range limit"
+        )
     return m
 
 
