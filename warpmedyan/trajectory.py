@@ -44,19 +44,6 @@ def polylines(state) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
     return fil_sorted[starts], lines, cyl.host("monomers")[order]
 
 
-def _append(group: h5py.Group, name: str, rows: np.ndarray, dtype=None) -> None:
-    """Append rows to a resizable dataset (created on first use)."""
-    rows = np.asarray(rows, dtype=dtype)
-    if name not in group:
-        group.create_dataset(name, data=rows, maxshape=(None, *rows.shape[1:]),
-                             chunks=(max(1024 if rows.ndim == 1 else 256, 1), *rows.shape[1:]))
-        return
-    ds = group[name]
-    n = ds.shape[0]
-    ds.resize(n + len(rows), axis=0)
-    ds[n:] = rows
-
-
 def _ascii(text: str) -> np.bytes_:
     return np.bytes_(text.encode("ascii"))
 
@@ -72,6 +59,29 @@ class TrajectoryWriter:
         self.file = handle
         self.vtk = handle["VTKHDF"]
         self.data = handle["warpmedyan"]
+        self._datasets: dict[tuple[str, str], h5py.Dataset] = {}
+        """The appended datasets by (group path, name): h5py's lookup by name costs more than an append."""
+
+    def _dataset(self, group: h5py.Group, name: str) -> h5py.Dataset | None:
+        """The dataset ``name`` of ``group`` (None if it does not exist yet), looked up once."""
+        key = (group.name, name)
+        ds = self._datasets.get(key)
+        if ds is None and name in group:
+            ds = self._datasets[key] = group[name]
+        return ds
+
+    def _append(self, group: h5py.Group, name: str, rows: np.ndarray, dtype=None) -> None:
+        """Append rows to a resizable dataset (created on first use)."""
+        rows = np.asarray(rows, dtype=dtype)
+        ds = self._dataset(group, name)
+        if ds is None:
+            self._datasets[group.name, name] = group.create_dataset(
+                name, data=rows, maxshape=(None, *rows.shape[1:]),
+                chunks=(max(1024 if rows.ndim == 1 else 256, 1), *rows.shape[1:]))
+            return
+        n = ds.shape[0]
+        ds.resize(n + len(rows), axis=0)
+        ds[n:] = rows
 
     @classmethod
     def create(cls, path: str | Path, sim) -> TrajectoryWriter:
@@ -191,30 +201,33 @@ class TrajectoryWriter:
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         connectivity = np.arange(len(pts), dtype=np.int64)
         steps = vtk["Steps"]
-        point_offset = int(steps["PointOffsets"][-1] + vtk["NumberOfPoints"][-1]) if step else 0
+        last = lambda group, name: self._dataset(group, name)[-1]  # noqa: E731  (the last snapshot's row)
+        point_offset = int(last(steps, "PointOffsets") + last(vtk, "NumberOfPoints")) if step else 0
         cell_offsets, id_offsets = [], []
         for k, topology in enumerate(TOPOLOGIES):
             g = vtk[topology]
-            cell_offsets.append(int(steps["CellOffsets"][-1, k] + g["NumberOfCells"][-1]) if step else 0)
-            id_offsets.append(int(steps["ConnectivityIdOffsets"][-1, k] + g["NumberOfConnectivityIds"][-1]) if step else 0)
+            cell_offsets.append(int(last(steps, "CellOffsets")[k] + last(g, "NumberOfCells")) if step else 0)
+            id_offsets.append(int(last(steps, "ConnectivityIdOffsets")[k] + last(g, "NumberOfConnectivityIds"))
+                              if step else 0)
             is_lines = topology == "Lines"
-            _append(g, "NumberOfCells", [n_cells if is_lines else 0], np.int64)
-            _append(g, "NumberOfConnectivityIds", [len(connectivity) if is_lines else 0], np.int64)
-            _append(g, "Offsets", offsets if is_lines else [0], np.int64)
-            _append(g, "Connectivity", connectivity if is_lines else np.zeros(0), np.int64)
-        _append(vtk, "Points", pts, np.float64)
-        _append(vtk, "NumberOfPoints", [len(pts)], np.int64)
+            self._append(g, "NumberOfCells", [n_cells if is_lines else 0], np.int64)
+            self._append(g, "NumberOfConnectivityIds", [len(connectivity) if is_lines else 0], np.int64)
+            self._append(g, "Offsets", offsets if is_lines else [0], np.int64)
+            self._append(g, "Connectivity", connectivity if is_lines else np.zeros(0), np.int64)
+        self._append(vtk, "Points", pts, np.float64)
+        self._append(vtk, "NumberOfPoints", [len(pts)], np.int64)
         for name, values in (("kind", kinds), ("filament_id", ids)):
             cell_data = vtk["CellData"]
-            base = cell_data[name].shape[0] if name in cell_data else 0
-            _append(cell_data, name, np.asarray(values, dtype=np.int32), np.int32)
-            _append(steps["CellDataOffsets"], name, [base], np.int64)
-        _append(steps, "Values", [sim.time], np.float64)
-        _append(steps, "PartOffsets", [step], np.int64)
-        _append(steps, "NumberOfParts", [1], np.int64)
-        _append(steps, "PointOffsets", [point_offset], np.int64)
-        _append(steps, "CellOffsets", np.array([cell_offsets]), np.int64)
-        _append(steps, "ConnectivityIdOffsets", np.array([id_offsets]), np.int64)
+            ds = self._dataset(cell_data, name)
+            base = ds.shape[0] if ds is not None else 0
+            self._append(cell_data, name, np.asarray(values, dtype=np.int32), np.int32)
+            self._append(steps["CellDataOffsets"], name, [base], np.int64)
+        self._append(steps, "Values", [sim.time], np.float64)
+        self._append(steps, "PartOffsets", [step], np.int64)
+        self._append(steps, "NumberOfParts", [1], np.int64)
+        self._append(steps, "PointOffsets", [point_offset], np.int64)
+        self._append(steps, "CellOffsets", np.array([cell_offsets]), np.int64)
+        self._append(steps, "ConnectivityIdOffsets", np.array([id_offsets]), np.int64)
         self._write_simulator_data(sim, snap, rows, chain_monomers, ends, minimization)
         steps.attrs["NSteps"] = np.int64(step + 1)
         self.file.flush()
@@ -223,7 +236,7 @@ class TrajectoryWriter:
                               ends: dict[str, np.ndarray], minimization) -> None:
         st = sim.state
         fil = st.filaments
-        _append(snap, "time", [sim.time], np.float64)
+        self._append(snap, "time", [sim.time], np.float64)
         ragged = {
             "filament_id": fil.host("ident")[rows], "filament_birth": fil.host("birth")[rows],
             "filament_minus": fil.host("minus")[rows], "filament_plus": fil.host("plus")[rows],
@@ -234,27 +247,29 @@ class TrajectoryWriter:
         }
         for name, values in ragged.items():
             values = np.asarray(values)
-            if name + "_offsets" not in snap:
-                _append(snap, name + "_offsets", [0], np.int64)
-            _append(snap, name + "_offsets", [int(snap[name + "_offsets"][-1]) + len(values)], np.int64)
-            _append(snap, name, values if len(values) else np.zeros((0, *values.shape[1:]), values.dtype))
+            offsets = self._dataset(snap, name + "_offsets")
+            end = int(offsets[-1]) if offsets is not None else 0
+            if offsets is None:
+                self._append(snap, name + "_offsets", [0], np.int64)
+            self._append(snap, name + "_offsets", [end + len(values)], np.int64)
+            self._append(snap, name, values if len(values) else np.zeros((0, *values.shape[1:]), values.dtype))
         if minimization is not None:  # the energy at the relaxed positions, already evaluated
             energy = minimization.energy
         else:
             energy = sim.energy() if st.beads.count else {}
-        _append(snap, "energy", np.array([[energy.get(t, np.nan) for t in TERMS]]), np.float64)
+        self._append(snap, "energy", np.array([[energy.get(t, np.nan) for t in TERMS]]), np.float64)
         if minimization is not None:
             stats = [minimization.iterations, minimization.max_force, float(minimization.converged)]
         else:
             stats = [0, np.nan, np.nan]
-        _append(snap, "minimizer", np.array([stats]), np.float64)
+        self._append(snap, "minimizer", np.array([stats]), np.float64)
         if sim.chemistry is not None:
             counts = sim.engine.copy_numbers()[0].reshape(len(sim.network.species), sim.grid.count)
-            _append(snap, "copy_numbers", counts[None], np.int64)
+            self._append(snap, "copy_numbers", counts[None], np.int64)
             kinds = json.loads(self.data.attrs["channel_kinds"])
             fired = sim.engine.events()[0]
             channel_kind = np.array(sim.network.kind)
-            _append(snap, "events", np.array([[fired[channel_kind == k].sum() for k in kinds]]), np.int64)
+            self._append(snap, "events", np.array([[fired[channel_kind == k].sum() for k in kinds]]), np.int64)
 
     def checkpoint(self, payload: dict[str, np.ndarray], attrs: dict) -> None:
         """Replace the checkpoint with ``payload`` (name → array) and ``attrs``; it records how many
