@@ -204,11 +204,12 @@ class TrajectoryWriter:
         last = lambda group, name: self._dataset(group, name)[-1]  # noqa: E731  (the last snapshot's row)
         point_offset = int(last(steps, "PointOffsets") + last(vtk, "NumberOfPoints")) if step else 0
         cell_offsets, id_offsets = [], []
+        if step:
+            cell_last, id_last = last(steps, "CellOffsets"), last(steps, "ConnectivityIdOffsets")
         for k, topology in enumerate(TOPOLOGIES):
             g = vtk[topology]
-            cell_offsets.append(int(last(steps, "CellOffsets")[k] + last(g, "NumberOfCells")) if step else 0)
-            id_offsets.append(int(last(steps, "ConnectivityIdOffsets")[k] + last(g, "NumberOfConnectivityIds"))
-                              if step else 0)
+            cell_offsets.append(int(cell_last[k] + last(g, "NumberOfCells")) if step else 0)
+            id_offsets.append(int(id_last[k] + last(g, "NumberOfConnectivityIds")) if step else 0)
             is_lines = topology == "Lines"
             self._append(g, "NumberOfCells", [n_cells if is_lines else 0], np.int64)
             self._append(g, "NumberOfConnectivityIds", [len(connectivity) if is_lines else 0], np.int64)
