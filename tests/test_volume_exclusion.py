@@ -4,6 +4,7 @@ candidate list and the skip rule."""
 
 import numpy as np
 import pytest
+import warp as wp
 
 try:  # the adaptive quadrature reference (scipy is a test extra; the CUDA machine may lack it)
     from scipy import integrate
@@ -208,6 +209,43 @@ def test_candidates_by_closest_approach_change_nothing(device):
     sim.forcefield.pairs.reach = np.inf
     assert sim.energy() == e and np.array_equal(sim.forces(), f)
     assert sim.forcefield.pairs.count > listed
+
+
+def _stale_list_energy(sim):
+    """The volume-exclusion energy at the current positions from the candidate list as last built."""
+    ff = sim.forcefield
+    ff.stats.zero_()
+    ff.launch(sim.state.beads.x, wp.zeros(sim.state.beads.capacity, dtype=sim.state.vec3, device=sim.device), False)
+    ff.fold()
+    return ff.energies(ff.read_summary())["volume_exclusion"]
+
+
+def test_candidate_list_stays_complete_within_half_the_skin(device):
+    # every bead moved by just under skin/2 since the build (the minimizer's rebuild rule): pairs have
+    # entered the range, and the list as built gives the energy of a fresh one
+    sim = network(device, seed=14)
+    skin = sim.forcefield.pairs.skin
+    x0 = sim.bead_positions()
+    e0 = sim.energy()["volume_exclusion"]  # builds the list at x0
+    rng = np.random.default_rng(5)
+    entered = 0
+    for _ in range(5):
+        d = rng.normal(size=x0.shape)
+        sim.set_bead_positions(x0 + 0.4999 * skin * d / np.linalg.norm(d, axis=1, keepdims=True))
+        stale = _stale_list_energy(sim)
+        fresh = sim.energy()["volume_exclusion"]  # rebuilds the list
+        assert stale == pytest.approx(fresh, rel=1e-12)
+        st = sim.state
+        x = sim.bead_positions()
+        b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
+        now = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
+                                  sim.scene.mechanics.volume_cutoff, reach=RANGE)
+        before = ref.exclusion_pairs(x0, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
+                                     sim.scene.mechanics.volume_cutoff, reach=RANGE)
+        entered += len(set(map(tuple, now)) - set(map(tuple, before)))
+        sim.set_bead_positions(x0)
+        assert sim.energy()["volume_exclusion"] == e0  # and the list is built at x0 again
+    assert entered > 10
 
 
 @pytest.mark.parametrize("reach", [RANGE, 135.0])
