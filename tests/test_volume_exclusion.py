@@ -184,18 +184,24 @@ def network(device, precision="float64", seed=11, mechanics=None):
     return make_sim(fils, device=device, precision=precision, box=2000.0, mechanics=mechanics or {})
 
 
+def reference_pairs(sim, x, cutoff=None, reach=np.inf):
+    """The brute-force pair list (tests/reference.py) of ``sim``'s cylinders at positions ``x``: midpoints
+    closer than ``cutoff`` (default the scene's), closest approach below ``reach``."""
+    cyl = sim.state.cylinders
+    cutoff = sim.scene.mechanics.volume_cutoff if cutoff is None else cutoff
+    return ref.exclusion_pairs(x, cyl.host("bead0"), cyl.host("bead1"), cyl.host("filament"), cyl.host("position"),
+                               cutoff, reach=reach)
+
+
 def test_candidate_list_matches_brute_force(device):
     sim = network(device)
     sim.energy()
-    st = sim.state
-    b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
     x = sim.bead_positions()
     got = sim.forcefield.pairs.pairs.numpy()[: sim.forcefield.pairs.count]
     skin = sim.forcefield.pairs.skin
     cutoff, reach = sim.scene.mechanics.volume_cutoff + skin, sim.scene.mechanics.volume_range + skin
-    want = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"), cutoff,
-                               reach=reach)
-    everything = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"), cutoff)
+    want = reference_pairs(sim, x, cutoff, reach)
+    everything = reference_pairs(sim, x, cutoff)
     assert len(want) > 20 and len(everything) > len(want)  # the closest approach leaves some out
     assert sorted(map(tuple, got)) == sorted(map(tuple, want))
 
@@ -235,13 +241,7 @@ def test_candidate_list_stays_complete_within_half_the_skin(device):
         stale = _stale_list_energy(sim)
         fresh = sim.energy()["volume_exclusion"]  # rebuilds the list
         assert stale == pytest.approx(fresh, rel=1e-12)
-        st = sim.state
-        x = sim.bead_positions()
-        b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
-        now = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
-                                  sim.scene.mechanics.volume_cutoff, reach=RANGE)
-        before = ref.exclusion_pairs(x0, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
-                                     sim.scene.mechanics.volume_cutoff, reach=RANGE)
+        now, before = reference_pairs(sim, sim.bead_positions(), reach=RANGE), reference_pairs(sim, x0, reach=RANGE)
         entered += len(set(map(tuple, now)) - set(map(tuple, before)))
         sim.set_bead_positions(x0)
         assert sim.energy()["volume_exclusion"] == e0  # and the list is built at x0 again
@@ -254,11 +254,9 @@ def test_network_against_quadrature_reference(device, reach):
     st = sim.state
     x = sim.bead_positions()
     b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
-    pairs = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
-                                sim.scene.mechanics.volume_cutoff, reach=reach)
+    pairs = reference_pairs(sim, x, reach=reach)
     # the pairs are many, and the range leaves out some of those inside the cutoff
-    everything = ref.exclusion_pairs(x, b0, b1, st.cylinders.host("filament"), st.cylinders.host("position"),
-                                     sim.scene.mechanics.volume_cutoff)
+    everything = reference_pairs(sim, x)
     assert len(pairs) > 20 and (reach > 100 or len(everything) > 2 * len(pairs))
     e_ref, f_ref = ref.volume_exclusion(x, b0, b1, pairs, K, DELTA, nodes=256)
     e = sim.energy()
