@@ -303,6 +303,44 @@ def test_a_replayed_launch_follows_its_arguments(device):
     assert len(cache._records) == 3
 
 
+def test_a_patched_launch_follows_its_arguments(device):
+    """PatchedLaunches (warpmedyan/launches.py) keeps one record per kernel and argument types and sets its
+    dim and changed arguments before each replay: another scalar, array or dim, a struct's field assigned
+    in place, and another struct instance each give what a plain launch gives; an empty dim runs nothing."""
+    from warpmedyan.binding import empty_binding_pool
+    from warpmedyan.kernels import binding as kb
+    from warpmedyan.kernels import reactions as kr
+    from warpmedyan.launches import PatchedLaunches
+
+    def reference(seed, window, n):  # rng[r] = rand_init(seed, window × replicas + r), launched directly
+        out = wp.zeros(n, dtype=wp.uint32, device=device)
+        wp.launch(kr.reseed, n, [seed, window, n], [out], device=device)
+        return out.numpy()
+
+    launches = PatchedLaunches(device)
+    a, b = wp.zeros(6, dtype=wp.uint32, device=device), wp.zeros(4, dtype=wp.uint32, device=device)
+    launches(kr.reseed, 6, [5, 1, 6], [a])
+    np.testing.assert_array_equal(a.numpy(), reference(5, 1, 6))
+    launches(kr.reseed, 4, [5, 2, 4], [b])  # another dim, scalars and array
+    np.testing.assert_array_equal(b.numpy(), reference(5, 2, 4))
+    a.zero_()
+    launches(kr.reseed, 0, [5, 1, 6], [a])  # empty: nothing runs
+    assert not a.numpy().any()
+    launches(kr.reseed, 6, [5, 1, 6], [a])
+    np.testing.assert_array_equal(a.numpy(), reference(5, 1, 6))
+    assert len(launches._records) == 1
+
+    # a struct argument: the record holds its C structure, which assigning a field changes in place
+    zeros = wp.zeros(3, dtype=wp.float64, device=device)  # heads and forces: the linker's rate is then its k_off
+    out = wp.zeros((3, 4), dtype=wp.float64, device=device)
+    pool = empty_binding_pool(device)
+    for instance, k_off in ((pool, 0.3), (pool, 0.7), (empty_binding_pool(device), 1.1)):
+        instance.linker_off = k_off
+        launches(kb.rate_laws, 3, [instance, zeros, zeros], [out])
+        np.testing.assert_array_equal(out.numpy()[:, 0], np.full(3, k_off))
+    assert len(launches._records) == 2
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     """The minimizer with every launch packed anew (plain wp.launch) and with replays: on the CPU the same

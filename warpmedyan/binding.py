@@ -18,6 +18,7 @@ import warp as wp
 
 from .copies import CopyTable, Scratch
 from .kernels import binding as kb
+from .launches import PatchedLaunches
 from .scene import MAX_MONOMERS_PER_CYLINDER, Scene
 from .state import State, array_layout
 
@@ -70,6 +71,7 @@ class BindingChemistry:
                      "m_near": empty(), "m_near_start": starts(), "m_near_cum": cum()}
         self.n_cyl = 0
         self._scratch = Scratch(state.device)
+        self._launches = PatchedLaunches(state.device)
         self._copies = CopyTable(state.device)
         self._unbound = (0, 0)
         self._pool_layout = None
@@ -162,27 +164,26 @@ class BindingChemistry:
         self.pool = self._struct()
         self._point_at_lists()
         if n_cyl:
-            wp.launch(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts], device=dev)
+            self._launches(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts])
         self.sites["site_start"], n_sites = self._prefix_sum("site_start", counts, n_cyl)
         for name, dtype in (("site_cyl", wp.int32), ("site_m", wp.int32), ("occupant", wp.int32),
                             ("site_x", wp.vec3f), ("site_fil", wp.int32)):
             self.sites[name] = self._scratch.array(name, n_sites, dtype)
         self._point_at_lists()
         if n_cyl:
-            wp.launch(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x], device=dev)
+            self._launches(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x])
         for motor, group in ((0, st.linkers), (1, st.motors)):
             if group.count:
-                wp.launch(kb.mark_occupied, group.count, [self.pool, motor, group.alive, group.comp,
-                                                          group.end_cyl.flatten(), group.end_monomer.flatten()],
-                          device=dev)
+                self._launches(kb.mark_occupied, group.count, [self.pool, motor, group.alive, group.comp,
+                                                               group.end_cyl.flatten(), group.end_monomer.flatten()])
         for prefix, spec in (("l_", self.linkers), ("m_", self.motors)):
             self._near(prefix, spec.range if spec else None, n_sites, filament_pool)
         self._point_at_lists()
         rows = (st.linkers.count, st.motors.count)
         if wp.get_device(dev).is_cpu:  # one thread; on a GPU a thread per row, then per compartment (same result)
-            wp.launch(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, *rows], device=dev)
+            self._launches(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, *rows])
         else:
-            wp.launch(kb.assign_bound, max(rows), [self.pool, filament_pool, st.beads.x, *rows], device=dev)
+            self._launches(kb.assign_bound, max(rows), [self.pool, filament_pool, st.beads.x, *rows])
             self.link_bound(filament_pool, rows)
 
     def link_bound(self, filament_pool, rows: tuple[int, int]) -> None:
@@ -190,23 +191,23 @@ class BindingChemistry:
         each group's rows sorted by (compartment, row), then a thread per compartment walks its own
         (kernels/binding.py ``link_bound``). On an H100, at the ring scene's steady state, a thread per
         compartment over every row took 0.76 ms of device time per replica-window, the sorted walk 0.08."""
-        st, dev, comps = self.state, self.state.device, self.grid.count
+        st, comps = self.state, self.grid.count
         lists = []
         for name, group, n in (("l", st.linkers, rows[0]), ("m", st.motors, rows[1])):
             keys = self._scratch.array(name + "_bucket_keys", 2 * n, wp.int64)
             order = self._scratch.array(name + "_bucket_rows", 2 * n, wp.int32)
             if n:
-                wp.launch(kb.bound_keys, n, [group.alive, group.comp, n, comps], [keys, order], device=dev)
+                self._launches(kb.bound_keys, n, [group.alive, group.comp, n, comps], [keys, order])
                 wp.utils.radix_sort_pairs(keys, order, n, end_bit=max(1, ((comps + 1) * n).bit_length()))
             lists += [keys, order, n]
-        wp.launch(kb.link_bound, comps, [self.pool, filament_pool, *lists], device=dev)
+        self._launches(kb.link_bound, comps, [self.pool, filament_pool, *lists])
 
     def _near(self, prefix: str, distance: tuple[float, float] | None, n_sites: int, filament_pool) -> None:
         """Each compartment's near sites (:func:`kernels.binding.candidate`) sorted by compartment, then
         site, with their CSR starts and cumulative partner counts. One hash-grid query per site counts
         its partners; each site then enters the compartments its pairs' midpoints can lie in, and a
         radix sort orders the entries. No pair is stored, and nothing is read back to the host."""
-        dev, comps = self.state.device, self.grid.count
+        comps = self.grid.count
         start = self._scratch.array(prefix + "near_start", comps + 1, wp.int32)
         if distance is None or n_sites < 2:
             start.zero_()
@@ -220,8 +221,8 @@ class BindingChemistry:
         grid = self.hash[prefix[0]]
         grid.build(points, radius)  # cells as wide as the query: 3 × 3 × 3 of them
         partners = self._scratch.array(prefix + "partners", n_sites, wp.int32)
-        wp.launch(kb.count_partners, n_sites, [grid.id, points, self.sites["site_fil"], wp.float32(radius),
-                                               r_min * r_min, r_max * r_max], [partners], device=dev)
+        self._launches(kb.count_partners, n_sites, [grid.id, points, self.sites["site_fil"], wp.float32(radius),
+                                                    r_min * r_min, r_max * r_max], [partners])
         reach = 0.5 * r_max + NEAR_MARGIN
         slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1)  # compartments per site at most
                              for n, h in zip(self.grid.shape, self.grid.size)]))
@@ -229,13 +230,13 @@ class BindingChemistry:
         # the radix sort needs twice the length
         keys = self._scratch.array(prefix + "near_keys", 2 * entries, wp.int64)
         sites = self._scratch.array(prefix + "near", 2 * entries, wp.int32)
-        wp.launch(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots],
-                  [keys, sites], device=dev)
+        self._launches(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots],
+                       [keys, sites])
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
         wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (comps * n_sites).bit_length()))
-        wp.launch(kb.compartment_starts, comps + 1, [keys, entries, wp.int64(n_sites)], [start], device=dev)
+        self._launches(kb.compartment_starts, comps + 1, [keys, entries, wp.int64(n_sites)], [start])
         counts = self._scratch.array(prefix + "near_partners", entries, wp.int64)
-        wp.launch(kb.entry_partners, entries, [sites, partners], [counts], device=dev)
+        self._launches(kb.entry_partners, entries, [sites, partners], [counts])
         cum = self._scratch.array(prefix + "near_cum", entries + 1, wp.int64)
         cum[:1].zero_()
         wp.utils.array_scan(counts, cum[1:], inclusive=True)
@@ -257,14 +258,14 @@ class BindingChemistry:
     def finish_window(self, filament_pool) -> None:
         """Attachment fractions on the (grown or shrunk) cylinders, then drop unbound rows (only where
         the window unbound something or a permanent spring lost its monomer)."""
-        st, dev = self.state, self.state.device
+        st = self.state
         removed = self._scratch.array("detached", 2, wp.int32)
         removed.zero_()
         for slot, group in ((0, st.linkers), (1, st.motors)):
             if group.count:
-                wp.launch(kb.refresh_attachments, group.count,
-                          [filament_pool, group.end_cyl.flatten(), group.end_monomer.flatten(),
-                           group.end_frac.flatten(), group.alive, removed, slot], device=dev)
+                self._launches(kb.refresh_attachments, group.count,
+                               [filament_pool, group.end_cyl.flatten(), group.end_monomer.flatten(),
+                                group.end_frac.flatten(), group.alive, removed, slot])
         detached = removed.numpy()
         changed = False
         for name, unbound, lost in zip(("linkers", "motors"), self._unbound, detached):
@@ -300,8 +301,7 @@ class BindingChemistry:
         st = self.state
         for motor, group in ((0, st.linkers), (1, st.motors)):
             if group.count:
-                wp.launch(kb.update_rates, group.count, [self.pool, filament_pool, st.beads.x, motor],
-                          device=st.device)
+                self._launches(kb.update_rates, group.count, [self.pool, filament_pool, st.beads.x, motor])
 
 
 def empty_binding_pool(device: str) -> kb.BindingPool:

@@ -17,6 +17,7 @@ from .binding import empty_binding_pool
 from .filament_chemistry import empty_pool
 from .host_launch import HostLaunch, HostMirror, record_cpu_launch
 from .kernels import reactions as kr
+from .launches import PatchedLaunches
 from .scene import Boundary, compartment_shape
 
 __all__ = ["COPIES_PER_UM_NM3", "CompartmentGrid", "ReactionNetwork", "NRMEngine"]
@@ -257,6 +258,7 @@ class NRMEngine:
         self.network, self.device, self.seed, self.replicas = network, device, int(seed) & 0x7FFFFFFF, replicas
         self.mirror = HostMirror(device, self.HOST_READ_ONLY) if host else None
         self.schedule_device = device = "cpu" if host else device  # where the network and the schedule live
+        self._launches = PatchedLaunches(device)  # launches on that device
         if network.has_actions and (filaments is None or replicas != 1):
             raise ValueError("a network with filament reactions needs its FilamentChemistry and one replica")
         self.filaments, self.binding = filaments, binding
@@ -294,8 +296,7 @@ class NRMEngine:
         return self.mirror is not None
 
     def _reseed(self) -> None:
-        wp.launch(kr.reseed, self.replicas, [self.seed, self.window, self.replicas], [self.schedule.rng],
-                  device=self.schedule_device)
+        self._launches(kr.reseed, self.replicas, [self.seed, self.window, self.replicas], [self.schedule.rng])
 
     def _launch(self, kernel, deferred: list[HostLaunch] | None = None, **inputs) -> None:
         """One NRM kernel, a thread per replica: on the device, or on the host over mirrored arrays.
@@ -306,7 +307,7 @@ class NRMEngine:
             deferred.append(self.mirror.stage(kernel, self.replicas, inputs) if self.mirror is not None
                             else record_cpu_launch(kernel, self.replicas, list(inputs.values())))
         elif self.mirror is None:
-            wp.launch(kernel, self.replicas, list(inputs.values()), device=self.device)
+            self._launches(kernel, self.replicas, list(inputs.values()))
         else:
             self.mirror.launch(kernel, self.replicas, inputs)
 
@@ -339,7 +340,7 @@ class NRMEngine:
         self.window += 1
         self._reseed()
         if not self.network.channels:
-            wp.launch(kr.advance_clock, self.replicas, [t_end], [self.schedule.time], device=self.schedule_device)
+            self._launches(kr.advance_clock, self.replicas, [t_end], [self.schedule.time])
         else:
             self._advance_launch(t_end, deferred)
 

@@ -15,6 +15,7 @@ import warp as wp
 
 from .copies import CopyTable, Scratch
 from .kernels import filament_chemistry as kfc
+from .launches import PatchedLaunches
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, Boundary
 from .state import State, array_layout
 
@@ -40,6 +41,7 @@ class FilamentChemistry:
                                  dtype=wp.int32, device=dev)
         self._removed = 0
         self._scratch = Scratch(dev)
+        self._launches = PatchedLaunches(dev)
         self._copies = CopyTable(dev)
         self.end_head = wp.full(2 * grid.count, -1, dtype=wp.int32, device=dev)
         self.weights = wp.zeros(kfc.KINDS * grid.count, dtype=wp.float64, device=dev)
@@ -95,9 +97,9 @@ class FilamentChemistry:
         and sums, tested)."""
         st = self.state
         if wp.get_device(st.device).is_cpu:
-            wp.launch(kfc.prepare_ends, 1, [self.pool, st.beads.x], device=st.device)
+            self._launches(kfc.prepare_ends, 1, [self.pool, st.beads.x])
         else:
-            wp.launch(kfc.assign_ends, st.filaments.capacity, [self.pool, st.beads.x], device=st.device)
+            self._launches(kfc.assign_ends, st.filaments.capacity, [self.pool, st.beads.x])
             self.link_ends()
 
     def link_ends(self) -> None:
@@ -107,13 +109,13 @@ class FilamentChemistry:
         every filament took 0.22 ms of device time per replica-window, the sorted walk 0.04."""
         # the host's filament count, which the last launch's read, the compaction or a restore left equal to
         # the device counter (end_keys also puts rows past the counter after every bucket)
-        st, n, buckets = self.state, self.state.filaments.count, 2 * self.grid.count
+        n, buckets = self.state.filaments.count, 2 * self.grid.count
         keys = self._scratch.array("end_keys", 4 * n, wp.int64)
         ends = self._scratch.array("end_order", 4 * n, wp.int32)
         if n:
-            wp.launch(kfc.end_keys, 2 * n, [self.pool, n], [keys, ends], device=st.device)
+            self._launches(kfc.end_keys, 2 * n, [self.pool, n], [keys, ends])
             wp.utils.radix_sort_pairs(keys, ends, 2 * n, end_bit=max(1, ((buckets + 1) * n).bit_length()))
-        wp.launch(kfc.link_ends, buckets, [self.pool, keys, ends, n], device=st.device)
+        self._launches(kfc.link_ends, buckets, [self.pool, keys, ends, n])
 
     def before_launch(self) -> None:
         """Keep SPARE_ROWS + 1/8 of the live rows free in every filament array (growing on the host)."""
@@ -143,7 +145,7 @@ class FilamentChemistry:
         back (warpmedyan/copies.py)."""
         if self._removed == 0:
             return False
-        st, dev, scratch = self.state, self.state.device, self._scratch
+        st, scratch = self.state, self._scratch
         entities = {"fil": st.filaments, "cyl": st.cylinders, "bead": st.beads, "load": st.loads}
         rows = {k: group.count for k, group in entities.items()}
         if rows["cyl"] == 0 and (st.linkers.count or st.motors.count):
@@ -151,20 +153,20 @@ class FilamentChemistry:
         keep = {k: scratch.array(f"keep_{k}", n + 1, wp.int32) for k, n in rows.items()}
         index = {k: scratch.array(f"index_{k}", n + 1, wp.int32) for k, n in rows.items()}
         totals = scratch.array("totals", 5, wp.int32)
-        wp.launch(kfc.removal_masks, max(rows["fil"], rows["bead"], 1), [st.filaments.alive, rows["fil"], rows["bead"]],
-                  [keep["fil"], keep["bead"], totals], device=dev)
+        self._launches(kfc.removal_masks, max(rows["fil"], rows["bead"], 1),
+                       [st.filaments.alive, rows["fil"], rows["bead"]], [keep["fil"], keep["bead"], totals])
         if rows["cyl"]:
-            wp.launch(kfc.kept_cylinders, rows["cyl"], [st.cylinders.filament, st.cylinders.bead0,
-                                                       st.cylinders.bead1], [keep["cyl"], keep["bead"]], device=dev)
+            self._launches(kfc.kept_cylinders, rows["cyl"], [st.cylinders.filament, st.cylinders.bead0,
+                                                            st.cylinders.bead1], [keep["cyl"], keep["bead"]])
         if rows["load"]:
-            wp.launch(kfc.kept_loads, rows["load"], [st.loads.bead, keep["bead"]], [keep["load"]], device=dev)
+            self._launches(kfc.kept_loads, rows["load"], [st.loads.bead, keep["bead"]], [keep["load"]])
         for group in (st.linkers, st.motors):
             if group.count:
-                wp.launch(kfc.lost_ends, 2 * group.count, [group.end_cyl.flatten(), keep["cyl"]], [totals], device=dev)
+                self._launches(kfc.lost_ends, 2 * group.count, [group.end_cyl.flatten(), keep["cyl"]], [totals])
         for k, n in rows.items():
             wp.utils.array_scan(keep[k], index[k], inclusive=False)
-        wp.launch(kfc.kept_totals, 1, [index["fil"], rows["fil"], index["cyl"], rows["cyl"], index["bead"],
-                                       rows["bead"], index["load"], rows["load"]], [totals], device=dev)
+        self._launches(kfc.kept_totals, 1, [index["fil"], rows["fil"], index["cyl"], rows["cyl"], index["bead"],
+                                            rows["bead"], index["load"], rows["load"]], [totals])
         counted = totals.numpy()
         kept = dict(zip(entities, (int(v) for v in counted[:4])))
         if counted[kfc.LOST_ENDS]:
@@ -203,8 +205,8 @@ class FilamentChemistry:
         term but the filament backbone (pN), at relaxed positions."""
         st = self.state
         if st.filaments.count:
-            wp.launch(kfc.ratchet_factors, st.filaments.count, [self.pool, st.beads.x, load, wp.float64(ratchet_force)],
-                      device=st.device)
+            self._launches(kfc.ratchet_factors, st.filaments.count,
+                           [self.pool, st.beads.x, load, wp.float64(ratchet_force)])
 
 
 def empty_pool(device: str) -> kfc.FilamentPool:

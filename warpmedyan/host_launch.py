@@ -23,7 +23,7 @@ from concurrent.futures import ThreadPoolExecutor, wait
 import warp as wp
 
 from .copies import CopyTable
-from .launches import launch_key
+from .launches import PatchedLaunches, launch_key
 
 __all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
 
@@ -145,6 +145,7 @@ class HostMirror:
         self._staged: HostLaunch | None = None  # the last launch staged, which must run before the next
         self._pack = CopyTable(self.device.alias)
         self._unpack = CopyTable(self.device.alias)
+        self._commands = PatchedLaunches("cpu")  # one recorded CPU launch per kernel, set again at each staging
 
     def launch(self, kernel, dim: int, named_inputs: dict) -> None:
         """``wp.launch(kernel, dim, inputs)`` on the host, ``inputs`` the values of ``named_inputs``
@@ -203,7 +204,7 @@ class HostMirror:
                 inputs.append(instance)
             else:
                 inputs.append(host(value))
-        launch = record_cpu_launch(kernel, dim, inputs)
+        launch = HostLaunch(self._commands.command(kernel, dim, inputs))
         if writes:
             stages = (self._device_stage, self._host_stage)  # held by the launch, whatever a later layout does
             launch.back = lambda: self._copy_back(writes, direct, stream, *stages)

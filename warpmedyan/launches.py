@@ -13,7 +13,7 @@ from contextlib import contextmanager
 
 import warp as wp
 
-__all__ = ["LaunchCache", "launch_key"]
+__all__ = ["LaunchCache", "PatchedLaunches", "launch_key"]
 
 
 _SCALARS = frozenset({bool, int, float, wp.int32, wp.int64, wp.uint32, wp.float32, wp.float64})
@@ -85,3 +85,72 @@ class LaunchCache:
             yield
         finally:
             self._direct = False
+
+
+class PatchedLaunches:
+    """``launches(kernel, dim, inputs, outputs)`` does ``wp.launch(kernel, dim, inputs, outputs, device)``
+    through one recorded launch per kernel and argument types, whose dim and changed arguments are set in
+    place before it is replayed.
+
+    For launches whose arguments change from call to call (scratch arrays sized to a window's rows, a
+    kernel launched on the linkers and then on the motors), where :class:`LaunchCache`'s exact match would
+    record anew each time. ``wp.launch`` infers the kernel's signature from its arguments at every call:
+    about 45 µs of host time for a kernel that takes one of the chemistry's struct pools; a replay costs a
+    few µs, plus a few per changed argument or dim. A struct argument is compared by identity: a record
+    holds the instance's C structure, which assigning a field changes in place, so a replay reads the
+    fields' current values (tests/test_minimizer.py checks this). On a GPU a replay launches on the
+    device's current stream, as ``wp.launch`` does.
+    """
+
+    def __init__(self, device):
+        self.device = wp.get_device(device)
+        self._records: dict[tuple, list] = {}  # signature → [record, dim, the arguments' keys]
+
+    def __call__(self, kernel, dim, inputs, outputs=()) -> None:
+        command = self.command(kernel, dim, inputs, outputs)
+        if command is not None:
+            command.launch()
+
+    def command(self, kernel, dim, inputs, outputs=()) -> wp.Launch | None:
+        """The recorded launch set to these arguments, not launched (None for an empty launch). It stays
+        this call's until the next call for the same kernel and argument types sets it again."""
+        args = [*inputs, *outputs]
+        keys = [_identity(a) for a in args]
+        signature = (kernel, *map(_argument_type, args))
+        entry = self._records.get(signature)
+        if entry is None:
+            record = wp.launch(kernel, dim, inputs, outputs, device=self.device, record_cmd=True)
+            if record is not None:  # None: an empty launch, with nothing to run
+                self._records[signature] = [record, dim, keys]
+            return record
+        record, recorded_dim, recorded = entry
+        if _empty(dim):
+            return None
+        if dim != recorded_dim:
+            record.set_dim(dim)
+            entry[1] = dim
+        for i, (key, old) in enumerate(zip(keys, recorded)):
+            if key != old:
+                record.set_param_at_index(i, args[i])
+        entry[2] = keys
+        return record
+
+    def clear(self) -> None:
+        self._records.clear()
+
+
+def _identity(value):
+    """What decides whether a recorded argument must be set again: :func:`launch_key`, or a struct
+    instance itself (compared by identity, and kept alive by the record)."""
+    return ("struct", value) if wp.types.is_struct(value) else launch_key(value)
+
+
+def _argument_type(value):
+    """What selects a kernel's overload: an array's dtype and dimensions, any other value's type."""
+    if isinstance(value, wp.array):
+        return type(value), value.dtype, value.ndim
+    return type(value)
+
+
+def _empty(dim) -> bool:
+    return (dim == 0) if isinstance(dim, int) else any(d == 0 for d in dim)

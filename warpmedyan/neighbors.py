@@ -13,6 +13,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import neighbors as kn
+from .launches import PatchedLaunches
 
 __all__ = ["CandidatePairs"]
 
@@ -40,6 +41,7 @@ class CandidatePairs:
         self.reach = float(reach)
         self.skin = float(skin)
         self.grid = wp.HashGrid(64, 64, 64, device=device)
+        self._launches = PatchedLaunches(device)
         self.pitch, self.lattice = wp.vec3d(0.0, 0.0, 0.0), wp.vec3i(1, 1, 1)
         self.capacity = 1024
         self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=device)
@@ -58,8 +60,9 @@ class CandidatePairs:
         if self.midpoints is None or self.midpoints.shape[0] < n:
             self.midpoints = wp.zeros(max(n, 1), dtype=wp.vec3f, device=dev)
             self.grid_points = wp.zeros_like(self.midpoints)
-        wp.launch(kn.cylinder_midpoints, n, [x, cylinders.bead0, cylinders.bead1, replica, self.pitch, self.lattice],
-                  [self.midpoints, self.grid_points], device=dev)
+        self._launches(kn.cylinder_midpoints, n,
+                       [x, cylinders.bead0, cylinders.bead1, replica, self.pitch, self.lattice],
+                       [self.midpoints, self.grid_points])
         if self.reference is None or self.reference.shape != x.shape or self.reference.dtype != x.dtype:
             self.reference = wp.empty_like(x)
         wp.copy(self.reference, x)
@@ -67,11 +70,11 @@ class CandidatePairs:
         self.grid.build(self.grid_points[:n], radius)
         while True:
             self.counter.zero_()
-            wp.launch(kn.candidate_pairs, n,
-                      [wp.uint64(self.grid.id), self.grid_points, self.midpoints, x, cylinders.bead0, cylinders.bead1, replica,
-                       cylinders.filament, cylinders.position, wp.float32(radius),
-                       wp.float64(min(self.reach + self.skin, radius)), SAME_FILAMENT_SKIP, self.capacity],
-                      [self.pairs, self.counter], device=dev)
+            self._launches(kn.candidate_pairs, n,
+                           [wp.uint64(self.grid.id), self.grid_points, self.midpoints, x, cylinders.bead0,
+                            cylinders.bead1, replica, cylinders.filament, cylinders.position, wp.float32(radius),
+                            wp.float64(min(self.reach + self.skin, radius)), SAME_FILAMENT_SKIP, self.capacity],
+                           [self.pairs, self.counter])
             self.count = int(self.counter.numpy()[0])
             if self.count <= self.capacity:
                 break
@@ -87,12 +90,12 @@ class CandidatePairs:
         if self._keys is None or self._keys.shape[0] < 2 * count:
             self._keys = wp.zeros(2 * self.capacity, dtype=wp.int64, device=dev)
             self._order = wp.zeros(2 * self.capacity, dtype=wp.int32, device=dev)
-        wp.launch(kn.pair_keys, count, [self.pairs, wp.int64(cylinders)], [self._keys, self._order], device=dev)
+        self._launches(kn.pair_keys, count, [self.pairs, wp.int64(cylinders)], [self._keys, self._order])
         wp.utils.radix_sort_pairs(self._keys, self._order, count)
         if self._unsorted is None or self._unsorted.shape[0] != self.capacity:
             self._unsorted = wp.zeros_like(self.pairs)
         wp.copy(self._unsorted, self.pairs, count=2 * count)
-        wp.launch(kn.gather_pairs, count, [self._unsorted, self._order], [self.pairs], device=dev)
+        self._launches(kn.gather_pairs, count, [self._unsorted, self._order], [self.pairs])
 
     def lay_out(self, replicas: int, extent: tuple[float, float, float]) -> None:
         """Place the replicas of a batch in a lattice for the grid: ``extent`` (nm, the boundary's) plus

@@ -96,8 +96,8 @@ class TauLeapEngine(NRMEngine):
                 self.relaunch(t)
         elif net.channels:
             window_seed = (self.seed * 1000003 + self.window * 2654435761) & 0x7FFFFFFF
-            wp.launch(kt.reseed_channels, self.replicas * net.channels, [window_seed, net.channels],
-                      [self.channel_rng], device=self.device)
+            self._launches(kt.reseed_channels, self.replicas * net.channels, [window_seed, net.channels],
+                           [self.channel_rng])
             while True:
                 pools = self._pools()  # room for this batch; a leap that still runs out drops and counts
                 for _ in range(LEAPS_PER_CHECK):
@@ -113,28 +113,29 @@ class TauLeapEngine(NRMEngine):
         """Whether some replica's next leap would fire at least ``exact_below`` events (one host read)."""
         if self.exact_below <= 0.0:
             return True
-        net, sc, dev = self.net, self.schedule, self.device
-        wp.launch(kt.leap_rates, (self.replicas, self.network.channels),
-                  [net, sc, self._weights(), self.critical, t_end], [self.flag, self.mu, self.sigma2], device=dev)
-        wp.launch(kt.events_per_leap, self.replicas, [net, sc, self.order, wp.float64(self.epsilon), t_end, self.flag,
-                                                     self.mu, self.sigma2], [self.gain], device=dev)
+        net, sc = self.net, self.schedule
+        self._launches(kt.leap_rates, (self.replicas, self.network.channels),
+                       [net, sc, self._weights(), self.critical, t_end], [self.flag, self.mu, self.sigma2])
+        self._launches(kt.events_per_leap, self.replicas,
+                       [net, sc, self.order, wp.float64(self.epsilon), t_end, self.flag, self.mu, self.sigma2],
+                       [self.gain])
         self.mu.zero_()  # the first leap accumulates them again
         self.sigma2.zero_()
         return bool(self.gain.numpy().max() >= self.exact_below)
 
     def _leap(self, t_end, pools) -> None:
-        net, sc, dev, R = self.net, self.schedule, self.device, self.replicas
+        net, sc, R = self.net, self.schedule, self.replicas
         pool, bp, x, free = pools
         m = self.network.channels
-        wp.launch(kt.leap_rates, (R, m), [net, sc, pool.weights, self.critical, t_end],
-                  [self.flag, self.mu, self.sigma2], device=dev)
-        wp.launch(kt.leap_size, R, [net, sc, self.order, wp.float64(self.epsilon), t_end, self.flag, self.mu,
-                                    self.sigma2, self.scale], [self.leap, self.chosen], device=dev)
-        wp.launch(kt.leap_fire, (R, m), [net, sc, t_end, self.flag, self.leap, self.chosen, self.channel_rng],
-                  [self.fires, self.delta], device=dev)
-        wp.launch(kt.leap_commit, R, [net, sc, pool, bp, x, free, t_end, self.actions, self.n_actions, self.fires,
-                                      self.leap, self.delta, self.mu, self.sigma2, self.scale, self.accepted,
-                                      self.dropped_events], device=dev)
+        self._launches(kt.leap_rates, (R, m), [net, sc, pool.weights, self.critical, t_end],
+                       [self.flag, self.mu, self.sigma2])
+        self._launches(kt.leap_size, R, [net, sc, self.order, wp.float64(self.epsilon), t_end, self.flag, self.mu,
+                                         self.sigma2, self.scale], [self.leap, self.chosen])
+        self._launches(kt.leap_fire, (R, m), [net, sc, t_end, self.flag, self.leap, self.chosen, self.channel_rng],
+                       [self.fires, self.delta])
+        self._launches(kt.leap_commit, R, [net, sc, pool, bp, x, free, t_end, self.actions, self.n_actions, self.fires,
+                                           self.leap, self.delta, self.mu, self.sigma2, self.scale, self.accepted,
+                                           self.dropped_events])
 
     def leaps(self) -> np.ndarray:
         """(replicas,) accepted leaps so far."""
