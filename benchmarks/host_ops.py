@@ -9,7 +9,8 @@ A batch of ``--replicas`` ring replicas (benchmarks/chemistry.py's ring_scene, w
 at ``--diffusion-step``), minimizing together as on a GPU also on the CPU, runs ``--warmup`` windows, then
 ``--windows`` counted windows. Counted:
 
-- *launch*: ``wp.launch``; *copy*: ``wp.copy`` (also those inside ``assign``);
+- *launch*: ``wp.launch``; *replay*: a recorded launch replayed (``wp.Launch.launch``, warpmedyan/launches.py:
+  a few µs of host time against tens for a launch); *copy*: ``wp.copy`` (also those inside ``assign``);
 - *read*: ``wp.array.numpy`` (a device-to-host copy, which waits for the device);
 - *write*: ``wp.array.assign`` from the host;
 - *scan* and *sort*: ``wp.utils.array_scan`` and ``radix_sort_pairs`` (each several launches inside).
@@ -41,7 +42,7 @@ from warpmedyan.batch import Batch  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
 
 HELPERS = ("state.py", "copies.py", "launches.py")
-KINDS = ("launch", "copy", "read", "write", "scan", "sort")
+KINDS = ("launch", "replay", "copy", "read", "write", "scan", "sort")
 
 
 class Counter:
@@ -50,7 +51,8 @@ class Counter:
     def __init__(self):
         self.on = False
         self.counts: collections.Counter = collections.Counter()
-        for owner, name, kind in ((wp, "launch", "launch"), (wp, "copy", "copy"), (wp.utils, "array_scan", "scan"),
+        for owner, name, kind in ((wp, "launch", "launch"), (wp.Launch, "launch", "replay"), (wp, "copy", "copy"),
+                                  (wp.utils, "array_scan", "scan"),
                                   (wp.utils, "radix_sort_pairs", "sort"), (wp.array, "numpy", "read"),
                                   (wp.array, "assign", "write")):
             setattr(owner, name, self._wrap(getattr(owner, name), kind))

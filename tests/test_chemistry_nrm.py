@@ -77,6 +77,32 @@ def test_diffusion_occupancy_follows_volume_inside_a_sphere(device):
     assert np.all(mean[grid.fraction == 0] == 0)
 
 
+def test_copy_numbers_set_between_windows_rescale_the_schedule_before_the_next_advance(device):
+    # A -> B at k = 2.5 /s. Copy numbers set from outside (as a diffusion split's transport does) take
+    # effect at the next advance: after setting [0, 10] nothing fires (a stale waiting time would make
+    # A negative); after setting [5, 5] and then [10, 0] (two changes, one rescaling) a window of
+    # dt = 0.2 s leaves #A ~ Binomial(10, exp(-k dt)) in every replica.
+    net = ReactionNetwork(["A", "B"], 1)
+    net.add_reaction(["A"], ["B"], 2.5, "test")
+    replicas = 4000
+    eng = NRMEngine(net, np.array([10, 0]), device, seed=13, replicas=replicas)
+    eng.advance(0.2)
+    eng.set_copy_numbers(np.array([0, 10]))
+    eng.advance(0.2)
+    assert np.all(eng.copy_numbers() == [0, 10])
+    eng.set_copy_numbers(np.array([5, 5]))
+    eng.set_copy_numbers(np.array([10, 0]))
+    eng.advance(0.2)
+    counts = eng.copy_numbers()
+    assert np.all(counts.sum(axis=1) == 10)
+    p = math.exp(-2.5 * 0.2)
+    observed = np.bincount(counts[:, 0], minlength=11)
+    expected = replicas * np.array([math.comb(10, k) * p**k * (1 - p) ** (10 - k) for k in range(11)])
+    keep = expected >= 5
+    chi2 = float((((observed - expected) ** 2) / expected)[keep].sum())
+    assert chi2 < 29.6  # df <= 10: the 99.9% quantile of chi-square(10)
+
+
 def test_zero_copies_and_extreme_rates(device):
     net = ReactionNetwork(["A", "B"], 1)
     net.add_reaction(["A"], ["B"], 1.0e3, "fast")

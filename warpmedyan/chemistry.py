@@ -284,6 +284,7 @@ class NRMEngine:
         self._no_filaments = (empty_pool(device), wp.zeros(1, dtype=wp.vec3d, device=device),
                               wp.zeros(1, dtype=wp.float64, device=device)) if filaments is None else None
         self._no_binding = empty_binding_pool(device) if binding is None else None
+        self._stale = False  # copy numbers set since the last refresh: refreshed before the next advance
         self._reseed()
         self._start(fresh=True)
 
@@ -318,6 +319,7 @@ class NRMEngine:
     def refresh(self) -> None:
         """Recompute every propensity after copy numbers or weights changed from outside (exact: the
         remaining waiting times are rescaled)."""
+        self._stale = False
         self._start(fresh=False)
 
     def advance(self, dt: float) -> None:
@@ -354,6 +356,8 @@ class NRMEngine:
         self._advance_launch(wp.float64(t), deferred)
 
     def _advance_launch(self, t_end: wp.float64, deferred: list[HostLaunch] | None = None) -> None:
+        if self._stale:
+            self.refresh()
         fs, bp, x, free = self._pools()
         self._launch(kr.nrm_advance, deferred, net=self.net, sc=self.schedule, fs=fs, bp=bp, x=x, free=free,
                      t_end=t_end)
@@ -387,12 +391,16 @@ class NRMEngine:
         return self.schedule.counts.numpy().reshape(self.replicas, -1)
 
     def set_copy_numbers(self, counts: np.ndarray) -> None:
-        """Overwrite the copy numbers ((replicas, slots) or (slots,)) and rescale the schedule."""
+        """Overwrite the copy numbers ((replicas, slots) or (slots,)); the schedule is rescaled before the
+        next advance (:meth:`refresh`). A window's last diffusion-split transport and the next window's
+        start then rescale it once, not twice (one host-loop launch fewer per window on a GPU). Exact
+        either way: two Gibson–Bruck rescalings compose into one, and where a propensity would have
+        passed through zero in between, a kept waiting time is as exact as a fresh draw (memorylessness)."""
         counts = np.broadcast_to(np.asarray(counts, dtype=np.int32), (self.replicas, self.network.slots))
         if (counts < 0).any():
             raise ValueError("copy numbers must be >= 0")
         self.schedule.counts.assign(np.ascontiguousarray(counts).reshape(-1))
-        self.refresh()
+        self._stale = True
 
     def events(self) -> np.ndarray:
         """(replicas, channels) cumulative firings."""

@@ -154,14 +154,21 @@ class Scratch:
     def __init__(self, device: str):
         self.device = device
         self._lists: dict[str, wp.array] = {}
+        self._views: dict[str, wp.array] = {}  # the last view of each list, returned again for the same length
         self._columns: dict[str, wp.array] = {}
 
     def array(self, name: str, n: int, dtype) -> wp.array:
-        """``n`` elements (at least one) of ``dtype``: a view of the kept buffer."""
+        """``n`` elements (at least one) of ``dtype``: a view of the kept buffer, the last call's view again
+        where ``n`` is the same (making a view costs several µs of host time)."""
+        n = max(n, 1)
+        view = self._views.get(name)
+        if view is not None and view.shape[0] == n and view.dtype == dtype:
+            return view
         buf = self._lists.get(name)
-        if buf is None or buf.shape[0] < max(n, 1):
+        if buf is None or buf.shape[0] < n:
             buf = self._lists[name] = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.device)
-        return buf[: max(n, 1)]
+        view = self._views[name] = buf[:n]
+        return view
 
     def rows(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:
         """At least ``n`` rows of ``shape`` (a column's), the whole kept buffer."""
