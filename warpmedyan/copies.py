@@ -13,6 +13,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import copies as kc
+from .launches import PatchedLaunches
 
 __all__ = ["CopyTable", "Scratch", "CHECK_OVERLAPS"]
 
@@ -42,6 +43,7 @@ class CopyTable:
         self._rows: list[list[int]] = []  # per job: the table's columns, words in place of first word
         self._arrays: list[wp.array] = []  # the jobs' arrays, alive until their launch is queued
         self._buffer: wp.array | None = None
+        self._launches = PatchedLaunches(device)
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -117,7 +119,9 @@ class CopyTable:
             self._buffer = wp.zeros((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
         wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu", copy=False), stream=stream)
-        wp.launch(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)], device=self.device, stream=stream)
+        command = self._launches.command(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)])
+        if command is not None:
+            command.launch(stream=stream)
         del arrays
 
 
