@@ -6,14 +6,15 @@ another on one CPU core; separate processes overlap both (on a GPU, their launch
 This measures which split of P × R replicas gives the most replica-windows per second.
 
 Each process builds its batch (benchmarks/chemistry.py's ring_scene, the diffusion split at
-``--diffusion-step``; process p uses base seed 1000 p + 1), relaxes it, runs ``--warmup`` untimed
-windows, then waits at a barrier (a file) until every process is ready, and times ``--windows``
+``--diffusion-step``; process p uses base seed 1000 p + 1) and relaxes it, or, with ``--checkpoint``,
+branches its replicas from that trajectory's checkpoint (Batch.branch, the checkpoint's scene as it is, as
+benchmarks/steady_state.py does), runs ``--warmup`` untimed windows, then waits at a barrier (a file) until every process is ready, and times ``--windows``
 windows. Reported per layout: each process's wall per window, and ms per replica-window =
 the slowest process's wall per window / (P R), with the largest minimizer iteration count of each
 window in each process.
 
     python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
-        [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--json out.json]
+        [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf] [--json out.json]
 """
 
 from __future__ import annotations
@@ -37,10 +38,14 @@ def worker(task: dict) -> None:
 
     from warpmedyan.batch import Batch
 
-    scene = ring_scene("nrm", task["diffusion_step"], task["max_displacement"])
-    batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=1000 * task["process"] + 1)
-    for sim in batch.sims:
-        sim.minimize()
+    seed = 1000 * task["process"] + 1
+    if task["checkpoint"]:
+        batch = Batch.branch(task["checkpoint"], task["replicas"], seed=seed, device=task["device"])
+    else:
+        scene = ring_scene("nrm", task["diffusion_step"], task["max_displacement"])
+        batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=seed)
+        for sim in batch.sims:
+            sim.minimize()
     for _ in range(task["warmup"]):
         batch.step()
     wp.synchronize_device(task["device"])
@@ -64,7 +69,8 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
     for p in range(processes):
         task = {"process": p, "replicas": replicas, "device": args.device, "warmup": args.warmup,
                 "windows": args.windows, "diffusion_step": args.diffusion_step,
-                "max_displacement": args.max_displacement, "ready": str(workdir / f"ready{p}"),
+                "max_displacement": args.max_displacement, "checkpoint": args.checkpoint,
+                "ready": str(workdir / f"ready{p}"),
                 "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
         Path(workdir / f"task{p}.json").write_text(json.dumps(task))
         tasks.append(task)
@@ -96,6 +102,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=6)
     parser.add_argument("--diffusion-step", type=float, default=0.01)
     parser.add_argument("--max-displacement", type=float, default=1.0)
+    parser.add_argument("--checkpoint", help="branch every process's replicas from this trajectory's checkpoint")
     parser.add_argument("--json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -326,7 +326,7 @@ def test_a_patched_launch_follows_its_arguments(device):
     a.zero_()
     launches(kr.reseed, 0, [5, 1, 6], [a])  # empty: nothing runs
     assert not a.numpy().any()
-    launches(kr.reseed, 6, [5, 1, 6], [a])
+    launches(kr.reseed, np.int64(6), [5, 1, 6], [a])  # a numpy integer dim
     np.testing.assert_array_equal(a.numpy(), reference(5, 1, 6))
     assert len(launches._records) == 1
 

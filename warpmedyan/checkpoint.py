@@ -68,6 +68,7 @@ def restore(sim, group) -> None:
                 getattr(eng, key).assign(group[f"engine/{key}"][()])
             eng.exact_windows = int(a.get("exact_windows", 0))
         eng.window, eng.clock = int(a["engine_window"]), float(a["engine_clock"])
+        eng.mark_stale()  # the checkpoint's schedule may not have been rescaled since its last transport
         sim.filament_chemistry.counters.assign(group["filament_counters"][()])
         sim.filament_chemistry.rebuild_pool()
         if sim.binding is not None:

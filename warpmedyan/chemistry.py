@@ -400,6 +400,10 @@ class NRMEngine:
         if (counts < 0).any():
             raise ValueError("copy numbers must be >= 0")
         self.schedule.counts.assign(np.ascontiguousarray(counts).reshape(-1))
+        self.mark_stale()
+
+    def mark_stale(self) -> None:
+        """Rescale the schedule before the next advance (its copy numbers or arrays were set from outside)."""
         self._stale = True
 
     def events(self) -> np.ndarray:

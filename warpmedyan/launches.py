@@ -9,6 +9,7 @@ distinct launch once and replays it while its arguments are the same.
 
 from __future__ import annotations
 
+import math
 from contextlib import contextmanager
 
 import warp as wp
@@ -17,6 +18,7 @@ __all__ = ["LaunchCache", "PatchedLaunches", "launch_key"]
 
 
 _SCALARS = frozenset({bool, int, float, wp.int32, wp.int64, wp.uint32, wp.float32, wp.float64})
+_FLOATS = frozenset({float, wp.float32, wp.float64})
 
 
 def launch_key(value):
@@ -26,6 +28,8 @@ def launch_key(value):
     if isinstance(value, wp.array):
         return value.ptr, value.shape, value.strides, value.dtype
     kind = type(value)
+    if kind in _FLOATS:  # the sign tells -0.0 from 0.0, which compare equal
+        return kind, value, math.copysign(1.0, value)
     if kind in _SCALARS:
         return kind, value
     if wp.types.is_struct(value):
@@ -114,24 +118,29 @@ class PatchedLaunches:
     def command(self, kernel, dim, inputs, outputs=()) -> wp.Launch | None:
         """The recorded launch set to these arguments, not launched (None for an empty launch). It stays
         this call's until the next call for the same kernel and argument types sets it again."""
-        args = [*inputs, *outputs]
+        args = [_owned(a) for a in (*inputs, *outputs)]
         keys = [_identity(a) for a in args]
         signature = (kernel, *map(_argument_type, args))
         entry = self._records.get(signature)
         if entry is None:
-            record = wp.launch(kernel, dim, inputs, outputs, device=self.device, record_cmd=True)
+            record = wp.launch(kernel, dim, args[:len(inputs)], args[len(inputs):], device=self.device,
+                               record_cmd=True)
             if record is not None:  # None: an empty launch, with nothing to run
                 self._records[signature] = [record, dim, keys]
             return record
         record, recorded_dim, recorded = entry
         if _empty(dim):
             return None
-        if dim != recorded_dim:
-            record.set_dim(dim)
-            entry[1] = dim
-        for i, (key, old) in enumerate(zip(keys, recorded)):
-            if key != old:
-                record.set_param_at_index(i, args[i])
+        try:
+            if dim != recorded_dim:
+                record.set_dim(dim)
+                entry[1] = dim
+            for i, (key, old) in enumerate(zip(keys, recorded)):
+                if key != old:
+                    record.set_param_at_index(i, args[i])
+        except Exception:  # a record left half set must not be replayed
+            del self._records[signature]
+            raise
         entry[2] = keys
         return record
 
@@ -145,6 +154,13 @@ def _identity(value):
     return ("struct", value) if wp.types.is_struct(value) else launch_key(value)
 
 
+def _owned(value):
+    """A vector or matrix argument copied: the record keeps the object it is given, which its caller might
+    change in place later."""
+    kind = type(value)
+    return kind(value) if wp.types.type_is_vector(kind) or wp.types.type_is_matrix(kind) else value
+
+
 def _argument_type(value):
     """What selects a kernel's overload: an array's dtype and dimensions, any other value's type."""
     if isinstance(value, wp.array):
@@ -153,4 +169,4 @@ def _argument_type(value):
 
 
 def _empty(dim) -> bool:
-    return (dim == 0) if isinstance(dim, int) else any(d == 0 for d in dim)
+    return any(d == 0 for d in dim) if isinstance(dim, (tuple, list)) else dim == 0
