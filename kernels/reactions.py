@@ -302,18 +302,17 @@ def apply_action(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.Binding
     return rng, 0, 0, outcome
 
 
-@wp.kernel
-def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), fresh: int):
-    """Per replica: every propensity and τ, then the heap rebuilt by insertion. fresh = 1 draws every τ
-    anew (a start); fresh = 0 rescales the remaining waiting times (after copy numbers or weights were
+@wp.func
+def start_replica(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), r: int, fresh: bool):
+    """Every propensity and τ of replica r, then its heap rebuilt by insertion. ``fresh`` draws every τ
+    anew (a start); otherwise the remaining waiting times are rescaled (after copy numbers or weights were
     changed from outside, e.g. new ratchet factors or a timed event: exact by memorylessness)."""
-    r = wp.tid()
     cbase = r * net.slots
     base = r * net.channels
     rng = sc.rng[r]
     t = sc.time[r]
     for j in range(net.channels):
-        rng = new_time(net, sc, weights, j, fresh != 0, t, rng, cbase, base)
+        rng = new_time(net, sc, weights, j, fresh, t, rng, cbase, base)
         sc.heap[base + j] = j
         sc.where[base + j] = j
         heap_update(sc.heap, sc.where, sc.tau, base, j + 1, j)
@@ -321,14 +320,23 @@ def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64), f
 
 
 @wp.kernel
+def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64)):
+    """Per replica, a start: :func:`start_replica` with every τ drawn anew."""
+    start_replica(net, sc, weights, wp.tid(), True)
+
+
+@wp.kernel
 def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.BindingPool, x: wp.array(dtype=Any),
-                free: wp.array(dtype=Any), t_end: wp.float64):
-    """Fire the events of replica r in time order up to t_end, then set time[r] = t_end.
+                free: wp.array(dtype=Any), t_end: wp.float64, rescale: int):
+    """Fire the events of replica r in time order up to t_end, then set time[r] = t_end; first, where
+    rescale = 1, rescale its schedule (:func:`start_replica`: copy numbers or weights changed since).
 
     If an event may append filament rows that the arrays cannot take, the replica stops before it with
     time[r] = its time and counters[STALLED] = 1; the host grows the arrays and launches again.
     """
     r = wp.tid()
+    if rescale != 0:
+        start_replica(net, sc, fs.weights, r, False)
     cbase = r * net.slots
     base = r * net.channels
     tbase = r * TOUCH

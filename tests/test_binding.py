@@ -414,7 +414,7 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(devic
     # weights, bit for bit: each compartment's thread walks its rows in the serial kernel's order
     from warpmedyan.kernels import filament_chemistry as kfc
 
-    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=5)
+    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=8)
     st, fil, bind = sim.state, sim.filament_chemistry, sim.binding
     assert st.linkers.count > 20 and st.motors.count > 3
     fil.prepare()

@@ -372,7 +372,8 @@ def removal_scene_state(device):
     kernels mark them (cylinder filament −1, filament alive 0, the links cut)."""
     from test_binding import bound_network
 
-    sim = bound_network(device, compartment=500.0, filaments=40, seed=3, windows=3)
+    # a seed and length at which at least 3 filaments hold no linker or motor end (NMII binds most of them)
+    sim = bound_network(device, compartment=500.0, filaments=40, seed=2, windows=2)
     st, rng = sim.state, np.random.default_rng(11)
     cyl = {k: st.cylinders.host(k) for k in st.cylinders.specs}
     fil = {k: st.filaments.host(k) for k in st.filaments.specs}

@@ -130,8 +130,10 @@ def test_the_event_loop_on_the_host_gives_the_run_on_the_device_bit_for_bit_on_t
     relaunches = []
     relaunch = NRMEngine.relaunch
     monkeypatch.setattr(NRMEngine, "relaunch", lambda self, t: (relaunches.append(self.host), relaunch(self, t)))
-    direct = Simulation(busy_scene(), device="cpu", seed=7, nrm_host=False)
-    hosted = Simulation(busy_scene(), device="cpu", seed=7, nrm_host=True)
+    # a seed in whose three windows every kind fires (the last assertion checks it; the rare kinds, linker
+    # binding and motor unbinding, fire about once a window in this box, not in every seed's three)
+    direct = Simulation(busy_scene(), device="cpu", seed=2, nrm_host=False)
+    hosted = Simulation(busy_scene(), device="cpu", seed=2, nrm_host=True)
     assert hosted.engine.host and not direct.engine.host
     for window in range(3):
         a, b = direct.step(), hosted.step()

@@ -284,9 +284,9 @@ class NRMEngine:
         self._no_filaments = (empty_pool(device), wp.zeros(1, dtype=wp.vec3d, device=device),
                               wp.zeros(1, dtype=wp.float64, device=device)) if filaments is None else None
         self._no_binding = empty_binding_pool(device) if binding is None else None
-        self._stale = False  # copy numbers set since the last refresh: refreshed before the next advance
+        self._stale = False  # whether the next advance rescales the schedule first (refresh, set_copy_numbers)
         self._reseed()
-        self._start(fresh=True)
+        self._start()
 
     def _weights(self) -> wp.array:
         return (self.filaments.pool if self.filaments is not None else self._no_filaments[0]).weights
@@ -312,15 +312,16 @@ class NRMEngine:
         else:
             self.mirror.launch(kernel, self.replicas, inputs)
 
-    def _start(self, fresh: bool) -> None:
+    def _start(self) -> None:
+        """Every waiting time drawn anew (a start)."""
+        self._stale = False
         if self.network.channels:
-            self._launch(kr.nrm_start, net=self.net, sc=self.schedule, weights=self._weights(), fresh=int(fresh))
+            self._launch(kr.nrm_start, net=self.net, sc=self.schedule, weights=self._weights())
 
     def refresh(self) -> None:
         """Recompute every propensity after copy numbers or weights changed from outside (exact: the
-        remaining waiting times are rescaled)."""
-        self._stale = False
-        self._start(fresh=False)
+        remaining waiting times are rescaled), at the start of the next advance, in its launch."""
+        self.mark_stale()
 
     def advance(self, dt: float) -> None:
         """Advance every replica exactly by dt seconds (one chemistry window; replicas share the clock)."""
@@ -356,11 +357,10 @@ class NRMEngine:
         self._advance_launch(wp.float64(t), deferred)
 
     def _advance_launch(self, t_end: wp.float64, deferred: list[HostLaunch] | None = None) -> None:
-        if self._stale:
-            self.refresh()
         fs, bp, x, free = self._pools()
+        rescale, self._stale = int(self._stale), False
         self._launch(kr.nrm_advance, deferred, net=self.net, sc=self.schedule, fs=fs, bp=bp, x=x, free=free,
-                     t_end=t_end)
+                     t_end=t_end, rescale=rescale)
 
     def arrive(self, t: float) -> None:
         """End an advance to time t (s) whose last launch did not stall."""

@@ -131,8 +131,7 @@ class HostMirror:
 
     DIRECT_COPIES = 4
     """A launch that mirrors this many arrays or fewer copies each one on its own, to and from its slot:
-    a packing launch and its table upload cost the host more than a few copies (NRMEngine.refresh
-    mirrors one array)."""
+    a packing launch and its table upload cost the host more than a few copies."""
 
     def __init__(self, device, read_only: frozenset[str] = frozenset()):
         self.device = wp.get_device(device)

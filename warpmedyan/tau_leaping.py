@@ -67,7 +67,7 @@ class TauLeapEngine(NRMEngine):
                 order[network.aux[j]] = max(order[network.aux[j]], 2)
         self.order = wp.array(order, dtype=wp.int32, device=device)
 
-    def _start(self, fresh: bool) -> None:
+    def _start(self) -> None:
         """Leaps keep no schedule: propensities are recomputed at every leap."""
 
     def launch_advance(self, t: float, deferred: list | None = None) -> None:
@@ -90,7 +90,7 @@ class TauLeapEngine(NRMEngine):
         net = self.network
         if net.channels and not self._leaping_pays(t_end):
             self.exact_windows += 1
-            NRMEngine._start(self, fresh=True)
+            NRMEngine._start(self)
             self._advance_launch(t_end)
             while NRMEngine.stalled(self):
                 self.relaunch(t)
