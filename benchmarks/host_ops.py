@@ -10,7 +10,8 @@ at ``--diffusion-step``), minimizing together as on a GPU also on the CPU, runs 
 ``--windows`` counted windows. Counted:
 
 - *launch*: ``wp.launch``; *replay*: a recorded launch replayed (``wp.Launch.launch``, warpmedyan/launches.py:
-  a few µs of host time against tens for a launch); *copy*: ``wp.copy`` (also those inside ``assign``);
+  a few µs of host time against tens for a launch; recording one counts as a launch, and its first run
+  as a replay); *copy*: ``wp.copy`` (also those inside ``assign``);
 - *read*: ``wp.array.numpy`` (a device-to-host copy, which waits for the device);
 - *write*: ``wp.array.assign`` from the host;
 - *scan* and *sort*: ``wp.utils.array_scan`` and ``radix_sort_pairs`` (each several launches inside).
