@@ -15,7 +15,7 @@ import warp as wp
 
 from .binding import empty_binding_pool
 from .filament_chemistry import empty_pool
-from .host_launch import HostLaunch, HostMirror, record_cpu_launch
+from .host_launch import HostLaunch, HostMirror
 from .kernels import reactions as kr
 from .launches import PatchedLaunches
 from .scene import Boundary, compartment_shape
@@ -302,11 +302,12 @@ class NRMEngine:
     def _launch(self, kernel, deferred: list[HostLaunch] | None = None, **inputs) -> None:
         """One NRM kernel, a thread per replica: on the device, or on the host over mirrored arrays.
         Given a ``deferred`` list, a launch that would run on the host CPU is staged and appended to it
-        instead, for the caller to complete (warpmedyan/host_launch.py)."""
+        instead, for the caller to complete (warpmedyan/host_launch.py); on the CPU device it is this
+        engine's recorded launch of ``kernel``, set to these inputs (it runs before the engine's next launch)."""
         on_host = self.mirror is not None or wp.get_device(self.device).is_cpu
         if deferred is not None and on_host:
             deferred.append(self.mirror.stage(kernel, self.replicas, inputs) if self.mirror is not None
-                            else record_cpu_launch(kernel, self.replicas, list(inputs.values())))
+                            else HostLaunch(self._launches.command(kernel, self.replicas, list(inputs.values()))))
         elif self.mirror is None:
             self._launches(kernel, self.replicas, list(inputs.values()))
         else:

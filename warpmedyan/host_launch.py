@@ -68,11 +68,6 @@ class HostLaunch:
         self.finish()
 
 
-def record_cpu_launch(kernel, dim: int, inputs: list) -> HostLaunch:
-    """A launch of ``kernel`` on the CPU device over host arrays, recorded to run later."""
-    return HostLaunch(wp.launch(kernel, dim, inputs, device="cpu", record_cmd=True))
-
-
 def host_threads() -> int:
     """CPU cores this process may use."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
