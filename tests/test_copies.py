@@ -144,3 +144,38 @@ def test_jobs_that_would_race_on_a_gpu_are_refused():
     table.copy(b, keep, 8)
     table.launch()
     np.testing.assert_array_equal(b.numpy(), 1)
+
+
+@wp.kernel
+def spin(cycles: int, out: wp.array(dtype=float)):
+    """One thread's long dependent chain: keeps its stream busy (about a second for 5e7 cycles on an H100)."""
+    x = float(0.0)
+    for _ in range(cycles):
+        x = wp.sin(x + 1.0)
+    out[0] = x
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="streams are CUDA's")
+def test_a_launch_on_a_side_stream_queues_nothing_on_the_current_one():
+    """A batch replica's host mirror launches its copy tables on the replica's stream. The table's first
+    launch allocates its device buffer; made on the current stream, that allocation's zeroing ran after the
+    side stream's upload whenever the current stream was busy, and the kernel then read null pointers (the
+    CUDA error 700 of several processes on one GPU). Here the current stream is kept busy: the side stream
+    must finish alone, and the table it uploaded must still be there once the current stream has run."""
+    device = "cuda:0"
+    src = wp.array(np.arange(1, 65, dtype=np.int32), device=device)
+    dst = wp.zeros(64, dtype=wp.int32, device=device)
+    side = wp.Stream(device)
+    side.wait_stream(wp.get_stream(device))  # the arrays above are ready on the side stream
+    table = CopyTable(device)
+    table.copy_words(dst, src, 64)
+    wp.launch(spin, dim=1, inputs=[50_000_000, wp.zeros(1, dtype=float, device=device)], device=device)
+    table.launch(stream=side)
+    host = wp.zeros(64, dtype=wp.int32, device="cpu", pinned=True)
+    wp.copy(host, dst, stream=side)
+    wp.synchronize_stream(side)
+    assert not wp.get_stream(device).is_complete, "the spin ended before the side stream did: lengthen it"
+    np.testing.assert_array_equal(host.numpy(), np.arange(1, 65))
+    wp.synchronize_device(device)
+    uploaded = table._buffer.numpy()  # the one job's row (source, destination, first word), then the end's
+    assert (uploaded[0, 0], uploaded[0, 1], uploaded[1, 2]) == (src.ptr, dst.ptr, 64)

@@ -9,6 +9,8 @@ a GPU the host's cost per launch, not the bytes, is what a batch of small column
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import warp as wp
 
@@ -116,7 +118,10 @@ class CopyTable:
         if CHECK_OVERLAPS:
             _check_overlaps(table)
         if self._buffer is None or self._buffer.shape[0] < table.shape[0]:
-            self._buffer = wp.zeros((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
+            # allocated on the launch's stream, which need not wait for the current one: allocated there (a
+            # GPU's allocations are stream-ordered), a busy current stream would make it after the launch
+            with wp.ScopedStream(stream, sync_enter=False) if stream is not None else contextlib.nullcontext():
+                self._buffer = wp.empty((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
         wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu", copy=False), stream=stream)
         command = self._launches.command(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)])
