@@ -169,7 +169,8 @@ def test_a_launch_on_a_side_stream_queues_nothing_on_the_current_one():
     side.wait_stream(wp.get_stream(device))  # the arrays above are ready on the side stream
     table = CopyTable(device)
     table.copy_words(dst, src, 64)
-    wp.launch(spin, dim=1, inputs=[50_000_000, wp.zeros(1, dtype=float, device=device)], device=device)
+    sink = wp.zeros(1, dtype=float, device=device)  # kept: a CUDA free goes to the legacy stream, which waits for all
+    wp.launch(spin, dim=1, inputs=[50_000_000, sink], device=device)
     table.launch(stream=side)
     host = wp.zeros(64, dtype=wp.int32, device="cpu", pinned=True)
     wp.copy(host, dst, stream=side)

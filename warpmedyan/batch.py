@@ -79,7 +79,8 @@ def replica_paths(out: str | Path, replicas: int) -> list[Path]:
 class Batch:
     """``replicas`` runs of ``scene`` on one device, seeds from :func:`replica_seed` of ``seed``
     (drawn if None), or the simulations given in ``sims`` (e.g. resumed; same scene, device and
-    precision, at the same time).
+    precision, at the same time). ``first``: the base seed's index of the first replica, for a batch
+    that is one part of a larger ensemble (``run --processes``): its replicas are first, first + 1, …
 
     ``together``: whether the replicas minimize together, in one set of launches, or each steps alone
     (module docstring); None: together on a GPU, alone on the CPU.
@@ -91,7 +92,8 @@ class Batch:
 
     def __init__(self, scene: Scene | None = None, replicas: int = 1, device: str = "auto", precision: str = "float64",
                  seed: int | None = None, engine: str | None = None, tau_epsilon: float | None = None,
-                 sims: list[Simulation] | None = None, nrm_host: bool | None = None, together: bool | None = None):
+                 sims: list[Simulation] | None = None, nrm_host: bool | None = None, together: bool | None = None,
+                 first: int = 0):
         if sims is None:
             if replicas < 1:
                 raise ValueError(f"replicas must be at least 1 (got {replicas})")
@@ -99,7 +101,8 @@ class Batch:
                 seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
             self.seed = int(seed)
             sims = [Simulation(scene, device=device, precision=precision, seed=replica_seed(self.seed, r),
-                               engine=engine, tau_epsilon=tau_epsilon, nrm_host=nrm_host) for r in range(replicas)]
+                               engine=engine, tau_epsilon=tau_epsilon, nrm_host=nrm_host)
+                    for r in range(first, first + replicas)]
         else:
             self.seed = None  # the simulations' own seeds are in their trajectories
         if len({id(s) for s in sims}) != len(sims):
@@ -117,6 +120,7 @@ class Batch:
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
+        self.first = first  # the index of sims[0] among the base seed's replicas
 
     @property
     def replicas(self) -> int:
@@ -294,7 +298,7 @@ class Batch:
 
         writers = []
         try:
-            for r, (path, sim) in enumerate(zip(paths, self.sims)):
+            for r, (path, sim) in enumerate(zip(paths, self.sims), start=self.first):
                 writer = TrajectoryWriter.create(path, sim)
                 writers.append(writer)
                 if self.seed is not None:
@@ -310,13 +314,14 @@ class Batch:
 
     @classmethod
     def branch(cls, path: str | Path, replicas: int, seed: int | None = None, device: str | None = None,
-               nrm_host: bool | None = None, together: bool | None = None) -> Batch:
+               nrm_host: bool | None = None, together: bool | None = None, first: int = 0) -> Batch:
         """``replicas`` new runs from the last checkpoint of trajectory ``path``, which is only read:
         replica r has the seed :func:`replica_seed` (``seed``, r) (``seed`` drawn if None) and starts
         from the checkpointed state and time (Simulation.from_checkpoint), so the replicas share that
         state and part from their first window on. For an ensemble after a shared growth phase. Their
         trajectories (:meth:`create_writers`) record the base seed, each replica's index and the source
-        (``/warpmedyan@branched_from``, ``@branched_at`` in s). ``together`` as for the constructor."""
+        (``/warpmedyan@branched_from``, ``@branched_at`` in s). ``together`` and ``first`` as for the
+        constructor."""
         from .trajectory import Trajectory
 
         if replicas < 1:
@@ -326,8 +331,9 @@ class Batch:
             seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
         with Trajectory(path) as source:
             sims = [Simulation.from_checkpoint(source.meta, _checkpoint_group(source.meta), device=device,
-                                               nrm_host=nrm_host, seed=replica_seed(seed, r)) for r in range(replicas)]
-        batch = cls(sims=sims, together=together)
+                                               nrm_host=nrm_host, seed=replica_seed(seed, r))
+                    for r in range(first, first + replicas)]
+        batch = cls(sims=sims, together=together, first=first)
         batch.seed = int(seed)
         batch.branched = (str(Path(path).resolve()), at)
         return batch

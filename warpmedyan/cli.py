@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import shutil
@@ -24,6 +25,8 @@ import sys
 import time
 import warnings
 from pathlib import Path
+
+import numpy as np
 
 from .device import NRM_LOOPS, PRECISION_NAMES, DeviceError
 from .scene import Scene, SceneError
@@ -47,7 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("scene", nargs="?", help="scene file (not with --resume)")
     run.add_argument("--out", help="trajectory to write (default: the scene's name with .vtkhdf)")
     run.add_argument("--resume", metavar="TRAJ", nargs="+",
-                     help="continue TRAJ from its last checkpoint (several: as one batch of replicas)")
+                     help="continue TRAJ from its last checkpoint (several: as one batch of replicas, or with "
+                          "--processes P as P batches, split as the run that wrote them)")
     run.add_argument("--branch", metavar="TRAJ",
                      help="new runs from TRAJ's last checkpoint, which is only read: the shared state, own seeds "
                           "(spawned from --seed); writes --out (default TRAJ_branch.vtkhdf), or with --replicas N "
@@ -63,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--nrm-loop", choices=tuple(NRM_LOOPS), default="auto",
                      help="where the exact NRM's serial event loop runs: auto (default) puts it on the host CPU "
                           "when the device is a GPU; a resume may change it")
+    run.add_argument("--processes", type=int, default=1, metavar="P",
+                     help="split the replicas into P batches, each in a process of its own on the same device "
+                          "(default 1): on a GPU their host work overlaps, on the CPU each batch gets a core")
     run.add_argument("--force", action="store_true", help="overwrite an existing output")
     info = sub.add_parser("info", help="summarize a trajectory")
     info.add_argument("trajectory")
@@ -167,74 +174,79 @@ class UsageError(ValueError):
     """A command-line request that cannot be carried out as given (exit status 2)."""
 
 
-def _progress(total_time: float, interactive: bool):
-    """A progress callback: simulated time, wall time, ETA and events per second on a terminal."""
-    start = time.perf_counter()
-    sim_start: list[float] = []
-    events_start: list[int] = []
+class Progress:
+    """A progress line on a terminal: simulated time, wall time, ETA and events per second."""
 
-    def report(sim) -> None:
-        if not interactive:
+    def __init__(self, total_time: float, interactive: bool):
+        self.total_time, self.interactive = total_time, interactive
+        self.start = time.perf_counter()
+        self.first: tuple[float, int] | None = None  # (simulated s, events) at the first report
+
+    def report(self, sim) -> None:
+        """A simulation's (or a batch's lead replica's) progress, as a ``run`` progress callback."""
+        if self.interactive:
+            self.show(sim.time, int(sim.engine.events().sum()))
+
+    def show(self, sim_time: float, events: int) -> None:
+        """Simulated time ``sim_time`` (s) reached after ``events`` reaction events in all."""
+        if not self.interactive:
             return
-        if not sim_start:
-            sim_start.append(sim.time)
-            events_start.append(int(sim.engine.events().sum()))
+        if self.first is None:
+            self.first = (sim_time, events)
             return
-        wall = time.perf_counter() - start
-        done = sim.time - sim_start[0]
-        rate = done / wall if wall > 0 else 0.0
-        eta = (total_time - sim.time) / rate if rate > 0 else float("inf")
-        events = (int(sim.engine.events().sum()) - events_start[0]) / wall if wall > 0 else 0.0
+        wall = time.perf_counter() - self.start
+        rate = (sim_time - self.first[0]) / wall if wall > 0 else 0.0
+        eta = (self.total_time - sim_time) / rate if rate > 0 else float("inf")
+        per_s = (events - self.first[1]) / wall if wall > 0 else 0.0
         width = 30
-        filled = int(width * min(1.0, sim.time / total_time)) if total_time > 0 else width
-        print(f"\r[{'#' * filled}{'.' * (width - filled)}] t = {sim.time:8.3f} / {total_time:g} s  "
-              f"wall {wall:7.1f} s  ETA {eta:7.1f} s  {events:9.3g} events/s", end="", file=sys.stderr, flush=True)
-
-    return report
+        filled = int(width * min(1.0, sim_time / self.total_time)) if self.total_time > 0 else width
+        print(f"\r[{'#' * filled}{'.' * (width - filled)}] t = {sim_time:8.3f} / {self.total_time:g} s  "
+              f"wall {wall:7.1f} s  ETA {eta:7.1f} s  {per_s:9.3g} events/s", end="", file=sys.stderr, flush=True)
 
 
-def _run(args) -> int:
-    from .batch import Batch, check_resumable, replica_paths
-    from .simulation import Interrupted, Simulation
+@dataclasses.dataclass
+class RunPlan:
+    """What ``run`` will do, settled by read-only checks before anything is built or written.
+
+    kind: "scene" (a new run), "branch" or "resume"; outs: one trajectory per replica (or the one run);
+    replicas: None for a single new run, else len(outs); seed: a batch's base seed (drawn here when not
+    given, so that every process of ``--processes`` shares it); until: the end time (s)."""
+
+    kind: str
+    outs: list[str]
+    replicas: int | None
+    seed: int | None
+    until: float
+    scene: Scene | None = None
+    settings: dict | None = None
+
+
+def _plan(args) -> RunPlan:
+    """Check a ``run`` request without building or writing anything (UsageError where it cannot run)."""
+    from .batch import replica_paths
 
     if args.time is not None and not (math.isfinite(args.time) and args.time > 0):
         raise UsageError(f"--time must be a positive, finite number of seconds (got {args.time})")
     if args.replicas is not None and args.replicas < 1:
         raise UsageError(f"--replicas must be at least 1 (got {args.replicas})")
-    writers, batch = None, None
-    nrm_host = NRM_LOOPS[args.nrm_loop]
     if sum(map(bool, (args.scene, args.resume, args.branch))) > 1:
         raise UsageError("give one of a scene, --resume TRAJ or --branch TRAJ")
     if args.branch:
-        batch, outs = _branch(args, nrm_host)
-        sims = batch.sims
+        plan = _plan_branch(args)
     elif args.resume:
         fixed = [f"--{name.replace('_', '-')}" for name in ("seed", "precision", "chemistry", "tau_epsilon", "out",
                                                             "replicas")
                  if getattr(args, name) is not None] + (["--force"] if args.force else [])
         if fixed:
             raise UsageError(f"{', '.join(fixed)} cannot change a run being resumed (it keeps its own settings); "
-                             "only --time, --device and --nrm-loop may be given")
+                             "only --time, --device, --nrm-loop and --processes may be given")
         for path in args.resume:
             if not Path(path).is_file():
                 raise UsageError(f"cannot resume: '{path}' does not exist")
-        try:  # read-only checks first: a refused resume leaves the files as they were
-            scene_text, at = check_resumable(args.resume)
-        except (OSError, KeyError, ValueError) as err:
-            raise UsageError(f"cannot resume {', '.join(repr(p) for p in args.resume)}: {err}") from None
-        window = Scene.from_text(scene_text).chemistry.window
-        if args.time is not None and int(round(args.time / window)) < int(round(at / window)):
-            raise UsageError(f"'{args.resume[0]}' is already at t = {at:g} s, past --time {args.time:g} s")
-        try:
-            if len(args.resume) == 1:
-                sim, writer = Simulation.resume(args.resume[0], device=args.device, nrm_host=nrm_host)
-                sims, writers = [sim], [writer]
-            else:
-                batch, writers = Batch.resume(args.resume, device=args.device, nrm_host=nrm_host)
-                sims = batch.sims
-        except (OSError, KeyError, ValueError) as err:
-            raise UsageError(f"cannot resume {', '.join(repr(p) for p in args.resume)}: {err}") from None
-        outs = list(args.resume)
+        _check_processes(args, len(args.resume))
+        scene = _check_resume_groups(args)
+        plan = RunPlan("resume", list(args.resume), len(args.resume) if len(args.resume) > 1 else None, None,
+                       _end_time(args, scene), scene)
     else:
         if not args.scene:
             raise UsageError("give a scene file (or --resume TRAJ, or --branch TRAJ)")
@@ -246,51 +258,188 @@ def _run(args) -> int:
             raise UsageError(f"--tau-epsilon must be in (0, 1] (got {args.tau_epsilon})")
         out = args.out or str(Path(args.scene).with_suffix(".vtkhdf"))
         outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
-        for path in outs:
-            if Path(path).resolve() == Path(args.scene).resolve():
-                raise UsageError(f"--out '{path}' is the scene file itself; choose another output")
-            if Path(path).exists() and not args.force:
-                raise UsageError(f"'{path}' exists; choose another --out or pass --force to overwrite it")
-        if not Path(out).resolve().parent.is_dir():
-            raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
+        _check_outputs(outs, Path(args.scene), "the scene file itself", args.force)
         settings = dict(device=args.device or "auto", precision=args.precision or "float64", engine=args.chemistry,
-                        tau_epsilon=args.tau_epsilon, nrm_host=nrm_host)
+                        tau_epsilon=args.tau_epsilon, nrm_host=NRM_LOOPS[args.nrm_loop])
+        plan = RunPlan("scene", outs, args.replicas, _base_seed(args), _end_time(args, scene), scene, settings)
+    if int(round(plan.until / plan.scene.chemistry.window)) < 1:
+        raise UsageError(f"--time {plan.until:g} s is shorter than one chemistry window "
+                         f"({plan.scene.chemistry.window:g} s)")
+    _check_processes(args, len(plan.outs))
+    return plan
+
+
+def _check_processes(args, replicas: int) -> None:
+    if not 1 <= args.processes <= replicas:
+        raise UsageError(f"--processes must be between 1 and the {replicas} replica(s) (got {args.processes})")
+
+
+def _check_resume_groups(args) -> Scene:
+    """Read-only checks of ``run --resume`` (a refused resume leaves the files as they were); the scene.
+    Each process resumes its share of the files as one batch (the split of :func:`parallel.groups`, that
+    of the run in processes that wrote them), so the files of one share must be at one time, but shares
+    stopped by a signal at different windows may differ."""
+    from .batch import check_resumable
+    from .parallel import groups
+
+    if len({Path(p).resolve() for p in args.resume}) != len(args.resume):
+        raise UsageError(f"cannot resume {', '.join(repr(p) for p in args.resume)}: a trajectory is named twice")
+    scenes = set()
+    for first, count in groups(len(args.resume), args.processes):
+        share = args.resume[first:first + count]
         try:
-            if args.replicas is None:
-                sims = [Simulation(scene, seed=args.seed, **settings)]
-            else:
-                batch = Batch(scene, replicas=args.replicas, seed=args.seed, **settings)
-                sims = batch.sims
-        except ValueError as err:  # e.g. random filaments that do not fit
-            raise UsageError(str(err)) from None
-    sim = sims[0]
-    until = args.time if args.time is not None else sim.scene.run.time
-    windows = int(round(until / sim.chemistry.window))
-    if windows < 1:
-        raise UsageError(f"--time {until:g} s is shorter than one chemistry window ({sim.chemistry.window:g} s)")
-    interactive = sys.stderr.isatty()
-    what = outs[0] if len(outs) == 1 else f"{len(outs)} replicas ({outs[0]} ... {outs[-1]})"
-    seeds = ", ".join(str(s.seed) for s in sims)
-    base = f" (spawned from base seed {batch.seed})" if batch is not None and batch.seed is not None else ""
-    if batch is not None and batch.branched is not None:
-        base += f", branched from {args.branch} at t = {batch.branched[1]:g} s"
+            scene_text, at = check_resumable(share)
+        except (OSError, KeyError, ValueError) as err:
+            raise UsageError(f"cannot resume {', '.join(repr(p) for p in share)}: {err}") from None
+        scenes.add(scene_text)
+        window = Scene.from_text(scene_text).chemistry.window
+        if args.time is not None and int(round(args.time / window)) < int(round(at / window)):
+            raise UsageError(f"'{share[0]}' is already at t = {at:g} s, past --time {args.time:g} s")
+    if len(scenes) > 1:
+        raise UsageError("cannot resume: the trajectories were written from different scenes")
+    return Scene.from_text(scenes.pop())
+
+
+def _plan_branch(args) -> RunPlan:
+    """The plan of ``run --branch`` (read-only checks: a refused branch creates nothing and leaves the
+    source as it was)."""
+    from .batch import check_resumable, replica_paths
+
+    fixed = [f"--{name.replace('_', '-')}" for name in ("precision", "chemistry", "tau_epsilon")
+             if getattr(args, name) is not None]
+    if fixed:
+        raise UsageError(f"{', '.join(fixed)} cannot change a branched run (it keeps the trajectory's settings); "
+                         "--replicas, --seed, --out, --time, --device, --nrm-loop, --processes and --force may be "
+                         "given")
+    source = Path(args.branch)
+    if not source.is_file():
+        raise UsageError(f"cannot branch: '{source}' does not exist")
+    try:
+        scene_text, at = check_resumable([source])
+    except (OSError, KeyError, ValueError) as err:
+        raise UsageError(f"cannot branch '{source}': {err}") from None
+    scene = Scene.from_text(scene_text)
+    window = scene.chemistry.window
+    if args.time is not None and int(round(args.time / window)) <= int(round(at / window)):
+        raise UsageError(f"'{source}' is checkpointed at t = {at:g} s, not before --time {args.time:g} s")
+    out = args.out or str(source.with_name(source.stem + "_branch.vtkhdf"))
+    outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
+    _check_outputs(outs, source, "the trajectory being branched", args.force)
+    return RunPlan("branch", outs, args.replicas, _base_seed(args), _end_time(args, scene), scene)
+
+
+def _check_outputs(outs: list[str], source: Path, what: str, force: bool) -> None:
+    for path in outs:
+        if Path(path).resolve() == source.resolve():
+            raise UsageError(f"--out '{path}' is {what}; choose another output")
+        if Path(path).exists() and not force:
+            raise UsageError(f"'{path}' exists; choose another --out or pass --force to overwrite it")
+    if not Path(outs[0]).resolve().parent.is_dir():
+        raise UsageError(f"the folder of --out '{outs[0]}' does not exist; create it first")
+
+
+def _end_time(args, scene: Scene) -> float:
+    return args.time if args.time is not None else scene.run.time
+
+
+def _base_seed(args) -> int | None:
+    """The base seed of a batch (--replicas or --branch): --seed, else drawn; None for a single new run,
+    which draws its own."""
+    if args.seed is not None or (args.replicas is None and not args.branch):
+        return args.seed
+    return int(np.random.SeedSequence().generate_state(1)[0] >> 1)
+
+
+def _build(args, plan: RunPlan, first: int = 0, count: int | None = None):
+    """The simulations of replicas first … first + count − 1 of ``plan`` (default: all), their batch (None
+    for a single run) and, for a resume, their writers (else None)."""
+    from .batch import Batch
+    from .simulation import Simulation
+
+    count = len(plan.outs) if count is None else count
+    nrm_host = NRM_LOOPS[args.nrm_loop]
+    batch, writers = None, None
+    if plan.kind == "branch":
+        try:
+            batch = Batch.branch(args.branch, count, seed=plan.seed, device=args.device, nrm_host=nrm_host,
+                                 first=first)
+        except (OSError, KeyError, ValueError) as err:
+            raise UsageError(f"cannot branch '{args.branch}': {err}") from None
+        return batch.sims, batch, None
+    if plan.kind == "resume":
+        paths = plan.outs[first:first + count]
+        try:
+            if len(paths) == 1:
+                sim, writer = Simulation.resume(paths[0], device=args.device, nrm_host=nrm_host)
+                return [sim], None, [writer]
+            batch, writers = Batch.resume(paths, device=args.device, nrm_host=nrm_host)
+        except (OSError, KeyError, ValueError) as err:
+            raise UsageError(f"cannot resume {', '.join(repr(p) for p in paths)}: {err}") from None
+        return batch.sims, batch, writers
+    try:
+        if plan.replicas is None:
+            return [Simulation(plan.scene, seed=args.seed, **plan.settings)], None, None
+        batch = Batch(plan.scene, replicas=count, seed=plan.seed, first=first, **plan.settings)
+    except ValueError as err:  # e.g. random filaments that do not fit
+        raise UsageError(str(err)) from None
+    return batch.sims, batch, None
+
+
+def _create_writers(sims, batch, outs: list[str]) -> list:
+    """New trajectories ``outs`` for a run's simulations (UsageError where one cannot be created)."""
+    from .trajectory import TrajectoryWriter
+
+    try:
+        return batch.create_writers(outs) if batch is not None else [TrajectoryWriter.create(outs[0], sims[0])]
+    except OSError as err:
+        raise UsageError(f"cannot create the output: {err}") from None
+
+
+def _describe_run(what: str, sim, seeds: list[int], base_seed: int | None, branched_at: float | None,
+                  args, until: float) -> str:
+    """The line ``run`` prints before it starts."""
+    base = f" (spawned from base seed {base_seed})" if base_seed is not None else ""
+    if branched_at is not None:
+        base += f", branched from {args.branch} at t = {branched_at:g} s"
+    return (f"warpmedyan run: {what} on {sim['device']} ({sim['precision']}, {sim['engine']}), "
+            f"seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}{base}, from t = {sim['time']:g} s "
+            f"to {until:g} s")
+
+
+def _sim_facts(sim) -> dict:
+    """Device, precision, engine and time of a simulation, for :func:`_describe_run`."""
     engine = sim.engine_name + (", event loop on the host CPU" if sim.engine.host else "")
-    print(f"warpmedyan run: {what} on {sim.device} ({sim.precision}, {engine}), seed{'s' * (len(sims) > 1)} "
-          f"{seeds}{base}, from t = {sim.time:g} s to {until:g} s", file=sys.stderr)
+    return {"device": sim.device, "precision": sim.precision, "engine": engine, "time": sim.time}
+
+
+def _what(outs: list[str], processes: int = 1) -> str:
+    what = outs[0] if len(outs) == 1 else f"{len(outs)} replicas ({outs[0]} ... {outs[-1]})"
+    return what + (f" in {processes} processes" if processes > 1 else "")
+
+
+def _run(args) -> int:
+    from .simulation import Interrupted
+
+    plan = _plan(args)
+    if args.processes > 1:
+        from .parallel import run_in_processes
+
+        return run_in_processes(args, plan)
+    sims, batch, writers = _build(args, plan)
+    sim = sims[0]
+    interactive = sys.stderr.isatty()
+    branched_at = batch.branched[1] if batch is not None and batch.branched is not None else None
+    print(_describe_run(_what(plan.outs), _sim_facts(sim), [s.seed for s in sims],
+                        batch.seed if batch is not None else None, branched_at, args, plan.until), file=sys.stderr)
     start, began_at = time.perf_counter(), sim.time
     if writers is None:
-        from .trajectory import TrajectoryWriter
-
-        try:
-            writers = batch.create_writers(outs) if batch is not None else [TrajectoryWriter.create(outs[0], sim)]
-        except OSError as err:
-            raise UsageError(f"cannot create the output: {err}") from None
+        writers = _create_writers(sims, batch, plan.outs)
     try:
-        progress = _progress(until, interactive)
+        progress = Progress(plan.until, interactive).report
         if len(sims) == 1:
-            result = sim.run(until=until, writer=writers[0], progress=progress)
+            result = sim.run(until=plan.until, writer=writers[0], progress=progress)
         else:
-            result = batch.run(until=until, writers=writers, progress=progress)
+            result = batch.run(until=plan.until, writers=writers, progress=progress)
     except Interrupted as err:
         print(f"\nwarpmedyan run: {err}; the trajectory keeps every finished snapshot", file=sys.stderr)
         return 128 + err.signum
@@ -302,42 +451,6 @@ def _run(args) -> int:
           f"{' for all replicas' if len(sims) > 1 else ''}){_device_memory(sim.device, len(sims))}, "
           f"{result.unconverged_minimizations} unconverged minimizations", file=sys.stderr)
     return 0
-
-
-def _branch(args, nrm_host: bool | None):
-    """The batch of ``run --branch`` and its output paths, after read-only checks (a refused branch
-    creates nothing and leaves the source as it was)."""
-    from .batch import Batch, check_resumable, replica_paths
-
-    fixed = [f"--{name.replace('_', '-')}" for name in ("precision", "chemistry", "tau_epsilon")
-             if getattr(args, name) is not None]
-    if fixed:
-        raise UsageError(f"{', '.join(fixed)} cannot change a branched run (it keeps the trajectory's settings); "
-                         "--replicas, --seed, --out, --time, --device, --nrm-loop and --force may be given")
-    source = Path(args.branch)
-    if not source.is_file():
-        raise UsageError(f"cannot branch: '{source}' does not exist")
-    try:
-        scene_text, at = check_resumable([source])
-    except (OSError, KeyError, ValueError) as err:
-        raise UsageError(f"cannot branch '{source}': {err}") from None
-    window = Scene.from_text(scene_text).chemistry.window
-    if args.time is not None and int(round(args.time / window)) <= int(round(at / window)):
-        raise UsageError(f"'{source}' is checkpointed at t = {at:g} s, not before --time {args.time:g} s")
-    out = args.out or str(source.with_name(source.stem + "_branch.vtkhdf"))
-    outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
-    for path in outs:
-        if Path(path).resolve() == source.resolve():
-            raise UsageError(f"--out '{path}' is the trajectory being branched; choose another output")
-        if Path(path).exists() and not args.force:
-            raise UsageError(f"'{path}' exists; choose another --out or pass --force to overwrite it")
-    if not Path(out).resolve().parent.is_dir():
-        raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
-    try:
-        batch = Batch.branch(source, args.replicas or 1, seed=args.seed, device=args.device, nrm_host=nrm_host)
-    except (OSError, KeyError, ValueError) as err:
-        raise UsageError(f"cannot branch '{source}': {err}") from None
-    return batch, outs
 
 
 def _device_memory(device: str, replicas: int) -> str:
