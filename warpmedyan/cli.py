@@ -8,6 +8,9 @@
 (``--scheduler ADDRESS`` or ``--local-cluster N``); a failed run exits with status 1 after listing it,
 and giving the same command again resumes the sweep.
 
+``run --replicas N --processes P`` runs the replicas as P batches in processes of their own on one
+device (warpmedyan/parallel.py).
+
 A scene, device or output the user must fix exits with status 2 and one message, no traceback, and
 creates no output; a minimization that fails (NaN) or does not converge exits with status 1; a run
 stopped by SIGINT or SIGTERM writes a checkpoint and exits with 128 + the signal number.
