@@ -264,15 +264,9 @@ def candidates(bp: BindingPool, motor: int, c: int):
 
 
 @wp.func
-def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.int64):
-    """Candidate t (0 ≤ t < B_c) of compartment c: (first site, second site) of a pair of c, or −1, −1.
-
-    The candidates are (i, k) for every near site i of c (a site within half the range's maximum, plus
-    1 nm, of c along every axis) and k < n_i, its partners j > i in range anywhere, in the order of the
-    near sites: i by bisection on the cumulative counts, then k. Candidate (i, k) is the k-th partner
-    of i among c's near sites after i, in site order; where there is none, or the pair's midpoint is not
-    in c, it is no pair. Both sites of a pair of c are near sites of c, so each pair of c is exactly one
-    candidate."""
+def candidate_entry(bp: BindingPool, motor: int, c: int, t: wp.int64):
+    """(e, k) of candidate t of compartment c (:func:`candidate`): the entry e of its first site among
+    c's near sites, by bisection on the cumulative counts, and the rank k of its partner."""
     start, end = near_slice(bp, motor, c)
     t = near_cum(bp, motor, start) + t
     lo = start
@@ -283,10 +277,18 @@ def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.in
             lo = mid
         else:
             hi = mid - 1
-    i = near_site(bp, motor, lo)
-    k = t - near_cum(bp, motor, lo)
-    for e in range(lo + 1, end):
-        j = near_site(bp, motor, e)
+    return lo, t - near_cum(bp, motor, lo)
+
+
+@wp.func
+def candidate_partner(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, e: int, k: wp.int64):
+    """The pair (first site, second site) of candidate (e, k) of compartment c (:func:`candidate`): the
+    k-th partner in range of near site e among c's near sites after it, or −1, −1. A scan of the
+    compartment's near sites: the costly part of a draw."""
+    start, end = near_slice(bp, motor, c)
+    i = near_site(bp, motor, e)
+    for f in range(e + 1, end):
+        j = near_site(bp, motor, f)
         if in_range(bp, motor, i, j):
             if k == wp.int64(0):
                 if fc.compartment_of(fs, midpoint(bp, i, j)) != c:
@@ -297,15 +299,37 @@ def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.in
 
 
 @wp.func
+def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.int64):
+    """Candidate t (0 ≤ t < B_c) of compartment c: (first site, second site) of a pair of c, or −1, −1.
+
+    The candidates are (i, k) for every near site i of c (a site within half the range's maximum, plus
+    1 nm, of c along every axis) and k < n_i, its partners j > i in range anywhere, in the order of the
+    near sites: i by bisection on the cumulative counts, then k. Candidate (i, k) is the k-th partner
+    of i among c's near sites after i, in site order; where there is none, or the pair's midpoint is not
+    in c, it is no pair. Both sites of a pair of c are near sites of c, so each pair of c is exactly one
+    candidate."""
+    e, k = candidate_entry(bp, motor, c, t)
+    return candidate_partner(bp, fs, motor, c, e, k)
+
+
+@wp.func
 def pick_pair(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, rng: wp.uint32):
     """A pair of compartment c by thinning: one of its B_c candidates uniformly (:func:`candidate`),
     as (first site, second site, rng), or sites −1 for a null event. Each pair of c is drawn with
-    probability 1 / B_c, which makes the binding rate of each pair k · L_c exactly."""
+    probability 1 / B_c, which makes the binding rate of each pair k · L_c exactly.
+
+    A candidate whose first site is taken (or lost) is returned as a null event before its partner is
+    looked for: :func:`bind` would refuse it whatever the partner, so the binding events are the same,
+    draw for draw, and where most sites are taken most draws skip the scan of
+    :func:`candidate_partner`."""
     total = candidates(bp, motor, c)
     if total <= wp.int64(0):
         return -1, -1, rng
     t, rng = uniform_below(total, rng)
-    i, j = candidate(bp, fs, motor, c, t)
+    e, k = candidate_entry(bp, motor, c, t)
+    if bp.occupant[near_site(bp, motor, e)] != FREE:
+        return -1, -1, rng
+    i, j = candidate_partner(bp, fs, motor, c, e, k)
     return i, j, rng
 
 

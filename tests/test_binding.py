@@ -406,6 +406,49 @@ def bound_network(device, compartment: float, filaments: int, seed: int, windows
     return sim
 
 
+@wp.kernel
+def candidates_and_first_sites(bp: kb.BindingPool, fs: kfc.FilamentPool, motor: int, c: int,
+                               out: wp.array2d(dtype=wp.int32)):
+    """For candidate t of compartment c: its pair (candidate), its first site as candidate_entry finds it
+    (before any scan for the partner) and that site's occupant."""
+    t = wp.tid()
+    si, sj = kb.candidate(bp, fs, motor, c, wp.int64(t))
+    e, k = kb.candidate_entry(bp, motor, c, wp.int64(t))
+    first = kb.near_site(bp, motor, e)
+    out[t, 0] = si
+    out[t, 1] = sj
+    out[t, 2] = first
+    out[t, 3] = bp.occupant[first]
+
+
+def test_a_draw_skipped_for_its_taken_first_site_is_one_that_binds_nothing(device):
+    # pick_pair returns a null event as soon as the drawn candidate's first site is taken, without the
+    # scan for its partner. That leaves the binding events as they were, draw for draw, if the pair of
+    # every candidate (where it has one) starts at the site candidate_entry found: a skipped draw is then
+    # one that bind() refuses for a taken site. Checked for every candidate of every compartment of a
+    # network with linkers and motors bound, where a good part of the first sites are taken.
+    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=8)
+    fil, bind = sim.filament_chemistry, sim.binding
+    fil.prepare()
+    bind.prepare(fil.pool)
+    weights = fil.pool.weights.numpy().reshape(-1, sim.grid.count)
+    taken, paired_taken, total = 0, 0, 0
+    for motor in (0, 1):
+        for c in range(sim.grid.count):
+            b_c = int(round(weights[kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS, c]))
+            if b_c == 0:
+                continue
+            out = wp.zeros((b_c, 4), dtype=wp.int32, device=device)
+            wp.launch(candidates_and_first_sites, b_c, [bind.pool, fil.pool, motor, c], [out], device=device)
+            pair, first, occupant = out.numpy()[:, :2], out.numpy()[:, 2], out.numpy()[:, 3]
+            has_pair = pair[:, 0] >= 0
+            np.testing.assert_array_equal(pair[has_pair, 0], first[has_pair])
+            taken += int((occupant != int(kb.FREE)).sum())
+            paired_taken += int(((occupant != int(kb.FREE)) & has_pair).sum())
+            total += b_c
+    assert total > 1000 and taken > 0.1 * total and paired_taken > 0, (total, taken, paired_taken)
+
+
 @pytest.mark.parametrize("damaged", [False, True])
 def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(device, damaged):
     # prepare_ends and prepare_bound are one serial thread each (the CPU's path); a GPU runs them as a
