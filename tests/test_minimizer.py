@@ -277,30 +277,34 @@ def test_nan_stops_with_a_clear_error():
             sim.minimize()
 
 
-def test_a_replayed_launch_follows_its_arguments(device):
-    """LaunchCache (warpmedyan/launches.py) replays a launch only while the kernel, dim and every
-    argument are the same: a changed scalar or another array records anew, never writes a stale one."""
+def test_a_patched_launch_follows_alternating_arguments(device):
+    """The minimizer's launches (PatchedLaunches, warpmedyan/launches.py) alternate between arguments (the
+    accepted point, a trial point) and keep their records from one minimization to the next: a changed
+    scalar, another array and a return to the first ones each give what a plain launch gives, from one record."""
 
     from warpmedyan.kernels import reactions as kr
-    from warpmedyan.launches import LaunchCache
+    from warpmedyan.launches import PatchedLaunches
 
     def reference(seed, window):  # rng[r] = rand_init(seed, window × replicas + r), launched directly
         out = wp.zeros(4, dtype=wp.uint32, device=device)
         wp.launch(kr.reseed, 4, [seed, window, 4], [out], device=device)
         return out.numpy()
 
-    cache = LaunchCache(device)
+    launches = PatchedLaunches(device)
     a, b = (wp.zeros(4, dtype=wp.uint32, device=device) for _ in range(2))
-    cache(kr.reseed, 4, [5, 1, 4], [a])
+    launches(kr.reseed, 4, [5, 1, 4], [a])
     np.testing.assert_array_equal(a.numpy(), reference(5, 1))
-    cache(kr.reseed, 4, [5, 2, 4], [a])
+    launches(kr.reseed, 4, [5, 2, 4], [a])
     np.testing.assert_array_equal(a.numpy(), reference(5, 2))
-    cache(kr.reseed, 4, [5, 1, 4], [b])
+    launches(kr.reseed, 4, [5, 1, 4], [b])
     np.testing.assert_array_equal(b.numpy(), reference(5, 1))
     a.zero_()
-    cache(kr.reseed, 4, [5, 1, 4], [a])  # a replay of the first record
+    launches(kr.reseed, 4, [5, 1, 4], [a])  # back to the first arguments
     np.testing.assert_array_equal(a.numpy(), reference(5, 1))
-    assert len(cache._records) == 3
+    with launches.direct():  # plain wp.launch, as inside a graph capture
+        launches(kr.reseed, 4, [5, 3, 4], [b])
+    np.testing.assert_array_equal(b.numpy(), reference(5, 3))
+    assert len(launches._records) == 1
 
 
 def test_a_patched_launch_follows_its_arguments(device):
@@ -346,9 +350,9 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     """The minimizer with every launch packed anew (plain wp.launch) and with replays: on the CPU the same
     iterations and energies, bit for bit."""
 
-    from warpmedyan.launches import LaunchCache
+    from warpmedyan.launches import PatchedLaunches
 
-    class Fresh(LaunchCache):  # packs every launch anew
+    class Fresh(PatchedLaunches):  # packs every launch anew
         def __call__(self, kernel, dim, inputs, outputs=()):
             wp.launch(kernel, dim, inputs, outputs, device=self.device)
 

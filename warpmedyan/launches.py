@@ -3,8 +3,8 @@
 ``wp.launch`` converts every argument into a C parameter block on each call: about 100 µs for a
 dozen arguments in CPython, most of the host time of a minimizer iteration (a dozen launches), and on
 a GPU that host time, not the kernels, bounds the iteration (docs/performance.md). A launch recorded
-with ``record_cmd=True`` replays the packed block for a few µs. :class:`LaunchCache` records each
-distinct launch once and replays it while its arguments are the same.
+with ``record_cmd=True`` replays the packed block for a few µs. :class:`PatchedLaunches` keeps one
+record per kernel and argument types and sets the arguments that changed before it replays it.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from contextlib import contextmanager
 
 import warp as wp
 
-__all__ = ["LaunchCache", "PatchedLaunches", "launch_key"]
+__all__ = ["PatchedLaunches", "launch_key"]
 
 
 _SCALARS = frozenset({bool, int, float, wp.int32, wp.int64, wp.uint32, wp.float32, wp.float64})
@@ -39,66 +39,14 @@ def launch_key(value):
     return kind, value
 
 
-class LaunchCache:
-    """``cache(kernel, dim, inputs, outputs)`` does ``wp.launch(kernel, dim, inputs, outputs, device)``,
-    replaying a recorded launch when the kernel, dim and every argument are those of an earlier call.
-
-    A record holds references to its arrays, so none is freed while cached; at ``limit`` records the
-    cache starts afresh (call :meth:`clear` where the arrays of a computation are replaced, e.g. between
-    minimizations). On a GPU a replay launches on the device's current stream, as ``wp.launch`` does.
-    """
-
-    def __init__(self, device, limit: int = 256):
-        self.device = wp.get_device(device)
-        self.limit = limit
-        self._records: dict[tuple, wp.Launch] = {}
-        self._direct = False
-
-    def __call__(self, kernel, dim, inputs, outputs=()) -> None:
-        if self._direct:
-            wp.launch(kernel, dim, inputs, outputs, device=self.device)
-            return
-        key = (kernel, dim, *map(launch_key, inputs), *map(launch_key, outputs))
-        record = self._records.get(key)
-        if record is None:
-            if None in key:
-                wp.launch(kernel, dim, inputs, outputs, device=self.device)
-                return
-            if len(self._records) >= self.limit:
-                self._records.clear()
-            record = wp.launch(kernel, dim, inputs, outputs, device=self.device, record_cmd=True)
-            if record is None:  # an empty launch: there is nothing to run
-                return
-            self._records[key] = record
-        record.launch()
-
-    def clear(self) -> None:
-        self._records.clear()
-
-    @property
-    def capturing(self) -> bool:
-        """Whether launches go straight to ``wp.launch`` for a graph capture (:meth:`direct`)."""
-        return self._direct
-
-    @contextmanager
-    def direct(self):
-        """Plain ``wp.launch`` inside the block, for a graph capture: it records what ``wp.launch`` issues,
-        and on the CPU a replayed record would run at once instead of being recorded."""
-        self._direct = True
-        try:
-            yield
-        finally:
-            self._direct = False
-
-
 class PatchedLaunches:
     """``launches(kernel, dim, inputs, outputs)`` does ``wp.launch(kernel, dim, inputs, outputs, device)``
     through one recorded launch per kernel and argument types, whose dim and changed arguments are set in
     place before it is replayed.
 
     For launches whose arguments change from call to call (scratch arrays sized to a window's rows, a
-    kernel launched on the linkers and then on the motors), where :class:`LaunchCache`'s exact match would
-    record anew each time. ``wp.launch`` infers the kernel's signature from its arguments at every call:
+    kernel launched on the linkers and then on the motors, the force field's arrays reallocated between
+    minimizations), where a record kept per exact set of arguments would be made anew each time. ``wp.launch`` infers the kernel's signature from its arguments at every call:
     about 45 µs of host time for a kernel that takes one of the chemistry's struct pools; a replay costs a
     few µs, plus a few per changed argument or dim. A struct argument is compared by identity: a record
     holds the instance's C structure, which assigning a field changes in place, so a replay reads the
@@ -109,11 +57,30 @@ class PatchedLaunches:
     def __init__(self, device):
         self.device = wp.get_device(device)
         self._records: dict[tuple, list] = {}  # signature → [record, dim, the arguments' keys]
+        self._direct = False
 
     def __call__(self, kernel, dim, inputs, outputs=()) -> None:
+        if self._direct:
+            wp.launch(kernel, dim, inputs, outputs, device=self.device)
+            return
         command = self.command(kernel, dim, inputs, outputs)
         if command is not None:
             command.launch()
+
+    @property
+    def capturing(self) -> bool:
+        """Whether calls go straight to ``wp.launch`` for a graph capture (:meth:`direct`)."""
+        return self._direct
+
+    @contextmanager
+    def direct(self):
+        """Plain ``wp.launch`` for the calls inside the block, for a graph capture: it records what
+        ``wp.launch`` issues, and on the CPU a replayed record would run at once instead of being recorded."""
+        self._direct = True
+        try:
+            yield
+        finally:
+            self._direct = False
 
     def command(self, kernel, dim, inputs, outputs=()) -> wp.Launch | None:
         """The recorded launch set to these arguments, not launched (None for an empty launch). It stays

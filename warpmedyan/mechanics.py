@@ -30,7 +30,7 @@ from .kernels import springs as ks
 from .kernels import volume_exclusion as kv
 from .kernels.precision import for_precision
 from .kernels.reduction import REDUCTION_BINS as BINS
-from .launches import LaunchCache
+from .launches import PatchedLaunches
 from .neighbors import CandidatePairs
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings, Scene
 from .state import State
@@ -67,7 +67,7 @@ class ForceField:
         mech = scene.mechanics
         self.pairs = None
         self._load = None
-        self.launches = LaunchCache(state.device)  # the minimizer's launches, replayed while unchanged
+        self.launches = PatchedLaunches(state.device)  # the minimizer's launches, replayed
         self.replica = wp.zeros(state.beads.capacity, dtype=wp.int32, device=state.device)
         self._first = wp.zeros((len(ENTITIES), self.replicas), dtype=wp.int32, device=state.device)
         self.first = {name: self._first[k] for k, name in enumerate(ENTITIES)}  # views: one upload for all

@@ -87,7 +87,6 @@ def minimize(field: ForceField, settings: MinimizerSettings, trace: bool = False
     if settings.method not in MINIMIZER_METHODS or settings.history < 1:
         raise ValueError(f"minimizer method must be one of {MINIMIZER_METHODS} with history >= 1 "
                          f"(got {settings.method!r}, history {settings.history})")
-    field.launches.clear()  # the replayed launches of the last minimization may hold arrays since resized
     search = LineSearch(field, settings, trace)
     if search.active().any():
         if settings.method == "lbfgs":
