@@ -261,7 +261,7 @@ def _plan(args) -> RunPlan:
             raise UsageError(f"--tau-epsilon must be in (0, 1] (got {args.tau_epsilon})")
         out = args.out or str(Path(args.scene).with_suffix(".vtkhdf"))
         outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
-        _check_outputs(outs, Path(args.scene), "the scene file itself", args.force)
+        _check_outputs(out, outs, Path(args.scene), "the scene file itself", args.force)
         settings = dict(device=args.device or "auto", precision=args.precision or "float64", engine=args.chemistry,
                         tau_epsilon=args.tau_epsilon, nrm_host=NRM_LOOPS[args.nrm_loop])
         plan = RunPlan("scene", outs, args.replicas, _base_seed(args), _end_time(args, scene), scene, settings)
@@ -327,18 +327,20 @@ def _plan_branch(args) -> RunPlan:
         raise UsageError(f"'{source}' is checkpointed at t = {at:g} s, not before --time {args.time:g} s")
     out = args.out or str(source.with_name(source.stem + "_branch.vtkhdf"))
     outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
-    _check_outputs(outs, source, "the trajectory being branched", args.force)
+    _check_outputs(out, outs, source, "the trajectory being branched", args.force)
     return RunPlan("branch", outs, args.replicas, _base_seed(args), _end_time(args, scene), scene)
 
 
-def _check_outputs(outs: list[str], source: Path, what: str, force: bool) -> None:
+def _check_outputs(out: str, outs: list[str], source: Path, what: str, force: bool) -> None:
+    """Refuse outputs ``outs`` (those of --out ``out``) that are ``source`` or exist (without --force), or
+    whose folder does not exist."""
     for path in outs:
         if Path(path).resolve() == source.resolve():
             raise UsageError(f"--out '{path}' is {what}; choose another output")
         if Path(path).exists() and not force:
             raise UsageError(f"'{path}' exists; choose another --out or pass --force to overwrite it")
-    if not Path(outs[0]).resolve().parent.is_dir():
-        raise UsageError(f"the folder of --out '{outs[0]}' does not exist; create it first")
+    if not Path(out).resolve().parent.is_dir():
+        raise UsageError(f"the folder of --out '{out}' does not exist; create it first")
 
 
 def _end_time(args, scene: Scene) -> float:
