@@ -62,6 +62,23 @@ def test_replicas_in_processes_are_the_runs_of_one_batch_and_resume_in_processes
         same_trajectory(a, b)
 
 
+def test_a_branch_in_processes_is_the_branch_in_one_batch(tmp_path, capsys):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE_TOML)
+    source = tmp_path / "grown.vtkhdf"
+    assert main(["run", str(scene), "--seed", "3", "--time", "0.1", "--out", str(source), "--device", "cpu"]) == 0
+    split, whole = tmp_path / "split.vtkhdf", tmp_path / "whole.vtkhdf"
+    assert main(["run", "--branch", str(source), "--replicas", "3", "--processes", "3", "--seed", "8",
+                 "--out", str(split)]) == 0
+    assert "branched from" in capsys.readouterr().err
+    assert main(["run", "--branch", str(source), "--replicas", "3", "--seed", "8", "--out", str(whole)]) == 0
+    for r, (a, b) in enumerate(zip(replica_paths(split, 3), replica_paths(whole, 3))):
+        with Trajectory(a) as traj:
+            assert traj.times[0] == pytest.approx(0.1) and traj.times[-1] == pytest.approx(0.2)
+            assert traj.meta.attrs["branched_from"] == str(source.resolve())
+        same_trajectory(a, b)
+
+
 def test_a_request_that_a_process_refuses_creates_nothing(tmp_path, capsys):
     scene = tmp_path / "scene.toml"
     scene.write_text(SCENE_TOML)
