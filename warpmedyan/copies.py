@@ -118,8 +118,8 @@ class CopyTable:
         if CHECK_OVERLAPS:
             _check_overlaps(table)
         if self._buffer is None or self._buffer.shape[0] < table.shape[0]:
-            # allocated on the launch's stream, which need not wait for the current one: allocated there (a
-            # GPU's allocations are stream-ordered), a busy current stream would make it after the launch
+            # made on the launch's stream, without waiting for the current one: a GPU's allocations are
+            # stream-ordered, and on a busy current stream this one would complete after the launch read it
             with wp.ScopedStream(stream, sync_enter=False) if stream is not None else contextlib.nullcontext():
                 self._buffer = wp.empty((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
