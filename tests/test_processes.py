@@ -93,6 +93,32 @@ def test_a_request_that_a_process_refuses_creates_nothing(tmp_path, capsys):
     assert "--processes must be between 1 and the 1" in capsys.readouterr().err
 
 
+def test_an_output_one_process_cannot_create_leaves_no_output_of_the_others(tmp_path, capsys):
+    # the files are created only once every process has built its batch, and deleted again by all where one
+    # process cannot create its own: here replica 1's path is a folder, which --force does not replace
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE_TOML)
+    out = tmp_path / "ens.vtkhdf"
+    blocked = replica_paths(out, 2)[1]
+    blocked.mkdir()
+    assert main(["run", str(scene), "--replicas", "2", "--processes", "2", "--out", str(out), "--force",
+                 "--device", "cpu"]) == 2
+    assert "cannot create the output" in capsys.readouterr().err
+    assert sorted(tmp_path.iterdir()) == sorted([scene, blocked]) and not any(blocked.iterdir())
+
+
+def test_a_refusal_through_python_m_exits_2_with_one_line(tmp_path):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE_TOML)
+    proc = subprocess.run([sys.executable, "-m", "warpmedyan.cli", "run", str(scene), "--replicas", "2",
+                           "--processes", "2", "--device", "cuda:7", "--out", str(tmp_path / "ens.vtkhdf")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=240)
+    lines = [line for line in proc.stderr.splitlines() if line.strip() and not line.startswith("Warp CUDA warning")]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("warpmedyan: error: ") and "cuda:7" in lines[0], proc.stderr
+    assert sorted(tmp_path.iterdir()) == [scene]
+
+
 def test_sigterm_stops_every_process_at_a_checkpoint_that_resumes(tmp_path):
     scene = tmp_path / "scene.toml"
     scene.write_text(SCENE_TOML.replace("time = 0.2", "time = 3.0").replace("snapshot_interval = 0.1",

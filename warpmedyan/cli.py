@@ -212,8 +212,9 @@ class RunPlan:
     """What ``run`` will do, settled by read-only checks before anything is built or written.
 
     kind: "scene" (a new run), "branch" or "resume"; outs: one trajectory per replica (or the one run);
-    replicas: None for a single new run, else len(outs); seed: a batch's base seed (drawn here when not
-    given, so that every process of ``--processes`` shares it); until: the end time (s)."""
+    replicas: None for a single run (new, branched or resumed), else len(outs); seed: a batch's base seed
+    (drawn here when not given, so that every process of ``--processes`` shares it); until: the end
+    time (s)."""
 
     kind: str
     outs: list[str]
@@ -355,9 +356,10 @@ def _base_seed(args) -> int | None:
     return int(np.random.SeedSequence().generate_state(1)[0] >> 1)
 
 
-def _build(args, plan: RunPlan, first: int = 0, count: int | None = None):
+def _build(args, plan: RunPlan, first: int = 0, count: int | None = None, open_files: bool = True):
     """The simulations of replicas first … first + count − 1 of ``plan`` (default: all), their batch (None
-    for a single run) and, for a resume, their writers (else None)."""
+    for a single run) and, for a resume, their writers (else None). With ``open_files=False`` a resume
+    only reads its files (and returns no writers: :func:`_open_writers` makes them)."""
     from .batch import Batch
     from .simulation import Simulation
 
@@ -374,6 +376,9 @@ def _build(args, plan: RunPlan, first: int = 0, count: int | None = None):
     if plan.kind == "resume":
         paths = plan.outs[first:first + count]
         try:
+            if not open_files:
+                sims = [Simulation.from_trajectory(p, device=args.device, nrm_host=nrm_host) for p in paths]
+                return sims, (Batch(sims=sims) if len(sims) > 1 else None), None
             if len(paths) == 1:
                 sim, writer = Simulation.resume(paths[0], device=args.device, nrm_host=nrm_host)
                 return [sim], None, [writer]
@@ -398,6 +403,32 @@ def _create_writers(sims, batch, outs: list[str]) -> list:
         return batch.create_writers(outs) if batch is not None else [TrajectoryWriter.create(outs[0], sims[0])]
     except OSError as err:
         raise UsageError(f"cannot create the output: {err}") from None
+
+
+def _open_writers(plan: RunPlan, sims, batch, outs: list[str]) -> list:
+    """The writers of a run's trajectories ``outs``: re-opened to continue them (a resume; this may drop
+    rows past a file's checkpoint, as any resume does) or created (UsageError where one cannot be)."""
+    from .trajectory import TrajectoryWriter
+
+    if plan.kind != "resume":
+        return _create_writers(sims, batch, outs)
+    writers = []
+    try:
+        for path in outs:
+            writers.append(TrajectoryWriter.open(path))
+    except (OSError, KeyError, ValueError) as err:
+        for writer in writers:
+            writer.close()
+        raise UsageError(f"cannot resume '{outs[len(writers)]}': {err}") from None
+    return writers
+
+
+def _discard_writers(plan: RunPlan, writers: list, outs: list[str]) -> None:
+    """Close writers of :func:`_open_writers` that will not run; delete the trajectories they created."""
+    for writer, path in zip(writers, outs):
+        writer.close()
+        if plan.kind != "resume":
+            Path(path).unlink(missing_ok=True)
 
 
 def _describe_run(what: str, sim, seeds: list[int], base_seed: int | None, branched_at: float | None,

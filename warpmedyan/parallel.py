@@ -8,15 +8,22 @@ on an H200, against 9.6 as one batch of 15. On the CPU device, each process step
 core of its own.
 
 The parent checks the request (``cli._plan``, which draws the base seed if none was given) and starts the
-processes (``spawn``, as CUDA requires). Replicas first … first + count − 1 go to one process, which
-builds its batch (seeds and recorded indices as in one batch of all: :class:`~warpmedyan.batch.Batch`
-``first``), says it is ready and waits. Only when every process is ready does the parent let them
-create their trajectories and run, so a request that one of them refuses (a scene whose random
-filaments do not fit, say) creates no output anywhere. A process reports its progress, then its end:
-done, stopped by a signal (its trajectories keep every finished snapshot, as a run alone does) or
-failed. SIGINT and SIGTERM given to the parent are passed on to the processes, and the parent waits
-for their checkpoints. Exit status: 0, 128 + the signal number, 1 where a process failed, or 2 for a
-refused request.
+processes (``spawn``, as CUDA requires). Replicas first … first + count − 1 go to one process
+(:func:`groups`), whose batch has the seeds and recorded indices of one batch of all
+(:class:`~warpmedyan.batch.Batch` ``first``). The processes go step by step, each step only once every
+process has finished the one before:
+
+1. build the batch, reading files only (a resume's trajectories are re-opened later);
+2. create the trajectories (or re-open a resume's);
+3. run.
+
+A refusal or a signal before step 3 stops them all: whatever step 2 created is deleted, so a refused
+request (a device a process cannot open, an output it cannot create) exits 2 and leaves no output, and a
+resume's files keep their snapshots (re-opening one may drop rows past its checkpoint, as any resume
+does). During the run a process reports its progress, then its end: done, stopped by a signal (its
+trajectories keep every finished snapshot, as a run alone does) or failed. SIGINT and SIGTERM given to
+the parent are passed on to the processes, and the parent waits for their checkpoints. Exit status: 0,
+128 + the signal number, 1 where a process failed, or 2 for a refused request.
 """
 
 from __future__ import annotations
@@ -52,14 +59,6 @@ def run_in_processes(args, plan) -> int:
 
     context = multiprocessing.get_context("spawn")
     procs, pipes = [], []
-    for first, count in groups(len(plan.outs), args.processes):
-        mine, theirs = context.Pipe()
-        proc = context.Process(target=_process_main, args=(args, plan, first, count, theirs),
-                               name=f"warpmedyan-run-{first}")
-        proc.start()
-        theirs.close()
-        procs.append(proc)
-        pipes.append(mine)
     stop: dict[str, int | None] = {"signum": None}
 
     def forward(signum, _frame):
@@ -70,36 +69,38 @@ def run_in_processes(args, plan) -> int:
 
     previous = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        for first, count in groups(len(plan.outs), args.processes):
+            mine, theirs = context.Pipe()
+            proc = context.Process(target=_process_main, args=(args, plan, first, count, theirs),
+                                   name=f"warpmedyan-run-{first}")
+            proc.start()
+            theirs.close()
+            procs.append(proc)
+            pipes.append(mine)
         ready = _gather(pipes, procs)
-        refused = [(k, message) for k, message in enumerate(ready) if message[0] != "ready"]
-        if refused or stop["signum"] is not None:
-            for pipe in pipes:
-                _send(pipe, "stop")
-            for proc in procs:
-                proc.join()
-            if stop["signum"] is not None:  # a process the signal ended before it was ready is no refusal
-                print(f"warpmedyan run: stopped by signal {signal.Signals(stop['signum']).name} before any "
-                      "output was created", file=sys.stderr)
-                return 128 + stop["signum"]
-            status, text = _first_refusal(refused, procs)
-            if status == cli.EXIT_BAD_INPUT:
-                raise cli.UsageError(text)
-            print(f"warpmedyan run: {text}", file=sys.stderr)
-            return status
+        if _any_not(ready, "ready") or stop["signum"] is not None:
+            return _abort(pipes, procs, ready, stop["signum"], "")
         facts = [message[1] for message in ready]
         seeds = [seed for fact in facts for seed in fact["seeds"]]
         print(cli._describe_run(cli._what(plan.outs, args.processes), facts[0], seeds, facts[0]["base_seed"],
                                 facts[0]["branched_at"], args, plan.until), file=sys.stderr)
+        for pipe in pipes:
+            _send(pipe, "files")
+        created = _gather(pipes, procs)
+        if _any_not(created, "created") or stop["signum"] is not None:
+            return _abort(pipes, procs, created, stop["signum"], "; the trajectories were left as they were")
         start, began_at = time.perf_counter(), facts[0]["time"]
         for pipe in pipes:
-            _send(pipe, "go" if stop["signum"] is None else "stop")
+            _send(pipe, "run")
         ends = _follow(pipes, procs, cli.Progress(plan.until, sys.stderr.isatty()))
+        return _report(ends, plan, time.perf_counter() - start, began_at, stop["signum"])
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        for pipe in pipes:  # a process still waiting for a word then sees the end of its pipe
+            pipe.close()
         for proc in procs:
             proc.join()
-    return _report(ends, plan, time.perf_counter() - start, began_at, stop["signum"])
 
 
 def _send(pipe, message) -> None:
@@ -107,6 +108,10 @@ def _send(pipe, message) -> None:
         pipe.send(message)
     except (BrokenPipeError, EOFError, OSError):
         pass  # the process has ended; its own message (or its exit code) says why
+
+
+def _any_not(messages: list[tuple], kind: str) -> bool:
+    return any(message[0] != kind for message in messages)
 
 
 def _gather(pipes: list, procs: list) -> list[tuple]:
@@ -123,12 +128,29 @@ def _gather(pipes: list, procs: list) -> list[tuple]:
     return out
 
 
-def _first_refusal(refused: list[tuple[int, tuple]], procs: list) -> tuple[int, str]:
-    """(exit status, message) of the first process that could not start."""
-    k, message = refused[0]
-    if message[0] == "refused":
-        return message[1], message[2]
-    return 1, f"process {k} ended before it was ready (exit code {procs[k].exitcode})"
+def _abort(pipes: list, procs: list, messages: list[tuple], signum: int | None, kept: str) -> int:
+    """Before any run began: tell every process to stop (deleting what it created), say why; the exit status.
+    A signal wins over a refusal, and a refusal of the request (status 2) over any other failure."""
+    from . import cli
+
+    for pipe in pipes:
+        _send(pipe, "abort")
+    for proc in procs:
+        proc.join()
+    stopped = [message[1] for message in messages if message[0] == "stopped"]
+    if signum is not None or stopped:
+        signum = signum if signum is not None else stopped[0]
+        print(f"warpmedyan run: stopped by signal {signal.Signals(signum).name} before the run began{kept}",
+              file=sys.stderr)
+        return 128 + signum
+    refused = [message for message in messages if message[0] == "refused"]
+    if refused and refused[0][1] == cli.EXIT_BAD_INPUT:
+        print(f"warpmedyan: error: {refused[0][2]}", file=sys.stderr)
+        return cli.EXIT_BAD_INPUT
+    k, message = next((k, m) for k, m in enumerate(messages) if m[0] not in ("ready", "created"))
+    why = message[2] if message[0] == "refused" else f"it ended without a word (exit code {message[1]})"
+    print(f"warpmedyan run: process {k} could not start: {why}", file=sys.stderr)
+    return 1
 
 
 def _follow(pipes: list, procs: list, progress) -> list[tuple]:
@@ -154,25 +176,28 @@ def _follow(pipes: list, procs: list, progress) -> list[tuple]:
 
 
 def _report(ends: list[tuple], plan, wall: float, began_at: float, signum: int | None) -> int:
-    """Print how the processes ended; the exit status."""
+    """Print how the runs ended; the exit status. A process that ended without a word after a signal was
+    passed on counts as stopped by it."""
     if sys.stderr.isatty():
         print(file=sys.stderr)
-    failed = [(k, end) for k, end in enumerate(ends) if end[0] in ("failed", "gone")]
-    stopped = [end for end in ends if end[0] == "interrupted"]
+    stopped = [end[1] for end in ends if end[0] in ("interrupted", "stopped")]
+    if signum is not None:
+        stopped += [signum for end in ends if end[0] == "gone"]
+    failed = [(k, end) for k, end in enumerate(ends) if end[0] == "failed" or (end[0] == "gone" and signum is None)]
+    for k, end in enumerate(ends):
+        if end[0] == "stopped":  # the signal came as the run was to begin: nothing of it was kept
+            print(f"warpmedyan run: process {k} was stopped before its run began; its trajectories were "
+                  "deleted", file=sys.stderr)
     for k, end in failed:
         why = end[1] if end[0] == "failed" else f"ended without a word (exit code {end[1]})"
         print(f"warpmedyan run: process {k} failed: {why}; its trajectories keep every finished snapshot",
               file=sys.stderr)
     if stopped:
-        print(f"warpmedyan run: stopped by signal {signal.Signals(stopped[0][1]).name}; the trajectories keep "
+        print(f"warpmedyan run: stopped by signal {signal.Signals(stopped[0]).name}; the trajectories keep "
               "every finished snapshot (resume them with --resume and the same --processes)", file=sys.stderr)
-        return 128 + stopped[0][1]
+        return 128 + stopped[0]
     if failed:
         return 1
-    if any(end[0] == "stopped" for end in ends):
-        print(f"warpmedyan run: stopped by signal {signal.Signals(signum).name} before any output was created",
-              file=sys.stderr)
-        return 128 + signum
     done = [end[1] for end in ends]
     end_time = done[0]["time"]
     peak = sum(d["peak_bytes"] for d in done) if all(d["peak_bytes"] is not None for d in done) else None
@@ -185,35 +210,62 @@ def _report(ends: list[tuple], plan, wall: float, began_at: float, signum: int |
 
 
 def _process_main(args, plan, first: int, count: int, pipe) -> None:
-    """One process: build replicas first … first + count − 1 of ``plan`` (the parent's checks are not
-    repeated: another process may already hold its own files open), report ready, and on "go" write and
-    run them."""
+    """One process: build replicas first … first + count − 1 of ``plan`` reading its files only (the parent
+    has checked the request), report ready; on "files" create (or re-open) their trajectories and report
+    that; on "run" run them. A signal before the run began is reported as "stopped" at the next step, and
+    "abort" (or the parent's end) at any step before the run deletes the trajectories it created."""
     from . import cli
     from .device import DeviceError
     from .scene import SceneError
     from .simulation import Interrupted
 
+    signals: dict[str, int | None] = {"signum": None}
+    for s in (signal.SIGINT, signal.SIGTERM):  # until the run's own handlers (Simulation.run) take over
+        signal.signal(s, lambda signum, _frame: signals.__setitem__("signum", signum))
+
+    def go_on(expect: str | None) -> bool:
+        """Whether to go on: no signal so far and (if ``expect``) the parent said ``expect``."""
+        if expect is not None:
+            try:
+                if pipe.recv() != expect:
+                    return False
+            except EOFError:
+                return False
+        if signals["signum"] is not None:
+            _send(pipe, ("stopped", signals["signum"]))
+            return False
+        return True
+
     try:
-        sims, batch, writers = cli._build(args, plan, first, count)
+        sims, batch, _ = cli._build(args, plan, first, count, open_files=False)
     except (SceneError, DeviceError, cli.UsageError) as err:
-        pipe.send(("refused", cli.EXIT_BAD_INPUT, str(err)))
-        return
-    except KeyboardInterrupt:
+        _send(pipe, ("refused", cli.EXIT_BAD_INPUT, str(err)))
         return
     except Exception as err:  # reported by the parent, which exits with status 1
-        pipe.send(("refused", 1, f"{type(err).__name__}: {err}"))
+        _send(pipe, ("refused", 1, f"{type(err).__name__}: {err}"))
+        return
+    if not go_on(None):
         return
     lead = sims[0]
     facts = cli._sim_facts(lead) | {
         "seeds": [s.seed for s in sims], "base_seed": batch.seed if batch is not None else None,
         "branched_at": batch.branched[1] if batch is not None and batch.branched is not None else None}
-    pipe.send(("ready", facts))
-    try:
-        if pipe.recv() != "go":
-            pipe.send(("stopped",))
-            return
-    except (EOFError, KeyboardInterrupt):
+    _send(pipe, ("ready", facts))
+    if not go_on("files"):
         return
+    outs = plan.outs[first:first + count]
+    try:
+        writers = cli._open_writers(plan, sims, batch, outs)
+    except cli.UsageError as err:
+        _send(pipe, ("refused", cli.EXIT_BAD_INPUT, str(err)))
+        return
+    _send(pipe, ("created",))
+    if not go_on("run"):  # aborted, or a signal came just before the run
+        cli._discard_writers(plan, writers, outs)
+        return
+    if plan.kind == "resume":
+        for writer in writers:
+            writer.finish(False)  # until this continuation reaches its own end
     last = [0.0]
 
     def progress(sim) -> None:
@@ -223,20 +275,18 @@ def _process_main(args, plan, first: int, count: int, pipe) -> None:
             pipe.send(("progress", sim.time, int(sim.engine.events().sum())))
 
     try:
-        if writers is None:
-            writers = cli._create_writers(sims, batch, plan.outs[first:first + count])
         if len(sims) == 1:
             result = lead.run(until=plan.until, writer=writers[0], progress=progress)
         else:
             result = batch.run(until=plan.until, writers=writers, progress=progress)
     except Interrupted as err:
-        pipe.send(("interrupted", err.signum))
+        _send(pipe, ("interrupted", err.signum))
         return
     except Exception as err:  # a failed minimization, a CUDA error, a full disk: reported by the parent
-        pipe.send(("failed", f"{type(err).__name__}: {err}"))
+        _send(pipe, ("failed", f"{type(err).__name__}: {err}"))
         return
-    pipe.send(("done", {"time": lead.time, "snapshots": result.snapshots,
-                        "unconverged": result.unconverged_minimizations, "peak_bytes": _peak_bytes(lead.device)}))
+    _send(pipe, ("done", {"time": lead.time, "snapshots": result.snapshots,
+                          "unconverged": result.unconverged_minimizations, "peak_bytes": _peak_bytes(lead.device)}))
 
 
 def _peak_bytes(device: str) -> int | None:

@@ -253,6 +253,17 @@ class Simulation:
         return sim, writer
 
     @classmethod
+    def from_trajectory(cls, path: str | Path, device: str | None = None, nrm_host: bool | None = None,
+                        seed: int | None = None) -> Simulation:
+        """:meth:`from_checkpoint` of the last checkpoint of trajectory ``path``, which is only read."""
+        from .batch import _checkpoint_group
+        from .trajectory import Trajectory
+
+        with Trajectory(path) as source:
+            return cls.from_checkpoint(source.meta, _checkpoint_group(source.meta), device=device,
+                                       nrm_host=nrm_host, seed=seed)
+
+    @classmethod
     def from_checkpoint(cls, meta, checkpoint, device: str | None = None, nrm_host: bool | None = None,
                         seed: int | None = None) -> Simulation:
         """A simulation in the state of ``checkpoint`` (an h5py group) of the trajectory whose
