@@ -219,6 +219,24 @@ def test_sigterm_then_resume_equals_the_uninterrupted_run(tmp_path):
         assert np.array_equal(a.series("copy_numbers")[-1], b.series("copy_numbers")[-1])
 
 
+def test_a_signal_recorded_by_the_caller_before_the_run_stops_it_at_a_checkpoint(tmp_path):
+    # run --processes records SIGINT/SIGTERM in its own handler until Simulation.run's take over, in the
+    # same dict: one recorded before the run starts stops it after its first window, with the first
+    # snapshot and a checkpoint written, as a signal during the run does
+    from warpmedyan.simulation import Interrupted
+
+    out = tmp_path / "stopped.vtkhdf"
+    sim = Simulation(small_scene(), device="cpu", seed=2)
+    with pytest.raises(Interrupted):
+        sim.run(out=out, stop={"signum": signal.SIGTERM})
+    assert sim.windows_done == 1
+    with Trajectory(out) as traj:
+        assert traj.steps == 2 and not traj.meta.attrs["finished"] and "checkpoint" in traj.meta
+    resumed, writer = Simulation.resume(out)
+    assert resumed.windows_done == 1
+    writer.close()
+
+
 def test_run_command_refuses_to_overwrite_and_reports_bad_input(tmp_path, capsys):
     scene = _scene_file(tmp_path, time=0.02, interval=0.01)
     out = tmp_path / "o.vtkhdf"

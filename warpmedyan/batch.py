@@ -280,15 +280,16 @@ class Batch:
 
     # ----------------------------------------------------------------------------------------------
     def run(self, until: float | None = None, out: str | Path | None = None, writers: list | None = None,
-            progress: Callable[[Simulation], None] | None = None) -> RunResult:
+            progress: Callable[[Simulation], None] | None = None, stop: dict | None = None) -> RunResult:
         """Step every replica to ``until`` s (default: the scene's run.time), replica r writing to
         ``replica_paths(out)[r]`` (or to ``writers[r]``, e.g. after a resume). Snapshots, checkpoints,
-        signals and wall time as :meth:`Simulation.run`; each trajectory records the batch's wall time."""
+        signals (and ``stop``) and wall time as :meth:`Simulation.run`; each trajectory records the batch's
+        wall time."""
         if writers is None:
             writers = [None] * self.replicas
             if out is not None:
                 writers = self.create_writers(replica_paths(out, self.replicas))
-        return run_windows(self.sims, writers, self.step, until, progress)
+        return run_windows(self.sims, writers, self.step, until, progress, stop)
 
     def create_writers(self, paths: list[str | Path]) -> list:
         """New trajectories for the replicas. A batch spawned from a base seed records it and each

@@ -88,7 +88,9 @@ def run_in_processes(args, plan) -> int:
             _send(pipe, "files")
         created = _gather(pipes, procs)
         if _any_not(created, "created") or stop["signum"] is not None:
-            return _abort(pipes, procs, created, stop["signum"], "; the trajectories were left as they were")
+            kept = ("; the trajectories keep their snapshots" if plan.kind == "resume" else
+                    "; the trajectories it had created were deleted")
+            return _abort(pipes, procs, created, stop["signum"], kept)
         start, began_at = time.perf_counter(), facts[0]["time"]
         for pipe in pipes:
             _send(pipe, "run")
@@ -180,14 +182,10 @@ def _report(ends: list[tuple], plan, wall: float, began_at: float, signum: int |
     passed on counts as stopped by it."""
     if sys.stderr.isatty():
         print(file=sys.stderr)
-    stopped = [end[1] for end in ends if end[0] in ("interrupted", "stopped")]
+    stopped = [end[1] for end in ends if end[0] == "interrupted"]
     if signum is not None:
         stopped += [signum for end in ends if end[0] == "gone"]
     failed = [(k, end) for k, end in enumerate(ends) if end[0] == "failed" or (end[0] == "gone" and signum is None)]
-    for k, end in enumerate(ends):
-        if end[0] == "stopped":  # the signal came as the run was to begin: nothing of it was kept
-            print(f"warpmedyan run: process {k} was stopped before its run began; its trajectories were "
-                  "deleted", file=sys.stderr)
     for k, end in failed:
         why = end[1] if end[0] == "failed" else f"ended without a word (exit code {end[1]})"
         print(f"warpmedyan run: process {k} failed: {why}; its trajectories keep every finished snapshot",
@@ -212,8 +210,9 @@ def _report(ends: list[tuple], plan, wall: float, began_at: float, signum: int |
 def _process_main(args, plan, first: int, count: int, pipe) -> None:
     """One process: build replicas first … first + count − 1 of ``plan`` reading its files only (the parent
     has checked the request), report ready; on "files" create (or re-open) their trajectories and report
-    that; on "run" run them. A signal before the run began is reported as "stopped" at the next step, and
-    "abort" (or the parent's end) at any step before the run deletes the trajectories it created."""
+    that; on "run" run them. A signal before "files" is answered "stopped"; "abort" (or the parent's end)
+    before "run" deletes the trajectories it created; a signal from "files" on stops the run after its
+    first window (Simulation.run's ``stop``), so that every trajectory has a checkpoint."""
     from . import cli
     from .device import DeviceError
     from .scene import SceneError
@@ -260,9 +259,15 @@ def _process_main(args, plan, first: int, count: int, pipe) -> None:
         _send(pipe, ("refused", cli.EXIT_BAD_INPUT, str(err)))
         return
     _send(pipe, ("created",))
-    if not go_on("run"):  # aborted, or a signal came just before the run
+    try:
+        word = pipe.recv()
+    except EOFError:
+        word = None
+    if word != "run":
         cli._discard_writers(plan, writers, outs)
         return
+    # from here on a signal, recorded in ``signals`` as the run's handlers record theirs, stops the run at the
+    # end of a window, after a snapshot and a checkpoint: every trajectory can be resumed
     if plan.kind == "resume":
         for writer in writers:
             writer.finish(False)  # until this continuation reaches its own end
@@ -276,9 +281,9 @@ def _process_main(args, plan, first: int, count: int, pipe) -> None:
 
     try:
         if len(sims) == 1:
-            result = lead.run(until=plan.until, writer=writers[0], progress=progress)
+            result = lead.run(until=plan.until, writer=writers[0], progress=progress, stop=signals)
         else:
-            result = batch.run(until=plan.until, writers=writers, progress=progress)
+            result = batch.run(until=plan.until, writers=writers, progress=progress, stop=signals)
     except Interrupted as err:
         _send(pipe, ("interrupted", err.signum))
         return

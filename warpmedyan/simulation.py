@@ -221,19 +221,20 @@ class Simulation:
 
     # ----------------------------------------------------------------------------------------------
     def run(self, until: float | None = None, out: str | Path | None = None, writer=None,
-            progress: Callable[[Simulation], None] | None = None) -> RunResult:
+            progress: Callable[[Simulation], None] | None = None, stop: dict | None = None) -> RunResult:
         """Step windows until ``until`` seconds (default: the scene's ``run.time``), writing a snapshot
         and a checkpoint every ``run.snapshot_interval`` to ``out`` (or an open ``writer``, e.g. after a
         resume). The initial state is the first snapshot. SIGINT and SIGTERM finish the current window,
-        write a snapshot and a checkpoint, and raise :class:`Interrupted`. However the call ends, its
-        wall seconds are added to the trajectory's ``/warpmedyan@wall_s``."""
+        write a snapshot and a checkpoint, and raise :class:`Interrupted`; so does ``stop["signum"]`` set
+        by the caller's own signal handler, before or during the run (:func:`run_windows`). However the
+        call ends, its wall seconds are added to the trajectory's ``/warpmedyan@wall_s``."""
         from .trajectory import TrajectoryWriter
 
         if self.chemistry is None:
             raise ValueError("the scene has no [chemistry] table, so there is nothing to run; use minimize()")
         if writer is None and out is not None:
             writer = TrajectoryWriter.create(out, self)
-        return run_windows([self], [writer], lambda: [self.step()], until, progress)
+        return run_windows([self], [writer], lambda: [self.step()], until, progress, stop)
 
     @classmethod
     def resume(cls, path: str | Path, device: str | None = None,
@@ -326,12 +327,14 @@ class Simulation:
 
 
 def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list], until: float | None,
-                progress: Callable[[Simulation], None] | None = None) -> RunResult:
+                progress: Callable[[Simulation], None] | None = None, stop: dict | None = None) -> RunResult:
     """The window loop of :meth:`Simulation.run` for simulations that step together (one, or the
     replicas of a :class:`~warpmedyan.batch.Batch`): ``step()`` advances all of them by one window and
     returns their minimization results; ``writers[i]`` (or None) records ``sims[i]``. ``progress`` is
-    called with the first simulation after each window. Returns the windows and snapshots of the first
-    and the unconverged minimizations of all."""
+    called with the first simulation after each window. ``stop`` (default: a new one) is where the
+    run's SIGINT and SIGTERM handlers record the signal (``stop["signum"]``); a caller whose own handler
+    records into the same dict until these take over loses no signal. Returns the windows and
+    snapshots of the first and the unconverged minimizations of all."""
     import contextlib
 
     from .checkpoint import capture
@@ -362,7 +365,7 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
         written += any(w is not None for w in writers)
         record_wall_time()  # a run killed outright (or a copy of its file) keeps the time up to here
 
-    stop: dict[str, int | None] = {"signum": None}
+    stop = {"signum": None} if stop is None else stop
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGINT, signal.SIGTERM):
