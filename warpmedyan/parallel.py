@@ -94,7 +94,7 @@ def run_in_processes(args, plan) -> int:
         start, began_at = time.perf_counter(), facts[0]["time"]
         for pipe in pipes:
             _send(pipe, "run")
-        ends = _follow(pipes, procs, cli.Progress(plan.until, sys.stderr.isatty()))
+        ends = _follow(pipes, procs, cli.Progress(plan.until, sys.stderr.isatty()), began_at)
         return _report(ends, plan, time.perf_counter() - start, began_at, stop["signum"])
     finally:
         for s, handler in previous.items():
@@ -155,10 +155,11 @@ def _abort(pipes: list, procs: list, messages: list[tuple], signum: int | None, 
     return 1
 
 
-def _follow(pipes: list, procs: list, progress) -> list[tuple]:
-    """Each process's last message (done, interrupted, failed or gone), showing the slowest one's progress."""
+def _follow(pipes: list, procs: list, progress, began_at: float) -> list[tuple]:
+    """Each process's last message (done, interrupted, failed or gone), showing the slowest one's progress
+    (simulated time from ``began_at``, s)."""
     ends: list[tuple | None] = [None] * len(pipes)
-    times = [0.0] * len(pipes)
+    times = [began_at] * len(pipes)
     events = [0] * len(pipes)
     live = dict(enumerate(pipes))
     while live:
