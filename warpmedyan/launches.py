@@ -46,9 +46,10 @@ class PatchedLaunches:
 
     For launches whose arguments change from call to call (scratch arrays sized to a window's rows, a
     kernel launched on the linkers and then on the motors, the force field's arrays reallocated between
-    minimizations), where a record kept per exact set of arguments would be made anew each time. ``wp.launch`` infers the kernel's signature from its arguments at every call:
-    about 45 µs of host time for a kernel that takes one of the chemistry's struct pools; a replay costs a
-    few µs, plus a few per changed argument or dim. A struct argument is compared by identity: a record
+    minimizations), where a record kept per exact set of arguments would be made anew each time.
+    ``wp.launch`` infers the kernel's signature from its arguments at every call: about 45 µs of host
+    time for a kernel that takes one of the chemistry's struct pools; a replay costs a few µs, plus a few
+    per changed argument or dim. A struct argument is compared by identity: a record
     holds the instance's C structure, which assigning a field changes in place, so a replay reads the
     fields' current values (tests/test_minimizer.py checks this). On a GPU a replay launches on the
     device's current stream, as ``wp.launch`` does.
