@@ -318,22 +318,18 @@ class Batch:
                nrm_host: bool | None = None, together: bool | None = None, first: int = 0) -> Batch:
         """``replicas`` new runs from the last checkpoint of trajectory ``path``, which is only read:
         replica r has the seed :func:`replica_seed` (``seed``, r) (``seed`` drawn if None) and starts
-        from the checkpointed state and time (Simulation.from_checkpoint), so the replicas share that
+        from the checkpointed state and time (Simulation.from_trajectory), so the replicas share that
         state and part from their first window on. For an ensemble after a shared growth phase. Their
         trajectories (:meth:`create_writers`) record the base seed, each replica's index and the source
         (``/warpmedyan@branched_from``, ``@branched_at`` in s). ``together`` and ``first`` as for the
         constructor."""
-        from .trajectory import Trajectory
-
         if replicas < 1:
             raise ValueError(f"replicas must be at least 1 (got {replicas})")
         _, at = check_resumable([path])
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
-        with Trajectory(path) as source:
-            sims = [Simulation.from_checkpoint(source.meta, _checkpoint_group(source.meta), device=device,
-                                               nrm_host=nrm_host, seed=replica_seed(seed, r))
-                    for r in range(first, first + replicas)]
+        sims = [Simulation.from_trajectory(path, device=device, nrm_host=nrm_host, seed=replica_seed(seed, r))
+                for r in range(first, first + replicas)]
         batch = cls(sims=sims, together=together, first=first)
         batch.seed = int(seed)
         batch.branched = (str(Path(path).resolve()), at)

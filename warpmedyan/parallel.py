@@ -77,7 +77,7 @@ def run_in_processes(args, plan) -> int:
             theirs.close()
             procs.append(proc)
             pipes.append(mine)
-        ready = _gather(pipes, procs)
+        ready = _collect(pipes, procs)
         if _any_not(ready, "ready") or stop["signum"] is not None:
             return _abort(pipes, procs, ready, stop["signum"], "")
         facts = [message[1] for message in ready]
@@ -86,7 +86,7 @@ def run_in_processes(args, plan) -> int:
                                 facts[0]["branched_at"], args, plan.until), file=sys.stderr)
         for pipe in pipes:
             _send(pipe, "files")
-        created = _gather(pipes, procs)
+        created = _collect(pipes, procs)
         if _any_not(created, "created") or stop["signum"] is not None:
             kept = ("; the trajectories keep their snapshots" if plan.kind == "resume" else
                     "; the trajectories it had created were deleted")
@@ -94,7 +94,7 @@ def run_in_processes(args, plan) -> int:
         start, began_at = time.perf_counter(), facts[0]["time"]
         for pipe in pipes:
             _send(pipe, "run")
-        ends = _follow(pipes, procs, cli.Progress(plan.until, sys.stderr.isatty()), began_at)
+        ends = _collect(pipes, procs, cli.Progress(plan.until, sys.stderr.isatty()), began_at)
         return _report(ends, plan, time.perf_counter() - start, began_at, stop["signum"])
     finally:
         for s, handler in previous.items():
@@ -116,17 +116,26 @@ def _any_not(messages: list[tuple], kind: str) -> bool:
     return any(message[0] != kind for message in messages)
 
 
-def _gather(pipes: list, procs: list) -> list[tuple]:
-    """The next message of every process, as they come ("gone", exit code) for one that ended without one."""
+def _collect(pipes: list, procs: list, progress=None, began_at: float = 0.0) -> list[tuple]:
+    """The next message of every process but its progress reports, as they come ("gone", exit code for
+    one that ended without one). Progress reports (during the run) show the slowest process's simulated
+    time, from ``began_at`` (s), on ``progress`` (cli.Progress)."""
     out: list[tuple | None] = [None] * len(pipes)
+    times, events = [began_at] * len(pipes), [0] * len(pipes)
     waiting = dict(enumerate(pipes))
     while waiting:
         for k in [k for k, pipe in waiting.items() if pipe in wait(list(waiting.values()), timeout=1.0)]:
             try:
-                out[k] = waiting.pop(k).recv()
+                message = waiting[k].recv()
             except EOFError:
                 procs[k].join()
-                out[k] = ("gone", procs[k].exitcode)
+                message = ("gone", procs[k].exitcode)
+            if message[0] == "progress":
+                times[k], events[k] = message[1], message[2]
+                progress.show(min(times), sum(events))
+                continue
+            out[k] = message
+            del waiting[k]
     return out
 
 
@@ -153,29 +162,6 @@ def _abort(pipes: list, procs: list, messages: list[tuple], signum: int | None, 
     why = message[2] if message[0] == "refused" else f"it ended without a word (exit code {message[1]})"
     print(f"warpmedyan run: process {k} could not start: {why}", file=sys.stderr)
     return 1
-
-
-def _follow(pipes: list, procs: list, progress, began_at: float) -> list[tuple]:
-    """Each process's last message (done, interrupted, failed or gone), showing the slowest one's progress
-    (simulated time from ``began_at``, s)."""
-    ends: list[tuple | None] = [None] * len(pipes)
-    times = [began_at] * len(pipes)
-    events = [0] * len(pipes)
-    live = dict(enumerate(pipes))
-    while live:
-        for k in [k for k, pipe in live.items() if pipe in wait(list(live.values()), timeout=1.0)]:
-            try:
-                message = live[k].recv()
-            except EOFError:
-                procs[k].join()
-                message = ("gone", procs[k].exitcode)
-            if message[0] == "progress":
-                times[k], events[k] = message[1], message[2]
-                progress.show(min(times), sum(events))
-                continue
-            ends[k] = message
-            del live[k]
-    return ends
 
 
 def _report(ends: list[tuple], plan, wall: float, began_at: float, signum: int | None) -> int:
