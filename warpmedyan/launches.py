@@ -86,9 +86,17 @@ class PatchedLaunches:
     def command(self, kernel, dim, inputs, outputs=()) -> wp.Launch | None:
         """The recorded launch set to these arguments, not launched (None for an empty launch). It stays
         this call's until the next call for the same kernel and argument types sets it again."""
-        args = [_owned(a) for a in (*inputs, *outputs)]
-        keys = [_identity(a) for a in args]
-        signature = (kernel, *map(_argument_type, args))
+        args, keys, signature = [], [], [kernel]
+        for value in (*inputs, *outputs):
+            if type(value) is wp.array:  # the common case, inline: what _identity and _argument_type give
+                keys.append((value.ptr, value.shape, value.strides, value.dtype))
+                signature.append((wp.array, value.dtype, value.ndim))
+            else:
+                value = _owned(value)
+                keys.append(_identity(value))
+                signature.append(_argument_type(value))
+            args.append(value)
+        signature = tuple(signature)
         entry = self._records.get(signature)
         if entry is None:
             record = wp.launch(kernel, dim, args[:len(inputs)], args[len(inputs):], device=self.device,
