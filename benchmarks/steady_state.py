@@ -59,10 +59,9 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
     # the batch's settings serve replicas together, a replica's (and its force field's) alone
     for holder in (batch, *batch.sims, *(sim.forcefield for sim in batch.sims)):
         holder.scene = dataclasses.replace(holder.scene, minimizer=minimizer, mechanics=mechanics)
-    for sim in batch.sims:  # their candidate lists were made for the checkpoint's range: rebuild them
+    for sim in batch.sims:  # their candidate lists were made for the checkpoint's range: rebuilt when next used
         if sim.forcefield.pairs is not None:
             sim.forcefield.pairs.reach = volume_range
-            sim.forcefield.pairs.moved_since_build = float("inf")
     sims, start_time = batch.sims, batch.sims[0].time
     for _ in range(args.warmup):
         batch.step()

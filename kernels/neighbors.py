@@ -27,14 +27,23 @@ def cylinder_midpoints(
     replica: wp.array(dtype=wp.int32),
     pitch: wp.vec3d,
     lattice: wp.vec3i,
+    cyl_filament: wp.array(dtype=wp.int32),
+    cyl_position: wp.array(dtype=wp.int32),
     midpoints: wp.array(dtype=wp.vec3f),
     grid_points: wp.array(dtype=wp.vec3f),
+    rows: wp.array2d(dtype=wp.int32),
 ):
     """midpoints[c] = ½ (x[bead0] + x[bead1]) in float32 (the hash grid's type), nm, and the point the
     grid sorts: shifted to replica r's place in a lattice of lattice[0] × lattice[1] × ... replicas
-    ``pitch`` nm apart, so that the replicas of a batch sit side by side for the grid."""
+    ``pitch`` nm apart, so that the replicas of a batch sit side by side for the grid. rows[c] records
+    what the list depends on besides positions (:func:`row_changed`)."""
     c = wp.tid()
     b0 = cyl_bead0[c]
+    rows[c, 0] = b0
+    rows[c, 1] = cyl_bead1[c]
+    rows[c, 2] = cyl_filament[c]
+    rows[c, 3] = cyl_position[c]
+    rows[c, 4] = replica[b0]
     mid = wp.vec3d(x[b0]) * wp.float64(0.5) + wp.vec3d(x[cyl_bead1[c]]) * wp.float64(0.5)
     midpoints[c] = wp.vec3f(mid)
     r = replica[b0]
@@ -111,5 +120,45 @@ def gather_pairs(pairs: wp.array2d(dtype=wp.int32), order: wp.array(dtype=wp.int
     out[k, 1] = pairs[src, 1]
 
 
+UNLISTED = 1.0e300
+"""What :func:`moves_since_build` reports for a list whose cylinders changed: a move past any skin."""
+
+
+@wp.func
+def row_changed(rows: wp.array2d(dtype=wp.int32), c: int, b0: int, b1: int, filament: int, position: int,
+                replica: int) -> bool:
+    """Whether cylinder c's beads, filament, position along it or replica differ from those recorded
+    at the list's build (the pairs it holds and the same-filament skip depend on them)."""
+    return (rows[c, 0] != b0 or rows[c, 1] != b1 or rows[c, 2] != filament or rows[c, 3] != position
+            or rows[c, 4] != replica)
+
+
+@wp.kernel
+def moves_since_build(
+    x: wp.array(dtype=Any),
+    reference: wp.array(dtype=Any),
+    cyl_bead0: wp.array(dtype=wp.int32),
+    cyl_bead1: wp.array(dtype=wp.int32),
+    cyl_filament: wp.array(dtype=wp.int32),
+    cyl_position: wp.array(dtype=wp.int32),
+    replica: wp.array(dtype=wp.int32),
+    rows: wp.array2d(dtype=wp.int32),
+    moved: wp.array(dtype=wp.float64),
+):
+    """One thread per cylinder (as many as at the build): moved[0] = max(moved[0], |x_b − reference_b|)
+    over both beads b of every cylinder (nm), ``reference`` being the positions at the build; UNLISTED
+    if some cylinder's row changed since (:func:`row_changed`), so that the list is rebuilt."""
+    c = wp.tid()
+    b0 = cyl_bead0[c]
+    b1 = cyl_bead1[c]
+    if row_changed(rows, c, b0, b1, cyl_filament[c], cyl_position[c], replica[b0]):
+        wp.atomic_max(moved, 0, wp.float64(UNLISTED))
+        return
+    move = wp.max(wp.length(wp.vec3d(x[b0]) - wp.vec3d(reference[b0])),
+                  wp.length(wp.vec3d(x[b1]) - wp.vec3d(reference[b1])))
+    wp.atomic_max(moved, 0, move)
+
+
 overload_precisions(cylinder_midpoints, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(moves_since_build, lambda s, v: {"x": wp.array(dtype=v), "reference": wp.array(dtype=v)})
 overload_precisions(candidate_pairs, lambda s, v: {"x": wp.array(dtype=v)})

@@ -452,6 +452,33 @@ def test_the_graph_is_launched_again_across_windows_bit_for_bit():
     np.testing.assert_array_equal(x_reused, x_fresh)
 
 
+def test_candidate_list_kept_across_windows_bit_for_bit():
+    """After a window of chemistry the candidate list is checked (CandidatePairs.verify) and kept where
+    no cylinder changed and no bead moved too far. Windows that keep it must equal, bit for bit, windows
+    that rebuild it every time (the kept list holds extra pairs beyond the cutoff, which add exact
+    zeros), with fewer rebuilds."""
+    verify = CandidatePairs.verify
+
+    def always_rebuild(self, *args):
+        verify(self, *args)
+        self.moved_since_build = np.inf
+
+    runs = []
+    for keep in (True, False):
+        sim = Simulation(Scene.from_toml(EXAMPLES / "actomyosin_1um.toml"), device="cpu", seed=4)
+        if not keep:
+            CandidatePairs.verify = always_rebuild
+        try:
+            for _ in range(40):
+                sim.step()
+        finally:
+            CandidatePairs.verify = verify
+        runs.append((sim.bead_positions(), sim.forcefield.neighbor_rebuilds))
+    (x_kept, kept_rebuilds), (x_rebuilt, rebuilds) = runs
+    assert rebuilds >= 40 and kept_rebuilds <= rebuilds - 5
+    np.testing.assert_array_equal(x_kept, x_rebuilt)
+
+
 @pytest.mark.parametrize("capture", [True, False])
 def test_nan_during_the_trials_stops_at_once(capture):
     """A NaN that appears in the 12th trial's energies (written into the summary by a kernel, so that

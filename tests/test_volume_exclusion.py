@@ -248,6 +248,51 @@ def test_candidate_list_stays_complete_within_half_the_skin(device):
     assert entered > 10
 
 
+def test_verified_list_measures_moves_and_catches_changed_cylinders(device):
+    # after chemistry (mark_changed) the list is checked, not rebuilt: it reports the largest move of a
+    # bead since the build, and any changed cylinder row, cylinder count or range makes it stale
+    sim = network(device, seed=15)
+    ff, cyl = sim.forcefield, sim.state.cylinders
+    pairs = ff.pairs
+    x0 = sim.bead_positions()
+    sim.energy()  # builds the list at x0
+    half_skin = 0.5 * pairs.skin
+
+    def verified():
+        pairs.mark_changed()
+        assert pairs.stale_after(0.0)  # unverified
+        pairs.verify(sim.state.beads.x, cyl, ff.replica)
+        return pairs.moved_since_build
+
+    assert verified() == 0.0
+    moved = x0.copy()
+    moved[7] += np.array([3.0, -6.0, 2.0])  # |d| = 7 nm
+    moved[30] += np.array([0.0, 4.0, 0.0])
+    sim.set_bead_positions(moved)
+    assert verified() == pytest.approx(7.0, rel=1e-12)
+    assert not pairs.stale_after(half_skin - 7.5) and pairs.stale_after(half_skin - 6.5)
+    assert _stale_list_energy(sim) == sim.energy()["volume_exclusion"]  # the kept list, then a fresh one
+    sim.set_bead_positions(x0)
+    sim.energy()  # built at x0 again
+    for column in ("bead0", "bead1", "filament", "position"):
+        values = cyl.arrays[column].numpy()
+        changed = values.copy()
+        changed[3] += 1
+        cyl.arrays[column].assign(changed)
+        assert verified() == np.inf, column
+        cyl.arrays[column].assign(values)
+        pairs.build(sim.state.beads.x, cyl, ff.replica)
+    cyl.count -= 1
+    assert verified() == np.inf
+    cyl.count += 1
+    pairs.build(sim.state.beads.x, cyl, ff.replica)
+    assert verified() == 0.0
+    pairs.reach += 1.0  # a list built for another range is stale, checked or not
+    assert pairs.stale_after(0.0)
+    pairs.reach -= 1.0
+    assert not pairs.stale_after(0.0)
+
+
 @pytest.mark.parametrize("reach", [RANGE, 135.0])
 def test_network_against_quadrature_reference(device, reach):
     sim = network(device, seed=12, mechanics={"volume_range": reach})

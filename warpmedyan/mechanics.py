@@ -16,7 +16,6 @@ warpmedyan/minimizer.py.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import warp as wp
@@ -153,7 +152,7 @@ class ForceField:
             if self.replicas > 1:
                 self.pairs.lay_out(self.replicas, self.scene.boundary.extent)
         if self.pairs is not None:  # cylinders may have been added, removed or renumbered
-            self.pairs.moved_since_build = math.inf
+            self.pairs.mark_changed()
 
     def _cover_beads(self) -> None:
         """Keep one network's replica index (all 0) as long as the bead arrays, which chemistry grows."""
@@ -168,6 +167,17 @@ class ForceField:
         if self.pairs is not None:
             self.pairs.build(x, self.state.cylinders, self.replica)
             self.neighbor_rebuilds += 1
+
+    def prepare_neighbors(self, x: wp.array, displacement: float) -> None:
+        """Make the candidate list complete at positions ``x`` and for further moves of up to
+        ``displacement`` nm: checked where chemistry may have changed the cylinders
+        (:meth:`CandidatePairs.verify`), rebuilt only if it could miss a pair."""
+        self._cover_beads()
+        if self.pairs is None:
+            return
+        self.pairs.verify(x, self.state.cylinders, self.replica)
+        if self.pairs.stale_after(displacement):
+            self.refresh_neighbors(x)
 
     def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:
         """Accumulate the energy of every present term (or of those of ``terms`` present) into the stats
@@ -247,8 +257,7 @@ class ForceField:
         bending): the load that boundaries, neighbours, springs and external forces put on each bead. The
         array is reused by the next call."""
         st = self.state
-        if self.pairs is not None and self.pairs.stale_after(0.0):  # the minimizer's list is usually still good
-            self.refresh_neighbors(st.beads.x)
+        self.prepare_neighbors(st.beads.x, 0.0)  # the minimizer's list is usually still good
         if self._load is None or self._load.shape[0] != st.beads.capacity:  # kept between windows
             self._load = wp.zeros(st.beads.capacity, dtype=st.vec3, device=st.device)
         else:

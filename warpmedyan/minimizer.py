@@ -408,7 +408,7 @@ class LineSearch:
         self._step = self.upload_buffer("step", (self.replicas, 2))
         self._take = self.upload_buffer("take", (self.replicas,), wp.int32)
         self._beta = self.upload_buffer("beta", (self.replicas,))
-        field.refresh_neighbors(self.x)
+        field.prepare_neighbors(self.x, settings.max_displacement)
         self.rebuilds_at_start = field.neighbor_rebuilds  # rebuilds during the iterations are reported
         reduced = self.evaluate_at(self.x, self.f)
         self.before = reduced

@@ -5,6 +5,11 @@ below ``reach + skin`` (the scene's ``volume_range``) when it was built. The ene
 exact ``cutoff`` and ``reach`` on current positions. As long as no bead has moved more than ``skin / 2``
 since the build, no midpoint and no point of a cylinder has either, so neither distance of a pair has
 changed by more than ``skin``: the list is complete and the energy does not depend on when it was built.
+
+Chemistry may add, remove or renumber cylinders between minimizations; until the list is checked
+(:meth:`CandidatePairs.verify`: one launch, one read) it counts as stale. The check keeps it where every
+cylinder row is as at the build and no bead has moved too far, which skips most rebuilds of windows in
+which no cylinder was made or lost.
 """
 
 from __future__ import annotations
@@ -47,10 +52,15 @@ class CandidatePairs:
         self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
         self.midpoints = self.grid_points = None
+        self.rows = None  # per cylinder at the build: beads, filament, position, replica (kernels/neighbors.py)
+        self.built_cylinders = 0
+        self.built_for = None  # (cutoff, reach, skin) of the last build
+        self._moved = wp.zeros(1, dtype=wp.float64, device=device)
         self.reference = None  # the bead positions at the last build (the device L-BFGS measures moves from them)
         self._keys = self._order = self._unsorted = None  # the sort's buffers
         self.count = 0
         self.moved_since_build = np.inf  # an upper bound on any bead's displacement (nm)
+        self.unverified = False  # whether cylinders may have changed since the build (:meth:`mark_changed`)
 
     def build(self, x: wp.array, cylinders, replica: wp.array) -> None:
         """Rebuild from bead positions ``x`` and the cylinder arrays (one host read of the pair count).
@@ -60,9 +70,11 @@ class CandidatePairs:
         if self.midpoints is None or self.midpoints.shape[0] < n:
             self.midpoints = wp.zeros(max(n, 1), dtype=wp.vec3f, device=dev)
             self.grid_points = wp.zeros_like(self.midpoints)
+            self.rows = wp.zeros((self.midpoints.shape[0], 5), dtype=wp.int32, device=dev)
         self._launches(kn.cylinder_midpoints, n,
-                       [x, cylinders.bead0, cylinders.bead1, replica, self.pitch, self.lattice],
-                       [self.midpoints, self.grid_points])
+                       [x, cylinders.bead0, cylinders.bead1, replica, self.pitch, self.lattice, cylinders.filament,
+                        cylinders.position], [self.midpoints, self.grid_points, self.rows])
+        self.built_cylinders = n
         if self.reference is None or self.reference.shape != x.shape or self.reference.dtype != x.dtype:
             self.reference = wp.empty_like(x)
         wp.copy(self.reference, x)
@@ -83,6 +95,33 @@ class CandidatePairs:
         if self.count > 1:
             self._sort(n)
         self.moved_since_build = 0.0
+        self.unverified = False
+        self.built_for = (self.cutoff, self.reach, self.skin)
+
+    def mark_changed(self) -> None:
+        """Chemistry may have changed the cylinders: the list is stale until :meth:`verify` or a build."""
+        self.unverified = True
+
+    def verify(self, x: wp.array, cylinders, replica: wp.array) -> None:
+        """After :meth:`mark_changed`: keep the list if every cylinder row is the build's (same count,
+        beads, filament, position, replica) and set ``moved_since_build`` to the largest move of a
+        cylinder's bead since the build (nm; one launch and one host read), else mark it for a rebuild
+        (infinite). A list kept holds every pair that a new build would hold within the cutoff and reach."""
+        if not self.unverified:
+            return
+        self.unverified = False
+        n = cylinders.count
+        if (self.rows is None or n != self.built_cylinders or self.reference.shape != x.shape
+                or self.reference.dtype != x.dtype):
+            self.moved_since_build = np.inf
+            return
+        self._moved.zero_()
+        if n:
+            self._launches(kn.moves_since_build, n,
+                           [x, self.reference, cylinders.bead0, cylinders.bead1, cylinders.filament,
+                            cylinders.position, replica, self.rows], [self._moved])
+        moved = float(self._moved.numpy()[0])
+        self.moved_since_build = np.inf if moved >= kn.UNLISTED else moved
 
     def _sort(self, cylinders: int) -> None:
         """Put the pairs in (i, j) order (a stable radix sort on i · cylinders + j)."""
@@ -114,5 +153,7 @@ class CandidatePairs:
         self.grid = wp.HashGrid(*(int(d) for d in dims), device=self.device)
 
     def stale_after(self, displacement: float) -> bool:
-        """Whether a further move of up to ``displacement`` nm could leave a pair out of the list."""
-        return self.moved_since_build + displacement > 0.5 * self.skin
+        """Whether a further move of up to ``displacement`` nm could leave a pair out of the list (always
+        while it is unverified, or if its cutoff, reach or skin was changed since the build)."""
+        return (self.unverified or self.built_for != (self.cutoff, self.reach, self.skin)
+                or self.moved_since_build + displacement > 0.5 * self.skin)
