@@ -233,6 +233,61 @@ class LbfgsReplicas:
 
 
 @wp.kernel
+def lbfgs_start(st: LbfgsReplicas, start: wp.array2d(dtype=wp.float64), width: wp.int32, max_step: wp.float64,
+                moved_since_build: wp.float64, accepted: wp.array(dtype=wp.float64),
+                failure: wp.array(dtype=wp.float64), trace: wp.array2d(dtype=wp.float64),
+                moved: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.int32)):
+    """Thread r: replica r's search at the start of a minimization, from start[r] = (1 if it searches,
+    0 if it has converged; its total energy, pN·nm; f·f, pN²; then its summary row, ``width`` columns).
+    Every field of ``st`` is zeroed but status (SEARCHING or CONVERGED), renew and refresh (1 if it
+    searches), energy, ff and step_cap (``max_step``, nm/pN); accepted[r] (a summary row) is the start's,
+    failure[r] is zeroed and trace[r] = (energy, 0, …). Thread 0 sets moved[0] = ``moved_since_build``
+    (nm, the neighbour list's) and go[0] = 0. One launch instead of two dozen zeroings and uploads."""
+    r = wp.tid()
+    searching = int(start[r, 0])
+    st.status[r] = LBFGS_CONVERGED
+    if searching == 1:
+        st.status[r] = LBFGS_SEARCHING
+    st.renew[r] = searching
+    st.refresh[r] = searching
+    st.energy[r] = start[r, 1]
+    st.ff[r] = start[r, 2]
+    st.step_cap[r] = max_step
+    st.iterations[r] = 0
+    st.evaluations[r] = 0
+    st.count[r] = 0
+    st.accepted[r] = 0
+    st.slot[r] = 0
+    st.plain[r] = 0
+    st.base_weight[r] = wp.float64(0.0)
+    st.lam[r] = wp.float64(0.0)
+    st.factor[r] = wp.float64(0.0)
+    st.cap[r] = wp.float64(0.0)
+    st.trial_energy[r] = wp.float64(0.0)
+    st.fp[r] = wp.float64(0.0)
+    st.max_p[r] = wp.float64(0.0)
+    memory = st.order.shape[1]
+    for i in range(memory):
+        st.order[r, i] = 0
+        st.s_f[r, i] = wp.float64(0.0)
+        st.y_f[r, i] = wp.float64(0.0)
+        for j in range(memory):
+            st.sy[r, i, j] = wp.float64(0.0)
+            st.yy[r, i, j] = wp.float64(0.0)
+    for i in range(st.coefficients.shape[1]):
+        st.coefficients[r, i] = wp.float64(0.0)
+    for k in range(width):
+        accepted[r * width + k] = start[r, 3 + k]
+        failure[r * width + k] = wp.float64(0.0)
+    for k in range(trace.shape[1]):
+        trace[r, k] = wp.float64(0.0)
+    trace[r, 0] = start[r, 1]
+    if r == 0:
+        moved[0] = moved_since_build
+        go[0] = 0
+
+
+@wp.kernel
 def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: wp.int32,
                 terms: wp.array(dtype=wp.int32), ff_column: wp.int32, armijo: wp.float64, backtrack: wp.float64,
                 min_step: wp.float64, max_step: wp.float64, preconditioned: wp.int32,

@@ -171,27 +171,21 @@ class DeviceLbfgs:
         self.moved = buffer("lbfgs.moved", (1,), wp.float64)
         self.go = buffer("lbfgs.go", (1,), wp.int32)
         self.terms = buffer("lbfgs.terms", (len(field.terms),), wp.int32)
-        for array in (self.s_hist, self.y_hist, self.failure, self.go):
+        for array in (self.s_hist, self.y_hist):
             array.zero_()
-        self.accepted.assign(search.summary.ravel())
-        trace = np.zeros(self.trace.shape)  # written from the host: no read of the last minimization's
-        trace[:, 0] = search.energy_total
-        self.trace.assign(trace)
         pairs = field.pairs
-        self.moved.assign(np.array([pairs.moved_since_build if pairs is not None else 0.0]))
         # the list is complete while moved + max_displacement ≤ skin / 2; right after a rebuild one trial always runs
         self.move_limit = max(0.5 * pairs.skin - settings.max_displacement, 0.0) if pairs is not None else math.inf
         self.settings_key = dataclasses.astuple(settings)  # the settings' values, for the graph's layout key
         self.terms.assign(np.array([TERMS.index(t) for t in field.terms], dtype=np.int32))
         self.replicas = lbfgs_replicas(n, m, dev, buffer)
-        r = self.replicas
-        searching = ~search.converged
-        r.status.assign(np.where(searching, km.LBFGS_SEARCHING, km.LBFGS_CONVERGED).astype(np.int32))
-        r.renew.assign(searching.astype(np.int32))
-        r.refresh.assign(searching.astype(np.int32))
-        r.energy.assign(search.energy_total)
-        r.ff.assign(search.ff)
-        r.step_cap.fill_(settings.max_step)
+        # every replica's start in one upload and one launch (kernels/minimizer.py lbfgs_start)
+        start = search.upload_buffer("lbfgs.start", (n, 3 + ForceField.WIDTH))
+        search.upload(start, np.column_stack([(~search.converged).astype(np.float64), search.energy_total, search.ff,
+                                              search.summary]))
+        field.launches(km.lbfgs_start, n, [self.replicas, start.device_array, ForceField.WIDTH, settings.max_step,
+                                           pairs.moved_since_build if pairs is not None else 0.0],
+                       [self.accepted, self.failure, self.trace, self.moved, self.go])
         field.pstats.zero_()
         self.preconditioner = None
         if settings.preconditioner == "filament" and st.filaments.count:
@@ -337,8 +331,9 @@ class DeviceLbfgs:
 
 
 def lbfgs_replicas(replicas: int, memory: int, device, buffer=None) -> km.LbfgsReplicas:
-    """A zeroed ``LbfgsReplicas`` (kernels/minimizer.py) for ``replicas`` searches of ``memory`` pairs;
-    its arrays come from ``buffer(name, shape, dtype)`` (a force field's kept buffers) where given."""
+    """An ``LbfgsReplicas`` (kernels/minimizer.py) for ``replicas`` searches of ``memory`` pairs: zeroed,
+    or where ``buffer(name, shape, dtype)`` is given (a force field's kept buffers) made of its arrays as
+    they are (``lbfgs_start`` sets them)."""
     r = km.LbfgsReplicas()
     for name, var in km.LbfgsReplicas.vars.items():
         if name in ("sy", "yy"):
@@ -354,7 +349,6 @@ def lbfgs_replicas(replicas: int, memory: int, device, buffer=None) -> km.LbfgsR
             array = wp.zeros(shape, dtype=dtype, device=device)
         else:
             array = buffer(f"lbfgs.replicas.{name}", shape, dtype)
-            array.zero_()
         setattr(r, name, array)
     return r
 
