@@ -57,11 +57,11 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
     minimizer = dataclasses.replace(batch.scene.minimizer, max_displacement=max_displacement)
     mechanics = dataclasses.replace(batch.scene.mechanics, volume_range=volume_range)
     # the batch's settings serve replicas together, a replica's (and its force field's) alone
-    for holder in (batch, *batch.sims, *(sim.forcefield for sim in batch.sims)):
-        holder.scene = dataclasses.replace(holder.scene, minimizer=minimizer, mechanics=mechanics)
-    for sim in batch.sims:  # their candidate lists were made for the checkpoint's range: rebuilt when next used
-        if sim.forcefield.pairs is not None:
-            sim.forcefield.pairs.reach = volume_range
+    scene = dataclasses.replace(batch.scene, minimizer=minimizer, mechanics=mechanics)
+    batch.scene = scene
+    for sim in batch.sims:
+        sim.scene = scene
+        sim.forcefield.set_scene(scene)
     sims, start_time = batch.sims, batch.sims[0].time
     for _ in range(args.warmup):
         batch.step()

@@ -479,6 +479,34 @@ def test_candidate_list_kept_across_windows_bit_for_bit():
     np.testing.assert_array_equal(x_kept, x_rebuilt)
 
 
+def test_a_force_field_given_another_scene_equals_a_new_one():
+    """ForceField.set_scene on a field that has minimized (its graph captured with the old constants,
+    its candidate list built for the old range) gives the energies and the minimization, bit for bit,
+    of a field made for the new scene: stiffer filaments, another volume_range, a softer boundary."""
+    import dataclasses
+
+    from warpmedyan.mechanics import ForceField
+
+    used, fresh = jiggled_network(60, 6.0), jiggled_network(60, 6.0)
+    x0 = used.bead_positions()
+    assert used.minimize().converged and used.forcefield.graph is not None
+    mech, boundary = used.scene.mechanics, used.scene.boundary
+    other = dataclasses.replace(used.scene, boundary=dataclasses.replace(boundary, repulsion=0.5 * boundary.repulsion),
+                                mechanics=dataclasses.replace(mech, stretching_k=3.0 * mech.stretching_k,
+                                                              volume_range=mech.volume_range + 20.0))
+    used.set_bead_positions(x0)
+    used.scene = fresh.scene = other
+    used.forcefield.set_scene(other)
+    fresh.forcefield = ForceField(other, fresh.state)
+    assert used.energy() == fresh.energy()
+    captures = used.forcefield.graph_captures
+    used_result, fresh_result = used.minimize(), fresh.minimize()
+    assert used.forcefield.graph_captures == captures + 1  # the old graph is not replayed
+    assert used_result.iterations == fresh_result.iterations and used_result.energy == fresh_result.energy
+    np.testing.assert_array_equal(used.bead_positions(), fresh.bead_positions())
+    assert used.forcefield.pairs.count == fresh.forcefield.pairs.count
+
+
 @pytest.mark.parametrize("capture", [True, False])
 def test_nan_during_the_trials_stops_at_once(capture):
     """A NaN that appears in the 12th trial's energies (written into the summary by a kernel, so that

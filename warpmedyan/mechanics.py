@@ -94,11 +94,30 @@ class ForceField:
             ("direction", km.update_direction), ("trial", km.trial_positions), ("step", km.step_positions),
             ("take", km.take_where), ("lbfgs_history", km.lbfgs_history), ("lbfgs_direction", km.lbfgs_direction),
             ("track_moves", km.track_moves))}
+        self._set_constants()
+
+    def _set_constants(self) -> None:
+        """The filament and boundary constants of the scene, as the kernels take them."""
+        s, mech, b = self.state.scalar, self.scene.mechanics, self.scene.boundary
         self._filament_constants = [s(mech.stretching_k), s(mech.bending_k), s(MONOMER_LENGTH_NM),
                                     s(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
-        b = scene.boundary
         self._boundary = [int(b.shape_code), wp.vec3d(*b.extent), wp.float64(b.radius), wp.float64(b.repulsion),
                           wp.float64(b.screening_length), wp.float64(b.shift)]
+
+    def set_scene(self, scene: Scene) -> None:
+        """Evaluate ``scene``'s mechanics and boundary from now on (a variant of the scene the state was
+        made for, e.g. a benchmark's other volume_range): its constants; the L-BFGS graph captured again
+        (its launches hold the old values); the candidate list, if any, rebuilt for the new cutoff and
+        range when next used (and laid out again for a batch)."""
+        self.scene = scene
+        self._set_constants()
+        self.graph = None
+        mech = scene.mechanics
+        if self.pairs is not None and (self.pairs.cutoff, self.pairs.reach) != (mech.volume_cutoff, mech.volume_range):
+            self.pairs.cutoff, self.pairs.reach = float(mech.volume_cutoff), float(mech.volume_range)
+            if self.replicas > 1:
+                self.pairs.lay_out(self.replicas, scene.boundary.extent)
+        self.refresh_terms()
 
     def set_replicas(self, first: dict[str, list[int]]) -> None:
         """Per entity of ENTITIES, the first row of each replica ((replicas,) ints: the rows of a
