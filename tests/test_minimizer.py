@@ -345,6 +345,40 @@ def test_a_patched_launch_follows_its_arguments(device):
     assert len(launches._records) == 2
 
 
+@wp.kernel
+def echo_arguments(v: wp.vec3d, m: wp.mat22d, s: wp.float64, out: wp.array(dtype=wp.float64)):
+    """out = (v, m₀₀, m₀₁, m₁₀, m₁₁, s): what a launch was given."""
+    for k in range(3):
+        out[k] = v[k]
+    out[3] = m[0, 0]
+    out[4] = m[0, 1]
+    out[5] = m[1, 0]
+    out[6] = m[1, 1]
+    out[7] = s
+
+
+def test_a_patched_launch_follows_vectors_matrices_and_signed_zeros(device):
+    """Vectors and matrices are told apart by their bytes and copied into the record, floats by value
+    and sign: a vector changed in place after a call is set again at the next call, a record replayed
+    later keeps the values it was set to, and −0.0 after 0.0 is set (they compare equal)."""
+    from warpmedyan.launches import PatchedLaunches
+
+    launches, out = PatchedLaunches(device), wp.zeros(8, dtype=wp.float64, device=device)
+    v, m = wp.vec3d(1.0, 2.0, 3.0), wp.mat22d(4.0, 5.0, 6.0, 7.0)
+    launches(echo_arguments, 1, [v, m, wp.float64(0.0)], [out])
+    np.testing.assert_array_equal(out.numpy(), [1, 2, 3, 4, 5, 6, 7, 0])
+    assert not np.signbit(out.numpy()[7])
+    v[0], m[1, 1] = 8.0, 9.0  # in place: the same objects, other bytes
+    launches(echo_arguments, 1, [v, m, wp.float64(-0.0)], [out])
+    np.testing.assert_array_equal(out.numpy(), [8, 2, 3, 4, 5, 6, 9, 0])
+    assert np.signbit(out.numpy()[7])
+    record = launches.command(echo_arguments, 1, [v, m, wp.float64(1.5)], [out])
+    v[1] = 10.0  # after the call: the record holds its own copy
+    record.launch()
+    np.testing.assert_array_equal(out.numpy(), [8, 2, 3, 4, 5, 6, 9, 1.5])
+    assert len(launches._records) == 1
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     """The minimizer with every launch packed anew (plain wp.launch) and with replays: on the CPU the same

@@ -9,6 +9,7 @@ record per kernel and argument types and sets the arguments that changed before 
 
 from __future__ import annotations
 
+import ctypes
 import math
 from contextlib import contextmanager
 
@@ -24,7 +25,7 @@ _FLOATS = frozenset({float, wp.float32, wp.float64})
 def launch_key(value):
     """What identifies an argument: an array by its memory, shape, strides and type (a reallocated array
     is a new launch); a scalar by type and value; a vector by its components; a struct is not cached
-    (its fields can change in place): None."""
+    (its fields can change in place): None; a vector or matrix by its bytes."""
     if isinstance(value, wp.array):
         return value.ptr, value.shape, value.strides, value.dtype
     kind = type(value)
@@ -34,8 +35,8 @@ def launch_key(value):
         return kind, value
     if wp.types.is_struct(value):
         return None
-    if wp.types.type_is_vector(kind):
-        return kind, tuple(value)
+    if issubclass(kind, ctypes.Array):  # a vector or matrix: its bytes (reading the components costs µs)
+        return kind, bytes(value)
     return kind, value
 
 
@@ -87,10 +88,22 @@ class PatchedLaunches:
         """The recorded launch set to these arguments, not launched (None for an empty launch). It stays
         this call's until the next call for the same kernel and argument types sets it again."""
         args, keys, signature = [], [], [kernel]
-        for value in (*inputs, *outputs):
-            if type(value) is wp.array:  # the common case, inline: what _identity and _argument_type give
+        for value in (*inputs, *outputs):  # what _owned, _identity and _argument_type give, inline by type
+            kind = type(value)
+            category = _CATEGORIES.get(kind) or _categorize(kind)
+            if category is _ARRAY:
                 keys.append((value.ptr, value.shape, value.strides, value.dtype))
-                signature.append((wp.array, value.dtype, value.ndim))
+                signature.append((kind, value.dtype, value.ndim))
+            elif category is _FLOAT:  # the sign tells -0.0 from 0.0, which compare equal
+                keys.append((kind, value, math.copysign(1.0, value)))
+                signature.append(kind)
+            elif category is _SCALAR:
+                keys.append((kind, value))
+                signature.append(kind)
+            elif category is _CTYPES:
+                value = kind.from_buffer_copy(value)  # owned, as _owned does
+                keys.append((kind, bytes(value)))
+                signature.append(kind)
             else:
                 value = _owned(value)
                 keys.append(_identity(value))
@@ -124,6 +137,28 @@ class PatchedLaunches:
         self._records.clear()
 
 
+_ARRAY, _FLOAT, _SCALAR, _CTYPES, _OTHER = "array", "float", "scalar", "ctypes", "other"
+_CATEGORIES: dict[type, str] = {}
+"""The category of each argument type seen, for :meth:`PatchedLaunches.command`'s inline keys."""
+
+
+def _categorize(kind: type) -> str:
+    """A plain ``wp.array``; a float; another scalar; a vector or matrix (a ctypes array); or anything
+    else (other arrays, structs), which takes the general functions below."""
+    if kind is wp.array:
+        category = _ARRAY
+    elif kind in _FLOATS:
+        category = _FLOAT
+    elif kind in _SCALARS:
+        category = _SCALAR
+    elif issubclass(kind, ctypes.Array):
+        category = _CTYPES
+    else:
+        category = _OTHER
+    _CATEGORIES[kind] = category
+    return category
+
+
 def _identity(value):
     """What decides whether a recorded argument must be set again: :func:`launch_key`, or a struct
     instance itself (compared by identity, and kept alive by the record)."""
@@ -134,7 +169,7 @@ def _owned(value):
     """A vector or matrix argument copied: the record keeps the object it is given, which its caller might
     change in place later."""
     kind = type(value)
-    return kind(value) if wp.types.type_is_vector(kind) or wp.types.type_is_matrix(kind) else value
+    return kind.from_buffer_copy(value) if issubclass(kind, ctypes.Array) else value
 
 
 def _argument_type(value):
