@@ -293,6 +293,24 @@ def test_verified_list_measures_moves_and_catches_changed_cylinders(device):
     assert not pairs.stale_after(0.0)
 
 
+@pytest.mark.filterwarnings("ignore::warpmedyan.minimizer.ConvergenceWarning")  # one iteration each, on purpose
+@pytest.mark.parametrize("method", ["lbfgs", "cg"])
+def test_a_minimization_checks_the_list_after_positions_were_written(device, method):
+    # positions written past the force field between two minimizations (moves of 60 nm, beyond the
+    # skin): the second minimization starts from the energy of a fresh list, not of the first's list
+    import dataclasses
+
+    sim = network(device, seed=11)
+    sim.scene = dataclasses.replace(sim.scene, minimizer=dataclasses.replace(sim.scene.minimizer, method=method,
+                                                                             max_iterations=1))
+    sim.minimize()
+    x = sim.bead_positions() + np.random.default_rng(1).normal(scale=60.0, size=sim.bead_positions().shape)
+    sim.state.set_bead_positions(x)
+    before = sim.minimize().energy_before["volume_exclusion"]
+    sim.set_bead_positions(x)
+    assert before == pytest.approx(sim.energy()["volume_exclusion"], rel=1e-12) and before > 0.0
+
+
 @pytest.mark.parametrize("reach", [RANGE, 135.0])
 def test_network_against_quadrature_reference(device, reach):
     sim = network(device, seed=12, mechanics={"volume_range": reach})

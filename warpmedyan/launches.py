@@ -24,8 +24,8 @@ _FLOATS = frozenset({float, wp.float32, wp.float64})
 
 def launch_key(value):
     """What identifies an argument: an array by its memory, shape, strides and type (a reallocated array
-    is a new launch); a scalar by type and value; a vector by its components; a struct is not cached
-    (its fields can change in place): None; a vector or matrix by its bytes."""
+    is a new launch); a scalar by type and value; a vector or matrix by its bytes; a struct is not
+    cached (its fields can change in place): None."""
     if isinstance(value, wp.array):
         return value.ptr, value.shape, value.strides, value.dtype
     kind = type(value)

@@ -16,7 +16,6 @@ warpmedyan/minimizer.py.
 
 from __future__ import annotations
 
-
 import numpy as np
 import warp as wp
 
@@ -63,7 +62,6 @@ class ForceField:
         self.scene = scene
         self.state = state
         self.replicas = int(replicas)
-        mech = scene.mechanics
         self.pairs = None
         self._load = None
         self.launches = PatchedLaunches(state.device)  # the minimizer's launches, replayed
@@ -187,13 +185,16 @@ class ForceField:
             self.pairs.build(x, self.state.cylinders, self.replica)
             self.neighbor_rebuilds += 1
 
-    def prepare_neighbors(self, x: wp.array, displacement: float) -> None:
+    def prepare_neighbors(self, x: wp.array, displacement: float, check: bool = False) -> None:
         """Make the candidate list complete at positions ``x`` and for further moves of up to
-        ``displacement`` nm: checked where chemistry may have changed the cylinders
-        (:meth:`CandidatePairs.verify`), rebuilt only if it could miss a pair."""
+        ``displacement`` nm: checked (:meth:`CandidatePairs.verify`) where chemistry may have changed the
+        cylinders, or always with ``check`` (positions may have been written since it was last used), and
+        rebuilt only if it could miss a pair."""
         self._cover_beads()
         if self.pairs is None:
             return
+        if check:
+            self.pairs.mark_changed()
         self.pairs.verify(x, self.state.cylinders, self.replica)
         if self.pairs.stale_after(displacement):
             self.refresh_neighbors(x)

@@ -402,7 +402,7 @@ class LineSearch:
         self._step = self.upload_buffer("step", (self.replicas, 2))
         self._take = self.upload_buffer("take", (self.replicas,), wp.int32)
         self._beta = self.upload_buffer("beta", (self.replicas,))
-        field.prepare_neighbors(self.x, settings.max_displacement)
+        field.prepare_neighbors(self.x, settings.max_displacement, check=True)  # whatever moved the beads since
         self.rebuilds_at_start = field.neighbor_rebuilds  # rebuilds during the iterations are reported
         reduced = self.evaluate_at(self.x, self.f)
         self.before = reduced

@@ -59,7 +59,7 @@ class CandidatePairs:
         self.reference = None  # the bead positions at the last build (the device L-BFGS measures moves from them)
         self._keys = self._order = self._unsorted = None  # the sort's buffers
         self.count = 0
-        self.moved_since_build = np.inf  # an upper bound on any bead's displacement (nm)
+        self.moved_since_build = np.inf  # bounds every bead's displacement since the build (nm), while verified
         self.unverified = False  # whether cylinders may have changed since the build (:meth:`mark_changed`)
 
     def build(self, x: wp.array, cylinders, replica: wp.array) -> None:
@@ -99,7 +99,8 @@ class CandidatePairs:
         self.built_for = (self.cutoff, self.reach, self.skin)
 
     def mark_changed(self) -> None:
-        """Chemistry may have changed the cylinders: the list is stale until :meth:`verify` or a build."""
+        """Chemistry (or a write of the positions) may have changed the cylinders or moved beads: the list
+        is stale until :meth:`verify` or a build."""
         self.unverified = True
 
     def verify(self, x: wp.array, cylinders, replica: wp.array) -> None:

@@ -312,8 +312,10 @@ class Simulation:
         return self.state.bead_positions()
 
     def set_bead_positions(self, x: np.ndarray) -> None:
-        """Overwrite every bead's coordinates, (beads, 3) nm."""
+        """Overwrite every bead's coordinates, (beads, 3) nm (the candidate list is checked before its next use)."""
         self.state.set_bead_positions(x)
+        if self.forcefield.pairs is not None:
+            self.forcefield.pairs.mark_changed()
 
     def minimize(self, trace: bool = False) -> MinimizeResult:
         """Relax the network with the scene's minimizer settings; a non-converged result is counted in
