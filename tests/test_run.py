@@ -66,6 +66,29 @@ FIRING = {  # reaction kinds that fire within the short test runs (the others ne
 }
 
 
+def test_a_snapshot_records_the_firings_per_kind_and_its_appends(tmp_path):
+    """The events row of a snapshot is the engine's firings summed per channel kind (in the order of
+    /warpmedyan@channel_kinds), and each dataset the writer appends to grows by exactly its rows."""
+    from warpmedyan.trajectory import TrajectoryWriter
+
+    sim = Simulation(Scene.from_toml(EXAMPLES / "actomyosin_1um.toml"), device="cpu", seed=3)
+    path = tmp_path / "events.vtkhdf"
+    writer = TrajectoryWriter.create(path, sim)
+    for _ in range(3):
+        sim.step()
+        writer.write(sim)
+    writer.close()
+    fired, kind = sim.engine.events()[0], np.array(sim.network.kind)
+    with Trajectory(path) as traj:
+        kinds = json.loads(traj.meta.attrs["channel_kinds"])
+        last = traj.series("events")[-1]
+        assert traj.steps == 3 and len(traj.series("time")) == 3
+    assert last.tolist() == [int(fired[kind == k].sum()) for k in kinds] and last.sum() == fired.sum() > 0
+    with h5py.File(path, "r") as f:
+        assert f["VTKHDF/Steps/PointOffsets"][:].tolist() == np.cumsum([0, *f["VTKHDF/NumberOfPoints"][:2]]).tolist()
+        assert f["VTKHDF/Points"].shape[0] == f["VTKHDF/NumberOfPoints"][:].sum()
+
+
 @pytest.mark.parametrize("name,windows", [("actin_treadmilling", 20), ("actomyosin_1um", 25), ("ring_disk", 2),
                                           ("cortex_sphere", 1)])
 def test_examples_run_and_write_readable_trajectories(tmp_path, name, windows):

@@ -59,29 +59,37 @@ class TrajectoryWriter:
         self.file = handle
         self.vtk = handle["VTKHDF"]
         self.data = handle["warpmedyan"]
-        self._datasets: dict[tuple[str, str], h5py.Dataset] = {}
-        """The appended datasets by (group path, name): h5py's lookup by name costs more than an append."""
+        self._groups: dict[str, h5py.Group] = {}
+        self._appended: dict[tuple[str, str], _Appended] = {}
+        """The datasets appended to, by (group path, name): their lengths and last rows kept on the host."""
+        self._kinds = None  # _channel_kinds
 
-    def _dataset(self, group: h5py.Group, name: str) -> h5py.Dataset | None:
-        """The dataset ``name`` of ``group`` (None if it does not exist yet), looked up once."""
-        key = (group.name, name)
-        ds = self._datasets.get(key)
-        if ds is None and name in group:
-            ds = self._datasets[key] = group[name]
-        return ds
+    def _group(self, path: str) -> h5py.Group:
+        group = self._groups.get(path)
+        if group is None:
+            group = self._groups[path] = self.file[path]
+        return group
 
-    def _append(self, group: h5py.Group, name: str, rows: np.ndarray, dtype=None) -> None:
-        """Append rows to a resizable dataset (created on first use)."""
-        rows = np.asarray(rows, dtype=dtype)
-        ds = self._dataset(group, name)
-        if ds is None:
-            self._datasets[group.name, name] = group.create_dataset(
-                name, data=rows, maxshape=(None, *rows.shape[1:]),
-                chunks=(max(1024 if rows.ndim == 1 else 256, 1), *rows.shape[1:]))
+    def _dataset(self, path: str, name: str) -> _Appended | None:
+        """The dataset ``name`` of the group at ``path`` (None if it does not exist yet), looked up once."""
+        key = (path, name)
+        entry = self._appended.get(key)
+        if entry is None:
+            group = self._group(path)
+            if name in group:
+                entry = self._appended[key] = _Appended(group[name])
+        return entry
+
+    def _append(self, path: str, name: str, rows: np.ndarray, dtype=None) -> None:
+        """Append rows to a resizable dataset of the group at ``path`` (created on first use)."""
+        rows = np.ascontiguousarray(rows, dtype=dtype)
+        entry = self._dataset(path, name)
+        if entry is None:
+            ds = self._group(path).create_dataset(name, data=rows, maxshape=(None, *rows.shape[1:]),
+                                                  chunks=(max(1024 if rows.ndim == 1 else 256, 1), *rows.shape[1:]))
+            self._appended[path, name] = _Appended(ds)
             return
-        n = ds.shape[0]
-        ds.resize(n + len(rows), axis=0)
-        ds[n:] = rows
+        entry.append(rows)
 
     @classmethod
     def create(cls, path: str | Path, sim) -> TrajectoryWriter:
@@ -173,13 +181,13 @@ class TrajectoryWriter:
             else:
                 _resize(ds, steps)
         st.attrs["NSteps"] = np.int64(steps)
+        self._appended.clear()  # their lengths and last rows are read again
         self.file.flush()
 
     # ----------------------------------------------------------------------------------------------
     def write(self, sim, minimization=None) -> None:
         """Append one snapshot of ``sim`` (after its last step) and flush."""
         st = sim.state
-        vtk, snap = self.vtk, self.data["snapshots"]
         step = self.steps
         x = st.bead_positions()
         rows, lines, chain_monomers = polylines(st)
@@ -200,14 +208,13 @@ class TrajectoryWriter:
         n_cells = len(sizes)
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         connectivity = np.arange(len(pts), dtype=np.int64)
-        steps = vtk["Steps"]
-        last = lambda group, name: self._dataset(group, name)[-1]  # noqa: E731  (the last snapshot's row)
-        point_offset = int(last(steps, "PointOffsets") + last(vtk, "NumberOfPoints")) if step else 0
+        last = lambda path, name: self._dataset(path, name).last  # noqa: E731  (the last snapshot's row)
+        point_offset = int(last("VTKHDF/Steps", "PointOffsets") + last("VTKHDF", "NumberOfPoints")) if step else 0
         cell_offsets, id_offsets = [], []
         if step:
-            cell_last, id_last = last(steps, "CellOffsets"), last(steps, "ConnectivityIdOffsets")
+            cell_last, id_last = last("VTKHDF/Steps", "CellOffsets"), last("VTKHDF/Steps", "ConnectivityIdOffsets")
         for k, topology in enumerate(TOPOLOGIES):
-            g = vtk[topology]
+            g = f"VTKHDF/{topology}"
             cell_offsets.append(int(cell_last[k] + last(g, "NumberOfCells")) if step else 0)
             id_offsets.append(int(id_last[k] + last(g, "NumberOfConnectivityIds")) if step else 0)
             is_lines = topology == "Lines"
@@ -215,26 +222,25 @@ class TrajectoryWriter:
             self._append(g, "NumberOfConnectivityIds", [len(connectivity) if is_lines else 0], np.int64)
             self._append(g, "Offsets", offsets if is_lines else [0], np.int64)
             self._append(g, "Connectivity", connectivity if is_lines else np.zeros(0), np.int64)
-        self._append(vtk, "Points", pts, np.float64)
-        self._append(vtk, "NumberOfPoints", [len(pts)], np.int64)
+        self._append("VTKHDF", "Points", pts, np.float64)
+        self._append("VTKHDF", "NumberOfPoints", [len(pts)], np.int64)
         for name, values in (("kind", kinds), ("filament_id", ids)):
-            cell_data = vtk["CellData"]
-            ds = self._dataset(cell_data, name)
-            base = ds.shape[0] if ds is not None else 0
-            self._append(cell_data, name, np.asarray(values, dtype=np.int32), np.int32)
-            self._append(steps["CellDataOffsets"], name, [base], np.int64)
-        self._append(steps, "Values", [sim.time], np.float64)
-        self._append(steps, "PartOffsets", [step], np.int64)
-        self._append(steps, "NumberOfParts", [1], np.int64)
-        self._append(steps, "PointOffsets", [point_offset], np.int64)
-        self._append(steps, "CellOffsets", np.array([cell_offsets]), np.int64)
-        self._append(steps, "ConnectivityIdOffsets", np.array([id_offsets]), np.int64)
-        self._write_simulator_data(sim, snap, rows, chain_monomers, ends, minimization)
-        steps.attrs["NSteps"] = np.int64(step + 1)
+            cell_data = self._dataset("VTKHDF/CellData", name)
+            base = cell_data.length if cell_data is not None else 0
+            self._append("VTKHDF/CellData", name, np.asarray(values, dtype=np.int32), np.int32)
+            self._append("VTKHDF/Steps/CellDataOffsets", name, [base], np.int64)
+        for name, value in (("Values", [sim.time]), ("PartOffsets", [step]), ("NumberOfParts", [1]),
+                            ("PointOffsets", [point_offset])):
+            self._append("VTKHDF/Steps", name, value, np.float64 if name == "Values" else np.int64)
+        self._append("VTKHDF/Steps", "CellOffsets", np.array([cell_offsets]), np.int64)
+        self._append("VTKHDF/Steps", "ConnectivityIdOffsets", np.array([id_offsets]), np.int64)
+        self._write_simulator_data(sim, rows, chain_monomers, ends, minimization)
+        self._group("VTKHDF/Steps").attrs["NSteps"] = np.int64(step + 1)
         self.file.flush()
 
-    def _write_simulator_data(self, sim, snap: h5py.Group, rows: np.ndarray, chain_monomers: np.ndarray,
+    def _write_simulator_data(self, sim, rows: np.ndarray, chain_monomers: np.ndarray,
                               ends: dict[str, np.ndarray], minimization) -> None:
+        snap = "warpmedyan/snapshots"
         st = sim.state
         fil = st.filaments
         self._append(snap, "time", [sim.time], np.float64)
@@ -249,7 +255,7 @@ class TrajectoryWriter:
         for name, values in ragged.items():
             values = np.asarray(values)
             offsets = self._dataset(snap, name + "_offsets")
-            end = int(offsets[-1]) if offsets is not None else 0
+            end = int(offsets.last) if offsets is not None else 0
             if offsets is None:
                 self._append(snap, name + "_offsets", [0], np.int64)
             self._append(snap, name + "_offsets", [end + len(values)], np.int64)
@@ -267,10 +273,18 @@ class TrajectoryWriter:
         if sim.chemistry is not None:
             counts = sim.engine.copy_numbers()[0].reshape(len(sim.network.species), sim.grid.count)
             self._append(snap, "copy_numbers", counts[None], np.int64)
+            kind_of_channel, kinds = self._channel_kinds(sim.network)
+            per_kind = np.zeros(kinds, dtype=np.int64)
+            np.add.at(per_kind, kind_of_channel, sim.engine.events()[0])
+            self._append(snap, "events", per_kind[None], np.int64)
+
+    def _channel_kinds(self, network) -> tuple[np.ndarray, int]:
+        """(the index of each channel's kind in ``/warpmedyan@channel_kinds``, how many kinds), made once."""
+        if self._kinds is None:
             kinds = json.loads(self.data.attrs["channel_kinds"])
-            fired = sim.engine.events()[0]
-            channel_kind = np.array(sim.network.kind)
-            self._append(snap, "events", np.array([[fired[channel_kind == k].sum() for k in kinds]]), np.int64)
+            index = {kind: k for k, kind in enumerate(kinds)}
+            self._kinds = np.array([index[kind] for kind in network.kind], dtype=np.intp), len(kinds)
+        return self._kinds
 
     def checkpoint(self, payload: dict[str, np.ndarray], attrs: dict) -> None:
         """Replace the checkpoint with ``payload`` (name → array) and ``attrs``; it records how many
@@ -302,6 +316,34 @@ class TrajectoryWriter:
 
     def close(self) -> None:
         self.file.close()
+
+
+class _Appended:
+    """A resizable dataset that snapshots append to, with its length and last row kept on the host: an
+    append is then two low-level HDF5 calls (the new extent, the hyperslab written) and reads nothing.
+    h5py's ``ds.resize`` and ``ds[n:] = rows`` cost about 0.3 ms per append (a snapshot makes 54)."""
+
+    def __init__(self, ds: h5py.Dataset):
+        self.ds, self.length, self.rest = ds, ds.shape[0], ds.shape[1:]
+        self._last = None
+
+    @property
+    def last(self) -> np.ndarray:
+        """The last row."""
+        if self._last is None:
+            self._last = self.ds[self.length - 1]
+        return self._last
+
+    def append(self, rows: np.ndarray) -> None:
+        """Append ``rows`` (C-contiguous, each row of the dataset's shape; HDF5 converts their type)."""
+        if len(rows) == 0:
+            return
+        n = self.length
+        self.ds.id.set_extent((n + len(rows), *self.rest))
+        space = self.ds.id.get_space()
+        space.select_hyperslab((n,) + (0,) * len(self.rest), rows.shape)
+        self.ds.id.write(h5py.h5s.create_simple(rows.shape), space, rows)
+        self.length, self._last = n + len(rows), rows[-1].copy()
 
 
 def _resize(ds: h5py.Dataset, n: int) -> None:
