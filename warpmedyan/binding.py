@@ -140,9 +140,12 @@ class BindingChemistry:
         constants stay. A launch made with the pool packs it then, but a recorded one
         (warpmedyan/host_launch.py) packs it when it runs: this runs only in :meth:`prepare`, before the
         window's engine launches are recorded and after the last window's have run."""
-        self.pool.n_cyl = self.n_cyl
-        for name, arr in {**self.sites, **self.near}.items():
-            setattr(self.pool, name, arr)
+        pool = self.pool
+        pool.n_cyl = self.n_cyl
+        for lists in (self.sites, self.near):
+            for name, arr in lists.items():
+                if getattr(pool, name) is not arr:  # setting a field costs µs; an unchanged list is the same view
+                    setattr(pool, name, arr)
 
     def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
         """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total)."""
