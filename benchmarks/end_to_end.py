@@ -4,13 +4,18 @@ minimizer (``--methods``) and diffusion step (``--diffusion-steps``), the wall t
 minimization (with the rate update) and output, against MEDYAN's published figures.
 
 Each scene runs a warm-up (compilation, first binding) and then a timed stretch of windows with a
-snapshot every 10 windows. The ring scene is started at the paper's steady-state composition (the
+snapshot every 10 windows. actomyosin_1um starts from t = 0, so it times the network's first seconds;
+``--checkpoint`` adds it from a trajectory's checkpoint, e.g. benchmarks/data/actomyosin_1um_1199s.vtkhdf:
+the state of a full run from t = 0 (seed 1, exact NRM) at 1199 s, which the motors have contracted
+into dense clusters (13× the volume-exclusion pairs of the first seconds), with its own settings and each
+``--methods`` minimizer (no diffusion-split variants: the checkpoint's network is the exact one). The ring scene is started at the paper's steady-state composition (the
 filaments and G-actin of benchmarks/chemistry.py, NMII and α-actinin present) instead of the 300 s
 growth phase, which this benchmark cannot afford.
 
     python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20]
                                     [--methods lbfgs lbfgs-unpreconditioned cg]
                                     [--scenes actomyosin_1um ring] [--diffusion-steps 0 0.01]
+                                    [--checkpoint benchmarks/data/actomyosin_1um_1199s.vtkhdf]
                                     [--out docs/performance.md]
 """
 
@@ -23,6 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import h5py
 import warp as wp
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,8 +51,14 @@ MEDYAN = {  # wall seconds per simulated second (LITERATURE.md 2.2, issue 4)
 }
 
 
-def measure(scene: Scene, device: str, windows: int, warmup: int) -> dict:
-    sim = Simulation(scene, device=device, seed=1)
+def measure(scene: Scene, device: str, windows: int, warmup: int, checkpoint: str | None = None) -> dict:
+    """Time ``windows`` windows of ``scene`` after ``warmup`` (from t = 0, seed 1), or of the trajectory
+    ``checkpoint``'s own run from its checkpoint, with ``scene``'s minimizer settings."""
+    if checkpoint is None:
+        sim = Simulation(scene, device=device, seed=1)
+    else:
+        sim = Simulation.from_trajectory(checkpoint, device=device)
+        sim.scene = dataclasses.replace(sim.scene, minimizer=scene.minimizer)
     for _ in range(warmup):
         sim.step()
     split = {"output": 0.0}
@@ -80,6 +92,7 @@ def main() -> None:
     parser.add_argument("--scenes", nargs="+", choices=("actomyosin_1um", "ring"), default=["actomyosin_1um", "ring"])
     parser.add_argument("--diffusion-steps", nargs="+", type=float, default=[0.0],
                         help="[chemistry] diffusion_step values (s; 0: every jump an event, the exact default)")
+    parser.add_argument("--checkpoint", help="also time actomyosin_1um from this trajectory's checkpoint")
     parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"))
     args = parser.parse_args()
     base = {}
@@ -91,12 +104,22 @@ def main() -> None:
         scene, minimizer=dataclasses.replace(scene.minimizer, **MINIMIZERS[method]),
         chemistry=dataclasses.replace(scene.chemistry, diffusion_step=step))
         for label, scene in base.items() for method in args.methods for step in args.diffusion_steps}
+    starts = {label: None for label in scenes}
+    if args.checkpoint:
+        with h5py.File(args.checkpoint, "r") as f:
+            at = float(f["warpmedyan/checkpoint"].attrs["time"])
+        for method in args.methods:
+            label = f"actomyosin_1um from its checkpoint at {at:g} s, {method}"
+            scene = Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml")
+            scenes[label] = dataclasses.replace(scene, minimizer=dataclasses.replace(scene.minimizer,
+                                                                                     **MINIMIZERS[method]))
+            starts[label] = args.checkpoint
     for device in args.devices:
         device = resolve_device(device)
         name = wp.get_device(device).name if device.startswith("cuda") else "CPU, one thread"
         rows = []
         for label, scene in scenes.items():
-            r = measure(scene, device, args.windows, warmup=args.warmup)
+            r = measure(scene, device, args.windows, warmup=args.warmup, checkpoint=starts[label])
             print(device, label, r, flush=True)
             anchor = MEDYAN.get(label.split(",")[0].split()[0])
             ratio = f"{anchor[1] / r['wall_per_sim_s']:.2g}× ({anchor[0]})" if anchor else "–"
