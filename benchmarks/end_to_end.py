@@ -7,10 +7,11 @@ Each scene runs a warm-up (compilation, first binding) and then a timed stretch 
 snapshot every 10 windows. actomyosin_1um starts from t = 0, so it times the network's first seconds;
 ``--checkpoint`` adds it from a trajectory's checkpoint, e.g. benchmarks/data/actomyosin_1um_1199s.vtkhdf:
 the state of a full run from t = 0 (seed 1, exact NRM) at 1199 s, which the motors have contracted
-into dense clusters (13× the volume-exclusion pairs of the first seconds), with its own settings and each
-``--methods`` minimizer (no diffusion-split variants: the checkpoint's network is the exact one). The ring scene is started at the paper's steady-state composition (the
-filaments and G-actin of benchmarks/chemistry.py, NMII and α-actinin present) instead of the 300 s
-growth phase, which this benchmark cannot afford.
+into dense clusters (13× the volume-exclusion pairs of the first seconds), with its own settings and
+each ``--methods`` minimizer (no diffusion-split variants: the checkpoint's network is the exact one).
+The ring scene is started at the paper's steady-state composition (the filaments and G-actin of
+benchmarks/chemistry.py, NMII and α-actinin present) instead of the 300 s growth phase, which this
+benchmark cannot afford.
 
     python benchmarks/end_to_end.py [--devices cpu cuda:0] [--windows 100] [--warmup 20]
                                     [--methods lbfgs lbfgs-unpreconditioned cg]
