@@ -10,7 +10,8 @@ scene's ``volume_cutoff``). Each variant changes one of these settings:
 - chemistry windows of 0.02 and 0.05 s;
 - minimizer tolerances of 0.2 pN (tighter: how far the reference's mechanics is from converged), 2 and
   5 pN;
-- L-BFGS without its filament preconditioner (the default before 2026-12-17);
+- L-BFGS without its preconditioner (the default before 2026-12-17), and with the filaments' part alone,
+  without volume exclusion's contacts (the default before 2026-12-24);
 - a bead's move per line-search step capped at 2 and 4 nm instead of 1 nm (``max_displacement``);
 - diffusion split from the reactions every 0.002 and 0.01 s (``diffusion_step``,
   warpmedyan/diffusion_split.py) instead of every jump an event;
@@ -18,6 +19,13 @@ scene's ``volume_cutoff``). Each variant changes one of these settings:
 
 Every variant runs the same R replicas with the same seeds, so replica r starts from the same random
 network in every variant.
+
+With ``--branch TRAJECTORY`` the replicas start instead from that trajectory's last checkpoint
+(``Simulation.from_trajectory(..., seed=seed + r)``: the same state, their own chemistry from the first
+window on), and the reference is the trajectory's own scene as recorded. ``--time`` and ``--after`` then
+count from the checkpoint. Only the variants of the minimizer and of volume exclusion's range apply
+there (the engine, precision and windows are the checkpoint's). This measures a trade where it costs
+most, e.g. in the contracted late state of actomyosin_1um (benchmarks/data/actomyosin_1um_1199s.vtkhdf).
 
 The scene (SCENE below) is a small actomyosin network in a 1 µm box. It starts with 100 random
 filaments of 120 monomers (300 cylinders), 3 µM G-actin, 4 µM α-actinin and 0.1 µM NMII. In the first
@@ -50,6 +58,7 @@ split with ``sim.timings`` into chemistry, minimization (with the rate updates) 
 
     python benchmarks/speed_accuracy.py [--device cpu] [--jobs N] [--replicas 8] [--time 1.0]
         [--budget 150] [--quick] [--json out.json] [--out docs/performance.md] [--label TEXT]
+        [--branch TRAJECTORY --variants reference filament_preconditioner ...]
     python benchmarks/speed_accuracy.py --compile-only --device cuda:0   # fill the kernel cache, nothing timed
     python benchmarks/speed_accuracy.py --table-from results.json   # table only (no matplotlib)
     python benchmarks/speed_accuracy.py --plot-from results.json    # table + docs/performance/speed_accuracy.png
@@ -117,6 +126,8 @@ VARIANTS = {
     "tolerance_2": ("tolerance 2 pN", "tolerance", {"force_tolerance": 2.0}),
     "tolerance_5": ("tolerance 5 pN", "tolerance", {"force_tolerance": 5.0}),
     "unpreconditioned": ("L-BFGS without the filament preconditioner", "preconditioner", {"preconditioner": "none"}),
+    "filament_preconditioner": ("L-BFGS preconditioned without volume exclusion's contacts", "preconditioner",
+                                {"preconditioner": "filament"}),
     "displacement_2": ("bead move per step ≤ 2 nm", "displacement", {"max_displacement": 2.0}),
     "displacement_4": ("bead move per step ≤ 4 nm", "displacement", {"max_displacement": 4.0}),
     "split_0.002": ("diffusion split every 0.002 s", "diffusion", {"diffusion_step": 0.002}),
@@ -126,6 +137,12 @@ VARIANTS = {
     "range_27": ("exclusion within 27 nm (the default volume_range)", "exclusion", {"volume_range": 27.0}),
     "range_40": ("exclusion within 40 nm", "exclusion", {"volume_range": 40.0, "volume_cutoff": 148.0}),
 }
+
+def label_branched_reference(meta: dict) -> None:
+    """Name the reference of a ``--branch`` study after the trajectory's own scene (its range included)."""
+    if meta.get("branch"):
+        VARIANTS["reference"] = ("the trajectory's own scene (reference)", *VARIANTS["reference"][1:])
+
 
 OBSERVABLES = {  # summarize() key → (table label, unit)
     "mean_filament_length_nm": ("mean length", "nm"),
@@ -187,7 +204,13 @@ def paired(pairs: list[tuple[float, float]]) -> dict | None:
 
 # ------------------------------------------------------------------------------------------------------
 # one replica (runs in its own process)
-def variant_scene(base: dict, overrides: dict) -> dict:
+BRANCH_KEYS = {"force_tolerance", "preconditioner", "max_displacement", "volume_range", "volume_cutoff"}
+"""The overrides a variant may have with ``--branch``: the minimizer's and volume exclusion's range."""
+
+
+def variant_scene(base: dict, overrides: dict, branch: bool = False) -> dict:
+    """The scene of a variant: the base with its overrides. The reference's volume exclusion reaches to the
+    cutoff, unless the replicas are branched from a trajectory, whose own range is then the reference."""
     scene = copy.deepcopy(base)
     if "window" in overrides:
         scene["chemistry"]["window"] = overrides["window"]
@@ -200,8 +223,23 @@ def variant_scene(base: dict, overrides: dict) -> dict:
     mechanics = scene.setdefault("mechanics", {})  # the reference's range is the whole cutoff
     if "volume_cutoff" in overrides:
         mechanics["volume_cutoff"] = overrides["volume_cutoff"]
-    mechanics["volume_range"] = overrides.get("volume_range", mechanics.get("volume_cutoff", 135.0))
+    if "volume_range" in overrides or not branch:
+        mechanics["volume_range"] = overrides.get("volume_range", mechanics.get("volume_cutoff", 135.0))
     return scene
+
+
+def scene_of_trajectory(path: str) -> dict:
+    """The scene recorded in a trajectory, as the dict of its TOML (or JSON) text."""
+    import h5py
+    import tomllib
+
+    with h5py.File(path, "r") as f:
+        text = f["warpmedyan"].attrs["scene"]
+    text = text.decode() if isinstance(text, bytes) else str(text)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return tomllib.loads(text)
 
 
 class OverBudget(RuntimeError):
@@ -225,15 +263,30 @@ def run_replica(task: dict) -> dict:
     kwargs = {"device": task["device"], "precision": ov.get("precision", "float64"),
               "engine": ov.get("engine", "nrm"), "tau_epsilon": ov.get("tau_epsilon")}
     sim = None
+    origin, first_window = 0.0, 0
     cg = {"iterations": 0, "minimizations": 0}
     start = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            scene_dict = variant_scene(task["scene"], ov)
+            branch = task.get("branch")
+            scene_dict = variant_scene(task["scene"], ov, branch=bool(branch))
             scene = Scene.from_dict(scene_dict)
             out["minimizer"] = dataclasses.asdict(scene.minimizer)
-            if task["warmup"]:  # untimed: module loads, device set-up, first allocations (short minimizations)
+
+            def branched(seed: int, scene: Scene) -> Simulation:
+                sim = Simulation.from_trajectory(branch, device=task["device"], seed=seed)
+                sim.scene = scene
+                sim.forcefield.set_scene(scene)
+                return sim
+
+            if branch and task["warmup"]:
+                warm = branched(task["seed"] + 7919, scene)
+                for _ in range(task["warmup"]):
+                    warm.step()
+                wp.synchronize_device(warm.device)
+                del warm
+            elif task["warmup"]:  # untimed: module loads, device set-up, first allocations (short minimizations)
                 quick = copy.deepcopy(scene_dict)
                 quick.setdefault("minimizer", {})["max_iterations"] = 20
                 warm = Simulation(Scene.from_dict(quick), seed=task["seed"] + 7919, **kwargs)
@@ -242,7 +295,8 @@ def run_replica(task: dict) -> dict:
                 wp.synchronize_device(warm.device)
                 del warm
             caught.clear()
-            sim = Simulation(scene, seed=task["seed"], **kwargs)
+            sim = branched(task["seed"], scene) if branch else Simulation(scene, seed=task["seed"], **kwargs)
+            origin, first_window = sim.time, sim.windows_done  # (0, 0) unless branched
             out["device_name"] = wp.get_device(sim.device).name
             minimize = sim.minimize
 
@@ -255,7 +309,7 @@ def run_replica(task: dict) -> dict:
             def progress(s):
                 wall = time.perf_counter() - start
                 Path(task["progress"]).write_text(json.dumps({  # read by the parent if it has to kill us
-                    "partial_wall_s": wall, "sim_s": s.time, "windows": s.windows_done,
+                    "partial_wall_s": wall, "sim_s": s.time - origin, "windows": s.windows_done - first_window,
                     "chemistry_s": s.timings["chemistry"], "minimization_s": s.timings["minimization"],
                     "cg_iterations": cg["iterations"], "minimizations": cg["minimizations"],
                     "unconverged": s.unconverged_minimizations}))
@@ -265,11 +319,11 @@ def run_replica(task: dict) -> dict:
             sim.minimize = counted
             path = Path(task["trajectory"])
             start = time.perf_counter()
-            sim.run(until=task["time"], out=path, progress=progress)
+            sim.run(until=origin + task["time"], out=path, progress=progress)
             wp.synchronize_device(sim.device)
             out["wall_s"] = time.perf_counter() - start
             finite = bool(np.isfinite(sim.bead_positions()).all())
-            summary = summarize(path, after=task["after"])
+            summary = summarize(path, after=origin + task["after"])
             out["observables"] = {k: summary.get(k) for k in OBSERVABLES}
             bad = [k for k, v in out["observables"].items() if v is not None and not math.isfinite(v)]
             if not finite or bad:
@@ -281,7 +335,8 @@ def run_replica(task: dict) -> dict:
         finally:
             Path(task["trajectory"]).unlink(missing_ok=True)
     if sim is not None:
-        out.update(sim_s=sim.time, windows=sim.windows_done, chemistry_s=sim.timings["chemistry"],
+        out.update(sim_s=sim.time - origin, windows=sim.windows_done - first_window,
+                   chemistry_s=sim.timings["chemistry"],
                    minimization_s=sim.timings["minimization"], cg_iterations=cg["iterations"],
                    minimizations=cg["minimizations"], unconverged=sim.unconverged_minimizations,
                    cylinders=sim.state.cylinders.count, linkers=sim.state.linkers.count,
@@ -450,7 +505,7 @@ def recommendation(results: dict, threshold: float) -> list[str]:
         if knob != "reference" and name in summ:
             knobs.setdefault(knob, []).append(name)
     defaults = {"engine": "`engine = \"nrm\"`", "precision": "float64", "window": "`window = 0.01`",
-                "tolerance": "`force_tolerance = 1`", "preconditioner": "`preconditioner = \"filament\"`",
+                "tolerance": "`force_tolerance = 1`", "preconditioner": "`preconditioner = \"contacts\"`",
                 "diffusion": "`diffusion_step = 0`", "displacement": "`max_displacement = 1`",
                 "exclusion": "`volume_range` at `volume_cutoff`"}
     per_knob = []
@@ -644,6 +699,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2, help="untimed windows of a throwaway run per replica")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--scene", help="a scene TOML (or JSON) to use instead of the built-in one")
+    parser.add_argument("--branch", help="start every replica from this trajectory's last checkpoint")
     parser.add_argument("--budget", type=float, default=150.0,
                         help="wall s per replica; a replica past it stops and counts as failed (default 150)")
     parser.add_argument("--quick", action="store_true", help="3 replicas of 0.3 s, budget 25 s")
@@ -663,6 +719,7 @@ def main() -> None:
         results = json.loads(Path(args.table_from or args.plot_from).read_text())
         runs = results["runs"]  # the summary is recomputed, so that a JSON from an older script version renders
         results["summary"] = {name: summarize_variant(name, runs[name], runs.get("reference")) for name in runs}
+        label_branched_reference(results["meta"])
         if args.plot_from:
             plot(results, Path(args.figure), args.threshold)
         if not args.no_table:
@@ -671,7 +728,13 @@ def main() -> None:
 
     if args.quick:
         args.replicas, args.time, args.budget = 3, 0.3, 25.0
-    if args.scene is not None and args.scene.endswith(".json"):  # e.g. a generated scene's Scene.source
+    if args.branch is not None:
+        wrong = [v for v in args.variants if set(VARIANTS[v][2]) - BRANCH_KEYS]
+        if args.scene is not None or wrong:
+            parser.error("--branch takes the trajectory's scene, and only the variants of the minimizer and of "
+                         f"volume_range (not --scene{', nor ' + ', '.join(wrong) if wrong else ''})")
+        base = scene_of_trajectory(args.branch)
+    elif args.scene is not None and args.scene.endswith(".json"):  # e.g. a generated scene's Scene.source
         base = json.loads(Path(args.scene).read_text())
     elif args.scene is not None:
         import tomllib  # Python ≥ 3.11
@@ -693,7 +756,7 @@ def main() -> None:
         def task(name: str, replica: int, t: float, warmup: int) -> dict:
             return {"variant": name, "replica": replica, "seed": args.seed + replica, "device": args.device,
                     "scene": base, "overrides": VARIANTS[name][2], "time": t, "after": after if after < t else t / 2,
-                    "warmup": warmup, "budget": args.budget}
+                    "warmup": warmup, "budget": args.budget, "branch": args.branch}
 
         load0 = os.getloadavg()[0]
         # compile every engine × precision once, so that no timed run compiles
@@ -731,13 +794,16 @@ def main() -> None:
         "meta": {"device": args.device if args.device != "cuda" else "cuda:0", "device_name": device_name,
                  "label": args.label, "date": time.strftime("%Y-%m-%d"), "jobs": args.jobs, "warmup": args.warmup,
                  "replicas": args.replicas, "time": args.time, "after": after, "seed": args.seed, "budget": args.budget,
-                 "scene": base, "scene_text": SCENE_TEXT if args.scene is None else args.scene,
+                 "scene": base, "branch": args.branch,
+                 "scene_text": (f"branched from the last checkpoint of `{args.branch}`, with its own scene as the "
+                                "reference" if args.branch else SCENE_TEXT if args.scene is None else args.scene),
                  "elapsed_s": elapsed, "threshold_pct": args.threshold, "minimizer": minimizer,
                  "load_average": [load0, os.getloadavg()[0]], "cpu_count": os.cpu_count(),
                  "statistics": "Welch two-sample t interval (95%), t from a table interpolated in 1/df; "
                                "paired Student interval also given"},
         "runs": runs,
     }
+    label_branched_reference(results["meta"])
     if args.json:  # the runs first, so that a failure below loses no measurement (--table-from redoes the rest)
         Path(args.json).write_text(json.dumps(results, indent=1))
     results["summary"] = {name: summarize_variant(name, runs[name], runs.get("reference")) for name in variants}

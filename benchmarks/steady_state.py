@@ -7,11 +7,12 @@ Make the checkpoint once (any device; the paper's ring scene adds NMII and α-ac
 
 The R replicas of a measurement are ``Batch.branch`` of the trajectory with base seed ``--seed``
 (``warpmedyan run --branch``): they start from its last checkpoint and part from their first window on.
-The minimizer settings of the batch and of its replicas get the measurement's ``max_displacement``, and
-their mechanics its ``volume_range``. The trajectory is only read.
+The minimizer settings of the batch and of its replicas get the measurement's ``max_displacement`` and
+``preconditioner``, and their mechanics its ``volume_range``. The trajectory is only read.
 
-For each R of ``--replicas``, each ``--max-displacement`` (nm; the minimizer's bead move per step) and
-each ``--volume-range`` (nm; the closest approach below which two cylinders exclude each other):
+For each R of ``--replicas``, each ``--max-displacement`` (nm; the minimizer's bead move per step), each
+``--volume-range`` (nm; the closest approach below which two cylinders exclude each other) and each
+``--preconditioner`` (L-BFGS's, docs/mechanics.md §6.3):
 ``--warmup`` untimed windows (compilation, graph capture), then ``--windows`` timed ones with one
 device synchronization at each end (on the CPU each replica steps alone unless ``--minimize together``,
 warpmedyan/batch.py). Reported: ms per window and per replica-window, wall seconds per
@@ -23,7 +24,8 @@ benchmarks/ring_phases.py bracketed by device synchronizations (ms per replica-w
 their own cost). ``--out`` writes the table into docs/performance.md.
 
     python benchmarks/steady_state.py ring.vtkhdf [--device cuda:0] [--replicas 1 15] [--windows 30]
-        [--warmup 5] [--max-displacement 1 2] [--volume-range 27] [--seed 1] [--minimize default together] [--phases]
+        [--warmup 5] [--max-displacement 1 2] [--volume-range 27] [--preconditioner contacts filament]
+        [--seed 1] [--minimize default together] [--phases]
         [--json out.json] [--out docs/performance.md]
 """
 
@@ -46,15 +48,17 @@ from ring_phases import Phases  # noqa: E402
 
 from warpmedyan.batch import Batch  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
+from warpmedyan.scene import PRECONDITIONERS  # noqa: E402
 
 PAPER_TIME = 2000.0
 """Simulated seconds of one trajectory of the paper's ring scene."""
 
 
 def measure(path: str, device: str, replicas: int, max_displacement: float, volume_range: float,
-            together: bool | None, args: argparse.Namespace, phases: Phases | None) -> dict:
+            preconditioner: str, together: bool | None, args: argparse.Namespace, phases: Phases | None) -> dict:
     batch = Batch.branch(path, replicas, seed=args.seed, device=device, together=together)
-    minimizer = dataclasses.replace(batch.scene.minimizer, max_displacement=max_displacement)
+    minimizer = dataclasses.replace(batch.scene.minimizer, max_displacement=max_displacement,
+                                    preconditioner=preconditioner)
     mechanics = dataclasses.replace(batch.scene.mechanics, volume_range=volume_range)
     # the batch's settings serve replicas together, a replica's (and its force field's) alone
     scene = dataclasses.replace(batch.scene, minimizer=minimizer, mechanics=mechanics)
@@ -89,7 +93,7 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
         phase_ms = {k: 1e3 * v / (args.windows * replicas) for k, v in phases.seconds.items()}
     lead = sims[0].state
     return {"replicas": replicas, "together": batch.together, "max_displacement": max_displacement,
-            "volume_range": volume_range,
+            "volume_range": volume_range, "preconditioner": preconditioner,
             "from_time": start_time,
             "ms_per_window": 1e3 * wall, "ms_per_replica_window": 1e3 * per_replica,
             "s_per_simulated_s_per_replica": per_replica / window,
@@ -112,14 +116,15 @@ def table(results: list[dict], device: str, args: argparse.Namespace) -> list[st
              f"(first replica at the end: {state['filaments']} filaments, {state['cylinders']} cylinders, "
              f"{state['linkers']} linkers and {state['motors']} motors bound); {args.windows} timed windows "
              f"after {args.warmup}.", "",
-             "| replicas | minimized | max_displacement (nm) | volume_range (nm) | ms per window | ms per replica-window "
-             "| s per simulated s per replica | h for 2000 s of all | iterations mean / slowest | chemistry / minimization |",
-             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| replicas | minimized | max_displacement (nm) | volume_range (nm) | preconditioner | ms per window "
+             "| ms per replica-window | s per simulated s per replica | h for 2000 s of all "
+             "| iterations mean / slowest | chemistry / minimization |",
+             "|---:|---|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         shares = r["phase_shares"]
         steps = "together" if r["together"] else "alone"
         lines.append(f"| {r['replicas']} | {steps} | {r['max_displacement']:g} | {r['volume_range']:g} | "
-                     f"{r['ms_per_window']:.1f} | "
+                     f"{r['preconditioner']} | {r['ms_per_window']:.1f} | "
                      f"{r['ms_per_replica_window']:.2f} | {r['s_per_simulated_s_per_replica']:.2f} | "
                      f"{r['hours_for_2000_s']:.2f} | {r['iterations_per_window']:.1f} / "
                      f"{r['slowest_iterations_per_window']:.1f} | {shares['chemistry']:.0%} / "
@@ -136,6 +141,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--max-displacement", nargs="+", type=float, default=[1.0, 2.0])
     parser.add_argument("--volume-range", nargs="+", type=float, default=[27.0])
+    parser.add_argument("--preconditioner", nargs="+", choices=PRECONDITIONERS, default=["contacts"])
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--minimize", nargs="+", choices=("default", "together"), default=["default"],
                         help="'together': one minimization of all replicas, on the CPU too (where by default each "
@@ -151,9 +157,11 @@ def main() -> None:
         for mode in args.minimize:
             for cap in args.max_displacement:
                 for reach in args.volume_range:
-                    together = True if mode == "together" else None
-                    results.append(measure(args.trajectory, device, replicas, cap, reach, together, args, phases))
-                    print(json.dumps(results[-1]), flush=True)
+                    for kind in args.preconditioner:
+                        together = True if mode == "together" else None
+                        results.append(measure(args.trajectory, device, replicas, cap, reach, kind, together, args,
+                                               phases))
+                        print(json.dumps(results[-1]), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
     if args.out:

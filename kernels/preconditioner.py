@@ -16,7 +16,13 @@ Blocks (positive semidefinite; pN/nm):
   a(1 − a) B;
 - bending k (1 − cos θ) = ½ k |t2 − t1|² (exact for unit tangents t1, t2 of the cylinders x0 → x1 and
   x1 → x2): its Gauss–Newton part, with Jacobian blocks J0 = Π1, J1 = −Π1 − Π2, J2 = Π2 and
-  Π_i = (I − t_i t_iᵀ)/l_i: A_ij += k J_i J_j.
+  Π_i = (I − t_i t_iᵀ)/l_i: A_ij += k J_i J_j;
+- a volume-exclusion contact (``preconditioner = "contacts"``): a pair of cylinders within the cutoff
+  and reach acts like a spring between its closest points p = x0 + s (x1 − x0) and q = y0 + t (y1 − y0)
+  along their separation n = (p − q)/|p − q| (n ∝ u × v where the axes cross), of stiffness κ = ∂²U/∂τ²,
+  U the pair's energy with the second cylinder moved rigidly by τ n: B = max(κ, 0) n nᵀ, spread on each
+  cylinder's beads like a spring end. κ is a central difference of the analytic ∂U/∂τ
+  (kernels/volume_exclusion.py exclusion_pair) at τ = ±h, h = 10⁻³ √(|p − q|² + δ²).
 
 The factorization is block LDLᵀ along the chain, one thread per filament:
 
@@ -33,6 +39,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
+from .volume_exclusion import closest_points, exclusion_pair
 
 wp.set_module_options({"enable_backward": False})
 
@@ -58,6 +65,18 @@ def tangent_projector(d: wp.vec3d):
         return wp.mat33d()
     t = d / length
     return (wp.identity(3, dtype=wp.float64) - wp.outer(t, t)) / length
+
+
+@wp.func
+def add_end_block(c: int, a: wp.float64, b: wp.mat33d, cyl_bead0: wp.array(dtype=wp.int32),
+                  cyl_bead1: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d),
+                  lower1: wp.array(dtype=wp.mat33d)):
+    """Spread block b of a point at fraction a along cylinder c on its two beads: (1 − a)² b, a² b and
+    the coupling a (1 − a) b."""
+    one = wp.float64(1.0)
+    wp.atomic_add(diag, cyl_bead0[c], (one - a) * (one - a) * b)
+    wp.atomic_add(diag, cyl_bead1[c], a * a * b)
+    wp.atomic_add(lower1, cyl_bead1[c], a * (one - a) * b)
 
 
 @wp.kernel
@@ -134,12 +153,51 @@ def spring_blocks(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), cyl_b
     p = (one - s0) * wp.vec3d(x[cyl_bead0[c0]]) + s0 * wp.vec3d(x[cyl_bead1[c0]])
     q = (one - s1) * wp.vec3d(x[cyl_bead0[c1]]) + s1 * wp.vec3d(x[cyl_bead1[c1]])
     b = spring_block(p - q, stiffness[i], rest_length[i])
-    for e in range(2):
-        c = end_cyl[i, e]
-        a = end_frac[i, e]
-        wp.atomic_add(diag, cyl_bead0[c], (one - a) * (one - a) * b)
-        wp.atomic_add(diag, cyl_bead1[c], a * a * b)
-        wp.atomic_add(lower1, cyl_bead1[c], a * (one - a) * b)
+    add_end_block(c0, s0, b, cyl_bead0, cyl_bead1, diag, lower1)
+    add_end_block(c1, s1, b, cyl_bead0, cyl_bead1, diag, lower1)
+
+
+@wp.kernel
+def exclusion_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32),
+                     cyl_bead1: wp.array(dtype=wp.int32), pairs: wp.array2d(dtype=wp.int32),
+                     count: wp.array(dtype=wp.int32), k: wp.float64, delta: wp.float64, cutoff: wp.float64,
+                     reach: wp.float64, refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+                     diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d)):
+    """One thread per row of the candidate list (as kernels/volume_exclusion.py exclusion_forces, with
+    its cutoff and reach): the contact block max(κ, 0) n nᵀ of the pair at its closest points."""
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    ci = pairs[i, 0]
+    cj = pairs[i, 1]
+    if refresh[replica[cyl_bead0[ci]]] == 0:
+        return
+    x1 = wp.vec3d(x[cyl_bead0[ci]])
+    x2 = wp.vec3d(x[cyl_bead1[ci]])
+    y1 = wp.vec3d(x[cyl_bead0[cj]])
+    y2 = wp.vec3d(x[cyl_bead1[cj]])
+    mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
+    if wp.dot(mid, mid) >= cutoff * cutoff:
+        return
+    u = x2 - x1
+    v = y2 - y1
+    s, t = closest_points(u, v, x1 - y1)
+    r = x1 - y1 + s * u - t * v
+    d = wp.length(r)
+    if d >= reach:
+        return
+    n = wp.normalize(wp.cross(u, v))  # where the axes cross; zero for coincident parallel axes
+    if d > wp.float64(1.0e-6) * (wp.length(u) + wp.length(v)):
+        n = r / d
+    h = wp.float64(1.0e-3) * wp.sqrt(d * d + delta * delta)
+    ep, fp1, fp2, gp1, gp2 = exclusion_pair(x1, x2, y1 + h * n, y2 + h * n, k, delta)
+    em, fm1, fm2, gm1, gm2 = exclusion_pair(x1, x2, y1 - h * n, y2 - h * n, k, delta)
+    kappa = wp.dot((gm1 + gm2) - (gp1 + gp2), n) / (wp.float64(2.0) * h)  # ∂U/∂τ = −(F_y1 + F_y2)·n
+    if kappa <= wp.float64(0.0):
+        return
+    b = kappa * wp.outer(n, n)
+    add_end_block(ci, s, b, cyl_bead0, cyl_bead1, diag, lower1)
+    add_end_block(cj, t, b, cyl_bead0, cyl_bead1, diag, lower1)
 
 
 @wp.func
@@ -273,6 +331,7 @@ def precondition(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), y
 
 overload_precisions(filament_blocks, lambda s, v: {"x": wp.array(dtype=v)})
 overload_precisions(spring_blocks, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(exclusion_blocks, lambda s, v: {"x": wp.array(dtype=v)})
 overload_precisions(factor_filaments, lambda s, v: {"free": wp.array(dtype=s)})
 overload_precisions(precondition, lambda s, v: {"forces": wp.array(dtype=v), "y": wp.array2d(dtype=v),
                                                  "solved": wp.array(dtype=v)})

@@ -37,12 +37,12 @@ PARALLEL_SIN2 = wp.constant(wp.float64(1.0e-14))
 
 
 @wp.func
-def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
-    """Squared distance of the closest points of the segments x(s) = x1 + s u and y(t) = y1 + t v,
-    s, t ∈ [0, 1], with w = x1 − y1 (nm²). The minimum of the convex |w + s u − t v|² over the unit
-    square (Ericson, Real-Time Collision Detection, §5.1.9): s of the two lines' closest points clamped
-    to [0, 1] (s = 0 for parallel lines), t the best for that s, and if t had to be clamped, s the best
-    for the clamped t. Needs |u|, |v| > 0."""
+def closest_points(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
+    """Parameters (s, t) of the closest points of the segments x(s) = x1 + s u and y(t) = y1 + t v,
+    s, t ∈ [0, 1], with w = x1 − y1. The minimum of the convex |w + s u − t v|² over the unit square
+    (Ericson, Real-Time Collision Detection, §5.1.9): s of the two lines' closest points clamped to
+    [0, 1] (s = 0 for parallel lines), t the best for that s, and if t had to be clamped, s the best for
+    the clamped t. Needs |u|, |v| > 0."""
     a = wp.dot(u, u)
     e = wp.dot(v, v)
     b = wp.dot(u, v)
@@ -60,6 +60,13 @@ def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
     elif t > one:
         t = one
         s = wp.clamp((b - c) / a, zero, one)
+    return s, t
+
+
+@wp.func
+def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
+    """Squared distance of the closest points of the two segments (:func:`closest_points`), nm²."""
+    s, t = closest_points(u, v, w)
     r = w + s * u - t * v
     return wp.dot(r, r)
 

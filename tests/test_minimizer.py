@@ -26,12 +26,14 @@ def poison_summary(folds: wp.array(dtype=wp.int32), at: wp.int32, summary: wp.ar
         summary[0] = wp.float64(wp.nan)
 
 
-METHODS = ["lbfgs", "lbfgs-unpreconditioned", "cg"]
+METHODS = ["lbfgs", "lbfgs-filament", "lbfgs-unpreconditioned", "cg"]
 
 
 def options(method):
-    """The [minimizer] keys of a test's method: L-BFGS with its default filament preconditioner or
-    without one, or conjugate gradients."""
+    """The [minimizer] keys of a test's method: L-BFGS with its default preconditioner (filaments and
+    volume exclusion's contacts), with the filaments' alone or without one, or conjugate gradients."""
+    if method == "lbfgs-filament":
+        return {"method": "lbfgs", "preconditioner": "filament"}
     if method == "lbfgs-unpreconditioned":
         return {"method": "lbfgs", "preconditioner": "none"}
     return {"method": method}

@@ -1,11 +1,15 @@
 """The filament preconditioner of L-BFGS (kernels/preconditioner.py): its blocks against the Hessian of the
 energy by finite differences where the Gauss–Newton blocks are exact, against Jᵀ J from finite-difference
-Jacobians of the residuals where they are not, and its solve against a dense solve of the same matrix."""
+Jacobians of the residuals where they are not, its volume-exclusion contacts against the curvature of the
+pair energy by quadrature, and its solve against a dense solve of the same matrix."""
+
+import dataclasses
 
 import numpy as np
 import pytest
 import warp as wp
 
+import reference as ref
 from conftest import make_sim
 from warpmedyan.preconditioner import FilamentPreconditioner
 
@@ -27,13 +31,17 @@ def chains(st):
     return out
 
 
-def assembled(sim, device):
-    """The preconditioner of ``sim`` with its blocks assembled at the current positions, and P as a dense
-    (3n, 3n) matrix: the blocks of each filament's chain, nothing between filaments."""
+def assembled(sim, device, preconditioner=None):
+    """The preconditioner of ``sim`` (its scene's kind, or ``preconditioner``) with its blocks assembled at
+    the current positions, and P as a dense (3n, 3n) matrix: the blocks of each filament's chain, nothing
+    between filaments."""
     field = sim.forcefield
-    field._cover_beads()
+    field.prepare_neighbors(sim.state.beads.x, 0.0, check=True)
     field.sync_counts()
-    pre = FilamentPreconditioner(field, sim.scene.minimizer, BINS)
+    settings = sim.scene.minimizer
+    if preconditioner is not None:
+        settings = dataclasses.replace(settings, preconditioner=preconditioner)
+    pre = FilamentPreconditioner(field, settings, BINS)
     refresh = wp.ones(1, dtype=wp.int32, device=device)
     pre.assemble(sim.state.beads.x, refresh)
     n = sim.state.beads.count
@@ -150,6 +158,70 @@ def test_blocks_are_gauss_newton_for_bent_filaments_and_compressed_springs(devic
     expected = np.where(same_filament_mask(st), J.T @ J, 0.0)
     mu = sim.scene.minimizer.preconditioner_shift
     np.testing.assert_allclose(P - mu * np.eye(P.shape[0]), expected, atol=1e-6 * np.abs(expected).max())
+
+
+def exclusion_curvature(x, b0, b1, n, h=0.02):
+    """∂²U/∂τ² of the volume exclusion of cylinders 0 and 1 (beads b0, b1), cylinder 1 moved rigidly by τ n:
+    a central second difference of the quadrature energy (tests/reference.py), pN/nm."""
+    def energy(tau):
+        y = x.copy()
+        y[[b0[1], b1[1]]] += tau * n
+        return ref.volume_exclusion(y, b0, b1, [(0, 1)], K_EXCLUSION, 0.1, nodes=200)[0]
+    return (energy(h) - 2.0 * energy(0.0) + energy(-h)) / h**2
+
+
+K_EXCLUSION = 8.573388203017833  # pN·nm³, the scene's default volume_k
+
+
+@pytest.mark.parametrize("arrangement", ["crossing", "parallel"])
+def test_contact_blocks_are_the_pair_curvature_along_the_separation(device, arrangement):
+    # two one-cylinder filaments 6 nm apart: crossing (closest points at s = 0.3 on A and t = 0.6 on B,
+    # separated along z) or parallel side by side (separated along y, overlapping by 51 nm). The contact
+    # adds to P a spring along the separation n of the pair's curvature κ = ∂²U/∂τ²: P_contacts − P_filament
+    # is κ n nᵀ spread like a spring end, so that moving B rigidly along n costs κ (against A fixed, 0 on A's side)
+    gap, la, lb = 6.0, 2.7 * 40, 2.7 * 30
+    a = line((C, C, C), (1, 0, 0), [la])
+    if arrangement == "crossing":
+        n, s, t, direction = np.array([0.0, 0.0, 1.0]), 0.3, 0.6, np.array([0.6, 0.8, 0.0])
+        b = line(a[0] + s * (a[1] - a[0]) + gap * n - t * lb * direction, direction, [lb])
+    else:
+        n = np.array([0.0, 1.0, 0.0])
+        b = line(a[0] + [30.0, gap, 0.0], (1, 0, 0), [lb])
+    sim = make_sim([(a, [40]), (b, [30])], device=device)
+    _, _, with_contacts = assembled(sim, device, "contacts")
+    _, _, without = assembled(sim, device, "filament")
+    D = with_contacts - without
+    st = sim.state
+    b0, b1 = st.cylinders.host("bead0"), st.cylinders.host("bead1")
+    kappa = exclusion_curvature(sim.bead_positions(), b0, b1, n)
+    assert kappa > 0.1  # pN/nm: a contact as stiff as a motor's spring, not a negligible one
+    move_b = np.zeros((st.beads.count, 3))
+    move_b[[b0[1], b1[1]]] = n
+    move_a = np.zeros_like(move_b)
+    move_a[[b0[0], b1[0]]] = n
+    for move in (move_a, move_b):
+        assert move.ravel() @ D @ move.ravel() == pytest.approx(kappa, rel=2e-4)
+    side = np.zeros_like(move_b)
+    side[[b0[1], b1[1]]] = np.cross(n, b[1] - b[0])  # across the separation: no stiffness added
+    assert abs(side.ravel() @ D @ side.ravel()) < 1e-12 * kappa * np.sum(side**2)
+    if arrangement == "crossing":  # the block sits at the closest points: (1 − s)², s², s(1 − s) on A's beads
+        block = kappa * np.outer(n, n)
+        for bead, weight in ((b0[0], (1 - s) ** 2), (b1[0], s**2), (b0[1], (1 - t) ** 2), (b1[1], t**2)):
+            np.testing.assert_allclose(D[3 * bead: 3 * bead + 3, 3 * bead: 3 * bead + 3], weight * block,
+                                       rtol=1e-3, atol=1e-9 * kappa)
+        np.testing.assert_allclose(D[3 * b1[0]: 3 * b1[0] + 3, 3 * b0[0]: 3 * b0[0] + 3], s * (1 - s) * block,
+                                   rtol=1e-3, atol=1e-9 * kappa)
+
+
+def test_contacts_beyond_the_reach_add_nothing(device):
+    # the same crossing 30 nm apart, beyond the 27 nm volume_range: the pair has no energy, P no contact
+    a = line((C, C, C), (1, 0, 0), [2.7 * 40])
+    b = line((C + 30.0, C - 40.0, C + 30.0), (0, 1, 0), [2.7 * 40])
+    sim = make_sim([(a, [40]), (b, [40])], device=device)
+    assert sim.energy()["volume_exclusion"] == 0.0
+    _, _, with_contacts = assembled(sim, device, "contacts")
+    _, _, without = assembled(sim, device, "filament")
+    assert np.array_equal(with_contacts, without)
 
 
 def test_solve_inverts_the_assembled_matrix(device):

@@ -1,4 +1,5 @@
-"""The filament preconditioner of the device L-BFGS (``[minimizer] preconditioner = "filament"``).
+"""The filament preconditioner of the device L-BFGS (``[minimizer] preconditioner = "contacts"``, the default,
+or ``"filament"``).
 
 Unpreconditioned L-BFGS scales its steps by γ = s·y / y·y, set by the stiffest modes: the stretching
 of short cylinders (K·108/l0 reaches thousands of pN/nm) and the bending of the short cylinders at
@@ -7,7 +8,9 @@ then creeps at a fraction of a nm per iteration, which took 300–700 iterations
 paper's scenes. With the initial inverse Hessian H0 = P⁻¹ instead, P the Hessian (made positive
 semidefinite) of each filament's stretching and bending and of the spring ends on it, plus μ I
 (kernels/preconditioner.py), the stiff modes of every filament are solved for exactly and the soft ones
-see stiffness μ.
+see stiffness μ. With ``"contacts"`` P also holds each volume-exclusion contact as a spring along the
+pair's separation, of the pair energy's curvature there: in a contracted network, where filaments press
+on one another, a P without them sends beads into their neighbours at λ = 1 and the searches backtrack.
 
 P is built at the start of a minimization and again every ``preconditioner_refresh`` iterations (and
 after a failed search), only for the replicas that need it, inside the captured graph; a solve with it
@@ -44,8 +47,8 @@ class FilamentPreconditioner:
         self.products = field.buffer("preconditioner.products", (field.replicas * width,), wp.float64)
         s = st.scalar
         self.kernels = {name: for_precision(kernel, s) for name, kernel in (
-            ("filament", kp.filament_blocks), ("springs", kp.spring_blocks), ("factor", kp.factor_filaments),
-            ("solve", kp.precondition))}
+            ("filament", kp.filament_blocks), ("springs", kp.spring_blocks), ("contacts", kp.exclusion_blocks),
+            ("factor", kp.factor_filaments), ("solve", kp.precondition))}
         mech = field.scene.mechanics
         self._filament_constants = [wp.float64(mech.stretching_k), wp.float64(mech.bending_k),
                                     wp.float64(MONOMER_LENGTH_NM),
@@ -72,6 +75,13 @@ class FilamentPreconditioner:
                 launch(self.kernels["springs"], group.capacity,
                        [field.count[term], x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
                         group.rest_length, refresh, field.replica], blocks[:2])
+        pairs = field.pairs
+        if self.settings.preconditioner == "contacts" and "volume_exclusion" in field.terms and pairs.count:
+            mech = field.scene.mechanics
+            launch(self.kernels["contacts"], pairs.capacity,
+                   [x, cyl.bead0, cyl.bead1, pairs.pairs, pairs.counter, wp.float64(mech.volume_k),
+                    wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff),
+                    wp.float64(mech.volume_range), refresh, field.replica], blocks[:2])
 
     def factor(self, refresh: wp.array) -> None:
         """Factor the assembled blocks in place (block LDLᵀ per filament) for the replicas to refresh."""

@@ -42,8 +42,9 @@ __all__ = [
 MONOMER_LENGTH_NM = 2.7
 """Length added to a cylinder by one actin monomer (nm)."""
 MINIMIZER_METHODS = ("lbfgs", "cg")
-PRECONDITIONERS = ("filament", "none")
-"""L-BFGS's initial inverse Hessian: the filament preconditioner (warpmedyan/preconditioner.py), or γ I."""
+PRECONDITIONERS = ("contacts", "filament", "none")
+"""L-BFGS's initial inverse Hessian: the filament preconditioner with volume exclusion's contacts, without them
+(warpmedyan/preconditioner.py), or γ I."""
 MAX_MONOMERS_PER_CYLINDER = 40
 """A full cylinder: 40 monomers = 108 nm."""
 
@@ -240,7 +241,8 @@ class MinimizerSettings:
     armijo: float = 0.4  # sufficient-decrease factor of the CG search (L-BFGS uses 1e-4)
     backtrack: float = 0.5  # λ ← backtrack·λ on rejection
     min_step: float = 1.0e-10  # nm/pN, the search gives up below this
-    preconditioner: str = "filament"  # L-BFGS: "filament" (per-filament Gauss–Newton Hessian) or "none"
+    # L-BFGS: "contacts" (per-filament Gauss–Newton Hessian and volume exclusion's contacts), "filament" or "none"
+    preconditioner: str = "contacts"
     preconditioner_shift: float = 1.0  # pN/nm, μ added to the preconditioner's diagonal
     preconditioner_refresh: int = 30  # L-BFGS iterations between rebuilds of the preconditioner
 
