@@ -11,7 +11,7 @@ scene's ``volume_cutoff``). Each variant changes one of these settings:
 - minimizer tolerances of 0.2 pN (tighter: how far the reference's mechanics is from converged), 2 and
   5 pN;
 - L-BFGS without its preconditioner (the default before 2026-12-17), and with the filaments' part alone,
-  without volume exclusion's contacts (the default before 2026-12-24);
+  without volume exclusion's contacts (the default before 2026-12-24); its shift μ at 3 pN/nm instead of 1;
 - a bead's move per line-search step capped at 2 and 4 nm instead of 1 nm (``max_displacement``);
 - diffusion split from the reactions every 0.002 and 0.01 s (``diffusion_step``,
   warpmedyan/diffusion_split.py) instead of every jump an event;
@@ -128,6 +128,7 @@ VARIANTS = {
     "unpreconditioned": ("L-BFGS without the filament preconditioner", "preconditioner", {"preconditioner": "none"}),
     "filament_preconditioner": ("L-BFGS preconditioned without volume exclusion's contacts", "preconditioner",
                                 {"preconditioner": "filament"}),
+    "shift_3": ("preconditioner shift μ = 3 pN/nm", "preconditioner", {"preconditioner_shift": 3.0}),
     "displacement_2": ("bead move per step ≤ 2 nm", "displacement", {"max_displacement": 2.0}),
     "displacement_4": ("bead move per step ≤ 4 nm", "displacement", {"max_displacement": 4.0}),
     "split_0.002": ("diffusion split every 0.002 s", "diffusion", {"diffusion_step": 0.002}),
@@ -204,7 +205,8 @@ def paired(pairs: list[tuple[float, float]]) -> dict | None:
 
 # ------------------------------------------------------------------------------------------------------
 # one replica (runs in its own process)
-BRANCH_KEYS = {"force_tolerance", "preconditioner", "max_displacement", "volume_range", "volume_cutoff"}
+BRANCH_KEYS = {"force_tolerance", "preconditioner", "preconditioner_shift", "max_displacement", "volume_range",
+               "volume_cutoff"}
 """The overrides a variant may have with ``--branch``: the minimizer's and volume exclusion's range."""
 
 
@@ -214,7 +216,7 @@ def variant_scene(base: dict, overrides: dict, branch: bool = False) -> dict:
     scene = copy.deepcopy(base)
     if "window" in overrides:
         scene["chemistry"]["window"] = overrides["window"]
-    for key in ("force_tolerance", "preconditioner", "max_displacement"):
+    for key in ("force_tolerance", "preconditioner", "preconditioner_shift", "max_displacement"):
         if key in overrides:
             scene.setdefault("minimizer", {})[key] = overrides[key]
     for key in ("tau_exact_below", "diffusion_step"):
@@ -647,7 +649,7 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
               "preconditioner": "tab:red", "diffusion": "tab:brown", "displacement": "tab:olive",
               "exclusion": "tab:cyan"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8+x12"))
+    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8+x1234"))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)
