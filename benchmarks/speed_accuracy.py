@@ -460,6 +460,8 @@ def assess(results: dict, threshold: float) -> dict:
             reasons.append(f"{s['unconverged']} unconverged minimizations (reference {ref.get('unconverged', 0)})")
         assessed = True
         for key, e in s["observables"].items():
+            if e.get("n", 0) == 0 and ref.get("observables", {}).get(key, {}).get("n", 0) == 0:
+                continue  # measured by neither (e.g. no treadmilling rate within a branch's short window)
             w, rel = e.get("welch"), e.get("rel")
             if w is None or rel is None or not math.isfinite(rel["diff"]):
                 assessed = False

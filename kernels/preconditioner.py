@@ -164,7 +164,8 @@ def exclusion_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32)
                      reach: wp.float64, refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
                      diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d)):
     """One thread per row of the candidate list (as kernels/volume_exclusion.py exclusion_forces, with
-    its cutoff and reach): the contact block max(κ, 0) n nᵀ of the pair at its closest points."""
+    its cutoff; ``reach``: the smaller of its reach and the contact range, warpmedyan/preconditioner.py
+    contact_range): the contact block max(κ, 0) n nᵀ of the pair at its closest points."""
     i = wp.tid()
     if i >= count[0]:
         return

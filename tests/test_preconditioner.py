@@ -11,7 +11,7 @@ import warp as wp
 
 import reference as ref
 from conftest import make_sim
-from warpmedyan.preconditioner import FilamentPreconditioner
+from warpmedyan.preconditioner import CONTACT_FLOOR, FilamentPreconditioner, contact_range
 
 C = 1000.0  # the box centre: walls 1 µm away, where the boundary term is nil
 BINS = 8
@@ -222,6 +222,29 @@ def test_contacts_beyond_the_reach_add_nothing(device):
     _, _, with_contacts = assembled(sim, device, "contacts")
     _, _, without = assembled(sim, device, "filament")
     assert np.array_equal(with_contacts, without)
+
+
+def test_the_contact_range_bounds_the_stiffest_pair(device):
+    # two full cylinders side by side, parallel and overlapping entirely, with volume exclusion reaching to the
+    # cutoff: at the contact range their curvature is below CONTACT_FLOOR · μ (the bound is within 2× of it),
+    # and P holds their contact only inside the range
+    mu, reach = 1.0, 135.0
+    d_c = contact_range(K_EXCLUSION, mu)
+    assert d_c == pytest.approx((6 * np.pi * K_EXCLUSION * 108.0 / (CONTACT_FLOOR * mu)) ** 0.2)
+    for gap, inside in ((d_c * 1.001, False), (0.9 * d_c, True)):
+        a = line((C, C, C), (1, 0, 0), [108.0])
+        b = line((C, C + gap, C), (1, 0, 0), [108.0])
+        sim = make_sim([(a, [40]), (b, [40])], device=device, mechanics={"volume_range": reach},
+                       minimizer={"preconditioner_shift": mu})
+        b0, b1 = sim.state.cylinders.host("bead0"), sim.state.cylinders.host("bead1")
+        kappa = exclusion_curvature(sim.bead_positions(), b0, b1, np.array([0.0, 1.0, 0.0]), h=0.5)
+        _, _, with_contacts = assembled(sim, device, "contacts")
+        _, _, without = assembled(sim, device, "filament")
+        if inside:
+            assert np.abs(with_contacts - without).max() > 0.0
+        else:
+            assert 0.5 * CONTACT_FLOOR * mu < kappa <= CONTACT_FLOOR * mu
+            assert np.array_equal(with_contacts, without)
 
 
 def test_solve_inverts_the_assembled_matrix(device):

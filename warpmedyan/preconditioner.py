@@ -19,6 +19,8 @@ is one thread per filament walking its chain.
 
 from __future__ import annotations
 
+import math
+
 import warp as wp
 
 from .kernels import minimizer as km
@@ -26,7 +28,22 @@ from .kernels import preconditioner as kp
 from .kernels.precision import for_precision
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings
 
-__all__ = ["FilamentPreconditioner"]
+__all__ = ["CONTACT_FLOOR", "FilamentPreconditioner", "contact_range"]
+
+CONTACT_FLOOR = 1.0e-3
+"""Contacts whose stiffness cannot exceed this fraction of the shift μ are left out of P."""
+
+
+def contact_range(volume_k: float, shift: float) -> float:
+    """Closest approach (nm) beyond which no contact block reaches CONTACT_FLOOR · μ, so that a pair
+    farther apart costs P nothing (with volume exclusion reaching to the 135 nm cutoff nearly every pair
+    is one). The stiffest pair at closest approach d is two parallel full cylinders side by side, and
+    its curvature is at most that of k L ∫ dz / (d² + z²)² = k L π / (2 d³) over the whole line:
+    κ ≤ 6π k L / d⁵ (L = 108 nm; crossing axes give 6π k / (d⁴ sin θ), less wherever the crossing's
+    overlap d / sin θ is shorter than L). Hence d_c = (6π k L / (CONTACT_FLOOR μ))^(1/5): 28 nm for the
+    default k = 8.57 pN·nm³ and μ = 1 pN/nm."""
+    length = MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER
+    return (6.0 * math.pi * volume_k * length / (CONTACT_FLOOR * shift)) ** 0.2
 
 
 class FilamentPreconditioner:
@@ -78,10 +95,11 @@ class FilamentPreconditioner:
         pairs = field.pairs
         if self.settings.preconditioner == "contacts" and "volume_exclusion" in field.terms and pairs.count:
             mech = field.scene.mechanics
+            reach = min(mech.volume_range, contact_range(mech.volume_k, self.settings.preconditioner_shift))
             launch(self.kernels["contacts"], pairs.capacity,
                    [x, cyl.bead0, cyl.bead1, pairs.pairs, pairs.counter, wp.float64(mech.volume_k),
-                    wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff),
-                    wp.float64(mech.volume_range), refresh, field.replica], blocks[:2])
+                    wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wp.float64(reach),
+                    refresh, field.replica], blocks[:2])
 
     def factor(self, refresh: wp.array) -> None:
         """Factor the assembled blocks in place (block LDLᵀ per filament) for the replicas to refresh."""
