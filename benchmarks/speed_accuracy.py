@@ -63,8 +63,9 @@ split with ``sim.timings`` into chemistry, minimization (with the rate updates) 
     python benchmarks/speed_accuracy.py --table-from results.json   # table only (no matplotlib)
     python benchmarks/speed_accuracy.py --plot-from results.json    # table + docs/performance/speed_accuracy.png
 
-Defaults: 8 replicas of 1 s, observables from 0.5 s. A reference replica takes about 20–30 s on one
-CPU core, so with ``--jobs 16`` on a 16-core machine the 72 replicas take a few minutes. A replica
+Defaults: 8 replicas of 1 s, observables from 0.5 s. A reference replica of the built-in scene takes
+about 3 s on one CPU core (2026-12-24; 20–30 s before the preconditioner), one of the ring scene about
+20–45 s, so with ``--jobs 16`` on a 16-core machine the 72 replicas take a few minutes. A replica
 past ``--budget`` wall seconds stops after its current window and counts as failed, with the timing
 of the part that ran (one still inside a window well past the budget is killed, keeping the timing
 of its finished windows). A variant whose minimizations cannot reach the tolerance runs each to

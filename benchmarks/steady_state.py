@@ -12,7 +12,7 @@ The minimizer settings of the batch and of its replicas get the measurement's ``
 
 For each R of ``--replicas``, each ``--max-displacement`` (nm; the minimizer's bead move per step), each
 ``--volume-range`` (nm; the closest approach below which two cylinders exclude each other) and each
-``--preconditioner`` (L-BFGS's, docs/mechanics.md §6.3):
+``--preconditioner`` (L-BFGS's, docs/mechanics.md §6.3) and each ``--shift`` (its μ, pN/nm):
 ``--warmup`` untimed windows (compilation, graph capture), then ``--windows`` timed ones with one
 device synchronization at each end (on the CPU each replica steps alone unless ``--minimize together``,
 warpmedyan/batch.py). Reported: ms per window and per replica-window, wall seconds per
@@ -25,7 +25,7 @@ their own cost). ``--out`` writes the table into docs/performance.md.
 
     python benchmarks/steady_state.py ring.vtkhdf [--device cuda:0] [--replicas 1 15] [--windows 30]
         [--warmup 5] [--max-displacement 1 2] [--volume-range 27] [--preconditioner contacts filament]
-        [--seed 1] [--minimize default together] [--phases]
+        [--shift 1 3] [--seed 1] [--minimize default together] [--phases]
         [--json out.json] [--out docs/performance.md]
 """
 
@@ -55,10 +55,11 @@ PAPER_TIME = 2000.0
 
 
 def measure(path: str, device: str, replicas: int, max_displacement: float, volume_range: float,
-            preconditioner: str, together: bool | None, args: argparse.Namespace, phases: Phases | None) -> dict:
+            preconditioner: str, shift: float, together: bool | None, args: argparse.Namespace,
+            phases: Phases | None) -> dict:
     batch = Batch.branch(path, replicas, seed=args.seed, device=device, together=together)
     minimizer = dataclasses.replace(batch.scene.minimizer, max_displacement=max_displacement,
-                                    preconditioner=preconditioner)
+                                    preconditioner=preconditioner, preconditioner_shift=shift)
     mechanics = dataclasses.replace(batch.scene.mechanics, volume_range=volume_range)
     # the batch's settings serve replicas together, a replica's (and its force field's) alone
     scene = dataclasses.replace(batch.scene, minimizer=minimizer, mechanics=mechanics)
@@ -94,7 +95,7 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
     lead = sims[0].state
     return {"replicas": replicas, "together": batch.together, "max_displacement": max_displacement,
             "volume_range": volume_range, "preconditioner": preconditioner,
-            "from_time": start_time,
+            "shift": shift, "from_time": start_time,
             "ms_per_window": 1e3 * wall, "ms_per_replica_window": 1e3 * per_replica,
             "s_per_simulated_s_per_replica": per_replica / window,
             "hours_for_2000_s": wall / window * PAPER_TIME / 3600.0,
@@ -124,7 +125,7 @@ def table(results: list[dict], device: str, args: argparse.Namespace) -> list[st
         shares = r["phase_shares"]
         steps = "together" if r["together"] else "alone"
         lines.append(f"| {r['replicas']} | {steps} | {r['max_displacement']:g} | {r['volume_range']:g} | "
-                     f"{r['preconditioner']} | {r['ms_per_window']:.1f} | "
+                     f"{r['preconditioner']}, μ = {r['shift']:g} | {r['ms_per_window']:.1f} | "
                      f"{r['ms_per_replica_window']:.2f} | {r['s_per_simulated_s_per_replica']:.2f} | "
                      f"{r['hours_for_2000_s']:.2f} | {r['iterations_per_window']:.1f} / "
                      f"{r['slowest_iterations_per_window']:.1f} | {shares['chemistry']:.0%} / "
@@ -142,6 +143,7 @@ def main() -> None:
     parser.add_argument("--max-displacement", nargs="+", type=float, default=[1.0, 2.0])
     parser.add_argument("--volume-range", nargs="+", type=float, default=[27.0])
     parser.add_argument("--preconditioner", nargs="+", choices=PRECONDITIONERS, default=["contacts"])
+    parser.add_argument("--shift", nargs="+", type=float, default=[1.0], help="the preconditioner's μ, pN/nm")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--minimize", nargs="+", choices=("default", "together"), default=["default"],
                         help="'together': one minimization of all replicas, on the CPU too (where by default each "
@@ -158,10 +160,11 @@ def main() -> None:
             for cap in args.max_displacement:
                 for reach in args.volume_range:
                     for kind in args.preconditioner:
-                        together = True if mode == "together" else None
-                        results.append(measure(args.trajectory, device, replicas, cap, reach, kind, together, args,
-                                               phases))
-                        print(json.dumps(results[-1]), flush=True)
+                        for shift in args.shift:
+                            together = True if mode == "together" else None
+                            results.append(measure(args.trajectory, device, replicas, cap, reach, kind, shift,
+                                                   together, args, phases))
+                            print(json.dumps(results[-1]), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
     if args.out:
