@@ -266,7 +266,7 @@ def run_replica(task: dict) -> dict:
     kwargs = {"device": task["device"], "precision": ov.get("precision", "float64"),
               "engine": ov.get("engine", "nrm"), "tau_epsilon": ov.get("tau_epsilon")}
     sim = None
-    origin, first_window = 0.0, 0
+    origin, first_window, first_unconverged = 0.0, 0, 0
     cg = {"iterations": 0, "minimizations": 0}
     start = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
@@ -299,7 +299,8 @@ def run_replica(task: dict) -> dict:
                 del warm
             caught.clear()
             sim = branched(task["seed"], scene) if branch else Simulation(scene, seed=task["seed"], **kwargs)
-            origin, first_window = sim.time, sim.windows_done  # (0, 0) unless branched
+            # (0, 0, 0) unless branched: a checkpoint restores the clock, the window count and the unconverged count
+            origin, first_window, first_unconverged = sim.time, sim.windows_done, sim.unconverged_minimizations
             out["device_name"] = wp.get_device(sim.device).name
             minimize = sim.minimize
 
@@ -315,7 +316,7 @@ def run_replica(task: dict) -> dict:
                     "partial_wall_s": wall, "sim_s": s.time - origin, "windows": s.windows_done - first_window,
                     "chemistry_s": s.timings["chemistry"], "minimization_s": s.timings["minimization"],
                     "cg_iterations": cg["iterations"], "minimizations": cg["minimizations"],
-                    "unconverged": s.unconverged_minimizations}))
+                    "unconverged": s.unconverged_minimizations - first_unconverged}))
                 if wall > task["budget"]:
                     raise OverBudget(f"over the {task['budget']:g} s wall budget at t = {s.time:.3g} s")
 
@@ -341,7 +342,7 @@ def run_replica(task: dict) -> dict:
         out.update(sim_s=sim.time - origin, windows=sim.windows_done - first_window,
                    chemistry_s=sim.timings["chemistry"],
                    minimization_s=sim.timings["minimization"], cg_iterations=cg["iterations"],
-                   minimizations=cg["minimizations"], unconverged=sim.unconverged_minimizations,
+                   minimizations=cg["minimizations"], unconverged=sim.unconverged_minimizations - first_unconverged,
                    cylinders=sim.state.cylinders.count, linkers=sim.state.linkers.count,
                    motors=sim.state.motors.count, exact_windows=getattr(sim.engine, "exact_windows", None))
     for w in caught:
@@ -459,7 +460,7 @@ def assess(results: dict, threshold: float) -> dict:
             reasons.append(f"{s['n'] - s['n_ok']} of {s['n']} replicas failed")
         if s["unconverged"] > ref.get("unconverged", 0):
             reasons.append(f"{s['unconverged']} unconverged minimizations (reference {ref.get('unconverged', 0)})")
-        assessed = True
+        assessed, compared = True, 0
         for key, e in s["observables"].items():
             if e.get("n", 0) == 0 and ref.get("observables", {}).get(key, {}).get("n", 0) == 0:
                 continue  # measured by neither (e.g. no treadmilling rate within a branch's short window)
@@ -467,8 +468,10 @@ def assess(results: dict, threshold: float) -> dict:
             if w is None or rel is None or not math.isfinite(rel["diff"]):
                 assessed = False
                 continue
+            compared += 1
             if w["significant"] and abs(rel["diff"]) > threshold:
                 reasons.append(f"{OBSERVABLES[key][0]} {rel['diff']:+.1f}%")
+        assessed = assessed and compared > 0
         verdict[name] = {"acceptable": assessed and not reasons and "wall_per_sim_s" in s, "assessed": assessed,
                          "reasons": reasons}
     return verdict
@@ -480,7 +483,8 @@ def recommendation(results: dict, threshold: float) -> list[str]:
     rule = (f"Rule: a variant is *acceptable* when every replica finished (no exception, crash or non-finite "
             f"value), it had no more unconverged minimizations than the reference, and for every observable "
             f"the difference from the reference is either not significant (the Welch 95% interval contains 0) "
-            f"or smaller than {threshold:g}% of the reference mean. A variant counts as faster only when its wall "
+            f"or smaller than {threshold:g}% of the reference mean (an observable that neither side measured is "
+            f"left out; at least one must be compared). A variant counts as faster only when its wall "
             "time per simulated second is significantly lower (Welch 95%). The recommended setting of each knob is "
             "the fastest acceptable one that is faster, else the reference's.")
     if meta["replicas"] < 2 or "wall_per_sim_s" not in ref:
@@ -749,6 +753,8 @@ def main() -> None:
         base = SCENE
     base = copy.deepcopy(base)
     base.setdefault("run", {})["snapshot_interval"] = base.get("run", {}).get("snapshot_interval", 0.1)
+    if args.branch is not None:  # a long run's interval (10 s) would leave one snapshot to average
+        base["run"]["snapshot_interval"] = 0.1
     longest = max([0.01, base.get("chemistry", {}).get("window", 0.01)]
                   + [VARIANTS[v][2].get("window", 0.0) for v in args.variants])
     args.time = math.ceil(args.time / longest - 1e-9) * longest  # every variant ends on its window grid

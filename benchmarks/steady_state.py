@@ -152,6 +152,8 @@ def main() -> None:
     parser.add_argument("--json")
     parser.add_argument("--out", help="write the table into this markdown file (docs/performance.md)")
     args = parser.parse_args()
+    if min(args.shift) <= 0:
+        parser.error("--shift: the preconditioner's μ must be > 0 pN/nm")
     device = resolve_device(args.device)
     phases = Phases(device) if args.phases else None
     results = []

@@ -1,12 +1,13 @@
 """The filament preconditioner of L-BFGS: P = the Hessian, made positive semidefinite, of every filament's
-stretching and bending and of the spring ends on it, plus μ I, factored per filament
-(warpmedyan/preconditioner.py).
+stretching and bending, of the spring ends on it and (``"contacts"``) of its volume-exclusion contacts,
+plus μ I, factored per filament (warpmedyan/preconditioner.py).
 
 A filament's beads b_0 … b_n form a chain (pointed → barbed). Its stretching and bending couple beads at
 most two apart, and a spring end on a cylinder couples the cylinder's two beads, so the filament's block
 of P is block pentadiagonal in 3 × 3 blocks: per bead ``diag`` (A_kk), ``lower1`` (A_k,k−1) and ``lower2``
 (A_k,k−2). The coupling between a spring's two ends is left out (whether they lie on two filaments or
-on one): P is the block-Jacobi part of that Hessian over filaments.
+on one), and so is the coupling between the two cylinders of a contact: P is the block-Jacobi part of that
+Hessian over filaments.
 
 Blocks (positive semidefinite; pN/nm):
 

@@ -188,7 +188,7 @@ class DeviceLbfgs:
                        [self.accepted, self.failure, self.trace, self.moved, self.go])
         field.pstats.zero_()
         self.preconditioner = None
-        if settings.preconditioner != "none" and st.filaments.count:
+        if settings.preconditioner in ("contacts", "filament") and st.filaments.count:
             self.preconditioner = FilamentPreconditioner(field, settings, HISTORY_BINS)
 
     def run(self, capture: bool | None) -> None:
