@@ -29,7 +29,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import h5py
 import warp as wp
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +38,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from chemistry import ring_scene, write_block  # noqa: E402
 
 from warpmedyan import Scene, Simulation  # noqa: E402
+from warpmedyan.batch import _checkpoint_group  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
-from warpmedyan.trajectory import TrajectoryWriter  # noqa: E402
+from warpmedyan.trajectory import Trajectory, TrajectoryWriter  # noqa: E402
 
 MINIMIZERS = {"lbfgs": {"method": "lbfgs"},
               "lbfgs-unpreconditioned": {"method": "lbfgs", "preconditioner": "none"},
@@ -107,8 +107,8 @@ def main() -> None:
         for label, scene in base.items() for method in args.methods for step in args.diffusion_steps}
     starts = {label: None for label in scenes}
     if args.checkpoint:
-        with h5py.File(args.checkpoint, "r") as f:
-            at = float(f["warpmedyan/checkpoint"].attrs["time"])
+        with Trajectory(args.checkpoint) as source:
+            at = float(_checkpoint_group(source.meta).attrs["time"])
         for method in args.methods:
             label = f"actomyosin_1um from its checkpoint at {at:g} s, {method}"
             scene = Scene.from_toml(ROOT / "examples" / "actomyosin_1um.toml")

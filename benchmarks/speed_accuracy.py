@@ -232,17 +232,12 @@ def variant_scene(base: dict, overrides: dict, branch: bool = False) -> dict:
 
 
 def scene_of_trajectory(path: str) -> dict:
-    """The scene recorded in a trajectory, as the dict of its TOML (or JSON) text."""
-    import h5py
-    import tomllib
+    """The scene recorded in a trajectory, as the dict of its text (Scene.parse_text)."""
+    from warpmedyan import Scene
+    from warpmedyan.trajectory import Trajectory
 
-    with h5py.File(path, "r") as f:
-        text = f["warpmedyan"].attrs["scene"]
-    text = text.decode() if isinstance(text, bytes) else str(text)
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return tomllib.loads(text)
+    with Trajectory(path) as source:
+        return Scene.parse_text(str(source.meta.attrs["scene"]))
 
 
 class OverBudget(RuntimeError):
@@ -283,16 +278,13 @@ def run_replica(task: dict) -> dict:
                 sim.forcefield.set_scene(scene)
                 return sim
 
-            if branch and task["warmup"]:
-                warm = branched(task["seed"] + 7919, scene)
-                for _ in range(task["warmup"]):
-                    warm.step()
-                wp.synchronize_device(warm.device)
-                del warm
-            elif task["warmup"]:  # untimed: module loads, device set-up, first allocations (short minimizations)
-                quick = copy.deepcopy(scene_dict)
-                quick.setdefault("minimizer", {})["max_iterations"] = 20
-                warm = Simulation(Scene.from_dict(quick), seed=task["seed"] + 7919, **kwargs)
+            if task["warmup"]:  # untimed: module loads, device set-up, first allocations
+                if branch:
+                    warm = branched(task["seed"] + 7919, scene)
+                else:  # short minimizations
+                    quick = copy.deepcopy(scene_dict)
+                    quick.setdefault("minimizer", {})["max_iterations"] = 20
+                    warm = Simulation(Scene.from_dict(quick), seed=task["seed"] + 7919, **kwargs)
                 for _ in range(task["warmup"]):
                     warm.step()
                 wp.synchronize_device(warm.device)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import sys
 import time
@@ -157,16 +158,12 @@ def main() -> None:
     device = resolve_device(args.device)
     phases = Phases(device) if args.phases else None
     results = []
-    for replicas in args.replicas:
-        for mode in args.minimize:
-            for cap in args.max_displacement:
-                for reach in args.volume_range:
-                    for kind in args.preconditioner:
-                        for shift in args.shift:
-                            together = True if mode == "together" else None
-                            results.append(measure(args.trajectory, device, replicas, cap, reach, kind, shift,
-                                                   together, args, phases))
-                            print(json.dumps(results[-1]), flush=True)
+    grid = itertools.product(args.replicas, args.minimize, args.max_displacement, args.volume_range,
+                             args.preconditioner, args.shift)
+    for replicas, mode, cap, reach, kind, shift in grid:
+        together = True if mode == "together" else None
+        results.append(measure(args.trajectory, device, replicas, cap, reach, kind, shift, together, args, phases))
+        print(json.dumps(results[-1]), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
     if args.out:

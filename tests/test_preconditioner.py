@@ -160,6 +160,9 @@ def test_blocks_are_gauss_newton_for_bent_filaments_and_compressed_springs(devic
     np.testing.assert_allclose(P - mu * np.eye(P.shape[0]), expected, atol=1e-6 * np.abs(expected).max())
 
 
+K_EXCLUSION = 8.573388203017833  # pN·nm³, the scene's default volume_k
+
+
 def exclusion_curvature(x, b0, b1, n, h=0.02):
     """∂²U/∂τ² of the volume exclusion of cylinders 0 and 1 (beads b0, b1), cylinder 1 moved rigidly by τ n:
     a central second difference of the quadrature energy (tests/reference.py), pN/nm."""
@@ -168,9 +171,6 @@ def exclusion_curvature(x, b0, b1, n, h=0.02):
         y[[b0[1], b1[1]]] += tau * n
         return ref.volume_exclusion(y, b0, b1, [(0, 1)], K_EXCLUSION, 0.1, nodes=200)[0]
     return (energy(h) - 2.0 * energy(0.0) + energy(-h)) / h**2
-
-
-K_EXCLUSION = 8.573388203017833  # pN·nm³, the scene's default volume_k
 
 
 @pytest.mark.parametrize("arrangement", ["crossing", "parallel"])

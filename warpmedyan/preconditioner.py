@@ -70,6 +70,9 @@ class FilamentPreconditioner:
         self._filament_constants = [wp.float64(mech.stretching_k), wp.float64(mech.bending_k),
                                     wp.float64(MONOMER_LENGTH_NM),
                                     wp.float64(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
+        reach = min(mech.volume_range, contact_range(mech.volume_k, settings.preconditioner_shift))
+        self._contact_constants = [wp.float64(mech.volume_k), wp.float64(mech.volume_regularization),
+                                   wp.float64(mech.volume_cutoff), wp.float64(reach)]
 
     def rebuild(self, x: wp.array, refresh: wp.array) -> None:
         """Assemble and factor P at positions ``x`` for the replicas r with refresh[r] = 1."""
@@ -94,12 +97,9 @@ class FilamentPreconditioner:
                         group.rest_length, refresh, field.replica], blocks[:2])
         pairs = field.pairs
         if self.settings.preconditioner == "contacts" and "volume_exclusion" in field.terms and pairs.count:
-            mech = field.scene.mechanics
-            reach = min(mech.volume_range, contact_range(mech.volume_k, self.settings.preconditioner_shift))
             launch(self.kernels["contacts"], pairs.capacity,
-                   [x, cyl.bead0, cyl.bead1, pairs.pairs, pairs.counter, wp.float64(mech.volume_k),
-                    wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff), wp.float64(reach),
-                    refresh, field.replica], blocks[:2])
+                   [x, cyl.bead0, cyl.bead1, pairs.pairs, pairs.counter, *self._contact_constants, refresh,
+                    field.replica], blocks[:2])
 
     def factor(self, refresh: wp.array) -> None:
         """Factor the assembled blocks in place (block LDLᵀ per filament) for the replicas to refresh."""

@@ -335,15 +335,20 @@ class Scene:
             raise SceneError(f"'{path}' is not valid TOML: {err}") from None
         return cls.from_dict(data, source=text)
 
-    @classmethod
-    def from_text(cls, text: str) -> Scene:
-        """Read and validate a scene from its ``source`` text (TOML, or the JSON kept for a scene built
-        from a dict), e.g. the copy stored in a trajectory."""
+    @staticmethod
+    def parse_text(text: str) -> dict:
+        """The dict of a scene's ``source`` text (TOML, or the JSON kept for a scene built from a dict),
+        not yet validated."""
         try:
-            data = json.loads(text) if text.lstrip().startswith("{") else tomllib.loads(text)
+            return json.loads(text) if text.lstrip().startswith("{") else tomllib.loads(text)
         except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
             raise SceneError(f"the scene text cannot be read: {err}") from None
-        return cls.from_dict(data, source=text)
+
+    @classmethod
+    def from_text(cls, text: str) -> Scene:
+        """Read and validate a scene from its ``source`` text (:meth:`parse_text`), e.g. the copy stored
+        in a trajectory."""
+        return cls.from_dict(cls.parse_text(text), source=text)
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "") -> Scene:
