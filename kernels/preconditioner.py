@@ -80,6 +80,43 @@ def add_end_block(c: int, a: wp.float64, b: wp.mat33d, cyl_bead0: wp.array(dtype
     wp.atomic_add(lower1, cyl_bead1[c], a * (one - a) * b)
 
 
+@wp.func
+def add_contact_block(ci: int, cj: int, x1: wp.vec3d, u: wp.vec3d, y1: wp.vec3d, v: wp.vec3d, s: wp.float64,
+                      t: wp.float64, d: wp.float64, b: wp.mat33d, cyl_bead0: wp.array(dtype=wp.int32),
+                      cyl_bead1: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d),
+                      lower1: wp.array(dtype=wp.mat33d)):
+    """Block b of the pair of cylinders x1 + s u (ci) and y1 + t v (cj), closest at (s, t), d nm apart, spread
+    evenly over the stretch [c − w, c + w] of cylinder ci where they are about that close: w is the smaller
+    of half the overlap [lo, hi] of cj's projection on ci's axis and d / (|u| sin θ), the distance along ci
+    over which the separation of crossing axes grows from d to about √2 d; c is s moved into [lo + w, hi − w].
+    Two Gauss points c ± w/√3 with b/2 each (each with its nearest point on cj) hold the even spread's
+    (1 − a)², a², a(1 − a) exactly. Parallel cylinders thus get the curvature along the whole overlap, where
+    the closest points are arbitrary (s = 0), and crossing ones, w → 0, the block at the closest points.
+    Without an overlap (end to end) the block sits at the closest points."""
+    zero, one, half = wp.float64(0.0), wp.float64(1.0), wp.float64(0.5)
+    a = wp.dot(u, u)
+    e = wp.dot(v, v)
+    s1 = wp.dot(y1 - x1, u) / a
+    s2 = wp.dot(y1 + v - x1, u) / a
+    lo = wp.max(zero, wp.min(s1, s2))
+    hi = wp.min(one, wp.max(s1, s2))
+    if hi <= lo:
+        add_end_block(ci, s, b, cyl_bead0, cyl_bead1, diag, lower1)
+        add_end_block(cj, t, b, cyl_bead0, cyl_bead1, diag, lower1)
+        return
+    w = half * (hi - lo)
+    across = wp.length(wp.cross(u, v)) / wp.sqrt(e)  # |u| sin θ
+    if across * w > d:
+        w = d / across
+    c = wp.clamp(s, lo + w, hi - w)
+    g = w / wp.sqrt(wp.float64(3.0))
+    for k in range(2):
+        sk = c - g + wp.float64(2 * k) * g
+        tk = wp.clamp(wp.dot(x1 + sk * u - y1, v) / e, zero, one)
+        add_end_block(ci, sk, half * b, cyl_bead0, cyl_bead1, diag, lower1)
+        add_end_block(cj, tk, half * b, cyl_bead0, cyl_bead1, diag, lower1)
+
+
 @wp.kernel
 def reset_blocks(count: wp.array(dtype=wp.int32), refresh: wp.array(dtype=wp.int32),
                  replica: wp.array(dtype=wp.int32), shift: wp.float64, diag: wp.array(dtype=wp.mat33d),
@@ -166,7 +203,8 @@ def exclusion_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32)
                      diag: wp.array(dtype=wp.mat33d), lower1: wp.array(dtype=wp.mat33d)):
     """One thread per row of the candidate list (as kernels/volume_exclusion.py exclusion_forces, with
     its cutoff; ``reach``: the smaller of its reach and the contact range, warpmedyan/preconditioner.py
-    contact_range): the contact block max(κ, 0) n nᵀ of the pair at its closest points."""
+    contact_range): the contact block max(κ, 0) n nᵀ of the pair, spread along the stretch of the two
+    cylinders where they are closest (:func:`add_contact_block`)."""
     i = wp.tid()
     if i >= count[0]:
         return
@@ -197,9 +235,7 @@ def exclusion_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32)
     kappa = wp.dot((gm1 + gm2) - (gp1 + gp2), n) / (wp.float64(2.0) * h)  # ∂U/∂τ = −(F_y1 + F_y2)·n
     if kappa <= wp.float64(0.0):
         return
-    b = kappa * wp.outer(n, n)
-    add_end_block(ci, s, b, cyl_bead0, cyl_bead1, diag, lower1)
-    add_end_block(cj, t, b, cyl_bead0, cyl_bead1, diag, lower1)
+    add_contact_block(ci, cj, x1, u, y1, v, s, t, d, kappa * wp.outer(n, n), cyl_bead0, cyl_bead1, diag, lower1)
 
 
 @wp.func

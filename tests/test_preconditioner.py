@@ -173,20 +173,38 @@ def exclusion_curvature(x, b0, b1, n, h=0.02):
     return (energy(h) - 2.0 * energy(0.0) + energy(-h)) / h**2
 
 
-@pytest.mark.parametrize("arrangement", ["crossing", "parallel"])
+def exclusion_hessian_along(x, beads, n, h=0.02):
+    """∂²U/∂τ_i∂τ_j of the volume exclusion of cylinders 0 and 1 (``beads`` = their bead0 and bead1 rows,
+    in the order A0, A1, B0, B1), bead i moved by τ_i n: central differences of the quadrature energy, (4, 4)."""
+    b0, b1 = beads[[0, 2]], beads[[1, 3]]
+
+    def energy(i, ti, j, tj):
+        y = x.copy()
+        y[beads[i]] += ti * n
+        y[beads[j]] += tj * n
+        return ref.volume_exclusion(y, b0, b1, [(0, 1)], K_EXCLUSION, 0.1, nodes=200)[0]
+    return np.array([[(energy(i, h, j, h) - energy(i, h, j, -h) - energy(i, -h, j, h) + energy(i, -h, j, -h))
+                      / (4 * h * h) for j in range(4)] for i in range(4)])
+
+
+@pytest.mark.parametrize("arrangement", ["crossing", "parallel", "tilted"])
 def test_contact_blocks_are_the_pair_curvature_along_the_separation(device, arrangement):
-    # two one-cylinder filaments 6 nm apart: crossing (closest points at s = 0.3 on A and t = 0.6 on B,
-    # separated along z) or parallel side by side (separated along y, overlapping by 51 nm). The contact
-    # adds to P a spring along the separation n of the pair's curvature κ = ∂²U/∂τ²: P_contacts − P_filament
-    # is κ n nᵀ spread like a spring end, so that moving B rigidly along n costs κ (against A fixed, 0 on A's side)
+    # two one-cylinder filaments 6 nm apart: crossing at 53° (closest points at s = 0.3 on A and t = 0.6 on
+    # B, separated along z), tilted by 20° (crossing above A's middle), or parallel side by side (separated
+    # along y, overlapping by 78 nm). The contact adds to P a spring along the separation n of the pair's
+    # curvature κ = ∂²U/∂τ²: P_contacts − P_filament is κ n nᵀ spread over the stretch where the cylinders are
+    # closest, so that moving B rigidly along n costs κ (against A fixed, 0 on A's side), and moving one or
+    # both beads of a cylinder along n costs what it costs the pair energy (its Hessian within each cylinder,
+    # by quadrature), which a block at the closest points alone misses by 65% of κ on the parallel pair
     gap, la, lb = 6.0, 2.7 * 40, 2.7 * 30
     a = line((C, C, C), (1, 0, 0), [la])
-    if arrangement == "crossing":
-        n, s, t, direction = np.array([0.0, 0.0, 1.0]), 0.3, 0.6, np.array([0.6, 0.8, 0.0])
-        b = line(a[0] + s * (a[1] - a[0]) + gap * n - t * lb * direction, direction, [lb])
-    else:
+    if arrangement == "parallel":
         n = np.array([0.0, 1.0, 0.0])
         b = line(a[0] + [30.0, gap, 0.0], (1, 0, 0), [lb])
+    else:
+        angle, s, t = (np.arctan2(0.8, 0.6), 0.3, 0.6) if arrangement == "crossing" else (np.radians(20.0), 0.5, 0.5)
+        n, direction = np.array([0.0, 0.0, 1.0]), np.array([np.cos(angle), np.sin(angle), 0.0])
+        b = line(a[0] + s * (a[1] - a[0]) + gap * n - t * lb * direction, direction, [lb])
     sim = make_sim([(a, [40]), (b, [30])], device=device)
     _, _, with_contacts = assembled(sim, device, "contacts")
     _, _, without = assembled(sim, device, "filament")
@@ -204,13 +222,11 @@ def test_contact_blocks_are_the_pair_curvature_along_the_separation(device, arra
     side = np.zeros_like(move_b)
     side[[b0[1], b1[1]]] = np.cross(n, b[1] - b[0])  # across the separation: no stiffness added
     assert abs(side.ravel() @ D @ side.ravel()) < 1e-12 * kappa * np.sum(side**2)
-    if arrangement == "crossing":  # the block sits at the closest points: (1 − s)², s², s(1 − s) on A's beads
-        block = kappa * np.outer(n, n)
-        for bead, weight in ((b0[0], (1 - s) ** 2), (b1[0], s**2), (b0[1], (1 - t) ** 2), (b1[1], t**2)):
-            np.testing.assert_allclose(D[3 * bead: 3 * bead + 3, 3 * bead: 3 * bead + 3], weight * block,
-                                       rtol=1e-3, atol=1e-9 * kappa)
-        np.testing.assert_allclose(D[3 * b1[0]: 3 * b1[0] + 3, 3 * b0[0]: 3 * b0[0] + 3], s * (1 - s) * block,
-                                   rtol=1e-3, atol=1e-9 * kappa)
+    beads = np.array([b0[0], b1[0], b0[1], b1[1]])
+    hessian = exclusion_hessian_along(sim.bead_positions(), beads, n)
+    for i, j in ((0, 0), (1, 1), (1, 0), (2, 2), (3, 3), (3, 2)):  # P couples beads of one cylinder only
+        held = n @ D[3 * beads[i]: 3 * beads[i] + 3, 3 * beads[j]: 3 * beads[j] + 3] @ n
+        assert held == pytest.approx(hessian[i, j], abs=5e-3 * kappa)
 
 
 def test_contacts_beyond_the_reach_add_nothing(device):
