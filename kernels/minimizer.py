@@ -506,6 +506,16 @@ def lbfgs_two_loop(st: LbfgsReplicas):
 
 
 @wp.kernel
+def any_refresh(st: LbfgsReplicas, replicas: wp.int32, due: wp.array(dtype=wp.int32)):
+    """One thread: due[0] = 1 where some replica's preconditioner is flagged for a rebuild (``refresh``),
+    else 0: the condition of the captured rebuild, which is otherwise skipped whole."""
+    due[0] = int(0)
+    for r in range(replicas):
+        if st.refresh[r] != 0:
+            due[0] = int(1)
+
+
+@wp.kernel
 def lbfgs_first_loop(st: LbfgsReplicas):
     """Thread r, if renew[r], with the filament preconditioner: the first loop's α_k (``first_loop``),
     which kernels/preconditioner.py precondition turns into P⁻¹q; clears ``refresh`` (the rebuild of

@@ -170,6 +170,7 @@ class DeviceLbfgs:
         self.trace = buffer("lbfgs.trace", (n, settings.max_iterations + 1 if search.tracing else 1), wp.float64)
         self.moved = buffer("lbfgs.moved", (1,), wp.float64)
         self.go = buffer("lbfgs.go", (1,), wp.int32)
+        self.rebuild_due = buffer("lbfgs.rebuild_due", (1,), wp.int32)
         self.terms = buffer("lbfgs.terms", (len(field.terms),), wp.int32)
         for array in (self.s_hist, self.y_hist):
             array.zero_()
@@ -296,7 +297,7 @@ class DeviceLbfgs:
         if pre is None:
             launch(km.lbfgs_two_loop, replicas, [r])
         else:
-            pre.rebuild(search.x, r.refresh)
+            self._rebuild_where_due(pre)
             launch(km.lbfgs_first_loop, replicas, [r])
             pre.solve(search.f, self.y_hist, r.coefficients, r.renew)
             launch(km.lbfgs_second_loop, replicas, [r, pre.products])
@@ -307,6 +308,20 @@ class DeviceLbfgs:
         launch(km.lbfgs_fold_direction, replicas, [r, field.pstats])
         launch(km.lbfgs_next, 1, [r, replicas, wp.float64(search.settings.max_displacement),
                                   wp.float64(self.move_limit), self.moved], [self.go])
+
+    def _rebuild_where_due(self, pre: FilamentPreconditioner) -> None:
+        """Rebuild P for the replicas flagged in ``refresh`` (at the start, every ``preconditioner_refresh``
+        iterations and after a failed search). Its launches skip the other replicas' rows, but on the CPU
+        they still cost their threads: 13% of a contracted actomyosin_1um window when launched at every
+        iteration. Inside a captured graph they therefore sit in a conditional branch, taken only where
+        some replica is due; launched from the host they run as they are, since reading the condition
+        there would wait for the device at every iteration on a GPU."""
+        search, field, r = self.search, self.search.field, self.replicas
+        if not wp.get_device(search.device).is_capturing:
+            pre.rebuild(search.x, r.refresh)
+            return
+        field.launches(km.any_refresh, 1, [r, search.replicas], [self.rebuild_due])
+        wp.capture_if(self.rebuild_due, lambda: pre.rebuild(search.x, r.refresh))
 
     def _report(self, status: np.ndarray) -> None:
         """Copy the outcome into the search (one read of each per-replica array), or raise for a replica
