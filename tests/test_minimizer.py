@@ -408,7 +408,9 @@ def test_captured_lbfgs_equals_host_launched_trials():
     """The L-BFGS graph (trials looped on the device by wp.capture_while, relaunched after each
     neighbour-list rebuild, captured again only where the list outgrew its arrays) against the same
     kernels launched one by one from the host, which reads the loop's flag after every trial: on the
-    CPU the same iterations, energies and positions, bit for bit, through several rebuilds."""
+    CPU the same iterations, energies and positions, bit for bit, through several rebuilds of the list
+    and of the preconditioner (in the graph a conditional branch, taken only where a rebuild is due;
+    from the host its launches at every iteration, idle for the replicas not due)."""
     from warpmedyan import mechanics, minimizer
     from warpmedyan.minimizer import minimize
 
@@ -441,6 +443,7 @@ def test_captured_lbfgs_equals_host_launched_trials():
         results.append((result, sim.bead_positions(), captures[0], grown[0]))
     (graph, x_graph, graph_captures, graph_grown), (host, x_host, host_captures, _) = results
     assert graph.converged and graph.neighbor_rebuilds >= 2
+    assert graph.iterations > 3 * sim.scene.minimizer.preconditioner_refresh
     # one capture, and one more at most for each rebuild that replaced the list's array: the other
     # rebuilds relaunched the graph
     assert graph_captures <= 1 + graph_grown < 1 + graph.neighbor_rebuilds and host_captures == 0
