@@ -601,13 +601,18 @@ def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float
 
 @wp.kernel
 def track_moves(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), reference: wp.array(dtype=Any),
-                moved: wp.array(dtype=wp.float64)):
+                active_reference: wp.array(dtype=Any), moved: wp.array(dtype=wp.float64),
+                active_moved: wp.array(dtype=wp.float64)):
     """moved[0] = max(moved[0], |x_i − reference_i|) over the beads (nm), reference being the positions
-    at the neighbour list's build: the running maximum bounds every bead's present distance from there."""
+    at the neighbour list's build, and active_moved[0] likewise from the positions at the last prune of
+    its active list (warpmedyan/neighbors.py): each running maximum bounds every bead's present distance
+    from there."""
     i = wp.tid()
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
         return
-    wp.atomic_max(moved, 0, wp.length(wp.vec3d(x[i]) - wp.vec3d(reference[i])))
+    xi = wp.vec3d(x[i])
+    wp.atomic_max(moved, 0, wp.length(xi - wp.vec3d(reference[i])))
+    wp.atomic_max(active_moved, 0, wp.length(xi - wp.vec3d(active_reference[i])))
 
 
 overload_precisions(
@@ -632,4 +637,5 @@ overload_precisions(trial_positions, lambda s, v: {"x": wp.array(dtype=v), "dire
                                                    "x_trial": wp.array(dtype=v)})
 overload_precisions(take_where, lambda s, v: {"x_src": wp.array(dtype=v), "f_src": wp.array(dtype=v),
                                               "x_dst": wp.array(dtype=v), "f_dst": wp.array(dtype=v)})
-overload_precisions(track_moves, lambda s, v: {"x": wp.array(dtype=v), "reference": wp.array(dtype=v)})
+overload_precisions(track_moves, lambda s, v: {"x": wp.array(dtype=v), "reference": wp.array(dtype=v),
+                                              "active_reference": wp.array(dtype=v)})

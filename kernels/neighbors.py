@@ -7,6 +7,10 @@ along a chain are handled by stretching and bending). The counter may exceed the
 caller then grows the list and rebuilds, so no pair is ever dropped silently. The list is then sorted
 into (i, j) order, so that its order, and with it the order in which forces and energies are summed,
 depends neither on the threads' timing nor on the other replicas of a batch.
+
+Within a minimization the list is pruned into an active list (:func:`prune_pairs`): the pairs within the
+cutoff and range plus a small prune skin at the last prune, refilled inside the captured graph once a bead
+may have moved half that skin (:func:`prune_due`).
 """
 
 from typing import Any
@@ -159,6 +163,66 @@ def moves_since_build(
     wp.atomic_max(moved, 0, move)
 
 
+@wp.kernel
+def prune_due(moved: wp.array(dtype=wp.float64), limit: wp.float64, due: wp.array(dtype=wp.int32),
+              active_count: wp.array(dtype=wp.int32)):
+    """One thread: due[0] = 1 where a bead may have moved more than ``limit`` nm since the active list was
+    pruned (``moved``, kernels/minimizer.py track_moves); the list is then emptied and the moves counted
+    afresh, for :func:`prune_pairs` and :func:`set_reference` to refill it."""
+    due[0] = int(0)
+    if moved[0] > limit:
+        due[0] = int(1)
+        active_count[0] = int(0)
+        moved[0] = wp.float64(0.0)
+
+
+@wp.kernel
+def prune_pairs(
+    x: wp.array(dtype=Any),
+    cyl_bead0: wp.array(dtype=wp.int32),
+    cyl_bead1: wp.array(dtype=wp.int32),
+    pairs: wp.array2d(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    cutoff: wp.float64,
+    reach: wp.float64,
+    active: wp.array2d(dtype=wp.int32),
+    active_count: wp.array(dtype=wp.int32),
+):
+    """One thread per row of the candidate list (launched over its capacity): the pairs whose midpoints are
+    within ``cutoff`` and whose closest approach is below ``reach`` (nm: the energy's, plus the prune
+    skin) are appended to ``active``. One CPU thread appends them in the list's order."""
+    t = wp.tid()
+    if t >= count[0]:
+        return
+    ci = pairs[t, 0]
+    cj = pairs[t, 1]
+    x1 = wp.vec3d(x[cyl_bead0[ci]])
+    x2 = wp.vec3d(x[cyl_bead1[ci]])
+    y1 = wp.vec3d(x[cyl_bead0[cj]])
+    y2 = wp.vec3d(x[cyl_bead1[cj]])
+    mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
+    if wp.dot(mid, mid) >= cutoff * cutoff:
+        return
+    if reach < cutoff:
+        if closest_approach2(x2 - x1, y2 - y1, x1 - y1) >= reach * reach:
+            return
+    slot = wp.atomic_add(active_count, 0, 1)
+    active[slot, 0] = ci
+    active[slot, 1] = cj
+
+
+@wp.kernel
+def set_reference(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), reference: wp.array(dtype=Any)):
+    """reference_i = x_i for the beads (launched over the capacity): the positions the active list was
+    pruned at."""
+    i = wp.tid()
+    if i >= count[0]:
+        return
+    reference[i] = x[i]
+
+
 overload_precisions(cylinder_midpoints, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(prune_pairs, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(set_reference, lambda s, v: {"x": wp.array(dtype=v), "reference": wp.array(dtype=v)})
 overload_precisions(moves_since_build, lambda s, v: {"x": wp.array(dtype=v), "reference": wp.array(dtype=v)})
 overload_precisions(candidate_pairs, lambda s, v: {"x": wp.array(dtype=v)})

@@ -453,6 +453,25 @@ def test_captured_lbfgs_equals_host_launched_trials():
     assert graph.evaluations == host.evaluations == launches[0] > graph.iterations
 
 
+@pytest.mark.parametrize("max_displacement", [1.0, 4.0])
+def test_the_active_list_changes_no_minimization(max_displacement):
+    """The trials' volume exclusion over the pruned active list (warpmedyan/neighbors.py): pruned when its
+    beads may have moved half its margin less a step (with max_displacement = 4 nm, at every trial), it
+    gives, on the CPU, the iterations, energies and positions of the full candidate list bit for bit (a
+    prune margin of 1 km keeps every candidate), through bead moves of more than twice the margin."""
+    results = []
+    for prune_skin in (CandidatePairs("cpu", 1.0).prune_skin, 1.0e6):
+        sim = jiggled_network(60, 6.0, max_displacement=max_displacement)
+        x0 = sim.bead_positions()
+        sim.energy()  # builds the candidate list
+        sim.forcefield.pairs.prune_skin = prune_skin
+        results.append((sim.minimize(trace=True), sim.bead_positions()))
+    (pruned, x_pruned), (full, x_full) = results
+    assert pruned.converged and np.linalg.norm(x_pruned - x0, axis=1).max() > 2 * CandidatePairs("cpu", 1.0).prune_skin
+    assert pruned.iterations == full.iterations and pruned.energy_trace == full.energy_trace
+    np.testing.assert_array_equal(x_pruned, x_full)
+
+
 def test_settings_changed_in_place_are_not_run_with_the_old_graph():
     # the graph bakes the settings in; a frozen MinimizerSettings can still be changed in place
     sim = jiggled_network(30, 3.0)

@@ -248,6 +248,48 @@ def test_candidate_list_stays_complete_within_half_the_skin(device):
     assert entered > 10
 
 
+def _pruned_energy(sim):
+    """The volume-exclusion energy at the current positions over the active list as last pruned."""
+    ff = sim.forcefield
+    ff.stats.zero_()
+    ff.launch(sim.state.beads.x, wp.zeros(sim.state.beads.capacity, dtype=sim.state.vec3, device=sim.device), False,
+              pruned=True)
+    ff.fold()
+    return ff.energies(ff.read_summary())["volume_exclusion"]
+
+
+def test_the_active_list_holds_the_pairs_within_reach_and_the_margin(device):
+    # pruned at x0 with a margin m, the active list is the brute-force list within cutoff + m and range + m,
+    # in the candidate list's order on the CPU; after every bead moved by just under m/2 it still gives
+    # the energy of a fresh list (pairs have entered the range), and at x0 that of the full list, bit for bit
+    sim = network(device, seed=16)
+    ff, margin = sim.forcefield, 8.0
+    pairs, mech, x = ff.pairs, sim.scene.mechanics, sim.state.beads.x
+    x0 = sim.bead_positions()
+    e0 = sim.energy()["volume_exclusion"]  # builds the list at x0
+    pairs.forget_active(x)
+    ff.prune_pairs(x, margin, -1.0, branch=False)
+    active = pairs.active.numpy()[: int(pairs.active_counter.numpy()[0])]
+    want = reference_pairs(sim, x0, mech.volume_cutoff + margin, RANGE + margin)
+    assert len(want) > 10 and pairs.count > len(want)  # the prune leaves candidates out
+    assert sorted(map(tuple, active)) == sorted(map(tuple, want))
+    if device == "cpu":  # one thread appends in order, so the sums run in the same order as over the full list
+        kept = set(map(tuple, want))
+        assert [tuple(r) for r in active] == [tuple(r) for r in pairs.pairs.numpy()[: pairs.count] if tuple(r) in kept]
+        assert _pruned_energy(sim) == e0
+    else:
+        assert _pruned_energy(sim) == pytest.approx(e0, rel=1e-12)
+    rng = np.random.default_rng(6)
+    entered = 0
+    for _ in range(5):
+        d = rng.normal(size=x0.shape)
+        sim.set_bead_positions(x0 + 0.4999 * margin * d / np.linalg.norm(d, axis=1, keepdims=True))
+        assert _pruned_energy(sim) == pytest.approx(_stale_list_energy(sim), rel=1e-12)
+        now, before = reference_pairs(sim, sim.bead_positions(), reach=RANGE), reference_pairs(sim, x0, reach=RANGE)
+        entered += len(set(map(tuple, now)) - set(map(tuple, before)))
+    assert entered > 10
+
+
 def test_verified_list_measures_moves_and_catches_changed_cylinders(device):
     # after chemistry (mark_changed) the list is checked, not rebuilt: it reports the largest move of a
     # bead since the build, and any changed cylinder row, cylinder count or range makes it stale

@@ -24,6 +24,7 @@ from .kernels import boundary as kb
 from .kernels import external as ke
 from .kernels import filament as kf
 from .kernels import minimizer as km
+from .kernels import neighbors as kn
 from .kernels import springs as ks
 from .kernels import volume_exclusion as kv
 from .kernels.precision import for_precision
@@ -91,7 +92,7 @@ class ForceField:
             ("boundary", kb.boundary_forces), ("external", ke.external_forces), ("finish", km.finish_forces),
             ("direction", km.update_direction), ("trial", km.trial_positions), ("step", km.step_positions),
             ("take", km.take_where), ("lbfgs_history", km.lbfgs_history), ("lbfgs_direction", km.lbfgs_direction),
-            ("track_moves", km.track_moves))}
+            ("track_moves", km.track_moves), ("prune", kn.prune_pairs), ("set_reference", kn.set_reference))}
         self._set_constants()
 
     def _set_constants(self) -> None:
@@ -199,11 +200,13 @@ class ForceField:
         if self.pairs.stale_after(displacement):
             self.refresh_neighbors(x)
 
-    def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None) -> None:
+    def launch(self, x: wp.array, forces: wp.array, with_forces: bool, terms: tuple[str, ...] | None = None,
+               pruned: bool = False) -> None:
         """Accumulate the energy of every present term (or of those of ``terms`` present) into the stats
         buffer and, if asked, its forces into ``forces`` (which must be zeroed by the caller). The kernels
         run over the capacities and read the row counts from ``counts``, synced here unless a graph is
-        being captured (:meth:`sync_counts`)."""
+        being captured (:meth:`sync_counts`). ``pruned``: volume exclusion over the candidate list's
+        active list (:meth:`prune_pairs`, which must hold every pair within reach of ``x``)."""
         st, wf = self.state, int(with_forces)
         self._cover_beads()
         if not self.launches.capturing:  # inside a capture the counts were synced before it began
@@ -218,8 +221,10 @@ class ForceField:
                           [forces, *out("cylinders"), self.slot["stretching"], self.slot["bending"]])
         if "volume_exclusion" in active and self.pairs.count:
             mech = self.scene.mechanics
+            rows, count = ((self.pairs.active, self.pairs.active_counter) if pruned
+                           else (self.pairs.pairs, self.pairs.counter))
             self.launches(self.kernels["exclusion"], self.pairs.capacity,
-                          [x, cyl.bead0, cyl.bead1, self.pairs.pairs, self.pairs.counter, wp.float64(mech.volume_k),
+                          [x, cyl.bead0, cyl.bead1, rows, count, wp.float64(mech.volume_k),
                            wp.float64(mech.volume_regularization), wp.float64(mech.volume_cutoff),
                            wp.float64(mech.volume_range), wf],
                           [forces, *out("cylinders"), self.slot["volume_exclusion"]])
@@ -236,6 +241,29 @@ class ForceField:
             self.launches(self.kernels["external"], ld.capacity,
                           [self.count["loads"], x, ld.bead, ld.force, ld.reference, wf],
                           [forces, *out("loads"), self.slot["external"]])
+
+    def prune_pairs(self, x: wp.array, margin: float, limit: float, branch: bool) -> None:
+        """Refill the candidate list's active list (warpmedyan/neighbors.py) with its pairs within the
+        cutoff and range plus ``margin`` nm at positions ``x``, where a bead may have moved more than
+        ``limit`` nm since the last prune (the moves that kernels/minimizer.py track_moves counts): in a
+        conditional branch where ``branch`` (inside a captured graph, or on the CPU, which reads the
+        condition without waiting for anything), else every time, so that trials launched from the host
+        on a GPU read nothing back."""
+        pairs, cyl, mech = self.pairs, self.state.cylinders, self.scene.mechanics
+        self.launches(kn.prune_due, 1, [pairs.active_moved, wp.float64(limit if branch else -1.0)],
+                      [pairs.active_due, pairs.active_counter])
+
+        def refill():
+            self.launches(self.kernels["prune"], pairs.capacity,
+                          [x, cyl.bead0, cyl.bead1, pairs.pairs, pairs.counter,
+                           wp.float64(mech.volume_cutoff + margin), wp.float64(mech.volume_range + margin)],
+                          [pairs.active, pairs.active_counter])
+            self.launches(self.kernels["set_reference"], self.state.beads.capacity, [self.count["beads"], x],
+                          [pairs.active_reference])
+        if branch:
+            wp.capture_if(pairs.active_due, refill)
+        else:
+            refill()
 
     def fold(self) -> None:
         """Fold the bins of ``stats`` into ``summary``: per replica the term energies and max |f|, Σ f·f,

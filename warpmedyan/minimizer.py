@@ -151,7 +151,9 @@ class DeviceLbfgs:
     whatever the others do, so each replica's sequence of trials is the one it would have alone. The
     trials loop on the device (``wp.capture_while``) while some replica searches and the neighbour list
     is still complete (moves since its build ≤ skin/2 − max_displacement); the host then rebuilds the
-    list and goes on.
+    list and goes on. The trials' volume exclusion runs over the list's active list, pruned again on the
+    device once its beads may have moved max(prune_skin, 2 max_displacement)/2 − max_displacement since
+    its last prune (warpmedyan/neighbors.py).
     """
 
     def __init__(self, search: LineSearch):
@@ -177,6 +179,10 @@ class DeviceLbfgs:
         pairs = field.pairs
         # the list is complete while moved + max_displacement ≤ skin / 2; right after a rebuild one trial always runs
         self.move_limit = max(0.5 * pairs.skin - settings.max_displacement, 0.0) if pairs is not None else math.inf
+        # the active list holds every pair in reach of a trial while its beads moved ≤ margin/2 − max_displacement
+        # since its prune (the margin is at least twice the step, so that a prune at every trial would do)
+        self.prune_margin = max(pairs.prune_skin, 2.0 * settings.max_displacement) if pairs is not None else 0.0
+        self.prune_limit = 0.5 * self.prune_margin - settings.max_displacement
         self.settings_key = dataclasses.astuple(settings)  # the settings' values, for the graph's layout key
         self.terms.assign(np.array([TERMS.index(t) for t in field.terms], dtype=np.int32))
         self.replicas = lbfgs_replicas(n, m, dev, buffer)
@@ -204,6 +210,8 @@ class DeviceLbfgs:
             capture = device.is_cpu or wp.is_conditional_graph_supported()
         graph, captured_for = field.graph or (None, None)  # the last minimization's graph, if still valid
         while True:
+            if field.pairs is not None:  # pruned afresh by the first trial, from this list and these positions
+                field.pairs.forget_active(search.x)
             layout = self._launch_layout() if capture else None
             if capture and (graph is None or layout != captured_for):
                 graph, captured_for = self._capture(device), layout
@@ -224,9 +232,9 @@ class DeviceLbfgs:
         """Everything a captured graph of the trials depends on but the contents of its arrays: the
         address and shape of every array it uses (the state's, the field's, the candidate list's and the
         minimizer's kept buffers: a reallocation changes them), the terms present, whether the list has
-        pairs, the settings' values (a frozen settings object can still be changed in place) and the
-        trace. The kernels run over capacities and read the row counts on the device, so while this
-        stays the same the graph stays valid, from one minimization to the next."""
+        pairs, the settings' values (a frozen settings object can still be changed in place), the trace
+        and the active list's prune margin. The kernels run over capacities and read the row counts on
+        the device, so while this stays the same the graph stays valid, from one minimization to the next."""
         search, field = self.search, self.search.field
         st, pairs = field.state, field.pairs
         arrays = [field.replica, field.counts, field.stats, field.pstats, field.summary, *field.first.values(),
@@ -234,9 +242,10 @@ class DeviceLbfgs:
         for name in COUNTED:
             arrays.extend(getattr(st, name).arrays.values())
         if pairs is not None:
-            arrays.extend((pairs.pairs, pairs.counter, pairs.reference))
+            arrays.extend((pairs.pairs, pairs.counter, pairs.reference, pairs.active, pairs.active_counter,
+                           pairs.active_reference, pairs.active_moved, pairs.active_due))
         return (tuple((a.ptr, a.shape) for a in arrays), field.terms, self.settings_key, search.tracing,
-                None if pairs is None else pairs.count > 0)
+                None if pairs is None else pairs.count > 0, self.prune_margin)
 
     def _capture(self, device) -> wp.Graph | None:
         """The trials as one graph, or None (with a warning) where the capture fails: nothing captured
@@ -265,7 +274,10 @@ class DeviceLbfgs:
         launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam], [search.x_trial])
         field.stats.zero_()
         search.f_trial.zero_()
-        field.launch(search.x_trial, search.f_trial, True)
+        if field.pairs is not None:
+            device = wp.get_device(search.device)
+            field.prune_pairs(search.x, self.prune_margin, self.prune_limit, device.is_capturing or device.is_cpu)
+        field.launch(search.x_trial, search.f_trial, True, pruned=field.pairs is not None)
         launch(field.kernels["finish"], n, [search.beads, search.f_trial, st.beads.free, search.f, search.p,
                                             field.replica, field.first["beads"], field.stride, field.stat],
                [field.stats])
@@ -286,7 +298,9 @@ class DeviceLbfgs:
         launch(field.kernels["take"], n, [search.beads, r.accepted, field.replica, search.x_trial, search.f_trial],
                [search.x, search.f])
         if field.pairs is not None:
-            launch(field.kernels["track_moves"], n, [search.beads, search.x, field.pairs.reference], [self.moved])
+            pairs = field.pairs
+            launch(field.kernels["track_moves"], n, [search.beads, search.x, pairs.reference, pairs.active_reference],
+                   [self.moved, pairs.active_moved])
         self._direction()
 
     def _direction(self) -> None:

@@ -6,6 +6,13 @@ exact ``cutoff`` and ``reach`` on current positions. As long as no bead has move
 since the build, no midpoint and no point of a cylinder has either, so neither distance of a pair has
 changed by more than ``skin``: the list is complete and the energy does not depend on when it was built.
 
+The L-BFGS trials evaluate a pruned copy instead, the *active* list (as GROMACS prunes its pair list
+dynamically between rebuilds): the pairs of the list within ``cutoff + prune_skin`` and
+``reach + prune_skin`` at its last prune. It is pruned again, inside the minimizer's graph, once a bead
+may have moved more than ``prune_skin / 2`` since; until then it holds every pair within the cutoff and
+reach, so the trials' energies and forces are those of the full list. On the CPU they are the same bit
+for bit: the active list keeps the list's order, and a pair out of reach adds nothing to either sum.
+
 Chemistry may add, remove or renumber cylinders between minimizations; until the list is checked
 (:meth:`CandidatePairs.verify`: one launch, one read) it counts as stale. The check keeps it where every
 cylinder row is as at the build and no bead has moved too far, which skips most rebuilds of windows in
@@ -31,6 +38,11 @@ since the build. With 20 nm, actomyosin_1um windows rebuilt 2.5 times per window
 minimizer moves some beads 50–230 nm in one window; 40 nm halved the rebuilds and cut the minimization
 by 10–20% there, and left the ring scene's unchanged (1.3× the candidate pairs, a third of the rebuilds)."""
 
+PRUNE_SKIN_NM = 8.0
+"""Default prune skin (nm) of the active list. On the ring scene at steady state 8,444 of the 25,206
+candidate pairs lie within range + 8 nm (4,762 within range); the rejected rows were half the cost of a
+CPU evaluation. (Measured below, docs/performance.md.)"""
+
 SAME_FILAMENT_SKIP = 2
 """Cylinders of one filament within this many positions of each other do not exclude each other."""
 
@@ -40,11 +52,13 @@ class CandidatePairs:
     ``pairs`` ((capacity, 2), with the count also in ``counter`` on the device). A rebuild writes the
     same arrays unless the pairs outgrow the capacity, so graphs that read them stay valid."""
 
-    def __init__(self, device: str, cutoff: float, reach: float = np.inf, skin: float = SKIN_NM):
+    def __init__(self, device: str, cutoff: float, reach: float = np.inf, skin: float = SKIN_NM,
+                 prune_skin: float = PRUNE_SKIN_NM):
         self.device = device
         self.cutoff = float(cutoff)
         self.reach = float(reach)
         self.skin = float(skin)
+        self.prune_skin = float(prune_skin)
         self.grid = wp.HashGrid(64, 64, 64, device=device)
         self._launches = PatchedLaunches(device)
         self.pitch, self.lattice = wp.vec3d(0.0, 0.0, 0.0), wp.vec3i(1, 1, 1)
@@ -58,6 +72,13 @@ class CandidatePairs:
         self._moved = wp.zeros(1, dtype=wp.float64, device=device)
         self.reference = None  # the bead positions at the last build (the device L-BFGS measures moves from them)
         self._keys = self._order = self._unsorted = None  # the sort's buffers
+        # the active list (module docstring): its pairs and count, the positions at its prune and the
+        # largest move since (on the device), and the flag of a prune due
+        self.active = wp.zeros_like(self.pairs)
+        self.active_counter = wp.zeros(1, dtype=wp.int32, device=device)
+        self.active_reference = None
+        self.active_moved = wp.zeros(1, dtype=wp.float64, device=device)
+        self.active_due = wp.zeros(1, dtype=wp.int32, device=device)
         self.count = 0
         self.moved_since_build = np.inf  # bounds every bead's displacement since the build (nm), while verified
         self.unverified = False  # whether cylinders may have changed since the build (:meth:`mark_changed`)
@@ -92,11 +113,21 @@ class CandidatePairs:
                 break
             self.capacity = 2 * self.count
             self.pairs = wp.zeros((self.capacity, 2), dtype=wp.int32, device=dev)
+            self.active = wp.zeros_like(self.pairs)
         if self.count > 1:
             self._sort(n)
         self.moved_since_build = 0.0
         self.unverified = False
         self.built_for = (self.cutoff, self.reach, self.skin)
+
+    def forget_active(self, x: wp.array) -> None:
+        """Mark the active list for a prune before the next trial (at the start of a minimization and
+        after each build), with room for the positions ``x`` it will be pruned at (allocated here, outside
+        any graph capture)."""
+        ref = self.active_reference
+        if ref is None or ref.shape != x.shape or ref.dtype != x.dtype:
+            self.active_reference = wp.empty_like(x)
+        self.active_moved.fill_(np.inf)
 
     def mark_changed(self) -> None:
         """Chemistry (or a write of the positions) may have changed the cylinders or moved beads: the list
