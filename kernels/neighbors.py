@@ -5,12 +5,13 @@ closest approach is below ``reach`` (range + skin, nm) are appended to a pair li
 counter; cylinders of one filament within ``skip`` positions of each other are left out (neighbours
 along a chain are handled by stretching and bending). The counter may exceed the capacity: the
 caller then grows the list and rebuilds, so no pair is ever dropped silently. The list is then sorted
-into (i, j) order, so that its order, and with it the order in which forces and energies are summed,
-depends neither on the threads' timing nor on the other replicas of a batch.
+into (i, j) order, so that its order, and with it the order in which forces and energies are summed
+on the CPU, depends neither on the threads' timing nor on the other replicas of a batch.
 
 Within a minimization the list is pruned into an active list (:func:`prune_pairs`): the pairs within the
-cutoff and range plus a small prune skin at the last prune, refilled inside the captured graph once a bead
-may have moved half that skin (:func:`prune_due`).
+cutoff and range plus a small margin at the last prune, refilled inside the captured graph once a bead
+may have moved half that margin less a step (:func:`prune_due`). Its order is the list's on the CPU; on a
+GPU it follows the threads' atomics, as the force sums already do.
 """
 
 from typing import Any
@@ -18,7 +19,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .volume_exclusion import closest_approach2
+from .volume_exclusion import closest_approach2, in_reach
 
 wp.set_module_options({"enable_backward": False})
 
@@ -200,12 +201,8 @@ def prune_pairs(
     x2 = wp.vec3d(x[cyl_bead1[ci]])
     y1 = wp.vec3d(x[cyl_bead0[cj]])
     y2 = wp.vec3d(x[cyl_bead1[cj]])
-    mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
-    if wp.dot(mid, mid) >= cutoff * cutoff:
+    if not in_reach(x1, x2, y1, y2, cutoff, reach):
         return
-    if reach < cutoff:
-        if closest_approach2(x2 - x1, y2 - y1, x1 - y1) >= reach * reach:
-            return
     slot = wp.atomic_add(active_count, 0, 1)
     active[slot, 0] = ci
     active[slot, 1] = cj

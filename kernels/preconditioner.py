@@ -21,8 +21,9 @@ Blocks (positive semidefinite; pN/nm):
 - a volume-exclusion contact (``preconditioner = "contacts"``): a pair of cylinders within the cutoff
   and reach acts like a spring between its closest points p = x0 + s (x1 − x0) and q = y0 + t (y1 − y0)
   along their separation n = (p − q)/|p − q| (n ∝ u × v where the axes cross), of stiffness κ = ∂²U/∂τ²,
-  U the pair's energy with the second cylinder moved rigidly by τ n: B = max(κ, 0) n nᵀ, spread on each
-  cylinder's beads like a spring end. κ is a central difference of the analytic ∂U/∂τ
+  U the pair's energy with the second cylinder moved rigidly by τ n: B = max(κ, 0) n nᵀ, spread evenly
+  over the stretch where the two are closest, as two halves at its Gauss points, each on its cylinders'
+  beads like a spring end (:func:`add_contact_block`). κ is a central difference of the analytic ∂U/∂τ
   (kernels/volume_exclusion.py exclusion_pair) at τ = ±h, h = 10⁻³ √(|p − q|² + δ²).
 
 The factorization is block LDLᵀ along the chain, one thread per filament:
@@ -86,9 +87,11 @@ def add_contact_block(ci: int, cj: int, x1: wp.vec3d, u: wp.vec3d, y1: wp.vec3d,
                       cyl_bead1: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d),
                       lower1: wp.array(dtype=wp.mat33d)):
     """Block b of the pair of cylinders x1 + s u (ci) and y1 + t v (cj), closest at (s, t), d nm apart, spread
-    evenly over the stretch [c − w, c + w] of cylinder ci where they are about that close: w is the smaller
-    of half the overlap [lo, hi] of cj's projection on ci's axis and d / (|u| sin θ), the distance along ci
-    over which the separation of crossing axes grows from d to about √2 d; c is s moved into [lo + w, hi − w].
+    evenly over the stretch [c − w, c + w] of ci's parameter s where they are about that close: w is the
+    smaller of half the overlap [lo, hi] (in s) of cj's projection on ci's axis and d / (|u| sin θ), the
+    stretch of s over which the separation of crossing axes grows from d to about √2 d; c is s moved into
+    [lo + w, hi − w]. The stretch is taken on ci and mapped onto cj point by point (a heuristic, not
+    symmetric in the pair).
     Two Gauss points c ± w/√3 with b/2 each (each with its nearest point on cj) hold the even spread's
     (1 − a)², a², a(1 − a) exactly. Parallel cylinders thus get the curvature along the whole overlap, where
     the closest points are arbitrary (s = 0), and crossing ones, w → 0, the block at the closest points.

@@ -72,6 +72,20 @@ def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
 
 
 @wp.func
+def in_reach(x1: wp.vec3d, x2: wp.vec3d, y1: wp.vec3d, y2: wp.vec3d, cutoff: wp.float64, reach: wp.float64):
+    """Whether the pair of cylinders x1 → x2, y1 → y2 counts: midpoints closer than ``cutoff`` and closest
+    approach (:func:`closest_approach2`) below ``reach`` (nm). The closest approach is never more than the
+    midpoints' distance, so it is tested only where reach < cutoff."""
+    mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
+    if wp.dot(mid, mid) >= cutoff * cutoff:
+        return False
+    if reach < cutoff:
+        if closest_approach2(x2 - x1, y2 - y1, x1 - y1) >= reach * reach:
+            return False
+    return True
+
+
+@wp.func
 def segment_integral(A: wp.float64, B: wp.float64, C: wp.float64):
     """g = ∫₀¹ dλ / (Aλ² + 2Bλ + C) and its partials (g, ∂g/∂A, ∂g/∂B, ∂g/∂C); needs AC > B², A > 0."""
     R = wp.sqrt(A * C - B * B)
@@ -287,10 +301,9 @@ def exclusion_forces(
     first count[0] are pairs; launched over the capacity, so that a captured graph stays valid when the
     list is rebuilt in place).
 
-    A pair contributes only while its midpoints are closer than ``cutoff`` and its closest approach
-    (:func:`closest_approach2`) is below ``reach`` (nm), so the energy does not depend on when the
-    candidate list was built. The closest approach is never more than the midpoints' distance, so it is
-    tested only where reach < cutoff. The energy jumps by the pair's value where a pair crosses either
+    A pair contributes only while its midpoints are closer than ``cutoff`` and its closest approach is
+    below ``reach`` (nm, :func:`in_reach`), so the energy does not depend on when the candidate list was
+    built. The energy jumps by the pair's value where a pair crosses either
     limit (for full cylinders at most ~2e-3 pN·nm at the 135 nm cutoff, 0.062 at a 27 nm reach).
     """
     t = wp.tid()
@@ -303,12 +316,8 @@ def exclusion_forces(
     x2 = wp.vec3d(x[cyl_bead1[ci]])
     y1 = wp.vec3d(x[cyl_bead0[cj]])
     y2 = wp.vec3d(x[cyl_bead1[cj]])
-    mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
-    if wp.dot(mid, mid) >= cutoff * cutoff:
+    if not in_reach(x1, x2, y1, y2, cutoff, reach):
         return
-    if reach < cutoff:
-        if closest_approach2(x2 - x1, y2 - y1, x1 - y1) >= reach * reach:
-            return
     pair_energy, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
     wp.atomic_add(energy, replica_bin(replica, cyl_bead0[ci], first, stride, slot, ci), pair_energy)
     if with_forces != 0:

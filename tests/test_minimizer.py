@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+import reference as ref
 from conftest import make_sim
 from warpmedyan import Scene, Simulation
 from warpmedyan.minimizer import MinimizationError, lbfgs_replicas
@@ -470,6 +471,45 @@ def test_the_active_list_changes_no_minimization(max_displacement):
     assert pruned.converged and np.linalg.norm(x_pruned - x0, axis=1).max() > 2 * CandidatePairs("cpu", 1.0).prune_skin
     assert pruned.iterations == full.iterations and pruned.energy_trace == full.energy_trace
     np.testing.assert_array_equal(x_pruned, x_full)
+
+
+def test_every_pruned_trial_holds_the_pairs_in_reach():
+    """At every trial over the active list (trials launched from the host, CPU), every candidate pair within
+    the cutoff and volume_range at the trial's positions (tests/reference.py) is in the active list:
+    16 filaments packed into a quarter of their spread and jiggled by 12 nm, so that pairs enter the range
+    through 1,146 trials and 53 rebuilds of the candidate list."""
+    from warpmedyan import mechanics
+    from warpmedyan.minimizer import minimize
+
+    scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
+                             "random_filaments": {"count": 16, "monomers": 120},
+                             "chemistry": {"actin": {"concentration": 5.0}}})
+    sim = Simulation(scene, device="cpu", seed=7)
+    x = sim.bead_positions()
+    centre = x.mean(axis=0)
+    sim.set_bead_positions(centre + 0.25 * (x - centre) + np.random.default_rng(1).normal(scale=12.0, size=x.shape))
+    checked, missing, evaluate = [0], [0], mechanics.ForceField.launch
+
+    def checking(self, x, forces, with_forces, terms=None, pruned=False):
+        evaluate(self, x, forces, with_forces, terms, pruned)
+        if pruned and self.pairs.count:
+            pairs, mech, cyl = self.pairs, self.scene.mechanics, self.state.cylinders
+            at, b0, b1 = x.numpy().astype(np.float64), cyl.bead0.numpy(), cyl.bead1.numpy()
+            rows = pairs.pairs.numpy()[: pairs.count]
+            ends = [at[b[rows[:, k]]] for k in (0, 1) for b in (b0, b1)]
+            near = np.linalg.norm(0.5 * (ends[0] + ends[1] - ends[2] - ends[3]), axis=1) < mech.volume_cutoff
+            near &= ref.closest_approach(*ends) < mech.volume_range
+            active = set(map(tuple, pairs.active.numpy()[: int(pairs.active_counter.numpy()[0])]))
+            checked[0] += 1
+            missing[0] += len(set(map(tuple, rows[near])) - active)
+
+    mechanics.ForceField.launch = checking
+    try:
+        (result,) = minimize(sim.forcefield, sim.scene.minimizer, capture=False)
+    finally:
+        mechanics.ForceField.launch = evaluate
+    assert result.converged and result.neighbor_rebuilds > 20 and checked[0] > 1000
+    assert missing[0] == 0
 
 
 def test_settings_changed_in_place_are_not_run_with_the_old_graph():

@@ -242,15 +242,14 @@ class ForceField:
                           [self.count["loads"], x, ld.bead, ld.force, ld.reference, wf],
                           [forces, *out("loads"), self.slot["external"]])
 
-    def prune_pairs(self, x: wp.array, margin: float, limit: float, branch: bool) -> None:
+    def prune_pairs(self, x: wp.array, margin: float, limit: float) -> None:
         """Refill the candidate list's active list (warpmedyan/neighbors.py) with its pairs within the
-        cutoff and range plus ``margin`` nm at positions ``x``, where a bead may have moved more than
-        ``limit`` nm since the last prune (the moves that kernels/minimizer.py track_moves counts): in a
-        conditional branch where ``branch`` (inside a captured graph, or on the CPU, which reads the
-        condition without waiting for anything), else every time, so that trials launched from the host
-        on a GPU read nothing back."""
+        cutoff and range plus ``margin`` nm at positions ``x``, in a conditional branch taken where a bead
+        may have moved more than ``limit`` nm since the last prune (the moves that kernels/minimizer.py
+        track_moves counts): inside a captured graph, or on the CPU, which reads the condition without
+        waiting for anything."""
         pairs, cyl, mech = self.pairs, self.state.cylinders, self.scene.mechanics
-        self.launches(kn.prune_due, 1, [pairs.active_moved, wp.float64(limit if branch else -1.0)],
+        self.launches(kn.prune_due, 1, [pairs.active_moved, wp.float64(limit)],
                       [pairs.active_due, pairs.active_counter])
 
         def refill():
@@ -260,10 +259,7 @@ class ForceField:
                           [pairs.active, pairs.active_counter])
             self.launches(self.kernels["set_reference"], self.state.beads.capacity, [self.count["beads"], x],
                           [pairs.active_reference])
-        if branch:
-            wp.capture_if(pairs.active_due, refill)
-        else:
-            refill()
+        wp.capture_if(pairs.active_due, refill)
 
     def fold(self) -> None:
         """Fold the bins of ``stats`` into ``summary``: per replica the term energies and max |f|, Σ f·f,

@@ -73,6 +73,10 @@ HISTORY_BINS = 32
 """Bins per L-BFGS inner product (kernels/minimizer.py lbfgs_history); fewer than the energies' BINS,
 because 5 · history of them are folded per replica and iteration."""
 
+PRUNE_SLACK = 1.0e-3
+"""nm kept below the active list's bound on bead moves (DeviceLbfgs.prune_limit), for the float32 rounding
+of the trial positions (about 3e-5 nm at 1 µm)."""
+
 LBFGS_ARMIJO = 1.0e-4
 """Sufficient-decrease factor of the L-BFGS search (Nocedal & Wright's usual c1); the scene's ``armijo``
 is the conjugate-gradient search's."""
@@ -151,9 +155,10 @@ class DeviceLbfgs:
     whatever the others do, so each replica's sequence of trials is the one it would have alone. The
     trials loop on the device (``wp.capture_while``) while some replica searches and the neighbour list
     is still complete (moves since its build ≤ skin/2 − max_displacement); the host then rebuilds the
-    list and goes on. The trials' volume exclusion runs over the list's active list, pruned again on the
-    device once its beads may have moved max(prune_skin, 2 max_displacement)/2 − max_displacement since
-    its last prune (warpmedyan/neighbors.py).
+    list and goes on. Inside the graph (and on the CPU) the trials' volume exclusion runs over the list's
+    active list, pruned again on the device once its beads may have moved max(prune_skin, 2
+    max_displacement)/2 − max_displacement since its last prune (warpmedyan/neighbors.py); trials launched
+    from the host on a GPU, which could not read the condition without waiting, use the full list.
     """
 
     def __init__(self, search: LineSearch):
@@ -180,9 +185,10 @@ class DeviceLbfgs:
         # the list is complete while moved + max_displacement ≤ skin / 2; right after a rebuild one trial always runs
         self.move_limit = max(0.5 * pairs.skin - settings.max_displacement, 0.0) if pairs is not None else math.inf
         # the active list holds every pair in reach of a trial while its beads moved ≤ margin/2 − max_displacement
-        # since its prune (the margin is at least twice the step, so that a prune at every trial would do)
+        # since its prune (the margin is at least twice the step, so that a prune at every trial would do), less
+        # PRUNE_SLACK for the rounding of the positions
         self.prune_margin = max(pairs.prune_skin, 2.0 * settings.max_displacement) if pairs is not None else 0.0
-        self.prune_limit = 0.5 * self.prune_margin - settings.max_displacement
+        self.prune_limit = 0.5 * self.prune_margin - settings.max_displacement - PRUNE_SLACK
         self.settings_key = dataclasses.astuple(settings)  # the settings' values, for the graph's layout key
         self.terms.assign(np.array([TERMS.index(t) for t in field.terms], dtype=np.int32))
         self.replicas = lbfgs_replicas(n, m, dev, buffer)
@@ -274,10 +280,11 @@ class DeviceLbfgs:
         launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam], [search.x_trial])
         field.stats.zero_()
         search.f_trial.zero_()
-        if field.pairs is not None:
-            device = wp.get_device(search.device)
-            field.prune_pairs(search.x, self.prune_margin, self.prune_limit, device.is_capturing or device.is_cpu)
-        field.launch(search.x_trial, search.f_trial, True, pruned=field.pairs is not None)
+        device = wp.get_device(search.device)
+        pruned = field.pairs is not None and (device.is_cpu or bool(device.is_capturing))
+        if pruned:
+            field.prune_pairs(search.x, self.prune_margin, self.prune_limit)
+        field.launch(search.x_trial, search.f_trial, True, pruned=pruned)
         launch(field.kernels["finish"], n, [search.beads, search.f_trial, st.beads.free, search.f, search.p,
                                             field.replica, field.first["beads"], field.stride, field.stat],
                [field.stats])
@@ -331,7 +338,7 @@ class DeviceLbfgs:
         some replica is due; launched from the host they run as they are, since reading the condition
         there would wait for the device at every iteration on a GPU."""
         search, field, r = self.search, self.search.field, self.replicas
-        if not wp.get_device(search.device).is_capturing:
+        if not bool(wp.get_device(search.device).is_capturing):
             pre.rebuild(search.x, r.refresh)
             return
         field.launches(km.any_refresh, 1, [r, search.replicas], [self.rebuild_due])

@@ -7,11 +7,12 @@ since the build, no midpoint and no point of a cylinder has either, so neither d
 changed by more than ``skin``: the list is complete and the energy does not depend on when it was built.
 
 The L-BFGS trials evaluate a pruned copy instead, the *active* list (as GROMACS prunes its pair list
-dynamically between rebuilds): the pairs of the list within ``cutoff + prune_skin`` and
-``reach + prune_skin`` at its last prune. It is pruned again, inside the minimizer's graph, once a bead
-may have moved more than ``prune_skin / 2`` since; until then it holds every pair within the cutoff and
-reach, so the trials' energies and forces are those of the full list. On the CPU they are the same bit
-for bit: the active list keeps the list's order, and a pair out of reach adds nothing to either sum.
+dynamically between rebuilds): the pairs of the list within ``cutoff + m`` and ``reach + m`` at its last
+prune, m = max(``prune_skin``, 2 max_displacement). It is pruned again, inside the minimizer's graph,
+once a bead's move since plus one step could exceed m/2; until then it holds every pair within the
+cutoff and reach of the trial, so the trials' energies and forces are those of the full list. On the CPU
+they are the same bit for bit: the active list keeps the list's order, and a pair out of reach adds
+nothing to either sum.
 
 Chemistry may add, remove or renumber cylinders between minimizations; until the list is checked
 (:meth:`CandidatePairs.verify`: one launch, one read) it counts as stale. The check keeps it where every
@@ -41,7 +42,7 @@ by 10–20% there, and left the ring scene's unchanged (1.3× the candidate pair
 PRUNE_SKIN_NM = 8.0
 """Default prune skin (nm) of the active list. On the ring scene at steady state 8,444 of the 25,206
 candidate pairs lie within range + 8 nm (4,762 within range); the rejected rows were half the cost of a
-CPU evaluation. (Measured below, docs/performance.md.)"""
+CPU evaluation (docs/performance.md, fifteenth stop)."""
 
 SAME_FILAMENT_SKIP = 2
 """Cylinders of one filament within this many positions of each other do not exclude each other."""
