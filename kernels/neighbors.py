@@ -191,7 +191,7 @@ def prune_pairs(
 ):
     """One thread per row of the candidate list (launched over its capacity): the pairs whose midpoints are
     within ``cutoff`` and whose closest approach is below ``reach`` (nm: the energy's, plus the prune
-    skin) are appended to ``active``. One CPU thread appends them in the list's order."""
+    margin) are appended to ``active``. One CPU thread appends them in the list's order."""
     t = wp.tid()
     if t >= count[0]:
         return

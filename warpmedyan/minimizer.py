@@ -333,12 +333,14 @@ class DeviceLbfgs:
     def _rebuild_where_due(self, pre: FilamentPreconditioner) -> None:
         """Rebuild P for the replicas flagged in ``refresh`` (at the start, every ``preconditioner_refresh``
         iterations and after a failed search). Its launches skip the other replicas' rows, but on the CPU
-        they still cost their threads: 13% of a contracted actomyosin_1um window when launched at every
-        iteration. Inside a captured graph they therefore sit in a conditional branch, taken only where
-        some replica is due; launched from the host they run as they are, since reading the condition
-        there would wait for the device at every iteration on a GPU."""
+        they still cost their threads: a tenth of a contracted actomyosin_1um window's minimization when
+        launched at every iteration. They therefore sit in a conditional branch, taken only where some
+        replica is due: inside a captured graph, and on the CPU, which reads the condition without
+        waiting; trials launched from the host on a GPU run them as they are, since reading the
+        condition there would wait for the device at every iteration."""
         search, field, r = self.search, self.search.field, self.replicas
-        if not bool(wp.get_device(search.device).is_capturing):
+        device = wp.get_device(search.device)
+        if not (device.is_cpu or bool(device.is_capturing)):
             pre.rebuild(search.x, r.refresh)
             return
         field.launches(km.any_refresh, 1, [r, search.replicas], [self.rebuild_due])
