@@ -19,7 +19,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .volume_exclusion import closest_approach2, in_reach
+from .volume_exclusion import closest_approach2, in_reach, pair_positions
 
 wp.set_module_options({"enable_backward": False})
 
@@ -197,10 +197,7 @@ def prune_pairs(
         return
     ci = pairs[t, 0]
     cj = pairs[t, 1]
-    x1 = wp.vec3d(x[cyl_bead0[ci]])
-    x2 = wp.vec3d(x[cyl_bead1[ci]])
-    y1 = wp.vec3d(x[cyl_bead0[cj]])
-    y2 = wp.vec3d(x[cyl_bead1[cj]])
+    x1, x2, y1, y2 = pair_positions(x, cyl_bead0, cyl_bead1, ci, cj)
     if not in_reach(x1, x2, y1, y2, cutoff, reach):
         return
     slot = wp.atomic_add(active_count, 0, 1)

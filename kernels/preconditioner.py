@@ -41,7 +41,7 @@ from typing import Any
 import warp as wp
 
 from .precision import overload_precisions
-from .volume_exclusion import closest_points, exclusion_pair
+from .volume_exclusion import closest_points, exclusion_pair, pair_positions
 
 wp.set_module_options({"enable_backward": False})
 
@@ -215,10 +215,7 @@ def exclusion_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32)
     cj = pairs[i, 1]
     if refresh[replica[cyl_bead0[ci]]] == 0:
         return
-    x1 = wp.vec3d(x[cyl_bead0[ci]])
-    x2 = wp.vec3d(x[cyl_bead1[ci]])
-    y1 = wp.vec3d(x[cyl_bead0[cj]])
-    y2 = wp.vec3d(x[cyl_bead1[cj]])
+    x1, x2, y1, y2 = pair_positions(x, cyl_bead0, cyl_bead1, ci, cj)
     mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
     if wp.dot(mid, mid) >= cutoff * cutoff:
         return

@@ -72,6 +72,14 @@ def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
 
 
 @wp.func
+def pair_positions(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
+                   ci: int, cj: int):
+    """The bead positions x1, x2 of cylinder ci and y1, y2 of cylinder cj, in float64 (nm)."""
+    return (wp.vec3d(x[cyl_bead0[ci]]), wp.vec3d(x[cyl_bead1[ci]]), wp.vec3d(x[cyl_bead0[cj]]),
+            wp.vec3d(x[cyl_bead1[cj]]))
+
+
+@wp.func
 def in_reach(x1: wp.vec3d, x2: wp.vec3d, y1: wp.vec3d, y2: wp.vec3d, cutoff: wp.float64, reach: wp.float64):
     """Whether the pair of cylinders x1 → x2, y1 → y2 counts: midpoints closer than ``cutoff`` and closest
     approach (:func:`closest_approach2`) below ``reach`` (nm). The closest approach is never more than the
@@ -311,16 +319,13 @@ def exclusion_forces(
         return
     ci = pairs[t, 0]
     cj = pairs[t, 1]
-    xi = x[cyl_bead0[ci]]
-    x1 = wp.vec3d(xi)
-    x2 = wp.vec3d(x[cyl_bead1[ci]])
-    y1 = wp.vec3d(x[cyl_bead0[cj]])
-    y2 = wp.vec3d(x[cyl_bead1[cj]])
+    x1, x2, y1, y2 = pair_positions(x, cyl_bead0, cyl_bead1, ci, cj)
     if not in_reach(x1, x2, y1, y2, cutoff, reach):
         return
     pair_energy, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
     wp.atomic_add(energy, replica_bin(replica, cyl_bead0[ci], first, stride, slot, ci), pair_energy)
     if with_forces != 0:
+        xi = x[cyl_bead0[ci]]  # its vector type is the run's precision
         wp.atomic_add(forces, cyl_bead0[ci], type(xi)(f1))
         wp.atomic_add(forces, cyl_bead1[ci], type(xi)(f2))
         wp.atomic_add(forces, cyl_bead0[cj], type(xi)(g1))

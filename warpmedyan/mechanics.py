@@ -213,13 +213,13 @@ class ForceField:
             self.sync_counts()
         cyl = st.cylinders
         out = lambda entity: [self.stats, self.replica, self.first[entity], self.stride]  # noqa: E731
-        active = self.terms if terms is None else tuple(t for t in self.terms if t in terms)
-        if "stretching" in active:
+        present = self.terms if terms is None else tuple(t for t in self.terms if t in terms)
+        if "stretching" in present:
             self.launches(self.kernels["filament"], cyl.capacity,
                           [self.count["cylinders"], x, cyl.bead0, cyl.bead1, cyl.monomers, cyl.next,
                            *self._filament_constants, wf],
                           [forces, *out("cylinders"), self.slot["stretching"], self.slot["bending"]])
-        if "volume_exclusion" in active and self.pairs.count:
+        if "volume_exclusion" in present and self.pairs.count:
             mech = self.scene.mechanics
             rows, count = ((self.pairs.active, self.pairs.active_counter) if pruned
                            else (self.pairs.pairs, self.pairs.counter))
@@ -229,14 +229,14 @@ class ForceField:
                            wp.float64(mech.volume_range), wf],
                           [forces, *out("cylinders"), self.slot["volume_exclusion"]])
         for term, group in (("linkers", st.linkers), ("motors", st.motors)):
-            if term in active:
+            if term in present:
                 self.launches(self.kernels["springs"], group.capacity,
                               [self.count[term], x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac,
                                group.stiffness, group.rest_length, wf], [forces, *out(term), self.slot[term]])
-        if "boundary" in active:
+        if "boundary" in present:
             self.launches(self.kernels["boundary"], st.beads.capacity, [self.count["beads"], x, *self._boundary, wf],
                           [forces, *out("beads"), self.slot["boundary"]])
-        if "external" in active:
+        if "external" in present:
             ld = st.loads
             self.launches(self.kernels["external"], ld.capacity,
                           [self.count["loads"], x, ld.bead, ld.force, ld.reference, wf],

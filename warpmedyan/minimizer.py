@@ -280,8 +280,7 @@ class DeviceLbfgs:
         launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam], [search.x_trial])
         field.stats.zero_()
         search.f_trial.zero_()
-        device = wp.get_device(search.device)
-        pruned = field.pairs is not None and (device.is_cpu or bool(device.is_capturing))
+        pruned = field.pairs is not None and self._branches()
         if pruned:
             field.prune_pairs(search.x, self.prune_margin, self.prune_limit)
         field.launch(search.x_trial, search.f_trial, True, pruned=pruned)
@@ -330,17 +329,22 @@ class DeviceLbfgs:
         launch(km.lbfgs_next, 1, [r, replicas, wp.float64(search.settings.max_displacement),
                                   wp.float64(self.move_limit), self.moved], [self.go])
 
+    def _branches(self) -> bool:
+        """Whether the trials take conditional branches (``wp.capture_if``): inside a captured graph, and on
+        the CPU, which reads a branch's condition without waiting. Trials launched from the host on a GPU
+        would wait for the device at every read, so there they do without: the full pair list instead of
+        the active one, and the rebuild's launches at every iteration."""
+        device = wp.get_device(self.search.device)
+        return device.is_cpu or bool(device.is_capturing)
+
     def _rebuild_where_due(self, pre: FilamentPreconditioner) -> None:
         """Rebuild P for the replicas flagged in ``refresh`` (at the start, every ``preconditioner_refresh``
         iterations and after a failed search). Its launches skip the other replicas' rows, but on the CPU
         they still cost their threads: a tenth of a contracted actomyosin_1um window's minimization when
         launched at every iteration. They therefore sit in a conditional branch, taken only where some
-        replica is due: inside a captured graph, and on the CPU, which reads the condition without
-        waiting; trials launched from the host on a GPU run them as they are, since reading the
-        condition there would wait for the device at every iteration."""
+        replica is due, wherever the trials branch (:meth:`_branches`)."""
         search, field, r = self.search, self.search.field, self.replicas
-        device = wp.get_device(search.device)
-        if not (device.is_cpu or bool(device.is_capturing)):
+        if not self._branches():
             pre.rebuild(search.x, r.refresh)
             return
         field.launches(km.any_refresh, 1, [r, search.replicas], [self.rebuild_due])
