@@ -17,6 +17,7 @@ from typing import Any
 
 import warp as wp
 
+from .neighbors import prune_due
 from .precision import overload_precisions
 from .reduction import BINS, replica_bin
 
@@ -179,9 +180,12 @@ def lbfgs_direction(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any)
 
 @wp.kernel
 def step_positions(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), direction: wp.array(dtype=Any),
-                   replica: wp.array(dtype=wp.int32), lam: wp.array(dtype=wp.float64), x_trial: wp.array(dtype=Any)):
-    """x_trial = x + λ_r p (λ in nm/pN, 0 for a replica that has stopped)."""
+                   replica: wp.array(dtype=wp.int32), lam: wp.array(dtype=wp.float64), x_trial: wp.array(dtype=Any),
+                   f_trial: wp.array(dtype=Any)):
+    """x_trial = x + λ_r p (λ in nm/pN, 0 for a replica that has stopped), and f_trial = 0 on every row
+    (launched over its rows) for the trial's forces to accumulate into."""
     i = wp.tid()
+    f_trial[i] = type(f_trial[i])()
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
         return
     xi = x[i]
@@ -214,6 +218,7 @@ class LbfgsReplicas:
     slot: wp.array(dtype=wp.int32)  # the slot of the accepted trial's pair, else −1
     renew: wp.array(dtype=wp.int32)  # 1: form a new direction after this trial
     refresh: wp.array(dtype=wp.int32)  # 1: rebuild the preconditioner before the next direction
+    refresh_any: wp.array(dtype=wp.int32)  # (1,): 1 while some replica's refresh is set, the rebuild's condition
     plain: wp.array(dtype=wp.int32)  # 1: search along f itself (a preconditioned search along P⁻¹f failed)
     base_weight: wp.array(dtype=wp.float64)  # weight of the preconditioned vector P⁻¹q in the direction
     lam: wp.array(dtype=wp.float64)  # the step of the trial
@@ -241,8 +246,9 @@ def lbfgs_start(st: LbfgsReplicas, start: wp.array2d(dtype=wp.float64), width: w
     0 if it has converged; its total energy, pN·nm; f·f, pN²; then its summary row, ``width`` columns).
     Every field of ``st`` is zeroed but status (SEARCHING or CONVERGED), renew and refresh (1 if it
     searches), energy, ff and step_cap (``max_step``, nm/pN); accepted[r] (a summary row) is the start's,
-    failure[r] is zeroed and trace[r] = (energy, 0, …). Thread 0 sets moved[0] = ``moved_since_build``
-    (nm, the neighbour list's) and go[0] = 0. One launch instead of two dozen zeroings and uploads."""
+    failure[r] is zeroed and trace[r] = (energy, 0, …). Thread 0 sets refresh_any[0] (1 if some replica
+    searches), moved[0] = ``moved_since_build`` (nm, the neighbour list's) and go[0] = 0. One launch
+    instead of two dozen zeroings and uploads."""
     r = wp.tid()
     searching = int(start[r, 0])
     st.status[r] = LBFGS_CONVERGED
@@ -283,6 +289,11 @@ def lbfgs_start(st: LbfgsReplicas, start: wp.array2d(dtype=wp.float64), width: w
         trace[r, k] = wp.float64(0.0)
     trace[r, 0] = start[r, 1]
     if r == 0:
+        any_searching = int(0)
+        for k in range(start.shape[0]):
+            if int(start[k, 0]) == 1:
+                any_searching = 1
+        st.refresh_any[0] = any_searching
         moved[0] = moved_since_build
         go[0] = 0
 
@@ -348,6 +359,7 @@ def lbfgs_judge(st: LbfgsReplicas, summary: wp.array(dtype=wp.float64), width: w
             st.step_cap[r] = max_step
             st.renew[r] = 1
             st.refresh[r] = 1
+            st.refresh_any[0] = 1
         elif preconditioned != 0 and st.plain[r] == 0:
             st.plain[r] = 1
             st.step_cap[r] = max_step
@@ -403,6 +415,7 @@ def lbfgs_store(st: LbfgsReplicas, folded: wp.array(dtype=wp.float64), summary: 
         st.renew[r] = 1
         if refresh_every > 0 and it % refresh_every == 0:
             st.refresh[r] = 1
+            st.refresh_any[0] = 1
 
 
 @wp.func
@@ -506,22 +519,14 @@ def lbfgs_two_loop(st: LbfgsReplicas):
 
 
 @wp.kernel
-def any_refresh(st: LbfgsReplicas, replicas: wp.int32, due: wp.array(dtype=wp.int32)):
-    """One thread: due[0] = 1 where some replica's preconditioner is flagged for a rebuild (``refresh``),
-    else 0: the condition of the captured rebuild, which is otherwise skipped whole."""
-    due[0] = int(0)
-    for r in range(replicas):
-        if st.refresh[r] != 0:
-            due[0] = int(1)
-
-
-@wp.kernel
 def lbfgs_first_loop(st: LbfgsReplicas):
     """Thread r, if renew[r], with the filament preconditioner: the first loop's α_k (``first_loop``),
-    which kernels/preconditioner.py precondition turns into P⁻¹q; clears ``refresh`` (the rebuild of
-    the preconditioner, launched before, has run)."""
+    which kernels/preconditioner.py precondition turns into P⁻¹q; clears ``refresh`` and, thread 0,
+    ``refresh_any`` (the rebuild of the preconditioner, launched before, has run)."""
     r = wp.tid()
     st.refresh[r] = 0
+    if r == 0:
+        st.refresh_any[0] = 0
     if st.renew[r] == 0 or st.status[r] != LBFGS_SEARCHING:
         return
     first_loop(st, r)
@@ -579,11 +584,13 @@ def lbfgs_fold_direction(st: LbfgsReplicas, pstats: wp.array(dtype=wp.float64)):
 
 @wp.kernel
 def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float64, move_limit: wp.float64,
-               moved: wp.array(dtype=wp.float64), go: wp.array(dtype=wp.int32)):
+               moved: wp.array(dtype=wp.float64), prune_limit: wp.float64, active_moved: wp.array(dtype=wp.float64),
+               go: wp.array(dtype=wp.int32), prune: wp.array(dtype=wp.int32), active_count: wp.array(dtype=wp.int32)):
     """One thread: the next trial's λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) for every
     searching replica (0 for the others); go[0] = 1 while some replica searches, none has become NaN or
     infinite, and moved[0] ≤ move_limit, moved[0] being the largest move of a bead since the neighbour
-    list was built (nm, ``track_moves``)."""
+    list was built (nm, ``accept_trial``). Then whether the next trial prunes the active list
+    (kernels/neighbors.py ``prune_due``, with ``prune_limit``)."""
     searching = int(0)
     failed = int(0)
     for r in range(replicas):
@@ -597,19 +604,25 @@ def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float
     go[0] = int(0)
     if searching == 1 and failed == 0 and moved[0] <= move_limit:
         go[0] = 1
+    prune_due(active_moved, prune_limit, prune, active_count)
 
 
 @wp.kernel
-def track_moves(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), reference: wp.array(dtype=Any),
-                active_reference: wp.array(dtype=Any), moved: wp.array(dtype=wp.float64),
-                active_moved: wp.array(dtype=wp.float64)):
-    """moved[0] = max(moved[0], |x_i − reference_i|) over the beads (nm), reference being the positions
-    at the neighbour list's build, and active_moved[0] likewise from the positions at the last prune of
-    its active list (warpmedyan/neighbors.py): each running maximum bounds every bead's present distance
-    from there."""
+def accept_trial(count: wp.array(dtype=wp.int32), take: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+                 x_trial: wp.array(dtype=Any), f_trial: wp.array(dtype=Any), x: wp.array(dtype=Any),
+                 f: wp.array(dtype=Any), reference: wp.array(dtype=Any), active_reference: wp.array(dtype=Any),
+                 moved: wp.array(dtype=wp.float64), active_moved: wp.array(dtype=wp.float64)):
+    """x, f ← x_trial, f_trial on the beads of the replicas with take[r] = 1 (as ``take_where``); then at
+    every bead moved[0] = max(moved[0], |x_i − reference_i|) (nm), reference being the positions at the
+    neighbour list's build, and active_moved[0] likewise from the positions at the last prune of its
+    active list (warpmedyan/neighbors.py): each running maximum bounds every bead's present distance from
+    there."""
     i = wp.tid()
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
         return
+    if take[replica[i]] != 0:
+        x[i] = x_trial[i]
+        f[i] = f_trial[i]
     xi = wp.vec3d(x[i])
     wp.atomic_max(moved, 0, wp.length(xi - wp.vec3d(reference[i])))
     wp.atomic_max(active_moved, 0, wp.length(xi - wp.vec3d(active_reference[i])))
@@ -632,10 +645,11 @@ overload_precisions(
 )
 overload_precisions(update_direction, lambda s, v: {"forces": wp.array(dtype=v), "direction": wp.array(dtype=v)})
 overload_precisions(step_positions, lambda s, v: {"x": wp.array(dtype=v), "direction": wp.array(dtype=v),
-                                                  "x_trial": wp.array(dtype=v)})
+                                                  "x_trial": wp.array(dtype=v), "f_trial": wp.array(dtype=v)})
 overload_precisions(trial_positions, lambda s, v: {"x": wp.array(dtype=v), "direction": wp.array(dtype=v),
                                                    "x_trial": wp.array(dtype=v)})
 overload_precisions(take_where, lambda s, v: {"x_src": wp.array(dtype=v), "f_src": wp.array(dtype=v),
                                               "x_dst": wp.array(dtype=v), "f_dst": wp.array(dtype=v)})
-overload_precisions(track_moves, lambda s, v: {"x": wp.array(dtype=v), "reference": wp.array(dtype=v),
-                                              "active_reference": wp.array(dtype=v)})
+overload_precisions(accept_trial, lambda s, v: {"x_trial": wp.array(dtype=v), "f_trial": wp.array(dtype=v),
+                                                "x": wp.array(dtype=v), "f": wp.array(dtype=v),
+                                                "reference": wp.array(dtype=v), "active_reference": wp.array(dtype=v)})

@@ -164,12 +164,13 @@ def moves_since_build(
     wp.atomic_max(moved, 0, move)
 
 
-@wp.kernel
+@wp.func
 def prune_due(moved: wp.array(dtype=wp.float64), limit: wp.float64, due: wp.array(dtype=wp.int32),
               active_count: wp.array(dtype=wp.int32)):
-    """One thread: due[0] = 1 where a bead may have moved more than ``limit`` nm since the active list was
-    pruned (``moved``, kernels/minimizer.py track_moves); the list is then emptied and the moves counted
-    afresh, for :func:`prune_pairs` and :func:`set_reference` to refill it."""
+    """due[0] = 1 where a bead may have moved more than ``limit`` nm since the active list was pruned
+    (``moved``, kernels/minimizer.py accept_trial); the list is then emptied and the moves counted
+    afresh, for :func:`prune_pairs` and :func:`set_reference` to refill it. Called by one thread
+    (kernels/minimizer.py lbfgs_next, before each trial)."""
     due[0] = int(0)
     if moved[0] > limit:
         due[0] = int(1)

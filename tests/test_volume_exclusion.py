@@ -268,7 +268,9 @@ def test_the_active_list_holds_the_pairs_within_reach_and_the_margin(device):
     x0 = sim.bead_positions()
     e0 = sim.energy()["volume_exclusion"]  # builds the list at x0
     pairs.forget_active(x)
-    ff.prune_pairs(x, margin, -1.0)
+    pairs.active_due.fill_(1)  # as lbfgs_next flags it before a trial, emptying the list
+    pairs.active_counter.zero_()
+    ff.prune_pairs(x, margin)
     active = pairs.active.numpy()[: int(pairs.active_counter.numpy()[0])]
     want = reference_pairs(sim, x0, mech.volume_cutoff + margin, RANGE + margin)
     assert len(want) > 10 and pairs.count > len(want)  # the prune leaves candidates out

@@ -92,7 +92,7 @@ class ForceField:
             ("boundary", kb.boundary_forces), ("external", ke.external_forces), ("finish", km.finish_forces),
             ("direction", km.update_direction), ("trial", km.trial_positions), ("step", km.step_positions),
             ("take", km.take_where), ("lbfgs_history", km.lbfgs_history), ("lbfgs_direction", km.lbfgs_direction),
-            ("track_moves", km.track_moves), ("prune", kn.prune_pairs), ("set_reference", kn.set_reference))}
+            ("accept", km.accept_trial), ("prune", kn.prune_pairs), ("set_reference", kn.set_reference))}
         self._set_constants()
 
     def _set_constants(self) -> None:
@@ -242,15 +242,13 @@ class ForceField:
                           [self.count["loads"], x, ld.bead, ld.force, ld.reference, wf],
                           [forces, *out("loads"), self.slot["external"]])
 
-    def prune_pairs(self, x: wp.array, margin: float, limit: float) -> None:
+    def prune_pairs(self, x: wp.array, margin: float) -> None:
         """Refill the candidate list's active list (warpmedyan/neighbors.py) with its pairs within the
-        cutoff and range plus ``margin`` nm at positions ``x``, in a conditional branch taken where a bead
-        may have moved more than ``limit`` nm since the last prune (the moves that kernels/minimizer.py
-        track_moves counts): inside a captured graph, or on the CPU, which reads the condition without
-        waiting for anything."""
+        cutoff and range plus ``margin`` nm at positions ``x``, in a conditional branch taken where
+        ``active_due`` is set (by kernels/minimizer.py lbfgs_next, where a bead may have moved too far since
+        the last prune): inside a captured graph, or on the CPU, which reads the condition without waiting
+        for anything."""
         pairs, cyl, mech = self.pairs, self.state.cylinders, self.scene.mechanics
-        self.launches(kn.prune_due, 1, [pairs.active_moved, wp.float64(limit)],
-                      [pairs.active_due, pairs.active_counter])
 
         def refill():
             self.launches(self.kernels["prune"], pairs.capacity,

@@ -177,7 +177,8 @@ class DeviceLbfgs:
         self.trace = buffer("lbfgs.trace", (n, settings.max_iterations + 1 if search.tracing else 1), wp.float64)
         self.moved = buffer("lbfgs.moved", (1,), wp.float64)
         self.go = buffer("lbfgs.go", (1,), wp.int32)
-        self.rebuild_due = buffer("lbfgs.rebuild_due", (1,), wp.int32)
+        self.unpruned = (buffer("lbfgs.unpruned_moved", (1,), wp.float64), buffer("lbfgs.unpruned_due", (1,), wp.int32),
+                         buffer("lbfgs.unpruned_count", (1,), wp.int32))  # lbfgs_next's where no trial prunes
         self.terms = buffer("lbfgs.terms", (len(field.terms),), wp.int32)
         for array in (self.s_hist, self.y_hist):
             array.zero_()
@@ -277,12 +278,12 @@ class DeviceLbfgs:
         search, field, settings = self.search, self.search.field, self.search.settings
         st, r, launch = field.state, self.replicas, field.launches
         n, m, replicas, width = search.n, settings.history, search.replicas, ForceField.WIDTH
-        launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam], [search.x_trial])
+        launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam],
+               [search.x_trial, search.f_trial])
         field.stats.zero_()
-        search.f_trial.zero_()
         pruned = field.pairs is not None and self._branches()
         if pruned:
-            field.prune_pairs(search.x, self.prune_margin, self.prune_limit)
+            field.prune_pairs(search.x, self.prune_margin)
         field.launch(search.x_trial, search.f_trial, True, pruned=pruned)
         launch(field.kernels["finish"], n, [search.beads, search.f_trial, st.beads.free, search.f, search.p,
                                             field.replica, field.first["beads"], field.stride, field.stat],
@@ -301,12 +302,13 @@ class DeviceLbfgs:
         launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F, ForceField.FF,
                                           settings.force_tolerance, settings.max_iterations, refresh_every,
                                           settings.max_step], [self.accepted, self.trace])
-        launch(field.kernels["take"], n, [search.beads, r.accepted, field.replica, search.x_trial, search.f_trial],
-               [search.x, search.f])
-        if field.pairs is not None:
+        moves = [search.beads, r.accepted, field.replica, search.x_trial, search.f_trial]
+        if field.pairs is None:
+            launch(field.kernels["take"], n, moves, [search.x, search.f])
+        else:  # the move, and how far the beads have come since the list's build and its last prune
             pairs = field.pairs
-            launch(field.kernels["track_moves"], n, [search.beads, search.x, pairs.reference, pairs.active_reference],
-                   [self.moved, pairs.active_moved])
+            launch(field.kernels["accept"], n, moves, [search.x, search.f, pairs.reference, pairs.active_reference,
+                                                       self.moved, pairs.active_moved])
         self._direction()
 
     def _direction(self) -> None:
@@ -326,8 +328,14 @@ class DeviceLbfgs:
                [search.beads, search.f, base, self.s_hist, self.y_hist, field.replica, field.first["beads"],
                 r.coefficients, r.base_weight, r.renew], [search.p, field.pstats])
         launch(km.lbfgs_fold_direction, replicas, [r, field.pstats])
+        pairs = field.pairs
+        if pairs is not None and self._branches():
+            moved, limit, due, count = pairs.active_moved, self.prune_limit, pairs.active_due, pairs.active_counter
+        else:  # no trial prunes: an infinite limit on buffers of no use
+            (moved, due, count), limit = self.unpruned, math.inf
         launch(km.lbfgs_next, 1, [r, replicas, wp.float64(search.settings.max_displacement),
-                                  wp.float64(self.move_limit), self.moved], [self.go])
+                                  wp.float64(self.move_limit), self.moved, wp.float64(limit), moved],
+               [self.go, due, count])
 
     def _branches(self) -> bool:
         """Whether the trials take conditional branches (``wp.capture_if``): inside a captured graph, and on
@@ -343,12 +351,11 @@ class DeviceLbfgs:
         they still cost their threads: a tenth of a contracted actomyosin_1um window's minimization when
         launched at every iteration. They therefore sit in a conditional branch, taken only where some
         replica is due, wherever the trials branch (:meth:`_branches`)."""
-        search, field, r = self.search, self.search.field, self.replicas
+        search, r = self.search, self.replicas
         if not self._branches():
             pre.rebuild(search.x, r.refresh)
             return
-        field.launches(km.any_refresh, 1, [r, search.replicas], [self.rebuild_due])
-        wp.capture_if(self.rebuild_due, lambda: pre.rebuild(search.x, r.refresh))
+        wp.capture_if(r.refresh_any, lambda: pre.rebuild(search.x, r.refresh))
 
     def _report(self, status: np.ndarray) -> None:
         """Copy the outcome into the search (one read of each per-replica array), or raise for a replica
@@ -384,6 +391,8 @@ def lbfgs_replicas(replicas: int, memory: int, device, buffer=None) -> km.LbfgsR
             shape = (replicas, memory)
         elif name == "coefficients":
             shape = (replicas, 2 * memory + 1)
+        elif name == "refresh_any":
+            shape = (1,)
         else:
             shape = (replicas,)
         dtype = var.type.dtype
