@@ -8,9 +8,10 @@ the cylinder holding m. A site holds at most one linker or motor end.
 
 A pair is two sites on different filaments whose distance lies in the species' range (α-actinin
 30–40 nm, NMII 175–225 nm); it belongs to the compartment holding its midpoint. Per window (after
-each minimization) the host lists every existing site, counts each site's partners j > i from a hash
-grid on site positions, and enters each site in the compartments its pairs' midpoints can lie in
-(its *near sites*, sorted by compartment, then site, with cumulative partner counts). No pair is
+each minimization) the host lists every existing site, sorts the sites into cells at least as wide as
+the range, counts each site's partners after it in that cell order (:func:`count_partners`), and enters
+each site in the compartments its pairs' midpoints can lie in (its *near sites*, sorted by compartment,
+then cell order, with cumulative partner counts). No pair is
 stored. The binding channel of compartment c then has
 
     a = k · L_c · B_c      (B_c = Σ partners of c's near sites ≥ the pairs of c; L_c: free molecules)
@@ -266,7 +267,7 @@ def candidates(bp: BindingPool, motor: int, c: int):
 @wp.func
 def candidate_entry(bp: BindingPool, motor: int, c: int, t: wp.int64):
     """(e, k) of candidate t of compartment c (:func:`candidate`): the entry e of its first site among
-    c's near sites, by bisection on the cumulative counts, and the rank k of its partner."""
+    c's near sites, by bisection on the cumulative counts, and the index k of its partner among i's."""
     start, end = near_slice(bp, motor, c)
     t = near_cum(bp, motor, start) + t
     lo = start
@@ -303,10 +304,10 @@ def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.in
     """Candidate t (0 ≤ t < B_c) of compartment c: (first site, second site) of a pair of c, or −1, −1.
 
     The candidates are (i, k) for every near site i of c (a site within half the range's maximum, plus
-    1 nm, of c along every axis) and k < n_i, its partners j > i in range anywhere, in the order of the
-    near sites: i by bisection on the cumulative counts, then k. Candidate (i, k) is the k-th partner
-    of i among c's near sites after i, in site order; where there is none, or the pair's midpoint is not
-    in c, it is no pair. Both sites of a pair of c are near sites of c, so each pair of c is exactly one
+    1 nm, of c along every axis) and k < n_i, its partners in range anywhere that follow it in cell
+    order (:func:`count_partners`), in the order of the near sites: i by bisection on the cumulative
+    counts, then k. Candidate (i, k) is the k-th partner of i among c's near sites after i, which are
+    in cell order too; where there is none, or the pair's midpoint is not in c, it is no pair. Both sites of a pair of c are near sites of c, so each pair of c is exactly one
     candidate."""
     e, k = candidate_entry(bp, motor, c, t)
     return candidate_partner(bp, fs, motor, c, e, k)
@@ -583,33 +584,96 @@ def mark_occupied(bp: BindingPool, motor: int, alive: wp.array(dtype=wp.int32), 
             bp.occupant[s] = 2 * i + motor
 
 
+@wp.func
+def site_cell(p: wp.vec3f, width: wp.float64, dims: wp.vec3i):
+    """The cell (ix, iy, iz) of a site at p (nm): ⌊p / width⌋ on each axis, clamped to the grid's
+    ``dims``. Two sites less than ``width`` apart along an axis lie in one cell or in adjacent cells along
+    it (the clamp keeps that)."""
+    c = wp.vec3i(0, 0, 0)
+    for a in range(3):
+        c[a] = wp.clamp(int(wp.floor(wp.float64(p[a]) / width)), 0, dims[a] - 1)
+    return c
+
+
 @wp.kernel
-def count_partners(grid: wp.uint64, points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
-                   radius: wp.float32, d2_min: wp.float64, d2_max: wp.float64, partners: wp.array(dtype=wp.int32)):
-    """partners[i] = the sites j > i on other filaments in range of site i (the test of
-    :func:`in_range`), among the hash grid's points within ``radius`` (a little more than the range,
-    so that the grid's float32 arithmetic loses none)."""
+def cell_keys(points: wp.array(dtype=wp.vec3f), width: wp.float64, dims: wp.vec3i, keys: wp.array(dtype=wp.int32),
+              order: wp.array(dtype=wp.int32)):
+    """Site i's cell (:func:`site_cell`) as keys[i] = (iz · dims_y + iy) · dims_x + ix, and order[i] = i,
+    for the sort into cell order."""
     i = wp.tid()
-    p = points[i]
-    f = site_fil[i]
-    query = wp.hash_grid_query(grid, p, radius)
-    j = int(0)
-    n = int(0)
-    while wp.hash_grid_query_next(query, j):
-        if j > i and site_fil[j] != f:
-            if within(p, points[j], d2_min, d2_max):
-                n += 1
-    partners[i] = n
+    c = site_cell(points[i], width, dims)
+    keys[i] = (c[2] * dims[1] + c[1]) * dims[0] + c[0]
+    order[i] = i
 
 
 @wp.kernel
-def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots: int,
+def cell_ranges(keys: wp.array(dtype=wp.int32), n: int, order: wp.array(dtype=wp.int32),
+                points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
+                cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32),
+                sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32),
+                rank: wp.array(dtype=wp.int32)):
+    """Entry k of the n sites sorted by cell (then site): cell_start and cell_end of its cell where it is
+    the first or the last of it (both zeroed before, so that an empty cell is empty), its position and
+    filament in cell order, and rank[site] = k."""
+    k = wp.tid()
+    rank[order[k]] = k
+    key = keys[k]
+    if k == 0:
+        cell_start[key] = k
+    elif keys[k - 1] != key:
+        cell_start[key] = k
+    if k == n - 1:
+        cell_end[key] = k + 1
+    elif keys[k + 1] != key:
+        cell_end[key] = k + 1
+    sorted_x[k] = points[order[k]]
+    sorted_fil[k] = site_fil[order[k]]
+
+
+@wp.kernel
+def count_partners(cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32),
+                   order: wp.array(dtype=wp.int32), sorted_x: wp.array(dtype=wp.vec3f),
+                   sorted_fil: wp.array(dtype=wp.int32), width: wp.float64, dims: wp.vec3i, d2_min: wp.float64,
+                   d2_max: wp.float64, partners: wp.array(dtype=wp.int32)):
+    """partners[i] = the partners of site i that follow it in cell order: the sites j on other filaments
+    in range of i (the test of :func:`in_range`) with rank[j] > rank[i] (``cell_ranges``). Thread k takes
+    the k-th site in cell order. A cell is wider than the range, so i's partners lie in its own cell and
+    the 26 around it; those that follow it are the sites after it in its own cell and every site of the
+    13 cells after its own in (z, y, x) order, whose indices are the larger. Each pair is met once,
+    by the thread of its first site."""
+    k = wp.tid()
+    p = sorted_x[k]
+    f = sorted_fil[k]
+    c = site_cell(p, width, dims)
+    n = int(0)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                after = dz > 0 or (dz == 0 and (dy > 0 or (dy == 0 and dx >= 0)))
+                nx = c[0] + dx
+                ny = c[1] + dy
+                nz = c[2] + dz
+                inside = nx >= 0 and nx < dims[0] and ny >= 0 and ny < dims[1] and nz >= 0 and nz < dims[2]
+                if after and inside:
+                    cell = (nz * dims[1] + ny) * dims[0] + nx
+                    first = cell_start[cell]
+                    if dx == 0 and dy == 0 and dz == 0:
+                        first = k + 1
+                    for m in range(first, cell_end[cell]):
+                        if sorted_fil[m] != f:
+                            if within(p, sorted_x[m], d2_min, d2_max):
+                                n += 1
+    partners[order[k]] = n
+
+
+@wp.kernel
+def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots: int, rank: wp.array(dtype=wp.int32),
                  keys: wp.array(dtype=wp.int64), sites: wp.array(dtype=wp.int32)):
     """The compartments site i is a near site of: those holding a point within ``reach`` of it along
     every axis (half the range's maximum, plus a margin), where the midpoint of any of its pairs lies,
-    each once. Entry i · slots + q gets the key c · n + i (n sites) and the site i; unused entries get
-    the key compartments · n, past every compartment, and the site −1. A site without partners j > i
-    is entered too: it may be the second site of a pair."""
+    each once. Entry i · slots + q gets the key c · n + rank[i] (n sites; the rank of ``count_partners``)
+    and the site i; unused entries get the key compartments · n, past every compartment, and the site −1.
+    A site without partners after it is entered too: it may be the second site of a pair."""
     i = wp.tid()
     n = wp.int64(bp.site_x.shape[0])
     past = wp.int64(fs.compartments) * n
@@ -627,7 +691,7 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots:
     for ix in range(lo[0], hi[0] + 1):
         for iy in range(lo[1], hi[1] + 1):
             for iz in range(lo[2], hi[2] + 1):
-                key = wp.int64(fs.home[(ix * g[1] + iy) * g[2] + iz]) * n + wp.int64(i)
+                key = wp.int64(fs.home[(ix * g[1] + iy) * g[2] + iz]) * n + wp.int64(rank[i])
                 seen = int(0)
                 for q in range(used):
                     if keys[i * slots + q] == key:

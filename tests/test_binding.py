@@ -16,7 +16,7 @@ from conftest import scene_dict
 from test_filament_chemistry import NONE, straight
 
 from warpmedyan import Scene, Simulation
-from warpmedyan.binding import empty_binding_pool
+from warpmedyan.binding import empty_binding_pool, site_grid
 from warpmedyan.kernels import binding as kb
 from warpmedyan.kernels import filament_chemistry as kfc
 
@@ -305,6 +305,19 @@ def pairs_in_range(species, fil, dist, midpoints):
     return i, j
 
 
+def cell_ranks(sim, species):
+    """Each site's rank in cell order, derived here: the sites sorted by the cell of the species' site grid
+    (warpmedyan/binding.py site_grid: cells of width w, at least the range) that holds their float32
+    position, ⌊x / w⌋ per axis clamped to the grid, cells in (z, y, x) order, then by site index."""
+    width, dims = site_grid(sim.scene.boundary.extent, species.range[1])
+    x = sim.binding.sites["site_x"].numpy().astype(np.float64)
+    cell = np.clip(np.floor(x / width).astype(int), 0, np.array(dims) - 1)
+    linear = (cell[:, 2] * dims[1] + cell[:, 1]) * dims[0] + cell[:, 0]
+    rank = np.empty(len(x), dtype=np.int64)
+    rank[np.lexsort((np.arange(len(x)), linear))] = np.arange(len(x))
+    return rank
+
+
 def binding_scene(boundary, compartment, filaments):
     data = scene_dict(filaments, shift=0.0, compartments={"size": [compartment] * 3},
                       chemistry={"actin": dict(NONE, concentration=0.0), "alpha_actinin": {"concentration": 1.0},
@@ -324,7 +337,8 @@ BINDING_SCENES = {  # a box of 3 × 3 × 3 compartments; a ball in 6 × 6 × 6, 
 @pytest.mark.parametrize("shape", sorted(BINDING_SCENES))
 def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, shape):
     # No pair is listed. Each compartment c has B_c candidates, its channel weight: B_c = Σ partners
-    # j > i over c's near sites i. Enumerating every candidate t < B_c of every compartment must give
+    # after i in cell order (cell_ranks) over c's near sites i. Enumerating every candidate t < B_c of every
+    # compartment must give
     # each pair of c (brute force: in range, on different filaments, midpoint in c) exactly once and
     # nothing else; the rest are null. In the ball, cells outside it belong to the nearest live
     # compartment, so a site's cells can name one compartment twice.
@@ -338,13 +352,14 @@ def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, sh
     for motor, (prefix, species) in enumerate((("l_", chem.linkers), ("m_", chem.motors))):
         i, j = pairs_in_range(species, fil, dist, midpoints)
         assert len(i) > (10 if motor == 0 else 300)
-        partners = np.bincount(i, minlength=len(pos))
+        rank = cell_ranks(sim, species)
+        partners = np.bincount(np.where(rank[i] < rank[j], i, j), minlength=len(pos))  # at the pair's first site
         starts, near = sim.binding.near[prefix + "near_start"].numpy(), sim.binding.near[prefix + "near"].numpy()
         kind = kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS
         nulls = 0
         for c in range(count):
             members = near[starts[c]: starts[c + 1]]
-            assert (np.diff(members) > 0).all()  # by site, each once
+            assert (np.diff(rank[members]) > 0).all()  # in cell order, each once
             b_c = int(weights[kind, c])
             assert b_c == partners[members].sum()
             want = sorted(zip(i[comp[i, j] == c].tolist(), j[comp[i, j] == c].tolist()))
@@ -354,10 +369,39 @@ def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, sh
             out = wp.zeros((b_c, 2), dtype=wp.int32, device=device)
             wp.launch(every_candidate, b_c, [sim.binding.pool, sim.filament_chemistry.pool, motor, c], [out],
                       device=device)
-            got = out.numpy()
+            got = np.sort(out.numpy(), axis=1)  # a pair as (lower, higher) site index, like want
             assert sorted(map(tuple, got[got[:, 0] >= 0].tolist())) == want, f"compartment {c}"
             nulls += int((got[:, 0] < 0).sum())
         assert nulls > 0  # near sites reach past their compartment, so some candidates are not pairs
+
+
+@pytest.mark.parametrize("motor", [0, 1])
+def test_partner_counts_are_the_brute_force_pairs_after_each_site_in_cell_order(device, motor):
+    # 3,000 sites on 40 filaments, strewn over the box and up to 300 nm beyond it (those count in the
+    # nearest cell): each site's count is the number of sites on other filaments in range whose rank
+    # (cell_ranks, derived here) is higher, by brute force over all pairs, and the ranks are those
+    # derived here
+    sim = Simulation(BINDING_SCENES["box"](np.random.default_rng(7)), device=device, seed=1)
+    species = (sim.scene.chemistry.linkers, sim.scene.chemistry.motors)[motor]
+    rng = np.random.default_rng(3 + motor)
+    n, extent = 3000, sim.scene.boundary.extent
+    x = rng.uniform(-300.0, extent + 300.0, (n, 3)).astype(np.float32)
+    if motor == 0:  # linkers' range is short: crowd a corner of the box so that many pairs are in range
+        x = (x / 8.0).astype(np.float32)
+    fil = rng.integers(0, 40, n).astype(np.int32)
+    bc = sim.binding
+    bc.sites["site_x"] = wp.array(x, dtype=wp.vec3f, device=device)
+    bc.sites["site_fil"] = wp.array(fil, dtype=wp.int32, device=device)
+    partners, rank = bc._count_partners("lm"[motor] + "_", *species.range, n)
+    want_rank = cell_ranks(sim, species)
+    assert (rank.numpy() == want_rank).all()
+    d = x[:, None, :] - x[None, :, :]  # float32 differences, squared and summed in float64 as the kernels do
+    d2 = (d.astype(np.float64) ** 2).sum(axis=-1)
+    r_min, r_max = species.range
+    pair = (d2 >= r_min ** 2) & (d2 <= r_max ** 2) & (fil[:, None] != fil[None])
+    want = (pair & (want_rank[None, :] > want_rank[:, None])).sum(axis=1)
+    assert want.sum() > 1000 and (x < 0).any()
+    assert (partners.numpy() == want).all()
 
 
 def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
@@ -381,7 +425,7 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
         wp.launch(draw_pairs, draws, [sim.binding.pool, sim.filament_chemistry.pool, motor, c, 11], [out],
                   device=device)
         got = out.numpy()
-        drawn = got[got[:, 0] >= 0]
+        drawn = np.sort(got[got[:, 0] >= 0], axis=1)  # a pair as (lower, higher) site index, like want
         index = {pair: k for k, pair in enumerate(want)}
         assert all((a, b) in index for a, b in drawn.tolist())  # only pairs of c
         p = n_pairs / b_c

@@ -373,7 +373,7 @@ def removal_scene_state(device):
     from test_binding import bound_network
 
     # a seed and length at which at least 3 filaments hold no linker or motor end (NMII binds most of them)
-    sim = bound_network(device, compartment=500.0, filaments=40, seed=2, windows=2)
+    sim = bound_network(device, compartment=500.0, filaments=40, seed=2, windows=1)
     st, rng = sim.state, np.random.default_rng(11)
     cyl = {k: st.cylinders.host(k) for k in st.cylinders.specs}
     fil = {k: st.filaments.host(k) for k in st.filaments.specs}

@@ -35,12 +35,24 @@ NEAR_MARGIN = 1.0
 midpoints: far above the float32 rounding of site positions and midpoints."""
 
 GRID_SLACK = 0.01
-"""nm added to the range where the hash grid (float32 arithmetic) looks for partners, so that its
-rounding loses none; the range test itself decides (kernels/binding.py ``within``)."""
+"""nm added to the range in the width of the cells where partners are looked for, far above the rounding
+of the cell test; the range test itself decides (kernels/binding.py ``within``)."""
 
-MAX_HASH_CELLS = 256
-"""Hash-grid cells per axis at most; below that the grid spans the boundary with cells of the binding
-range, so that no two cells of the domain share a hash bucket."""
+MAX_SITE_CELLS = 1 << 20
+"""Cells of a species' site grid at most (its start and end arrays take 8 bytes a cell): a boundary
+larger than that many cells of the binding range gets wider cells."""
+
+
+def site_grid(extent, reach: float) -> tuple[float, wp.vec3i]:
+    """(width, dims) of the cells that span the boundary's box [0, extent] (nm) for partners within ``reach``
+    nm: cells at least ``reach`` + GRID_SLACK wide, so that a site's partners lie in its cell and the 26
+    around it, and at most MAX_SITE_CELLS of them."""
+    width = reach + GRID_SLACK
+    while True:
+        dims = [max(1, int(np.ceil(e / width))) for e in extent]
+        if int(np.prod(dims)) <= MAX_SITE_CELLS:
+            return width, wp.vec3i(*dims)
+        width *= 1.25
 
 
 class BindingChemistry:
@@ -57,11 +69,8 @@ class BindingChemistry:
         self.heads = (wp.full(grid.count, -1, dtype=wp.int32, device=dev),
                       wp.full(grid.count, -1, dtype=wp.int32, device=dev))
         self.species_slot0 = species_slot0
-        self.hash = {}
-        for prefix, spec in (("l", self.linkers), ("m", self.motors)):
-            if spec:
-                dims = [min(MAX_HASH_CELLS, max(1, int(np.ceil(e / spec.range[1])) + 1)) for e in scene.boundary.extent]
-                self.hash[prefix] = wp.HashGrid(*dims, device=dev)
+        self.cells = {prefix: site_grid(scene.boundary.extent, spec.range[1])
+                      for prefix, spec in (("l", self.linkers), ("m", self.motors)) if spec}
         empty = lambda: wp.zeros(1, dtype=wp.int32, device=dev)  # noqa: E731
         self.sites = {"site_start": empty(), "site_first": empty(), "site_cyl": empty(), "site_m": empty(),
                       "occupant": empty(), "site_x": wp.zeros(1, dtype=wp.vec3f, device=dev), "site_fil": empty()}
@@ -220,12 +229,7 @@ class BindingChemistry:
                               prefix + "near_start": start, prefix + "near_cum": cum})
             return
         r_min, r_max = distance
-        radius, points = r_max + GRID_SLACK, self.sites["site_x"]
-        grid = self.hash[prefix[0]]
-        grid.build(points, radius)  # cells as wide as the query: 3 × 3 × 3 of them
-        partners = self._scratch.array(prefix + "partners", n_sites, wp.int32)
-        self._launches(kb.count_partners, n_sites, [grid.id, points, self.sites["site_fil"], wp.float32(radius),
-                                                    r_min * r_min, r_max * r_max], [partners])
+        partners, rank = self._count_partners(prefix, r_min, r_max, n_sites)
         reach = 0.5 * r_max + NEAR_MARGIN
         slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1)  # compartments per site at most
                              for n, h in zip(self.grid.shape, self.grid.size)]))
@@ -233,7 +237,7 @@ class BindingChemistry:
         # the radix sort needs twice the length
         keys = self._scratch.array(prefix + "near_keys", 2 * entries, wp.int64)
         sites = self._scratch.array(prefix + "near", 2 * entries, wp.int32)
-        self._launches(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots],
+        self._launches(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots, rank],
                        [keys, sites])
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
         wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (comps * n_sites).bit_length()))
@@ -244,6 +248,34 @@ class BindingChemistry:
         cum[:1].zero_()
         wp.utils.array_scan(counts, cum[1:], inclusive=True)
         self.near.update({prefix + "near": sites[:entries], prefix + "near_start": start, prefix + "near_cum": cum})
+
+    def _count_partners(self, prefix: str, r_min: float, r_max: float, n_sites: int) -> tuple[wp.array, wp.array]:
+        """(partners, rank), both (n_sites,): each site's rank in cell order (the sites sorted by the cell
+        of :func:`site_grid` they lie in, then by index: a stable radix sort on the cell index) and its
+        partners that follow it in that order, the sites on other filaments between ``r_min`` and
+        ``r_max`` nm of it (kernels/binding.py ``count_partners``). One thread per site meets the sites
+        after it in its cell and in the 13 cells after its own, half the sites that a query of the 27
+        cells around it would meet."""
+        width, dims = self.cells[prefix[0]]
+        points, fil = self.sites["site_x"], self.sites["site_fil"]
+        cells = dims[0] * dims[1] * dims[2]
+        keys = self._scratch.array(prefix + "cell_keys", 2 * n_sites, wp.int32)  # the sort needs twice the length
+        order = self._scratch.array(prefix + "cell_order", 2 * n_sites, wp.int32)
+        self._launches(kb.cell_keys, n_sites, [points, width, dims], [keys, order])
+        wp.utils.radix_sort_pairs(keys, order, n_sites, end_bit=max(1, cells.bit_length()))
+        start = self._scratch.array(prefix + "cell_start", cells, wp.int32)
+        end = self._scratch.array(prefix + "cell_end", cells, wp.int32)
+        start.zero_()
+        end.zero_()
+        sorted_x = self._scratch.array(prefix + "cell_x", n_sites, wp.vec3f)
+        sorted_fil = self._scratch.array(prefix + "cell_fil", n_sites, wp.int32)
+        rank = self._scratch.array(prefix + "rank", n_sites, wp.int32)
+        self._launches(kb.cell_ranges, n_sites, [keys, n_sites, order, points, fil],
+                       [start, end, sorted_x, sorted_fil, rank])
+        partners = self._scratch.array(prefix + "partners", n_sites, wp.int32)
+        self._launches(kb.count_partners, n_sites, [start, end, order, sorted_x, sorted_fil, width, dims,
+                                                    r_min * r_min, r_max * r_max], [partners])
+        return partners, rank
 
     # ----------------------------------------------------------------------------------------------
     def before_launch(self) -> None:
