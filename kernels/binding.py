@@ -307,8 +307,8 @@ def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.in
     1 nm, of c along every axis) and k < n_i, its partners in range anywhere that follow it in cell
     order (:func:`count_partners`), in the order of the near sites: i by bisection on the cumulative
     counts, then k. Candidate (i, k) is the k-th partner of i among c's near sites after i, which are
-    in cell order too; where there is none, or the pair's midpoint is not in c, it is no pair. Both sites of a pair of c are near sites of c, so each pair of c is exactly one
-    candidate."""
+    in cell order too; where there is none, or the pair's midpoint is not in c, it is no pair. Both
+    sites of a pair of c are near sites of c, so each pair of c is exactly one candidate."""
     e, k = candidate_entry(bp, motor, c, t)
     return candidate_partner(bp, fs, motor, c, e, k)
 
