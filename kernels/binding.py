@@ -74,7 +74,7 @@ class BindingPool:
     site_x: wp.array(dtype=wp.vec3f)  # (sites,) positions at the start of the window (nm)
     site_fil: wp.array(dtype=wp.int32)  # (sites,) filament of each site
     # per species (l_: linkers, m_: motors): each compartment's near sites (kernels: pick_pair)
-    l_near: wp.array(dtype=wp.int32)  # (entries,) site indices, sorted by compartment, then site
+    l_near: wp.array(dtype=wp.int32)  # (entries,) site indices, sorted by compartment, then cell order
     l_near_start: wp.array(dtype=wp.int32)  # (compartments + 1,) CSR starts into l_near
     l_near_cum: wp.array(dtype=wp.int64)  # (entries + 1,) partners before each entry, summed along l_near
     m_near: wp.array(dtype=wp.int32)
@@ -631,20 +631,22 @@ def cell_ranges(keys: wp.array(dtype=wp.int32), n: int, order: wp.array(dtype=wp
 
 
 @wp.kernel
-def count_partners(cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32),
-                   order: wp.array(dtype=wp.int32), sorted_x: wp.array(dtype=wp.vec3f),
-                   sorted_fil: wp.array(dtype=wp.int32), width: wp.float64, dims: wp.vec3i, d2_min: wp.float64,
-                   d2_max: wp.float64, partners: wp.array(dtype=wp.int32)):
+def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
+                   cell_end: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
+                   sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32), dims: wp.vec3i,
+                   d2_min: wp.float64, d2_max: wp.float64, partners: wp.array(dtype=wp.int32)):
     """partners[i] = the partners of site i that follow it in cell order: the sites j on other filaments
     in range of i (the test of :func:`in_range`) with rank[j] > rank[i] (``cell_ranges``). Thread k takes
-    the k-th site in cell order. A cell is wider than the range, so i's partners lie in its own cell and
+    the k-th site in cell order, in the cell of its sorted key. A cell is wider than the range, so i's
+    partners lie in its own cell and
     the 26 around it; those that follow it are the sites after it in its own cell and every site of the
     13 cells after its own in (z, y, x) order, whose indices are the larger. Each pair is met once,
     by the thread of its first site."""
     k = wp.tid()
     p = sorted_x[k]
     f = sorted_fil[k]
-    c = site_cell(p, width, dims)
+    key = keys[k]
+    c = wp.vec3i(key % dims[0], (key / dims[0]) % dims[1], key / (dims[0] * dims[1]))
     n = int(0)
     for dz in range(-1, 2):
         for dy in range(-1, 2):

@@ -454,6 +454,41 @@ def test_captured_lbfgs_equals_host_launched_trials():
     assert graph.evaluations == host.evaluations == launches[0] > graph.iterations
 
 
+@pytest.mark.filterwarnings("ignore::warpmedyan.minimizer.ConvergenceWarning")  # it ends on a failed search
+def test_the_rebuild_branch_opens_whenever_a_replica_is_due(monkeypatch):
+    """P's rebuild sits in a conditional branch on ``refresh_any``, which the kernels that flag a replica
+    for a rebuild set (at the start, every ``preconditioner_refresh`` iterations, after a failed search)
+    and the first loop clears. With a refresh every 7 iterations and a tolerance tight enough for
+    searches to fail, the branched trials equal, bit for bit on the CPU, trials that launch the rebuild at
+    every iteration (``_branches`` False: the rebuild's launches skip the replicas not flagged), and the
+    branch opened more often than the periodic refreshes alone would open it (trials launched from the
+    host, which on the CPU take the branch as the graph does). (Below 10⁻⁴ pN the search
+    ends along the force without a lower energy: rounding.)"""
+    from warpmedyan import minimizer, preconditioner
+    from warpmedyan.minimizer import minimize
+
+    rebuilds, rebuild = [0], preconditioner.FilamentPreconditioner.rebuild
+
+    def counted(self, *args):
+        rebuilds[0] += 1
+        return rebuild(self, *args)
+
+    monkeypatch.setattr(preconditioner.FilamentPreconditioner, "rebuild", counted)
+    results = []
+    for branched in (True, False):
+        if not branched:
+            monkeypatch.setattr(minimizer.DeviceLbfgs, "_branches", lambda self: False)
+        sim = jiggled_network(60, 6.0, force_tolerance=1.0e-4, preconditioner_refresh=7)
+        rebuilds[0] = 0  # host-launched trials, so that each rebuild taken is a call
+        (result,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=False)
+        results.append((result, sim.bead_positions(), rebuilds[0]))
+    (branch, x_branch, opened), (every, x_every, launched) = results
+    assert branch.iterations > 70 and "no lower energy" in branch.reason
+    assert launched >= branch.iterations and opened > 1 + branch.iterations // 7
+    assert branch.iterations == every.iterations and branch.energy_trace == every.energy_trace
+    np.testing.assert_array_equal(x_branch, x_every)
+
+
 @pytest.mark.parametrize("max_displacement", [1.0, 4.0])
 def test_the_active_list_changes_no_minimization(max_displacement):
     """The trials' volume exclusion over the pruned active list (warpmedyan/neighbors.py): pruned when its

@@ -216,9 +216,10 @@ class BindingChemistry:
 
     def _near(self, prefix: str, distance: tuple[float, float] | None, n_sites: int, filament_pool) -> None:
         """Each compartment's near sites (:func:`kernels.binding.candidate`) sorted by compartment, then
-        site, with their CSR starts and cumulative partner counts. One hash-grid query per site counts
-        its partners; each site then enters the compartments its pairs' midpoints can lie in, and a
-        radix sort orders the entries. No pair is stored, and nothing is read back to the host."""
+        cell order, with their CSR starts and cumulative partner counts. The sites' partners after them in
+        cell order are counted over a cell list (:meth:`_count_partners`); each site then enters the
+        compartments its pairs' midpoints can lie in, and a radix sort orders the entries. No pair is
+        stored, and nothing is read back to the host."""
         comps = self.grid.count
         start = self._scratch.array(prefix + "near_start", comps + 1, wp.int32)
         if distance is None or n_sites < 2:
@@ -273,7 +274,7 @@ class BindingChemistry:
         self._launches(kb.cell_ranges, n_sites, [keys, n_sites, order, points, fil],
                        [start, end, sorted_x, sorted_fil, rank])
         partners = self._scratch.array(prefix + "partners", n_sites, wp.int32)
-        self._launches(kb.count_partners, n_sites, [start, end, order, sorted_x, sorted_fil, width, dims,
+        self._launches(kb.count_partners, n_sites, [keys, start, end, order, sorted_x, sorted_fil, dims,
                                                     r_min * r_min, r_max * r_max], [partners])
         return partners, rank
 
