@@ -208,13 +208,19 @@ def test_candidate_list_matches_brute_force(device):
 
 def test_candidates_by_closest_approach_change_nothing(device):
     # the list leaves out pairs farther than volume_range + skin apart; those contribute nothing, so
-    # energies and forces are those of a list by midpoints alone, bit for bit (same pairs, same order)
+    # energies and forces are those of a list by midpoints alone: bit for bit on the CPU (same pairs,
+    # same order), to rounding on a GPU, whose atomics sum in the threads' order
     sim = network(device, seed=13)
     e, f = sim.energy(), sim.forces()
     listed = sim.forcefield.pairs.count
     sim.forcefield.pairs.reach = np.inf
-    assert sim.energy() == e and np.array_equal(sim.forces(), f)
+    e_all, f_all = sim.energy(), sim.forces()
     assert sim.forcefield.pairs.count > listed
+    if device == "cpu":
+        assert e_all == e and np.array_equal(f_all, f)
+    else:
+        assert e_all == pytest.approx(e, rel=1e-12)
+        np.testing.assert_allclose(f_all, f, rtol=0.0, atol=1e-9 * np.abs(f).max())
 
 
 def _stale_list_energy(sim):
