@@ -15,7 +15,7 @@ import pytest
 from network_trajectory import empty_scene, network_scene, run_trajectory
 
 from warpmedyan.cli import main
-from warpmedyan.render import BACKGROUND_RGB, filament_colors, render_frame, render_movie
+from warpmedyan.render import BACKGROUND_RGB, LINKER_RGB, MOTOR_RGB, filament_colors, render_frame, render_movie
 from warpmedyan.trajectory import Trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,6 +74,20 @@ def test_png_shows_the_filaments_in_their_colours(paths, tmp_path):
             for hue in palette_hues:
                 if np.all(np.abs((present_hues - hue + 180.0) % 360.0 - 180.0) > 2 * HUE_TOLERANCE):
                     assert near(hues, hue) < 10, f"hue {hue:.0f}° drawn though no filament has it"
+
+
+@pytest.mark.parametrize("size", [(400, 400), (300, 600), (900, 300)])
+def test_the_legend_fits_at_every_image_size(paths, tmp_path, size):
+    # "linkers" in their colour (black) and "motors" in theirs (red) at the top right, whole: red text
+    # pixels there, and a margin of background between them and the right edge
+    with Trajectory(paths["empty"]) as traj:
+        render_frame(traj, -1, tmp_path / "legend.png", size=size)
+    image = iio.imread(tmp_path / "legend.png")[..., :3].astype(int)
+    corner = image[: max(40, size[1] // 8), size[0] // 2:]
+    red = (np.abs(corner - MOTOR_RGB).max(-1) < 60)
+    black = (np.abs(corner - LINKER_RGB).max(-1) < 60)
+    assert red.sum() > 20 and black.sum() > 20
+    assert not (red | black)[:, -3:].any()  # nothing cut at the edge
 
 
 def test_age_colouring_differs_and_shows_the_colour_bar(paths, tmp_path):

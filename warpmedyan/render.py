@@ -196,8 +196,10 @@ def _image(traj: Trajectory, k: int, color_by: str, size: tuple[int, int], age_l
         plotter.add_text(_time_label(traj, t), position="upper_left", font_size=14, color="black")
         plotter.add_text(f"filaments {filaments.n_cells}   linkers {counts['linker']}   motors {counts['motor']}",
                          position="lower_left", font_size=9, color="black")
-        plotter.add_legend(labels=[["linkers", _unit(LINKER_RGB)], ["motors", _unit(MOTOR_RGB)]], bcolor=None,
-                           size=(0.14, 0.08), loc="lower right", face="rectangle")
+        # the legend as two lines of coloured text in the upper right corner: a fixed font size, right-aligned,
+        # so that it fits at every image size (a legend box scales its text with its own size)
+        for line, (label, rgb) in enumerate((("linkers", LINKER_RGB), ("motors", MOTOR_RGB))):
+            plotter.add_text("\n" * line + label, position="upper_right", font_size=12, color=_unit(rgb))
         if boundary.shape == "cylinder" and boundary.height < boundary.radius:  # thin disk: from above, tilted
             tilt = math.radians(20.0)
             plotter.view_vector((0.0, -math.sin(tilt), math.cos(tilt)), viewup=(0.0, 1.0, 0.0))
