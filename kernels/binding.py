@@ -11,8 +11,8 @@ A pair is two sites on different filaments whose distance lies in the species' r
 each minimization) the host lists every existing site, sorts the sites into cells at least as wide as
 the range, counts each site's partners after it in that cell order (:func:`count_partners`), and enters
 each site in the compartments its pairs' midpoints can lie in (its *near sites*, sorted by compartment,
-then cell order, with cumulative partner counts). No pair is
-stored. The binding channel of compartment c then has
+then cell order, with cumulative partner counts). No pair is stored. The binding channel of
+compartment c then has
 
     a = k · L_c · B_c      (B_c = Σ partners of c's near sites ≥ the pairs of c; L_c: free molecules)
 
@@ -638,10 +638,9 @@ def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp
     """partners[i] = the partners of site i that follow it in cell order: the sites j on other filaments
     in range of i (the test of :func:`in_range`) with rank[j] > rank[i] (``cell_ranges``). Thread k takes
     the k-th site in cell order, in the cell of its sorted key. A cell is wider than the range, so i's
-    partners lie in its own cell and
-    the 26 around it; those that follow it are the sites after it in its own cell and every site of the
-    13 cells after its own in (z, y, x) order, whose indices are the larger. Each pair is met once,
-    by the thread of its first site."""
+    partners lie in its own cell and the 26 around it; those that follow it are the sites after it in its
+    own cell and every site of the 13 cells after its own in (z, y, x) order, whose indices are the
+    larger. Each pair is met once, by the thread of its first site."""
     k = wp.tid()
     p = sorted_x[k]
     f = sorted_fil[k]
