@@ -595,14 +595,19 @@ def site_cell(p: wp.vec3f, width: wp.float64, dims: wp.vec3i):
     return c
 
 
+@wp.func
+def cell_index(c: wp.vec3i, dims: wp.vec3i):
+    """The linear index (iz · dims_y + iy) · dims_x + ix of cell c = (ix, iy, iz): (z, y, x) order."""
+    return (c[2] * dims[1] + c[1]) * dims[0] + c[0]
+
+
 @wp.kernel
 def cell_keys(points: wp.array(dtype=wp.vec3f), width: wp.float64, dims: wp.vec3i, keys: wp.array(dtype=wp.int32),
               order: wp.array(dtype=wp.int32)):
-    """Site i's cell (:func:`site_cell`) as keys[i] = (iz · dims_y + iy) · dims_x + ix, and order[i] = i,
-    for the sort into cell order."""
+    """Site i's cell (:func:`site_cell`) as keys[i], its :func:`cell_index`, and order[i] = i, for the sort
+    into cell order."""
     i = wp.tid()
-    c = site_cell(points[i], width, dims)
-    keys[i] = (c[2] * dims[1] + c[1]) * dims[0] + c[0]
+    keys[i] = cell_index(site_cell(points[i], width, dims), dims)
     order[i] = i
 
 
@@ -656,7 +661,7 @@ def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp
                 nz = c[2] + dz
                 inside = nx >= 0 and nx < dims[0] and ny >= 0 and ny < dims[1] and nz >= 0 and nz < dims[2]
                 if after and inside:
-                    cell = (nz * dims[1] + ny) * dims[0] + nx
+                    cell = cell_index(wp.vec3i(nx, ny, nz), dims)
                     first = cell_start[cell]
                     if dx == 0 and dy == 0 and dz == 0:
                         first = k + 1

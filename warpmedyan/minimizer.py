@@ -281,7 +281,7 @@ class DeviceLbfgs:
         launch(field.kernels["step"], n, [search.beads, search.x, search.p, field.replica, r.lam],
                [search.x_trial, search.f_trial])
         field.stats.zero_()
-        pruned = field.pairs is not None and self._branches()
+        pruned = self._prunes()
         if pruned:
             field.prune_pairs(search.x, self.prune_margin)
         field.launch(search.x_trial, search.f_trial, True, pruned=pruned)
@@ -329,7 +329,7 @@ class DeviceLbfgs:
                 r.coefficients, r.base_weight, r.renew], [search.p, field.pstats])
         launch(km.lbfgs_fold_direction, replicas, [r, field.pstats])
         pairs = field.pairs
-        if pairs is not None and self._branches():
+        if self._prunes():
             moved, limit, due, count = pairs.active_moved, self.prune_limit, pairs.active_due, pairs.active_counter
         else:  # no trial prunes: an infinite limit on buffers of no use
             (moved, due, count), limit = self.unpruned, math.inf
@@ -344,6 +344,11 @@ class DeviceLbfgs:
         the active one, and the rebuild's launches at every iteration."""
         device = wp.get_device(self.search.device)
         return device.is_cpu or bool(device.is_capturing)
+
+    def _prunes(self) -> bool:
+        """Whether the trials evaluate the active list, pruned in a conditional branch: where there is a
+        candidate list and the trials branch (:meth:`_branches`). ``lbfgs_next`` flags the prunes for them."""
+        return self.search.field.pairs is not None and self._branches()
 
     def _rebuild_where_due(self, pre: FilamentPreconditioner) -> None:
         """Rebuild P for the replicas flagged in ``refresh`` (at the start, every ``preconditioner_refresh``
