@@ -601,57 +601,87 @@ def cell_index(c: wp.vec3i, dims: wp.vec3i):
     return (c[2] * dims[1] + c[1]) * dims[0] + c[0]
 
 
+@wp.struct
+class SiteSpecies:
+    """The binding species whose near sites are listed together, in one set of launches: species s = 0 ..
+    S − 1 are the linkers, then the motors, those that bind (warpmedyan/binding.py). Row s of each array
+    is species s's; the ``first_`` arrays have S + 1 rows, a cumulative sum. A listing over the n sites
+    has S · n rows, row s · n + i for site i as a site of species s."""
+
+    width: wp.array(dtype=wp.float64)  # (S,) the cell width of the species' site grid (nm)
+    dims: wp.array(dtype=wp.vec3i)  # (S,) its cells per axis
+    first_cell: wp.array(dtype=wp.int32)  # (S + 1,) its first cell among the cells of every species
+    d2_min: wp.array(dtype=wp.float64)  # (S,) the square of its range's minimum (nm²)
+    d2_max: wp.array(dtype=wp.float64)  # (S,) and maximum
+    reach: wp.array(dtype=wp.float64)  # (S,) half its range's maximum, plus a margin (nm)
+    slots: wp.array(dtype=wp.int32)  # (S,) the compartments a site can be a near site of, at most
+    first_slot: wp.array(dtype=wp.int32)  # (S + 1,) the slots of the species before: its entries start at n · first_slot
+
+
 @wp.kernel
-def cell_keys(points: wp.array(dtype=wp.vec3f), width: wp.float64, dims: wp.vec3i, keys: wp.array(dtype=wp.int32),
+def cell_keys(points: wp.array(dtype=wp.vec3f), sp: SiteSpecies, n: int, keys: wp.array(dtype=wp.int32),
               order: wp.array(dtype=wp.int32)):
-    """Site i's cell (:func:`site_cell`) as keys[i], its :func:`cell_index`, and order[i] = i, for the sort
-    into cell order."""
-    i = wp.tid()
-    keys[i] = cell_index(site_cell(points[i], width, dims), dims)
-    order[i] = i
+    """Row t = s · n + i: site i's cell (:func:`site_cell`) in species s's grid as keys[t], its
+    :func:`cell_index` after the cells of the species before (so the species sort apart), and
+    order[t] = t, for the sort into cell order."""
+    t = wp.tid()
+    s = t / n
+    dims = sp.dims[s]
+    keys[t] = sp.first_cell[s] + cell_index(site_cell(points[t - s * n], sp.width[s], dims), dims)
+    order[t] = t
 
 
 @wp.kernel
-def cell_ranges(keys: wp.array(dtype=wp.int32), n: int, order: wp.array(dtype=wp.int32),
+def cell_ranges(keys: wp.array(dtype=wp.int32), rows: int, n: int, order: wp.array(dtype=wp.int32),
                 points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
                 cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32),
                 sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32),
                 rank: wp.array(dtype=wp.int32)):
-    """Entry k of the n sites sorted by cell (then site): cell_start and cell_end of its cell where it is
-    the first or the last of it (both zeroed before, so that an empty cell is empty), its position and
-    filament in cell order, and rank[site] = k."""
+    """Entry k of the ``rows`` = S · n rows sorted by cell (then row): cell_start and cell_end of its cell
+    where it is the first or the last of it (both zeroed before, so that an empty cell is empty), its
+    site's position and filament in cell order, and rank[row] = its place in its species' cell order,
+    k − s · n (species s's rows are entries s · n .. s · n + n − 1, its cells after the others')."""
     k = wp.tid()
-    rank[order[k]] = k
+    t = order[k]
+    s = k / n
+    rank[t] = k - s * n
     key = keys[k]
     if k == 0:
         cell_start[key] = k
     elif keys[k - 1] != key:
         cell_start[key] = k
-    if k == n - 1:
+    if k == rows - 1:
         cell_end[key] = k + 1
     elif keys[k + 1] != key:
         cell_end[key] = k + 1
-    sorted_x[k] = points[order[k]]
-    sorted_fil[k] = site_fil[order[k]]
+    i = t - (t / n) * n
+    sorted_x[k] = points[i]
+    sorted_fil[k] = site_fil[i]
 
 
 @wp.kernel
 def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
                    cell_end: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
-                   sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32), dims: wp.vec3i,
-                   d2_min: wp.float64, d2_max: wp.float64, partners: wp.array(dtype=wp.int32)):
-    """partners[i] = the partners of site i that follow it in cell order: the sites j on other filaments
-    in range of i (the test of :func:`in_range`) with rank[j] > rank[i] (``cell_ranges``). Thread k takes
-    the k-th site in cell order, in the cell of its sorted key. A cell is wider than the range, so i's
-    partners lie in its own cell and the 26 around it; those that follow it are the sites after it in its
-    own cell and every site of the 13 cells after its own in (z, y, x) order, whose indices are the
-    larger. Each pair is met once, by the thread of its first site."""
+                   sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32), sp: SiteSpecies,
+                   n: int, partners: wp.array(dtype=wp.int32)):
+    """partners[s · n + i] = the partners of site i as a site of species s that follow it in that species'
+    cell order: the sites j on other filaments in range of i (the test of :func:`in_range`) with
+    rank[s · n + j] > rank[s · n + i] (``cell_ranges``). Thread k takes the k-th row in cell order, in
+    the cell of its sorted key. A cell is wider than the range, so i's partners lie in its own cell and the
+    26 around it; those that follow it are the sites after it in its own cell and every site of the 13
+    cells after its own in (z, y, x) order, whose indices are the larger. Each pair is met once, by the
+    thread of its first site."""
     k = wp.tid()
+    s = k / n
+    dims = sp.dims[s]
+    base = sp.first_cell[s]
+    d2_min = sp.d2_min[s]
+    d2_max = sp.d2_max[s]
     p = sorted_x[k]
     f = sorted_fil[k]
-    key = keys[k]
+    key = keys[k] - base
     c = wp.vec3i(key % dims[0], (key / dims[0]) % dims[1], key / (dims[0] * dims[1]))
-    n = int(0)
+    count = int(0)
     for dz in range(-1, 2):
         for dy in range(-1, 2):
             for dx in range(-1, 2):
@@ -661,32 +691,40 @@ def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp
                 nz = c[2] + dz
                 inside = nx >= 0 and nx < dims[0] and ny >= 0 and ny < dims[1] and nz >= 0 and nz < dims[2]
                 if after and inside:
-                    cell = cell_index(wp.vec3i(nx, ny, nz), dims)
+                    cell = base + cell_index(wp.vec3i(nx, ny, nz), dims)
                     first = cell_start[cell]
                     if dx == 0 and dy == 0 and dz == 0:
                         first = k + 1
                     for m in range(first, cell_end[cell]):
                         if sorted_fil[m] != f:
                             if within(p, sorted_x[m], d2_min, d2_max):
-                                n += 1
-    partners[order[k]] = n
+                                count += 1
+    partners[order[k]] = count
 
 
 @wp.kernel
-def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots: int, rank: wp.array(dtype=wp.int32),
+def near_entries(bp: BindingPool, fs: fc.FilamentPool, sp: SiteSpecies, rank: wp.array(dtype=wp.int32),
                  keys: wp.array(dtype=wp.int64), sites: wp.array(dtype=wp.int32)):
-    """The compartments site i is a near site of: those holding a point within ``reach`` of it along
-    every axis (half the range's maximum, plus a margin), where the midpoint of any of its pairs lies,
-    each once. Entry i · slots + q gets the key c · n + rank[i] (n sites; the rank of ``count_partners``)
-    and the site i; unused entries get the key compartments · n, past every compartment, and the site −1.
-    A site without partners after it is entered too: it may be the second site of a pair."""
-    i = wp.tid()
-    n = wp.int64(bp.site_x.shape[0])
-    past = wp.int64(fs.compartments) * n
+    """Row t = s · n + i: the compartments site i is a near site of for species s, those holding a point
+    within the species' ``reach`` of it along every axis (half the range's maximum, plus a margin), where
+    the midpoint of any of its pairs lies, each once. Its entries are n · first_slot[s] + i · slots[s] + q;
+    entry q gets the key b_s + c · n + rank[t] and the site i, with b_s = s · (compartments + 1) · n
+    (so the species sort apart); unused entries get the key b_s + compartments · n, past every
+    compartment of the species, and the site −1. A site without partners after it is entered too: it may
+    be the second site of a pair."""
+    t = wp.tid()
+    n = bp.site_x.shape[0]
+    s = t / n
+    i = t - s * n
+    slots = sp.slots[s]
+    first = n * sp.first_slot[s] + i * slots
+    comps = wp.int64(fs.compartments)
+    block = wp.int64(s) * (comps + wp.int64(1)) * wp.int64(n)
     for q in range(slots):
-        keys[i * slots + q] = past
-        sites[i * slots + q] = -1
+        keys[first + q] = block + comps * wp.int64(n)
+        sites[first + q] = -1
     p = wp.vec3d(bp.site_x[i])
+    reach = sp.reach[s]
     g = fs.grid_shape
     lo = wp.vec3i(0, 0, 0)
     hi = wp.vec3i(0, 0, 0)
@@ -697,32 +735,41 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, reach: wp.float64, slots:
     for ix in range(lo[0], hi[0] + 1):
         for iy in range(lo[1], hi[1] + 1):
             for iz in range(lo[2], hi[2] + 1):
-                key = wp.int64(fs.home[(ix * g[1] + iy) * g[2] + iz]) * n + wp.int64(rank[i])
+                key = block + wp.int64(fs.home[(ix * g[1] + iy) * g[2] + iz]) * wp.int64(n) + wp.int64(rank[t])
                 seen = int(0)
                 for q in range(used):
-                    if keys[i * slots + q] == key:
+                    if keys[first + q] == key:
                         seen = 1
                 if seen == 0 and used < slots:
-                    keys[i * slots + used] = key
-                    sites[i * slots + used] = i
+                    keys[first + used] = key
+                    sites[first + used] = i
                     used += 1
 
 
 @wp.kernel
-def compartment_starts(keys: wp.array(dtype=wp.int64), n: int, per_compartment: wp.int64,
+def compartment_starts(keys: wp.array(dtype=wp.int64), entries: int, n: int, comps: int, sp: SiteSpecies,
                        start: wp.array(dtype=wp.int32)):
-    """start[c] = first sorted entry with key ≥ c · per_compartment, for c = 0..compartments."""
-    c = wp.tid()
-    start[c] = fc.lower_bound(keys, n, wp.int64(c) * per_compartment)
+    """Row r = s · (comps + 1) + c, for c = 0..comps: the first sorted entry with key ≥ b_s + c · n
+    (``near_entries``), counted from species s's first entry n · first_slot[s]."""
+    r = wp.tid()
+    s = r / (comps + 1)
+    c = r - s * (comps + 1)
+    bound = (wp.int64(s) * wp.int64(comps + 1) + wp.int64(c)) * wp.int64(n)
+    start[r] = fc.lower_bound(keys, entries, bound) - n * sp.first_slot[s]
 
 
 @wp.kernel
-def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int64)):
-    """out[e] = the partners of entry e's site (0 for an unused entry), for the cumulative sum."""
+def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.int32), sp: SiteSpecies, n: int,
+                   out: wp.array(dtype=wp.int64)):
+    """out[e] = the partners of entry e's site as a site of the entry's species (0 for an unused entry), for
+    the cumulative sum."""
     e = wp.tid()
+    s = int(0)
+    while s + 1 < sp.slots.shape[0] and e >= n * sp.first_slot[s + 1]:
+        s += 1
     out[e] = wp.int64(0)
     if sites[e] >= 0:
-        out[e] = wp.int64(partners[sites[e]])
+        out[e] = wp.int64(partners[s * n + sites[e]])
 
 
 @wp.func

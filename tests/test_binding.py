@@ -392,16 +392,18 @@ def test_partner_counts_are_the_brute_force_pairs_after_each_site_in_cell_order(
     bc = sim.binding
     bc.sites["site_x"] = wp.array(x, dtype=wp.vec3f, device=device)
     bc.sites["site_fil"] = wp.array(fil, dtype=wp.int32, device=device)
-    partners, rank = bc._count_partners("lm"[motor] + "_", *species.range, n)
+    partners, rank = bc._count_partners(n)  # both species at once, rows s · n + i (species s = motor here)
+    assert bc.species == ["l_", "m_"]
+    partners, rank = partners.numpy()[motor * n:(motor + 1) * n], rank.numpy()[motor * n:(motor + 1) * n]
     want_rank = cell_ranks(sim, species)
-    assert (rank.numpy() == want_rank).all()
+    assert (rank == want_rank).all()
     d = x[:, None, :] - x[None, :, :]  # float32 differences, squared and summed in float64 as the kernels do
     d2 = (d.astype(np.float64) ** 2).sum(axis=-1)
     r_min, r_max = species.range
     pair = (d2 >= r_min ** 2) & (d2 <= r_max ** 2) & (fil[:, None] != fil[None])
     want = (pair & (want_rank[None, :] > want_rank[:, None])).sum(axis=1)
     assert want.sum() > 1000 and (x < 0).any()
-    assert (partners.numpy() == want).all()
+    assert (partners == want).all()
 
 
 def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):

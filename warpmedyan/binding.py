@@ -69,8 +69,8 @@ class BindingChemistry:
         self.heads = (wp.full(grid.count, -1, dtype=wp.int32, device=dev),
                       wp.full(grid.count, -1, dtype=wp.int32, device=dev))
         self.species_slot0 = species_slot0
-        self.cells = {prefix: site_grid(scene.boundary.extent, spec.range[1])
-                      for prefix, spec in (("l", self.linkers), ("m", self.motors)) if spec}
+        self.species = [prefix for prefix, spec in (("l_", self.linkers), ("m_", self.motors)) if spec]
+        self.site_species = self._site_species()
         empty = lambda: wp.zeros(1, dtype=wp.int32, device=dev)  # noqa: E731
         self.sites = {"site_start": empty(), "site_first": empty(), "site_cyl": empty(), "site_m": empty(),
                       "occupant": empty(), "site_x": wp.zeros(1, dtype=wp.vec3f, device=dev), "site_fil": empty()}
@@ -188,8 +188,7 @@ class BindingChemistry:
             if group.count:
                 self._launches(kb.mark_occupied, group.count, [self.pool, motor, group.alive, group.comp,
                                                                group.end_cyl.flatten(), group.end_monomer.flatten()])
-        for prefix, spec in (("l_", self.linkers), ("m_", self.motors)):
-            self._near(prefix, spec.range if spec else None, n_sites, filament_pool)
+        self._near(n_sites, filament_pool)
         self._point_at_lists()
         rows = (st.linkers.count, st.motors.count)
         if wp.get_device(dev).is_cpu:  # one thread; on a GPU a thread per row, then per compartment (same result)
@@ -214,68 +213,104 @@ class BindingChemistry:
             lists += [keys, order, n]
         self._launches(kb.link_bound, comps, [self.pool, filament_pool, *lists])
 
-    def _near(self, prefix: str, distance: tuple[float, float] | None, n_sites: int, filament_pool) -> None:
-        """Each compartment's near sites (:func:`kernels.binding.candidate`) sorted by compartment, then
-        cell order, with their CSR starts and cumulative partner counts. The sites' partners after them in
-        cell order are counted over a cell list (:meth:`_count_partners`); each site then enters the
-        compartments its pairs' midpoints can lie in, and a radix sort orders the entries. No pair is
-        stored, and nothing is read back to the host."""
-        comps = self.grid.count
-        start = self._scratch.array(prefix + "near_start", comps + 1, wp.int32)
-        if distance is None or n_sites < 2:
+    def _site_species(self) -> kb.SiteSpecies:
+        """The device description of the binding species (``self.species``, linkers before motors) whose
+        near sites :meth:`_near` lists together: each one's site grid (:func:`site_grid`), range, reach
+        and compartments per site at most."""
+        rows = {"width": [], "dims": [], "first_cell": [0], "d2_min": [], "d2_max": [], "reach": [], "slots": [],
+                "first_slot": [0]}
+        for prefix in self.species:
+            r_min, r_max = (self.linkers if prefix == "l_" else self.motors).range
+            width, dims = site_grid(self.scene.boundary.extent, r_max)
+            reach = 0.5 * r_max + NEAR_MARGIN
+            slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1)  # compartments per site at most
+                                 for n, h in zip(self.grid.shape, self.grid.size)]))
+            rows["width"].append(width)
+            rows["dims"].append(dims)
+            rows["first_cell"].append(rows["first_cell"][-1] + dims[0] * dims[1] * dims[2])
+            rows["d2_min"].append(r_min * r_min)
+            rows["d2_max"].append(r_max * r_max)
+            rows["reach"].append(reach)
+            rows["slots"].append(slots)
+            rows["first_slot"].append(rows["first_slot"][-1] + slots)
+        self.total_cells, self.first_slot = rows["first_cell"][-1], rows["first_slot"]
+        types = {"width": wp.float64, "dims": wp.vec3i, "first_cell": wp.int32, "d2_min": wp.float64,
+                 "d2_max": wp.float64, "reach": wp.float64, "slots": wp.int32, "first_slot": wp.int32}
+        sp = kb.SiteSpecies()
+        for name, dtype in types.items():
+            values = rows[name] or [0]  # a species-less pool still gets valid (unread) arrays
+            setattr(sp, name, wp.array(values, dtype=dtype, device=self.state.device))
+        return sp
+
+    def _near(self, n_sites: int, filament_pool) -> None:
+        """Each binding species' near sites of each compartment (:func:`kernels.binding.candidate`) sorted
+        by compartment, then cell order, with their CSR starts and cumulative partner counts; the species
+        (``self.species``) in one set of launches, as rows s · n + i (kernels/binding.py SiteSpecies). The
+        sites' partners after them in cell order are counted over cell lists (:meth:`_count_partners`);
+        each site then enters the compartments its pairs' midpoints can lie in, and one radix sort orders
+        the entries, species by species. Each species' lists are views of the common arrays: its entries
+        are n · first_slot[s] onwards, and its cumulative counts start at the partners of the species
+        before it, which cancel in every difference the draws take. No pair is stored, and nothing is
+        read back to the host."""
+        comps, count = self.grid.count, len(self.species)
+        listed = self.species if n_sites >= 2 else []
+        for prefix in {"l_", "m_"} - set(listed):  # a species that does not bind, or too few sites: none near
+            start = self._scratch.array(prefix + "near_start", comps + 1, wp.int32)
             start.zero_()
             cum = self._scratch.array(prefix + "near_cum", 1, wp.int64)
             cum.zero_()
             self.near.update({prefix + "near": self._scratch.array(prefix + "near", 1, wp.int32),
                               prefix + "near_start": start, prefix + "near_cum": cum})
+        if not listed:
             return
-        r_min, r_max = distance
-        partners, rank = self._count_partners(prefix, r_min, r_max, n_sites)
-        reach = 0.5 * r_max + NEAR_MARGIN
-        slots = int(np.prod([min(n, int(np.ceil(2.0 * reach / h)) + 1)  # compartments per site at most
-                             for n, h in zip(self.grid.shape, self.grid.size)]))
-        entries = n_sites * slots
+        partners, rank = self._count_partners(n_sites)
+        entries = n_sites * self.first_slot[-1]
+        sp = self.site_species
         # the radix sort needs twice the length
-        keys = self._scratch.array(prefix + "near_keys", 2 * entries, wp.int64)
-        sites = self._scratch.array(prefix + "near", 2 * entries, wp.int32)
-        self._launches(kb.near_entries, n_sites, [self.pool, filament_pool, wp.float64(reach), slots, rank],
-                       [keys, sites])
+        keys = self._scratch.array("near_keys", 2 * entries, wp.int64)
+        sites = self._scratch.array("near", 2 * entries, wp.int32)
+        self._launches(kb.near_entries, count * n_sites, [self.pool, filament_pool, sp, rank], [keys, sites])
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
-        wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (comps * n_sites).bit_length()))
-        self._launches(kb.compartment_starts, comps + 1, [keys, entries, wp.int64(n_sites)], [start])
-        counts = self._scratch.array(prefix + "near_partners", entries, wp.int64)
-        self._launches(kb.entry_partners, entries, [sites, partners], [counts])
-        cum = self._scratch.array(prefix + "near_cum", entries + 1, wp.int64)
+        wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (count * (comps + 1) * n_sites).bit_length()))
+        start = self._scratch.array("near_start", count * (comps + 1), wp.int32)
+        self._launches(kb.compartment_starts, count * (comps + 1), [keys, entries, n_sites, comps, sp], [start])
+        counts = self._scratch.array("near_partners", entries, wp.int64)
+        self._launches(kb.entry_partners, entries, [sites, partners, sp, n_sites], [counts])
+        cum = self._scratch.array("near_cum", entries + 1, wp.int64)
         cum[:1].zero_()
         wp.utils.array_scan(counts, cum[1:], inclusive=True)
-        self.near.update({prefix + "near": sites[:entries], prefix + "near_start": start, prefix + "near_cum": cum})
+        for s, prefix in enumerate(self.species):
+            lo, hi = n_sites * self.first_slot[s], n_sites * self.first_slot[s + 1]
+            self.near.update({prefix + "near": sites[lo:hi],
+                              prefix + "near_start": start[s * (comps + 1):(s + 1) * (comps + 1)],
+                              prefix + "near_cum": cum[lo:hi + 1]})
 
-    def _count_partners(self, prefix: str, r_min: float, r_max: float, n_sites: int) -> tuple[wp.array, wp.array]:
-        """(partners, rank), both (n_sites,): each site's rank in cell order (the sites sorted by the cell
-        of :func:`site_grid` they lie in, then by index: a stable radix sort on the cell index) and its
-        partners that follow it in that order, the sites on other filaments between ``r_min`` and
-        ``r_max`` nm of it (kernels/binding.py ``count_partners``). One thread per site meets the sites
-        after it in its cell and in the 13 cells after its own, half the sites that a query of the 27
-        cells around it would meet."""
-        width, dims = self.cells[prefix[0]]
+    def _count_partners(self, n_sites: int) -> tuple[wp.array, wp.array]:
+        """(partners, rank), both (S · n_sites,), row s · n + i for site i as a site of species s: its rank
+        in that species' cell order (the sites sorted by the cell of the species' :func:`site_grid` they
+        lie in, then by index: one stable radix sort on the cell index, each species' cells after those
+        of the species before) and its partners that follow it in that order, the sites on other
+        filaments between the species' r_min and r_max nm of it (kernels/binding.py ``count_partners``).
+        One thread per row meets the sites after it in its cell and in the 13 cells after its own, half
+        the sites that a query of the 27 cells around it would meet."""
         points, fil = self.sites["site_x"], self.sites["site_fil"]
-        cells = dims[0] * dims[1] * dims[2]
-        keys = self._scratch.array(prefix + "cell_keys", 2 * n_sites, wp.int32)  # the sort needs twice the length
-        order = self._scratch.array(prefix + "cell_order", 2 * n_sites, wp.int32)
-        self._launches(kb.cell_keys, n_sites, [points, width, dims], [keys, order])
-        wp.utils.radix_sort_pairs(keys, order, n_sites, end_bit=max(1, cells.bit_length()))
-        start = self._scratch.array(prefix + "cell_start", cells, wp.int32)
-        end = self._scratch.array(prefix + "cell_end", cells, wp.int32)
+        rows, sp = len(self.species) * n_sites, self.site_species
+        keys = self._scratch.array("cell_keys", 2 * rows, wp.int32)  # the sort needs twice the length
+        order = self._scratch.array("cell_order", 2 * rows, wp.int32)
+        self._launches(kb.cell_keys, rows, [points, sp, n_sites], [keys, order])
+        wp.utils.radix_sort_pairs(keys, order, rows, end_bit=max(1, self.total_cells.bit_length()))
+        start = self._scratch.array("cell_start", self.total_cells, wp.int32)
+        end = self._scratch.array("cell_end", self.total_cells, wp.int32)
         start.zero_()
         end.zero_()
-        sorted_x = self._scratch.array(prefix + "cell_x", n_sites, wp.vec3f)
-        sorted_fil = self._scratch.array(prefix + "cell_fil", n_sites, wp.int32)
-        rank = self._scratch.array(prefix + "rank", n_sites, wp.int32)
-        self._launches(kb.cell_ranges, n_sites, [keys, n_sites, order, points, fil],
+        sorted_x = self._scratch.array("cell_x", rows, wp.vec3f)
+        sorted_fil = self._scratch.array("cell_fil", rows, wp.int32)
+        rank = self._scratch.array("rank", rows, wp.int32)
+        self._launches(kb.cell_ranges, rows, [keys, rows, n_sites, order, points, fil],
                        [start, end, sorted_x, sorted_fil, rank])
-        partners = self._scratch.array(prefix + "partners", n_sites, wp.int32)
-        self._launches(kb.count_partners, n_sites, [keys, start, end, order, sorted_x, sorted_fil, dims,
-                                                    r_min * r_min, r_max * r_max], [partners])
+        partners = self._scratch.array("partners", rows, wp.int32)
+        self._launches(kb.count_partners, rows, [keys, start, end, order, sorted_x, sorted_fil, sp, n_sites],
+                       [partners])
         return partners, rank
 
     # ----------------------------------------------------------------------------------------------
