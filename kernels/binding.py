@@ -57,6 +57,9 @@ MOTORS = wp.constant(1)
 REMOVED_LINKERS = wp.constant(2)
 REMOVED_MOTORS = wp.constant(3)
 COUNTERS = 4
+PAIR_TOUCH = 64
+"""Compartments one action can change the pair weights of, recorded in ``BindingPool.touched`` for the
+engine to reschedule their channels; past that many the engine reschedules every compartment's."""
 
 
 @wp.struct
@@ -76,10 +79,18 @@ class BindingPool:
     # per species (l_: linkers, m_: motors): each compartment's near sites (kernels: pick_pair)
     l_near: wp.array(dtype=wp.int32)  # (entries,) site indices, sorted by compartment, then cell order
     l_near_start: wp.array(dtype=wp.int32)  # (compartments + 1,) CSR starts into l_near
-    l_near_cum: wp.array(dtype=wp.int64)  # (entries + 1,) partners before each entry, summed along l_near
     m_near: wp.array(dtype=wp.int32)
     m_near_start: wp.array(dtype=wp.int32)
-    m_near_cum: wp.array(dtype=wp.int64)
+    # the candidates whose first site is free, kept as sites are taken and freed (kernels: site_free_weight)
+    l_partners: wp.array(dtype=wp.int32)  # (sites,) partners after each site in cell order (count_partners)
+    l_site_entries: wp.array(dtype=wp.int32)  # (sites × l_slots,) the site's entries in l_near (−1: none)
+    l_fen: wp.array(dtype=wp.int64)  # (entries + 1,) Fenwick tree of the entries' free weights
+    l_slots: wp.int32  # entries per site at most (0: the species does not bind)
+    m_partners: wp.array(dtype=wp.int32)
+    m_site_entries: wp.array(dtype=wp.int32)
+    m_fen: wp.array(dtype=wp.int64)
+    m_slots: wp.int32
+    touched: wp.array(dtype=wp.int32)  # (PAIR_TOUCH + 1,) count, then the compartments whose pair weights changed
     l_d2_min: wp.float64  # binding range, squared (nm²)
     l_d2_max: wp.float64
     m_d2_min: wp.float64
@@ -237,10 +248,52 @@ def near_site(bp: BindingPool, motor: int, e: int):
 
 
 @wp.func
-def near_cum(bp: BindingPool, motor: int, e: int):
+def fen_add(fen: wp.array(dtype=wp.int64), e: int, delta: wp.int64):
+    """Add ``delta`` to entry e's weight in the Fenwick tree ``fen`` (entries + 1 long: node j ≥ 1 holds
+    the weights of entries j − lowbit(j) .. j − 1, lowbit(j) = j & −j)."""
+    n = fen.shape[0] - 1
+    j = e + 1
+    while j <= n:
+        fen[j] = fen[j] + delta
+        j = j + (j & (-j))
+
+
+@wp.func
+def fen_prefix(fen: wp.array(dtype=wp.int64), e: int):
+    """The weights of entries 0 .. e − 1 in the Fenwick tree ``fen``."""
+    total = wp.int64(0)
+    j = e
+    while j > 0:
+        total = total + fen[j]
+        j = j - (j & (-j))
+    return total
+
+
+@wp.func
+def fen_search(fen: wp.array(dtype=wp.int64), target: wp.int64):
+    """(e, target − the weights of entries before e) for the entry e whose weight spans ``target``: the last
+    e with prefix(e) ≤ target, by descent of the Fenwick tree (0 ≤ target < all the weights, which are ≥ 0)."""
+    n = fen.shape[0] - 1
+    step = int(1)
+    while step * 2 <= n:
+        step = step * 2
+    pos = int(0)
+    rest = target
+    while step > 0:
+        if pos + step <= n:
+            if fen[pos + step] <= rest:
+                pos = pos + step
+                rest = rest - fen[pos]
+        step = step / 2
+    return pos, rest
+
+
+@wp.func
+def free_weights(bp: BindingPool, motor: int, start: int, end: int):
+    """The free weights of the species' near entries start .. end − 1."""
     if motor != 0:
-        return bp.m_near_cum[e]
-    return bp.l_near_cum[e]
+        return fen_prefix(bp.m_fen, end) - fen_prefix(bp.m_fen, start)
+    return fen_prefix(bp.l_fen, end) - fen_prefix(bp.l_fen, start)
 
 
 @wp.func
@@ -259,26 +312,20 @@ def uniform_below(n: wp.int64, rng: wp.uint32):
 
 @wp.func
 def candidates(bp: BindingPool, motor: int, c: int):
-    """B_c, the binding candidates of compartment c: the partners of its near sites, summed."""
+    """B_c, the binding candidates of compartment c: the partners of its near sites that are free, summed
+    (their free weights, kept as sites are taken and freed: :func:`site_free_weight`)."""
     start, end = near_slice(bp, motor, c)
-    return near_cum(bp, motor, end) - near_cum(bp, motor, start)
+    return free_weights(bp, motor, start, end)
 
 
 @wp.func
 def candidate_entry(bp: BindingPool, motor: int, c: int, t: wp.int64):
     """(e, k) of candidate t of compartment c (:func:`candidate`): the entry e of its first site among
-    c's near sites, by bisection on the cumulative counts, and the index k of its partner among i's."""
+    c's near sites, by descent of the free weights' Fenwick tree, and the index k of its partner among i's."""
     start, end = near_slice(bp, motor, c)
-    t = near_cum(bp, motor, start) + t
-    lo = start
-    hi = end - 1
-    while lo < hi:  # the last entry e with cum[e] <= t
-        mid = (lo + hi + 1) / 2
-        if near_cum(bp, motor, mid) <= t:
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo, t - near_cum(bp, motor, lo)
+    if motor != 0:
+        return fen_search(bp.m_fen, fen_prefix(bp.m_fen, start) + t)
+    return fen_search(bp.l_fen, fen_prefix(bp.l_fen, start) + t)
 
 
 @wp.func
@@ -303,12 +350,13 @@ def candidate_partner(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, 
 def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.int64):
     """Candidate t (0 ≤ t < B_c) of compartment c: (first site, second site) of a pair of c, or −1, −1.
 
-    The candidates are (i, k) for every near site i of c (a site within half the range's maximum, plus
-    1 nm, of c along every axis) and k < n_i, its partners in range anywhere that follow it in cell
-    order (:func:`count_partners`), in the order of the near sites: i by bisection on the cumulative
-    counts, then k. Candidate (i, k) is the k-th partner of i among c's near sites after i, which are
-    in cell order too; where there is none, or the pair's midpoint is not in c, it is no pair. Both
-    sites of a pair of c are near sites of c, so each pair of c is exactly one candidate."""
+    The candidates are (i, k) for every free near site i of c (a site within half the range's maximum,
+    plus 1 nm, of c along every axis) and k < n_i, its partners in range anywhere that follow it in cell
+    order (:func:`count_partners`), in the order of the near sites: i by the free weights' Fenwick tree,
+    then k. Candidate (i, k) is the k-th partner of i among c's near sites after i, which are in cell
+    order too; where there is none, or the pair's midpoint is not in c, it is no pair. Both sites of a
+    pair of c are near sites of c, so each pair of c whose first site is free is exactly one candidate
+    (one whose first site is taken cannot bind)."""
     e, k = candidate_entry(bp, motor, c, t)
     return candidate_partner(bp, fs, motor, c, e, k)
 
@@ -316,13 +364,14 @@ def candidate(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, t: wp.in
 @wp.func
 def pick_pair(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, rng: wp.uint32):
     """A pair of compartment c by thinning: one of its B_c candidates uniformly (:func:`candidate`),
-    as (first site, second site, rng), or sites −1 for a null event. Each pair of c is drawn with
-    probability 1 / B_c, which makes the binding rate of each pair k · L_c exactly.
+    as (first site, second site, rng), or sites −1 for a null event. Each pair of c whose first site is
+    free is drawn with probability 1 / B_c, which makes the binding rate of each pair with both sites
+    free k · L_c exactly (:func:`bind` refuses a taken second site).
 
-    A candidate whose first site is taken (or lost) is returned as a null event before its partner is
-    looked for: :func:`bind` would refuse it whatever the partner, so the binding events are the same,
-    draw for draw, and where most sites are taken most draws skip the scan of
-    :func:`candidate_partner`."""
+    The candidates are only those whose first site is free (:func:`candidates`): where most sites are
+    taken, a count over all of them made nearly every draw a null event, one that :func:`bind` refused
+    for its first site. A first site found taken all the same is a null event, before its partner is
+    looked for."""
     total = candidates(bp, motor, c)
     if total <= wp.int64(0):
         return -1, -1, rng
@@ -369,6 +418,8 @@ def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: in
         add_weight(fs, fc.LINKER_UNBIND, c, bp.linker_off)
         bp.occupant[si] = 2 * i
         bp.occupant[sj] = 2 * i
+        site_free_weight(bp, fs, si, -1)
+        site_free_weight(bp, fs, sj, -1)
     else:
         i = bp.counters[MOTORS]
         bp.counters[MOTORS] = i + 1
@@ -396,15 +447,87 @@ def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: in
         add_weight(fs, fc.MOTOR_WALK, c, walk + walk)
         bp.occupant[si] = 2 * i + 1
         bp.occupant[sj] = 2 * i + 1
+        site_free_weight(bp, fs, si, -1)
+        site_free_weight(bp, fs, sj, -1)
     return True, rng
 
 
 @wp.func
-def release_site(bp: BindingPool, c: int, u: wp.float64, code: int):
+def touch_pairs(bp: BindingPool, c: int):
+    """Record that compartment c's pair weights changed (once), for the engine to reschedule its
+    channels; past PAIR_TOUCH compartments the count becomes PAIR_TOUCH + 1: every compartment."""
+    n = bp.touched[0]
+    if n > PAIR_TOUCH:
+        return
+    for k in range(n):
+        if bp.touched[1 + k] == c:
+            return
+    if n == PAIR_TOUCH:
+        bp.touched[0] = PAIR_TOUCH + 1
+        return
+    bp.touched[1 + n] = c
+    bp.touched[0] = n + 1
+
+
+@wp.func
+def entry_compartment(start: wp.array(dtype=wp.int32), e: int):
+    """The compartment c whose near entries start[c] .. start[c + 1] − 1 hold entry e, by bisection."""
+    lo = int(0)
+    hi = start.shape[0] - 2
+    while lo < hi:  # the last c with start[c] <= e
+        mid = (lo + hi + 1) / 2
+        if start[mid] <= e:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+@wp.func
+def species_free_weight(bp: BindingPool, fs: fc.FilamentPool, motor: int, s: int, sign: int):
+    """Add (sign = 1) or remove (sign = −1) site s's partners as the free weight of each of its entries among
+    the species' near sites, in the Fenwick tree and in the pair weight of the entry's compartment."""
+    slots = bp.l_slots
+    kind = fc.LINKER_PAIRS
+    if motor != 0:
+        slots = bp.m_slots
+        kind = fc.MOTOR_PAIRS
+    for q in range(slots):
+        e = int(-1)
+        w = wp.int64(0)
+        c = int(0)
+        if motor != 0:
+            e = bp.m_site_entries[s * slots + q]
+            if e >= 0:
+                w = wp.int64(sign * bp.m_partners[s])
+                fen_add(bp.m_fen, e, w)
+                c = entry_compartment(bp.m_near_start, e)
+        else:
+            e = bp.l_site_entries[s * slots + q]
+            if e >= 0:
+                w = wp.int64(sign * bp.l_partners[s])
+                fen_add(bp.l_fen, e, w)
+                c = entry_compartment(bp.l_near_start, e)
+        if e >= 0 and w != wp.int64(0):
+            add_weight(fs, kind, c, wp.float64(w))
+            touch_pairs(bp, c)
+
+
+@wp.func
+def site_free_weight(bp: BindingPool, fs: fc.FilamentPool, s: int, sign: int):
+    """Site s became free (sign = 1) or was taken or lost while free (sign = −1): its free weights, for the
+    linkers and the motors both (a site holds one molecule of either)."""
+    species_free_weight(bp, fs, 0, s, sign)
+    species_free_weight(bp, fs, 1, s, sign)
+
+
+@wp.func
+def release_site(bp: BindingPool, fs: fc.FilamentPool, c: int, u: wp.float64, code: int):
     s = site_of(bp, c, int(wp.floor(u)))
     if s >= 0:
         if bp.occupant[s] == code:
             bp.occupant[s] = FREE
+            site_free_weight(bp, fs, s, 1)
 
 
 @wp.func
@@ -415,8 +538,8 @@ def unbind(bp: BindingPool, fs: fc.FilamentPool, motor: int, i: int):
         c = bp.l_comp[i]
         bp.l_alive[i] = 0
         add_weight(fs, fc.LINKER_UNBIND, c, -bp.l_rate[i])
-        release_site(bp, bp.l_cyl[2 * i], bp.l_u[2 * i], 2 * i)
-        release_site(bp, bp.l_cyl[2 * i + 1], bp.l_u[2 * i + 1], 2 * i)
+        release_site(bp, fs, bp.l_cyl[2 * i], bp.l_u[2 * i], 2 * i)
+        release_site(bp, fs, bp.l_cyl[2 * i + 1], bp.l_u[2 * i + 1], 2 * i)
         bp.counters[REMOVED_LINKERS] = bp.counters[REMOVED_LINKERS] + 1
         if bp.linker_slot0 < 0:  # no α-actinin species: nothing returns to a pool
             return -1
@@ -425,8 +548,8 @@ def unbind(bp: BindingPool, fs: fc.FilamentPool, motor: int, i: int):
     bp.m_alive[i] = 0
     add_weight(fs, fc.MOTOR_UNBIND, c, -bp.m_rate[i])
     add_weight(fs, fc.MOTOR_WALK, c, -(bp.m_walk[2 * i] + bp.m_walk[2 * i + 1]))
-    release_site(bp, bp.m_cyl[2 * i], bp.m_u[2 * i], 2 * i + 1)
-    release_site(bp, bp.m_cyl[2 * i + 1], bp.m_u[2 * i + 1], 2 * i + 1)
+    release_site(bp, fs, bp.m_cyl[2 * i], bp.m_u[2 * i], 2 * i + 1)
+    release_site(bp, fs, bp.m_cyl[2 * i + 1], bp.m_u[2 * i + 1], 2 * i + 1)
     bp.counters[REMOVED_MOTORS] = bp.counters[REMOVED_MOTORS] + 1
     if bp.motor_slot0 < 0:
         return -1
@@ -513,8 +636,9 @@ def walk(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), end: int)
         return 0
     if bp.occupant[s_new] != FREE:
         return 0
-    release_site(bp, c, u, 2 * i + 1)
+    release_site(bp, fs, c, u, 2 * i + 1)
     bp.occupant[s_new] = 2 * i + 1
+    site_free_weight(bp, fs, s_new, -1)
     nu = wp.float64(target) + wp.float64(0.5)
     bp.m_cyl[end] = nc
     bp.m_u[end] = nu
@@ -536,6 +660,8 @@ def lose_site(bp: BindingPool, fs: fc.FilamentPool, c: int, m: int):
         return -1
     code = bp.occupant[s]
     bp.occupant[s] = LOST
+    if code == FREE:
+        site_free_weight(bp, fs, s, -1)
     if code < 0:
         return -1
     return unbind(bp, fs, code % 2, code / 2)
@@ -758,18 +884,56 @@ def compartment_starts(keys: wp.array(dtype=wp.int64), entries: int, n: int, com
     start[r] = fc.lower_bound(keys, entries, bound) - n * sp.first_slot[s]
 
 
-@wp.kernel
-def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.int32), sp: SiteSpecies, n: int,
-                   out: wp.array(dtype=wp.int64)):
-    """out[e] = the partners of entry e's site as a site of the entry's species (0 for an unused entry), for
-    the cumulative sum."""
-    e = wp.tid()
+@wp.func
+def entry_species(sp: SiteSpecies, n: int, e: int):
+    """The species s of entry (or unsorted slot) e: n · first_slot[s] ≤ e < n · first_slot[s + 1]."""
     s = int(0)
     while s + 1 < sp.slots.shape[0] and e >= n * sp.first_slot[s + 1]:
         s += 1
+    return s
+
+
+@wp.kernel
+def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.int32),
+                   occupant: wp.array(dtype=wp.int32), sp: SiteSpecies, n: int, out: wp.array(dtype=wp.int64)):
+    """out[e] = entry e's free weight: the partners of its site as a site of the entry's species where the
+    site is free, else 0 (0 for an unused entry), for the cumulative sum."""
+    e = wp.tid()
+    s = entry_species(sp, n, e)
     out[e] = wp.int64(0)
-    if sites[e] >= 0:
-        out[e] = wp.int64(partners[s * n + sites[e]])
+    i = sites[e]
+    if i >= 0:
+        if occupant[i] == FREE:
+            out[e] = wp.int64(partners[s * n + i])
+
+
+@wp.kernel
+def fenwick_build(cum: wp.array(dtype=wp.int64), sp: SiteSpecies, n: int, fen: wp.array(dtype=wp.int64)):
+    """Each species' Fenwick tree of its entries' free weights from their cumulative sum ``cum`` (entries + 1):
+    species s's tree is fen[n · first_slot[s] + s ..] (its entries + 1 long), node j = cum[j] − cum[j −
+    lowbit(j)] of the species' own entries."""
+    e = wp.tid()
+    s = entry_species(sp, n, e)
+    first = n * sp.first_slot[s]
+    j = e - first + 1
+    if j == 1:
+        fen[first + s] = wp.int64(0)
+    fen[first + s + j] = cum[e + 1] - cum[e + 1 - (j & (-j))]
+
+
+@wp.kernel
+def site_entries(unsorted: wp.array(dtype=wp.int64), keys: wp.array(dtype=wp.int64), entries: int,
+                 sp: SiteSpecies, n: int, comps: int, out: wp.array(dtype=wp.int32)):
+    """Slot u = n · first_slot[s] + i · slots[s] + q of ``near_entries``: the place of its entry among
+    species s's sorted entries (its key's, found by bisection in the sorted ``keys``; keys are unique), or
+    −1 for an unused slot."""
+    u = wp.tid()
+    s = entry_species(sp, n, u)
+    key = unsorted[u]
+    past = (wp.int64(s) * wp.int64(comps + 1) + wp.int64(comps)) * wp.int64(n)
+    out[u] = -1
+    if key < past:
+        out[u] = fc.lower_bound(keys, entries, key) - n * sp.first_slot[s]
 
 
 @wp.func

@@ -325,6 +325,28 @@ def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64)):
     start_replica(net, sc, weights, wp.tid(), True)
 
 
+@wp.func
+def reschedule_pair_weights(net: Network, sc: Schedule, bp: bd.BindingPool, weights: wp.array(dtype=wp.float64),
+                            j: int, t: wp.float64, rng: wp.uint32, cbase: int, base: int):
+    """After channel j fired: reschedule the weighted channels (but j) of each compartment whose pair weights
+    the firing changed (``BindingPool.touched``: sites taken or freed), or of every compartment where it
+    changed more than PAIR_TOUCH of them; then clear the record."""
+    n = bp.touched[0]
+    comps = net.weighted_start.shape[0] - 1
+    if n > bd.PAIR_TOUCH:
+        n = comps
+    for i in range(n):
+        c = i
+        if bp.touched[0] <= bd.PAIR_TOUCH:
+            c = bp.touched[1 + i]
+        for d in range(net.weighted_start[c], net.weighted_start[c + 1]):
+            k = net.weighted[d]
+            if k != j:
+                rng = reschedule(net, sc, weights, k, False, t, rng, cbase, base)
+    bp.touched[0] = 0
+    return rng
+
+
 @wp.kernel
 def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.BindingPool, x: wp.array(dtype=Any),
                 free: wp.array(dtype=Any), t_end: wp.float64, rescale: int):
@@ -376,6 +398,7 @@ def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.BindingP
                 k = net.weighted[d]
                 if k != j:
                     rng = reschedule(net, sc, weights, k, False, t, rng, cbase, base)
+        rng = reschedule_pair_weights(net, sc, bp, weights, j, t, rng, cbase, base)
     sc.time[r] = t_end
     sc.rng[r] = rng
 

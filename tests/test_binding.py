@@ -334,40 +334,63 @@ BINDING_SCENES = {  # a box of 3 × 3 × 3 compartments; a ball in 6 × 6 × 6, 
 }
 
 
+@wp.kernel
+def compartment_candidates(bp: kb.BindingPool, motor: int, out: wp.array(dtype=wp.int64)):
+    """B_c of every compartment c, from the free weights' Fenwick tree."""
+    c = wp.tid()
+    out[c] = kb.candidates(bp, motor, c)
+
+
+@pytest.mark.parametrize("taken", [False, True])
 @pytest.mark.parametrize("shape", sorted(BINDING_SCENES))
-def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, shape):
+def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, shape, taken):
     # No pair is listed. Each compartment c has B_c candidates, its channel weight: B_c = Σ partners
-    # after i in cell order (cell_ranks) over c's near sites i. Enumerating every candidate t < B_c of every
-    # compartment must give
-    # each pair of c (brute force: in range, on different filaments, midpoint in c) exactly once and
-    # nothing else; the rest are null. In the ball, cells outside it belong to the nearest live
-    # compartment, so a site's cells can name one compartment twice.
+    # after i in cell order (cell_ranks) over c's near sites i that are free. Enumerating every candidate
+    # t < B_c of every compartment must give each pair of c (brute force: in range, on different
+    # filaments, midpoint in c) whose first site in cell order is free exactly once and nothing else; the
+    # rest are null. With ``taken``, 40% of the sites, drawn at random, hold a molecule before the sites
+    # are listed again. In the ball, cells outside it belong to the nearest live compartment, so a site's
+    # cells can name one compartment twice.
     sim = Simulation(BINDING_SCENES[shape](np.random.default_rng(7)), device=device, seed=1)
     sim.begin_chemistry(sim.time)  # lists sites and candidates at the start positions, advances nothing
     pos, fil, dist, midpoints = lattice_pairs(sim)
     comp, count = midpoints[0], sim.grid.count
     assert shape == "box" or (sim.grid.home() != np.arange(count)).any()
+    bc = sim.binding
+    free = np.ones(len(pos), dtype=bool)
+    if taken:
+        free = np.random.default_rng(3).uniform(size=len(pos)) >= 0.4
+        occupant = bc.sites["occupant"].numpy()
+        occupant[~free] = 0  # linker 0's code: taken
+        bc.sites["occupant"].assign(occupant)
+        bc._near(len(pos), sim.filament_chemistry.pool)
+        bc._point_at_lists()
     weights = sim.filament_chemistry.pool.weights.numpy().reshape(-1, count)
     chem = sim.scene.chemistry
     for motor, (prefix, species) in enumerate((("l_", chem.linkers), ("m_", chem.motors))):
         i, j = pairs_in_range(species, fil, dist, midpoints)
         assert len(i) > (10 if motor == 0 else 300)
         rank = cell_ranks(sim, species)
-        partners = np.bincount(np.where(rank[i] < rank[j], i, j), minlength=len(pos))  # at the pair's first site
-        starts, near = sim.binding.near[prefix + "near_start"].numpy(), sim.binding.near[prefix + "near"].numpy()
-        kind = kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS
+        first = np.where(rank[i] < rank[j], i, j)
+        partners = np.bincount(first, minlength=len(pos))  # at the pair's first site
+        starts, near = bc.near[prefix + "near_start"].numpy(), bc.near[prefix + "near"].numpy()
+        b = wp.zeros(count, dtype=wp.int64, device=device)
+        wp.launch(compartment_candidates, count, [bc.pool, motor], [b], device=device)
+        b = b.numpy()
+        if not taken:  # the channels' weights, set when the window was prepared
+            np.testing.assert_array_equal(weights[kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS], b)
         nulls = 0
         for c in range(count):
             members = near[starts[c]: starts[c + 1]]
             assert (np.diff(rank[members]) > 0).all()  # in cell order, each once
-            b_c = int(weights[kind, c])
-            assert b_c == partners[members].sum()
-            want = sorted(zip(i[comp[i, j] == c].tolist(), j[comp[i, j] == c].tolist()))
-            if b_c == 0:
+            assert b[c] == (partners[members] * free[members]).sum()
+            mine = (comp[i, j] == c) & free[first]
+            want = sorted(zip(i[mine].tolist(), j[mine].tolist()))
+            if b[c] == 0:
                 assert not want
                 continue
-            out = wp.zeros((b_c, 2), dtype=wp.int32, device=device)
-            wp.launch(every_candidate, b_c, [sim.binding.pool, sim.filament_chemistry.pool, motor, c], [out],
+            out = wp.zeros((int(b[c]), 2), dtype=wp.int32, device=device)
+            wp.launch(every_candidate, int(b[c]), [bc.pool, sim.filament_chemistry.pool, motor, c], [out],
                       device=device)
             got = np.sort(out.numpy(), axis=1)  # a pair as (lower, higher) site index, like want
             assert sorted(map(tuple, got[got[:, 0] >= 0].tolist())) == want, f"compartment {c}"
@@ -438,61 +461,74 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
         assert abs(chi2 - (n_pairs - 1)) < 5 * np.sqrt(2 * (n_pairs - 1))
 
 
-def bound_network(device, compartment: float, filaments: int, seed: int, windows: int) -> Simulation:
+def bound_network(device, compartment: float, filaments: int, seed: int, windows: int,
+                  actin: dict | None = None) -> Simulation:
     """A 1 µm box of random filaments with α-actinin and NMII, stepped ``windows`` windows so that
-    linkers and motors are bound."""
+    linkers and motors are bound (``actin``: the actin settings, default 3 µM)."""
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3},
                              "compartments": {"size": [compartment] * 3},
                              "random_filaments": {"count": filaments, "monomers": 120},
-                             "chemistry": {"actin": {"concentration": 3.0}, "alpha_actinin": {"concentration": 4.0},
-                                           "myosin": {"concentration": 0.2}}})
+                             "chemistry": {"actin": actin or {"concentration": 3.0},
+                                           "alpha_actinin": {"concentration": 4.0}, "myosin": {"concentration": 0.2}}})
     sim = Simulation(scene, device=device, seed=seed)
     for _ in range(windows):
         sim.step()
     return sim
 
 
-@wp.kernel
-def candidates_and_first_sites(bp: kb.BindingPool, fs: kfc.FilamentPool, motor: int, c: int,
-                               out: wp.array2d(dtype=wp.int32)):
-    """For candidate t of compartment c: its pair (candidate), its first site as candidate_entry finds it
-    (before any scan for the partner) and that site's occupant."""
-    t = wp.tid()
-    si, sj = kb.candidate(bp, fs, motor, c, wp.int64(t))
-    e, k = kb.candidate_entry(bp, motor, c, wp.int64(t))
-    first = kb.near_site(bp, motor, e)
-    out[t, 0] = si
-    out[t, 1] = sj
-    out[t, 2] = first
-    out[t, 3] = bp.occupant[first]
+def fenwick_prefixes(fen: np.ndarray) -> np.ndarray:
+    """The sums of entries 0 .. e − 1 of a Fenwick tree (fen[0] unused), for e = 0 .. entries: the textbook
+    query (add fen[j], drop j's lowest set bit), written here for every e at once."""
+    j = np.arange(len(fen))
+    out = np.zeros(len(fen), dtype=np.int64)
+    while (j > 0).any():
+        out += np.where(j > 0, fen[j], 0)
+        j = np.where(j > 0, j - (j & -j), 0)
+    return out
 
 
-def test_a_draw_skipped_for_its_taken_first_site_is_one_that_binds_nothing(device):
-    # pick_pair returns a null event as soon as the drawn candidate's first site is taken, without the
-    # scan for its partner. That leaves the binding events as they were, draw for draw, if the pair of
-    # every candidate (where it has one) starts at the site candidate_entry found: a skipped draw is then
-    # one that bind() refuses for a taken site. Checked for every candidate of every compartment of a
-    # network with linkers and motors bound, where a good part of the first sites are taken.
-    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=8)
-    fil, bind = sim.filament_chemistry, sim.binding
-    fil.prepare()
-    bind.prepare(fil.pool)
-    weights = fil.pool.weights.numpy().reshape(-1, sim.grid.count)
-    taken, paired_taken, total = 0, 0, 0
-    for motor in (0, 1):
-        for c in range(sim.grid.count):
-            b_c = int(round(weights[kfc.MOTOR_PAIRS if motor else kfc.LINKER_PAIRS, c]))
-            if b_c == 0:
-                continue
-            out = wp.zeros((b_c, 4), dtype=wp.int32, device=device)
-            wp.launch(candidates_and_first_sites, b_c, [bind.pool, fil.pool, motor, c], [out], device=device)
-            pair, first, occupant = out.numpy()[:, :2], out.numpy()[:, 2], out.numpy()[:, 3]
-            has_pair = pair[:, 0] >= 0
-            np.testing.assert_array_equal(pair[has_pair, 0], first[has_pair])
-            taken += int((occupant != int(kb.FREE)).sum())
-            paired_taken += int(((occupant != int(kb.FREE)) & has_pair).sum())
-            total += b_c
-    assert total > 1000 and taken > 0.1 * total and paired_taken > 0, (total, taken, paired_taken)
+@pytest.mark.parametrize("shrinking", [False, True])
+def test_the_free_weights_follow_the_sites_taken_and_freed_within_a_window(device, shrinking):
+    # The candidates of a compartment are the partners of its free near sites (previous tests), so the
+    # engine keeps them as it binds, unbinds, walks and depolymerizes within a window. After each of 4
+    # engine advances (mid-window, before the lists are made again), in a network with linkers and
+    # motors bound: each entry's weight in the Fenwick tree (read back by the textbook query) is its site's
+    # partners where the site is free now and 0 where it is taken or lost; each compartment's pair weight is
+    # the sum over its entries; and each binding channel's propensity is its rate × the free molecules of
+    # its compartment × that weight, so every channel whose weight changed was rescheduled. ``shrinking``:
+    # without G-actin and with both ends losing 300 monomers/s, sites free or taken are lost in every window.
+    actin = {"concentration": 0.0, "barbed_off": 300.0, "pointed_off": 300.0} if shrinking else None
+    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=3, actin=actin)
+    net, count = sim.network, sim.grid.count
+    changed = lost = 0
+    for _ in range(4):
+        t_end = sim.next_window_end()
+        sim.begin_chemistry(t_end)
+        bc, fs = sim.binding, sim.filament_chemistry.pool
+        before = bc.sites["occupant"].numpy().copy()
+        sim._engine_to(t_end)
+        occupant = bc.sites["occupant"].numpy()
+        changed += int((occupant != before).sum())
+        lost += int(((before == int(kb.FREE)) & (occupant == int(kb.LOST))).sum())
+        weights = fs.weights.numpy()
+        for prefix, kind in (("l_", kfc.LINKER_PAIRS), ("m_", kfc.MOTOR_PAIRS)):
+            near, starts = bc.near[prefix + "near"].numpy(), bc.near[prefix + "near_start"].numpy()
+            partners = bc.near[prefix + "partners"].numpy()
+            site = np.maximum(near, 0)
+            want = np.where((near >= 0) & (occupant[site] == int(kb.FREE)), partners[site], 0)
+            np.testing.assert_array_equal(np.diff(fenwick_prefixes(bc.near[prefix + "fen"].numpy())), want)
+            sums = np.array([want[starts[c]:starts[c + 1]].sum() for c in range(count)])
+            np.testing.assert_array_equal(weights[kind * count:(kind + 1) * count], sums)
+        counts = sim.engine.copy_numbers()[0]
+        prop = sim.engine.schedule.prop.numpy()
+        binding = [k for k, kind in enumerate(net.kind) if kind in ("linker_binding", "motor_binding")]
+        assert len(binding) == 2 * count
+        for k in binding:
+            assert prop[k] == pytest.approx(net.rate[k] * counts[net.r0[k]] * weights[net.weight[k]], rel=1e-12)
+        sim.end_chemistry(t_end)
+        sim.minimize()
+        sim.update_rates()
+    assert changed > 20 and (lost > 20 if shrinking else True), (changed, lost)
 
 
 @pytest.mark.parametrize("damaged", [False, True])

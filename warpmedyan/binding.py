@@ -74,12 +74,13 @@ class BindingChemistry:
         empty = lambda: wp.zeros(1, dtype=wp.int32, device=dev)  # noqa: E731
         self.sites = {"site_start": empty(), "site_first": empty(), "site_cyl": empty(), "site_m": empty(),
                       "occupant": empty(), "site_x": wp.zeros(1, dtype=wp.vec3f, device=dev), "site_fil": empty()}
-        starts = lambda: wp.zeros(grid.count + 1, dtype=wp.int32, device=dev)  # noqa: E731
-        cum = lambda: wp.zeros(1, dtype=wp.int64, device=dev)  # noqa: E731
-        self.near = {"l_near": empty(), "l_near_start": starts(), "l_near_cum": cum(),
-                     "m_near": empty(), "m_near_start": starts(), "m_near_cum": cum()}
         self.n_cyl = 0
         self._scratch = Scratch(state.device)
+        self.near = {}
+        self.slots = {"l_slots": 0, "m_slots": 0}  # entries per site of each species listed this window
+        self._no_near("l_")
+        self._no_near("m_")
+        self.touched = wp.zeros(kb.PAIR_TOUCH + 1, dtype=wp.int32, device=dev)
         self._launches = PatchedLaunches(state.device)
         self._copies = CopyTable(state.device)
         self._unbound = (0, 0)
@@ -122,7 +123,7 @@ class BindingChemistry:
             r_min, r_max = spec.range if spec else (0.0, 0.0)
             setattr(bp, prefix + "d2_min", r_min * r_min)
             setattr(bp, prefix + "d2_max", r_max * r_max)
-        bp.counters = self.counters
+        bp.counters, bp.touched = self.counters, self.touched
         bp.linker_capacity, bp.motor_capacity = st.linkers.capacity, st.motors.capacity
         bp.linker_slot0 = self.species_slot0.get("alpha_actinin", -1)
         bp.motor_slot0 = self.species_slot0.get("myosin", -1)
@@ -151,6 +152,7 @@ class BindingChemistry:
         window's engine launches are recorded and after the last window's have run."""
         pool = self.pool
         pool.n_cyl = self.n_cyl
+        pool.l_slots, pool.m_slots = self.slots["l_slots"], self.slots["m_slots"]
         for lists in (self.sites, self.near):
             for name, arr in lists.items():
                 if getattr(pool, name) is not arr:  # setting a field costs µs; an unchanged list is the same view
@@ -242,25 +244,33 @@ class BindingChemistry:
             setattr(sp, name, wp.array(values, dtype=dtype, device=self.state.device))
         return sp
 
+    def _no_near(self, prefix: str) -> None:
+        """No near sites of species ``prefix`` this window (it does not bind, or there are too few sites)."""
+        comps, scratch = self.grid.count, self._scratch
+        start = scratch.array(prefix + "near_start", comps + 1, wp.int32)
+        start.zero_()
+        fen = scratch.array(prefix + "fen", 2, wp.int64)
+        fen.zero_()
+        self.near.update({prefix + "near": scratch.array(prefix + "near", 1, wp.int32), prefix + "near_start": start,
+                          prefix + "partners": scratch.array(prefix + "partners", 1, wp.int32),
+                          prefix + "site_entries": scratch.array(prefix + "site_entries", 1, wp.int32),
+                          prefix + "fen": fen})
+        self.slots[prefix + "slots"] = 0
+
     def _near(self, n_sites: int, filament_pool) -> None:
         """Each binding species' near sites of each compartment (:func:`kernels.binding.candidate`) sorted
-        by compartment, then cell order, with their CSR starts and cumulative partner counts; the species
-        (``self.species``) in one set of launches, as rows s · n + i (kernels/binding.py SiteSpecies). The
-        sites' partners after them in cell order are counted over cell lists (:meth:`_count_partners`);
-        each site then enters the compartments its pairs' midpoints can lie in, and one radix sort orders
-        the entries, species by species. Each species' lists are views of the common arrays: its entries
-        are n · first_slot[s] onwards, and its cumulative counts start at the partners of the species
-        before it, which cancel in every difference the draws take. No pair is stored, and nothing is
-        read back to the host."""
+        by compartment, then cell order, with their CSR starts and the Fenwick tree of their free weights
+        (each entry's partners where its site is free); the species (``self.species``) in one set of
+        launches, as rows s · n + i (kernels/binding.py SiteSpecies). The sites' partners after them in
+        cell order are counted over cell lists (:meth:`_count_partners`); each site then enters the
+        compartments its pairs' midpoints can lie in, and one radix sort orders the entries, species by
+        species. Each species' lists are views of the common arrays: its entries are n · first_slot[s]
+        onwards. Each site's entries (``site_entries``) let the engine keep the free weights as sites are
+        taken and freed. No pair is stored, and nothing is read back to the host."""
         comps, count = self.grid.count, len(self.species)
         listed = self.species if n_sites >= 2 else []
-        for prefix in {"l_", "m_"} - set(listed):  # a species that does not bind, or too few sites: none near
-            start = self._scratch.array(prefix + "near_start", comps + 1, wp.int32)
-            start.zero_()
-            cum = self._scratch.array(prefix + "near_cum", 1, wp.int64)
-            cum.zero_()
-            self.near.update({prefix + "near": self._scratch.array(prefix + "near", 1, wp.int32),
-                              prefix + "near_start": start, prefix + "near_cum": cum})
+        for prefix in {"l_", "m_"} - set(listed):
+            self._no_near(prefix)
         if not listed:
             return
         partners, rank = self._count_partners(n_sites)
@@ -270,20 +280,29 @@ class BindingChemistry:
         keys = self._scratch.array("near_keys", 2 * entries, wp.int64)
         sites = self._scratch.array("near", 2 * entries, wp.int32)
         self._launches(kb.near_entries, count * n_sites, [self.pool, filament_pool, sp, rank], [keys, sites])
+        unsorted = self._scratch.array("near_keys_unsorted", entries, wp.int64)
+        wp.copy(unsorted, keys, count=entries)
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
         wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (count * (comps + 1) * n_sites).bit_length()))
         start = self._scratch.array("near_start", count * (comps + 1), wp.int32)
         self._launches(kb.compartment_starts, count * (comps + 1), [keys, entries, n_sites, comps, sp], [start])
-        counts = self._scratch.array("near_partners", entries, wp.int64)
-        self._launches(kb.entry_partners, entries, [sites, partners, sp, n_sites], [counts])
+        site_entries = self._scratch.array("site_entries", entries, wp.int32)
+        self._launches(kb.site_entries, entries, [unsorted, keys, entries, sp, n_sites, comps], [site_entries])
+        weights = self._scratch.array("near_weights", entries, wp.int64)
+        self._launches(kb.entry_partners, entries, [sites, partners, self.sites["occupant"], sp, n_sites], [weights])
         cum = self._scratch.array("near_cum", entries + 1, wp.int64)
         cum[:1].zero_()
-        wp.utils.array_scan(counts, cum[1:], inclusive=True)
+        wp.utils.array_scan(weights, cum[1:], inclusive=True)
+        fen = self._scratch.array("fen", entries + count, wp.int64)
+        self._launches(kb.fenwick_build, entries, [cum, sp, n_sites], [fen])
         for s, prefix in enumerate(self.species):
             lo, hi = n_sites * self.first_slot[s], n_sites * self.first_slot[s + 1]
             self.near.update({prefix + "near": sites[lo:hi],
                               prefix + "near_start": start[s * (comps + 1):(s + 1) * (comps + 1)],
-                              prefix + "near_cum": cum[lo:hi + 1]})
+                              prefix + "partners": partners[s * n_sites:(s + 1) * n_sites],
+                              prefix + "site_entries": site_entries[lo:hi],
+                              prefix + "fen": fen[lo + s:hi + s + 1]})
+            self.slots[prefix + "slots"] = self.first_slot[s + 1] - self.first_slot[s]
 
     def _count_partners(self, n_sites: int) -> tuple[wp.array, wp.array]:
         """(partners, rank), both (S · n_sites,), row s · n + i for site i as a site of species s: its rank
@@ -381,7 +400,8 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
     one_i = lambda: wp.zeros(2, dtype=wp.int32, device=device)  # noqa: E731
     one_f = lambda: wp.zeros(2, dtype=wp.float64, device=device)  # noqa: E731
     for name in ("site_start", "site_first", "site_cyl", "site_m", "occupant", "site_fil", "l_near",
-                 "l_near_start", "m_near", "m_near_start", "l_cyl", "l_alive", "l_comp", "l_next", "l_head",
+                 "l_near_start", "m_near", "m_near_start", "l_partners", "m_partners", "l_site_entries",
+                 "m_site_entries", "l_cyl", "l_alive", "l_comp", "l_next", "l_head",
                  "m_cyl", "m_alive", "m_comp",
                  "m_next", "m_heads", "m_head"):
         setattr(bp, name, one_i())
@@ -389,9 +409,10 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
                  "m_walk"):
         setattr(bp, name, one_f())
     bp.site_x = wp.zeros(2, dtype=wp.vec3f, device=device)
-    bp.l_near_cum = wp.zeros(2, dtype=wp.int64, device=device)
-    bp.m_near_cum = wp.zeros(2, dtype=wp.int64, device=device)
+    bp.l_fen = wp.zeros(2, dtype=wp.int64, device=device)
+    bp.m_fen = wp.zeros(2, dtype=wp.int64, device=device)
     bp.counters = wp.zeros(kb.COUNTERS, dtype=wp.int32, device=device)
+    bp.touched = wp.zeros(kb.PAIR_TOUCH + 1, dtype=wp.int32, device=device)
     bp.spacing, bp.offset = 10, 5
     bp.linker_slot0 = bp.motor_slot0 = -1
     bp.linker_force = bp.xi = bp.stall = bp.motor_force = bp.beta = 1.0

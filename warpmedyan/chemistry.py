@@ -251,7 +251,8 @@ class NRMEngine:
     # arrays the NRM launches only read: not copied back from the host
     HOST_READ_ONLY = frozenset({"net", "weights", "fs.home", "fs.nucleation_point", "bp.site_start", "bp.site_first",
                                 "bp.site_cyl", "bp.site_m", "bp.site_x", "bp.site_fil", "bp.l_near", "bp.l_near_start",
-                                "bp.l_near_cum", "bp.m_near", "bp.m_near_start", "bp.m_near_cum"})
+                                "bp.m_near", "bp.m_near_start", "bp.l_partners", "bp.m_partners",
+                                "bp.l_site_entries", "bp.m_site_entries"})
 
     def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1,
                  filaments=None, binding=None, host: bool = False):
