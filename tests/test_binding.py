@@ -462,14 +462,15 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
 
 
 def bound_network(device, compartment: float, filaments: int, seed: int, windows: int,
-                  actin: dict | None = None) -> Simulation:
+                  actin: dict | None = None, linkers: dict | None = None) -> Simulation:
     """A 1 µm box of random filaments with α-actinin and NMII, stepped ``windows`` windows so that
-    linkers and motors are bound (``actin``: the actin settings, default 3 µM)."""
+    linkers and motors are bound (``actin``, ``linkers``: those settings, default 3 µM and 4 µM)."""
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3},
                              "compartments": {"size": [compartment] * 3},
                              "random_filaments": {"count": filaments, "monomers": 120},
                              "chemistry": {"actin": actin or {"concentration": 3.0},
-                                           "alpha_actinin": {"concentration": 4.0}, "myosin": {"concentration": 0.2}}})
+                                           "alpha_actinin": linkers or {"concentration": 4.0},
+                                           "myosin": {"concentration": 0.2}}})
     sim = Simulation(scene, device=device, seed=seed)
     for _ in range(windows):
         sim.step()
@@ -487,26 +488,31 @@ def fenwick_prefixes(fen: np.ndarray) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("shrinking", [False, True])
-def test_the_free_weights_follow_the_sites_taken_and_freed_within_a_window(device, shrinking):
+@pytest.mark.parametrize("case", ["bound", "shrinking", "crowding"])
+def test_the_free_weights_follow_the_sites_taken_and_freed_within_a_window(device, case):
     # The candidates of a compartment are the partners of its free near sites (previous tests), so the
     # engine keeps them as it binds, unbinds, walks and depolymerizes within a window. After each of 4
     # engine advances (mid-window, before the lists are made again), in a network with linkers and
     # motors bound: each entry's weight in the Fenwick tree (read back by the textbook query) is its site's
     # partners where the site is free now and 0 where it is taken or lost; each compartment's pair weight is
     # the sum over its entries; and each binding channel's propensity is its rate × the free molecules of
-    # its compartment × that weight, so every channel whose weight changed was rescheduled. ``shrinking``:
+    # its compartment × that weight, so every channel whose weight changed was rescheduled. "shrinking":
     # without G-actin and with both ends losing 300 monomers/s, sites free or taken are lost in every window.
-    actin = {"concentration": 0.0, "barbed_off": 300.0, "pointed_off": 300.0} if shrinking else None
-    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=3, actin=actin)
+    # "crowding": α-actinin binds 200 times faster, from none bound, so that the engine runs out of linker
+    # rows within the first window, stops, and goes on with the rows grown and the pool made anew.
+    actin = {"concentration": 0.0, "barbed_off": 300.0, "pointed_off": 300.0} if case == "shrinking" else None
+    linkers = {"concentration": 4.0, "binding": 140.0} if case == "crowding" else None
+    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=0 if case == "crowding" else 3,
+                        actin=actin, linkers=linkers)
     net, count = sim.network, sim.grid.count
-    changed = lost = 0
+    changed = lost = grown = 0
     for _ in range(4):
         t_end = sim.next_window_end()
         sim.begin_chemistry(t_end)
         bc, fs = sim.binding, sim.filament_chemistry.pool
-        before = bc.sites["occupant"].numpy().copy()
+        before, capacity = bc.sites["occupant"].numpy().copy(), sim.state.linkers.capacity
         sim._engine_to(t_end)
+        grown += sim.state.linkers.capacity > capacity
         occupant = bc.sites["occupant"].numpy()
         changed += int((occupant != before).sum())
         lost += int(((before == int(kb.FREE)) & (occupant == int(kb.LOST))).sum())
@@ -528,7 +534,7 @@ def test_the_free_weights_follow_the_sites_taken_and_freed_within_a_window(devic
         sim.end_chemistry(t_end)
         sim.minimize()
         sim.update_rates()
-    assert changed > 20 and (lost > 20 if shrinking else True), (changed, lost)
+    assert changed > 20 and (lost > 20 or case != "shrinking") and (grown or case != "crowding"), (changed, lost, grown)
 
 
 @pytest.mark.parametrize("damaged", [False, True])

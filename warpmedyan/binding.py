@@ -105,6 +105,7 @@ class BindingChemistry:
         self._pool_layout = layout
         bp = kb.BindingPool()
         bp.spacing, bp.offset, bp.n_cyl = self.spacing, self.spacing // 2, self.n_cyl
+        bp.l_slots, bp.m_slots = self.slots["l_slots"], self.slots["m_slots"]  # a pool made anew mid-window too
         for name, arr in {**self.sites, **self.near}.items():
             setattr(bp, name, arr)
         for prefix, group in (("l_", st.linkers), ("m_", st.motors)):
