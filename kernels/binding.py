@@ -11,15 +11,16 @@ A pair is two sites on different filaments whose distance lies in the species' r
 each minimization) the host lists every existing site, sorts the sites into cells at least as wide as
 the range, counts each site's partners after it in that cell order (:func:`count_partners`), and enters
 each site in the compartments its pairs' midpoints can lie in (its *near sites*, sorted by compartment,
-then cell order, with cumulative partner counts). No pair is stored. The binding channel of
-compartment c then has
+then cell order, each entry weighted by its site's partners where the site is free: the *free weights*,
+summed in a Fenwick tree). No pair is stored. The binding channel of compartment c then has
 
-    a = k · L_c · B_c      (B_c = Σ partners of c's near sites ≥ the pairs of c; L_c: free molecules)
+    a = k · L_c · B_c      (B_c = Σ partners of c's free near sites ≥ the free pairs of c; L_c: free molecules)
 
 and a firing draws one of the B_c candidates uniformly (:func:`pick_pair`); a candidate that is not a
-pair of c, or a pair with a site taken (or lost to depolymerization), is a null event. This is exact
-thinning: each *free* pair of c binds at k · L_c, as if it were its own channel. New sites made by
-polymerization join at the next window.
+pair of c, or a pair whose second site is taken, is a null event. This is exact thinning: each *free*
+pair of c binds at k · L_c, as if it were its own channel. Within the window the engine keeps the free
+weights as sites are taken and freed (:func:`site_free_weight`). New sites made by polymerization join
+at the next window.
 
 A bound linker or motor belongs to the compartment of its midpoint (re-assigned each window); its
 unbinding rate (and a motor's walking rate per end) is fixed between minimizations by
@@ -57,9 +58,6 @@ MOTORS = wp.constant(1)
 REMOVED_LINKERS = wp.constant(2)
 REMOVED_MOTORS = wp.constant(3)
 COUNTERS = 4
-PAIR_TOUCH = 64
-"""Compartments one action can change the pair weights of, recorded in ``BindingPool.touched`` for the
-engine to reschedule their channels; past that many the engine reschedules every compartment's."""
 
 
 @wp.struct
@@ -90,7 +88,8 @@ class BindingPool:
     m_site_entries: wp.array(dtype=wp.int32)
     m_fen: wp.array(dtype=wp.int64)
     m_slots: wp.int32
-    touched: wp.array(dtype=wp.int32)  # (PAIR_TOUCH + 1,) count, then the compartments whose pair weights changed
+    touched: wp.array(dtype=wp.int32)  # (compartments + 1,) count, then the compartments whose pair weights changed
+    touched_mark: wp.array(dtype=wp.int32)  # (compartments,) 1 for a compartment in ``touched``
     l_d2_min: wp.float64  # binding range, squared (nm²)
     l_d2_max: wp.float64
     m_d2_min: wp.float64
@@ -454,19 +453,20 @@ def bind(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), motor: in
 
 @wp.func
 def touch_pairs(bp: BindingPool, c: int):
-    """Record that compartment c's pair weights changed (once), for the engine to reschedule its
-    channels; past PAIR_TOUCH compartments the count becomes PAIR_TOUCH + 1: every compartment."""
-    n = bp.touched[0]
-    if n > PAIR_TOUCH:
-        return
-    for k in range(n):
-        if bp.touched[1 + k] == c:
-            return
-    if n == PAIR_TOUCH:
-        bp.touched[0] = PAIR_TOUCH + 1
-        return
-    bp.touched[1 + n] = c
-    bp.touched[0] = n + 1
+    """Record that compartment c's pair weights changed (once), for the engine to reschedule its channels."""
+    if bp.touched_mark[c] == 0:
+        bp.touched_mark[c] = 1
+        n = bp.touched[0]
+        bp.touched[1 + n] = c
+        bp.touched[0] = n + 1
+
+
+@wp.func
+def clear_touched(bp: BindingPool):
+    """Forget the compartments :func:`touch_pairs` recorded."""
+    for k in range(bp.touched[0]):
+        bp.touched_mark[bp.touched[1 + k]] = 0
+    bp.touched[0] = 0
 
 
 @wp.func

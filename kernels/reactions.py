@@ -329,21 +329,14 @@ def nrm_start(net: Network, sc: Schedule, weights: wp.array(dtype=wp.float64)):
 def reschedule_pair_weights(net: Network, sc: Schedule, bp: bd.BindingPool, weights: wp.array(dtype=wp.float64),
                             j: int, t: wp.float64, rng: wp.uint32, cbase: int, base: int):
     """After channel j fired: reschedule the weighted channels (but j) of each compartment whose pair weights
-    the firing changed (``BindingPool.touched``: sites taken or freed), or of every compartment where it
-    changed more than PAIR_TOUCH of them; then clear the record."""
-    n = bp.touched[0]
-    comps = net.weighted_start.shape[0] - 1
-    if n > bd.PAIR_TOUCH:
-        n = comps
-    for i in range(n):
-        c = i
-        if bp.touched[0] <= bd.PAIR_TOUCH:
-            c = bp.touched[1 + i]
+    the firing changed (``BindingPool.touched``: sites taken or freed), then clear the record."""
+    for i in range(bp.touched[0]):
+        c = bp.touched[1 + i]
         for d in range(net.weighted_start[c], net.weighted_start[c + 1]):
             k = net.weighted[d]
             if k != j:
                 rng = reschedule(net, sc, weights, k, False, t, rng, cbase, base)
-    bp.touched[0] = 0
+    bd.clear_touched(bp)
     return rng
 
 

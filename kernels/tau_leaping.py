@@ -292,7 +292,7 @@ def leap_commit(net: kr.Network, sc: kr.Schedule, fs: fc.FilamentPool, bp: bd.Bi
                     dropped[r] = dropped[r] + wp.int64(1)
                     continue
                 rng, n_slots, n_comps, outcome = kr.apply_action(net, sc, fs, bp, x, free, j, t, rng, cbase, tbase)
-                bp.touched[0] = 0  # the next leap's propensities are computed afresh from the weights
+                bd.clear_touched(bp)  # the next leap's propensities are computed afresh from the weights
                 if outcome > 0:
                     sc.fired[base + j] = sc.fired[base + j] + wp.int64(1)
                 elif outcome < 0:  # the weight ran out within this leap

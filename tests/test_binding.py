@@ -462,15 +462,16 @@ def test_binding_draws_the_candidates_of_a_compartment_uniformly(device):
 
 
 def bound_network(device, compartment: float, filaments: int, seed: int, windows: int,
-                  actin: dict | None = None, linkers: dict | None = None) -> Simulation:
-    """A 1 µm box of random filaments with α-actinin and NMII, stepped ``windows`` windows so that
-    linkers and motors are bound (``actin``, ``linkers``: those settings, default 3 µM and 4 µM)."""
+                  actin: dict | None = None, linkers: dict | None = None, motors: bool = True) -> Simulation:
+    """A 1 µm box of random filaments with α-actinin and NMII (none with ``motors`` False), stepped
+    ``windows`` windows so that linkers and motors are bound (``actin``, ``linkers``: those settings,
+    default 3 µM and 4 µM)."""
+    chemistry = {"actin": actin or {"concentration": 3.0}, "alpha_actinin": linkers or {"concentration": 4.0}}
+    if motors:
+        chemistry["myosin"] = {"concentration": 0.2}
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0] * 3},
                              "compartments": {"size": [compartment] * 3},
-                             "random_filaments": {"count": filaments, "monomers": 120},
-                             "chemistry": {"actin": actin or {"concentration": 3.0},
-                                           "alpha_actinin": linkers or {"concentration": 4.0},
-                                           "myosin": {"concentration": 0.2}}})
+                             "random_filaments": {"count": filaments, "monomers": 120}, "chemistry": chemistry})
     sim = Simulation(scene, device=device, seed=seed)
     for _ in range(windows):
         sim.step()
@@ -488,49 +489,58 @@ def fenwick_prefixes(fen: np.ndarray) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("case", ["bound", "shrinking", "crowding"])
+def check_free_weights(sim) -> None:
+    """Each near entry's weight in the Fenwick tree (read back by the textbook query) is its site's partners
+    where the site is free now and 0 where it is taken or lost; each compartment's pair weight is the sum
+    over its entries; each binding channel's propensity is its rate × the free molecules of its compartment ×
+    that weight (so every channel whose weight changed was rescheduled)."""
+    bc, fs, net, count = sim.binding, sim.filament_chemistry.pool, sim.network, sim.grid.count
+    occupant, weights = bc.sites["occupant"].numpy(), fs.weights.numpy()
+    for prefix, kind in (("l_", kfc.LINKER_PAIRS), ("m_", kfc.MOTOR_PAIRS)):
+        near, starts = bc.near[prefix + "near"].numpy(), bc.near[prefix + "near_start"].numpy()
+        partners = bc.near[prefix + "partners"].numpy()
+        site = np.maximum(near, 0)
+        want = np.where((near >= 0) & (occupant[site] == int(kb.FREE)), partners[site], 0)
+        np.testing.assert_array_equal(np.diff(fenwick_prefixes(bc.near[prefix + "fen"].numpy())), want)
+        sums = np.array([want[starts[c]:starts[c + 1]].sum() for c in range(count)])
+        np.testing.assert_array_equal(weights[kind * count:(kind + 1) * count], sums)
+    counts, prop = sim.engine.copy_numbers()[0], sim.engine.schedule.prop.numpy()
+    binding = [k for k, kind in enumerate(net.kind) if kind in ("linker_binding", "motor_binding")]
+    assert len(binding) == len(bc.species) * count
+    for k in binding:
+        assert prop[k] == pytest.approx(net.rate[k] * counts[net.r0[k]] * weights[net.weight[k]], rel=1e-12)
+
+
+@pytest.mark.parametrize("case", ["bound", "shrinking", "crowding", "small compartments", "linkers only"])
 def test_the_free_weights_follow_the_sites_taken_and_freed_within_a_window(device, case):
     # The candidates of a compartment are the partners of its free near sites (previous tests), so the
-    # engine keeps them as it binds, unbinds, walks and depolymerizes within a window. After each of 4
-    # engine advances (mid-window, before the lists are made again), in a network with linkers and
-    # motors bound: each entry's weight in the Fenwick tree (read back by the textbook query) is its site's
-    # partners where the site is free now and 0 where it is taken or lost; each compartment's pair weight is
-    # the sum over its entries; and each binding channel's propensity is its rate × the free molecules of
-    # its compartment × that weight, so every channel whose weight changed was rescheduled. "shrinking":
-    # without G-actin and with both ends losing 300 monomers/s, sites free or taken are lost in every window.
-    # "crowding": α-actinin binds 200 times faster, from none bound, so that the engine runs out of linker
-    # rows within the first window, stops, and goes on with the rows grown and the pool made anew.
+    # engine keeps them as it binds, unbinds, walks and depolymerizes within a window: check_free_weights
+    # after each engine advance (mid-window, before the lists are made again), in a network with linkers
+    # and motors bound. "shrinking": without G-actin and with both ends losing 300 monomers/s, sites free
+    # or taken are lost in every window. "crowding": α-actinin binds 200 times faster, from none bound, so
+    # that the engine runs out of linker rows within the first window, stops, and goes on with the rows
+    # grown and the pool made anew. "small compartments": 100 nm, a thousand of them, so that one motor's
+    # sites lie near up to 2 × 64 compartments; checked after each eighth of a window, since later firings
+    # would reschedule a channel that one missed. "linkers only": no motors, a single species listed.
     actin = {"concentration": 0.0, "barbed_off": 300.0, "pointed_off": 300.0} if case == "shrinking" else None
     linkers = {"concentration": 4.0, "binding": 140.0} if case == "crowding" else None
-    sim = bound_network(device, compartment=250.0, filaments=100, seed=4, windows=0 if case == "crowding" else 3,
-                        actin=actin, linkers=linkers)
-    net, count = sim.network, sim.grid.count
+    sim = bound_network(device, compartment=100.0 if case == "small compartments" else 250.0, filaments=100,
+                        seed=4, windows=0 if case == "crowding" else 3, actin=actin, linkers=linkers,
+                        motors=case != "linkers only")
+    assert sim.binding.species == (["l_"] if case == "linkers only" else ["l_", "m_"])
+    parts = 8 if case == "small compartments" else 1
     changed = lost = grown = 0
-    for _ in range(4):
-        t_end = sim.next_window_end()
+    for _ in range(2 if case == "small compartments" else 4):
+        t_start, t_end = sim.time, sim.next_window_end()
         sim.begin_chemistry(t_end)
-        bc, fs = sim.binding, sim.filament_chemistry.pool
-        before, capacity = bc.sites["occupant"].numpy().copy(), sim.state.linkers.capacity
-        sim._engine_to(t_end)
+        before, capacity = sim.binding.sites["occupant"].numpy().copy(), sim.state.linkers.capacity
+        for t in np.linspace(t_start, t_end, parts + 1)[1:]:
+            sim.engine.advance_to(t)
+            check_free_weights(sim)
         grown += sim.state.linkers.capacity > capacity
-        occupant = bc.sites["occupant"].numpy()
+        occupant = sim.binding.sites["occupant"].numpy()
         changed += int((occupant != before).sum())
         lost += int(((before == int(kb.FREE)) & (occupant == int(kb.LOST))).sum())
-        weights = fs.weights.numpy()
-        for prefix, kind in (("l_", kfc.LINKER_PAIRS), ("m_", kfc.MOTOR_PAIRS)):
-            near, starts = bc.near[prefix + "near"].numpy(), bc.near[prefix + "near_start"].numpy()
-            partners = bc.near[prefix + "partners"].numpy()
-            site = np.maximum(near, 0)
-            want = np.where((near >= 0) & (occupant[site] == int(kb.FREE)), partners[site], 0)
-            np.testing.assert_array_equal(np.diff(fenwick_prefixes(bc.near[prefix + "fen"].numpy())), want)
-            sums = np.array([want[starts[c]:starts[c + 1]].sum() for c in range(count)])
-            np.testing.assert_array_equal(weights[kind * count:(kind + 1) * count], sums)
-        counts = sim.engine.copy_numbers()[0]
-        prop = sim.engine.schedule.prop.numpy()
-        binding = [k for k, kind in enumerate(net.kind) if kind in ("linker_binding", "motor_binding")]
-        assert len(binding) == 2 * count
-        for k in binding:
-            assert prop[k] == pytest.approx(net.rate[k] * counts[net.r0[k]] * weights[net.weight[k]], rel=1e-12)
         sim.end_chemistry(t_end)
         sim.minimize()
         sim.update_rates()

@@ -80,7 +80,8 @@ class BindingChemistry:
         self.slots = {"l_slots": 0, "m_slots": 0}  # entries per site of each species listed this window
         self._no_near("l_")
         self._no_near("m_")
-        self.touched = wp.zeros(kb.PAIR_TOUCH + 1, dtype=wp.int32, device=dev)
+        self.touched = wp.zeros(grid.count + 1, dtype=wp.int32, device=dev)
+        self.touched_mark = wp.zeros(grid.count, dtype=wp.int32, device=dev)
         self._launches = PatchedLaunches(state.device)
         self._copies = CopyTable(state.device)
         self._unbound = (0, 0)
@@ -124,7 +125,7 @@ class BindingChemistry:
             r_min, r_max = spec.range if spec else (0.0, 0.0)
             setattr(bp, prefix + "d2_min", r_min * r_min)
             setattr(bp, prefix + "d2_max", r_max * r_max)
-        bp.counters, bp.touched = self.counters, self.touched
+        bp.counters, bp.touched, bp.touched_mark = self.counters, self.touched, self.touched_mark
         bp.linker_capacity, bp.motor_capacity = st.linkers.capacity, st.motors.capacity
         bp.linker_slot0 = self.species_slot0.get("alpha_actinin", -1)
         bp.motor_slot0 = self.species_slot0.get("myosin", -1)
@@ -413,7 +414,8 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
     bp.l_fen = wp.zeros(2, dtype=wp.int64, device=device)
     bp.m_fen = wp.zeros(2, dtype=wp.int64, device=device)
     bp.counters = wp.zeros(kb.COUNTERS, dtype=wp.int32, device=device)
-    bp.touched = wp.zeros(kb.PAIR_TOUCH + 1, dtype=wp.int32, device=device)
+    bp.touched = wp.zeros(2, dtype=wp.int32, device=device)
+    bp.touched_mark = wp.zeros(1, dtype=wp.int32, device=device)
     bp.spacing, bp.offset = 10, 5
     bp.linker_slot0 = bp.motor_slot0 = -1
     bp.linker_force = bp.xi = bp.stall = bp.motor_force = bp.beta = 1.0
