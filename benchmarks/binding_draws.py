@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import warp as wp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
