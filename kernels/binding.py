@@ -288,11 +288,28 @@ def fen_search(fen: wp.array(dtype=wp.int64), target: wp.int64):
 
 
 @wp.func
-def free_weights(bp: BindingPool, motor: int, start: int, end: int):
-    """The free weights of the species' near entries start .. end − 1."""
+def free_before(bp: BindingPool, motor: int, e: int):
+    """The free weights of the species' near entries 0 .. e − 1 (its Fenwick tree's prefix)."""
     if motor != 0:
-        return fen_prefix(bp.m_fen, end) - fen_prefix(bp.m_fen, start)
-    return fen_prefix(bp.l_fen, end) - fen_prefix(bp.l_fen, start)
+        return fen_prefix(bp.m_fen, e)
+    return fen_prefix(bp.l_fen, e)
+
+
+@wp.func
+def free_search(bp: BindingPool, motor: int, target: wp.int64):
+    """:func:`fen_search` in the species' Fenwick tree."""
+    if motor != 0:
+        return fen_search(bp.m_fen, target)
+    return fen_search(bp.l_fen, target)
+
+
+@wp.func
+def free_add(bp: BindingPool, motor: int, e: int, w: wp.int64):
+    """:func:`fen_add` in the species' Fenwick tree."""
+    if motor != 0:
+        fen_add(bp.m_fen, e, w)
+    else:
+        fen_add(bp.l_fen, e, w)
 
 
 @wp.func
@@ -314,7 +331,7 @@ def candidates(bp: BindingPool, motor: int, c: int):
     """B_c, the binding candidates of compartment c: the partners of its near sites that are free, summed
     (their free weights, kept as sites are taken and freed: :func:`site_free_weight`)."""
     start, end = near_slice(bp, motor, c)
-    return free_weights(bp, motor, start, end)
+    return free_before(bp, motor, end) - free_before(bp, motor, start)
 
 
 @wp.func
@@ -322,9 +339,7 @@ def candidate_entry(bp: BindingPool, motor: int, c: int, t: wp.int64):
     """(e, k) of candidate t of compartment c (:func:`candidate`): the entry e of its first site among
     c's near sites, by descent of the free weights' Fenwick tree, and the index k of its partner among i's."""
     start, end = near_slice(bp, motor, c)
-    if motor != 0:
-        return fen_search(bp.m_fen, fen_prefix(bp.m_fen, start) + t)
-    return fen_search(bp.l_fen, fen_prefix(bp.l_fen, start) + t)
+    return free_search(bp, motor, free_before(bp, motor, start) + t)
 
 
 @wp.func
@@ -371,11 +386,13 @@ def pick_pair(bp: BindingPool, fs: fc.FilamentPool, motor: int, c: int, rng: wp.
     taken, a count over all of them made nearly every draw a null event, one that :func:`bind` refused
     for its first site. A first site found taken all the same is a null event, before its partner is
     looked for."""
-    total = candidates(bp, motor, c)
+    start, end = near_slice(bp, motor, c)
+    before = free_before(bp, motor, start)
+    total = free_before(bp, motor, end) - before  # B_c (:func:`candidates`)
     if total <= wp.int64(0):
         return -1, -1, rng
     t, rng = uniform_below(total, rng)
-    e, k = candidate_entry(bp, motor, c, t)
+    e, k = free_search(bp, motor, before + t)  # :func:`candidate_entry`, its start's prefix known
     if bp.occupant[near_site(bp, motor, e)] != FREE:
         return -1, -1, rng
     i, j = candidate_partner(bp, fs, motor, c, e, k)
@@ -470,13 +487,14 @@ def clear_touched(bp: BindingPool):
 
 
 @wp.func
-def entry_compartment(start: wp.array(dtype=wp.int32), e: int):
-    """The compartment c whose near entries start[c] .. start[c + 1] − 1 hold entry e, by bisection."""
+def entry_compartment(bp: BindingPool, fs: fc.FilamentPool, motor: int, e: int):
+    """The compartment c whose near entries of the species (:func:`near_slice`) hold entry e, by bisection."""
     lo = int(0)
-    hi = start.shape[0] - 2
-    while lo < hi:  # the last c with start[c] <= e
+    hi = fs.compartments - 1
+    while lo < hi:  # the last c whose entries start at or before e
         mid = (lo + hi + 1) / 2
-        if start[mid] <= e:
+        first, end = near_slice(bp, motor, mid)
+        if first <= e:
             lo = mid
         else:
             hi = mid - 1
@@ -489,26 +507,25 @@ def species_free_weight(bp: BindingPool, fs: fc.FilamentPool, motor: int, s: int
     the species' near sites, in the Fenwick tree and in the pair weight of the entry's compartment."""
     slots = bp.l_slots
     kind = fc.LINKER_PAIRS
+    w = wp.int64(0)
     if motor != 0:
         slots = bp.m_slots
         kind = fc.MOTOR_PAIRS
+        if slots > 0:
+            w = wp.int64(sign * bp.m_partners[s])
+    elif slots > 0:
+        w = wp.int64(sign * bp.l_partners[s])
+    if w == wp.int64(0):
+        return
     for q in range(slots):
         e = int(-1)
-        w = wp.int64(0)
-        c = int(0)
         if motor != 0:
             e = bp.m_site_entries[s * slots + q]
-            if e >= 0:
-                w = wp.int64(sign * bp.m_partners[s])
-                fen_add(bp.m_fen, e, w)
-                c = entry_compartment(bp.m_near_start, e)
         else:
             e = bp.l_site_entries[s * slots + q]
-            if e >= 0:
-                w = wp.int64(sign * bp.l_partners[s])
-                fen_add(bp.l_fen, e, w)
-                c = entry_compartment(bp.l_near_start, e)
-        if e >= 0 and w != wp.int64(0):
+        if e >= 0:
+            free_add(bp, motor, e, w)
+            c = entry_compartment(bp, fs, motor, e)
             add_weight(fs, kind, c, wp.float64(w))
             touch_pairs(bp, c)
 
@@ -830,14 +847,14 @@ def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp
 
 @wp.kernel
 def near_entries(bp: BindingPool, fs: fc.FilamentPool, sp: SiteSpecies, rank: wp.array(dtype=wp.int32),
-                 keys: wp.array(dtype=wp.int64), sites: wp.array(dtype=wp.int32)):
+                 keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32)):
     """Row t = s · n + i: the compartments site i is a near site of for species s, those holding a point
     within the species' ``reach`` of it along every axis (half the range's maximum, plus a margin), where
-    the midpoint of any of its pairs lies, each once. Its entries are n · first_slot[s] + i · slots[s] + q;
-    entry q gets the key b_s + c · n + rank[t] and the site i, with b_s = s · (compartments + 1) · n
-    (so the species sort apart); unused entries get the key b_s + compartments · n, past every
-    compartment of the species, and the site −1. A site without partners after it is entered too: it may
-    be the second site of a pair."""
+    the midpoint of any of its pairs lies, each once. Its slots are u = n · first_slot[s] + i · slots[s] + q;
+    slot q gets the key b_s + c · n + rank[t], with b_s = s · (compartments + 1) · n (so the species sort
+    apart); unused slots get the key b_s + compartments · n, past every compartment of the species. Every
+    slot gets slots_of[u] = u, which the sort carries along (``entry_sites``). A site without partners after
+    it is entered too: it may be the second site of a pair."""
     t = wp.tid()
     n = bp.site_x.shape[0]
     s = t / n
@@ -848,7 +865,7 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, sp: SiteSpecies, rank: wp
     block = wp.int64(s) * (comps + wp.int64(1)) * wp.int64(n)
     for q in range(slots):
         keys[first + q] = block + comps * wp.int64(n)
-        sites[first + q] = -1
+        slots_of[first + q] = first + q
     p = wp.vec3d(bp.site_x[i])
     reach = sp.reach[s]
     g = fs.grid_shape
@@ -868,7 +885,6 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, sp: SiteSpecies, rank: wp
                         seen = 1
                 if seen == 0 and used < slots:
                     keys[first + used] = key
-                    sites[first + used] = i
                     used += 1
 
 
@@ -922,18 +938,21 @@ def fenwick_build(cum: wp.array(dtype=wp.int64), sp: SiteSpecies, n: int, fen: w
 
 
 @wp.kernel
-def site_entries(unsorted: wp.array(dtype=wp.int64), keys: wp.array(dtype=wp.int64), entries: int,
-                 sp: SiteSpecies, n: int, comps: int, out: wp.array(dtype=wp.int32)):
-    """Slot u = n · first_slot[s] + i · slots[s] + q of ``near_entries``: the place of its entry among
-    species s's sorted entries (its key's, found by bisection in the sorted ``keys``; keys are unique), or
-    −1 for an unused slot."""
-    u = wp.tid()
+def entry_sites(keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32), sp: SiteSpecies, n: int,
+                comps: int, sites: wp.array(dtype=wp.int32), site_entries: wp.array(dtype=wp.int32)):
+    """Sorted entry e, from slot u = slots_of[e] = n · first_slot[s] + i · slots[s] + q (``near_entries``):
+    its site i, and site_entries[u] = e's place among species s's entries; −1 for both where the slot is
+    unused (its key past every compartment)."""
+    e = wp.tid()
+    u = slots_of[e]
     s = entry_species(sp, n, u)
-    key = unsorted[u]
+    first = n * sp.first_slot[s]
     past = (wp.int64(s) * wp.int64(comps + 1) + wp.int64(comps)) * wp.int64(n)
-    out[u] = -1
-    if key < past:
-        out[u] = fc.lower_bound(keys, entries, key) - n * sp.first_slot[s]
+    sites[e] = -1
+    site_entries[u] = -1
+    if keys[e] < past:
+        sites[e] = (u - first) / sp.slots[s]
+        site_entries[u] = e - first
 
 
 @wp.func

@@ -267,8 +267,9 @@ class BindingChemistry:
         cell order are counted over cell lists (:meth:`_count_partners`); each site then enters the
         compartments its pairs' midpoints can lie in, and one radix sort orders the entries, species by
         species. Each species' lists are views of the common arrays: its entries are n · first_slot[s]
-        onwards. Each site's entries (``site_entries``) let the engine keep the free weights as sites are
-        taken and freed. No pair is stored, and nothing is read back to the host."""
+        onwards. The sort carries each entry's slot, from which ``entry_sites`` finds its site and each site
+        its entries (``site_entries``), with which the engine keeps the free weights as sites are taken and
+        freed. No pair is stored, and nothing is read back to the host."""
         comps, count = self.grid.count, len(self.species)
         listed = self.species if n_sites >= 2 else []
         for prefix in {"l_", "m_"} - set(listed):
@@ -280,16 +281,16 @@ class BindingChemistry:
         sp = self.site_species
         # the radix sort needs twice the length
         keys = self._scratch.array("near_keys", 2 * entries, wp.int64)
-        sites = self._scratch.array("near", 2 * entries, wp.int32)
-        self._launches(kb.near_entries, count * n_sites, [self.pool, filament_pool, sp, rank], [keys, sites])
-        unsorted = self._scratch.array("near_keys_unsorted", entries, wp.int64)
-        wp.copy(unsorted, keys, count=entries)
+        slots_of = self._scratch.array("near_slots", 2 * entries, wp.int32)
+        self._launches(kb.near_entries, count * n_sites, [self.pool, filament_pool, sp, rank], [keys, slots_of])
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
-        wp.utils.radix_sort_pairs(keys, sites, entries, end_bit=max(1, (count * (comps + 1) * n_sites).bit_length()))
+        wp.utils.radix_sort_pairs(keys, slots_of, entries,
+                                  end_bit=max(1, (count * (comps + 1) * n_sites).bit_length()))
         start = self._scratch.array("near_start", count * (comps + 1), wp.int32)
         self._launches(kb.compartment_starts, count * (comps + 1), [keys, entries, n_sites, comps, sp], [start])
+        sites = self._scratch.array("near", entries, wp.int32)
         site_entries = self._scratch.array("site_entries", entries, wp.int32)
-        self._launches(kb.site_entries, entries, [unsorted, keys, entries, sp, n_sites, comps], [site_entries])
+        self._launches(kb.entry_sites, entries, [keys, slots_of, sp, n_sites, comps], [sites, site_entries])
         weights = self._scratch.array("near_weights", entries, wp.int64)
         self._launches(kb.entry_partners, entries, [sites, partners, self.sites["occupant"], sp, n_sites], [weights])
         cum = self._scratch.array("near_cum", entries + 1, wp.int64)
