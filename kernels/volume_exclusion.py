@@ -20,7 +20,8 @@ segments is used instead, ∬ dξ dη / (D² + (ξ − η)²)² = Σ ±Φ(ξ −
 Φ(z) = z atan(z/D) / (2 D³) (see parallel_pair for the cancellation-free arrangement).
 
 Forces are the exact gradient of the same energy (reverse-mode by hand through the formula), computed
-in float64 whatever the run's precision and cast back.
+in float64 whatever the run's precision and cast back. A pair counts while its closest approach is below
+the range, its energy switched smoothly to 0 over the range's last 2 nm (:func:`range_switch`).
 """
 
 from typing import Any
@@ -34,6 +35,10 @@ wp.set_module_options({"enable_backward": False})
 
 PARALLEL_SIN2 = wp.constant(wp.float64(1.0e-14))
 """sin²θ below which a pair is treated as parallel (float64 cancellation ~1e-16/sin θ above it)."""
+
+RANGE_SWITCH = wp.constant(wp.float64(2.0))
+"""nm below ``volume_range`` over which a pair's energy is switched off (:func:`range_switch`): a sharp
+range made the energy jump there, and a minimization could stall at the jump (docs/mechanics.md §2.4)."""
 
 
 @wp.func
@@ -91,6 +96,25 @@ def in_reach(x1: wp.vec3d, x2: wp.vec3d, y1: wp.vec3d, y2: wp.vec3d, cutoff: wp.
         if closest_approach2(x2 - x1, y2 - y1, x1 - y1) >= reach * reach:
             return False
     return True
+
+
+@wp.func
+def range_switch(d: wp.float64, reach: wp.float64):
+    """(S, dS/dd) of the switch that takes a pair's energy to 0 at the range: S = 1 up to
+    d_on = reach − w, then S = 1 − 10τ³ + 15τ⁴ − 6τ⁵ = (1 − τ)³ (1 + 3τ + 6τ²) with τ = (d − d_on)/w (the
+    factored form, free of cancellation, keeps S ≥ 0), which is 0 at the reach with its first two derivatives
+    (C² in d, so forces and curvatures stay continuous where d is smooth); w = min(RANGE_SWITCH, reach/4)."""
+    w = wp.min(RANGE_SWITCH, wp.float64(0.25) * reach)
+    tau = (d - (reach - w)) / w
+    one = wp.float64(1.0)
+    if tau <= wp.float64(0.0):
+        return one, wp.float64(0.0)
+    if tau >= one:
+        return wp.float64(0.0), wp.float64(0.0)
+    rest = one - tau
+    S = rest * rest * rest * (one + wp.float64(3.0) * tau + wp.float64(6.0) * tau * tau)
+    dS = -wp.float64(30.0) * tau * tau * rest * rest / w
+    return S, dS
 
 
 @wp.func
@@ -309,10 +333,13 @@ def exclusion_forces(
     first count[0] are pairs; launched over the capacity, so that a captured graph stays valid when the
     list is rebuilt in place).
 
-    A pair contributes only while its midpoints are closer than ``cutoff`` and its closest approach is
-    below ``reach`` (nm, :func:`in_reach`), so the energy does not depend on when the candidate list was
-    built. The energy jumps by the pair's value where a pair crosses either
-    limit (for full cylinders at most ~2e-3 pN·nm at the 135 nm cutoff, 0.062 at a 27 nm reach).
+    A pair contributes only while its midpoints are closer than ``cutoff`` and its closest approach d is
+    below ``reach`` (nm), so the energy does not depend on when the candidate list was built. Below a
+    reach under the cutoff, the pair's energy U is S(d) U (:func:`range_switch`), so that it goes to 0
+    continuously at the reach, with forces S F − U S'(d) ∇d: by the envelope theorem ∇d at the closest
+    points x(s), y(t) is ((1 − s) r̂, s r̂, −(1 − t) r̂, −t r̂) for x1, x2, y1, y2, r = x(s) − y(t). At the
+    cutoff (where reach ≥ cutoff) the energy jumps by the pair's value, at most ~2e-3 pN·nm for full
+    cylinders at 135 nm.
     """
     t = wp.tid()
     if t >= count[0]:
@@ -320,9 +347,28 @@ def exclusion_forces(
     ci = pairs[t, 0]
     cj = pairs[t, 1]
     x1, x2, y1, y2 = pair_positions(x, cyl_bead0, cyl_bead1, ci, cj)
-    if not in_reach(x1, x2, y1, y2, cutoff, reach):
+    mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
+    if wp.dot(mid, mid) >= cutoff * cutoff:
         return
+    switch, d_switch = wp.float64(1.0), wp.float64(0.0)
+    s_c = wp.float64(0.0)  # the closest points' parameters x(s_c), y(t_c), and r = x(s_c) − y(t_c)
+    t_c = wp.float64(0.0)
+    r = wp.vec3d(0.0, 0.0, 0.0)
+    if reach < cutoff:
+        s_c, t_c = closest_points(x2 - x1, y2 - y1, x1 - y1)
+        r = x1 - y1 + s_c * (x2 - x1) - t_c * (y2 - y1)
+        d2 = wp.dot(r, r)
+        if d2 >= reach * reach:
+            return
+        switch, d_switch = range_switch(wp.sqrt(d2), reach)
     pair_energy, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
+    if switch < wp.float64(1.0):  # within the switch: S U, and its forces
+        pull = pair_energy * d_switch / wp.length(r) * r  # U S'(d) r̂
+        f1 = switch * f1 - (wp.float64(1.0) - s_c) * pull
+        f2 = switch * f2 - s_c * pull
+        g1 = switch * g1 + (wp.float64(1.0) - t_c) * pull
+        g2 = switch * g2 + t_c * pull
+        pair_energy = switch * pair_energy
     wp.atomic_add(energy, replica_bin(replica, cyl_bead0[ci], first, stride, slot, ci), pair_energy)
     if with_forces != 0:
         xi = x[cyl_bead0[ci]]  # its vector type is the run's precision

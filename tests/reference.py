@@ -124,9 +124,17 @@ def closest_approach(x1, x2, y1, y2):
     return np.sqrt(best)
 
 
-def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96):
+def range_switch(d, reach, width=2.0):
+    """The smoothstep S that takes a pair's energy off over the last ``width`` nm below ``reach``: 1 up to
+    reach − width, then 1 − 10τ³ + 15τ⁴ − 6τ⁵ (τ the fraction of the width crossed), 0 from reach on."""
+    tau = np.clip((d - (reach - width)) / width, 0.0, 1.0)
+    return 1.0 - tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+
+
+def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96, reach=None):
     """k ∬ dl_i dl_j / (r² + δ²)² by Gauss–Legendre quadrature, with forces from the differentiated
-    integrand."""
+    integrand. With ``reach`` each pair's energy U is S(d) U (:func:`range_switch` of its closest approach
+    d), its forces S F − U ∇S, ∇S by central differences of S(closest_approach) in each coordinate."""
     g, w = np.polynomial.legendre.leggauss(nodes)
     s = 0.5 * (g + 1)
     w = 0.5 * w
@@ -148,8 +156,21 @@ def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96):
         dx2 = k * (u / la * lb * J + la * lb * dr(S))
         dy1 = k * (-v / lb * la * J - la * lb * dr(1 - T))
         dy2 = k * (v / lb * la * J - la * lb * dr(T))
-        forces[b0[ci]] -= dx1
-        forces[b1[ci]] -= dx2
-        forces[b0[cj]] -= dy1
-        forces[b1[cj]] -= dy2
+        grads = [dx1, dx2, dy1, dy2]
+        if reach is not None:
+            pair = k * la * lb * J
+            ends = np.array([x1, x2, y1, y2])
+            switch = range_switch(closest_approach(*ends), reach)
+            energy += (switch - 1.0) * pair
+            h = 1e-6
+            for e in range(4):
+                for c in range(3):
+                    plus, minus = ends.copy(), ends.copy()
+                    plus[e, c] += h
+                    minus[e, c] -= h
+                    d_switch = (range_switch(closest_approach(*plus), reach)
+                                - range_switch(closest_approach(*minus), reach)) / (2 * h)
+                    grads[e][c] = switch * grads[e][c] + pair * d_switch
+        for bead, grad in zip((b0[ci], b1[ci], b0[cj], b1[cj]), grads):
+            forces[bead] -= grad
     return energy, forces

@@ -40,18 +40,19 @@ def options(method):
     return {"method": method}
 
 
-def random_network_scene(count, box=2000.0, monomers=100, **minimizer):
+def random_network_scene(count, box=2000.0, monomers=100, mechanics=None, **minimizer):
     return Scene.from_dict({
         "boundary": {"shape": "box", "size": [box] * 3, "shift": 100.0},
         "random_filaments": {"count": count, "monomers": monomers},
+        "mechanics": mechanics or {},
         "minimizer": minimizer,
     })
 
 
-def jiggled_network(count, scale, device="cpu", **minimizer):
+def jiggled_network(count, scale, device="cpu", mechanics=None, **minimizer):
     """A random network in an 800 nm box (seed 5), every bead moved by N(0, scale²) nm (seed 0), so that
     every term has something to relax."""
-    sim = Simulation(random_network_scene(count, box=800.0, **minimizer), device=device, seed=5)
+    sim = Simulation(random_network_scene(count, box=800.0, mechanics=mechanics, **minimizer), device=device, seed=5)
     rng = np.random.default_rng(0)
     sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=scale, size=sim.bead_positions().shape))
     return sim
@@ -462,8 +463,9 @@ def test_the_rebuild_branch_opens_whenever_a_replica_is_due(monkeypatch):
     searches to fail, the branched trials equal, bit for bit on the CPU, trials that launch the rebuild at
     every iteration (``_branches`` False: the rebuild's launches skip the replicas not flagged), and the
     branch opened more often than the periodic refreshes alone would open it (trials launched from the
-    host, which on the CPU take the branch as the graph does). (Below 10⁻⁴ pN the search
-    ends along the force without a lower energy: rounding.)"""
+    host, which on the CPU take the branch as the graph does). The searches fail with every pair within
+    the 135 nm midpoint cutoff (``volume_range`` at the cutoff, the model before the range): that cutoff
+    is sharp, and below 10⁻⁴ pN the search ends along the force at one of its energy jumps."""
     from warpmedyan import minimizer, preconditioner
     from warpmedyan.minimizer import minimize
 
@@ -478,7 +480,8 @@ def test_the_rebuild_branch_opens_whenever_a_replica_is_due(monkeypatch):
     for branched in (True, False):
         if not branched:
             monkeypatch.setattr(minimizer.DeviceLbfgs, "_branches", lambda self: False)
-        sim = jiggled_network(60, 6.0, force_tolerance=1.0e-4, preconditioner_refresh=7)
+        sim = jiggled_network(60, 6.0, mechanics={"volume_range": 135.0}, force_tolerance=1.0e-4,
+                              preconditioner_refresh=7)
         rebuilds[0] = 0  # host-launched trials, so that each rebuild taken is a call
         (result,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=False)
         results.append((result, sim.bead_positions(), rebuilds[0]))
@@ -568,19 +571,21 @@ def test_the_graph_is_launched_again_across_windows_bit_for_bit():
         sim = Simulation(Scene.from_toml(EXAMPLES / "actomyosin_1um.toml"), device="cpu", seed=4)
         for _ in range(15):  # past the first windows, in which the motors' and pairs' arrays grow
             sim.step()
-        captures = sim.forcefield.graph_captures
+        captures, searched = sim.forcefield.graph_captures, 0
         counts = set()
         for _ in range(8):
             sim.step_chemistry()
             counts.add((sim.state.beads.count, sim.state.motors.count))
             if not reuse:
                 sim.forcefield.graph = None
-            assert sim.minimize().converged
+            result = sim.minimize()
+            assert result.converged
+            searched += result.iterations > 0
             sim.update_rates()
-        runs.append((sim.bead_positions(), sim.forcefield.graph_captures - captures, len(counts)))
-    (x_reused, reused_captures, distinct_counts), (x_fresh, fresh_captures, _) = runs
+        runs.append((sim.bead_positions(), sim.forcefield.graph_captures - captures, len(counts), searched))
+    (x_reused, reused_captures, distinct_counts, _), (x_fresh, fresh_captures, _, searched) = runs
     # the counts changed between windows; without reuse every minimization that searched captured once
-    assert distinct_counts > 1 and fresh_captures >= 6
+    assert distinct_counts > 1 and searched >= 4 and fresh_captures >= searched
     assert reused_captures < fresh_captures / 2
     np.testing.assert_array_equal(x_reused, x_fresh)
 

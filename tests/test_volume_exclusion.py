@@ -12,7 +12,9 @@ except ImportError:
     integrate = None
 
 import reference as ref
-from conftest import TOLERANCE, make_sim, relative_error
+from conftest import TOLERANCE, finite_difference_forces, make_sim, relative_error
+
+from warpmedyan import Scene, Simulation
 
 K = 1.0e5 / 108.0**2
 DELTA = 0.1  # nm, the default regularization
@@ -150,28 +152,81 @@ RANGE_CASES = {
 }
 
 
+SWITCH = 2.0  # nm, kernels/volume_exclusion.py RANGE_SWITCH: the last stretch of the range
+
+
 @pytest.mark.parametrize("name", sorted(RANGE_CASES))
-def test_pairs_interact_only_within_the_range(name):
-    # with the default volume_range, a pair 0.1 nm inside it has the closed form's energy; 0.1 nm outside, none
-    inside, outside = RANGE_CASES[name](RANGE - 0.1), RANGE_CASES[name](RANGE + 0.1)
-    assert ref.closest_approach(*map(np.array, inside)) == pytest.approx(RANGE - 0.1, rel=1e-12)
-    assert kernel_energy(*inside, mechanics={}) == pytest.approx(kernel_energy(*inside), rel=1e-14)
-    assert kernel_energy(*inside) > 0.0
-    assert kernel_energy(*outside, mechanics={}) == 0.0
-    assert kernel_energy(*outside) > 0.0
+def test_pairs_are_switched_off_over_the_last_nm_of_the_range(name):
+    # with the default volume_range: the closed form's energy up to RANGE − SWITCH, then S(τ) of it with
+    # S = 1 − 10τ³ + 15τ⁴ − 6τ⁵ (S(1/4) = 0.896484375, S(1/2) = 1/2, S(3/4) = 0.103515625), none beyond
+    def energies(h):
+        ends = RANGE_CASES[name](h)
+        assert ref.closest_approach(*map(np.array, ends)) == pytest.approx(h, rel=1e-12)
+        return kernel_energy(*ends, mechanics={}), kernel_energy(*ends)
+    switched, full = energies(RANGE - SWITCH - 0.1)
+    assert switched == pytest.approx(full, rel=1e-14) and full > 0.0
+    for tau, s in ((0.25, 0.896484375), (0.5, 0.5), (0.75, 0.103515625)):
+        switched, full = energies(RANGE - SWITCH + tau * SWITCH)
+        assert switched == pytest.approx(s * full, rel=1e-12)
+    switched, full = energies(RANGE + 0.1)
+    assert switched == 0.0 and full > 0.0
 
 
-def test_largest_jump_at_the_range():
-    # the energy lost when a pair leaves the range is largest for full cylinders side by side (every point
-    # of one is then as close to the other as the range allows):
-    # k ∬ dξ dη / (h² + δ² + (ξ − η)²)² over [0, 108]², by Gauss–Legendre quadrature
+def test_the_energy_goes_to_zero_at_the_range():
+    # full cylinders side by side lose the most energy at a sharp range: k ∬ dξ dη / (h² + δ² + (ξ − η)²)²
+    # over [0, 108]² (Gauss–Legendre), 0.062 pN·nm at 27 nm. The switch starts from the full value at
+    # RANGE − SWITCH and leaves (10 (1e-6/2)³) of it 1e-6 nm inside the range
     g, w = np.polynomial.legendre.leggauss(400)
     xi, wi = 54.0 * (g + 1.0), 54.0 * w
-    h = RANGE - 1e-6
-    jump = K * np.einsum("i,j,ij->", wi, wi, 1.0 / (h * h + DELTA**2 + (xi[:, None] - xi[None, :]) ** 2) ** 2)
-    ends = ([0, 0, 0], [108, 0, 0], [0, h, 0], [108, h, 0])
-    assert kernel_energy(*ends, mechanics={}) == pytest.approx(jump, rel=1e-6)
-    assert 0.05 < jump < 0.07
+
+    def side_by_side(h):
+        return K * np.einsum("i,j,ij->", wi, wi, 1.0 / (h * h + DELTA**2 + (xi[:, None] - xi[None, :]) ** 2) ** 2)
+
+    def ends(h):
+        return ([0, 0, 0], [108, 0, 0], [0, h, 0], [108, h, 0])
+    assert 0.05 < side_by_side(RANGE) < 0.07
+    start = RANGE - SWITCH
+    assert kernel_energy(*ends(start), mechanics={}) == pytest.approx(side_by_side(start), rel=1e-6)
+    near = RANGE - 1e-6
+    assert 0.0 < kernel_energy(*ends(near), mechanics={}) < 2e-18 * side_by_side(near)
+
+
+@pytest.mark.parametrize("name", sorted(RANGE_CASES))
+def test_forces_are_the_gradient_within_the_switch(name, device):
+    # 0.6 nm inside the range, against central differences of the energy: every bead's force where the
+    # closest points are unique; for the parallel pair, where they are not (the closest approach has a kink
+    # there, so S(d) U is continuous but not differentiable in a tilt), each cylinder's net force
+    *ends, = map(np.array, RANGE_CASES[name](RANGE - 0.6))
+    sim = make_sim([(np.array(ends[:2], float) + C, 37), (np.array(ends[2:], float) + C, 37)], device=device,
+                   box=3000.0, mechanics={"stretching_k": 1e-12, "bending_k": 1e-12})
+    f = sim.forces()
+    assert np.abs(f).max() > 1e-4
+    if name == "parallel":
+        for beads in ([0, 1], [2, 3]):
+            assert f[beads].sum(axis=0) == pytest.approx(_translation_fd(sim, beads), rel=1e-6, abs=1e-9)
+    else:
+        assert f == pytest.approx(finite_difference_forces(sim, h=1e-4), rel=1e-6, abs=1e-6 * np.abs(f).max())
+
+
+def test_a_pair_at_the_edge_of_the_range_does_not_stall_the_minimizer(device):
+    # The one free bead is a filament's tip, on a cylinder of 2 monomers compressed by 1e-3 nm (stretching
+    # stiffness 100 pN/nm · 108 nm / 5.4 nm = 2,000 pN/nm: 2 pN), pointing at a full cylinder 1e-4 nm beyond
+    # the range; relaxing it moves the tip into the range. A sharp range would add the pair's whole energy
+    # there (about 3e-3 pN·nm) while the compression holds only ½ k δ² = 1e-3 pN·nm: the line search then
+    # finds no lower energy along the force, and the minimization stalls at the edge with 1.8 pN (as it did
+    # 400 times in a GPU run of the paper's disk). The switch is smooth, so it converges inside the range.
+    tip = 5.4 - 1e-3
+    a = np.array([[0, 0, 0], [108, 0, 0], [108 + tip, 0, 0]], float) + C
+    b = np.array([[108 + tip + RANGE + 1e-4, -54, 0], [108 + tip + RANGE + 1e-4, 54, 0]], float) + C
+    sim = Simulation(Scene.from_dict({
+        "boundary": {"shape": "box", "size": [3000.0] * 3, "shift": 10.0},
+        "filaments": [{"beads": a.tolist(), "monomers": [40, 2], "pinned": [0, 1]},
+                      {"beads": b.tolist(), "monomers": 40, "pinned": [0, 1]}]}), device=device)
+    assert np.abs(sim.forces()[2]).max() == pytest.approx(2.0, rel=1e-3)
+    result = sim.minimize()
+    assert result.converged and result.max_force < sim.scene.minimizer.force_tolerance
+    x = sim.bead_positions()
+    assert ref.closest_approach(x[1], x[2], x[3], x[4]) < RANGE
 
 
 def network(device, precision="float64", seed=11, mechanics=None):
@@ -371,7 +426,10 @@ def test_network_against_quadrature_reference(device, reach):
     # the pairs are many, and the range leaves out some of those inside the cutoff
     everything = reference_pairs(sim, x)
     assert len(pairs) > 20 and (reach > 100 or len(everything) > 2 * len(pairs))
-    e_ref, f_ref = ref.volume_exclusion(x, b0, b1, pairs, K, DELTA, nodes=256)
+    if reach < 100:  # some pairs lie within the switch, and the reference switches them off too
+        d = ref.closest_approach(x[b0[pairs[:, 0]]], x[b1[pairs[:, 0]]], x[b0[pairs[:, 1]]], x[b1[pairs[:, 1]]])
+        assert ((d > reach - SWITCH) & (d < reach)).sum() >= 3
+    e_ref, f_ref = ref.volume_exclusion(x, b0, b1, pairs, K, DELTA, nodes=256, reach=reach if reach < 100 else None)
     e = sim.energy()
     assert e["volume_exclusion"] == pytest.approx(e_ref, rel=1e-7)
     # forces: subtract the backbone terms, computed by the NumPy reference
