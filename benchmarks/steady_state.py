@@ -1,9 +1,12 @@
 """Steady state from a checkpoint: wall time per simulated second of R replicas continued from a
 trajectory past its growth phase, extrapolated to the paper's 2000 s.
 
-Make the checkpoint once (any device; the paper's ring scene adds NMII and α-actinin at 301 s):
+benchmarks/data/ring_disk_f3_340s.vtkhdf is such a checkpoint: `examples/ring_disk.toml` with treadmilling
+factor 3 and `[chemistry] diffusion_step = 0.01`, seed 7, run from t = 0 to 340 s on an NVIDIA H200 in 308 s
+(NMII and α-actinin added at 301 s; at 340 s 563 filaments, 3,521 cylinders, 3,773 bound α-actinin and 181
+NMII), kept as its last snapshot and checkpoint. Another is made with, e.g.,
 
-    warpmedyan run examples/ring_disk.toml --out ring.vtkhdf --time 360
+    warpmedyan run SCENE.toml --out ring.vtkhdf --time 340
 
 The R replicas of a measurement are ``Batch.branch`` of the trajectory with base seed ``--seed``
 (``warpmedyan run --branch``): they start from its last checkpoint and part from their first window on.
@@ -23,8 +26,8 @@ device work). ``--phases`` then runs as many windows again with every phase of
 benchmarks/ring_phases.py bracketed by device synchronizations (ms per replica-window; the brackets add
 their own cost). ``--out`` writes the table into docs/performance.md.
 
-    python benchmarks/steady_state.py ring.vtkhdf [--device cuda:0] [--replicas 1 15] [--windows 30]
-        [--warmup 5] [--max-displacement 1 2] [--volume-range 27] [--preconditioner contacts filament]
+    python benchmarks/steady_state.py benchmarks/data/ring_disk_f3_340s.vtkhdf [--device cuda:0] [--replicas 1 15]
+        [--windows 30] [--warmup 5] [--max-displacement 1 2] [--volume-range 27] [--preconditioner contacts filament]
         [--shift 1 3] [--seed 1] [--minimize default together] [--phases]
         [--json out.json] [--out docs/performance.md]
 """
