@@ -11,7 +11,7 @@ scene's ``volume_cutoff``). Each variant changes one of these settings:
 - minimizer tolerances of 0.2 pN (tighter: how far the reference's mechanics is from converged), 2 and
   5 pN;
 - L-BFGS without its preconditioner (the default before 2026-12-17), and with the filaments' part alone,
-  without volume exclusion's contacts (the default before 2026-12-24); its shift μ at 3 pN/nm instead of 1;
+  without volume exclusion's contacts (the default before 2026-12-24); its shift μ at 3 or 10 pN/nm instead of 1;
 - a bead's move per line-search step capped at 2 and 4 nm instead of 1 nm (``max_displacement``);
 - diffusion split from the reactions every 0.002 and 0.01 s (``diffusion_step``,
   warpmedyan/diffusion_split.py) instead of every jump an event;
@@ -130,6 +130,7 @@ VARIANTS = {
     "filament_preconditioner": ("L-BFGS preconditioned without volume exclusion's contacts", "preconditioner",
                                 {"preconditioner": "filament"}),
     "shift_3": ("preconditioner shift μ = 3 pN/nm", "preconditioner", {"preconditioner_shift": 3.0}),
+    "shift_10": ("preconditioner shift μ = 10 pN/nm", "preconditioner", {"preconditioner_shift": 10.0}),
     "displacement_2": ("bead move per step ≤ 2 nm", "displacement", {"max_displacement": 2.0}),
     "displacement_4": ("bead move per step ≤ 4 nm", "displacement", {"max_displacement": 4.0}),
     "split_0.002": ("diffusion split every 0.002 s", "diffusion", {"diffusion_step": 0.002}),
