@@ -492,6 +492,31 @@ def test_the_rebuild_branch_opens_whenever_a_replica_is_due(monkeypatch):
     np.testing.assert_array_equal(x_branch, x_every)
 
 
+def test_a_skin_set_on_a_live_list_reaches_the_captured_trials():
+    """The trials stop for a rebuild of the candidate list once a bead may have moved skin/2 −
+    max_displacement since its build, a limit that the captured graph holds. A minimization after the skin
+    of a live list was changed (40 → 6 nm, after a first minimization captured the graph) equals, on the
+    CPU bit for bit, the same minimization by a field that had the 6 nm skin from the start: the graph is
+    captured again. Relaunched as it was, it let beads move 19 nm before a rebuild, beyond what a 6 nm list
+    holds."""
+    results = []
+    for changed_late in (True, False):
+        sim = jiggled_network(60, 6.0)
+        start = sim.bead_positions()
+        if changed_late:
+            sim.minimize()  # captures the graph with the default skin
+        else:
+            sim.energy()  # builds the list
+        sim.forcefield.pairs.skin = 6.0
+        sim.set_bead_positions(start)
+        rebuilds = sim.forcefield.neighbor_rebuilds
+        results.append((sim.minimize(trace=False), sim.bead_positions(), sim.forcefield.neighbor_rebuilds - rebuilds))
+    (late, x_late, rebuilt_late), (early, x_early, rebuilt_early) = results
+    assert early.converged and rebuilt_early > 2
+    assert (late.iterations, late.energy, rebuilt_late) == (early.iterations, early.energy, rebuilt_early)
+    np.testing.assert_array_equal(x_late, x_early)
+
+
 @pytest.mark.parametrize("max_displacement", [1.0, 4.0])
 def test_the_active_list_changes_no_minimization(max_displacement):
     """The trials' volume exclusion over the pruned active list (warpmedyan/neighbors.py): pruned when its

@@ -239,8 +239,9 @@ class DeviceLbfgs:
         """Everything a captured graph of the trials depends on but the contents of its arrays: the
         address and shape of every array it uses (the state's, the field's, the candidate list's and the
         minimizer's kept buffers: a reallocation changes them), the terms present, whether the list has
-        pairs, the settings' values (a frozen settings object can still be changed in place), the trace
-        and the active list's prune margin. The kernels run over capacities and read the row counts on
+        pairs, the settings' values (a frozen settings object can still be changed in place), the trace,
+        the active list's prune margin and the list's move limit (both from its skins, which a caller may
+        set on a live list). The kernels run over capacities and read the row counts on
         the device, so while this stays the same the graph stays valid, from one minimization to the next."""
         search, field = self.search, self.search.field
         st, pairs = field.state, field.pairs
@@ -252,7 +253,7 @@ class DeviceLbfgs:
             arrays.extend((pairs.pairs, pairs.counter, pairs.reference, pairs.active, pairs.active_counter,
                            pairs.active_reference, pairs.active_moved, pairs.active_due))
         return (tuple((a.ptr, a.shape) for a in arrays), field.terms, self.settings_key, search.tracing,
-                None if pairs is None else pairs.count > 0, self.prune_margin)
+                None if pairs is None else pairs.count > 0, self.prune_margin, self.move_limit)
 
     def _capture(self, device) -> wp.Graph | None:
         """The trials as one graph, or None (with a warning) where the capture fails: nothing captured
