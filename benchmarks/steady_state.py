@@ -2,7 +2,8 @@
 trajectory past its growth phase, extrapolated to the paper's 2000 s.
 
 benchmarks/data/ring_disk_f3_340s.vtkhdf is such a checkpoint: `examples/ring_disk.toml` with treadmilling
-factor 3 and `[chemistry] diffusion_step = 0.01`, seed 7, run from t = 0 to 340 s on an NVIDIA H200 in 308 s
+factor 3, `[chemistry] diffusion_step = 0.01` and the preconditioner shift of 1 pN/nm it had then (it has 10
+since), seed 7, run from t = 0 to 340 s on an NVIDIA H200 in 308 s
 (NMII and α-actinin added at 301 s; at 340 s 563 filaments, 3,521 cylinders, 3,773 bound α-actinin and 181
 NMII), kept as its last snapshot and checkpoint. Another is made with, e.g.,
 
