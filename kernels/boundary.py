@@ -38,6 +38,52 @@ def wall(d: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float64):
 
 
 @wp.func
+def wall_stiffness(d: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float64):
+    """(−U'(d), U''(d)) of one wall (pN, pN/nm): U/λ and U/λ² inside, u0/λ and 0 on the linear
+    continuation beyond it, both 0 past a0 + 50 λ (as :func:`wall`)."""
+    u, f = wall(d, eps, lam, a0)
+    if d >= wp.float64(0.0):
+        return f, f / lam
+    return f, wp.float64(0.0)
+
+
+@wp.func
+def boundary_hessian(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64, eps: wp.float64,
+                     lam: wp.float64, a0: wp.float64):
+    """∂²U/∂p² of the total wall energy on a bead at p (pN/nm), positive semidefinite. A plane wall gives
+    U''(d) e eᵀ along its normal e. A curved wall at distance ρ from its centre or axis (sphere; the
+    cylinder's side, in the xy plane) gives U''(d) r̂r̂ᵀ + f (Π − r̂r̂ᵀ)/ρ, with d = R − ρ, f = −U'(d) ≥ 0
+    and Π the identity on the wall's radial plane (all of space for the sphere, xy for the cylinder):
+    the second term is U'(d) ∇²d, the wall's curvature."""
+    hess = wp.mat33d()
+    if shape == 1:
+        r = p - wp.vec3d(radius, radius, radius)
+        dist = wp.length(r)
+        if dist > wp.float64(0.0):
+            f, k = wall_stiffness(radius - dist, eps, lam, a0)
+            n = r / dist
+            nn = wp.outer(n, n)
+            hess = k * nn + (f / dist) * (wp.identity(3, dtype=wp.float64) - nn)
+        return hess
+    first = 0
+    if shape == 2:
+        first = 2
+        r = wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0))
+        dist = wp.length(r)
+        if dist > wp.float64(0.0):
+            f, k = wall_stiffness(radius - dist, eps, lam, a0)
+            n = r / dist
+            nn = wp.outer(n, n)
+            plane = wp.mat33d(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0)
+            hess = k * nn + (f / dist) * (plane - nn)
+    for axis in range(first, 3):
+        f_lo, k_lo = wall_stiffness(p[axis], eps, lam, a0)
+        f_hi, k_hi = wall_stiffness(extent[axis] - p[axis], eps, lam, a0)
+        hess[axis, axis] = hess[axis, axis] + k_lo + k_hi
+    return hess
+
+
+@wp.func
 def wall_distance(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64):
     """Distance (nm) from p to the nearest wall, positive inside (the same geometry as below)."""
     if shape == 1:

@@ -1,6 +1,6 @@
 """The filament preconditioner of L-BFGS: P = the Hessian, made positive semidefinite, of every filament's
-stretching and bending, of the spring ends on it and (``"contacts"``) of its volume-exclusion contacts,
-plus μ I, factored per filament (warpmedyan/preconditioner.py).
+stretching and bending, of the spring ends on it, of the boundary's walls on its beads and (``"contacts"``)
+of its volume-exclusion contacts, plus μ I, factored per filament (warpmedyan/preconditioner.py).
 
 A filament's beads b_0 … b_n form a chain (pointed → barbed). Its stretching and bending couple beads at
 most two apart, and a spring end on a cylinder couples the cylinder's two beads, so the filament's block
@@ -18,6 +18,8 @@ Blocks (positive semidefinite; pN/nm):
 - bending k (1 − cos θ) = ½ k |t2 − t1|² (exact for unit tangents t1, t2 of the cylinders x0 → x1 and
   x1 → x2): its Gauss–Newton part, with Jacobian blocks J0 = Π1, J1 = −Π1 − Π2, J2 = Π2 and
   Π_i = (I − t_i t_iᵀ)/l_i: A_ij += k J_i J_j;
+- the walls' repulsion on a bead (kernels/boundary.py boundary_hessian): its exact Hessian, U''(d) n nᵀ per
+  wall plus, on a curved wall, f (Π − r̂r̂ᵀ)/ρ, both positive semidefinite, on the bead's diagonal block;
 - a volume-exclusion contact (``preconditioner = "contacts"``): a pair of cylinders within the cutoff
   and reach acts like a spring between its closest points p = x0 + s (x1 − x0) and q = y0 + t (y1 − y0)
   along their separation n = (p − q)/|p − q| (n ∝ u × v where the axes cross), of stiffness κ = ∂²U/∂τ²,
@@ -40,6 +42,7 @@ from typing import Any
 
 import warp as wp
 
+from .boundary import boundary_hessian
 from .precision import overload_precisions
 from .volume_exclusion import closest_points, exclusion_pair, pair_positions
 
@@ -196,6 +199,21 @@ def spring_blocks(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), cyl_b
     b = spring_block(p - q, stiffness[i], rest_length[i])
     add_end_block(c0, s0, b, cyl_bead0, cyl_bead1, diag, lower1)
     add_end_block(c1, s1, b, cyl_bead0, cyl_bead1, diag, lower1)
+
+
+@wp.kernel
+def boundary_blocks(count: wp.array(dtype=wp.int32), x: wp.array(dtype=Any), shape: wp.int32, extent: wp.vec3d,
+                    radius: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float64,
+                    refresh: wp.array(dtype=wp.int32), replica: wp.array(dtype=wp.int32),
+                    diag: wp.array(dtype=wp.mat33d)):
+    """One thread per bead: the wall energy's Hessian on its diagonal block (kernels/boundary.py
+    boundary_hessian, the constants of boundary_forces)."""
+    i = wp.tid()
+    if i >= count[0]:  # launched over the capacity: rows past the count are idle
+        return
+    if refresh[replica[i]] == 0:
+        return
+    diag[i] = diag[i] + boundary_hessian(wp.vec3d(x[i]), shape, extent, radius, eps, lam, a0)
 
 
 @wp.kernel
@@ -369,6 +387,7 @@ def precondition(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), y
 
 overload_precisions(filament_blocks, lambda s, v: {"x": wp.array(dtype=v)})
 overload_precisions(spring_blocks, lambda s, v: {"x": wp.array(dtype=v)})
+overload_precisions(boundary_blocks, lambda s, v: {"x": wp.array(dtype=v)})
 overload_precisions(exclusion_blocks, lambda s, v: {"x": wp.array(dtype=v)})
 overload_precisions(factor_filaments, lambda s, v: {"free": wp.array(dtype=s)})
 overload_precisions(precondition, lambda s, v: {"forces": wp.array(dtype=v), "y": wp.array2d(dtype=v),

@@ -510,7 +510,7 @@ def test_a_skin_set_on_a_live_list_reaches_the_captured_trials():
         sim.forcefield.pairs.skin = 6.0
         sim.set_bead_positions(start)
         rebuilds = sim.forcefield.neighbor_rebuilds
-        results.append((sim.minimize(trace=False), sim.bead_positions(), sim.forcefield.neighbor_rebuilds - rebuilds))
+        results.append((sim.minimize(), sim.bead_positions(), sim.forcefield.neighbor_rebuilds - rebuilds))
     (late, x_late, rebuilt_late), (early, x_early, rebuilt_early) = results
     assert early.converged and rebuilt_early > 2
     assert (late.iterations, late.energy, rebuilt_late) == (early.iterations, early.energy, rebuilt_early)

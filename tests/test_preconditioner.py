@@ -104,6 +104,33 @@ def test_blocks_equal_the_hessian_of_stretched_straight_filaments(device):
     np.testing.assert_allclose(P - mu * np.eye(P.shape[0]), H, atol=1e-6 * scale)
 
 
+WALLS = {  # a boundary, and a straight filament a few nm inside its walls' shift of 10 nm
+    "box, near an edge": ({"shape": "box", "size": [2000.0] * 3, "shift": 10.0},
+                          (4.0, 900.0, 6.0), (0.02, 1.0, 0.01)),
+    "sphere": ({"shape": "sphere", "radius": 1000.0, "shift": 10.0}, (1000.0 - 60.0, 1000.0, 1994.0), (1, 0, 0)),
+    "disk, near its rim and top": ({"shape": "cylinder", "radius": 1000.0, "height": 400.0, "shift": 10.0},
+                                   (1000.0 - 60.0, 1994.0, 394.0), (1, 0, 0.01)),
+}
+
+
+@pytest.mark.parametrize("walls", list(WALLS))
+def test_boundary_blocks_are_the_hessian_of_the_walls(device, walls):
+    # a stretched straight filament of three cylinders within the boundary's shift of its walls (its beads
+    # 4-7 nm inside a plane wall, 0.3-6 nm inside a curved one): P − μI is the exact Hessian of its stretching,
+    # bending and wall energy, the curved walls' curvature term f (Π − r̂r̂ᵀ)/ρ included, against central
+    # differences of the forces
+    boundary, start, direction = WALLS[walls]
+    monomers = [20, 20, 20]
+    beads = line(start, direction, 1.03 * 2.7 * np.array(monomers))
+    sim = make_sim([(beads, monomers)], device=device, boundary=boundary, mechanics={"volume_k": 0.0})
+    assert sim.energy()["boundary"] > 500.0  # pN·nm: the walls' curvature, tens of pN/nm, is most of P
+    _, _, P = assembled(sim, device)
+    mu = sim.scene.minimizer.preconditioner_shift
+    H = hessian_by_differences(sim)
+    scale = np.abs(H).max()
+    np.testing.assert_allclose(P - mu * np.eye(P.shape[0]), H, atol=1e-6 * scale)
+
+
 def residual_jacobian(residual, x0, h=1e-5):
     """∂r/∂x of a residual function of the (n, 3) positions by central differences, (len r, 3n)."""
     cols = []

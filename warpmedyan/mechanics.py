@@ -100,8 +100,9 @@ class ForceField:
         s, mech, b = self.state.scalar, self.scene.mechanics, self.scene.boundary
         self._filament_constants = [s(mech.stretching_k), s(mech.bending_k), s(MONOMER_LENGTH_NM),
                                     s(MONOMER_LENGTH_NM * MAX_MONOMERS_PER_CYLINDER)]
-        self._boundary = [int(b.shape_code), wp.vec3d(*b.extent), wp.float64(b.radius), wp.float64(b.repulsion),
-                          wp.float64(b.screening_length), wp.float64(b.shift)]
+        # the boundary's as boundary_forces takes them (and the preconditioner's boundary_blocks)
+        self.boundary_constants = [int(b.shape_code), wp.vec3d(*b.extent), wp.float64(b.radius),
+                                   wp.float64(b.repulsion), wp.float64(b.screening_length), wp.float64(b.shift)]
 
     def set_scene(self, scene: Scene) -> None:
         """Evaluate ``scene``'s mechanics and boundary from now on (a variant of the scene the state was
@@ -234,7 +235,8 @@ class ForceField:
                               [self.count[term], x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac,
                                group.stiffness, group.rest_length, wf], [forces, *out(term), self.slot[term]])
         if "boundary" in present:
-            self.launches(self.kernels["boundary"], st.beads.capacity, [self.count["beads"], x, *self._boundary, wf],
+            self.launches(self.kernels["boundary"], st.beads.capacity,
+                          [self.count["beads"], x, *self.boundary_constants, wf],
                           [forces, *out("beads"), self.slot["boundary"]])
         if "external" in present:
             ld = st.loads

@@ -64,7 +64,8 @@ class FilamentPreconditioner:
         self.products = field.buffer("preconditioner.products", (field.replicas * width,), wp.float64)
         s = st.scalar
         self.kernels = {name: for_precision(kernel, s) for name, kernel in (
-            ("filament", kp.filament_blocks), ("springs", kp.spring_blocks), ("contacts", kp.exclusion_blocks),
+            ("filament", kp.filament_blocks), ("springs", kp.spring_blocks), ("boundary", kp.boundary_blocks),
+            ("contacts", kp.exclusion_blocks),
             ("factor", kp.factor_filaments), ("solve", kp.precondition))}
         mech = field.scene.mechanics
         self._filament_constants = [wp.float64(mech.stretching_k), wp.float64(mech.bending_k),
@@ -95,6 +96,9 @@ class FilamentPreconditioner:
                 launch(self.kernels["springs"], group.capacity,
                        [field.count[term], x, cyl.bead0, cyl.bead1, group.end_cyl, group.end_frac, group.stiffness,
                         group.rest_length, refresh, field.replica], blocks[:2])
+        if "boundary" in field.terms:
+            launch(self.kernels["boundary"], st.beads.capacity,
+                   [field.count["beads"], x, *field.boundary_constants, refresh, field.replica], blocks[:1])
         pairs = field.pairs
         if self.settings.preconditioner == "contacts" and "volume_exclusion" in field.terms and pairs.count:
             launch(self.kernels["contacts"], pairs.capacity,
