@@ -35,7 +35,9 @@ crosslinks them and the motors bind and walk. So every observable is still movin
 
 The observables come from ``warpmedyan.analysis.summarize(trajectory, after=A)``, averaged over the
 snapshots at or after A (the rate is pooled over the snapshot intervals after A). They are the mean
-filament length, free G-actin, ⟨r_TM⟩, bound linkers, bound motors and R_median.
+filament length, free G-actin, ⟨r_TM⟩, bound linkers, bound motors, R_median and the mechanical energy of
+the relaxed network (since 2026-12-24: a stiffer preconditioner shift left actomyosin_1um's states with 1.7×
+the energy at the same force tolerance, which no other observable showed).
 
 Statistics: for each variant and observable, Δ = variant mean − reference mean. The 95% confidence
 interval is Welch's: Δ ± t(0.975, ν)·√(s_v²/n_v + s_r²/n_r), with ν the Welch–Satterthwaite degrees
@@ -154,6 +156,8 @@ OBSERVABLES = {  # summarize() key → (table label, unit)
     "bound_linkers": ("bound linkers", ""),
     "bound_motors": ("bound motors", ""),
     "r_median_nm": ("R_median", "nm"),
+    # the relaxed network's: a minimizer setting can leave soft modes less relaxed at the same force tolerance
+    "energy_total_pN_nm": ("mechanical energy", "pN·nm"),
 }
 
 # Two-sided 95% Student t quantiles t(0.975, ν) (values of scipy.stats.t.ppf, hard-coded so that the GPU
@@ -645,7 +649,10 @@ def plot(results: dict, path: Path, threshold: float) -> None:
 
     summ = results["summary"]
     ref = summ["reference"]
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7.8), constrained_layout=True)
+    columns = math.ceil(len(OBSERVABLES) / 2)
+    fig, axes = plt.subplots(2, columns, figsize=(13 * columns / 3, 7.8), constrained_layout=True)
+    for ax in axes.flat[len(OBSERVABLES):]:
+        ax.set_visible(False)
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
               "preconditioner": "tab:red", "diffusion": "tab:brown", "displacement": "tab:olive",
               "exclusion": "tab:cyan"}
