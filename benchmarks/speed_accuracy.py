@@ -36,8 +36,8 @@ crosslinks them and the motors bind and walk. So every observable is still movin
 The observables come from ``warpmedyan.analysis.summarize(trajectory, after=A)``, averaged over the
 snapshots at or after A (the rate is pooled over the snapshot intervals after A). They are the mean
 filament length, free G-actin, ⟨r_TM⟩, bound linkers, bound motors, R_median and the mechanical energy of
-the relaxed network (since 2026-12-24: a stiffer preconditioner shift left actomyosin_1um's states with 1.7×
-the energy at the same force tolerance, which no other observable showed).
+the relaxed network (since 2026-12-24: a minimizer setting can leave soft modes less relaxed at the same
+force tolerance, which no other observable would show).
 
 Statistics: for each variant and observable, Δ = variant mean − reference mean. The 95% confidence
 interval is Welch's: Δ ± t(0.975, ν)·√(s_v²/n_v + s_r²/n_r), with ν the Welch–Satterthwaite degrees

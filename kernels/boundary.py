@@ -48,34 +48,35 @@ def wall_stiffness(d: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float
 
 
 @wp.func
+def curved_wall_hessian(r: wp.vec3d, radius: wp.float64, plane: wp.mat33d, eps: wp.float64, lam: wp.float64,
+                        a0: wp.float64):
+    """The Hessian of a curved wall of radius R on a bead at r from its centre (sphere) or axis (the
+    cylinder's side, r in the xy plane): U''(d) r̂r̂ᵀ + f (Π − r̂r̂ᵀ)/ρ with ρ = |r|, d = R − ρ, f = −U'(d) ≥ 0
+    and Π = ``plane``, the identity on the wall's radial plane; the second term is U'(d) ∇²d, the wall's
+    curvature. Zero at the centre or on the axis."""
+    dist = wp.length(r)
+    if dist <= wp.float64(0.0):
+        return wp.mat33d()
+    f, k = wall_stiffness(radius - dist, eps, lam, a0)
+    n = r / dist
+    nn = wp.outer(n, n)
+    return k * nn + (f / dist) * (plane - nn)
+
+
+@wp.func
 def boundary_hessian(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64, eps: wp.float64,
                      lam: wp.float64, a0: wp.float64):
-    """∂²U/∂p² of the total wall energy on a bead at p (pN/nm), positive semidefinite. A plane wall gives
-    U''(d) e eᵀ along its normal e. A curved wall at distance ρ from its centre or axis (sphere; the
-    cylinder's side, in the xy plane) gives U''(d) r̂r̂ᵀ + f (Π − r̂r̂ᵀ)/ρ, with d = R − ρ, f = −U'(d) ≥ 0
-    and Π the identity on the wall's radial plane (all of space for the sphere, xy for the cylinder):
-    the second term is U'(d) ∇²d, the wall's curvature."""
-    hess = wp.mat33d()
+    """∂²U/∂p² of the total wall energy on a bead at p (pN/nm), positive semidefinite: U''(d) e eᵀ along the
+    normal e of each plane wall, and the curved wall's :func:`curved_wall_hessian`."""
     if shape == 1:
-        r = p - wp.vec3d(radius, radius, radius)
-        dist = wp.length(r)
-        if dist > wp.float64(0.0):
-            f, k = wall_stiffness(radius - dist, eps, lam, a0)
-            n = r / dist
-            nn = wp.outer(n, n)
-            hess = k * nn + (f / dist) * (wp.identity(3, dtype=wp.float64) - nn)
-        return hess
+        return curved_wall_hessian(p - wp.vec3d(radius, radius, radius), radius,
+                                   wp.identity(3, dtype=wp.float64), eps, lam, a0)
+    hess = wp.mat33d()
     first = 0
     if shape == 2:
         first = 2
-        r = wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0))
-        dist = wp.length(r)
-        if dist > wp.float64(0.0):
-            f, k = wall_stiffness(radius - dist, eps, lam, a0)
-            n = r / dist
-            nn = wp.outer(n, n)
-            plane = wp.mat33d(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0)
-            hess = k * nn + (f / dist) * (plane - nn)
+        hess = curved_wall_hessian(wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0)), radius,
+                                   wp.mat33d(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0), eps, lam, a0)
     for axis in range(first, 3):
         f_lo, k_lo = wall_stiffness(p[axis], eps, lam, a0)
         f_hi, k_hi = wall_stiffness(extent[axis] - p[axis], eps, lam, a0)

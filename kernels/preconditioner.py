@@ -44,7 +44,7 @@ import warp as wp
 
 from .boundary import boundary_hessian
 from .precision import overload_precisions
-from .volume_exclusion import closest_points, exclusion_pair, pair_positions
+from .volume_exclusion import closest_separation, exclusion_pair, pair_positions
 
 wp.set_module_options({"enable_backward": False})
 
@@ -239,8 +239,7 @@ def exclusion_blocks(x: wp.array(dtype=Any), cyl_bead0: wp.array(dtype=wp.int32)
         return
     u = x2 - x1
     v = y2 - y1
-    s, t = closest_points(u, v, x1 - y1)
-    r = x1 - y1 + s * u - t * v
+    s, t, r = closest_separation(u, v, x1 - y1)
     d = wp.length(r)
     if d >= reach:
         return

@@ -69,10 +69,17 @@ def closest_points(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
 
 
 @wp.func
-def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
-    """Squared distance of the closest points of the two segments (:func:`closest_points`), nm²."""
+def closest_separation(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
+    """(s, t, r): the closest points' parameters (:func:`closest_points`) and their separation
+    r = x(s) − y(t) = w + s u − t v (nm)."""
     s, t = closest_points(u, v, w)
-    r = w + s * u - t * v
+    return s, t, w + s * u - t * v
+
+
+@wp.func
+def closest_approach2(u: wp.vec3d, v: wp.vec3d, w: wp.vec3d):
+    """Squared distance of the closest points of the two segments (:func:`closest_separation`), nm²."""
+    s, t, r = closest_separation(u, v, w)
     return wp.dot(r, r)
 
 
@@ -355,8 +362,7 @@ def exclusion_forces(
     t_c = wp.float64(0.0)
     r = wp.vec3d(0.0, 0.0, 0.0)
     if reach < cutoff:
-        s_c, t_c = closest_points(x2 - x1, y2 - y1, x1 - y1)
-        r = x1 - y1 + s_c * (x2 - x1) - t_c * (y2 - y1)
+        s_c, t_c, r = closest_separation(x2 - x1, y2 - y1, x1 - y1)
         d2 = wp.dot(r, r)
         if d2 >= reach * reach:
             return
