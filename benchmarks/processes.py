@@ -8,13 +8,15 @@ This measures which split of P × R replicas gives the most replica-windows per 
 Each process builds its batch (benchmarks/chemistry.py's ring_scene, the diffusion split at
 ``--diffusion-step``; process p uses base seed 1000 p + 1) and relaxes it, or, with ``--checkpoint``,
 branches its replicas from that trajectory's checkpoint (Batch.branch, the checkpoint's scene as it is, as
-benchmarks/steady_state.py does), runs ``--warmup`` untimed windows, then waits at a barrier (a file) until every process is ready, and times ``--windows``
-windows. Reported per layout: each process's wall per window, and ms per replica-window =
-the slowest process's wall per window / (P R), with the largest minimizer iteration count of each
-window in each process.
+benchmarks/steady_state.py does). ``--shift`` sets the preconditioner's μ (pN/nm) of every replica. Each
+process runs ``--warmup`` untimed windows, waits at a barrier (a file) until every process is ready, and
+times ``--windows`` windows. Reported per layout: each process's wall per window, and ms per
+replica-window = the slowest process's wall per window / (P R), with the largest minimizer iteration
+count of each window in each process.
 
     python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
-        [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf] [--json out.json]
+        [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf] [--shift 10]
+        [--json out.json]
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def worker(task: dict) -> None:
     """One process: a batch of task["replicas"] ring replicas, timed after the barrier opens."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
+    import dataclasses
+
     import warp as wp
     from chemistry import ring_scene
 
@@ -46,6 +50,12 @@ def worker(task: dict) -> None:
         batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=seed)
         for sim in batch.sims:
             sim.minimize()
+    if task["shift"] is not None:
+        minimizer = dataclasses.replace(batch.scene.minimizer, preconditioner_shift=task["shift"])
+        batch.scene = dataclasses.replace(batch.scene, minimizer=minimizer)
+        for sim in batch.sims:
+            sim.scene = batch.scene
+            sim.forcefield.set_scene(batch.scene)
     for _ in range(task["warmup"]):
         batch.step()
     wp.synchronize_device(task["device"])
@@ -69,7 +79,7 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
     for p in range(processes):
         task = {"process": p, "replicas": replicas, "device": args.device, "warmup": args.warmup,
                 "windows": args.windows, "diffusion_step": args.diffusion_step,
-                "max_displacement": args.max_displacement, "checkpoint": args.checkpoint,
+                "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "shift": args.shift,
                 "ready": str(workdir / f"ready{p}"),
                 "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
         Path(workdir / f"task{p}.json").write_text(json.dumps(task))
@@ -103,6 +113,7 @@ def main() -> None:
     parser.add_argument("--diffusion-step", type=float, default=0.01)
     parser.add_argument("--max-displacement", type=float, default=1.0)
     parser.add_argument("--checkpoint", help="branch every process's replicas from this trajectory's checkpoint")
+    parser.add_argument("--shift", type=float, help="the preconditioner's shift μ (pN/nm), else the scene's")
     parser.add_argument("--json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
