@@ -21,7 +21,8 @@ segments is used instead, ∬ dξ dη / (D² + (ξ − η)²)² = Σ ±Φ(ξ −
 
 Forces are the exact gradient of the same energy (reverse-mode by hand through the formula), computed
 in float64 whatever the run's precision and cast back. A pair counts while its closest approach is below
-the range, its energy switched smoothly to 0 over the range's last 2 nm (:func:`range_switch`).
+the range, its energy switched smoothly to 0 over the range's last 2 nm (:func:`range_switch`); where the
+range is at or beyond the midpoint cutoff, over the cutoff's last 2 nm of the midpoints' distance.
 """
 
 from typing import Any
@@ -37,8 +38,9 @@ PARALLEL_SIN2 = wp.constant(wp.float64(1.0e-14))
 """sin²θ below which a pair is treated as parallel (float64 cancellation ~1e-16/sin θ above it)."""
 
 RANGE_SWITCH = wp.constant(wp.float64(2.0))
-"""nm below ``volume_range`` over which a pair's energy is switched off (:func:`range_switch`): a sharp
-range made the energy jump there, and a minimization could stall at the jump (docs/mechanics.md §2.4)."""
+"""nm below ``volume_range`` (or ``volume_cutoff``, where it ends the pairs) over which a pair's energy is
+switched off (:func:`range_switch`): a sharp range made the energy jump there, and a minimization could
+stall at the jump (docs/mechanics.md §2.4)."""
 
 
 @wp.func
@@ -341,12 +343,13 @@ def exclusion_forces(
     list is rebuilt in place).
 
     A pair contributes only while its midpoints are closer than ``cutoff`` and its closest approach d is
-    below ``reach`` (nm), so the energy does not depend on when the candidate list was built. Below a
-    reach under the cutoff, the pair's energy U is S(d) U (:func:`range_switch`), so that it goes to 0
-    continuously at the reach, with forces S F − U S'(d) ∇d: by the envelope theorem ∇d at the closest
-    points x(s), y(t) is ((1 − s) r̂, s r̂, −(1 − t) r̂, −t r̂) for x1, x2, y1, y2, r = x(s) − y(t). At the
-    cutoff (where reach ≥ cutoff) the energy jumps by the pair's value, at most ~2e-3 pN·nm for full
-    cylinders at 135 nm.
+    below ``reach`` (nm), so the energy does not depend on when the candidate list was built. Its energy
+    U is switched off continuously (:func:`range_switch`) in the distance q that ends it: S(q) U with
+    q = d below a reach under the cutoff, q = m = |mid|, the midpoints' distance, at the cutoff otherwise
+    (the model before the range, ``volume_range`` ≥ ``volume_cutoff``). Its forces are S F − U S'(q) ∇q,
+    with ∇q = ((1 − s) r̂, s r̂, −(1 − t) r̂, −t r̂) for x1, x2, y1, y2 where q = d (the envelope theorem at
+    the closest points x(s), y(t), r = x(s) − y(t)), and ½ (m̂, m̂, −m̂, −m̂) where q = m,
+    mid = ½ (x1 + x2 − y1 − y2).
     """
     t = wp.tid()
     if t >= count[0]:
@@ -355,25 +358,36 @@ def exclusion_forces(
     cj = pairs[t, 1]
     x1, x2, y1, y2 = pair_positions(x, cyl_bead0, cyl_bead1, ci, cj)
     mid = wp.float64(0.5) * (x1 + x2 - y1 - y2)
-    if wp.dot(mid, mid) >= cutoff * cutoff:
+    m2 = wp.dot(mid, mid)
+    if m2 >= cutoff * cutoff:
         return
-    switch, d_switch = wp.float64(1.0), wp.float64(0.0)
-    s_c = wp.float64(0.0)  # the closest points' parameters x(s_c), y(t_c), and r = x(s_c) − y(t_c)
-    t_c = wp.float64(0.0)
-    r = wp.vec3d(0.0, 0.0, 0.0)
-    if reach < cutoff:
-        s_c, t_c, r = closest_separation(x2 - x1, y2 - y1, x1 - y1)
-        d2 = wp.dot(r, r)
-        if d2 >= reach * reach:
+    # the distance q that ends the pair, and its gradient (a1 n̂, a2 n̂, −b1 n̂, −b2 n̂) for x1, x2, y1, y2
+    n = mid  # q = m at the cutoff: ½ each
+    q2 = m2
+    end = cutoff
+    a1 = wp.float64(0.5)
+    a2 = wp.float64(0.5)
+    b1 = wp.float64(0.5)
+    b2 = wp.float64(0.5)
+    if reach < cutoff:  # q = d: the closest points x(s_c), y(t_c), n = r = x(s_c) − y(t_c)
+        s_c, t_c, n = closest_separation(x2 - x1, y2 - y1, x1 - y1)
+        q2 = wp.dot(n, n)
+        if q2 >= reach * reach:
             return
-        switch, d_switch = range_switch(wp.sqrt(d2), reach)
+        end = reach
+        a1 = wp.float64(1.0) - s_c
+        a2 = s_c
+        b1 = wp.float64(1.0) - t_c
+        b2 = t_c
+    q = wp.sqrt(q2)
+    switch, d_switch = range_switch(q, end)
     pair_energy, f1, f2, g1, g2 = exclusion_pair(x1, x2, y1, y2, k, delta)
-    if switch < wp.float64(1.0):  # within the switch: S U, and its forces
-        pull = pair_energy * d_switch / wp.length(r) * r  # U S'(d) r̂
-        f1 = switch * f1 - (wp.float64(1.0) - s_c) * pull
-        f2 = switch * f2 - s_c * pull
-        g1 = switch * g1 + (wp.float64(1.0) - t_c) * pull
-        g2 = switch * g2 + t_c * pull
+    if switch < wp.float64(1.0):  # within the switch (so q > 0): S U, and its forces
+        pull = pair_energy * d_switch / q * n  # U S'(q) n̂
+        f1 = switch * f1 - a1 * pull
+        f2 = switch * f2 - a2 * pull
+        g1 = switch * g1 + b1 * pull
+        g2 = switch * g2 + b2 * pull
         pair_energy = switch * pair_energy
     wp.atomic_add(energy, replica_bin(replica, cyl_bead0[ci], first, stride, slot, ci), pair_energy)
     if with_forces != 0:

@@ -131,10 +131,22 @@ def range_switch(d, reach, width=2.0):
     return 1.0 - tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
 
 
-def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96, reach=None):
+def midpoint_distance(x1, x2, y1, y2):
+    """|mid|, mid = (x1 + x2 − y1 − y2)/2: the distance of the cylinders' midpoints."""
+    return np.linalg.norm(0.5 * (x1 + x2 - y1 - y2))
+
+
+def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96, reach=None, cutoff=None):
     """k ∬ dl_i dl_j / (r² + δ²)² by Gauss–Legendre quadrature, with forces from the differentiated
     integrand. With ``reach`` each pair's energy U is S(d) U (:func:`range_switch` of its closest approach
-    d), its forces S F − U ∇S, ∇S by central differences of S(closest_approach) in each coordinate."""
+    d); with ``cutoff`` instead (the model before the range) S(m) U of its midpoints' distance m. Its
+    forces are S F − U ∇S, ∇S by central differences of S(distance) in each coordinate."""
+    if reach is not None:
+        distance, end = closest_approach, reach
+    elif cutoff is not None:
+        distance, end = midpoint_distance, cutoff
+    else:
+        distance = None
     g, w = np.polynomial.legendre.leggauss(nodes)
     s = 0.5 * (g + 1)
     w = 0.5 * w
@@ -157,10 +169,10 @@ def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96, reach=None):
         dy1 = k * (-v / lb * la * J - la * lb * dr(1 - T))
         dy2 = k * (v / lb * la * J - la * lb * dr(T))
         grads = [dx1, dx2, dy1, dy2]
-        if reach is not None:
+        if distance is not None:
             pair = k * la * lb * J
             ends = np.array([x1, x2, y1, y2])
-            switch = range_switch(closest_approach(*ends), reach)
+            switch = range_switch(distance(*ends), end)
             energy += (switch - 1.0) * pair
             h = 1e-6
             for e in range(4):
@@ -168,8 +180,7 @@ def volume_exclusion(x, b0, b1, pairs, k, delta, nodes=96, reach=None):
                     plus, minus = ends.copy(), ends.copy()
                     plus[e, c] += h
                     minus[e, c] -= h
-                    d_switch = (range_switch(closest_approach(*plus), reach)
-                                - range_switch(closest_approach(*minus), reach)) / (2 * h)
+                    d_switch = (range_switch(distance(*plus), end) - range_switch(distance(*minus), end)) / (2 * h)
                     grads[e][c] = switch * grads[e][c] + pair * d_switch
         for bead, grad in zip((b0[ci], b1[ci], b0[cj], b1[cj]), grads):
             forces[bead] -= grad

@@ -49,10 +49,11 @@ def random_network_scene(count, box=2000.0, monomers=100, mechanics=None, **mini
     })
 
 
-def jiggled_network(count, scale, device="cpu", mechanics=None, **minimizer):
+def jiggled_network(count, scale, device="cpu", mechanics=None, precision="float64", **minimizer):
     """A random network in an 800 nm box (seed 5), every bead moved by N(0, scale²) nm (seed 0), so that
     every term has something to relax."""
-    sim = Simulation(random_network_scene(count, box=800.0, mechanics=mechanics, **minimizer), device=device, seed=5)
+    sim = Simulation(random_network_scene(count, box=800.0, mechanics=mechanics, **minimizer), device=device, seed=5,
+                     precision=precision)
     rng = np.random.default_rng(0)
     sim.set_bead_positions(sim.bead_positions() + rng.normal(scale=scale, size=sim.bead_positions().shape))
     return sim
@@ -463,9 +464,8 @@ def test_the_rebuild_branch_opens_whenever_a_replica_is_due(monkeypatch):
     searches to fail, the branched trials equal, bit for bit on the CPU, trials that launch the rebuild at
     every iteration (``_branches`` False: the rebuild's launches skip the replicas not flagged), and the
     branch opened more often than the periodic refreshes alone would open it (trials launched from the
-    host, which on the CPU take the branch as the graph does). The searches fail with every pair within
-    the 135 nm midpoint cutoff (``volume_range`` at the cutoff, the model before the range): that cutoff
-    is sharp, and below 10⁻⁴ pN the search ends along the force at one of its energy jumps."""
+    host, which on the CPU take the branch as the graph does). The searches fail in float32: below 10⁻⁴ pN
+    the steps are lost in the rounding of the positions (a search along the force, too, ends the run)."""
     from warpmedyan import minimizer, preconditioner
     from warpmedyan.minimizer import minimize
 
@@ -480,8 +480,7 @@ def test_the_rebuild_branch_opens_whenever_a_replica_is_due(monkeypatch):
     for branched in (True, False):
         if not branched:
             monkeypatch.setattr(minimizer.DeviceLbfgs, "_branches", lambda self: False)
-        sim = jiggled_network(60, 6.0, mechanics={"volume_range": 135.0}, force_tolerance=1.0e-4,
-                              preconditioner_refresh=7)
+        sim = jiggled_network(60, 6.0, precision="float32", force_tolerance=1.0e-4, preconditioner_refresh=7)
         rebuilds[0] = 0  # host-launched trials, so that each rebuild taken is a call
         (result,) = minimize(sim.forcefield, sim.scene.minimizer, trace=True, capture=False)
         results.append((result, sim.bead_positions(), rebuilds[0]))

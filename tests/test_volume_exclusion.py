@@ -20,6 +20,7 @@ K = 1.0e5 / 108.0**2
 DELTA = 0.1  # nm, the default regularization
 C = 1000.0
 RANGE = 27.0  # nm, the default volume_range
+CUTOFF = 135.0  # nm, the default volume_cutoff (of the midpoints)
 NO_RANGE = {"volume_range": 135.0}
 """A volume_range at the cutoff: the closest-approach test removes nothing (the closed form's own tests)."""
 
@@ -206,6 +207,43 @@ def test_forces_are_the_gradient_within_the_switch(name, device):
             assert f[beads].sum(axis=0) == pytest.approx(_translation_fd(sim, beads), rel=1e-6, abs=1e-9)
     else:
         assert f == pytest.approx(finite_difference_forces(sim, h=1e-4), rel=1e-6, abs=1e-6 * np.abs(f).max())
+
+
+def cutoff_pair(m):
+    """A skew pair of full-length cylinders whose midpoints are m nm apart, (54, 0, 0) and (54, 0, 0) +
+    m (0.6, 0.64, 0.48) (a unit vector), and whose closest approach (about 75 nm at m = 134 nm) is far below the
+    cutoff: in the model before the range (volume_range ≥ volume_cutoff) only the midpoints end it."""
+    e = np.array([0.6, 0.64, 0.48])
+    y_mid = np.array([54.0, 0.0, 0.0]) + m * e
+    return [0, 0, 0], [108, 0, 0], (y_mid + [0, -54, 0]).tolist(), (y_mid + [0, 54, 0]).tolist()
+
+
+def test_the_cutoff_switches_pairs_off_by_their_midpoints():
+    # with volume_range at the cutoff: the closed form's energy up to CUTOFF − SWITCH, S(τ) of it in the
+    # cutoff's last SWITCH nm of the midpoints' distance m (S(1/2) = 1/2), 0 from the cutoff on; the
+    # energy goes to 0 continuously (S ~ 10 (1e-6/2)³ a micron inside), where a sharp cutoff dropped it whole
+    def energies(m):
+        ends = cutoff_pair(m)
+        assert ref.midpoint_distance(*map(np.array, ends)) == pytest.approx(m, rel=1e-12)
+        return kernel_energy(*ends), kernel_energy(*ends, mechanics={"volume_range": 1e4, "volume_cutoff": 1e4})
+    switched, full = energies(CUTOFF - SWITCH - 0.1)
+    assert switched == pytest.approx(full, rel=1e-14) and full > 0.0
+    switched, full = energies(CUTOFF - 0.5 * SWITCH)
+    assert switched == pytest.approx(0.5 * full, rel=1e-12)
+    switched, full = energies(CUTOFF - 1e-6)
+    assert 0.0 < switched < 2e-18 * full
+    switched, full = energies(CUTOFF + 0.1)
+    assert switched == 0.0 and full > 0.0
+
+
+def test_forces_are_the_gradient_within_the_cutoff_switch(device):
+    # 0.6 nm inside the cutoff, against central differences of the energy
+    ends = np.array(cutoff_pair(CUTOFF - 0.6), float) + C
+    sim = make_sim([(ends[:2], 40), (ends[2:], 40)], device=device, box=3000.0,
+                   mechanics={**NO_RANGE, "stretching_k": 1e-12, "bending_k": 1e-12})
+    f = sim.forces()
+    assert np.abs(f).max() > 1e-9
+    assert f == pytest.approx(finite_difference_forces(sim, h=1e-4), rel=1e-6, abs=1e-6 * np.abs(f).max())
 
 
 def test_a_pair_at_the_edge_of_the_range_does_not_stall_the_minimizer(device):
@@ -426,10 +464,15 @@ def test_network_against_quadrature_reference(device, reach):
     # the pairs are many, and the range leaves out some of those inside the cutoff
     everything = reference_pairs(sim, x)
     assert len(pairs) > 20 and (reach > 100 or len(everything) > 2 * len(pairs))
-    if reach < 100:  # some pairs lie within the switch, and the reference switches them off too
-        d = ref.closest_approach(x[b0[pairs[:, 0]]], x[b1[pairs[:, 0]]], x[b0[pairs[:, 1]]], x[b1[pairs[:, 1]]])
-        assert ((d > reach - SWITCH) & (d < reach)).sum() >= 3
-    e_ref, f_ref = ref.volume_exclusion(x, b0, b1, pairs, K, DELTA, nodes=256, reach=reach if reach < 100 else None)
+    # some pairs lie within the switch of the distance that ends them, and the reference switches them off too
+    ends = x[b0[pairs[:, 0]]], x[b1[pairs[:, 0]]], x[b0[pairs[:, 1]]], x[b1[pairs[:, 1]]]
+    if reach < 100:
+        d, end = ref.closest_approach(*ends), reach
+    else:
+        d, end = np.linalg.norm(0.5 * (ends[0] + ends[1] - ends[2] - ends[3]), axis=1), CUTOFF
+    assert ((d > end - SWITCH) & (d < end)).sum() >= 3
+    e_ref, f_ref = ref.volume_exclusion(x, b0, b1, pairs, K, DELTA, nodes=256, reach=reach if reach < 100 else None,
+                                        cutoff=CUTOFF)
     e = sim.energy()
     assert e["volume_exclusion"] == pytest.approx(e_ref, rel=1e-7)
     # forces: subtract the backbone terms, computed by the NumPy reference
