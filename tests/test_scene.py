@@ -72,6 +72,15 @@ def test_full_cylinder_is_108_nm():
     assert MAX_MONOMERS_PER_CYLINDER * MONOMER_LENGTH_NM == pytest.approx(108.0)
 
 
+def test_the_scene_knows_the_kernels_switch_width():
+    # the cutoff's check (a full cylinder plus the switch) holds while the two constants agree
+    from warpmedyan.kernels.volume_exclusion import RANGE_SWITCH
+    from warpmedyan.scene import CUTOFF_SWITCH_NM
+
+    assert float(RANGE_SWITCH) == CUTOFF_SWITCH_NM
+    assert Scene.from_dict(scene(mechanics={"volume_cutoff": 110.0, "volume_range": 200})).mechanics.volume_cutoff == 110
+
+
 def test_mechanics_overrides_are_read():
     s = Scene.from_dict(scene(mechanics={"bending_k": 100, "volume_k": 0.0, "volume_cutoff": 50.0,
                                          "volume_range": 12}))
@@ -394,8 +403,9 @@ ERRORS = [
     ("zero-length-random", scene(random_filaments={"count": 1, "length": 0.0}), "random_filaments.length"),
     ("one-monomer-random", scene(random_filaments={"count": 1, "monomers": 1}), "random_filaments.monomers"),
     ("negative-count-random", scene(random_filaments={"count": -1, "monomers": 10}), "random_filaments.count"),
-    # --- volume exclusion cutoff must exceed a full cylinder (108 nm)
+    # --- volume exclusion cutoff must exceed a full cylinder (108 nm) by the switch below it (2 nm)
     ("volume-cutoff-108", scene(mechanics={"volume_cutoff": 108.0}), "mechanics.volume_cutoff"),
+    ("volume-cutoff-109", scene(mechanics={"volume_cutoff": 109.9, "volume_range": 200}), "mechanics.volume_cutoff"),
     ("volume-cutoff-100", scene(mechanics={"volume_cutoff": 100}), "mechanics.volume_cutoff"),
     ("volume-range-0", scene(mechanics={"volume_range": 0}), "mechanics.volume_range"),
     ("volume-range-past-cutoff", scene(mechanics={"volume_range": 40}), "mechanics.volume_range"),

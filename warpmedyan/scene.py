@@ -47,6 +47,9 @@ PRECONDITIONERS = ("contacts", "filament", "none")
 (warpmedyan/preconditioner.py), or γ I."""
 MAX_MONOMERS_PER_CYLINDER = 40
 """A full cylinder: 40 monomers = 108 nm."""
+CUTOFF_SWITCH_NM = 2.0
+"""nm below ``volume_cutoff`` (and ``volume_range``) over which volume exclusion switches a pair off
+(kernels/volume_exclusion.py RANGE_SWITCH, the same value)."""
 
 _REQUIRED = object()
 
@@ -459,10 +462,11 @@ def _read_mechanics(t: _Table) -> Mechanics:
     )
     t.finish()
     full = MAX_MONOMERS_PER_CYLINDER * MONOMER_LENGTH_NM
-    if m.volume_k > 0.0 and m.volume_cutoff <= full:
+    if m.volume_k > 0.0 and m.volume_cutoff < full + CUTOFF_SWITCH_NM:
         raise SceneError(
-            f"'{t.key('volume_cutoff')}' = {m.volume_cutoff} nm must exceed the longest cylinder ({full} nm) "
-            "so that no overlapping pair is missed; the default is 135"
+            f"'{t.key('volume_cutoff')}' = {m.volume_cutoff} nm must be at least {full + CUTOFF_SWITCH_NM:g} nm: the "
+            f"longest cylinder ({full:g} nm) plus the {CUTOFF_SWITCH_NM:g} nm over which pairs are switched off "
+            "below the cutoff, so that no overlapping pair is missed or weakened; the default is 135"
         )
     if m.volume_k > 0.0 and m.volume_cutoff - full < m.volume_range < m.volume_cutoff:
         raise SceneError(
