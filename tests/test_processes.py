@@ -14,7 +14,7 @@ import pytest
 
 from warpmedyan.batch import replica_paths, replica_seed
 from warpmedyan.cli import main
-from warpmedyan.parallel import groups
+from warpmedyan.parallel import auto_processes, groups
 from warpmedyan.trajectory import Trajectory
 
 from test_batch import SCENE_TOML
@@ -31,6 +31,19 @@ def test_groups_are_contiguous_and_even():
             parts = groups(replicas, processes)
             assert [first for first, _ in parts] == list(np.cumsum([0] + [n for _, n in parts])[:-1])
             assert sum(n for _, n in parts) == replicas and max(n for _, n in parts) - min(n for _, n in parts) <= 1
+
+
+def test_auto_processes_follow_the_measured_layouts():
+    # a GPU: about 5 replicas a process (3 of 5 for the paper's 15), at most one per two cores; the CPU: a
+    # process per core; never more processes than replicas
+    assert auto_processes(15, "cuda:0", 16) == 3
+    assert auto_processes(16, "cuda:0", 16) == 4
+    assert auto_processes(15, "cuda:0", 4) == 2
+    assert auto_processes(64, "cuda:1", 16) == 8
+    assert auto_processes(4, "cuda:0", 16) == 1
+    assert auto_processes(15, "cpu", 16) == 15
+    assert auto_processes(15, "cpu", 2) == 2
+    assert auto_processes(1, "cpu", 16) == auto_processes(1, "cuda:0", 1) == 1
 
 
 def same_trajectory(a: Path, b: Path) -> None:
@@ -53,7 +66,8 @@ def test_replicas_in_processes_are_the_runs_of_one_batch_and_resume_in_processes
     err = capsys.readouterr().err
     assert "3 replicas" in err and "in 2 processes" in err and "spawned from base seed 9" in err
     paths = replica_paths(split, 3)
-    assert main(["run", "--resume", *map(str, paths), "--processes", "2"]) == 0  # on to the scene's 0.2 s
+    # on to the scene's 0.2 s, in as many processes as auto gives this machine (its shares are at one time)
+    assert main(["run", "--resume", *map(str, paths), "--processes", "auto"]) == 0
     assert main(["run", str(scene), "--replicas", "3", "--seed", "9", "--out", str(whole), "--device", "cpu"]) == 0
     for r, (a, b) in enumerate(zip(paths, replica_paths(whole, 3))):
         with Trajectory(a) as traj:
@@ -85,10 +99,14 @@ def test_a_request_that_a_process_refuses_creates_nothing(tmp_path, capsys):
     out = tmp_path / "ens.vtkhdf"
     for extra, message in ((["--processes", "0"], "--processes must be between 1 and the 2"),
                            (["--processes", "3"], "--processes must be between 1 and the 2"),
-                           (["--processes", "2", "--device", "cuda:7"], "'cuda:7' is not available")):
+                           (["--processes", "2", "--device", "cuda:7"], "'cuda:7' is not available"),
+                           (["--processes", "auto", "--device", "cuda:7"], "'cuda:7' is not available")):
         assert main(["run", str(scene), "--replicas", "2", "--out", str(out), *extra]) == 2, extra
         assert message in capsys.readouterr().err
         assert sorted(tmp_path.iterdir()) == [scene]
+    with pytest.raises(SystemExit) as exit_:  # argparse's usage error: status 2, no traceback
+        main(["run", str(scene), "--replicas", "2", "--out", str(out), "--processes", "some"])
+    assert exit_.value.code == 2 and "must be a whole number or 'auto'" in capsys.readouterr().err
     assert main(["run", str(scene), "--processes", "2", "--out", str(out)]) == 2  # one run is one replica
     assert "--processes must be between 1 and the 1" in capsys.readouterr().err
 

@@ -70,9 +70,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--nrm-loop", choices=tuple(NRM_LOOPS), default="auto",
                      help="where the exact NRM's serial event loop runs: auto (default) puts it on the host CPU "
                           "when the device is a GPU; a resume may change it")
-    run.add_argument("--processes", type=int, default=1, metavar="P",
+    run.add_argument("--processes", type=_processes, default=1, metavar="P",
                      help="split the replicas into P batches, each in a process of its own on the same device "
-                          "(default 1): on a GPU their host work overlaps, on the CPU each batch gets a core")
+                          "(default 1): on a GPU their host work overlaps, on the CPU each batch gets a core; "
+                          "'auto': about 5 replicas a process on a GPU, one process a core on the CPU")
     run.add_argument("--force", action="store_true", help="overwrite an existing output")
     info = sub.add_parser("info", help="summarize a trajectory")
     info.add_argument("trajectory")
@@ -273,7 +274,25 @@ def _plan(args) -> RunPlan:
     return plan
 
 
+def _processes(text: str) -> int | str:
+    """``--processes``: a count, or "auto" (settled by :func:`_check_processes` once the replicas are known)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number or 'auto' (got {text!r})") from None
+
+
 def _check_processes(args, replicas: int) -> None:
+    """Settle ``--processes auto`` (:func:`parallel.auto_processes`, for ``--device``, else this machine's
+    default device) and check the count against the replicas."""
+    if args.processes == "auto":
+        from .device import resolve_device
+        from .host_launch import host_threads
+        from .parallel import auto_processes
+
+        args.processes = auto_processes(replicas, resolve_device(args.device or "auto"), host_threads())
     if not 1 <= args.processes <= replicas:
         raise UsageError(f"--processes must be between 1 and the {replicas} replica(s) (got {args.processes})")
 

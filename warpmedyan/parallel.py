@@ -36,10 +36,27 @@ import sys
 import time
 from multiprocessing.connection import wait
 
-__all__ = ["run_in_processes", "groups"]
+__all__ = ["run_in_processes", "groups", "auto_processes"]
 
 PROGRESS_EVERY = 0.5
 """Wall seconds between two progress messages of a process."""
+
+REPLICAS_PER_GPU_PROCESS = 5
+"""Replicas per process that ``--processes auto`` aims at on a GPU: 15 ring replicas took 5.65–5.91 ms per
+replica-window as 3 processes of 5 or 5 of 3 on an H100, against 8.78–8.90 as one batch and 9.67 as 15
+processes of 1, between which the card switches (docs/performance.md, table ``processes-s16:cuda:0``)."""
+
+
+def auto_processes(replicas: int, device: str, cores: int) -> int:
+    """The processes of ``--processes auto`` for ``replicas`` on ``device`` with ``cores`` CPU cores: on a
+    GPU ⌈replicas / REPLICAS_PER_GPU_PROCESS⌉, at most one per two cores (each also runs event loops on a
+    pool of threads); on the CPU one per core (a batch there steps its replicas one after another), at most
+    one per replica."""
+    if device.startswith("cuda"):
+        wanted = min(-(-replicas // REPLICAS_PER_GPU_PROCESS), max(1, cores // 2))
+    else:
+        wanted = cores
+    return max(1, min(wanted, replicas))
 
 
 def groups(replicas: int, processes: int) -> list[tuple[int, int]]:
