@@ -82,6 +82,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -656,7 +657,8 @@ def plot(results: dict, path: Path, threshold: float) -> None:
     colors = {"engine": "tab:blue", "precision": "tab:purple", "window": "tab:green", "tolerance": "tab:orange",
               "preconditioner": "tab:red", "diffusion": "tab:brown", "displacement": "tab:olive",
               "exclusion": "tab:cyan"}
-    markers = dict(zip(VARIANTS, "o^sDvPXph*d<>H8+x1234"))
+    # one marker a variant; they repeat (with another knob's colour) only past matplotlib's 25
+    markers = dict(zip(VARIANTS, itertools.cycle("o^sDvPXph*d<>H8+x1234|_.,")))
     handles = {}
     for ax, (key, (lab, unit)) in zip(axes.flat, OBSERVABLES.items()):
         ax.axhspan(-threshold, threshold, color="0.92", zorder=0)
