@@ -52,10 +52,7 @@ def worker(task: dict) -> None:
             sim.minimize()
     if task["shift"] is not None:
         minimizer = dataclasses.replace(batch.scene.minimizer, preconditioner_shift=task["shift"])
-        batch.scene = dataclasses.replace(batch.scene, minimizer=minimizer)
-        for sim in batch.sims:
-            sim.scene = batch.scene
-            sim.forcefield.set_scene(batch.scene)
+        batch.set_scene(dataclasses.replace(batch.scene, minimizer=minimizer))
     for _ in range(task["warmup"]):
         batch.step()
     wp.synchronize_device(task["device"])

@@ -66,12 +66,7 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
     minimizer = dataclasses.replace(batch.scene.minimizer, max_displacement=max_displacement,
                                     preconditioner=preconditioner, preconditioner_shift=shift)
     mechanics = dataclasses.replace(batch.scene.mechanics, volume_range=volume_range)
-    # the batch's settings serve replicas together, a replica's (and its force field's) alone
-    scene = dataclasses.replace(batch.scene, minimizer=minimizer, mechanics=mechanics)
-    batch.scene = scene
-    for sim in batch.sims:
-        sim.scene = scene
-        sim.forcefield.set_scene(scene)
+    batch.set_scene(dataclasses.replace(batch.scene, minimizer=minimizer, mechanics=mechanics))
     sims, start_time = batch.sims, batch.sims[0].time
     for _ in range(args.warmup):
         batch.step()

@@ -48,18 +48,34 @@ def wall_stiffness(d: wp.float64, eps: wp.float64, lam: wp.float64, a0: wp.float
 
 
 @wp.func
-def curved_wall_hessian(r: wp.vec3d, radius: wp.float64, plane: wp.mat33d, eps: wp.float64, lam: wp.float64,
+def curved_offset(p: wp.vec3d, shape: wp.int32, radius: wp.float64):
+    """The geometry every wall sum walks: (r, first), r the bead's offset from the sphere's centre (R, R, R)
+    or from the cylinder's axis through (R, R) (in the xy plane), zero in a box; ``first`` the first axis
+    whose two plane walls (at 0 and the extent) bound the shape: 3 for the sphere (none), 2 for the
+    cylinder (its bottom and top), 0 for the box."""
+    if shape == 1:
+        return p - wp.vec3d(radius, radius, radius), 3
+    if shape == 2:
+        return wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0)), 2
+    return wp.vec3d(0.0, 0.0, 0.0), 0
+
+
+@wp.func
+def curved_wall_hessian(r: wp.vec3d, first: int, radius: wp.float64, eps: wp.float64, lam: wp.float64,
                         a0: wp.float64):
-    """The Hessian of a curved wall of radius R on a bead at r from its centre (sphere) or axis (the
-    cylinder's side, r in the xy plane): U''(d) r̂r̂ᵀ + f (Π − r̂r̂ᵀ)/ρ with ρ = |r|, d = R − ρ, f = −U'(d) ≥ 0
-    and Π = ``plane``, the identity on the wall's radial plane; the second term is U'(d) ∇²d, the wall's
-    curvature. Zero at the centre or on the axis."""
+    """The Hessian of a curved wall of radius R on a bead at offset r (:func:`curved_offset`):
+    U''(d) r̂r̂ᵀ + f (Π − r̂r̂ᵀ)/ρ with ρ = |r|, d = R − ρ, f = −U'(d) ≥ 0 and Π the identity on the axes
+    below ``first``, the wall's radial plane; the second term is U'(d) ∇²d, the wall's curvature. Zero at the
+    centre or on the axis."""
     dist = wp.length(r)
     if dist <= wp.float64(0.0):
         return wp.mat33d()
     f, k = wall_stiffness(radius - dist, eps, lam, a0)
     n = r / dist
     nn = wp.outer(n, n)
+    plane = wp.mat33d()
+    for axis in range(first):
+        plane[axis, axis] = wp.float64(1.0)
     return k * nn + (f / dist) * (plane - nn)
 
 
@@ -68,15 +84,10 @@ def boundary_hessian(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.
                      lam: wp.float64, a0: wp.float64):
     """∂²U/∂p² of the total wall energy on a bead at p (pN/nm), positive semidefinite: U''(d) e eᵀ along the
     normal e of each plane wall, and the curved wall's :func:`curved_wall_hessian`."""
-    if shape == 1:
-        return curved_wall_hessian(p - wp.vec3d(radius, radius, radius), radius,
-                                   wp.identity(3, dtype=wp.float64), eps, lam, a0)
+    r, first = curved_offset(p, shape, radius)
     hess = wp.mat33d()
-    first = 0
-    if shape == 2:
-        first = 2
-        hess = curved_wall_hessian(wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0)), radius,
-                                   wp.mat33d(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0), eps, lam, a0)
+    if shape != 0:
+        hess = curved_wall_hessian(r, first, radius, eps, lam, a0)
     for axis in range(first, 3):
         f_lo, k_lo = wall_stiffness(p[axis], eps, lam, a0)
         f_hi, k_hi = wall_stiffness(extent[axis] - p[axis], eps, lam, a0)
@@ -86,14 +97,11 @@ def boundary_hessian(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.
 
 @wp.func
 def wall_distance(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64):
-    """Distance (nm) from p to the nearest wall, positive inside (the same geometry as below)."""
-    if shape == 1:
-        return radius - wp.length(p - wp.vec3d(radius, radius, radius))
+    """Distance (nm) from p to the nearest wall, positive inside (the geometry of :func:`curved_offset`)."""
+    r, first = curved_offset(p, shape, radius)
     d = wp.float64(1.0e300)
-    first = 0
-    if shape == 2:
-        first = 2
-        d = radius - wp.length(wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0)))
+    if shape != 0:
+        d = radius - wp.length(r)
     for axis in range(first, 3):
         d = wp.min(d, wp.min(p[axis], extent[axis] - p[axis]))
     return d
@@ -102,28 +110,17 @@ def wall_distance(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.flo
 @wp.func
 def boundary_energy_force(p: wp.vec3d, shape: wp.int32, extent: wp.vec3d, radius: wp.float64, eps: wp.float64,
                           lam: wp.float64, a0: wp.float64):
-    """Total wall energy (pN·nm) and force (pN) on a bead at p (nm)."""
+    """Total wall energy (pN·nm) and force (pN) on a bead at p (nm): the curved wall of
+    :func:`curved_offset`, then its axis-aligned plane walls."""
     energy = wp.float64(0.0)
     force = wp.vec3d(0.0, 0.0, 0.0)
-    if shape == 1:
-        c = wp.vec3d(radius, radius, radius)
-        r = p - c
+    r, first = curved_offset(p, shape, radius)
+    if shape != 0:
         dist = wp.length(r)
         u, f = wall(radius - dist, eps, lam, a0)
         energy += u
         if dist > wp.float64(0.0):
             force -= (f / dist) * r
-        return energy, force
-    # axis-aligned planes: z for the cylinder, all three for the box
-    first = 0
-    if shape == 2:
-        first = 2
-        rxy = wp.vec3d(p[0] - radius, p[1] - radius, wp.float64(0.0))
-        dist = wp.length(rxy)
-        u, f = wall(radius - dist, eps, lam, a0)
-        energy += u
-        if dist > wp.float64(0.0):
-            force -= (f / dist) * rxy
     for axis in range(first, 3):
         u_lo, f_lo = wall(p[axis], eps, lam, a0)
         u_hi, f_hi = wall(extent[axis] - p[axis], eps, lam, a0)

@@ -271,3 +271,25 @@ def test_replicas_without_beads_wait_while_the_others_minimize():
         for r, sim in enumerate(alone):
             assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
     assert mixed, "every replica had beads (or none had) in every window: the case is not exercised"
+
+
+def test_a_scene_set_on_a_batch_reaches_every_minimization():
+    # Batch.set_scene (the benchmarks' variant settings): the batch's own force field, built by a first
+    # window together, and every replica's take the new minimizer settings; the minimizations after it
+    # equal those of a batch made with them (CPU, bit for bit)
+    import dataclasses
+
+    base = actomyosin_scene()
+    shifted = dataclasses.replace(base, minimizer=dataclasses.replace(base.minimizer, preconditioner_shift=10.0))
+    late = Batch(base, replicas=2, device="cpu", seed=4, together=True)
+    early = Batch(shifted, replicas=2, device="cpu", seed=4, together=True)
+    late.step()
+    early.step()
+    late.set_scene(shifted)
+    assert late.forcefield.scene is shifted and all(s.forcefield.scene is shifted for s in late.sims)
+    for a, b in zip(late.sims, early.sims):  # the same start (one window's chemistry made the same networks)
+        a.set_bead_positions(b.bead_positions())
+    results = [batch.mechanics() for batch in (late, early)]
+    assert [r.iterations for r in results[0]] == [r.iterations for r in results[1]]
+    for a, b in zip(late.sims, early.sims):
+        np.testing.assert_array_equal(a.bead_positions(), b.bead_positions())

@@ -126,6 +126,18 @@ class Batch:
     def replicas(self) -> int:
         return len(self.sims)
 
+    def set_scene(self, scene: Scene) -> None:
+        """Minimize every replica under ``scene``'s mechanics, boundary and minimizer settings from now on (a
+        variant of the batch's scene, e.g. a benchmark's other preconditioner shift): the batch's (which
+        serve its replicas together) and each replica's and its force field's (which serve it alone;
+        ``ForceField.set_scene``)."""
+        self.scene = scene
+        if "forcefield" in self.__dict__:  # built already
+            self.forcefield.set_scene(scene)
+        for sim in self.sims:
+            sim.scene = scene
+            sim.forcefield.set_scene(scene)
+
     # the gathered state of a minimization of all replicas, its force field and copy table: made when
     # first used, since replicas that step alone never use them
     @functools.cached_property
