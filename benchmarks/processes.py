@@ -66,7 +66,8 @@ def worker(task: dict) -> None:
     wp.synchronize_device(task["device"])
     wall = time.perf_counter() - start
     Path(task["out"]).write_text(json.dumps({"per_window_ms": 1e3 * wall / task["windows"],
-                                             "slowest_iterations": slowest}))
+                                             "slowest_iterations": slowest,
+                                             "nrm_loop": "host" if batch.sims[0].engine.host else "device"}))
 
 
 def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) -> dict:
@@ -97,6 +98,7 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
     return {"processes": processes, "replicas": replicas,
             "per_window_ms": [round(r["per_window_ms"], 2) for r in results],
             "ms_per_replica_window": slowest / (processes * replicas),
+            "nrm_loop": sorted({r["nrm_loop"] for r in results}),
             "slowest_iterations": [r["slowest_iterations"] for r in results]}
 
 

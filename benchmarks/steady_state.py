@@ -95,7 +95,7 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
     lead = sims[0].state
     return {"replicas": replicas, "together": batch.together, "max_displacement": max_displacement,
             "volume_range": volume_range, "preconditioner": preconditioner,
-            "shift": shift, "from_time": start_time,
+            "shift": shift, "from_time": start_time, "nrm_loop": nrm_loop(batch.sims[0]),
             "ms_per_window": 1e3 * wall, "ms_per_replica_window": 1e3 * per_replica,
             "s_per_simulated_s_per_replica": per_replica / window,
             "hours_for_2000_s": wall / window * PAPER_TIME / 3600.0,
@@ -107,6 +107,11 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
                               "linkers": lead.linkers.count, "motors": lead.motors.count}}
 
 
+def nrm_loop(sim) -> str:
+    """Where a replica's exact NRM event loop runs ("host" CPU or "device"), or the other engine's name."""
+    return ("host" if sim.engine.host else "device") if sim.engine_name == "nrm" else sim.engine_name
+
+
 def table(results: list[dict], device: str, args: argparse.Namespace) -> list[str]:
     name = wp.get_device(device).name if device.startswith("cuda") else "CPU"
     first = results[0]
@@ -116,7 +121,7 @@ def table(results: list[dict], device: str, args: argparse.Namespace) -> list[st
              f"branched at t = {first['from_time']:.0f} s from the checkpoint of `{Path(args.trajectory).name}` "
              f"(first replica at the end: {state['filaments']} filaments, {state['cylinders']} cylinders, "
              f"{state['linkers']} linkers and {state['motors']} motors bound); {args.windows} timed windows "
-             f"after {args.warmup}.", "",
+             f"after {args.warmup}; the NRM's event loop on the {first['nrm_loop']}.", "",
              "| replicas | minimized | max_displacement (nm) | volume_range (nm) | preconditioner | ms per window "
              "| ms per replica-window | s per simulated s per replica | h for 2000 s of all "
              "| iterations mean / slowest | chemistry / minimization |",

@@ -216,3 +216,20 @@ def test_on_a_gpu_the_host_loop_fires_the_events_the_device_loop_fires():
     assert device_loop["events"].sum() > 100
     for key in ("events", "lengths", "actin", "linkers", "motors"):
         np.testing.assert_array_equal(device_loop[key], host_loop[key], err_msg=key)
+
+
+def test_where_the_nrm_loop_runs_and_the_warning_of_a_gpu_without_the_cpu_compiler():
+    import warnings
+
+    from warpmedyan.device import NRMLoopWarning, nrm_loop_on_host
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # none of these may warn
+        assert nrm_loop_on_host(None, device_is_cuda=True, cpu_compiler=True) is True
+        assert nrm_loop_on_host(None, device_is_cuda=False, cpu_compiler=True) is False
+        assert nrm_loop_on_host(False, device_is_cuda=True, cpu_compiler=False) is False  # chosen knowingly
+        assert nrm_loop_on_host(True, device_is_cuda=True, cpu_compiler=True) is True
+    with pytest.warns(NRMLoopWarning, match="no CPU compiler"):
+        assert nrm_loop_on_host(None, device_is_cuda=True, cpu_compiler=False) is False
+    with pytest.raises(ValueError, match="cannot run on the host"):
+        nrm_loop_on_host(True, device_is_cuda=True, cpu_compiler=False)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 
 import warp as wp
 
-__all__ = ["DeviceError", "resolve_device", "precision_types", "PRECISION_NAMES", "NRM_LOOPS"]
+__all__ = ["DeviceError", "resolve_device", "precision_types", "PRECISION_NAMES", "NRM_LOOPS", "nrm_loop_on_host",
+           "NRMLoopWarning"]
 
 PRECISION_NAMES = ("float32", "float64")
 
@@ -18,6 +20,29 @@ host CPU when the device is a GPU)."""
 
 class DeviceError(ValueError):
     """A device or precision this machine cannot provide."""
+
+
+class NRMLoopWarning(RuntimeWarning):
+    """The exact NRM's event loop runs on the GPU because this Warp cannot compile for the CPU."""
+
+
+def nrm_loop_on_host(nrm_host: bool | None, device_is_cuda: bool, cpu_compiler: bool) -> bool:
+    """Whether the exact NRM's serial event loop runs on the host CPU: ``nrm_host`` if given (True needs
+    Warp's CPU compiler, warp-clang), else (auto) on the host where the device is a GPU. One CPU core fires
+    about 20 times the events per second of one GPU thread (docs/performance.md, "Where the NRM runs"), so
+    auto on a GPU without the CPU compiler warns (:class:`NRMLoopWarning`) before falling back to the GPU:
+    an event-heavy window then costs about 17× as much (actomyosin_1um on an H100: 279 against 16 ms)."""
+    if nrm_host and not cpu_compiler:
+        raise ValueError("the NRM event loop cannot run on the host: this Warp has no CPU compiler "
+                         "(warp-clang); leave the choice to 'auto' or run the loop on the device")
+    if nrm_host is not None:
+        return bool(nrm_host)
+    if device_is_cuda and not cpu_compiler:
+        warnings.warn("this Warp has no CPU compiler (warp-clang), so the exact NRM's event loop runs on the GPU, "
+                      "one thread, many times slower than on a CPU core; install warp-lang with its CPU compiler "
+                      "(the standard wheel has it), or pass --nrm-loop device to choose this knowingly",
+                      NRMLoopWarning, stacklevel=3)
+    return device_is_cuda and cpu_compiler
 
 
 def _init_warp() -> None:

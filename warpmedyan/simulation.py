@@ -16,7 +16,7 @@ import warp as wp
 
 from .binding import BindingChemistry
 from .chemistry import CompartmentGrid, NRMEngine
-from .device import precision_types, resolve_device
+from .device import nrm_loop_on_host, precision_types, resolve_device
 from .diffusion_split import DiffusionPropagator
 from .filament_chemistry import FilamentChemistry
 from .mechanics import ForceField
@@ -95,11 +95,7 @@ class Simulation:
                                             filaments=self.filament_chemistry, binding=self.binding, epsilon=epsilon,
                                             exact_below=exact_below)
             else:
-                cpu = wp.is_cpu_available()
-                if nrm_host and not cpu:
-                    raise ValueError("the NRM event loop cannot run on the host: this Warp has no CPU compiler "
-                                     "(warp-clang); leave the choice to 'auto' or run the loop on the device")
-                host = bool(nrm_host) if nrm_host is not None else wp.get_device(self.device).is_cuda and cpu
+                host = nrm_loop_on_host(nrm_host, wp.get_device(self.device).is_cuda, wp.is_cpu_available())
                 self.engine = NRMEngine(self.network, counts, self.device, self.seed,
                                         filaments=self.filament_chemistry, binding=self.binding, host=host)
             self.transport = None  # the transport of a diffusion split, if the scene splits it
