@@ -16,7 +16,9 @@ The phases nest: ``Batch.chemistry`` holds the chemistry's phases, ``Batch.mecha
 the minimization and the rates, ``BindingChemistry.finish_window`` the unbound rows' compaction.
 
     python benchmarks/ring_phases.py [--device cuda:0] [--replicas 1 15] [--windows 10] [--warmup 8]
-        [--diffusion-step 0.01] [--max-displacement 1.0] [--json out.json]
+        [--diffusion-step 0.01] [--max-displacement 1.0] [--scene FILE] [--json out.json]
+
+``--scene`` times another scene's replicas from t = 0 instead (e.g. examples/actomyosin_1um.toml).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from warpmedyan.binding import BindingChemistry  # noqa: E402
 from warpmedyan.chemistry import NRMEngine  # noqa: E402
 from warpmedyan.filament_chemistry import FilamentChemistry  # noqa: E402
 from warpmedyan.mechanics import ForceField  # noqa: E402
+from warpmedyan.scene import Scene  # noqa: E402
 from warpmedyan.simulation import Simulation  # noqa: E402
 
 PHASES = ((FilamentChemistry, "prepare"), (BindingChemistry, "prepare"), (NRMEngine, "refresh"),
@@ -73,7 +76,7 @@ class Phases:
 
 
 def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
-    scene = ring_scene("nrm", args.diffusion_step, args.max_displacement)
+    scene = Scene.from_toml(args.scene) if args.scene else ring_scene("nrm", args.diffusion_step, args.max_displacement)
     batch = Batch(scene, replicas=replicas, device=args.device, seed=1)
     for sim in batch.sims:
         sim.minimize()
@@ -99,7 +102,7 @@ def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
             "ms_per_window": 1e3 * wall, "ms_per_replica_window": 1e3 * wall / replicas,
             "s_per_simulated_s_per_replica": wall / replicas / scene.chemistry.window,
             "iterations_per_window": iterations / per, "slowest_iterations_per_window": slowest / args.windows,
-            "rebuilds_per_window": rebuilds,
+            "rebuilds_per_window": rebuilds, "nrm_loop_on_host": batch.sims[0].engine.host,
             "phases_ms_per_replica_window": {k: 1e3 * v / per for k, v in phases.seconds.items()},
             "bound": [(s.state.linkers.count, s.state.motors.count) for s in batch.sims]}
 
@@ -112,6 +115,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=8)
     parser.add_argument("--diffusion-step", type=float, default=0.01)
     parser.add_argument("--max-displacement", type=float, default=1.0)
+    parser.add_argument("--scene", help="a scene file instead of the ring scene (the two options above then do "
+                                         "nothing), e.g. examples/actomyosin_1um.toml")
     parser.add_argument("--json")
     args = parser.parse_args()
     phases = Phases(args.device)
