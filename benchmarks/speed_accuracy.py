@@ -39,12 +39,25 @@ filament length, free G-actin, ⟨r_TM⟩, bound linkers, bound motors, R_median
 the relaxed network (since 2026-12-24: a minimizer setting can leave soft modes less relaxed at the same
 force tolerance, which no other observable would show).
 
-Statistics: for each variant and observable, Δ = variant mean − reference mean. The 95% confidence
-interval is Welch's: Δ ± t(0.975, ν)·√(s_v²/n_v + s_r²/n_r), with ν the Welch–Satterthwaite degrees
-of freedom. t comes from a hard-coded table (log t linear in 1/ν between entries), so scipy is
-not needed; its error is below 0.4% for ν ≥ 1. Δ is significant when the interval excludes 0. The
-paired interval (replica r of the variant minus replica r of the reference, Student t with n − 1
-degrees of freedom) is in the JSON as well: both members of a pair start from the same network.
+Statistics (benchmarks/comparison.py): for each variant and observable, Δ = variant mean − reference
+mean. The 95% confidence interval is Welch's: Δ ± t(0.975, ν)·√(s_v²/n_v + s_r²/n_r), with ν the
+Welch–Satterthwaite degrees of freedom. t comes from a hard-coded table (log t linear in 1/ν between
+entries), so scipy is not needed; its error is below 0.4% for ν ≥ 1. Δ is significant when the interval
+excludes 0. The paired interval (replica r of the variant minus replica r of the reference, Student t
+with n − 1 degrees of freedom) and both p-values are in the JSON as well: both members of a pair start
+from the same network.
+
+Confirmation: a verdict rests on seven observables, so a variant that differs from the reference in
+nothing still shows some significant difference in up to 1 − 0.95⁷ = 30% of studies. A variant that the
+rule rejects for an observable (not for a failure) is therefore run on ``--confirm`` more replicas
+(default: three times ``--replicas``, seeds continuing), with the reference's replicas of the same
+seeds, and its verdict is the rule's on the pooled ensemble. A chance difference of the first replicas
+is diluted by the fresh ones, while a real one keeps its sign and its interval narrows. In simulated
+studies (tests/test_comparison.py; 7 observables, 8% spread, 8 + 24 replicas) this leaves 4% of
+variants that differ in nothing rejected instead of 32%, and rejects a true +8% or +15% in one
+observable as often as the first 8 replicas did (57% and 92%). A correction of the seven tests instead
+(Holm's) would have let a real effect of +114% pass on 8 replicas for lack of power. The other
+variants are compared with the reference's first replicas only, as before the confirmation.
 
 Failures are recorded and the study goes on. A replica can fail in three ways: an exception (NaN
 energies: MinimizationError), a crash of the process (a signal), or non-finite observables or
@@ -97,6 +110,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
+
+from comparison import mean_sd, paired, welch  # noqa: E402
 
 SCENE = {
     "boundary": {"shape": "box", "size": [1000.0, 1000.0, 1000.0]},
@@ -160,55 +175,6 @@ OBSERVABLES = {  # summarize() key → (table label, unit)
     # the relaxed network's: a minimizer setting can leave soft modes less relaxed at the same force tolerance
     "energy_total_pN_nm": ("mechanical energy", "pN·nm"),
 }
-
-# Two-sided 95% Student t quantiles t(0.975, ν) (values of scipy.stats.t.ppf, hard-coded so that the GPU
-# machine needs no scipy); between entries log t is linear in 1/ν (ν = ∞ at 1/ν = 0): error < 0.4%.
-T975 = {1: 12.7062, 1.25: 8.028, 1.5: 6.0167, 1.75: 4.9488, 2: 4.3027, 2.5: 3.5747, 3: 3.1824, 3.5: 2.9401,
-        4: 2.7764, 5: 2.5706, 6: 2.4469, 7: 2.3646, 8: 2.306, 9: 2.2622, 10: 2.2281, 12: 2.1788, 14: 2.1448,
-        16: 2.1199, 18: 2.1009, 20: 2.086, 25: 2.0595, 30: 2.0423, 40: 2.0211, 60: 2.0003, 120: 1.9799,
-        math.inf: 1.96}
-
-
-def t975(df: float) -> float:
-    """t(0.975, df) from the table, log t linear in 1/df between entries (df < 1 is treated as 1)."""
-    df = max(float(df), 1.0)
-    keys = sorted(T975)
-    for lo, hi in zip(keys, keys[1:]):
-        if lo <= df <= hi:
-            x, x0, x1 = 1.0 / df, 1.0 / lo, (0.0 if math.isinf(hi) else 1.0 / hi)
-            return math.exp(math.log(T975[lo]) + math.log(T975[hi] / T975[lo]) * (x0 - x) / (x0 - x1))
-    return T975[math.inf]
-
-
-def mean_sd(values: list[float]) -> tuple[float, float]:
-    n = len(values)
-    m = sum(values) / n
-    return m, (math.sqrt(sum((v - m) ** 2 for v in values) / (n - 1)) if n > 1 else math.nan)
-
-
-def welch(a: list[float], b: list[float]) -> dict | None:
-    """Δ = mean(a) − mean(b) with Welch's 95% interval; None with fewer than two values on a side."""
-    if len(a) < 2 or len(b) < 2:
-        return None
-    (ma, sa), (mb, sb) = mean_sd(a), mean_sd(b)
-    va, vb = sa * sa / len(a), sb * sb / len(b)
-    diff, se = ma - mb, math.sqrt(va + vb)
-    if se == 0.0:  # both ensembles constant: the difference is exact
-        return {"diff": diff, "lo": diff, "hi": diff, "df": None, "significant": diff != 0.0}
-    df = (va + vb) ** 2 / ((va * va / (len(a) - 1) if va else 0.0) + (vb * vb / (len(b) - 1) if vb else 0.0))
-    half = t975(df) * se
-    return {"diff": diff, "lo": diff - half, "hi": diff + half, "df": df, "significant": abs(diff) > half}
-
-
-def paired(pairs: list[tuple[float, float]]) -> dict | None:
-    """Mean of a − b over replicas present in both, Student 95% interval with n − 1 degrees of freedom."""
-    d = [a - b for a, b in pairs]
-    if len(d) < 2:
-        return None
-    m, s = mean_sd(d)
-    half = t975(len(d) - 1) * s / math.sqrt(len(d))
-    return {"diff": m, "lo": m - half, "hi": m + half, "df": len(d) - 1, "n": len(d), "significant": abs(m) > half}
-
 
 # ------------------------------------------------------------------------------------------------------
 # one replica (runs in its own process)
@@ -398,6 +364,15 @@ def spawn(task: dict, workdir: Path) -> dict:
 
 # ------------------------------------------------------------------------------------------------------
 # summary
+def summarize(runs: dict[str, list[dict]], replicas: int) -> dict:
+    """Every variant's summary: a confirmed variant (more than ``replicas`` replicas) against every replica
+    of the reference, the others against the reference's first ``replicas`` (their own seeds)."""
+    reference = runs.get("reference")
+    first = [r for r in reference if r["replica"] < replicas] if reference is not None else None
+    return {name: summarize_variant(name, rs, reference if len(rs) > replicas or name == "reference" else first)
+            for name, rs in runs.items()}
+
+
 def summarize_variant(name: str, runs: list[dict], reference: list[dict] | None) -> dict:
     ok = [r for r in runs if r.get("error") is None and "wall_s" in r]
     s = {"n": len(runs), "n_ok": len(ok), "failures": [f"replica {r['replica']}: {r['error']}" for r in runs
@@ -422,6 +397,8 @@ def summarize_variant(name: str, runs: list[dict], reference: list[dict] | None)
         s.update(partial_wall_per_sim_s=mean_sd(per)[0], partial_sim_s=mean_sd([r["sim_s"] for r in partial])[0],
                  partial_cg_per_window=sum(r["cg_iterations"] for r in partial) / max(1, sum(r["windows"]
                                                                                           for r in partial)))
+    if reference is not None:  # what the rule compares the unconverged minimizations with
+        s["reference_unconverged"] = sum(r.get("unconverged", 0) for r in reference)
     s["observables"] = {}
     ref_ok = [r for r in (reference or []) if r.get("error") is None and "wall_s" in r]
     for key in OBSERVABLES:
@@ -456,9 +433,10 @@ def assess(results: dict, threshold: float) -> dict:
         reasons = []
         if s["n_ok"] < s["n"]:
             reasons.append(f"{s['n'] - s['n_ok']} of {s['n']} replicas failed")
-        if s["unconverged"] > ref.get("unconverged", 0):
-            reasons.append(f"{s['unconverged']} unconverged minimizations (reference {ref.get('unconverged', 0)})")
-        assessed, compared = True, 0
+        ref_unconverged = s.get("reference_unconverged", ref.get("unconverged", 0))
+        if s["unconverged"] > ref_unconverged:
+            reasons.append(f"{s['unconverged']} unconverged minimizations (reference {ref_unconverged})")
+        assessed, compared, off = True, 0, []
         for key, e in s["observables"].items():
             if e.get("n", 0) == 0 and ref.get("observables", {}).get(key, {}).get("n", 0) == 0:
                 continue  # measured by neither (e.g. no treadmilling rate within a branch's short window)
@@ -468,10 +446,10 @@ def assess(results: dict, threshold: float) -> dict:
                 continue
             compared += 1
             if w["significant"] and abs(rel["diff"]) > threshold:
-                reasons.append(f"{OBSERVABLES[key][0]} {rel['diff']:+.1f}%")
+                off.append(f"{OBSERVABLES[key][0]} {rel['diff']:+.1f}%")
         assessed = assessed and compared > 0
-        verdict[name] = {"acceptable": assessed and not reasons and "wall_per_sim_s" in s, "assessed": assessed,
-                         "reasons": reasons}
+        verdict[name] = {"acceptable": assessed and not reasons and not off and "wall_per_sim_s" in s,
+                         "assessed": assessed, "reasons": reasons + off, "observables_off": bool(off) and not reasons}
     return verdict
 
 
@@ -482,7 +460,9 @@ def recommendation(results: dict, threshold: float) -> list[str]:
             f"value), it had no more unconverged minimizations than the reference, and for every observable "
             f"the difference from the reference is either not significant (the Welch 95% interval contains 0) "
             f"or smaller than {threshold:g}% of the reference mean (an observable that neither side measured is "
-            f"left out; at least one must be compared). A variant counts as faster only when its wall "
+            f"left out; at least one must be compared). A variant rejected for an observable is judged again on "
+            f"its replicas pooled with more of its own and of the reference's (fresh seeds). A variant "
+            f"counts as faster only when its wall "
             "time per simulated second is significantly lower (Welch 95%). The recommended setting of each knob is "
             "the fastest acceptable one that is faster, else the reference's.")
     if meta["replicas"] < 2 or "wall_per_sim_s" not in ref:
@@ -530,6 +510,16 @@ def recommendation(results: dict, threshold: float) -> list[str]:
     if bad:
         lines.append("- Not acceptable: " + "; ".join(
             f"{VARIANTS[n][0]} ({', '.join(v['reasons']) or 'not assessed'})" for n, v in bad.items()) + ".")
+    confirmed = meta.get("confirmed") or []
+    if confirmed:
+        replicas = meta["replicas"]
+        first = assess({"summary": summarize({n: [r for r in rs if r["replica"] < replicas]
+                                               for n, rs in results["runs"].items()}, replicas)}, threshold)
+        lines.append(f"- Rejected by the first {replicas} replicas, then judged on {replicas + meta['confirm']}: "
+                     + "; ".join(
+            f"{VARIANTS[n][0]} ({', '.join(first[n]['reasons'])}: "
+            + ("confirmed" if not verdict[n]["acceptable"] else "not confirmed, acceptable") + ")"
+            for n in confirmed) + ".")
     halves = [abs(e["rel"]["hi"] - e["rel"]["diff"]) for n, s in summ.items() if n != "reference"
               for e in s["observables"].values() if e.get("rel") and math.isfinite(e["rel"]["diff"])]
     if halves:
@@ -547,6 +537,16 @@ def fmt(x: float | None, digits: int = 3) -> str:
     if x is None or not math.isfinite(x):
         return "–"
     return f"{x:.{digits}g}"
+
+
+def confirmation(meta: dict) -> str:
+    """The sentence on the variants run again on more replicas (empty when none was)."""
+    names = meta.get("confirmed") or []
+    if not names:
+        return ""
+    first, last = meta["seed"] + meta["replicas"], meta["seed"] + meta["replicas"] + meta["confirm"] - 1
+    return (f"Rejected for an observable by those replicas, and so run on {meta['confirm']} more with the reference "
+            f"(seeds {first}…{last}) and judged on all of them: {', '.join(VARIANTS[n][0] for n in names)}. ")
 
 
 def table(results: dict, threshold: float) -> list[str]:
@@ -567,8 +567,8 @@ def table(results: dict, threshold: float) -> list[str]:
         f"Warm: kernels compiled before timing, and each replica ran {meta['warmup']} untimed windows of a throwaway "
         f"simulation first. Scene: {meta['scene_text']}. {meta['replicas']} replicas per variant (seeds "
         f"{meta['seed']}…{meta['seed'] + meta['replicas'] - 1}, the same in every variant), {meta['time']:g} "
-        f"simulated s each; observables averaged from {meta['after']:g} s; {jobs}{load}. {method}Wall time is that of "
-        "`sim.run`, snapshots every 0.1 s included. Welch 95% intervals; **bold**: significant.",
+        f"simulated s each; observables averaged from {meta['after']:g} s; {jobs}{load}. {confirmation(meta)}{method}"
+        "Wall time is that of `sim.run`, snapshots every 0.1 s included. Welch 95% intervals; **bold**: significant.",
         "",
         "| variant | replicas ok | unconverged minimizations | wall s per simulated s | speed-up | "
         "chemistry / minimization / other | minimizer iterations per window |",
@@ -717,6 +717,9 @@ def main() -> None:
     parser.add_argument("--compile-only", action="store_true",
                         help="only compile the kernels of every engine × precision into the cache, then stop")
     parser.add_argument("--threshold", type=float, default=5.0, help="%% of the reference mean in the rule")
+    parser.add_argument("--confirm", type=int, default=None,
+                        help="replicas added to a variant rejected for an observable, and to the reference, before "
+                             "its final verdict (default: 3 × --replicas; 0: no confirmation)")
     parser.add_argument("--label", help="heading of the table (default: the device)")
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--out", default=str(ROOT / "docs" / "performance.md"), help="markdown to update")
@@ -729,7 +732,7 @@ def main() -> None:
     if args.table_from or args.plot_from:
         results = json.loads(Path(args.table_from or args.plot_from).read_text())
         runs = results["runs"]  # the summary is recomputed, so that a JSON from an older script version renders
-        results["summary"] = {name: summarize_variant(name, runs[name], runs.get("reference")) for name in runs}
+        results["summary"] = summarize(runs, results["meta"]["replicas"])
         label_branched_reference(results["meta"])
         if args.plot_from:
             plot(results, Path(args.figure), args.threshold)
@@ -739,6 +742,8 @@ def main() -> None:
 
     if args.quick:
         args.replicas, args.time, args.budget = 3, 0.3, 25.0
+    if args.confirm is None:
+        args.confirm = 3 * args.replicas
     if args.branch is not None:
         wrong = [v for v in args.variants if set(VARIANTS[v][2]) - BRANCH_KEYS]
         if args.scene is not None or wrong:
@@ -787,15 +792,26 @@ def main() -> None:
         if args.compile_only:
             return
 
-        tasks = [task(name, r, args.time, args.warmup) for r in range(args.replicas) for name in variants]
         runs: dict[str, list[dict]] = {name: [] for name in variants}
+
+        def ensemble(names: list[str], replicas: range) -> None:
+            tasks = [task(name, r, args.time, args.warmup) for r in replicas for name in names]
+            with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+                for res in pool.map(lambda t: spawn(t, workdir), tasks):
+                    runs[res["variant"]].append(res)
+                    wall = f"{res['wall_s']:.1f} s" if "wall_s" in res else "–"
+                    print(f"{res['variant']:>12} replica {res['replica']}: wall {wall}, error {res.get('error')}, "
+                          f"warnings {sum(w['count'] for w in res.get('warnings', {}).values())}", flush=True)
+
         start = time.perf_counter()
-        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            for res in pool.map(lambda t: spawn(t, workdir), tasks):
-                runs[res["variant"]].append(res)
-                wall = f"{res['wall_s']:.1f} s" if "wall_s" in res else "–"
-                print(f"{res['variant']:>12} replica {res['replica']}: wall {wall}, error {res.get('error')}, "
-                      f"warnings {sum(w['count'] for w in res.get('warnings', {}).values())}", flush=True)
+        ensemble(variants, range(args.replicas))
+        confirmed = []
+        if args.confirm > 0 and args.replicas >= 2:  # rejections for an observable, run again on more replicas
+            first = assess({"summary": summarize(runs, args.replicas)}, args.threshold)
+            confirmed = [name for name in variants if first.get(name, {}).get("observables_off")]
+            if confirmed:
+                print("confirming on more replicas: " + ", ".join(confirmed), flush=True)
+                ensemble(["reference"] + confirmed, range(args.replicas, args.replicas + args.confirm))
         elapsed = time.perf_counter() - start
 
     names = [r.get("device_name") for rs in runs.values() for r in rs if r.get("device_name")]
@@ -806,20 +822,22 @@ def main() -> None:
     results = {
         "meta": {"device": args.device if args.device != "cuda" else "cuda:0", "device_name": device_name,
                  "label": args.label, "date": time.strftime("%Y-%m-%d"), "jobs": args.jobs, "warmup": args.warmup,
-                 "replicas": args.replicas, "time": args.time, "after": after, "seed": args.seed, "budget": args.budget,
+                 "replicas": args.replicas, "confirm": args.confirm, "confirmed": confirmed, "time": args.time,
+                 "after": after, "seed": args.seed, "budget": args.budget,
                  "scene": base, "branch": args.branch,
                  "scene_text": (f"branched from the last checkpoint of `{args.branch}`, with its own scene as the "
                                 "reference" if args.branch else SCENE_TEXT if args.scene is None else args.scene),
                  "elapsed_s": elapsed, "threshold_pct": args.threshold, "minimizer": minimizer,
                  "load_average": [load0, os.getloadavg()[0]], "cpu_count": os.cpu_count(),
                  "statistics": "Welch two-sample t interval (95%), t from a table interpolated in 1/df; "
-                               "paired Student interval also given"},
+                               "paired Student interval and p-values also given; variants rejected for an "
+                               "observable judged again on the pooled replicas"},
         "runs": runs,
     }
     label_branched_reference(results["meta"])
     if args.json:  # the runs first, so that a failure below loses no measurement (--table-from redoes the rest)
         Path(args.json).write_text(json.dumps(results, indent=1))
-    results["summary"] = {name: summarize_variant(name, runs[name], runs.get("reference")) for name in variants}
+    results["summary"] = summarize(runs, args.replicas)
     results["assessment"] = assess(results, args.threshold)
     results["recommendation"] = recommendation(results, args.threshold)
     if args.json:
