@@ -219,14 +219,19 @@ def test_sigkill_keeps_every_finished_snapshot(tmp_path):
 
 
 def test_sigterm_then_resume_equals_the_uninterrupted_run(tmp_path):
-    scene = _scene_file(tmp_path, time=0.6, interval=0.05)
+    # 120 snapshots (about a second of wall time), so that the signal, sent within 0.2 s of the third,
+    # lands while the run's handlers are installed; one that lands once the run is over (the process then
+    # dies by the default handler, its trajectory finished) cannot test the resume
+    scene = _scene_file(tmp_path, time=6.0, interval=0.05)
     out = tmp_path / "stopped.vtkhdf"
     proc = _cli("run", scene, "--out", out, "--device", "cpu", "--seed", "4")
     _wait_for_snapshots(out, 3, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    if proc.returncode == 0:
-        pytest.skip("the run finished before the signal arrived")
+    if proc.returncode in (0, -signal.SIGTERM):
+        with Trajectory(out) as traj:
+            if traj.meta.attrs["finished"]:
+                pytest.skip("the run finished before the signal arrived")
     assert proc.returncode == 128 + signal.SIGTERM, err
     with Trajectory(out) as traj:
         assert not traj.meta.attrs["finished"] and "checkpoint" in traj.meta
