@@ -72,7 +72,7 @@ different seed) first, which loads the modules and sets up the device. Timed: th
 split with ``sim.timings`` into chemistry, minimization (with the rate updates) and the rest (output).
 
     python benchmarks/speed_accuracy.py [--device cpu] [--jobs N] [--replicas 8] [--time 1.0]
-        [--budget 150] [--quick] [--json out.json] [--out docs/performance.md] [--label TEXT]
+        [--budget 150] [--confirm 24] [--quick] [--json out.json] [--out docs/performance.md] [--label TEXT]
         [--branch TRAJECTORY --variants reference filament_preconditioner ...]
     python benchmarks/speed_accuracy.py --compile-only --device cuda:0   # fill the kernel cache, nothing timed
     python benchmarks/speed_accuracy.py --table-from results.json   # table only (no matplotlib)
