@@ -546,7 +546,9 @@ def confirmation(meta: dict) -> str:
         return ""
     first, last = meta["seed"] + meta["replicas"], meta["seed"] + meta["replicas"] + meta["confirm"] - 1
     return (f"Rejected for an observable by those replicas, and so run on {meta['confirm']} more with the reference "
-            f"(seeds {first}…{last}) and judged on all of them: {', '.join(VARIANTS[n][0] for n in names)}. ")
+            f"(seeds {first}…{last}) and judged on all of them: {', '.join(VARIANTS[n][0] for n in names)}. The "
+            f"reference's rows are over all its replicas; the other variants are compared with its first "
+            f"{meta['replicas']}. ")
 
 
 def table(results: dict, threshold: float) -> list[str]:
