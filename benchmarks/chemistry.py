@@ -92,6 +92,11 @@ def measure_diffusion(device: str, replicas: int, window: float) -> tuple[float,
     return events / wall, events
 
 
+def nrm_loop(sim) -> str:
+    """Where a replica's exact NRM event loop runs ("host" CPU or "device"), or the other engine's name."""
+    return ("host" if sim.engine.host else "device") if sim.engine_name == "nrm" else sim.engine_name
+
+
 def write_block(path: Path, tag: str, lines: list[str]) -> None:
     block = "\n".join([f"<!-- {tag} -->", *lines, f"<!-- /{tag} -->"])
     text = path.read_text()

@@ -38,7 +38,7 @@ def worker(task: dict) -> None:
     import dataclasses
 
     import warp as wp
-    from chemistry import ring_scene
+    from chemistry import nrm_loop, ring_scene
 
     from warpmedyan.batch import Batch
 
@@ -67,7 +67,7 @@ def worker(task: dict) -> None:
     wall = time.perf_counter() - start
     Path(task["out"]).write_text(json.dumps({"per_window_ms": 1e3 * wall / task["windows"],
                                              "slowest_iterations": slowest,
-                                             "nrm_loop": "host" if batch.sims[0].engine.host else "device"}))
+                                             "nrm_loop": nrm_loop(batch.sims[0])}))
 
 
 def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) -> dict:

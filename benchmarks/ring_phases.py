@@ -35,7 +35,7 @@ import warp as wp
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from chemistry import ring_scene  # noqa: E402
+from chemistry import nrm_loop, ring_scene  # noqa: E402
 
 import warpmedyan.batch as batch_module  # noqa: E402
 from warpmedyan.batch import Batch  # noqa: E402
@@ -102,7 +102,7 @@ def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
             "ms_per_window": 1e3 * wall, "ms_per_replica_window": 1e3 * wall / replicas,
             "s_per_simulated_s_per_replica": wall / replicas / scene.chemistry.window,
             "iterations_per_window": iterations / per, "slowest_iterations_per_window": slowest / args.windows,
-            "rebuilds_per_window": rebuilds, "nrm_loop_on_host": batch.sims[0].engine.host,
+            "rebuilds_per_window": rebuilds, "nrm_loop": nrm_loop(batch.sims[0]),
             "phases_ms_per_replica_window": {k: 1e3 * v / per for k, v in phases.seconds.items()},
             "bound": [(s.state.linkers.count, s.state.motors.count) for s in batch.sims]}
 

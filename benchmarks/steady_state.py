@@ -48,7 +48,7 @@ import warp as wp
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from chemistry import write_block  # noqa: E402
+from chemistry import nrm_loop, write_block  # noqa: E402
 from ring_phases import Phases  # noqa: E402
 
 from warpmedyan.batch import Batch  # noqa: E402
@@ -105,11 +105,6 @@ def measure(path: str, device: str, replicas: int, max_displacement: float, volu
             "phases_ms_per_replica_window": phase_ms,
             "first_replica": {"filaments": lead.filaments.count, "cylinders": lead.cylinders.count,
                               "linkers": lead.linkers.count, "motors": lead.motors.count}}
-
-
-def nrm_loop(sim) -> str:
-    """Where a replica's exact NRM event loop runs ("host" CPU or "device"), or the other engine's name."""
-    return ("host" if sim.engine.host else "device") if sim.engine_name == "nrm" else sim.engine_name
 
 
 def table(results: list[dict], device: str, args: argparse.Namespace) -> list[str]:
