@@ -9,8 +9,11 @@ untimed windows, then
    the slowest replica's minimizer iterations per window, neighbour-list rebuilds per window;
 2. ``--windows`` more with each phase (the chemistry's preparation, engine advance, transport,
    compactions, gather, minimization, rate updates) wrapped in ``wp.synchronize_device`` before and
-   after: its ms per replica-window. The brackets add their own cost, so phases are for comparing
-   phases and trees, and step 1 for throughput.
+   after: its ms per replica-window, and the host's device operations it issued per replica-window
+   (kernel launches, replayed or not; sorts; scans; copies; graph launches; reads to the host, ``array.numpy``; fills and
+   host-to-device writes, ``zero_``, ``fill_``, ``assign``), where those that the host issues one at a
+   time cost their host overhead whatever the size. The brackets add their own cost, so phases are for
+   comparing phases and trees, and step 1 for throughput.
 
 The phases nest: ``Batch.chemistry`` holds the chemistry's phases, ``Batch.mechanics`` the gather,
 the minimization and the rates, ``BindingChemistry.finish_window`` the unbound rows' compaction.
@@ -31,6 +34,7 @@ import time
 from pathlib import Path
 
 import warp as wp
+import warp._src.context as wp_context
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -53,26 +57,52 @@ PHASES = ((FilamentChemistry, "prepare"), (BindingChemistry, "prepare"), (NRMEng
           (Batch, "mechanics"))
 
 
+OPERATIONS = ((wp, "launch", "launches"), (wp_context.Launch, "launch", "launches"),
+              (wp.utils, "radix_sort_pairs", "sorts"), (wp.utils, "array_scan", "scans"),
+              (wp.array, "numpy", "reads"), (wp.array, "zero_", "writes"), (wp.array, "fill_", "writes"),
+              (wp.array, "assign", "writes"), (wp, "copy", "copies"), (wp, "capture_launch", "graphs"))
+
+
 class Phases:
-    """Wraps each phase; while ``on``, synchronizes the device around it and adds its wall seconds."""
+    """Wraps each phase; while ``on``, synchronizes the device around it, adds its wall seconds and
+    counts the device operations (``OPERATIONS``) issued inside it, a nested phase's in its parents' too."""
 
     def __init__(self, device: str):
         self.device, self.on = device, False
         self.seconds: collections.defaultdict = collections.defaultdict(float)
+        self.counts: collections.defaultdict = collections.defaultdict(collections.Counter)
+        self._open: list[str] = []
         for owner, name in PHASES:
             setattr(owner, name, self._wrap(getattr(owner, name), f"{owner.__name__}.{name}"))
+        for owner, name, kind in OPERATIONS:
+            setattr(owner, name, self._counted(getattr(owner, name), kind))
 
     def _wrap(self, original, label: str):
         def bracketed(*args, **kwargs):
             if not self.on:
                 return original(*args, **kwargs)
             wp.synchronize_device(self.device)
+            self._open.append(label)
             start = time.perf_counter()
-            result = original(*args, **kwargs)
-            wp.synchronize_device(self.device)
-            self.seconds[label] += time.perf_counter() - start
+            try:
+                result = original(*args, **kwargs)
+                wp.synchronize_device(self.device)
+            finally:
+                self.seconds[label] += time.perf_counter() - start
+                self._open.pop()
             return result
         return bracketed
+
+    def _counted(self, original, kind: str):
+        def counted(*args, **kwargs):
+            for label in set(self._open):  # a phase that calls itself counts once
+                self.counts[label][kind] += 1
+            return original(*args, **kwargs)
+        return counted
+
+    def clear(self) -> None:
+        self.seconds.clear()
+        self.counts.clear()
 
 
 def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
@@ -92,7 +122,7 @@ def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
     wp.synchronize_device(args.device)
     wall = (time.perf_counter() - start) / args.windows
     rebuilds = (batch.forcefield.neighbor_rebuilds - rebuilds) / args.windows
-    phases.seconds.clear()
+    phases.clear()
     phases.on = True
     for _ in range(args.windows):
         batch.step()
@@ -104,6 +134,8 @@ def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
             "iterations_per_window": iterations / per, "slowest_iterations_per_window": slowest / args.windows,
             "rebuilds_per_window": rebuilds, "nrm_loop": nrm_loop(batch.sims[0]),
             "phases_ms_per_replica_window": {k: 1e3 * v / per for k, v in phases.seconds.items()},
+            "operations_per_replica_window": {k: {kind: n / per for kind, n in sorted(c.items())}
+                                              for k, c in phases.counts.items()},
             "bound": [(s.state.linkers.count, s.state.motors.count) for s in batch.sims]}
 
 
