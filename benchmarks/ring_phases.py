@@ -9,10 +9,10 @@ untimed windows, then
    the slowest replica's minimizer iterations per window, neighbour-list rebuilds per window;
 2. ``--windows`` more with each phase (the chemistry's preparation, engine advance, transport,
    compactions, gather, minimization, rate updates) wrapped in ``wp.synchronize_device`` before and
-   after: its ms per replica-window, and the host's device operations it issued per replica-window
-   (kernel launches, replayed or not; sorts; scans; copies; graph launches; reads to the host, ``array.numpy``; fills and
-   host-to-device writes, ``zero_``, ``fill_``, ``assign``), where those that the host issues one at a
-   time cost their host overhead whatever the size. The brackets add their own cost, so phases are for
+   after: its ms per replica-window, and the device operations the host issued in it per replica-window
+   (kernel launches, replayed or not; sorts; scans; copies; graph launches; reads to the host,
+   ``array.numpy``; fills and host-to-device writes, ``zero_``, ``fill_``, ``assign``), each of which costs
+   its host overhead whatever its size. The brackets add their own cost, so phases are for
    comparing phases and trees, and step 1 for throughput.
 
 The phases nest: ``Batch.chemistry`` holds the chemistry's phases, ``Batch.mechanics`` the gather,
