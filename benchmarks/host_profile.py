@@ -6,6 +6,11 @@ the output is a function with its calls and its own time (``tottime``: the time 
 in the functions it calls) and its time with its callees (``cumtime``), both per replica-window; the
 ``--top`` lines with the most own time, then those with the most time with callees.
 
+cProfile's cost per call (about 1 µs) inflates functions made of many small calls, such as the host
+mirror's staging, two or three times. ``--timers`` measures instead, without the profiler, the host's
+wall time inside each function of ``TIMED`` (with their callees, waits on the device included; a
+function that calls itself counts once): the real split of a window's host time, function by function.
+
 The batch is ``Batch.branch`` of a trajectory's last checkpoint (``--checkpoint``, e.g. the kept ring
 checkpoint at 340 s) or a scene from t = 0 (``--scene``), ``--replicas`` replicas with base seed 1;
 ``--warmup`` windows untimed (compiles, graphs), then ``--windows`` windows under the profiler. The
@@ -13,14 +18,16 @@ profiler adds its own cost to every Python call (about 1 µs), so the lines are 
 and benchmarks/ring_phases.py or steady_state.py for throughput.
 
     python benchmarks/host_profile.py (--checkpoint FILE | --scene FILE) [--device cuda:0] [--replicas 15]
-        [--windows 20] [--warmup 5] [--shift 10] [--top 40] [--stats out.prof]
+        [--windows 20] [--warmup 5] [--shift 10] [--top 40] [--stats out.prof] [--timers]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import cProfile
 import dataclasses
+import importlib
 import pstats
 import sys
 import time
@@ -35,6 +42,58 @@ from chemistry import nrm_loop  # noqa: E402
 
 from warpmedyan.batch import Batch  # noqa: E402
 from warpmedyan.scene import Scene  # noqa: E402
+
+
+TIMED = ("batch.Batch.chemistry", "batch.Batch._advance_engines", "host_launch.HostMirror.stage",
+         "host_launch.run_host_launches", "host_launch.HostLaunch.finish", "binding.BindingChemistry.prepare",
+         "binding.BindingChemistry._near", "binding.BindingChemistry._count_partners",
+         "binding.BindingChemistry.link_bound", "binding.BindingChemistry._prefix_sum",
+         "binding.BindingChemistry.before_launch", "binding.BindingChemistry.after_launch",
+         "binding.BindingChemistry.finish_window", "binding.BindingChemistry._drop_unbound",
+         "filament_chemistry.FilamentChemistry.prepare", "filament_chemistry.FilamentChemistry.before_launch",
+         "filament_chemistry.FilamentChemistry.after_launch", "filament_chemistry.FilamentChemistry.compact",
+         "simulation.Simulation.begin_chemistry", "simulation.Simulation.end_chemistry",
+         "simulation.Simulation.transport_at", "diffusion_split.DiffusionPropagator.apply",
+         "batch.Batch.mechanics", "batch.Batch._gather", "batch.minimize", "mechanics.ForceField.load_forces",
+         "simulation.Simulation.update_rates")
+"""Functions of warpmedyan (module.owner.name) that ``--timers`` times."""
+
+
+class Timers:
+    """Wraps each function of ``TIMED`` to add its wall seconds and calls while ``on``."""
+
+    def __init__(self):
+        self.on = False
+        self.seconds: collections.Counter = collections.Counter()
+        self.calls: collections.Counter = collections.Counter()
+        self._open: collections.Counter = collections.Counter()
+        for path in TIMED:
+            module, *owner, name = path.split(".")
+            target = importlib.import_module(f"warpmedyan.{module}")
+            for part in owner:
+                target = getattr(target, part)
+            setattr(target, name, self._wrap(getattr(target, name), path))
+
+    def _wrap(self, original, label: str):
+        def timed(*args, **kwargs):
+            if not self.on or self._open[label]:
+                return original(*args, **kwargs)
+            self._open[label] += 1
+            start = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                self.seconds[label] += time.perf_counter() - start
+                self.calls[label] += 1
+                self._open[label] -= 1
+        return timed
+
+    def lines(self, per: int) -> list[str]:
+        out = [f"{'calls':>9} {'host ms':>9}  function (per replica-window, with callees)"]
+        for label in TIMED:
+            if self.calls[label]:
+                out.append(f"{self.calls[label] / per:9.2f} {1e3 * self.seconds[label] / per:9.3f}  {label}")
+        return out
 
 
 def batch_of(args: argparse.Namespace) -> Batch:
@@ -71,22 +130,31 @@ def main() -> None:
     parser.add_argument("--shift", type=float, help="the preconditioner's μ (pN/nm); default: the scene's")
     parser.add_argument("--top", type=int, default=40)
     parser.add_argument("--stats", help="write the raw profile here (pstats format)")
+    parser.add_argument("--timers", action="store_true", help="time the functions of TIMED instead of cProfile")
     args = parser.parse_args()
+    timers = Timers() if args.timers else None  # wrapped before the batch binds any of them
     batch = batch_of(args)
     for _ in range(args.warmup):
         batch.step()
     wp.synchronize_device(args.device)
     profile = cProfile.Profile()
     start = time.perf_counter()
-    profile.enable()
+    if timers is not None:
+        timers.on = True
+    else:
+        profile.enable()
     for _ in range(args.windows):
         batch.step()
     wp.synchronize_device(args.device)
     profile.disable()
     wall = time.perf_counter() - start
     per = args.windows * args.replicas
+    under = "with timers" if timers is not None else "under the profiler"
     print(f"{wp.get_device(args.device).name}: {args.replicas} replicas, {args.windows} windows, "
-          f"{1e3 * wall / per:.2f} ms per replica-window under the profiler; NRM loop: {nrm_loop(batch.sims[0])}")
+          f"{1e3 * wall / per:.2f} ms per replica-window {under}; NRM loop: {nrm_loop(batch.sims[0])}")
+    if timers is not None:
+        print("\n".join(timers.lines(per)))
+        return
     stats = pstats.Stats(profile)
     if args.stats:
         stats.dump_stats(args.stats)
