@@ -14,13 +14,15 @@ from warpmedyan.minimizer import ConvergenceWarning
 from warpmedyan.trajectory import Trajectory
 
 
-def actomyosin_scene(method: str = "lbfgs", **run) -> Scene:
+def actomyosin_scene(method: str = "lbfgs", diffusion_step: float = 0.0, **run) -> Scene:
     """A 1 µm box with filaments that polymerize, linkers and motors that bind and walk, volume
-    exclusion and the boundary: every term and every kind of chemistry event in a few windows."""
-    data = {"minimizer": {"method": method}, "boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
-            "random_filaments": {"count": 10, "monomers": 60},
+    exclusion and the boundary: every term and every kind of chemistry event in a few windows
+    (with a diffusion split of ``diffusion_step`` s where > 0)."""
+    data = {"minimizer": {"method": method}, "boundary": {"shape": "box", "size": [1000.0] * 3},
+            "compartments": {"size": [500.0] * 3}, "random_filaments": {"count": 10, "monomers": 60},
             "chemistry": {"actin": {"concentration": 5.0}, "formin": {"concentration": 0.05, "nucleation": 0.5},
-                          "alpha_actinin": {"concentration": 1.0}, "myosin": {"concentration": 0.2}},
+                          "alpha_actinin": {"concentration": 1.0}, "myosin": {"concentration": 0.2},
+                          "diffusion_step": diffusion_step},
             "run": {"time": 0.25, "snapshot_interval": 0.05, **run}}
     return Scene.from_dict(data)
 
@@ -38,10 +40,12 @@ def assert_same(a: dict, b: dict, what: str) -> None:
     np.testing.assert_array_equal(a["positions"], b["positions"], err_msg=what)
 
 
-@pytest.mark.parametrize("method, together", [("lbfgs", True), ("cg", True), ("lbfgs", None)])
-def test_a_batch_equals_separate_runs_with_the_same_seeds(device, method, together):
-    """Minimizing together (a GPU's default) and, by default on the CPU, each replica alone."""
-    scene = actomyosin_scene(method)
+@pytest.mark.parametrize("method, together, split", [("lbfgs", True, 0.0), ("cg", True, 0.0), ("lbfgs", None, 0.0),
+                                                     ("lbfgs", True, 0.005)])
+def test_a_batch_equals_separate_runs_with_the_same_seeds(device, method, together, split):
+    """Minimizing together (a GPU's default) and, by default on the CPU, each replica alone; with a
+    diffusion split too, whose transports a batch draws on its threads."""
+    scene = actomyosin_scene(method, split)
     batch = Batch(scene, replicas=3, device=device, seed=11, together=together)
     assert batch.together == (together or device != "cpu")
     alone = [Simulation(scene, device=device, seed=replica_seed(11, r)) for r in range(3)]
