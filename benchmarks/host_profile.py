@@ -60,7 +60,8 @@ TIMED = ("batch.Batch.chemistry", "batch.Batch._advance_engines", "host_launch.H
 
 
 class Timers:
-    """Wraps each function of ``TIMED`` to add its wall seconds and calls while ``on``."""
+    """Wraps each function of ``TIMED`` (that the imported warpmedyan has) to add its wall seconds and
+    calls while ``on``."""
 
     def __init__(self):
         self.on = False
@@ -72,7 +73,8 @@ class Timers:
             target = importlib.import_module(f"warpmedyan.{module}")
             for part in owner:
                 target = getattr(target, part)
-            setattr(target, name, self._wrap(getattr(target, name), path))
+            if hasattr(target, name):  # an older tree, timed against this one, may lack it
+                setattr(target, name, self._wrap(getattr(target, name), path))
 
     def _wrap(self, original, label: str):
         def timed(*args, **kwargs):
