@@ -53,7 +53,7 @@ TIMED = ("batch.Batch.chemistry", "batch.Batch._advance_engines", "host_launch.H
          "filament_chemistry.FilamentChemistry.prepare", "filament_chemistry.FilamentChemistry.before_launch",
          "filament_chemistry.FilamentChemistry.after_launch", "filament_chemistry.FilamentChemistry.compact",
          "simulation.Simulation.begin_chemistry", "simulation.Simulation.end_chemistry",
-         "batch.Batch._transport", "diffusion_split.DiffusionPropagator.apply",
+         "simulation.Simulation.transport_at", "diffusion_split.DiffusionPropagator.apply",
          "batch.Batch.mechanics", "batch.Batch._gather", "batch.minimize", "mechanics.ForceField.load_forces",
          "simulation.Simulation.update_rates")
 """Functions of warpmedyan (module.owner.name) that ``--timers`` times."""

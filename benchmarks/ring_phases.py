@@ -51,7 +51,7 @@ from warpmedyan.scene import Scene  # noqa: E402
 from warpmedyan.simulation import Simulation  # noqa: E402
 
 PHASES = ((FilamentChemistry, "prepare"), (BindingChemistry, "prepare"), (NRMEngine, "refresh"),
-          (Batch, "_advance_engines"), (Batch, "_transport"), (BindingChemistry, "finish_window"),
+          (Batch, "_advance_engines"), (Simulation, "transport_at"), (BindingChemistry, "finish_window"),
           (BindingChemistry, "_drop_unbound"), (FilamentChemistry, "compact"), (ForceField, "refresh_terms"),
           (Batch, "_gather"), (batch_module, "minimize"), (Simulation, "update_rates"), (Batch, "chemistry"),
           (Batch, "mechanics"))

@@ -211,22 +211,10 @@ class Batch:
         for k in range(max(map(len, stops), default=0)):  # one round per stop of a diffusion split, else one
             targets = {r: at[k] for r, at in enumerate(stops) if k < len(at)}
             self._advance_engines(targets, overlap)
-            self._transport(targets)
+            for r, t in targets.items():
+                self.sims[r].transport_at(t)
         for sim, t_end in zip(self.sims, ends):
             sim.end_chemistry(t_end)
-
-    def _transport(self, stops: dict[int, float]) -> None:
-        """The diffusion split's transport of each replica r due at stops[r] (s): the copy numbers read, the
-        multinomial draws (numpy, which releases the GIL while it draws) on the pool of threads, one replica
-        per task, and the new copy numbers written (``Simulation.transport_at``; each replica's draws
-        depend on its seed and the grid index alone, so the result is that of one after another)."""
-        due = [(self.sims[r], k) for r, t in stops.items() if (k := self.sims[r].transport_index(t)) is not None]
-        counts = [sim.engine.copy_numbers()[0] for sim, _ in due]
-        draws = [lambda sim=sim, k=k, c=c: sim.transport.apply(c, k) for (sim, k), c in zip(due, counts)]
-        pool = self._threads(len(draws))
-        moved = [draw() for draw in draws] if pool is None else [f.result() for f in [pool.submit(d) for d in draws]]
-        for (sim, _), c in zip(due, moved):
-            sim.engine.set_copy_numbers(c)
 
     def _advance_engines(self, ends: dict[int, float], overlap: bool) -> None:
         """Advance the engine of each replica r in ``ends`` to ends[r] (s), overlapped as :meth:`chemistry`

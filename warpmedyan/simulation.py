@@ -125,13 +125,9 @@ class Simulation:
 
     def transport_at(self, t: float) -> None:
         """A diffusion split's transport (warpmedyan/diffusion_split.py) if t (s) is one of its grid times."""
-        k = self.transport_index(t)
+        k = self.transport.index(t) if self.transport is not None else None
         if k is not None:
             self.engine.set_copy_numbers(self.transport.apply(self.engine.copy_numbers()[0], k))
-
-    def transport_index(self, t: float) -> int | None:
-        """The grid index of t (s) if a diffusion split's transport is due there (:meth:`transport_at`), else None."""
-        return self.transport.index(t) if self.transport is not None else None
 
     def _engine_to(self, t: float) -> None:
         for stop in self.engine_stops(t):
