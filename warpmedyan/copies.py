@@ -83,13 +83,24 @@ class CopyTable:
     def copy_words(self, dst: wp.array, src: wp.array, words: int, dst_word: int = 0, src_word: int = 0) -> None:
         """Words dst_word … dst_word + words of ``dst`` = words src_word … of ``src``: contiguous arrays of
         any types, seen as flat runs of 4-byte words (e.g. columns packed into one staging buffer)."""
+        self.add(self.job_words(dst, src, words, dst_word, src_word), dst, src)
+
+    @staticmethod
+    def job_words(dst: wp.array, src: wp.array, words: int, dst_word: int = 0, src_word: int = 0) -> list | None:
+        """The job of :meth:`copy_words`, checked, for :meth:`add` (None for no words): a caller that
+        repeats one copy keeps its job and adds it again while both arrays stay."""
         for a, first in ((dst, dst_word), (src, src_word)):
             size = _row_bytes(a) * a.shape[0] // 4 if a.ndim else 0
             if first < 0 or words < 0 or first + words > size:
                 raise ValueError(f"words {first}..{first + words} lie outside an array of {size}")
-        if words:
-            self._rows.append([src.ptr + 4 * src_word, dst.ptr + 4 * dst_word, words, 0, words, 0, 0, 0, 0])
-            self._arrays += [src, dst]
+        return [src.ptr + 4 * src_word, dst.ptr + 4 * dst_word, words, 0, words, 0, 0, 0, 0] if words else None
+
+    def add(self, job: list | None, *arrays: wp.array) -> None:
+        """Queue a job made by :meth:`job_words` (None: nothing), with the arrays it reads and writes,
+        which must be the ones it was made for (kept alive until the launch is queued)."""
+        if job is not None:
+            self._rows.append(job)
+            self._arrays += arrays
 
     def fill(self, dst: wp.array, rows: int, value: int, dst_row: int = 0) -> None:
         """dst[dst_row : dst_row + rows] = value (int32 words)."""
