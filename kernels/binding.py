@@ -67,6 +67,7 @@ class BindingPool:
     spacing: wp.int32
     offset: wp.int32
     n_cyl: wp.int32  # cylinders listed when the sites were built
+    n_sites: wp.int32  # sites listed (the site lists below may be longer: kept buffers)
     site_start: wp.array(dtype=wp.int32)  # (n_cyl + 1,) CSR of sites per cylinder
     site_first: wp.array(dtype=wp.int32)  # (n_cyl,) monomer index of each cylinder's first site
     site_cyl: wp.array(dtype=wp.int32)
@@ -74,20 +75,32 @@ class BindingPool:
     occupant: wp.array(dtype=wp.int32)  # FREE, LOST, 2i (linker i) or 2i + 1 (motor i)
     site_x: wp.array(dtype=wp.vec3f)  # (sites,) positions at the start of the window (nm)
     site_fil: wp.array(dtype=wp.int32)  # (sites,) filament of each site
-    # per species (l_: linkers, m_: motors): each compartment's near sites (kernels: pick_pair)
+    # per species (l_: linkers, m_: motors): each compartment's near sites (kernels: pick_pair). Each list
+    # is a run of a kept buffer that may hold both species' (warpmedyan/binding.py), from the offset named
+    # after it: the species' entry e is l_near[l_entry0 + e], compartment c's start l_near_start[l_start0 + c]
     l_near: wp.array(dtype=wp.int32)  # (entries,) site indices, sorted by compartment, then cell order
-    l_near_start: wp.array(dtype=wp.int32)  # (compartments + 1,) CSR starts into l_near
+    l_near_start: wp.array(dtype=wp.int32)  # (compartments + 1,) CSR starts into the species' entries
     m_near: wp.array(dtype=wp.int32)
     m_near_start: wp.array(dtype=wp.int32)
     # the candidates whose first site is free, kept as sites are taken and freed (kernels: site_free_weight)
     l_partners: wp.array(dtype=wp.int32)  # (sites,) partners after each site in cell order (count_partners)
-    l_site_entries: wp.array(dtype=wp.int32)  # (sites × l_slots,) the site's entries in l_near (−1: none)
+    l_site_entries: wp.array(dtype=wp.int32)  # (sites × l_slots,) the site's entries among the species' (−1: none)
     l_fen: wp.array(dtype=wp.int64)  # (entries + 1,) Fenwick tree of the entries' free weights
     l_slots: wp.int32  # entries per site at most (0: the species does not bind)
+    l_entry0: wp.int32  # offsets of the species' runs: in l_near and l_site_entries,
+    l_start0: wp.int32  # in l_near_start,
+    l_partner0: wp.int32  # in l_partners,
+    l_fen0: wp.int32  # in l_fen,
+    l_entries: wp.int32  # and its entries (its Fenwick tree has l_entries + 1 nodes)
     m_partners: wp.array(dtype=wp.int32)
     m_site_entries: wp.array(dtype=wp.int32)
     m_fen: wp.array(dtype=wp.int64)
     m_slots: wp.int32
+    m_entry0: wp.int32
+    m_start0: wp.int32
+    m_partner0: wp.int32
+    m_fen0: wp.int32
+    m_entries: wp.int32
     touched: wp.array(dtype=wp.int32)  # (compartments + 1,) count, then the compartments whose pair weights changed
     touched_mark: wp.array(dtype=wp.int32)  # (compartments,) 1 for a compartment in ``touched``
     l_d2_min: wp.float64  # binding range, squared (nm²)
@@ -235,44 +248,43 @@ def midpoint(bp: BindingPool, i: int, j: int):
 def near_slice(bp: BindingPool, motor: int, c: int):
     """(first entry, end entry) of compartment c's near sites."""
     if motor != 0:
-        return bp.m_near_start[c], bp.m_near_start[c + 1]
-    return bp.l_near_start[c], bp.l_near_start[c + 1]
+        return bp.m_near_start[bp.m_start0 + c], bp.m_near_start[bp.m_start0 + c + 1]
+    return bp.l_near_start[bp.l_start0 + c], bp.l_near_start[bp.l_start0 + c + 1]
 
 
 @wp.func
 def near_site(bp: BindingPool, motor: int, e: int):
     if motor != 0:
-        return bp.m_near[e]
-    return bp.l_near[e]
+        return bp.m_near[bp.m_entry0 + e]
+    return bp.l_near[bp.l_entry0 + e]
 
 
 @wp.func
-def fen_add(fen: wp.array(dtype=wp.int64), e: int, delta: wp.int64):
-    """Add ``delta`` to entry e's weight in the Fenwick tree ``fen`` (entries + 1 long: node j ≥ 1 holds
-    the weights of entries j − lowbit(j) .. j − 1, lowbit(j) = j & −j)."""
-    n = fen.shape[0] - 1
+def fen_add(fen: wp.array(dtype=wp.int64), first: int, n: int, e: int, delta: wp.int64):
+    """Add ``delta`` to entry e's weight in the Fenwick tree of n entries at fen[first ..] (n + 1 nodes:
+    node j ≥ 1 holds the weights of entries j − lowbit(j) .. j − 1, lowbit(j) = j & −j)."""
     j = e + 1
     while j <= n:
-        fen[j] = fen[j] + delta
+        fen[first + j] = fen[first + j] + delta
         j = j + (j & (-j))
 
 
 @wp.func
-def fen_prefix(fen: wp.array(dtype=wp.int64), e: int):
-    """The weights of entries 0 .. e − 1 in the Fenwick tree ``fen``."""
+def fen_prefix(fen: wp.array(dtype=wp.int64), first: int, e: int):
+    """The weights of entries 0 .. e − 1 in the Fenwick tree at fen[first ..]."""
     total = wp.int64(0)
     j = e
     while j > 0:
-        total = total + fen[j]
+        total = total + fen[first + j]
         j = j - (j & (-j))
     return total
 
 
 @wp.func
-def fen_search(fen: wp.array(dtype=wp.int64), target: wp.int64):
+def fen_search(fen: wp.array(dtype=wp.int64), first: int, n: int, target: wp.int64):
     """(e, target − the weights of entries before e) for the entry e whose weight spans ``target``: the last
-    e with prefix(e) ≤ target, by descent of the Fenwick tree (0 ≤ target < all the weights, which are ≥ 0)."""
-    n = fen.shape[0] - 1
+    e with prefix(e) ≤ target, by descent of the Fenwick tree of n entries at fen[first ..] (0 ≤ target <
+    all the weights, which are ≥ 0)."""
     step = int(1)
     while step * 2 <= n:
         step = step * 2
@@ -280,9 +292,9 @@ def fen_search(fen: wp.array(dtype=wp.int64), target: wp.int64):
     rest = target
     while step > 0:
         if pos + step <= n:
-            if fen[pos + step] <= rest:
+            if fen[first + pos + step] <= rest:
                 pos = pos + step
-                rest = rest - fen[pos]
+                rest = rest - fen[first + pos]
         step = step / 2
     return pos, rest
 
@@ -291,25 +303,25 @@ def fen_search(fen: wp.array(dtype=wp.int64), target: wp.int64):
 def free_before(bp: BindingPool, motor: int, e: int):
     """The free weights of the species' near entries 0 .. e − 1 (its Fenwick tree's prefix)."""
     if motor != 0:
-        return fen_prefix(bp.m_fen, e)
-    return fen_prefix(bp.l_fen, e)
+        return fen_prefix(bp.m_fen, bp.m_fen0, e)
+    return fen_prefix(bp.l_fen, bp.l_fen0, e)
 
 
 @wp.func
 def free_search(bp: BindingPool, motor: int, target: wp.int64):
     """:func:`fen_search` in the species' Fenwick tree."""
     if motor != 0:
-        return fen_search(bp.m_fen, target)
-    return fen_search(bp.l_fen, target)
+        return fen_search(bp.m_fen, bp.m_fen0, bp.m_entries, target)
+    return fen_search(bp.l_fen, bp.l_fen0, bp.l_entries, target)
 
 
 @wp.func
 def free_add(bp: BindingPool, motor: int, e: int, w: wp.int64):
     """:func:`fen_add` in the species' Fenwick tree."""
     if motor != 0:
-        fen_add(bp.m_fen, e, w)
+        fen_add(bp.m_fen, bp.m_fen0, bp.m_entries, e, w)
     else:
-        fen_add(bp.l_fen, e, w)
+        fen_add(bp.l_fen, bp.l_fen0, bp.l_entries, e, w)
 
 
 @wp.func
@@ -512,17 +524,17 @@ def species_free_weight(bp: BindingPool, fs: fc.FilamentPool, motor: int, s: int
         slots = bp.m_slots
         kind = fc.MOTOR_PAIRS
         if slots > 0:
-            w = wp.int64(sign * bp.m_partners[s])
+            w = wp.int64(sign * bp.m_partners[bp.m_partner0 + s])
     elif slots > 0:
-        w = wp.int64(sign * bp.l_partners[s])
+        w = wp.int64(sign * bp.l_partners[bp.l_partner0 + s])
     if w == wp.int64(0):
         return
     for q in range(slots):
         e = int(-1)
         if motor != 0:
-            e = bp.m_site_entries[s * slots + q]
+            e = bp.m_site_entries[bp.m_entry0 + s * slots + q]
         else:
-            e = bp.l_site_entries[s * slots + q]
+            e = bp.l_site_entries[bp.l_entry0 + s * slots + q]
         if e >= 0:
             free_add(bp, motor, e, w)
             c = entry_compartment(bp, fs, motor, e)
@@ -856,7 +868,7 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, sp: SiteSpecies, rank: wp
     slot gets slots_of[u] = u, which the sort carries along (``entry_sites``). A site without partners after
     it is entered too: it may be the second site of a pair."""
     t = wp.tid()
-    n = bp.site_x.shape[0]
+    n = bp.n_sites
     s = t / n
     i = t - s * n
     slots = sp.slots[s]

@@ -74,9 +74,10 @@ class BindingChemistry:
         empty = lambda: wp.zeros(1, dtype=wp.int32, device=dev)  # noqa: E731
         self.sites = {"site_start": empty(), "site_first": empty(), "site_cyl": empty(), "site_m": empty(),
                       "occupant": empty(), "site_x": wp.zeros(1, dtype=wp.vec3f, device=dev), "site_fil": empty()}
-        self.n_cyl = 0
+        self.n_cyl = self.n_sites = 0
         self._scratch = Scratch(state.device)
-        self.near = {}
+        self.lists: dict[str, wp.array | int] = dict(self.sites)  # the pool's list fields (:meth:`_point_at_lists`)
+        self._runs: dict[str, tuple[int, int]] = {}  # species → (its entries, its partners' rows), for :attr:`near`
         self.slots = {"l_slots": 0, "m_slots": 0}  # entries per site of each species listed this window
         self._no_near("l_")
         self._no_near("m_")
@@ -105,10 +106,10 @@ class BindingChemistry:
             return self.pool
         self._pool_layout = layout
         bp = kb.BindingPool()
-        bp.spacing, bp.offset, bp.n_cyl = self.spacing, self.spacing // 2, self.n_cyl
+        bp.spacing, bp.offset, bp.n_cyl, bp.n_sites = self.spacing, self.spacing // 2, self.n_cyl, self.n_sites
         bp.l_slots, bp.m_slots = self.slots["l_slots"], self.slots["m_slots"]  # a pool made anew mid-window too
-        for name, arr in {**self.sites, **self.near}.items():
-            setattr(bp, name, arr)
+        for name, value in self.lists.items():
+            setattr(bp, name, value)
         for prefix, group in (("l_", st.linkers), ("m_", st.motors)):
             setattr(bp, prefix + "cyl", group.end_cyl.flatten())
             setattr(bp, prefix + "frac", group.end_frac.flatten())
@@ -148,17 +149,20 @@ class BindingChemistry:
         return bp
 
     def _point_at_lists(self) -> None:
-        """Point the pool at this window's cylinders, site and near-site lists; its bound rows and
-        constants stay. A launch made with the pool packs it then, but a recorded one
+        """Point the pool at this window's cylinders, site and near-site lists (:attr:`lists`); its bound
+        rows and constants stay. A launch made with the pool packs it then, but a recorded one
         (warpmedyan/host_launch.py) packs it when it runs: this runs only in :meth:`prepare`, before the
-        window's engine launches are recorded and after the last window's have run."""
+        window's engine launches are recorded and after the last window's have run.
+
+        The pool holds the lists' kept buffers (Scratch), not views of this window's length, with the
+        counts and offsets that bound them: a buffer stays the same array until it grows, so from window to
+        window only integers change in the pool, and the host mirror of the engine's launches
+        (warpmedyan/host_launch.py) keeps its records of them."""
         pool = self.pool
-        pool.n_cyl = self.n_cyl
-        pool.l_slots, pool.m_slots = self.slots["l_slots"], self.slots["m_slots"]
-        for lists in (self.sites, self.near):
-            for name, arr in lists.items():
-                if getattr(pool, name) is not arr:  # setting a field costs µs; an unchanged list is the same view
-                    setattr(pool, name, arr)
+        for name, value in (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), ("l_slots", self.slots["l_slots"]),
+                            ("m_slots", self.slots["m_slots"]), *self.lists.items()):
+            if getattr(pool, name) is not value:  # setting a field costs µs; an unchanged list is the same buffer
+                setattr(pool, name, value)
 
     def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
         """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total)."""
@@ -176,15 +180,18 @@ class BindingChemistry:
         n_cyl = st.cylinders.count
         counts = self._scratch.array("site_counts", n_cyl, wp.int32)
         self.sites["site_first"] = self._scratch.array("site_first", n_cyl, wp.int32)
+        self.lists["site_first"] = self._scratch.buffer("site_first")
         self.n_cyl = n_cyl
         self.pool = self._struct()
         self._point_at_lists()
         if n_cyl:
             self._launches(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts])
         self.sites["site_start"], n_sites = self._prefix_sum("site_start", counts, n_cyl)
+        self.n_sites = n_sites
         for name, dtype in (("site_cyl", wp.int32), ("site_m", wp.int32), ("occupant", wp.int32),
                             ("site_x", wp.vec3f), ("site_fil", wp.int32)):
             self.sites[name] = self._scratch.array(name, n_sites, dtype)
+        self.lists.update({name: self._scratch.buffer(name) for name in self.sites})
         self._point_at_lists()
         if n_cyl:
             self._launches(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x])
@@ -247,17 +254,42 @@ class BindingChemistry:
         return sp
 
     def _no_near(self, prefix: str) -> None:
-        """No near sites of species ``prefix`` this window (it does not bind, or there are too few sites)."""
+        """No near sites of species ``prefix`` this window (it does not bind, or there are too few sites):
+        one empty entry, every compartment's start 0, a Fenwick tree of one zero weight."""
         comps, scratch = self.grid.count, self._scratch
-        start = scratch.array(prefix + "near_start", comps + 1, wp.int32)
-        start.zero_()
-        fen = scratch.array(prefix + "fen", 2, wp.int64)
-        fen.zero_()
-        self.near.update({prefix + "near": scratch.array(prefix + "near", 1, wp.int32), prefix + "near_start": start,
-                          prefix + "partners": scratch.array(prefix + "partners", 1, wp.int32),
-                          prefix + "site_entries": scratch.array(prefix + "site_entries", 1, wp.int32),
-                          prefix + "fen": fen})
+        scratch.array(prefix + "near_start", comps + 1, wp.int32).zero_()
+        scratch.array(prefix + "fen", 2, wp.int64).zero_()
+        for name in ("near", "partners", "site_entries"):
+            scratch.array(prefix + name, 1, wp.int32)
+        self._set_runs(prefix, prefix, entry0=0, start0=0, partner0=0, fen0=0, entries=1, partners=1)
         self.slots[prefix + "slots"] = 0
+
+    def _set_runs(self, prefix: str, source: str, entry0: int, start0: int, partner0: int, fen0: int, entries: int,
+                  partners: int) -> None:
+        """Species ``prefix``'s near lists this window: runs of the kept buffers named ``source`` + near,
+        near_start, partners, site_entries and fen, from the offsets given (:class:`kernels.binding.BindingPool`),
+        ``entries`` entries and ``partners`` rows of partners."""
+        for name in ("near", "near_start", "partners", "site_entries", "fen"):
+            self.lists[prefix + name] = self._scratch.buffer(source + name)
+        self.lists.update({prefix + "entry0": entry0, prefix + "start0": start0, prefix + "partner0": partner0,
+                           prefix + "fen0": fen0, prefix + "entries": entries})
+        self._runs[prefix] = (entries, partners)
+
+    @property
+    def near(self) -> dict[str, wp.array]:
+        """Each species' near lists of this window as views of their runs (prefix + near, near_start,
+        partners, site_entries, fen), to read them; the pool holds the buffers and offsets (:attr:`lists`)."""
+        out, comps = {}, self.grid.count
+        for prefix in ("l_", "m_"):
+            entries, partners = self._runs[prefix]
+            lists = self.lists
+            e0, s0, p0, f0 = (lists[prefix + key] for key in ("entry0", "start0", "partner0", "fen0"))
+            out.update({prefix + "near": lists[prefix + "near"][e0:e0 + entries],
+                        prefix + "near_start": lists[prefix + "near_start"][s0:s0 + comps + 1],
+                        prefix + "partners": lists[prefix + "partners"][p0:p0 + partners],
+                        prefix + "site_entries": lists[prefix + "site_entries"][e0:e0 + entries],
+                        prefix + "fen": lists[prefix + "fen"][f0:f0 + entries + 1]})
+        return out
 
     def _near(self, n_sites: int, filament_pool) -> None:
         """Each binding species' near sites of each compartment (:func:`kernels.binding.candidate`) sorted
@@ -266,10 +298,10 @@ class BindingChemistry:
         launches, as rows s · n + i (kernels/binding.py SiteSpecies). The sites' partners after them in
         cell order are counted over cell lists (:meth:`_count_partners`); each site then enters the
         compartments its pairs' midpoints can lie in, and one radix sort orders the entries, species by
-        species. Each species' lists are views of the common arrays: its entries are n · first_slot[s]
-        onwards. The sort carries each entry's slot, from which ``entry_sites`` finds its site and each site
-        its entries (``site_entries``), with which the engine keeps the free weights as sites are taken and
-        freed. No pair is stored, and nothing is read back to the host."""
+        species. Each species' lists are runs of the common arrays (:meth:`_set_runs`): its entries are
+        n · first_slot[s] onwards. The sort carries each entry's slot, from which ``entry_sites`` finds its
+        site and each site its entries (``site_entries``), with which the engine keeps the free weights as
+        sites are taken and freed. No pair is stored, and nothing is read back to the host."""
         comps, count = self.grid.count, len(self.species)
         listed = self.species if n_sites >= 2 else []
         for prefix in {"l_", "m_"} - set(listed):
@@ -300,11 +332,8 @@ class BindingChemistry:
         self._launches(kb.fenwick_build, entries, [cum, sp, n_sites], [fen])
         for s, prefix in enumerate(self.species):
             lo, hi = n_sites * self.first_slot[s], n_sites * self.first_slot[s + 1]
-            self.near.update({prefix + "near": sites[lo:hi],
-                              prefix + "near_start": start[s * (comps + 1):(s + 1) * (comps + 1)],
-                              prefix + "partners": partners[s * n_sites:(s + 1) * n_sites],
-                              prefix + "site_entries": site_entries[lo:hi],
-                              prefix + "fen": fen[lo + s:hi + s + 1]})
+            self._set_runs(prefix, "", entry0=lo, start0=s * (comps + 1), partner0=s * n_sites, fen0=lo + s,
+                           entries=hi - lo, partners=n_sites)
             self.slots[prefix + "slots"] = self.first_slot[s + 1] - self.first_slot[s]
 
     def _count_partners(self, n_sites: int) -> tuple[wp.array, wp.array]:
@@ -418,6 +447,7 @@ def empty_binding_pool(device: str) -> kb.BindingPool:
     bp.touched = wp.zeros(2, dtype=wp.int32, device=device)
     bp.touched_mark = wp.zeros(1, dtype=wp.int32, device=device)
     bp.spacing, bp.offset = 10, 5
+    bp.l_entries = bp.m_entries = 1  # a Fenwick tree of one zero weight, as an unlisted species has
     bp.linker_slot0 = bp.motor_slot0 = -1
     bp.linker_force = bp.xi = bp.stall = bp.motor_force = bp.beta = 1.0
     bp.heads_min = bp.heads_max = 1

@@ -190,6 +190,11 @@ class Scratch:
         view = self._views[name] = buf[:n]
         return view
 
+    def buffer(self, name: str) -> wp.array:
+        """The whole kept buffer of list ``name`` (the array the last :meth:`array` of that name viewed):
+        the same array until a longer list of the name makes it grow."""
+        return self._lists[name]
+
     def rows(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:
         """At least ``n`` rows of ``shape`` (a column's), the whole kept buffer."""
         buf = self._columns.get(name)
