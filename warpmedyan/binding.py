@@ -195,10 +195,11 @@ class BindingChemistry:
         self._point_at_lists()
         if n_cyl:
             self._launches(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x])
-        for motor, group in ((0, st.linkers), (1, st.motors)):
+        pool = self.pool  # its flattened attachment columns, made once per row layout (:meth:`_struct`)
+        for motor, group, prefix in ((0, st.linkers, "l_"), (1, st.motors, "m_")):
             if group.count:
-                self._launches(kb.mark_occupied, group.count, [self.pool, motor, group.alive, group.comp,
-                                                               group.end_cyl.flatten(), group.end_monomer.flatten()])
+                ends = (getattr(pool, prefix + "cyl"), getattr(pool, prefix + "u"))
+                self._launches(kb.mark_occupied, group.count, [pool, motor, group.alive, group.comp, *ends])
         self._near(n_sites, filament_pool)
         self._point_at_lists()
         rows = (st.linkers.count, st.motors.count)
@@ -383,11 +384,12 @@ class BindingChemistry:
         st = self.state
         removed = self._scratch.array("detached", 2, wp.int32)
         removed.zero_()
-        for slot, group in ((0, st.linkers), (1, st.motors)):
+        pool = self.pool  # made for the rows' current arrays by the last before_launch
+        for slot, group, prefix in ((0, st.linkers, "l_"), (1, st.motors, "m_")):
             if group.count:
                 self._launches(kb.refresh_attachments, group.count,
-                               [filament_pool, group.end_cyl.flatten(), group.end_monomer.flatten(),
-                                group.end_frac.flatten(), group.alive, removed, slot])
+                               [filament_pool, *(getattr(pool, prefix + c) for c in ("cyl", "u", "frac")), group.alive,
+                                removed, slot])
         detached = removed.numpy()
         changed = False
         for name, unbound, lost in zip(("linkers", "motors"), self._unbound, detached):
