@@ -199,7 +199,7 @@ def test_a_clamped_species_is_not_moved():
                                            "actin": {"concentration": 1.0, "clamped": True},
                                            "alpha_actinin": {"concentration": 0.5}}})
     sim = Simulation(scene, device="cpu", seed=2)  # no filaments: nothing binds, the α-actinin only moves
-    assert [sim.network.species[slots[0] // sim.grid.count] for slots, _ in sim.transport.blocks] == ["alpha_actinin"]
+    assert [sim.network.species[slots[0] // sim.grid.count] for slots, *_ in sim.transport.blocks] == ["alpha_actinin"]
     before = sim.copy_numbers("actin").copy()
     linkers = sim.copy_numbers("alpha_actinin").copy()
     for _ in range(5):

@@ -66,11 +66,13 @@ class DiffusionPropagator:
                  seed: int):
         self.step, self.seed = float(step), int(seed)
         self.live = np.flatnonzero(grid.fraction > 0)
-        self.blocks = []  # (slots of the species' live compartments, T)
+        self.blocks = []  # (slots of the species' live compartments, T's rows in order, each row's order)
         for name, d in diffusion.items():
             slots = network.slot(name, 0) + self.live
             if d > 0 and len(self.live) > 1 and not set(slots.tolist()) & network.clamped:
-                self.blocks.append((slots, transition_matrix(grid, d, self.step)))
+                T = transition_matrix(grid, d, self.step)
+                order = np.argsort(-T, axis=1, kind="stable")
+                self.blocks.append((slots, np.take_along_axis(T, order, axis=1), order.ravel()))
 
     def index(self, t: float) -> int | None:
         """The grid index k of time t (s) if t = k·h (to 1e-6 of a step), else None."""
@@ -85,9 +87,17 @@ class DiffusionPropagator:
 
     def apply(self, counts: np.ndarray, index: int) -> np.ndarray:
         """Copy numbers (slots,) after moving every free molecule of the split species by T: the n_i
-        molecules in compartment i go to the compartments j by a multinomial(n_i, T[i]) draw."""
+        molecules in compartment i go to the compartments j by a multinomial(n_i, T[i]) draw.
+
+        Each row's compartments are drawn in the order of decreasing T[i, j] (a multinomial's law does
+        not depend on the order of its categories): numpy draws them one binomial at a time and stops once
+        every molecule is placed, after a few of the 60 compartments of a ring-scene row instead of most
+        (a ring-scene window's 4 species: 390 µs → 220–250 µs on this development VM)."""
         rng = np.random.default_rng([self.seed, STREAM, int(index)])
         out = np.array(counts, dtype=np.int64)
-        for slots, T in self.blocks:
-            out[slots] = rng.multinomial(out[slots], T).sum(axis=0)
+        for slots, T_ordered, order in self.blocks:
+            if not out[slots].any():
+                continue  # nothing to move (a draw of none would leave them as they are)
+            drawn = rng.multinomial(out[slots], T_ordered)  # drawn[i, k]: molecules of i that go to order[i, k]
+            out[slots] = np.bincount(order, weights=drawn.ravel(), minlength=len(slots)).astype(np.int64)
         return out
