@@ -161,7 +161,8 @@ class BindingChemistry:
         pool = self.pool
         for name, value in (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), ("l_slots", self.slots["l_slots"]),
                             ("m_slots", self.slots["m_slots"]), *self.lists.items()):
-            if getattr(pool, name) is not value:  # setting a field costs µs; an unchanged list is the same buffer
+            current = getattr(pool, name)  # setting a field costs µs; an unchanged list is the same buffer
+            if current is not value and (isinstance(value, wp.array) or current != value):
                 setattr(pool, name, value)
 
     def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
