@@ -121,6 +121,41 @@ def test_a_list_and_a_column_copy_of_one_name_never_share_memory():
     assert a.ptr != b.ptr and scratch.array("motors_alive", 8, wp.int32).ptr == a.ptr
 
 
+def test_a_kept_job_copies_the_words_of_its_arrays_each_time_it_is_added(device):
+    # the host mirror makes a packing job once per array (job_words) and adds it in every window's
+    # launch: each launch copies the arrays' current words; a job of no words is None and adds nothing;
+    # a job outside its arrays is refused when it is made
+    src = wp.array(np.arange(10, dtype=np.int32), device=device)
+    dst = wp.zeros(16, dtype=wp.int32, device=device)
+    table = CopyTable(device)
+    job = table.job_words(dst, src, 6, dst_word=4, src_word=2)
+    for scale in (1, 3):
+        src.assign(scale * np.arange(10, dtype=np.int32))
+        table.add(job, dst, src)
+        table.add(table.job_words(dst, src, 0), dst, src)
+        assert len(table) == 1
+        table.launch()
+        want = np.zeros(16, dtype=np.int32)
+        want[4:10] = scale * np.arange(2, 8)
+        np.testing.assert_array_equal(dst.numpy(), want)
+    with pytest.raises(ValueError, match="outside"):
+        table.job_words(dst, src, 6, src_word=5)
+
+
+def test_a_kept_buffer_is_the_same_array_until_a_longer_list_grows_it():
+    # the binding pool holds these buffers: a shorter or equal list of the name keeps the buffer (so the
+    # pool's field is the same array), a longer one beyond its room makes a new one
+    scratch = Scratch("cpu")
+    view = scratch.array("near", 100, wp.int32)
+    buffer = scratch.buffer("near")
+    assert buffer.ptr == view.ptr and buffer.shape[0] >= 100
+    scratch.array("near", 60, wp.int32)
+    scratch.array("near", buffer.shape[0], wp.int32)
+    assert scratch.buffer("near") is buffer
+    scratch.array("near", buffer.shape[0] + 1, wp.int32)
+    assert scratch.buffer("near") is not buffer and scratch.buffer("near").shape[0] > buffer.shape[0]
+
+
 def test_jobs_that_would_race_on_a_gpu_are_refused():
     # within one launch every job runs at once on a GPU: a job may not write what another reads or
     # writes (the conftest turns the check on for every test); a copy of an array onto itself may
