@@ -91,8 +91,8 @@ class DiffusionPropagator:
 
         Each row's compartments are drawn in the order of decreasing T[i, j] (a multinomial's law does
         not depend on the order of its categories): numpy draws them one binomial at a time and stops once
-        every molecule is placed, after a few of the 60 compartments of a ring-scene row instead of most
-        (a ring-scene window's 4 species: 390 µs → 220–250 µs on this development VM)."""
+        every molecule is placed, after 10–26 of a ring-scene row's 60 compartments on average instead of
+        36–48 (its 4 species, 390 µs → 220–250 µs per transport on this development VM)."""
         rng = np.random.default_rng([self.seed, STREAM, int(index)])
         out = np.array(counts, dtype=np.int64)
         for slots, T_ordered, order in self.blocks:
