@@ -1,5 +1,5 @@
-"""Replicas over processes: P processes on one device, each stepping a Batch of R ring replicas, timed
-together.
+"""Replicas over processes: P processes on one device, each stepping a Batch of R ring replicas (or of a
+scene's), timed together.
 
 A batch waits for its slowest replica's minimization and prepares its replicas' chemistry one after
 another on one CPU core; separate processes overlap both (on a GPU, their launches share the card).
@@ -8,15 +8,17 @@ This measures which split of P × R replicas gives the most replica-windows per 
 Each process builds its batch (benchmarks/chemistry.py's ring_scene, the diffusion split at
 ``--diffusion-step``; process p uses base seed 1000 p + 1) and relaxes it, or, with ``--checkpoint``,
 branches its replicas from that trajectory's checkpoint (Batch.branch, the checkpoint's scene as it is, as
-benchmarks/steady_state.py does). ``--shift`` sets the preconditioner's μ (pN/nm) of every replica. Each
+benchmarks/steady_state.py does), or, with ``--scene``, builds them from that scene file from t = 0 (e.g.
+examples/actomyosin_1um.toml, MEDYAN's benchmark system, whose ≥ 100× target is a GPU's throughput over
+replicas). ``--shift`` sets the preconditioner's μ (pN/nm) of every replica. Each
 process runs ``--warmup`` untimed windows, waits at a barrier (a file) until every process is ready, and
 times ``--windows`` windows. Reported per layout: each process's wall per window, and ms per
 replica-window = the slowest process's wall per window / (P R), with the largest minimizer iteration
 count of each window in each process.
 
     python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
-        [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf] [--shift 10]
-        [--json out.json]
+        [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf | --scene FILE]
+        [--shift 10] [--json out.json]
 """
 
 from __future__ import annotations
@@ -41,12 +43,14 @@ def worker(task: dict) -> None:
     from chemistry import nrm_loop, ring_scene
 
     from warpmedyan.batch import Batch
+    from warpmedyan.scene import Scene
 
     seed = 1000 * task["process"] + 1
     if task["checkpoint"]:
         batch = Batch.branch(task["checkpoint"], task["replicas"], seed=seed, device=task["device"])
     else:
-        scene = ring_scene("nrm", task["diffusion_step"], task["max_displacement"])
+        scene = (Scene.from_toml(task["scene"]) if task["scene"]
+                 else ring_scene("nrm", task["diffusion_step"], task["max_displacement"]))
         batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=seed)
         for sim in batch.sims:
             sim.minimize()
@@ -77,7 +81,8 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
     for p in range(processes):
         task = {"process": p, "replicas": replicas, "device": args.device, "warmup": args.warmup,
                 "windows": args.windows, "diffusion_step": args.diffusion_step,
-                "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "shift": args.shift,
+                "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "scene": args.scene,
+                "shift": args.shift,
                 "ready": str(workdir / f"ready{p}"),
                 "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
         Path(workdir / f"task{p}.json").write_text(json.dumps(task))
@@ -111,7 +116,10 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=6)
     parser.add_argument("--diffusion-step", type=float, default=0.01)
     parser.add_argument("--max-displacement", type=float, default=1.0)
-    parser.add_argument("--checkpoint", help="branch every process's replicas from this trajectory's checkpoint")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--checkpoint", help="branch every process's replicas from this trajectory's checkpoint")
+    source.add_argument("--scene", help="a scene file whose replicas start at t = 0 instead of the ring scene "
+                                        "(--diffusion-step and --max-displacement then do nothing)")
     parser.add_argument("--shift", type=float, help="the preconditioner's shift μ (pN/nm), else the scene's")
     parser.add_argument("--json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
