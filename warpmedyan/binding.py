@@ -76,8 +76,7 @@ class BindingChemistry:
                       "occupant": empty(), "site_x": wp.zeros(1, dtype=wp.vec3f, device=dev), "site_fil": empty()}
         self.n_cyl = self.n_sites = 0
         self._scratch = Scratch(state.device)
-        self.lists: dict[str, wp.array | int] = dict(self.sites)  # the pool's list fields (:meth:`_point_at_lists`)
-        self._runs: dict[str, tuple[int, int]] = {}  # species → (its entries, its partners' rows), for :attr:`near`
+        self.lists: dict[str, wp.array | int] = dict(self.sites)  # the pool's list fields (:meth:`_window_fields`)
         self.slots = {"l_slots": 0, "m_slots": 0}  # entries per site of each species listed this window
         self._no_near("l_")
         self._no_near("m_")
@@ -106,9 +105,8 @@ class BindingChemistry:
             return self.pool
         self._pool_layout = layout
         bp = kb.BindingPool()
-        bp.spacing, bp.offset, bp.n_cyl, bp.n_sites = self.spacing, self.spacing // 2, self.n_cyl, self.n_sites
-        bp.l_slots, bp.m_slots = self.slots["l_slots"], self.slots["m_slots"]  # a pool made anew mid-window too
-        for name, value in self.lists.items():
+        bp.spacing, bp.offset = self.spacing, self.spacing // 2
+        for name, value in self._window_fields():  # a pool made anew mid-window too
             setattr(bp, name, value)
         for prefix, group in (("l_", st.linkers), ("m_", st.motors)):
             setattr(bp, prefix + "cyl", group.end_cyl.flatten())
@@ -159,11 +157,15 @@ class BindingChemistry:
         window only integers change in the pool, and the host mirror of the engine's launches
         (warpmedyan/host_launch.py) keeps its records of them."""
         pool = self.pool
-        for name, value in (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), ("l_slots", self.slots["l_slots"]),
-                            ("m_slots", self.slots["m_slots"]), *self.lists.items()):
+        for name, value in self._window_fields():
             current = getattr(pool, name)  # setting a field costs µs; an unchanged list is the same buffer
             if current is not value and (isinstance(value, wp.array) or current != value):
                 setattr(pool, name, value)
+
+    def _window_fields(self) -> tuple:
+        """(field, value) of every field of the pool that a window's preparation sets: the counts, the
+        entries per site and the lists (:attr:`lists`)."""
+        return (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), *self.slots.items(), *self.lists.items())
 
     def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
         """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total)."""
@@ -263,29 +265,29 @@ class BindingChemistry:
         scratch.array(prefix + "fen", 2, wp.int64).zero_()
         for name in ("near", "partners", "site_entries"):
             scratch.array(prefix + name, 1, wp.int32)
-        self._set_runs(prefix, prefix, entry0=0, start0=0, partner0=0, fen0=0, entries=1, partners=1)
+        self._set_runs(prefix, prefix, entry0=0, start0=0, partner0=0, fen0=0, entries=1)
         self.slots[prefix + "slots"] = 0
 
-    def _set_runs(self, prefix: str, source: str, entry0: int, start0: int, partner0: int, fen0: int, entries: int,
-                  partners: int) -> None:
+    def _set_runs(self, prefix: str, source: str, entry0: int, start0: int, partner0: int, fen0: int,
+                  entries: int) -> None:
         """Species ``prefix``'s near lists this window: runs of the kept buffers named ``source`` + near,
         near_start, partners, site_entries and fen, from the offsets given (:class:`kernels.binding.BindingPool`),
-        ``entries`` entries and ``partners`` rows of partners."""
+        ``entries`` entries."""
         for name in ("near", "near_start", "partners", "site_entries", "fen"):
             self.lists[prefix + name] = self._scratch.buffer(source + name)
         self.lists.update({prefix + "entry0": entry0, prefix + "start0": start0, prefix + "partner0": partner0,
                            prefix + "fen0": fen0, prefix + "entries": entries})
-        self._runs[prefix] = (entries, partners)
 
     @property
     def near(self) -> dict[str, wp.array]:
         """Each species' near lists of this window as views of their runs (prefix + near, near_start,
         partners, site_entries, fen), to read them; the pool holds the buffers and offsets (:attr:`lists`)."""
         out, comps = {}, self.grid.count
+        lists = self.lists
         for prefix in ("l_", "m_"):
-            entries, partners = self._runs[prefix]
-            lists = self.lists
-            e0, s0, p0, f0 = (lists[prefix + key] for key in ("entry0", "start0", "partner0", "fen0"))
+            e0, s0, p0, f0, entries = (lists[prefix + key]
+                                       for key in ("entry0", "start0", "partner0", "fen0", "entries"))
+            partners = self.n_sites if self.slots[prefix + "slots"] else 1  # an unlisted species has one zero row
             out.update({prefix + "near": lists[prefix + "near"][e0:e0 + entries],
                         prefix + "near_start": lists[prefix + "near_start"][s0:s0 + comps + 1],
                         prefix + "partners": lists[prefix + "partners"][p0:p0 + partners],
@@ -335,7 +337,7 @@ class BindingChemistry:
         for s, prefix in enumerate(self.species):
             lo, hi = n_sites * self.first_slot[s], n_sites * self.first_slot[s + 1]
             self._set_runs(prefix, "", entry0=lo, start0=s * (comps + 1), partner0=s * n_sites, fen0=lo + s,
-                           entries=hi - lo, partners=n_sites)
+                           entries=hi - lo)
             self.slots[prefix + "slots"] = self.first_slot[s + 1] - self.first_slot[s]
 
     def _count_partners(self, n_sites: int) -> tuple[wp.array, wp.array]:
