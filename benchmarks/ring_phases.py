@@ -95,8 +95,9 @@ class Phases:
 
     def _counted(self, original, kind: str):
         def counted(*args, **kwargs):
-            for label in set(self._open):  # a phase that calls itself counts once
-                self.counts[label][kind] += 1
+            if self._open:  # only inside a bracketed phase; a phase that calls itself counts once
+                for label in set(self._open):
+                    self.counts[label][kind] += 1
             return original(*args, **kwargs)
         return counted
 
