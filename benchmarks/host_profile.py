@@ -10,6 +10,12 @@ cProfile's cost per call (about 1 µs) inflates functions made of many small cal
 mirror's staging, two or three times. ``--timers`` measures instead, without the profiler, the host's
 wall time inside each function of ``TIMED`` (with their callees, waits on the device included; a
 function that calls itself counts once): the real split of a window's host time, function by function.
+``--device-time`` records instead the device's own activity (``wp.timing_begin`` with ``TIMING_ALL``:
+each kernel launch, graph launch, copy and fill on a CUDA device, with its time on the device): per
+replica-window their count and device ms by kind, then the ``--top`` names with the most device time.
+Their sum against the wall time tells whether the window is bound by the host or by the device (several
+processes on one card share its time). Sorts and scans run inside Warp's native code and are not
+recorded; a replayed graph counts as one activity.
 
 The batch is ``Batch.branch`` of a trajectory's last checkpoint (``--checkpoint``, e.g. the kept ring
 checkpoint at 340 s) or a scene from t = 0 (``--scene``), ``--replicas`` replicas with base seed 1;
@@ -18,7 +24,7 @@ profiler adds its own cost to every Python call (about 1 µs), so the lines are 
 and benchmarks/ring_phases.py or steady_state.py for throughput.
 
     python benchmarks/host_profile.py (--checkpoint FILE | --scene FILE) [--device cuda:0] [--replicas 15]
-        [--windows 20] [--warmup 5] [--shift 10] [--top 40] [--stats out.prof] [--timers]
+        [--windows 20] [--warmup 5] [--shift 10] [--top 40] [--stats out.prof] [--timers | --device-time]
 """
 
 from __future__ import annotations
@@ -98,6 +104,29 @@ class Timers:
         return out
 
 
+KINDS = {wp.TIMING_KERNEL: "kernel", wp.TIMING_KERNEL_BUILTIN: "builtin kernel", wp.TIMING_MEMCPY: "copy",
+         wp.TIMING_MEMSET: "fill", wp.TIMING_GRAPH: "graph"}
+"""The activity kinds of ``wp.TimingResult.filter``."""
+
+
+def device_lines(results: list, top: int, per: int, wall: float) -> list[str]:
+    """The device's activities (``wp.timing_end``'s results) per replica-window: count and ms by kind,
+    their sum against the wall ms, then the ``top`` names by device ms."""
+    by_kind, by_name = collections.defaultdict(lambda: [0, 0.0]), collections.defaultdict(lambda: [0, 0.0])
+    for result in results:
+        for table, key in ((by_kind, KINDS.get(result.filter, str(result.filter))), (by_name, result.name)):
+            table[key][0] += 1
+            table[key][1] += result.elapsed
+    busy = sum(ms for _, ms in by_kind.values())
+    out = [f"device busy {busy / per:.3f} ms of {1e3 * wall / per:.3f} wall ms per replica-window",
+           f"{'count':>9} {'dev ms':>9}  kind (per replica-window)"]
+    out += [f"{n / per:9.2f} {ms / per:9.4f}  {kind}" for kind, (n, ms) in sorted(by_kind.items())]
+    out.append(f"{'count':>9} {'dev ms':>9}  name (per replica-window, by device ms)")
+    rows = sorted(by_name.items(), key=lambda item: item[1][1], reverse=True)[:top]
+    out += [f"{n / per:9.2f} {ms / per:9.4f}  {name}" for name, (n, ms) in rows]
+    return out
+
+
 def batch_of(args: argparse.Namespace) -> Batch:
     """The batch to profile, its minimizer's preconditioner shift set to ``--shift`` where given."""
     if args.checkpoint:
@@ -132,7 +161,10 @@ def main() -> None:
     parser.add_argument("--shift", type=float, help="the preconditioner's μ (pN/nm); default: the scene's")
     parser.add_argument("--top", type=int, default=40)
     parser.add_argument("--stats", help="write the raw profile here (pstats format)")
-    parser.add_argument("--timers", action="store_true", help="time the functions of TIMED instead of cProfile")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--timers", action="store_true", help="time the functions of TIMED instead of cProfile")
+    mode.add_argument("--device-time", action="store_true",
+                      help="record the CUDA device's activities (kernels, graphs, copies, fills) instead of cProfile")
     args = parser.parse_args()
     timers = Timers() if args.timers else None  # wrapped before the batch binds any of them
     batch = batch_of(args)
@@ -143,6 +175,8 @@ def main() -> None:
     start = time.perf_counter()
     if timers is not None:
         timers.on = True
+    elif args.device_time:
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     else:
         profile.enable()
     for _ in range(args.windows):
@@ -150,12 +184,16 @@ def main() -> None:
     wp.synchronize_device(args.device)
     profile.disable()
     wall = time.perf_counter() - start
+    activities = wp.timing_end() if args.device_time else None
     per = args.windows * args.replicas
-    under = "with timers" if timers is not None else "under the profiler"
+    under = "with timers" if timers is not None else "with device timing" if args.device_time else "under the profiler"
     print(f"{wp.get_device(args.device).name}: {args.replicas} replicas, {args.windows} windows, "
           f"{1e3 * wall / per:.2f} ms per replica-window {under}; NRM loop: {nrm_loop(batch.sims[0])}")
     if timers is not None:
         print("\n".join(timers.lines(per)))
+        return
+    if activities is not None:
+        print("\n".join(device_lines(activities, args.top, per, wall)))
         return
     stats = pstats.Stats(profile)
     if args.stats:
