@@ -774,12 +774,19 @@ class SiteSpecies:
 
 
 @wp.kernel
-def cell_keys(points: wp.array(dtype=wp.vec3f), sp: SiteSpecies, n: int, keys: wp.array(dtype=wp.int32),
-              order: wp.array(dtype=wp.int32)):
-    """Row t = s · n + i: site i's cell (:func:`site_cell`) in species s's grid as keys[t], its
+def cell_keys(points: wp.array(dtype=wp.vec3f), sp: SiteSpecies, n: int, rows: int, keys: wp.array(dtype=wp.int32),
+              order: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
+              cell_end: wp.array(dtype=wp.int32)):
+    """Row t = s · n + i < ``rows``: site i's cell (:func:`site_cell`) in species s's grid as keys[t], its
     :func:`cell_index` after the cells of the species before (so the species sort apart), and
-    order[t] = t, for the sort into cell order."""
+    order[t] = t, for the sort into cell order. Thread t below the cell count also zeroes cell_start[t]
+    and cell_end[t], so that a cell ``cell_ranges`` does not reach is empty (launched over both counts)."""
     t = wp.tid()
+    if t < cell_start.shape[0]:
+        cell_start[t] = 0
+        cell_end[t] = 0
+    if t >= rows:
+        return
     s = t / n
     dims = sp.dims[s]
     keys[t] = sp.first_cell[s] + cell_index(site_cell(points[t - s * n], sp.width[s], dims), dims)
@@ -793,7 +800,7 @@ def cell_ranges(keys: wp.array(dtype=wp.int32), rows: int, n: int, order: wp.arr
                 sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32),
                 rank: wp.array(dtype=wp.int32)):
     """Entry k of the ``rows`` = S · n rows sorted by cell (then row): cell_start and cell_end of its cell
-    where it is the first or the last of it (both zeroed before, so that an empty cell is empty), its
+    where it is the first or the last of it (both zeroed by ``cell_keys``, so that an empty cell is empty), its
     site's position and filament in cell order, and rank[row] = its place in its species' cell order,
     k − s · n (species s's rows are entries s · n .. s · n + n − 1, its cells after the others')."""
     k = wp.tid()
@@ -1007,59 +1014,62 @@ def prepare_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), 
 
 
 @wp.kernel
-def assign_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n_linkers: int, n_motors: int):
-    """One thread per row up to max(n_linkers, n_motors): the compartment of each bound chemistry linker's
+def assign_bound(bp: BindingPool, fs: fc.FilamentPool, x: wp.array(dtype=Any), n_linkers: int, n_motors: int,
+                 compartments: int, keys: wp.array(dtype=wp.int64), rows: wp.array(dtype=wp.int32)):
+    """One thread per row up to max(n_linkers, n_motors): the compartment c of each bound chemistry linker's
     and motor's midpoint, the first half of ``prepare_bound`` split for a GPU (``link_bound`` is the
-    second)."""
+    second), and the rows' sort keys, both groups in one list of N = n_linkers + n_motors: linker i at
+    i with key c·N + i, motor i at n_linkers + i with key (compartments + 1 + c)·N + n_linkers + i, where
+    c = compartments for a row that is not a bound chemistry row (after every compartment of its group);
+    rows[·] = i. Sorted, the linkers come first, each compartment's rows in row order, then the motors."""
     i = wp.tid()
+    total = wp.int64(n_linkers + n_motors)
     if i < n_linkers:
+        c = compartments
         if bp.l_alive[i] != 0 and bp.l_comp[i] >= 0:
             bp.l_comp[i] = midpoint_compartment(fs, x, bp.l_cyl, bp.l_u, i)
+            if bp.l_comp[i] >= 0:
+                c = bp.l_comp[i]
+        keys[i] = wp.int64(c) * total + wp.int64(i)
+        rows[i] = i
     if i < n_motors:
+        c = compartments
         if bp.m_alive[i] != 0 and bp.m_comp[i] >= 0:
             bp.m_comp[i] = midpoint_compartment(fs, x, bp.m_cyl, bp.m_u, i)
+            if bp.m_comp[i] >= 0:
+                c = bp.m_comp[i]
+        keys[n_linkers + i] = wp.int64(compartments + 1 + c) * total + wp.int64(n_linkers + i)
+        rows[n_linkers + i] = i
 
 
 @wp.kernel
-def bound_keys(alive: wp.array(dtype=wp.int32), comp: wp.array(dtype=wp.int32), n: int, compartments: int,
-               keys: wp.array(dtype=wp.int64), rows: wp.array(dtype=wp.int32)):
-    """One thread per row i < n of the bound linkers or motors: the sort key c·n + i of a bound
-    chemistry row in compartment c, compartments·n + i (after every compartment) for any other row,
-    and rows[i] = i; sorted, each compartment's rows are in row order."""
-    i = wp.tid()
-    c = compartments
-    if alive[i] != 0 and comp[i] >= 0:
-        c = comp[i]
-    keys[i] = wp.int64(c) * wp.int64(n) + wp.int64(i)
-    rows[i] = i
-
-
-@wp.kernel
-def link_bound(bp: BindingPool, fs: fc.FilamentPool, l_keys: wp.array(dtype=wp.int64),
-               l_rows: wp.array(dtype=wp.int32), n_linkers: int, m_keys: wp.array(dtype=wp.int64),
-               m_rows: wp.array(dtype=wp.int32), n_motors: int):
+def link_bound(bp: BindingPool, fs: fc.FilamentPool, keys: wp.array(dtype=wp.int64), rows: wp.array(dtype=wp.int32),
+               n_linkers: int, n_motors: int):
     """One thread per compartment c: its lists of bound linkers and motors and their weights, walking its
-    rows of the sorted ``bound_keys`` from the last, in the order ``prepare_bound`` does, so that lists
-    and sums are the same, bit for bit. The rows are found by bisection: each thread walks only its own."""
+    rows of ``assign_bound``'s sorted keys from the last, in the order ``prepare_bound`` does, so that
+    lists and sums are the same, bit for bit. The rows are found by bisection: each thread walks only its own."""
     c = wp.tid()
     for kind in range(fc.LINKER_PAIRS, fc.KINDS):
         fs.weights[kind * fs.compartments + c] = wp.float64(0.0)
     fs.weights[fc.LINKER_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 0, c))
     fs.weights[fc.MOTOR_PAIRS * fs.compartments + c] = wp.float64(candidates(bp, 1, c))
-    first = fc.lower_bound(l_keys, n_linkers, wp.int64(c) * wp.int64(n_linkers))
-    last = fc.lower_bound(l_keys, n_linkers, wp.int64(c + 1) * wp.int64(n_linkers))
+    n = n_linkers + n_motors
+    total = wp.int64(n)
+    first = fc.lower_bound(keys, n, wp.int64(c) * total)
+    last = fc.lower_bound(keys, n, wp.int64(c + 1) * total)
     head = int(-1)
     for k in range(last - first):
-        i = l_rows[last - 1 - k]
+        i = rows[last - 1 - k]
         bp.l_next[i] = head
         head = i
         add_weight(fs, fc.LINKER_UNBIND, c, bp.l_rate[i])
     bp.l_head[c] = head
-    first = fc.lower_bound(m_keys, n_motors, wp.int64(c) * wp.int64(n_motors))
-    last = fc.lower_bound(m_keys, n_motors, wp.int64(c + 1) * wp.int64(n_motors))
+    motors = fs.compartments + 1  # the motors' buckets follow the linkers' (assign_bound)
+    first = fc.lower_bound(keys, n, wp.int64(motors + c) * total)
+    last = fc.lower_bound(keys, n, wp.int64(motors + c + 1) * total)
     head = int(-1)
     for k in range(last - first):
-        i = m_rows[last - 1 - k]
+        i = rows[last - 1 - k]
         bp.m_next[i] = head
         head = i
         add_weight(fs, fc.MOTOR_UNBIND, c, bp.m_rate[i])

@@ -590,8 +590,7 @@ def test_the_gpu_split_of_the_window_preparation_equals_the_serial_kernels(devic
     spoil()
     wp.launch(kfc.assign_ends, st.filaments.capacity, [fs, st.beads.x], device=device)
     fil.link_ends()
-    wp.launch(kb.assign_bound, max(rows), [bp, fs, st.beads.x, *rows], device=device)
-    bind.link_bound(fs, rows)
+    bind.link_bound(fs, st.beads.x, rows)
     live = {"end_next": 2 * st.filaments.count, "l_next": st.linkers.count, "m_next": st.motors.count}
     for (k, name), expected in serial.items():
         got = getattr(fields[k][0], name).numpy()

@@ -168,9 +168,10 @@ class BindingChemistry:
         return (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), *self.slots.items(), *self.lists.items())
 
     def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
-        """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total)."""
+        """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total). starts[0]
+        is never written: it is zero from the kept buffer's allocation (:class:`Scratch` zeroes new buffers),
+        and the buffer ``name`` holds only these starts."""
         start = self._scratch.array(name, n + 1, wp.int32)
-        start[:1].zero_()
         if n:
             wp.utils.array_scan(counts[:n], start[1:], inclusive=True)
         return start, int(start[n:].numpy()[0])
@@ -209,24 +210,22 @@ class BindingChemistry:
         if wp.get_device(dev).is_cpu:  # one thread; on a GPU a thread per row, then per compartment (same result)
             self._launches(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, *rows])
         else:
-            self._launches(kb.assign_bound, max(rows), [self.pool, filament_pool, st.beads.x, *rows])
-            self.link_bound(filament_pool, rows)
+            self.link_bound(filament_pool, st.beads.x, rows)
 
-    def link_bound(self, filament_pool, rows: tuple[int, int]) -> None:
-        """The compartments' lists and weights of the bound rows (``rows`` linkers and motors) on a GPU:
-        each group's rows sorted by (compartment, row), then a thread per compartment walks its own
-        (kernels/binding.py ``link_bound``). On an H100, at the ring scene's steady state, a thread per
-        compartment over every row took 0.76 ms of device time per replica-window, the sorted walk 0.08."""
-        st, comps = self.state, self.grid.count
-        lists = []
-        for name, group, n in (("l", st.linkers, rows[0]), ("m", st.motors, rows[1])):
-            keys = self._scratch.array(name + "_bucket_keys", 2 * n, wp.int64)
-            order = self._scratch.array(name + "_bucket_rows", 2 * n, wp.int32)
-            if n:
-                self._launches(kb.bound_keys, n, [group.alive, group.comp, n, comps], [keys, order])
-                wp.utils.radix_sort_pairs(keys, order, n, end_bit=max(1, ((comps + 1) * n).bit_length()))
-            lists += [keys, order, n]
-        self._launches(kb.link_bound, comps, [self.pool, filament_pool, *lists])
+    def link_bound(self, filament_pool, x: wp.array, rows: tuple[int, int]) -> None:
+        """The compartments of the bound rows (``rows`` linkers and motors, at positions ``x``) and the
+        compartments' lists and weights of them, on a GPU: the compartments and both groups' sort keys in
+        one launch (kernels/binding.py ``assign_bound``: the linkers by (compartment, row), then the motors),
+        one radix sort, then a thread per compartment walks its own rows (``link_bound``). On an H100, at
+        the ring scene's steady state, a thread per compartment over every row took 0.76 ms of device time
+        per replica-window, the sorted walk 0.08."""
+        comps, total = self.grid.count, sum(rows)
+        keys = self._scratch.array("bound_keys", 2 * total, wp.int64)  # the radix sort needs twice the length
+        order = self._scratch.array("bound_rows", 2 * total, wp.int32)
+        if total:
+            self._launches(kb.assign_bound, max(rows), [self.pool, filament_pool, x, *rows, comps], [keys, order])
+            wp.utils.radix_sort_pairs(keys, order, total, end_bit=max(1, ((2 * comps + 2) * total).bit_length()))
+        self._launches(kb.link_bound, comps, [self.pool, filament_pool, keys, order, *rows])
 
     def _site_species(self) -> kb.SiteSpecies:
         """The device description of the binding species (``self.species``, linkers before motors) whose
@@ -329,8 +328,7 @@ class BindingChemistry:
         self._launches(kb.entry_sites, entries, [keys, slots_of, sp, n_sites, comps], [sites, site_entries])
         weights = self._scratch.array("near_weights", entries, wp.int64)
         self._launches(kb.entry_partners, entries, [sites, partners, self.sites["occupant"], sp, n_sites], [weights])
-        cum = self._scratch.array("near_cum", entries + 1, wp.int64)
-        cum[:1].zero_()
+        cum = self._scratch.array("near_cum", entries + 1, wp.int64)  # cum[0] = 0 as in _prefix_sum
         wp.utils.array_scan(weights, cum[1:], inclusive=True)
         fen = self._scratch.array("fen", entries + count, wp.int64)
         self._launches(kb.fenwick_build, entries, [cum, sp, n_sites], [fen])
@@ -352,12 +350,11 @@ class BindingChemistry:
         rows, sp = len(self.species) * n_sites, self.site_species
         keys = self._scratch.array("cell_keys", 2 * rows, wp.int32)  # the sort needs twice the length
         order = self._scratch.array("cell_order", 2 * rows, wp.int32)
-        self._launches(kb.cell_keys, rows, [points, sp, n_sites], [keys, order])
-        wp.utils.radix_sort_pairs(keys, order, rows, end_bit=max(1, self.total_cells.bit_length()))
         start = self._scratch.array("cell_start", self.total_cells, wp.int32)
         end = self._scratch.array("cell_end", self.total_cells, wp.int32)
-        start.zero_()
-        end.zero_()
+        self._launches(kb.cell_keys, max(rows, self.total_cells), [points, sp, n_sites, rows],
+                       [keys, order, start, end])
+        wp.utils.radix_sort_pairs(keys, order, rows, end_bit=max(1, self.total_cells.bit_length()))
         sorted_x = self._scratch.array("cell_x", rows, wp.vec3f)
         sorted_fil = self._scratch.array("cell_fil", rows, wp.int32)
         rank = self._scratch.array("rank", rows, wp.int32)

@@ -167,7 +167,8 @@ def _check_overlaps(table: np.ndarray) -> None:
 
 class Scratch:
     """Device work arrays kept between windows by name (the per-window lists and compaction buffers
-    reuse their memory instead of allocating it afresh), grown with a quarter to spare. Lists
+    reuse their memory instead of allocating it afresh), grown with a quarter to spare. A list's new
+    buffer is zeroed (elements no launch writes stay 0, such as a prefix sum's first start). Lists
     (:meth:`array`) and column copies (:meth:`rows`) have separate names, so that a column's copy never
     shares memory with a list of the same name (such as a mask read while the copy is written)."""
 
