@@ -142,6 +142,33 @@ def test_a_kept_job_copies_the_words_of_its_arrays_each_time_it_is_added(device)
         table.job_words(dst, src, 6, src_word=5)
 
 
+def test_a_launch_of_the_same_jobs_again_uploads_no_table_and_copies_the_current_words(device, monkeypatch):
+    # the host mirror launches the same packing jobs window after window: the table is uploaded once,
+    # each launch still copies the arrays' current words, and other jobs upload their own table
+    src = wp.array(np.arange(12, dtype=np.int32), device=device)
+    dst = wp.zeros(12, dtype=wp.int32, device=device)
+    table = CopyTable(device)
+    uploads = []
+    upload = table._upload
+    monkeypatch.setattr(table, "_upload", lambda rows, stream: uploads.append(len(rows)) or upload(rows, stream))
+    jobs = [table.job_words(dst, src, 4, dst_word=0, src_word=8), table.job_words(dst, src, 3, dst_word=6)]
+    for scale in (1, 2, 5):
+        src.assign(scale * np.arange(12, dtype=np.int32))
+        for job in jobs:
+            table.add(job, dst, src)
+        table.launch()
+        want = np.zeros(12, dtype=np.int32)
+        want[0:4], want[6:9] = scale * np.arange(8, 12), scale * np.arange(0, 3)
+        np.testing.assert_array_equal(dst.numpy(), want)
+    assert uploads == [2]
+    jobs[1][:] = table.job_words(dst, src, 2, dst_word=6)  # a kept job changed in place is a new table
+    table.add(jobs[1], dst, src)
+    dst.zero_()
+    table.launch()
+    np.testing.assert_array_equal(dst.numpy()[:9], [0, 0, 0, 0, 0, 0, 0, 5, 0])
+    assert uploads == [2, 1]
+
+
 def test_a_kept_buffer_is_the_same_array_until_a_longer_list_grows_it():
     # the binding pool holds these buffers: a shorter or equal list of the name keeps the buffer (so the
     # pool's field is the same array), a longer one beyond its room makes a new one

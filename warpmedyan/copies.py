@@ -38,13 +38,15 @@ def _row_bytes(array: wp.array) -> int:
 class CopyTable:
     """Jobs for one launch on ``device``. Every launch of one table must go to one stream: the
     table's device buffer is kept between launches, and only the stream's order makes a launch read
-    its table before the next upload overwrites it."""
+    its table before the next upload overwrites it. A launch of the same jobs as the last one (the
+    host mirror's packing, window after window) uploads nothing: the buffer still holds their table."""
 
     def __init__(self, device: str):
         self.device = device
         self._rows: list[list[int]] = []  # per job: the table's columns, words in place of first word
         self._arrays: list[wp.array] = []  # the jobs' arrays, alive until their launch is queued
         self._buffer: wp.array | None = None
+        self._uploaded: tuple[list, wp.array, int] | None = None  # (jobs, table view, words) of the last upload
         self._launches = PatchedLaunches(device)
 
     def __len__(self) -> int:
@@ -110,18 +112,9 @@ class CopyTable:
             self._rows.append([0, dst.ptr + dst_row * step, rows * step // 4, value, step // 4, 0, 0, 0, 0])
             self._arrays.append(dst)
 
-    @staticmethod
-    def _check(array: wp.array, first: int, rows: int) -> None:
-        if first < 0 or rows < 0 or first + rows > array.shape[0]:
-            raise ValueError(f"rows {first}..{first + rows} lie outside an array of {array.shape[0]}")
-
-    def launch(self, stream: wp.Stream | None = None) -> None:
-        """Run every job queued so far in one launch (on ``stream``, default the device's current one),
-        then forget them (a refused launch forgets them too)."""
-        if not self._rows:
-            return
-        rows, self._rows = self._rows, []
-        arrays, self._arrays = self._arrays, []  # kept to the end: a CUDA free after the launch is stream-ordered
+    def _upload(self, rows: list[list[int]], stream) -> tuple[wp.array, int]:
+        """Write the table of ``rows`` (one row per job, then one closing row; each job's words replaced by
+        its first word) to the device buffer: (its view, the words in all)."""
         table = np.zeros((len(rows) + 1, kc.COLUMNS), dtype=np.int64)
         table[:-1] = rows
         table[1:, kc.FIRST] = np.cumsum(table[:-1, kc.FIRST])  # words per job → first words
@@ -135,7 +128,27 @@ class CopyTable:
                 self._buffer = wp.empty((2 * table.shape[0], kc.COLUMNS), dtype=wp.int64, device=self.device)
         view = self._buffer[: table.shape[0]]
         wp.copy(view, wp.array(table, dtype=wp.int64, device="cpu", copy=False), stream=stream)
-        command = self._launches.command(kc.copy_words, int(table[-1, kc.FIRST]), [view, len(rows)])
+        words = int(table[-1, kc.FIRST])
+        self._uploaded = ([list(job) for job in rows], view, words)  # a copy: a caller's kept job may change
+        return view, words
+
+    @staticmethod
+    def _check(array: wp.array, first: int, rows: int) -> None:
+        if first < 0 or rows < 0 or first + rows > array.shape[0]:
+            raise ValueError(f"rows {first}..{first + rows} lie outside an array of {array.shape[0]}")
+
+    def launch(self, stream: wp.Stream | None = None) -> None:
+        """Run every job queued so far in one launch (on ``stream``, default the device's current one),
+        then forget them (a refused launch forgets them too)."""
+        if not self._rows:
+            return
+        rows, self._rows = self._rows, []
+        arrays, self._arrays = self._arrays, []  # kept to the end: a CUDA free after the launch is stream-ordered
+        if self._uploaded is not None and self._uploaded[0] == rows:
+            _, view, words = self._uploaded
+        else:
+            view, words = self._upload(rows, stream)
+        command = self._launches.command(kc.copy_words, words, [view, len(rows)])
         if command is not None:
             command.launch(stream=stream)
         del arrays
