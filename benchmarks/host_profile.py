@@ -24,7 +24,8 @@ profiler adds its own cost to every Python call (about 1 µs), so the lines are 
 and benchmarks/ring_phases.py or steady_state.py for throughput.
 
     python benchmarks/host_profile.py (--checkpoint FILE | --scene FILE) [--device cuda:0] [--replicas 15]
-        [--windows 20] [--warmup 5] [--shift 10] [--top 40] [--stats out.prof] [--timers | --device-time]
+        [--windows 20] [--warmup 5] [--shift 10] [--together] [--top 40] [--stats out.prof]
+        [--timers | --device-time]
 """
 
 from __future__ import annotations
@@ -50,15 +51,19 @@ from warpmedyan.batch import Batch  # noqa: E402
 from warpmedyan.scene import Scene  # noqa: E402
 
 
-TIMED = ("batch.Batch.chemistry", "batch.Batch._advance_engines", "host_launch.HostMirror.stage",
-         "host_launch.run_host_launches", "host_launch.HostLaunch.finish", "binding.BindingChemistry.prepare",
+TIMED = ("batch.Batch.chemistry", "batch.Batch._begin_chemistry", "batch.Batch._advance_engines",
+         "host_launch.HostMirror.stage", "host_launch.run_host_launches", "host_launch.HostLaunch.finish",
+         "binding.BindingChemistry.prepare", "binding.BindingChemistry.prepare_sites",
+         "binding.BindingChemistry.list_near", "binding.BindingChemistry.prepare_rows",
          "binding.BindingChemistry._near", "binding.BindingChemistry._count_partners",
+         "near_sites.BatchListing.list", "near_sites.NearListing.run", "near_sites.NearListing._count_partners",
          "binding.BindingChemistry.link_bound", "binding.BindingChemistry._prefix_sum",
          "binding.BindingChemistry.before_launch", "binding.BindingChemistry.after_launch",
          "binding.BindingChemistry.finish_window", "binding.BindingChemistry._drop_unbound",
          "filament_chemistry.FilamentChemistry.prepare", "filament_chemistry.FilamentChemistry.before_launch",
          "filament_chemistry.FilamentChemistry.after_launch", "filament_chemistry.FilamentChemistry.compact",
-         "simulation.Simulation.begin_chemistry", "simulation.Simulation.end_chemistry",
+         "simulation.Simulation.begin_chemistry", "simulation.Simulation.prepare_sites",
+         "simulation.Simulation.begin_engine", "simulation.Simulation.end_chemistry",
          "simulation.Simulation.transport_at", "diffusion_split.DiffusionPropagator.apply",
          "batch.Batch.mechanics", "batch.Batch._gather", "batch.minimize", "mechanics.ForceField.load_forces",
          "simulation.Simulation.update_rates")
@@ -128,11 +133,14 @@ def device_lines(results: list, top: int, per: int, wall: float) -> list[str]:
 
 
 def batch_of(args: argparse.Namespace) -> Batch:
-    """The batch to profile, its minimizer's preconditioner shift set to ``--shift`` where given."""
+    """The batch to profile, its minimizer's preconditioner shift set to ``--shift`` where given, its
+    replicas stepped together (``--together``, a GPU's default) or not (the CPU's default)."""
+    together = True if args.together else None
     if args.checkpoint:
-        batch = Batch.branch(args.checkpoint, args.replicas, seed=1, device=args.device)
+        batch = Batch.branch(args.checkpoint, args.replicas, seed=1, device=args.device, together=together)
     else:
-        batch = Batch(Scene.from_toml(args.scene), replicas=args.replicas, device=args.device, seed=1)
+        batch = Batch(Scene.from_toml(args.scene), replicas=args.replicas, device=args.device, seed=1,
+                      together=together)
     if args.shift is not None:
         minimizer = dataclasses.replace(batch.scene.minimizer, preconditioner_shift=args.shift)
         batch.set_scene(dataclasses.replace(batch.scene, minimizer=minimizer))
@@ -159,6 +167,8 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--shift", type=float, help="the preconditioner's μ (pN/nm); default: the scene's")
+    parser.add_argument("--together", action="store_true",
+                        help="step the replicas together on the CPU too (one chemistry and one minimization for all)")
     parser.add_argument("--top", type=int, default=40)
     parser.add_argument("--stats", help="write the raw profile here (pstats format)")
     mode = parser.add_mutually_exclusive_group()

@@ -15,11 +15,13 @@ untimed windows, then
    its host overhead whatever its size. The brackets add their own cost, so phases are for
    comparing phases and trees, and step 1 for throughput.
 
-The phases nest: ``Batch.chemistry`` holds the chemistry's phases, ``Batch.mechanics`` the gather,
+The phases nest: ``Batch.chemistry`` holds the chemistry's phases (``Batch._begin_chemistry`` the
+preparation: each replica's sites, the near sites of all at once, the bound rows, the engines' refresh),
+``Batch.mechanics`` the gather,
 the minimization and the rates, ``BindingChemistry.finish_window`` the unbound rows' compaction.
 
     python benchmarks/ring_phases.py [--device cuda:0] [--replicas 1 15] [--windows 10] [--warmup 8]
-        [--diffusion-step 0.01] [--max-displacement 1.0] [--scene FILE] [--json out.json]
+        [--diffusion-step 0.01] [--max-displacement 1.0] [--scene FILE] [--together] [--json out.json]
 
 ``--scene`` times another scene's replicas from t = 0 instead (e.g. examples/actomyosin_1um.toml).
 """
@@ -50,8 +52,10 @@ from warpmedyan.mechanics import ForceField  # noqa: E402
 from warpmedyan.scene import Scene  # noqa: E402
 from warpmedyan.simulation import Simulation  # noqa: E402
 
-PHASES = ((FilamentChemistry, "prepare"), (BindingChemistry, "prepare"), (NRMEngine, "refresh"),
-          (Batch, "_advance_engines"), (Simulation, "transport_at"), (BindingChemistry, "finish_window"),
+PHASES = ((FilamentChemistry, "prepare"), (BindingChemistry, "prepare"), (BindingChemistry, "prepare_sites"),
+          (BindingChemistry, "list_near"), (BindingChemistry, "prepare_rows"), (Batch, "_begin_chemistry"),
+          (NRMEngine, "refresh"), (Batch, "_advance_engines"), (Simulation, "transport_at"),
+          (BindingChemistry, "finish_window"),
           (BindingChemistry, "_drop_unbound"), (FilamentChemistry, "compact"), (ForceField, "refresh_terms"),
           (Batch, "_gather"), (batch_module, "minimize"), (Simulation, "update_rates"), (Batch, "chemistry"),
           (Batch, "mechanics"))
@@ -73,7 +77,8 @@ class Phases:
         self.counts: collections.defaultdict = collections.defaultdict(collections.Counter)
         self._open: list[str] = []
         for owner, name in PHASES:
-            setattr(owner, name, self._wrap(getattr(owner, name), f"{owner.__name__}.{name}"))
+            if hasattr(owner, name):  # an older tree, timed against this one, may lack it
+                setattr(owner, name, self._wrap(getattr(owner, name), f"{owner.__name__}.{name}"))
         for owner, name, kind in OPERATIONS:
             setattr(owner, name, self._counted(getattr(owner, name), kind))
 
@@ -108,7 +113,7 @@ class Phases:
 
 def measure(replicas: int, args: argparse.Namespace, phases: Phases) -> dict:
     scene = Scene.from_toml(args.scene) if args.scene else ring_scene("nrm", args.diffusion_step, args.max_displacement)
-    batch = Batch(scene, replicas=replicas, device=args.device, seed=1)
+    batch = Batch(scene, replicas=replicas, device=args.device, seed=1, together=True if args.together else None)
     for sim in batch.sims:
         sim.minimize()
     for _ in range(args.warmup):
@@ -150,6 +155,8 @@ def main() -> None:
     parser.add_argument("--max-displacement", type=float, default=1.0)
     parser.add_argument("--scene", help="a scene file instead of the ring scene (the two options above then do "
                                          "nothing), e.g. examples/actomyosin_1um.toml")
+    parser.add_argument("--together", action="store_true",
+                        help="step the replicas together on the CPU too (one chemistry and one minimization for all)")
     parser.add_argument("--json")
     args = parser.parse_args()
     phases = Phases(args.device)

@@ -773,40 +773,84 @@ class SiteSpecies:
     first_slot: wp.array(dtype=wp.int32)  # (S + 1,) the slots of the species before: its entries start at n · first_slot
 
 
+@wp.func
+def listed_row(site0: wp.array(dtype=wp.int32), replicas: int, species: int, t: int):
+    """(r, s, i, n) of row t of a listing of ``replicas`` replicas' sites (``site0``: replicas + 1 offsets,
+    replica r's sites are the common sites site0[r] .. site0[r + 1] − 1, n of them): replica r's rows are
+    ``species`` · site0[r] onwards, row s · n + i of them site i as a site of species s. One replica (a
+    simulation's own listing) has site0 = (0, n) and rows s · n + i."""
+    lo = int(0)
+    hi = replicas - 1
+    while lo < hi:  # the last replica whose rows start at or before t (one of no sites never is)
+        mid = (lo + hi + 1) / 2
+        if species * site0[mid] <= t:
+            lo = mid
+        else:
+            hi = mid - 1
+    n = site0[lo + 1] - site0[lo]
+    local = t - species * site0[lo]
+    s = local / n
+    return lo, s, local - s * n, n
+
+
+@wp.func
+def entry_replica(entry0: wp.array(dtype=wp.int32), replicas: int, e: int):
+    """The replica r of common entry (or slot) e: entry0[r] ≤ e < entry0[r + 1] (the last such r)."""
+    lo = int(0)
+    hi = replicas - 1
+    while lo < hi:
+        mid = (lo + hi + 1) / 2
+        if entry0[mid] <= e:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+@wp.func
+def replica_keys(sp: SiteSpecies, site0: wp.array(dtype=wp.int32), r: int, comps: int):
+    """The first near-entry key of replica r: (compartments + 1) · S · site0[r] (``near_entries``)."""
+    return wp.int64(comps + 1) * wp.int64(sp.slots.shape[0]) * wp.int64(site0[r])
+
+
 @wp.kernel
-def cell_keys(points: wp.array(dtype=wp.vec3f), sp: SiteSpecies, n: int, rows: int, keys: wp.array(dtype=wp.int32),
-              order: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
-              cell_end: wp.array(dtype=wp.int32)):
-    """Row t = s · n + i < ``rows``: site i's cell (:func:`site_cell`) in species s's grid as keys[t], its
-    :func:`cell_index` after the cells of the species before (so the species sort apart), and
-    order[t] = t, for the sort into cell order. Thread t below the cell count also zeroes cell_start[t]
-    and cell_end[t], so that a cell ``cell_ranges`` does not reach is empty (launched over both counts)."""
+def cell_keys(points: wp.array(dtype=wp.vec3f), sp: SiteSpecies, site0: wp.array(dtype=wp.int32), replicas: int,
+              rows: int, keys: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
+              cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32)):
+    """Row t < ``rows`` (:func:`listed_row`: replica r, species s, site i): site i's cell (:func:`site_cell`) in
+    species s's grid as keys[t], its :func:`cell_index` after the cells of the species before and of the
+    replicas before (r · total cells), so that replicas and species sort apart, and order[t] = t, for the
+    sort into cell order. Thread t below the cells of all replicas also zeroes cell_start[t] and
+    cell_end[t], so that a cell ``cell_ranges`` does not reach is empty (launched over both counts)."""
     t = wp.tid()
     if t < cell_start.shape[0]:
         cell_start[t] = 0
         cell_end[t] = 0
     if t >= rows:
         return
-    s = t / n
+    species = sp.slots.shape[0]
+    r, s, i, n = listed_row(site0, replicas, species, t)
     dims = sp.dims[s]
-    keys[t] = sp.first_cell[s] + cell_index(site_cell(points[t - s * n], sp.width[s], dims), dims)
+    cell = cell_index(site_cell(points[site0[r] + i], sp.width[s], dims), dims)
+    keys[t] = r * sp.first_cell[species] + sp.first_cell[s] + cell
     order[t] = t
 
 
 @wp.kernel
-def cell_ranges(keys: wp.array(dtype=wp.int32), rows: int, n: int, order: wp.array(dtype=wp.int32),
-                points: wp.array(dtype=wp.vec3f), site_fil: wp.array(dtype=wp.int32),
-                cell_start: wp.array(dtype=wp.int32), cell_end: wp.array(dtype=wp.int32),
-                sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32),
-                rank: wp.array(dtype=wp.int32)):
-    """Entry k of the ``rows`` = S · n rows sorted by cell (then row): cell_start and cell_end of its cell
-    where it is the first or the last of it (both zeroed by ``cell_keys``, so that an empty cell is empty), its
-    site's position and filament in cell order, and rank[row] = its place in its species' cell order,
-    k − s · n (species s's rows are entries s · n .. s · n + n − 1, its cells after the others')."""
+def cell_ranges(keys: wp.array(dtype=wp.int32), rows: int, site0: wp.array(dtype=wp.int32), replicas: int,
+                sp: SiteSpecies, order: wp.array(dtype=wp.int32), points: wp.array(dtype=wp.vec3f),
+                site_fil: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
+                cell_end: wp.array(dtype=wp.int32), sorted_x: wp.array(dtype=wp.vec3f),
+                sorted_fil: wp.array(dtype=wp.int32), rank: wp.array(dtype=wp.int32)):
+    """Entry k of the ``rows`` rows sorted by cell (then row): cell_start and cell_end of its cell where it
+    is the first or the last of it (both zeroed by ``cell_keys``, so that an empty cell is empty), its
+    site's position and filament in cell order, and rank[row] = its place in its replica's species' cell
+    order, k − (S · site0[r] + s · n) (replica r's species s's rows are those entries, its cells after the
+    others')."""
     k = wp.tid()
     t = order[k]
-    s = k / n
-    rank[t] = k - s * n
+    r, s, i, n = listed_row(site0, replicas, sp.slots.shape[0], t)
+    rank[t] = k - (sp.slots.shape[0] * site0[r] + s * n)
     key = keys[k]
     if k == 0:
         cell_start[key] = k
@@ -816,27 +860,26 @@ def cell_ranges(keys: wp.array(dtype=wp.int32), rows: int, n: int, order: wp.arr
         cell_end[key] = k + 1
     elif keys[k + 1] != key:
         cell_end[key] = k + 1
-    i = t - (t / n) * n
-    sorted_x[k] = points[i]
-    sorted_fil[k] = site_fil[i]
+    sorted_x[k] = points[site0[r] + i]
+    sorted_fil[k] = site_fil[site0[r] + i]
 
 
 @wp.kernel
 def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
                    cell_end: wp.array(dtype=wp.int32), order: wp.array(dtype=wp.int32),
                    sorted_x: wp.array(dtype=wp.vec3f), sorted_fil: wp.array(dtype=wp.int32), sp: SiteSpecies,
-                   n: int, partners: wp.array(dtype=wp.int32)):
-    """partners[s · n + i] = the partners of site i as a site of species s that follow it in that species'
-    cell order: the sites j on other filaments in range of i (the test of :func:`in_range`) with
-    rank[s · n + j] > rank[s · n + i] (``cell_ranges``). Thread k takes the k-th row in cell order, in
-    the cell of its sorted key. A cell is wider than the range, so i's partners lie in its own cell and the
-    26 around it; those that follow it are the sites after it in its own cell and every site of the 13
-    cells after its own in (z, y, x) order, whose indices are the larger. Each pair is met once, by the
-    thread of its first site."""
+                   site0: wp.array(dtype=wp.int32), replicas: int, partners: wp.array(dtype=wp.int32)):
+    """partners[row] = the partners of the row's site i (as a site of species s, in replica r) that follow
+    it in that species' cell order: the sites j of its replica on other filaments in range of i (the test
+    of :func:`within`) with rank[j's row] > rank[i's row] (``cell_ranges``). Thread k takes the k-th row in
+    cell order, in the cell of its sorted key. A cell is wider than the range, so i's partners lie in its
+    own cell and the 26 around it; those that follow it are the sites after it in its own cell and every
+    site of the 13 cells after its own in (z, y, x) order, whose indices are the larger. Each pair is met
+    once, by the thread of its first site."""
     k = wp.tid()
-    s = k / n
+    r, s, i, n = listed_row(site0, replicas, sp.slots.shape[0], order[k])
     dims = sp.dims[s]
-    base = sp.first_cell[s]
+    base = r * sp.first_cell[sp.slots.shape[0]] + sp.first_cell[s]
     d2_min = sp.d2_min[s]
     d2_max = sp.d2_max[s]
     p = sorted_x[k]
@@ -865,27 +908,28 @@ def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp
 
 
 @wp.kernel
-def near_entries(bp: BindingPool, fs: fc.FilamentPool, sp: SiteSpecies, rank: wp.array(dtype=wp.int32),
-                 keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32)):
-    """Row t = s · n + i: the compartments site i is a near site of for species s, those holding a point
-    within the species' ``reach`` of it along every axis (half the range's maximum, plus a margin), where
-    the midpoint of any of its pairs lies, each once. Its slots are u = n · first_slot[s] + i · slots[s] + q;
-    slot q gets the key b_s + c · n + rank[t], with b_s = s · (compartments + 1) · n (so the species sort
-    apart); unused slots get the key b_s + compartments · n, past every compartment of the species. Every
-    slot gets slots_of[u] = u, which the sort carries along (``entry_sites``). A site without partners after
-    it is entered too: it may be the second site of a pair."""
+def near_entries(fs: fc.FilamentPool, points: wp.array(dtype=wp.vec3f), sp: SiteSpecies,
+                 site0: wp.array(dtype=wp.int32), entry0: wp.array(dtype=wp.int32), replicas: int,
+                 rank: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32)):
+    """Row t (:func:`listed_row`: replica r, species s, site i of its n): the compartments site i is a near
+    site of for species s, those holding a point within the species' ``reach`` of it along every axis
+    (half the range's maximum, plus a margin), where the midpoint of any of its pairs lies, each once.
+    Its slots are u = entry0[r] + n · first_slot[s] + i · slots[s] + q; slot q gets the key K_r + b_s +
+    c · n + rank[t], with b_s = s · (compartments + 1) · n (so the species sort apart) and K_r the
+    replica's first key (:func:`replica_keys`, so the replicas sort apart); unused slots get the key K_r +
+    b_s + compartments · n, past every compartment of the species. Every slot gets slots_of[u] = u, which
+    the sort carries along (``entry_sites``). A site without partners after it is entered too: it may be
+    the second site of a pair. ``fs`` gives the compartments (every replica's grid is the same)."""
     t = wp.tid()
-    n = bp.n_sites
-    s = t / n
-    i = t - s * n
+    r, s, i, n = listed_row(site0, replicas, sp.slots.shape[0], t)
     slots = sp.slots[s]
-    first = n * sp.first_slot[s] + i * slots
+    first = entry0[r] + n * sp.first_slot[s] + i * slots
     comps = wp.int64(fs.compartments)
-    block = wp.int64(s) * (comps + wp.int64(1)) * wp.int64(n)
+    block = replica_keys(sp, site0, r, fs.compartments) + wp.int64(s) * (comps + wp.int64(1)) * wp.int64(n)
     for q in range(slots):
         keys[first + q] = block + comps * wp.int64(n)
         slots_of[first + q] = first + q
-    p = wp.vec3d(bp.site_x[i])
+    p = wp.vec3d(points[site0[r] + i])
     reach = sp.reach[s]
     g = fs.grid_shape
     lo = wp.vec3i(0, 0, 0)
@@ -908,20 +952,26 @@ def near_entries(bp: BindingPool, fs: fc.FilamentPool, sp: SiteSpecies, rank: wp
 
 
 @wp.kernel
-def compartment_starts(keys: wp.array(dtype=wp.int64), entries: int, n: int, comps: int, sp: SiteSpecies,
+def compartment_starts(keys: wp.array(dtype=wp.int64), entries: int, site0: wp.array(dtype=wp.int32),
+                       entry0: wp.array(dtype=wp.int32), comps: int, sp: SiteSpecies,
                        start: wp.array(dtype=wp.int32)):
-    """Row r = s · (comps + 1) + c, for c = 0..comps: the first sorted entry with key ≥ b_s + c · n
-    (``near_entries``), counted from species s's first entry n · first_slot[s]."""
-    r = wp.tid()
-    s = r / (comps + 1)
-    c = r - s * (comps + 1)
-    bound = (wp.int64(s) * wp.int64(comps + 1) + wp.int64(c)) * wp.int64(n)
-    start[r] = fc.lower_bound(keys, entries, bound) - n * sp.first_slot[s]
+    """Row r · S · (comps + 1) + s · (comps + 1) + c, for c = 0..comps: the first of the ``entries`` sorted
+    entries with key ≥ K_r + b_s + c · n (``near_entries``), counted from the first entry of replica r's
+    species s, entry0[r] + n · first_slot[s]."""
+    t = wp.tid()
+    per = sp.slots.shape[0] * (comps + 1)
+    r = t / per
+    s = (t - r * per) / (comps + 1)
+    c = t - r * per - s * (comps + 1)
+    n = site0[r + 1] - site0[r]
+    bound = replica_keys(sp, site0, r, comps) + (wp.int64(s) * wp.int64(comps + 1) + wp.int64(c)) * wp.int64(n)
+    start[t] = fc.lower_bound(keys, entries, bound) - (entry0[r] + n * sp.first_slot[s])
 
 
 @wp.func
 def entry_species(sp: SiteSpecies, n: int, e: int):
-    """The species s of entry (or unsorted slot) e: n · first_slot[s] ≤ e < n · first_slot[s + 1]."""
+    """The species s of a replica's entry (or unsorted slot) e, counted from its first, for its n sites:
+    n · first_slot[s] ≤ e < n · first_slot[s + 1]."""
     s = int(0)
     while s + 1 < sp.slots.shape[0] and e >= n * sp.first_slot[s + 1]:
         s += 1
@@ -930,48 +980,60 @@ def entry_species(sp: SiteSpecies, n: int, e: int):
 
 @wp.kernel
 def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.int32),
-                   occupant: wp.array(dtype=wp.int32), sp: SiteSpecies, n: int, out: wp.array(dtype=wp.int64)):
-    """out[e] = entry e's free weight: the partners of its site as a site of the entry's species where the
-    site is free, else 0 (0 for an unused entry), for the cumulative sum."""
+                   occupant: wp.array(dtype=wp.int32), sp: SiteSpecies, site0: wp.array(dtype=wp.int32),
+                   entry0: wp.array(dtype=wp.int32), replicas: int, out: wp.array(dtype=wp.int64)):
+    """out[e] = common entry e's free weight: the partners of its site (of its replica r) as a site of the
+    entry's species where the site is free, else 0 (0 for an unused entry), for the cumulative sum."""
     e = wp.tid()
-    s = entry_species(sp, n, e)
+    r = entry_replica(entry0, replicas, e)
+    n = site0[r + 1] - site0[r]
+    s = entry_species(sp, n, e - entry0[r])
     out[e] = wp.int64(0)
     i = sites[e]
     if i >= 0:
-        if occupant[i] == FREE:
-            out[e] = wp.int64(partners[s * n + i])
+        if occupant[site0[r] + i] == FREE:
+            out[e] = wp.int64(partners[sp.slots.shape[0] * site0[r] + s * n + i])
 
 
 @wp.kernel
-def fenwick_build(cum: wp.array(dtype=wp.int64), sp: SiteSpecies, n: int, fen: wp.array(dtype=wp.int64)):
-    """Each species' Fenwick tree of its entries' free weights from their cumulative sum ``cum`` (entries + 1):
-    species s's tree is fen[n · first_slot[s] + s ..] (its entries + 1 long), node j = cum[j] − cum[j −
-    lowbit(j)] of the species' own entries."""
+def fenwick_build(cum: wp.array(dtype=wp.int64), sp: SiteSpecies, site0: wp.array(dtype=wp.int32),
+                  entry0: wp.array(dtype=wp.int32), replicas: int, fen: wp.array(dtype=wp.int64)):
+    """Each replica's species' Fenwick tree of its entries' free weights from their cumulative sum ``cum``
+    (common entries + 1): replica r's trees are fen[entry0[r] + S · r ..], species s's tree n · first_slot[s]
+    + s on from there (its entries + 1 long), node j = cum[j] − cum[j − lowbit(j)] of the species' own entries."""
     e = wp.tid()
-    s = entry_species(sp, n, e)
+    r = entry_replica(entry0, replicas, e)
+    n = site0[r + 1] - site0[r]
+    s = entry_species(sp, n, e - entry0[r])
     first = n * sp.first_slot[s]
-    j = e - first + 1
+    j = e - entry0[r] - first + 1
+    tree = entry0[r] + sp.slots.shape[0] * r + first + s
     if j == 1:
-        fen[first + s] = wp.int64(0)
-    fen[first + s + j] = cum[e + 1] - cum[e + 1 - (j & (-j))]
+        fen[tree] = wp.int64(0)
+    fen[tree + j] = cum[e + 1] - cum[e + 1 - (j & (-j))]
 
 
 @wp.kernel
-def entry_sites(keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32), sp: SiteSpecies, n: int,
-                comps: int, sites: wp.array(dtype=wp.int32), site_entries: wp.array(dtype=wp.int32)):
-    """Sorted entry e, from slot u = slots_of[e] = n · first_slot[s] + i · slots[s] + q (``near_entries``):
-    its site i, and site_entries[u] = e's place among species s's entries; −1 for both where the slot is
-    unused (its key past every compartment)."""
+def entry_sites(keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32), sp: SiteSpecies,
+                site0: wp.array(dtype=wp.int32), entry0: wp.array(dtype=wp.int32), replicas: int, comps: int,
+                sites: wp.array(dtype=wp.int32), site_entries: wp.array(dtype=wp.int32)):
+    """Sorted entry e, from slot u = slots_of[e] = entry0[r] + n · first_slot[s] + i · slots[s] + q
+    (``near_entries``): its site i (of its replica r), and site_entries[u] = e's place among replica r's
+    species s's entries; −1 for both where the slot is unused (its key past every compartment). Replica r's
+    entries sort into entry0[r] .. entry0[r + 1] − 1: its keys lie between K_r and K_{r + 1}."""
     e = wp.tid()
     u = slots_of[e]
-    s = entry_species(sp, n, u)
+    r = entry_replica(entry0, replicas, u)
+    n = site0[r + 1] - site0[r]
+    local = u - entry0[r]
+    s = entry_species(sp, n, local)
     first = n * sp.first_slot[s]
-    past = (wp.int64(s) * wp.int64(comps + 1) + wp.int64(comps)) * wp.int64(n)
+    past = replica_keys(sp, site0, r, comps) + (wp.int64(s) * wp.int64(comps + 1) + wp.int64(comps)) * wp.int64(n)
     sites[e] = -1
     site_entries[u] = -1
     if keys[e] < past:
-        sites[e] = (u - first) / sp.slots[s]
-        site_entries[u] = e - first
+        sites[e] = (local - first) / sp.slots[s]
+        site_entries[u] = e - entry0[r] - first
 
 
 @wp.func

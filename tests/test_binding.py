@@ -363,7 +363,8 @@ def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, sh
         occupant = bc.sites["occupant"].numpy()
         occupant[~free] = 0  # linker 0's code: taken
         bc.sites["occupant"].assign(occupant)
-        bc._near(len(pos), sim.filament_chemistry.pool)
+        assert bc.n_sites == len(pos)
+        bc.list_near(sim.filament_chemistry.pool)
         bc._point_at_lists()
     weights = sim.filament_chemistry.pool.weights.numpy().reshape(-1, count)
     chem = sim.scene.chemistry
@@ -398,6 +399,40 @@ def test_every_pair_of_a_compartment_is_exactly_one_of_its_candidates(device, sh
         assert nulls > 0  # near sites reach past their compartment, so some candidates are not pairs
 
 
+@pytest.mark.parametrize("shape", ["box", "sphere"])
+def test_a_batch_listing_gives_each_replica_the_near_lists_of_its_own(device, shape, monkeypatch):
+    # three replicas of different filaments (so different site counts) listed as one common list
+    # (warpmedyan/near_sites.py) get, each, the near lists, partner counts, compartment starts and
+    # Fenwick trees that their own listing gives, bit for bit; so do replicas too many for the int32
+    # cell keys, listed one by one
+    from warpmedyan import near_sites
+
+    sims = [Simulation(BINDING_SCENES[shape](np.random.default_rng(seed)), device=device, seed=1)
+            for seed in (7, 8, 9)]
+    alone = []
+    for sim in sims:
+        sim.prepare_sites(sim.time)
+        sim.binding.list_near(sim.filament_chemistry.pool)
+        alone.append({name: view.numpy().copy() for name, view in sim.binding.near.items()})
+    counts = [sim.binding.n_sites for sim in sims]
+    assert len(set(counts)) == 3 and min(counts) > 100
+    for cells in (near_sites.CELL_KEYS, sims[0].binding.total_cells):  # one replica's cells at most: one by one
+        monkeypatch.setattr(near_sites, "CELL_KEYS", cells)
+        for sim in sims:
+            sim.prepare_sites(sim.time)
+            for name in near_sites.RUNS:  # spoil the lists, so that only the batch's listing can mend them
+                sim.binding.scratch.buffer(name).fill_(-7)
+            for prefix in ("l_", "m_"):
+                sim.binding._no_near(prefix)
+        near_sites.BatchListing(device).list([sim.binding for sim in sims], sims[0].filament_chemistry.pool)
+        for sim, want in zip(sims, alone):
+            got = sim.binding.near
+            assert got.keys() == want.keys()
+            for name in want:
+                np.testing.assert_array_equal(got[name].numpy(), want[name], err_msg=name)
+    assert all((w["m_fen"] > 0).any() and (w["l_partners"] > 0).any() for w in alone)
+
+
 @pytest.mark.parametrize("motor", [0, 1])
 def test_partner_counts_are_the_brute_force_pairs_after_each_site_in_cell_order(device, motor):
     # 3,000 sites on 40 filaments, strewn over the box and up to 300 nm beyond it (those count in the
@@ -415,7 +450,8 @@ def test_partner_counts_are_the_brute_force_pairs_after_each_site_in_cell_order(
     bc = sim.binding
     bc.sites["site_x"] = wp.array(x, dtype=wp.vec3f, device=device)
     bc.sites["site_fil"] = wp.array(fil, dtype=wp.int32, device=device)
-    partners, rank = bc._count_partners(n)  # both species at once, rows s · n + i (species s = motor here)
+    # both species at once, rows s · n + i (species s = motor here)
+    partners, rank = bc.listing.count_partners([n], bc.sites["site_x"], bc.sites["site_fil"])
     assert bc.species == ["l_", "m_"]
     partners, rank = partners.numpy()[motor * n:(motor + 1) * n], rank.numpy()[motor * n:(motor + 1) * n]
     want_rank = cell_ranks(sim, species)

@@ -181,6 +181,13 @@ def test_a_kept_buffer_is_the_same_array_until_a_longer_list_grows_it():
     assert scratch.buffer("near") is buffer
     scratch.array("near", buffer.shape[0] + 1, wp.int32)
     assert scratch.buffer("near") is not buffer and scratch.buffer("near").shape[0] > buffer.shape[0]
+    # a reserve (the batch listing's copies into a replica's lists) grows the buffer without a view; the
+    # next list of the name views the new buffer, not the old one
+    view = scratch.array("partners", 10, wp.int32)
+    grown = scratch.reserve("partners", 500, wp.int32)
+    assert grown.shape[0] >= 500 and scratch.buffer("partners") is grown
+    assert scratch.reserve("partners", 20, wp.int32) is grown
+    assert scratch.array("partners", 10, wp.int32).ptr == grown.ptr != view.ptr
 
 
 def test_jobs_that_would_race_on_a_gpu_are_refused():

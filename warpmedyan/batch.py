@@ -36,6 +36,7 @@ from .copies import CopyTable
 from .host_launch import HostLaunch, host_threads, run_host_launches
 from .mechanics import ENTITIES, ForceField
 from .minimizer import MinimizeResult, minimize
+from .near_sites import BatchListing
 from .scene import Scene
 from .simulation import RunResult, Simulation, run_windows
 from .state import EntityArrays, State
@@ -119,6 +120,7 @@ class Batch:
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
+        self._listing = BatchListing(self.device)
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
         self.first = first  # the index of sims[0] among the base seed's replicas
 
@@ -205,8 +207,7 @@ class Batch:
         (warpmedyan/host_launch.py). ``overlap=False`` advances them one after another instead (for
         comparison)."""
         ends = [sim.next_window_end() for sim in self.sims]
-        for sim, t_end in zip(self.sims, ends):
-            sim.begin_chemistry(t_end)
+        self._begin_chemistry(ends)
         stops = [sim.engine_stops(t_end) if t_end > sim.time else [] for sim, t_end in zip(self.sims, ends)]
         for k in range(max(map(len, stops), default=0)):  # one round per stop of a diffusion split, else one
             targets = {r: at[k] for r, at in enumerate(stops) if k < len(at)}
@@ -215,6 +216,21 @@ class Batch:
                 self.sims[r].transport_at(t)
         for sim, t_end in zip(self.sims, ends):
             sim.end_chemistry(t_end)
+
+    def _begin_chemistry(self, ends: list[float]) -> None:
+        """Every replica's :meth:`Simulation.begin_chemistry` to ``ends``, with the near sites of the
+        replicas that have at least two listed in one listing (warpmedyan/near_sites.py), which gives each
+        the lists it would list alone."""
+        for sim, t_end in zip(self.sims, ends):
+            sim.prepare_sites(t_end)
+        listed = [sim for sim in self.sims if sim.binding is not None and sim.binding.n_sites >= 2]
+        for sim in self.sims:
+            if sim.binding is not None and (len(listed) < 2 or sim not in listed):
+                sim.binding.list_near(sim.filament_chemistry.pool)
+        if len(listed) >= 2:
+            self._listing.list([sim.binding for sim in listed], listed[0].filament_chemistry.pool)
+        for sim, t_end in zip(self.sims, ends):
+            sim.begin_engine(t_end)
 
     def _advance_engines(self, ends: dict[int, float], overlap: bool) -> None:
         """Advance the engine of each replica r in ``ends`` to ends[r] (s), overlapped as :meth:`chemistry`

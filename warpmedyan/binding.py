@@ -19,6 +19,7 @@ import warp as wp
 from .copies import CopyTable, Scratch
 from .kernels import binding as kb
 from .launches import PatchedLaunches
+from .near_sites import NearListing
 from .scene import MAX_MONOMERS_PER_CYLINDER, Scene
 from .state import State, array_layout
 
@@ -75,7 +76,7 @@ class BindingChemistry:
         self.sites = {"site_start": empty(), "site_first": empty(), "site_cyl": empty(), "site_m": empty(),
                       "occupant": empty(), "site_x": wp.zeros(1, dtype=wp.vec3f, device=dev), "site_fil": empty()}
         self.n_cyl = self.n_sites = 0
-        self._scratch = Scratch(state.device)
+        self.scratch = Scratch(state.device)
         self.lists: dict[str, wp.array | int] = dict(self.sites)  # the pool's list fields (:meth:`_window_fields`)
         self.slots = {"l_slots": 0, "m_slots": 0}  # entries per site of each species listed this window
         self._no_near("l_")
@@ -84,6 +85,8 @@ class BindingChemistry:
         self.touched_mark = wp.zeros(grid.count, dtype=wp.int32, device=dev)
         self._launches = PatchedLaunches(state.device)
         self._copies = CopyTable(state.device)
+        self.listing = NearListing(self.site_species, self.first_slot, self.total_cells, grid.count, self.scratch,
+                                   self._launches)
         self._unbound = (0, 0)
         self._pool_layout = None
         self.pool = self._struct()
@@ -171,7 +174,7 @@ class BindingChemistry:
         """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total). starts[0]
         is never written: it is zero from the kept buffer's allocation (:class:`Scratch` zeroes new buffers),
         and the buffer ``name`` holds only these starts."""
-        start = self._scratch.array(name, n + 1, wp.int32)
+        start = self.scratch.array(name, n + 1, wp.int32)
         if n:
             wp.utils.array_scan(counts[:n], start[1:], inclusive=True)
         return start, int(start[n:].numpy()[0])
@@ -179,12 +182,19 @@ class BindingChemistry:
     def prepare(self, filament_pool) -> None:
         """List the sites at the current positions and each compartment's near sites (the binding
         candidates), mark the occupied sites, and rebuild the compartment lists and weights of the
-        bound molecules."""
-        st, dev = self.state, self.state.device
+        bound molecules: :meth:`prepare_sites`, :meth:`list_near`, :meth:`prepare_rows` (a batch lists
+        the near sites of all its replicas at once between the first and the last, warpmedyan/near_sites.py)."""
+        self.prepare_sites(filament_pool)
+        self.list_near(filament_pool)
+        self.prepare_rows(filament_pool)
+
+    def prepare_sites(self, filament_pool) -> None:
+        """List the sites at the current positions (one host read: their count) and mark the occupied ones."""
+        st = self.state
         n_cyl = st.cylinders.count
-        counts = self._scratch.array("site_counts", n_cyl, wp.int32)
-        self.sites["site_first"] = self._scratch.array("site_first", n_cyl, wp.int32)
-        self.lists["site_first"] = self._scratch.buffer("site_first")
+        counts = self.scratch.array("site_counts", n_cyl, wp.int32)
+        self.sites["site_first"] = self.scratch.array("site_first", n_cyl, wp.int32)
+        self.lists["site_first"] = self.scratch.buffer("site_first")
         self.n_cyl = n_cyl
         self.pool = self._struct()
         self._point_at_lists()
@@ -194,8 +204,8 @@ class BindingChemistry:
         self.n_sites = n_sites
         for name, dtype in (("site_cyl", wp.int32), ("site_m", wp.int32), ("occupant", wp.int32),
                             ("site_x", wp.vec3f), ("site_fil", wp.int32)):
-            self.sites[name] = self._scratch.array(name, n_sites, dtype)
-        self.lists.update({name: self._scratch.buffer(name) for name in self.sites})
+            self.sites[name] = self.scratch.array(name, n_sites, dtype)
+        self.lists.update({name: self.scratch.buffer(name) for name in self.sites})
         self._point_at_lists()
         if n_cyl:
             self._launches(kb.fill_sites, n_cyl, [self.pool, filament_pool, st.beads.x])
@@ -204,10 +214,36 @@ class BindingChemistry:
             if group.count:
                 ends = (getattr(pool, prefix + "cyl"), getattr(pool, prefix + "u"))
                 self._launches(kb.mark_occupied, group.count, [pool, motor, group.alive, group.comp, *ends])
-        self._near(n_sites, filament_pool)
+
+    def list_near(self, filament_pool) -> None:
+        """Each binding species' near sites of each compartment (warpmedyan/near_sites.py), this replica's
+        alone; none where there are fewer than two sites."""
+        if self.n_sites < 2:
+            for prefix in ("l_", "m_"):
+                self._no_near(prefix)
+            return
+        self.listing.run([self.n_sites], self.sites["site_x"], self.sites["site_fil"], self.sites["occupant"],
+                         filament_pool)
+        self.take_runs()
+
+    def take_runs(self) -> None:
+        """Point the near lists of each species at its runs of this replica's lists (warpmedyan/near_sites.py
+        :data:`~warpmedyan.near_sites.RUNS`, laid out as a listing of this replica alone leaves them):
+        species s's entries are n · first_slot[s] onwards; a species that does not bind has none."""
+        comps, n = self.grid.count, self.n_sites
+        for prefix in {"l_", "m_"} - set(self.species):
+            self._no_near(prefix)
+        for s, prefix in enumerate(self.species):
+            lo, hi = n * self.first_slot[s], n * self.first_slot[s + 1]
+            self._set_runs(prefix, "", entry0=lo, start0=s * (comps + 1), partner0=s * n, fen0=lo + s, entries=hi - lo)
+            self.slots[prefix + "slots"] = self.first_slot[s + 1] - self.first_slot[s]
+
+    def prepare_rows(self, filament_pool) -> None:
+        """Rebuild the compartment lists and weights of the bound molecules (after the near sites)."""
+        st = self.state
         self._point_at_lists()
         rows = (st.linkers.count, st.motors.count)
-        if wp.get_device(dev).is_cpu:  # one thread; on a GPU a thread per row, then per compartment (same result)
+        if wp.get_device(st.device).is_cpu:  # one thread; on a GPU a thread per row, then per compartment (same result)
             self._launches(kb.prepare_bound, 1, [self.pool, filament_pool, st.beads.x, *rows])
         else:
             self.link_bound(filament_pool, st.beads.x, rows)
@@ -220,8 +256,8 @@ class BindingChemistry:
         the ring scene's steady state, a thread per compartment over every row took 0.76 ms of device time
         per replica-window, the sorted walk 0.08."""
         comps, total = self.grid.count, sum(rows)
-        keys = self._scratch.array("bound_keys", 2 * total, wp.int64)  # the radix sort needs twice the length
-        order = self._scratch.array("bound_rows", 2 * total, wp.int32)
+        keys = self.scratch.array("bound_keys", 2 * total, wp.int64)  # the radix sort needs twice the length
+        order = self.scratch.array("bound_rows", 2 * total, wp.int32)
         if total:
             self._launches(kb.assign_bound, max(rows), [self.pool, filament_pool, x, *rows, comps], [keys, order])
             wp.utils.radix_sort_pairs(keys, order, total, end_bit=max(1, ((2 * comps + 2) * total).bit_length()))
@@ -229,8 +265,8 @@ class BindingChemistry:
 
     def _site_species(self) -> kb.SiteSpecies:
         """The device description of the binding species (``self.species``, linkers before motors) whose
-        near sites :meth:`_near` lists together: each one's site grid (:func:`site_grid`), range, reach
-        and compartments per site at most."""
+        near sites a listing (warpmedyan/near_sites.py) lists together: each one's site grid
+        (:func:`site_grid`), range, reach and compartments per site at most."""
         rows = {"width": [], "dims": [], "first_cell": [0], "d2_min": [], "d2_max": [], "reach": [], "slots": [],
                 "first_slot": [0]}
         for prefix in self.species:
@@ -259,7 +295,7 @@ class BindingChemistry:
     def _no_near(self, prefix: str) -> None:
         """No near sites of species ``prefix`` this window (it does not bind, or there are too few sites):
         one empty entry, every compartment's start 0, a Fenwick tree of one zero weight."""
-        comps, scratch = self.grid.count, self._scratch
+        comps, scratch = self.grid.count, self.scratch
         scratch.array(prefix + "near_start", comps + 1, wp.int32).zero_()
         scratch.array(prefix + "fen", 2, wp.int64).zero_()
         for name in ("near", "partners", "site_entries"):
@@ -273,7 +309,7 @@ class BindingChemistry:
         near_start, partners, site_entries and fen, from the offsets given (:class:`kernels.binding.BindingPool`),
         ``entries`` entries."""
         for name in ("near", "near_start", "partners", "site_entries", "fen"):
-            self.lists[prefix + name] = self._scratch.buffer(source + name)
+            self.lists[prefix + name] = self.scratch.buffer(source + name)
         self.lists.update({prefix + "entry0": entry0, prefix + "start0": start0, prefix + "partner0": partner0,
                            prefix + "fen0": fen0, prefix + "entries": entries})
 
@@ -294,77 +330,6 @@ class BindingChemistry:
                         prefix + "fen": lists[prefix + "fen"][f0:f0 + entries + 1]})
         return out
 
-    def _near(self, n_sites: int, filament_pool) -> None:
-        """Each binding species' near sites of each compartment (:func:`kernels.binding.candidate`) sorted
-        by compartment, then cell order, with their CSR starts and the Fenwick tree of their free weights
-        (each entry's partners where its site is free); the species (``self.species``) in one set of
-        launches, as rows s · n + i (kernels/binding.py SiteSpecies). The sites' partners after them in
-        cell order are counted over cell lists (:meth:`_count_partners`); each site then enters the
-        compartments its pairs' midpoints can lie in, and one radix sort orders the entries, species by
-        species. Each species' lists are runs of the common arrays (:meth:`_set_runs`): its entries are
-        n · first_slot[s] onwards. The sort carries each entry's slot, from which ``entry_sites`` finds its
-        site and each site its entries (``site_entries``), with which the engine keeps the free weights as
-        sites are taken and freed. No pair is stored, and nothing is read back to the host."""
-        comps, count = self.grid.count, len(self.species)
-        listed = self.species if n_sites >= 2 else []
-        for prefix in {"l_", "m_"} - set(listed):
-            self._no_near(prefix)
-        if not listed:
-            return
-        partners, rank = self._count_partners(n_sites)
-        entries = n_sites * self.first_slot[-1]
-        sp = self.site_species
-        # the radix sort needs twice the length
-        keys = self._scratch.array("near_keys", 2 * entries, wp.int64)
-        slots_of = self._scratch.array("near_slots", 2 * entries, wp.int32)
-        self._launches(kb.near_entries, count * n_sites, [self.pool, filament_pool, sp, rank], [keys, slots_of])
-        # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
-        wp.utils.radix_sort_pairs(keys, slots_of, entries,
-                                  end_bit=max(1, (count * (comps + 1) * n_sites).bit_length()))
-        start = self._scratch.array("near_start", count * (comps + 1), wp.int32)
-        self._launches(kb.compartment_starts, count * (comps + 1), [keys, entries, n_sites, comps, sp], [start])
-        sites = self._scratch.array("near", entries, wp.int32)
-        site_entries = self._scratch.array("site_entries", entries, wp.int32)
-        self._launches(kb.entry_sites, entries, [keys, slots_of, sp, n_sites, comps], [sites, site_entries])
-        weights = self._scratch.array("near_weights", entries, wp.int64)
-        self._launches(kb.entry_partners, entries, [sites, partners, self.sites["occupant"], sp, n_sites], [weights])
-        cum = self._scratch.array("near_cum", entries + 1, wp.int64)  # cum[0] = 0 as in _prefix_sum
-        wp.utils.array_scan(weights, cum[1:], inclusive=True)
-        fen = self._scratch.array("fen", entries + count, wp.int64)
-        self._launches(kb.fenwick_build, entries, [cum, sp, n_sites], [fen])
-        for s, prefix in enumerate(self.species):
-            lo, hi = n_sites * self.first_slot[s], n_sites * self.first_slot[s + 1]
-            self._set_runs(prefix, "", entry0=lo, start0=s * (comps + 1), partner0=s * n_sites, fen0=lo + s,
-                           entries=hi - lo)
-            self.slots[prefix + "slots"] = self.first_slot[s + 1] - self.first_slot[s]
-
-    def _count_partners(self, n_sites: int) -> tuple[wp.array, wp.array]:
-        """(partners, rank), both (S · n_sites,), row s · n + i for site i as a site of species s: its rank
-        in that species' cell order (the sites sorted by the cell of the species' :func:`site_grid` they
-        lie in, then by index: one stable radix sort on the cell index, each species' cells after those
-        of the species before) and its partners that follow it in that order, the sites on other
-        filaments between the species' r_min and r_max nm of it (kernels/binding.py ``count_partners``).
-        One thread per row meets the sites after it in its cell and in the 13 cells after its own, half
-        the sites that a query of the 27 cells around it would meet."""
-        points, fil = self.sites["site_x"], self.sites["site_fil"]
-        rows, sp = len(self.species) * n_sites, self.site_species
-        keys = self._scratch.array("cell_keys", 2 * rows, wp.int32)  # the sort needs twice the length
-        order = self._scratch.array("cell_order", 2 * rows, wp.int32)
-        start = self._scratch.array("cell_start", self.total_cells, wp.int32)
-        end = self._scratch.array("cell_end", self.total_cells, wp.int32)
-        self._launches(kb.cell_keys, max(rows, self.total_cells), [points, sp, n_sites, rows],
-                       [keys, order, start, end])
-        wp.utils.radix_sort_pairs(keys, order, rows, end_bit=max(1, self.total_cells.bit_length()))
-        sorted_x = self._scratch.array("cell_x", rows, wp.vec3f)
-        sorted_fil = self._scratch.array("cell_fil", rows, wp.int32)
-        rank = self._scratch.array("rank", rows, wp.int32)
-        self._launches(kb.cell_ranges, rows, [keys, rows, n_sites, order, points, fil],
-                       [start, end, sorted_x, sorted_fil, rank])
-        partners = self._scratch.array("partners", rows, wp.int32)
-        self._launches(kb.count_partners, rows, [keys, start, end, order, sorted_x, sorted_fil, sp, n_sites],
-                       [partners])
-        return partners, rank
-
     # ----------------------------------------------------------------------------------------------
     def before_launch(self) -> None:
         """Keep spare linker and motor rows (growing on the host) and refresh the pool."""
@@ -382,7 +347,7 @@ class BindingChemistry:
         """Attachment fractions on the (grown or shrunk) cylinders, then drop unbound rows (only where
         the window unbound something or a permanent spring lost its monomer)."""
         st = self.state
-        removed = self._scratch.array("detached", 2, wp.int32)
+        removed = self.scratch.array("detached", 2, wp.int32)
         removed.zero_()
         pool = self.pool  # made for the rows' current arrays by the last before_launch
         for slot, group, prefix in ((0, st.linkers, "l_"), (1, st.motors, "m_")):
@@ -410,7 +375,7 @@ class BindingChemistry:
         if n == 0:
             return
         index, kept = self._prefix_sum(name + "_keep", group.alive, n)
-        scratch = {column: self._scratch.rows(f"{name}_{column}", n, *spec)
+        scratch = {column: self.scratch.rows(f"{name}_{column}", n, *spec)
                    for column, spec in group.specs.items()}
         for column, out in scratch.items():
             self._copies.copy(out, group.arrays[column], n, keep=group.alive, index=index)

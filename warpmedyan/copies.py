@@ -198,11 +198,17 @@ class Scratch:
         view = self._views.get(name)
         if view is not None and view.shape[0] == n and view.dtype == dtype:
             return view
+        view = self._views[name] = self.reserve(name, n, dtype)[:n]
+        return view
+
+    def reserve(self, name: str, n: int, dtype) -> wp.array:
+        """The kept buffer of list ``name``, grown to hold at least ``n`` elements of ``dtype`` (no view made:
+        for a caller that passes the whole buffer on, such as a copy into its first n rows)."""
         buf = self._lists.get(name)
         if buf is None or buf.shape[0] < n:
             buf = self._lists[name] = wp.zeros(max(n + n // 4, 16), dtype=dtype, device=self.device)
-        view = self._views[name] = buf[:n]
-        return view
+            self._views.pop(name, None)  # a view of the old buffer
+        return buf
 
     def buffer(self, name: str) -> wp.array:
         """The whole kept buffer of list ``name`` (the array the last :meth:`array` of that name viewed):

@@ -138,9 +138,25 @@ class Simulation:
         """The start of a chemistry advance to ``t_end``: compartments and weights, then every timed event
         due by ``t_end`` at its time. What remains is the engine's advance from ``self.time`` to
         ``t_end`` (which a batch overlaps between replicas), then :meth:`end_chemistry`."""
+        self.prepare_sites(t_end)
+        if self.binding is not None:
+            self.binding.list_near(self.filament_chemistry.pool)
+        self.begin_engine(t_end)
+
+    def prepare_sites(self, t_end: float) -> None:
+        """The first part of :meth:`begin_chemistry`: ends to compartments, and the binding sites listed
+        (a batch then lists the near sites of all its replicas at once, warpmedyan/near_sites.py)."""
         if t_end < self.time:
             raise ValueError(f"cannot advance the chemistry backwards, from t = {self.time} s to {t_end} s")
-        self._prepare_chemistry()
+        self.filament_chemistry.prepare()
+        if self.binding is not None:
+            self.binding.prepare_sites(self.filament_chemistry.pool)
+
+    def begin_engine(self, t_end: float) -> None:
+        """The last part of :meth:`begin_chemistry`, after the near sites: the bound molecules to
+        compartments, weights, then every timed event due by ``t_end`` at its time."""
+        if self.binding is not None:
+            self.binding.prepare_rows(self.filament_chemistry.pool)
         self.engine.refresh()
         while self._pending_events and self._pending_events[0].time <= t_end:
             event = self._pending_events.pop(0)
