@@ -29,7 +29,7 @@ from .copies import CopyTable, Scratch
 from .kernels import binding as kb
 from .launches import PatchedLaunches
 
-__all__ = ["NearListing", "RUNS"]
+__all__ = ["BatchListing", "CELL_KEYS", "NearListing", "RUNS"]
 
 RUNS = {"near": wp.int32, "site_entries": wp.int32, "near_start": wp.int32, "partners": wp.int32, "fen": wp.int64}
 """The lists a listing leaves in its scratch, under these names (with their types), and a replica's binding reads."""
@@ -46,7 +46,7 @@ class NearListing:
     def __init__(self, species: kb.SiteSpecies, first_slot: list[int], total_cells: int, compartments: int,
                  scratch: Scratch, launches: PatchedLaunches):
         self.species, self.first_slot, self.total_cells = species, first_slot, total_cells
-        self.count = len(first_slot) - 1  # species listed together
+        self.species_count = len(first_slot) - 1  # S, the species listed together
         self.compartments = compartments
         self.scratch, self._launches = scratch, launches
         self._offsets: tuple[int, wp.array, wp.array, wp.array] | None = None  # (replicas, buffer, site0, entry0)
@@ -77,7 +77,7 @@ class NearListing:
 
     def _count_partners(self, replicas: int, site0: wp.array, points: wp.array, fil: wp.array):
         scratch, sp = self.scratch, self.species
-        rows, cells = self.count * int(self.site0[-1]), replicas * self.total_cells
+        rows, cells = self.species_count * int(self.site0[-1]), replicas * self.total_cells
         if cells > CELL_KEYS:
             raise ValueError(f"{replicas} replicas of {self.total_cells} site cells overflow the int32 cell keys")
         keys = scratch.array("cell_keys", 2 * rows, wp.int32)  # the sort needs twice the length
@@ -110,14 +110,14 @@ class NearListing:
         site0, entry0 = self._upload_offsets(counts)
         partners, rank = self._count_partners(replicas, site0, points, fil)
         total = int(self.site0[-1])
-        rows, entries = self.count * total, self.first_slot[-1] * total
+        rows, entries = self.species_count * total, self.first_slot[-1] * total
         keys = scratch.array("near_keys", 2 * entries, wp.int64)  # the radix sort needs twice the length
         slots_of = scratch.array("near_slots", 2 * entries, wp.int32)
         self._launches(kb.near_entries, rows, [filament_pool, points, sp, site0, entry0, replicas, rank],
                        [keys, slots_of])
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
         wp.utils.radix_sort_pairs(keys, slots_of, entries, end_bit=max(1, ((comps + 1) * rows).bit_length()))
-        starts = replicas * self.count * (comps + 1)
+        starts = replicas * self.species_count * (comps + 1)
         start = scratch.array("near_start", starts, wp.int32)
         self._launches(kb.compartment_starts, starts, [keys, entries, site0, entry0, comps, sp], [start])
         sites = scratch.array("near", entries, wp.int32)
@@ -128,17 +128,17 @@ class NearListing:
         self._launches(kb.entry_partners, entries, [sites, partners, occupant, sp, site0, entry0, replicas], [weights])
         cum = scratch.array("near_cum", entries + 1, wp.int64)  # cum[0] stays 0 from the buffer's allocation
         wp.utils.array_scan(weights, cum[1:], inclusive=True)
-        fen = scratch.array("fen", entries + self.count * replicas, wp.int64)
+        fen = scratch.array("fen", entries + self.species_count * replicas, wp.int64)
         self._launches(kb.fenwick_build, entries, [cum, sp, site0, entry0, replicas], [fen])
 
     def run_lengths(self, r: int) -> dict[str, tuple[int, int]]:
         """(first, length) of replica r's run of each list of :data:`RUNS` in the last listing."""
         n, first = int(self.site0[r + 1] - self.site0[r]), int(self.site0[r])
-        per = self.count * (self.compartments + 1)
+        per = self.species_count * (self.compartments + 1)
         entry0, entries = self.first_slot[-1] * first, self.first_slot[-1] * n
         return {"near": (entry0, entries), "site_entries": (entry0, entries), "near_start": (r * per, per),
-                "partners": (self.count * first, self.count * n),
-                "fen": (entry0 + self.count * r, entries + self.count)}
+                "partners": (self.species_count * first, self.species_count * n),
+                "fen": (entry0 + self.species_count * r, entries + self.species_count)}
 
 
 class BatchListing:
