@@ -70,10 +70,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--nrm-loop", choices=tuple(NRM_LOOPS), default="auto",
                      help="where the exact NRM's serial event loop runs: auto (default) puts it on the host CPU "
                           "when the device is a GPU; a resume may change it")
-    run.add_argument("--processes", type=_processes, default=1, metavar="P",
+    run.add_argument("--processes", type=_processes, default=None, metavar="P",
                      help="split the replicas into P batches, each in a process of its own on the same device "
                           "(default 1): on a GPU their host work overlaps, on the CPU each batch gets a core; "
-                          "'auto': about 5 replicas a process on a GPU, one process a core on the CPU")
+                          "'auto': about 5 replicas a process on a GPU (at most one per two cores), one process "
+                          "a core on the CPU")
     run.add_argument("--force", action="store_true", help="overwrite an existing output")
     info = sub.add_parser("info", help="summarize a trajectory")
     info.add_argument("trajectory")
@@ -286,13 +287,22 @@ def _processes(text: str) -> int | str:
 
 def _check_processes(args, replicas: int) -> None:
     """Settle ``--processes auto`` (:func:`parallel.auto_processes`, for ``--device``, else this machine's
-    default device) and check the count against the replicas."""
-    if args.processes == "auto":
+    default device) and check the count against the replicas. Without ``--processes`` the replicas run as
+    one batch, and ``args.processes_hint`` is the count ``auto`` would have taken where it is more than one
+    (printed as a hint), else None."""
+    args.processes_hint = None
+    if args.processes == "auto" or (args.processes is None and replicas > 1):
         from .device import resolve_device
         from .host_launch import host_threads
         from .parallel import auto_processes
 
-        args.processes = auto_processes(replicas, resolve_device(args.device or "auto"), host_threads())
+        auto = auto_processes(replicas, resolve_device(args.device or "auto"), host_threads())
+        if args.processes is None:
+            args.processes_hint = auto if auto > 1 else None
+        else:
+            args.processes = auto
+    if args.processes is None:
+        args.processes = 1
     if not 1 <= args.processes <= replicas:
         raise UsageError(f"--processes must be between 1 and the {replicas} replica(s) (got {args.processes})")
 
@@ -486,6 +496,10 @@ def _run(args) -> int:
     branched_at = batch.branched[1] if batch is not None and batch.branched is not None else None
     print(_describe_run(_what(plan.outs), _sim_facts(sim), [s.seed for s in sims],
                         batch.seed if batch is not None else None, branched_at, args, plan.until), file=sys.stderr)
+    if getattr(args, "processes_hint", None):
+        print(f"warpmedyan run: hint: --processes auto would run these {len(sims)} replicas as "
+              f"{args.processes_hint} batches side by side on this machine, usually faster "
+              "(docs/batch.md, 'Several processes')", file=sys.stderr)
     start, began_at = time.perf_counter(), sim.time
     if writers is None:
         writers = _create_writers(sims, batch, plan.outs)
