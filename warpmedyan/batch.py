@@ -224,10 +224,11 @@ class Batch:
         for sim, t_end in zip(self.sims, ends):
             sim.prepare_sites(t_end)
         listed = [sim for sim in self.sims if sim.binding is not None and sim.binding.n_sites >= 2]
-        for sim in self.sims:
-            if sim.binding is not None and (len(listed) < 2 or sim not in listed):
+        together = len(listed) >= 2
+        for sim in self.sims:  # the others list their own (none, with fewer than two sites)
+            if sim.binding is not None and not (together and sim.binding.n_sites >= 2):
                 sim.binding.list_near(sim.filament_chemistry.pool)
-        if len(listed) >= 2:
+        if together:
             self._listing.list([sim.binding for sim in listed], listed[0].filament_chemistry.pool)
         for sim, t_end in zip(self.sims, ends):
             sim.begin_engine(t_end)
