@@ -121,6 +121,7 @@ class Batch:
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
         self._listing = BatchListing(self.device)
+        self._counts: wp.array | None = None  # the replicas' site counts, read at once (:meth:`_read_counts`)
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
         self.first = first  # the index of sims[0] among the base seed's replicas
 
@@ -221,8 +222,10 @@ class Batch:
         """Every replica's :meth:`Simulation.begin_chemistry` to ``ends``, with the near sites of the
         replicas that have at least two listed in one listing (warpmedyan/near_sites.py), which gives each
         the lists it would list alone."""
-        for sim, t_end in zip(self.sims, ends):
-            sim.prepare_sites(t_end)
+        totals = [sim.count_sites(t_end) for sim, t_end in zip(self.sims, ends)]
+        for sim, n_sites in zip(self.sims, self._read_counts(totals)):
+            if sim.binding is not None:
+                sim.binding.fill_sites(sim.filament_chemistry.pool, n_sites)
         listed = [sim for sim in self.sims if sim.binding is not None and sim.binding.n_sites >= 2]
         together = len(listed) >= 2
         for sim in self.sims:  # the others list their own (none, with fewer than two sites)
@@ -232,6 +235,17 @@ class Batch:
             self._listing.list([sim.binding for sim in listed], listed[0].filament_chemistry.pool)
         for sim, t_end in zip(self.sims, ends):
             sim.begin_engine(t_end)
+
+    def _read_counts(self, totals: list[wp.array | None]) -> list[int]:
+        """The replicas' one-element counts on the device (None: 0) read to the host at once: copied into one
+        array in one launch, one read (instead of a read, and a wait for the device, per replica)."""
+        if self._counts is None:
+            self._counts = wp.zeros(self.replicas, dtype=wp.int32, device=self.device)
+        for r, total in enumerate(totals):
+            if total is not None:
+                self._copies.copy_words(self._counts, total, 1, dst_word=r)
+        self._copies.launch()
+        return [int(n) if total is not None else 0 for n, total in zip(self._counts.numpy(), totals)]
 
     def _advance_engines(self, ends: dict[int, float], overlap: bool) -> None:
         """Advance the engine of each replica r in ``ends`` to ends[r] (s), overlapped as :meth:`chemistry`

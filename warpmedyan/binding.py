@@ -171,13 +171,18 @@ class BindingChemistry:
         return (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), *self.slots.items(), *self.lists.items())
 
     def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
-        """(starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], total). starts[0]
-        is never written: it is zero from the kept buffer's allocation (:class:`Scratch` zeroes new buffers),
-        and the buffer ``name`` holds only these starts."""
+        """(starts, total): :meth:`_starts` and its last element read."""
+        start = self._starts(name, counts, n)
+        return start, int(start[n:].numpy()[0])
+
+    def _starts(self, name: str, counts: wp.array, n: int) -> wp.array:
+        """Starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], on the device.
+        starts[0] is never written: it is zero from the kept buffer's allocation (:class:`Scratch` zeroes new
+        buffers), and the buffer ``name`` holds only these starts."""
         start = self.scratch.array(name, n + 1, wp.int32)
         if n:
             wp.utils.array_scan(counts[:n], start[1:], inclusive=True)
-        return start, int(start[n:].numpy()[0])
+        return start
 
     def prepare(self, filament_pool) -> None:
         """List the sites at the current positions and each compartment's near sites (the binding
@@ -189,7 +194,13 @@ class BindingChemistry:
         self.prepare_rows(filament_pool)
 
     def prepare_sites(self, filament_pool) -> None:
-        """List the sites at the current positions (one host read: their count) and mark the occupied ones."""
+        """List the sites at the current positions (one host read: their count) and mark the occupied ones:
+        :meth:`count_sites`, then :meth:`fill_sites` (a batch reads every replica's count at once)."""
+        self.fill_sites(filament_pool, int(self.count_sites(filament_pool).numpy()[0]))
+
+    def count_sites(self, filament_pool) -> wp.array:
+        """Count each cylinder's sites and their starts (``sites["site_start"]``); the number of sites stays on
+        the device: the returned one-element array."""
         st = self.state
         n_cyl = st.cylinders.count
         counts = self.scratch.array("site_counts", n_cyl, wp.int32)
@@ -200,7 +211,13 @@ class BindingChemistry:
         self._point_at_lists()
         if n_cyl:
             self._launches(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts])
-        self.sites["site_start"], n_sites = self._prefix_sum("site_start", counts, n_cyl)
+        self.sites["site_start"] = self._starts("site_start", counts, n_cyl)
+        return self.sites["site_start"][n_cyl:]
+
+    def fill_sites(self, filament_pool, n_sites: int) -> None:
+        """List the ``n_sites`` sites counted by :meth:`count_sites` (cylinder, monomer, position, filament) and
+        mark the occupied ones."""
+        st, n_cyl = self.state, self.n_cyl
         self.n_sites = n_sites
         for name, dtype in (("site_cyl", wp.int32), ("site_m", wp.int32), ("occupant", wp.int32),
                             ("site_x", wp.vec3f), ("site_fil", wp.int32)):

@@ -146,11 +146,18 @@ class Simulation:
     def prepare_sites(self, t_end: float) -> None:
         """The first part of :meth:`begin_chemistry`: ends to compartments, and the binding sites listed
         (a batch then lists the near sites of all its replicas at once, warpmedyan/near_sites.py)."""
+        total = self.count_sites(t_end)
+        if total is not None:
+            self.binding.fill_sites(self.filament_chemistry.pool, int(total.numpy()[0]))
+
+    def count_sites(self, t_end: float) -> wp.array | None:
+        """The start of :meth:`prepare_sites`: ends to compartments, and the binding sites counted; their
+        number on the device (a one-element array; None without binding), which a batch reads for all its
+        replicas at once before each lists its sites (``BindingChemistry.fill_sites``)."""
         if t_end < self.time:
             raise ValueError(f"cannot advance the chemistry backwards, from t = {self.time} s to {t_end} s")
         self.filament_chemistry.prepare()
-        if self.binding is not None:
-            self.binding.prepare_sites(self.filament_chemistry.pool)
+        return self.binding.count_sites(self.filament_chemistry.pool) if self.binding is not None else None
 
     def begin_engine(self, t_end: float) -> None:
         """The last part of :meth:`begin_chemistry`, after the near sites: the bound molecules to
