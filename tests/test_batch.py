@@ -128,6 +128,19 @@ def test_replica_seeds_are_spawned_from_the_base_seed():
     assert replica_seed(7, 1) == seeds[1]  # depends only on (seed, replica)
 
 
+def test_a_batch_reads_each_replicas_detached_springs_from_its_own_slots(monkeypatch):
+    # the batch zeroes one array for all replicas' detachments and each replica's refresh counts into its
+    # own two slots (linkers, motors): what each replica then gets is its own pair, whatever the others'
+    batch = Batch(Scene.from_text(SCENE_TOML), replicas=3, device="cpu", seed=4, together=True)
+    for r, sim in enumerate(batch.sims):
+        def refresh(pool, removed, first, r=r):
+            assert removed.numpy()[first:first + 2].tolist() == [0, 0]  # zeroed for this window
+            removed.numpy()[first:first + 2] = (r + 1, 10 * (r + 1))  # the CPU array's own memory
+        monkeypatch.setattr(sim.binding, "refresh_attachments", refresh)
+    for _ in range(2):
+        assert [c.tolist() for c in batch._refresh_attachments()] == [[1, 10], [2, 20], [3, 30]]
+
+
 SCENE_TOML = """
 [boundary]
 shape = "box"

@@ -122,6 +122,7 @@ class Batch:
         self._pool: ThreadPoolExecutor | None = None
         self._listing = BatchListing(self.device)
         self._counts: wp.array | None = None  # the replicas' site counts, read at once (:meth:`_read_counts`)
+        self._detached: wp.array | None = None  # their detached springs, read at once (:meth:`_refresh_attachments`)
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
         self.first = first  # the index of sims[0] among the base seed's replicas
 
@@ -215,8 +216,21 @@ class Batch:
             self._advance_engines(targets, overlap)
             for r, t in targets.items():
                 self.sims[r].transport_at(t)
-        for sim, t_end in zip(self.sims, ends):
-            sim.end_chemistry(t_end)
+        for sim, t_end, detached in zip(self.sims, ends, self._refresh_attachments()):
+            sim.end_chemistry(t_end, detached)
+
+    def _refresh_attachments(self) -> list[np.ndarray | None]:
+        """Every replica's attachment refresh (``BindingChemistry.refresh_attachments``), its detached
+        springs counted into one array for all, zeroed once and read once (instead of a fill and a read, and
+        a wait for the device, per replica); None for a replica without binding."""
+        if self._detached is None:
+            self._detached = wp.zeros(2 * self.replicas, dtype=wp.int32, device=self.device)
+        self._detached.zero_()
+        for r, sim in enumerate(self.sims):
+            if sim.binding is not None:
+                sim.binding.refresh_attachments(sim.filament_chemistry.pool, self._detached, 2 * r)
+        counts = self._detached.numpy().reshape(self.replicas, 2)
+        return [counts[r].copy() if sim.binding is not None else None for r, sim in enumerate(self.sims)]
 
     def _begin_chemistry(self, ends: list[float]) -> None:
         """Every replica's :meth:`Simulation.begin_chemistry` to ``ends``, with the near sites of the

@@ -360,19 +360,30 @@ class BindingChemistry:
         self.state.linkers.count, self.state.motors.count = int(counters[0]), int(counters[1])
         self._unbound = (int(counters[kb.REMOVED_LINKERS]), int(counters[kb.REMOVED_MOTORS]))
 
-    def finish_window(self, filament_pool) -> None:
-        """Attachment fractions on the (grown or shrunk) cylinders, then drop unbound rows (only where
-        the window unbound something or a permanent spring lost its monomer)."""
+    def refresh_attachments(self, filament_pool, removed: wp.array | None = None, first: int = 0) -> wp.array:
+        """Attachment fractions on the (grown or shrunk) cylinders; the permanent springs that lost their
+        monomer detach, counted in removed[first] (linkers) and removed[first + 1] (motors), zeroed before
+        by the caller (a batch, for all its replicas at once), or in a zeroed array of this replica's own
+        (``removed`` None). Returns the array counted into."""
         st = self.state
-        removed = self.scratch.array("detached", 2, wp.int32)
-        removed.zero_()
+        if removed is None:
+            removed, first = self.scratch.array("detached", 2, wp.int32), 0
+            removed.zero_()
         pool = self.pool  # made for the rows' current arrays by the last before_launch
         for slot, group, prefix in ((0, st.linkers, "l_"), (1, st.motors, "m_")):
             if group.count:
                 self._launches(kb.refresh_attachments, group.count,
                                [filament_pool, *(getattr(pool, prefix + c) for c in ("cyl", "u", "frac")), group.alive,
-                                removed, slot])
-        detached = removed.numpy()
+                                removed, first + slot])
+        return removed
+
+    def finish_window(self, filament_pool, detached: np.ndarray | None = None) -> None:
+        """Attachment fractions on the (grown or shrunk) cylinders (:meth:`refresh_attachments`, unless a
+        batch did it and gives the ``detached`` counts of linkers and motors it read), then drop unbound rows
+        (only where the window unbound something or a permanent spring lost its monomer)."""
+        st = self.state
+        if detached is None:
+            detached = self.refresh_attachments(filament_pool).numpy()
         changed = False
         for name, unbound, lost in zip(("linkers", "motors"), self._unbound, detached):
             if unbound or lost:

@@ -172,11 +172,12 @@ class Simulation:
                 self.time = event.time
             self._apply_event(event)
 
-    def end_chemistry(self, t_end: float) -> None:
-        """After the engine reached ``t_end``: unbound molecules and removed rows compacted."""
+    def end_chemistry(self, t_end: float, detached: np.ndarray | None = None) -> None:
+        """After the engine reached ``t_end``: unbound molecules and removed rows compacted (``detached``: the
+        springs' detachments where a batch refreshed the attachments, ``BindingChemistry.finish_window``)."""
         self.time = t_end
         if self.binding is not None:
-            self.binding.finish_window(self.filament_chemistry.pool)
+            self.binding.finish_window(self.filament_chemistry.pool, detached)
         self.filament_chemistry.compact()
         self.forcefield.refresh_terms()
 
