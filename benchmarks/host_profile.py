@@ -62,7 +62,7 @@ TIMED = ("batch.Batch.chemistry", "batch.Batch._begin_chemistry", "batch.Batch._
          "binding.BindingChemistry.finish_window", "binding.BindingChemistry._drop_unbound",
          "filament_chemistry.FilamentChemistry.prepare", "filament_chemistry.FilamentChemistry.before_launch",
          "filament_chemistry.FilamentChemistry.after_launch", "filament_chemistry.FilamentChemistry.compact",
-         "simulation.Simulation.begin_chemistry", "simulation.Simulation.prepare_sites",
+         "simulation.Simulation.begin_chemistry", "simulation.Simulation.count_sites",
          "simulation.Simulation.begin_engine", "simulation.Simulation.end_chemistry",
          "simulation.Simulation.transport_at", "diffusion_split.DiffusionPropagator.apply",
          "batch.Batch.mechanics", "batch.Batch._gather", "batch.minimize", "mechanics.ForceField.load_forces",

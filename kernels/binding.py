@@ -774,37 +774,37 @@ class SiteSpecies:
 
 
 @wp.func
+def replica_of(offsets: wp.array(dtype=wp.int32), replicas: int, scale: int, x: int):
+    """The last replica r < ``replicas`` with scale · offsets[r] ≤ x, by bisection: the replica whose run
+    of a common list (starting at scale · offsets[r]) holds x; one of an empty run never is."""
+    lo = int(0)
+    hi = replicas - 1
+    while lo < hi:
+        mid = (lo + hi + 1) / 2
+        if scale * offsets[mid] <= x:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+@wp.func
 def listed_row(site0: wp.array(dtype=wp.int32), replicas: int, species: int, t: int):
     """(r, s, i, n) of row t of a listing of ``replicas`` replicas' sites (``site0``: replicas + 1 offsets,
     replica r's sites are the common sites site0[r] .. site0[r + 1] − 1, n of them): replica r's rows are
     ``species`` · site0[r] onwards, row s · n + i of them site i as a site of species s. One replica (a
     simulation's own listing) has site0 = (0, n) and rows s · n + i."""
-    lo = int(0)
-    hi = replicas - 1
-    while lo < hi:  # the last replica whose rows start at or before t (one of no sites never is)
-        mid = (lo + hi + 1) / 2
-        if species * site0[mid] <= t:
-            lo = mid
-        else:
-            hi = mid - 1
-    n = site0[lo + 1] - site0[lo]
-    local = t - species * site0[lo]
+    r = replica_of(site0, replicas, species, t)
+    n = site0[r + 1] - site0[r]
+    local = t - species * site0[r]
     s = local / n
-    return lo, s, local - s * n, n
+    return r, s, local - s * n, n
 
 
 @wp.func
 def entry_replica(entry0: wp.array(dtype=wp.int32), replicas: int, e: int):
-    """The replica r of common entry (or slot) e: entry0[r] ≤ e < entry0[r + 1] (the last such r)."""
-    lo = int(0)
-    hi = replicas - 1
-    while lo < hi:
-        mid = (lo + hi + 1) / 2
-        if entry0[mid] <= e:
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo
+    """The replica r of common entry (or slot) e: entry0[r] ≤ e < entry0[r + 1]."""
+    return replica_of(entry0, replicas, 1, e)
 
 
 @wp.func

@@ -411,7 +411,8 @@ def test_a_batch_listing_gives_each_replica_the_near_lists_of_its_own(device, sh
             for seed in (7, 8, 9)]
     alone = []
     for sim in sims:
-        sim.prepare_sites(sim.time)
+        sim.filament_chemistry.prepare()
+        sim.binding.prepare_sites(sim.filament_chemistry.pool)
         sim.binding.list_near(sim.filament_chemistry.pool)
         alone.append({name: view.numpy().copy() for name, view in sim.binding.near.items()})
     counts = [sim.binding.n_sites for sim in sims]
@@ -419,7 +420,8 @@ def test_a_batch_listing_gives_each_replica_the_near_lists_of_its_own(device, sh
     for cells in (near_sites.CELL_KEYS, sims[0].binding.total_cells):  # one replica's cells at most: one by one
         monkeypatch.setattr(near_sites, "CELL_KEYS", cells)
         for sim in sims:
-            sim.prepare_sites(sim.time)
+            sim.filament_chemistry.prepare()
+            sim.binding.prepare_sites(sim.filament_chemistry.pool)
             for name in near_sites.RUNS:  # spoil the lists, so that only the batch's listing can mend them
                 sim.binding.scratch.buffer(name).fill_(-7)
             for prefix in ("l_", "m_"):

@@ -211,8 +211,8 @@ class Scratch:
         return buf
 
     def buffer(self, name: str) -> wp.array:
-        """The whole kept buffer of list ``name`` (the array the last :meth:`array` of that name viewed):
-        the same array until a longer list of the name makes it grow."""
+        """The whole kept buffer of list ``name`` (the array the last :meth:`array` of that name viewed, or
+        :meth:`reserve` grew): the same array until a longer list of the name makes it grow."""
         return self._lists[name]
 
     def rows(self, name: str, n: int, dtype, shape: tuple[int, ...]) -> wp.array:

@@ -138,32 +138,32 @@ class Simulation:
         """The start of a chemistry advance to ``t_end``: compartments and weights, then every timed event
         due by ``t_end`` at its time. What remains is the engine's advance from ``self.time`` to
         ``t_end`` (which a batch overlaps between replicas), then :meth:`end_chemistry`."""
-        self.prepare_sites(t_end)
-        if self.binding is not None:
-            self.binding.list_near(self.filament_chemistry.pool)
-        self.begin_engine(t_end)
-
-    def prepare_sites(self, t_end: float) -> None:
-        """The first part of :meth:`begin_chemistry`: ends to compartments, and the binding sites listed
-        (a batch then lists the near sites of all its replicas at once, warpmedyan/near_sites.py)."""
-        total = self.count_sites(t_end)
-        if total is not None:
-            self.binding.fill_sites(self.filament_chemistry.pool, int(total.numpy()[0]))
+        self._check_forward(t_end)
+        self._prepare_chemistry()
+        self._start_engine(t_end)
 
     def count_sites(self, t_end: float) -> wp.array | None:
-        """The start of :meth:`prepare_sites`: ends to compartments, and the binding sites counted; their
-        number on the device (a one-element array; None without binding), which a batch reads for all its
-        replicas at once before each lists its sites (``BindingChemistry.fill_sites``)."""
-        if t_end < self.time:
-            raise ValueError(f"cannot advance the chemistry backwards, from t = {self.time} s to {t_end} s")
+        """A batch's first part of :meth:`begin_chemistry`: ends to compartments, and the binding sites
+        counted; their number on the device (a one-element array; None without binding), which the batch
+        reads for all its replicas at once before each lists its sites (``BindingChemistry.fill_sites``) and
+        it lists their near sites together (warpmedyan/near_sites.py)."""
+        self._check_forward(t_end)
         self.filament_chemistry.prepare()
         return self.binding.count_sites(self.filament_chemistry.pool) if self.binding is not None else None
 
     def begin_engine(self, t_end: float) -> None:
-        """The last part of :meth:`begin_chemistry`, after the near sites: the bound molecules to
+        """A batch's last part of :meth:`begin_chemistry`, after the near sites: the bound molecules to
         compartments, weights, then every timed event due by ``t_end`` at its time."""
         if self.binding is not None:
             self.binding.prepare_rows(self.filament_chemistry.pool)
+        self._start_engine(t_end)
+
+    def _check_forward(self, t_end: float) -> None:
+        if t_end < self.time:
+            raise ValueError(f"cannot advance the chemistry backwards, from t = {self.time} s to {t_end} s")
+
+    def _start_engine(self, t_end: float) -> None:
+        """The engine's refresh, then every timed event due by ``t_end`` at its time."""
         self.engine.refresh()
         while self._pending_events and self._pending_events[0].time <= t_end:
             event = self._pending_events.pop(0)
