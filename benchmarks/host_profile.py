@@ -15,7 +15,10 @@ each kernel launch, graph launch, copy and fill on a CUDA device, with its time 
 replica-window their count and device ms by kind, then the ``--top`` names with the most device time.
 Their sum against the wall time tells whether the window is bound by the host or by the device (several
 processes on one card share its time). Sorts and scans run inside Warp's native code and are not
-recorded; a replayed graph counts as one activity.
+recorded; a replayed graph counts as one activity. With ``--ungraphed`` the minimizer launches each
+trial from the host instead of replaying its graph, so that its kernels are listed one by one; those
+trials then evaluate the full pair list and rebuild the preconditioner at every iteration, which the
+graph's conditional branches skip, so their volume exclusion and preconditioner rows overstate the graph's.
 
 The batch is ``Batch.branch`` of a trajectory's last checkpoint (``--checkpoint``, e.g. the kept ring
 checkpoint at 340 s) or a scene from t = 0 (``--scene``), ``--replicas`` replicas with base seed 1;
@@ -25,7 +28,7 @@ and benchmarks/ring_phases.py or steady_state.py for throughput.
 
     python benchmarks/host_profile.py (--checkpoint FILE | --scene FILE) [--device cuda:0] [--replicas 15]
         [--windows 20] [--warmup 5] [--shift 10] [--together] [--top 40] [--stats out.prof]
-        [--timers | --device-time]
+        [--timers | --device-time [--ungraphed]]
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import argparse
 import collections
 import cProfile
 import dataclasses
+import functools
 import importlib
 import pstats
 import sys
@@ -47,6 +51,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from chemistry import nrm_loop  # noqa: E402
 
+import warpmedyan.batch  # noqa: E402
 from warpmedyan.batch import Batch  # noqa: E402
 from warpmedyan.scene import Scene  # noqa: E402
 
@@ -175,7 +180,11 @@ def main() -> None:
     mode.add_argument("--timers", action="store_true", help="time the functions of TIMED instead of cProfile")
     mode.add_argument("--device-time", action="store_true",
                       help="record the CUDA device's activities (kernels, graphs, copies, fills) instead of cProfile")
+    parser.add_argument("--ungraphed", action="store_true",
+                        help="with --device-time: launch the minimizer's trials from the host, kernel by kernel")
     args = parser.parse_args()
+    if args.ungraphed:
+        warpmedyan.batch.minimize = functools.partial(warpmedyan.batch.minimize, capture=False)
     timers = Timers() if args.timers else None  # wrapped before the batch binds any of them
     batch = batch_of(args)
     for _ in range(args.warmup):

@@ -4,9 +4,10 @@ one iteration needs few launches, for one network or a batch of replicas.
 Every bead carries the index of its replica (``replica``, all 0 for one network), and every per-replica
 quantity lives in that replica's row. The reductions go into float64 buffers of ``stride`` entries per
 replica, each quantity spread over BINS entries (kernels/reduction.py), and ``fold_blocks`` folds the
-bins into a (replicas, k) summary. Conjugate gradients read that summary on the host once per trial
-and write the line search's scalars (step cap and factor, β) into small (replicas, k) arrays. L-BFGS
-keeps its whole state on the device (``LbfgsReplicas``) and decides with one thread per replica.
+bins into a (replicas, k) summary, one block of threads per quantity and replica. Conjugate gradients
+read that summary on the host once per trial and write the line search's scalars (step cap and factor,
+β) into small (replicas, k) arrays. L-BFGS keeps its whole state on the device (``LbfgsReplicas``) and
+decides with one thread per replica.
 
 The kernels over beads take ``count`` first, a one-element device array holding the live rows
 (``ForceField.count``), and are launched over the capacity, as are the force kernels over their entities
@@ -19,25 +20,43 @@ import warp as wp
 
 from .neighbors import prune_due
 from .precision import overload_precisions
-from .reduction import BINS, replica_bin
+from .reduction import BINS, HISTORY_BINS, replica_bin
 
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def fold_tile(t: Any, b: wp.int32, max_block: wp.int32):
+    """The sum of tile ``t``'s entries, or their max where b = ``max_block``; a cooperative reduction of the
+    block's threads (wp.tile_sum: a fixed tree on a GPU, in order on the CPU's one thread)."""
+    total = wp.tile_sum(t)
+    largest = wp.tile_max(t)
+    if b == max_block:
+        return largest[0]
+    return total[0]
+
+
 @wp.kernel
-def fold_blocks(bins_buffer: wp.array(dtype=wp.float64), bins: wp.int32, stride: wp.int32, max_block: wp.int32,
+def fold_blocks(bins_buffer: wp.array(dtype=wp.float64), stride: wp.int32, max_block: wp.int32,
                 first_out: wp.int32, out_stride: wp.int32, out: wp.array(dtype=wp.float64)):
-    """Thread (r, b): out[r·out_stride + first_out + b] = the sum (the max for b = ``max_block``) of the
-    ``bins`` entries of block b of replica r, which start at r·stride + b·bins."""
-    r, b = wp.tid()
-    start = r * stride + b * bins
-    v = bins_buffer[start]
-    for k in range(1, bins):
-        if b == max_block:
-            v = wp.max(v, bins_buffer[start + k])
-        else:
-            v = v + bins_buffer[start + k]
-    out[r * out_stride + first_out + b] = v
+    """Block (r, b), launched over (replicas, blocks, ``fold_lanes``): out[r·out_stride + first_out + b] = the
+    sum (the max for b = ``max_block``) of the BINS entries of block b of replica r, which start at
+    r·stride + b·BINS. The block's threads load and reduce the entries together: a thread folding them
+    one after another waited for each load in turn (23 µs per launch on an H200)."""
+    r, b, lane = wp.tid()
+    v = fold_tile(wp.tile_load(bins_buffer, shape=BINS, offset=r * stride + b * BINS), b, max_block)
+    if lane == 0:
+        out[r * out_stride + first_out + b] = v
+
+
+@wp.kernel
+def fold_history_blocks(bins_buffer: wp.array(dtype=wp.float64), stride: wp.int32, max_block: wp.int32,
+                        first_out: wp.int32, out_stride: wp.int32, out: wp.array(dtype=wp.float64)):
+    """``fold_blocks`` for blocks of HISTORY_BINS entries (the L-BFGS and preconditioner inner products)."""
+    r, b, lane = wp.tid()
+    v = fold_tile(wp.tile_load(bins_buffer, shape=HISTORY_BINS, offset=r * stride + b * HISTORY_BINS), b, max_block)
+    if lane == 0:
+        out[r * out_stride + first_out + b] = v
 
 
 @wp.kernel
@@ -569,17 +588,16 @@ def lbfgs_second_loop(st: LbfgsReplicas, products: wp.array(dtype=wp.float64)):
 
 @wp.kernel
 def lbfgs_fold_direction(st: LbfgsReplicas, pstats: wp.array(dtype=wp.float64)):
-    """Thread r, if renew[r]: max_p[r] = max |p| from the replica's BINS entries of ``pstats`` (which are
-    zeroed for the next direction); the direction is renewed."""
-    r = wp.tid()
+    """Block r, launched over (replicas, ``fold_lanes``), if renew[r]: max_p[r] = max |p| from the replica's
+    BINS entries of ``pstats`` (which are zeroed for the next direction); the direction is renewed."""
+    r, lane = wp.tid()
     if st.renew[r] == 0:
         return
-    v = wp.float64(0.0)
-    for b in range(BINS):
-        v = wp.max(v, pstats[r * BINS + b])
-        pstats[r * BINS + b] = wp.float64(0.0)
-    st.max_p[r] = v
-    st.renew[r] = 0
+    largest = wp.tile_max(wp.tile_load(pstats, shape=BINS, offset=r * BINS))
+    wp.tile_store(pstats, wp.tile_zeros(shape=BINS, dtype=wp.float64), offset=r * BINS)
+    if lane == 0:
+        st.max_p[r] = largest[0]
+        st.renew[r] = 0
 
 
 @wp.kernel

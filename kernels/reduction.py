@@ -1,8 +1,9 @@
 """Spreading reductions over bins, so that many GPU threads do not contend for one address.
 
 A quantity reduced over a launch (a term's energy, Σ f·f, max |f|) owns ``BINS`` consecutive float64
-entries of a buffer starting at its offset; thread ``tid`` adds into ``offset + bin_of(tid)`` and the
-host folds the bins (sum or max) when it reads the buffer. On the CPU the bins cost nothing.
+entries of a buffer starting at its offset; thread ``tid`` adds into ``offset + bin_of(tid)``, and
+kernels/minimizer.py's ``fold_blocks`` folds the bins (sum or max), one block of threads per quantity.
+On the CPU the bins cost nothing.
 
 A batch of replicas (warpmedyan/batch.py) gives each replica its own copy of every block: the force
 kernels find an element's replica from the ``replica`` index of one of its beads and its bin from its
@@ -13,6 +14,9 @@ import warp as wp
 
 REDUCTION_BINS = 256
 BINS = wp.constant(REDUCTION_BINS)
+HISTORY_BINS = wp.constant(32)
+"""Bins per L-BFGS and preconditioner inner product (kernels/minimizer.py ``lbfgs_history``, kernels/preconditioner.py
+``solve``): fewer than BINS, because 5 · history of them are folded per replica and iteration."""
 
 
 @wp.func

@@ -282,6 +282,39 @@ def test_nan_stops_with_a_clear_error():
             sim.minimize()
 
 
+def test_block_folds_sum_and_take_the_max_of_each_block(device):
+    """fold_blocks and fold_history_blocks against numpy on random bins of 3 replicas (sums within 1e-13
+    relative: only their order may differ; the max block exactly), and lbfgs_fold_direction: max |p| of the
+    renewed replicas, their bins zeroed, the other replica's left as they were."""
+    from warpmedyan.kernels import minimizer as km
+    from warpmedyan.kernels.reduction import HISTORY_BINS, REDUCTION_BINS
+    from warpmedyan.launches import fold_lanes
+    rng, lanes, replicas = np.random.default_rng(4), fold_lanes(device), 3
+    for kernel, bins, blocks in ((km.fold_blocks, REDUCTION_BINS, 5), (km.fold_history_blocks, HISTORY_BINS, 4)):
+        stride = blocks * bins + 7  # a replica's blocks need not fill its stride
+        values = rng.uniform(-1.0, 1.0, replicas * stride)
+        out = wp.full(replicas * (blocks + 2), -9.0, dtype=wp.float64, device=device)
+        wp.launch(kernel, (replicas, blocks, lanes), [wp.array(values, dtype=wp.float64, device=device), stride,
+                                                      2, 1, blocks + 2], [out], device=device)
+        got = out.numpy().reshape(replicas, blocks + 2)
+        per_block = values.reshape(replicas, stride)[:, : blocks * bins].reshape(replicas, blocks, bins)
+        expected = per_block.sum(axis=2)
+        expected[:, 2] = per_block[:, 2].max(axis=1)
+        assert np.allclose(got[:, 1: blocks + 1], expected, rtol=1e-13, atol=1e-13)
+        assert np.array_equal(got[:, 3], expected[:, 2])
+        assert np.all(got[:, 0] == -9.0) and np.all(got[:, blocks + 1] == -9.0)  # nothing outside its slots
+    st = lbfgs_replicas(replicas, 3, device)
+    st.renew.assign(np.array([1, 0, 1], dtype=np.int32))
+    bins = rng.uniform(0.0, 5.0, replicas * REDUCTION_BINS)
+    pstats = wp.array(bins, dtype=wp.float64, device=device)
+    wp.launch(km.lbfgs_fold_direction, (replicas, lanes), [st, pstats], device=device)
+    per_replica = bins.reshape(replicas, REDUCTION_BINS)
+    assert np.array_equal(st.max_p.numpy(), [per_replica[0].max(), 0.0, per_replica[2].max()])
+    assert np.array_equal(st.renew.numpy(), [0, 0, 0])
+    left = pstats.numpy().reshape(replicas, REDUCTION_BINS)
+    assert not left[[0, 2]].any() and np.array_equal(left[1], per_replica[1])
+
+
 def test_a_patched_launch_follows_alternating_arguments(device):
     """The minimizer's launches (PatchedLaunches, warpmedyan/launches.py) alternate between arguments (the
     accepted point, a trial point) and keep their records from one minimization to the next: a changed

@@ -14,7 +14,6 @@ from conftest import make_sim
 from warpmedyan.preconditioner import CONTACT_FLOOR, FilamentPreconditioner, contact_range
 
 C = 1000.0  # the box centre: walls 1 µm away, where the boundary term is nil
-BINS = 8
 
 
 def chains(st):
@@ -41,7 +40,7 @@ def assembled(sim, device, preconditioner=None):
     settings = sim.scene.minimizer
     if preconditioner is not None:
         settings = dataclasses.replace(settings, preconditioner=preconditioner)
-    pre = FilamentPreconditioner(field, settings, BINS)
+    pre = FilamentPreconditioner(field, settings)
     refresh = wp.ones(1, dtype=wp.int32, device=device)
     pre.assemble(sim.state.beads.x, refresh)
     n = sim.state.beads.count

@@ -37,7 +37,8 @@ import numpy as np
 import warp as wp
 
 from .kernels import minimizer as km
-from .kernels.reduction import REDUCTION_BINS as BINS
+from .kernels.reduction import HISTORY_BINS, REDUCTION_BINS as BINS
+from .launches import fold_lanes
 from .mechanics import COUNTED, TERMS, ForceField
 from .preconditioner import FilamentPreconditioner
 from .scene import MINIMIZER_METHODS, MinimizerSettings
@@ -68,10 +69,6 @@ class MinimizeResult:
     evaluations: int = 0
     energy_trace: list[float] = field(default_factory=list)
 
-
-HISTORY_BINS = 32
-"""Bins per L-BFGS inner product (kernels/minimizer.py lbfgs_history); fewer than the energies' BINS,
-because 5 · history of them are folded per replica and iteration."""
 
 PRUNE_SLACK = 1.0e-3
 """nm kept below the active list's bound on bead moves (DeviceLbfgs.prune_limit), for the float32 rounding
@@ -203,7 +200,7 @@ class DeviceLbfgs:
         field.pstats.zero_()
         self.preconditioner = None
         if settings.preconditioner in ("contacts", "filament") and st.filaments.count:
-            self.preconditioner = FilamentPreconditioner(field, settings, HISTORY_BINS)
+            self.preconditioner = FilamentPreconditioner(field, settings)
 
     def run(self, capture: bool | None) -> None:
         """Minimize every replica; leaves the outcome in the search (iterations, convergence, reasons,
@@ -297,8 +294,8 @@ class DeviceLbfgs:
         launch(field.kernels["lbfgs_history"], n,
                [search.beads, search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"],
                 r.slot, HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
-        launch(km.fold_blocks, (replicas, 5 * m), [self.dots, HISTORY_BINS, 5 * m * HISTORY_BINS, -1, 0, 5 * m],
-               [self.folded])
+        launch(km.fold_history_blocks, (replicas, 5 * m, fold_lanes(search.device)),
+               [self.dots, 5 * m * HISTORY_BINS, -1, 0, 5 * m], [self.folded])
         refresh_every = settings.preconditioner_refresh if self.preconditioner is not None else 0
         launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F, ForceField.FF,
                                           settings.force_tolerance, settings.max_iterations, refresh_every,
@@ -328,7 +325,7 @@ class DeviceLbfgs:
         launch(field.kernels["lbfgs_direction"], search.n,
                [search.beads, search.f, base, self.s_hist, self.y_hist, field.replica, field.first["beads"],
                 r.coefficients, r.base_weight, r.renew], [search.p, field.pstats])
-        launch(km.lbfgs_fold_direction, replicas, [r, field.pstats])
+        launch(km.lbfgs_fold_direction, (replicas, fold_lanes(search.device)), [r, field.pstats])
         pairs = field.pairs
         if self._prunes():
             moved, limit, due, count = pairs.active_moved, self.prune_limit, pairs.active_due, pairs.active_counter
@@ -531,8 +528,8 @@ class LineSearch:
 
     def fold_direction(self) -> None:
         """max |p| per replica from ``pstats`` into the summary's MAX_P column."""
-        self.field.launches(km.fold_blocks, (self.replicas, 1),
-                            [self.pstats, BINS, BINS, 0, ForceField.MAX_P, ForceField.WIDTH], [self.field.summary])
+        self.field.launches(km.fold_blocks, (self.replicas, 1, fold_lanes(self.device)),
+                            [self.pstats, BINS, 0, ForceField.MAX_P, ForceField.WIDTH], [self.field.summary])
 
     def direction(self, beta: np.ndarray) -> None:
         """p ← f + β_r p per replica, with max |p| folded into the summary on the device."""

@@ -26,6 +26,8 @@ import warp as wp
 from .kernels import minimizer as km
 from .kernels import preconditioner as kp
 from .kernels.precision import for_precision
+from .kernels.reduction import HISTORY_BINS
+from .launches import fold_lanes
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings
 
 __all__ = ["CONTACT_FLOOR", "FilamentPreconditioner", "contact_range"]
@@ -52,15 +54,15 @@ class FilamentPreconditioner:
     products of a solve, ``products`` (replicas · (m + 1) float64, replica-major: y_j·P⁻¹q, then f·P⁻¹q).
     All are the force field's kept buffers (``ForceField.buffer``)."""
 
-    def __init__(self, field, settings: MinimizerSettings, bins: int):
+    def __init__(self, field, settings: MinimizerSettings):
         st = field.state
-        self.field, self.settings, self.bins = field, settings, int(bins)
+        self.field, self.settings = field, settings
         cap = st.beads.capacity
         self.diag, self.lower1, self.lower2 = (field.buffer(f"preconditioner.{name}", (cap,), wp.mat33d)
                                                for name in ("diag", "lower1", "lower2"))
         self.solved = field.buffer("preconditioner.solved", (cap,), st.vec3)
         width = settings.history + 1
-        self.dots = field.buffer("preconditioner.dots", (field.replicas * width * self.bins,), wp.float64)
+        self.dots = field.buffer("preconditioner.dots", (field.replicas * width * HISTORY_BINS,), wp.float64)
         self.products = field.buffer("preconditioner.products", (field.replicas * width,), wp.float64)
         s = st.scalar
         self.kernels = {name: for_precision(kernel, s) for name, kernel in (
@@ -123,6 +125,6 @@ class FilamentPreconditioner:
         launch(self.kernels["solve"], fil.capacity,
                [field.count["filaments"], forces, y, coefficients, renew, fil.pointed, fil.barbed, fil.alive,
                 cyl.bead0, cyl.bead1, cyl.next, cyl.prev, field.replica, field.first["beads"], self.diag, self.lower1,
-                self.lower2, self.bins], [self.solved, self.dots])
-        launch(km.fold_blocks, (field.replicas, width), [self.dots, self.bins, width * self.bins, -1, 0, width],
-               [self.products])
+                self.lower2, HISTORY_BINS], [self.solved, self.dots])
+        launch(km.fold_history_blocks, (field.replicas, width, fold_lanes(st.device)),
+               [self.dots, width * HISTORY_BINS, -1, 0, width], [self.products])
