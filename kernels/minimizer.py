@@ -39,7 +39,7 @@ def fold_tile(t: Any, b: wp.int32, max_block: wp.int32):
 @wp.kernel
 def fold_blocks(bins_buffer: wp.array(dtype=wp.float64), stride: wp.int32, max_block: wp.int32,
                 first_out: wp.int32, out_stride: wp.int32, out: wp.array(dtype=wp.float64)):
-    """Block (r, b), launched over (replicas, blocks, ``fold_lanes``): out[r·out_stride + first_out + b] = the
+    """Block (r, b), launched over (replicas, blocks, ``block_lanes``): out[r·out_stride + first_out + b] = the
     sum (the max for b = ``max_block``) of the BINS entries of block b of replica r, which start at
     r·stride + b·BINS. The block's threads load and reduce the entries together: a thread folding them
     one after another waited for each load in turn (23 µs per launch on an H200)."""
@@ -588,7 +588,7 @@ def lbfgs_second_loop(st: LbfgsReplicas, products: wp.array(dtype=wp.float64)):
 
 @wp.kernel
 def lbfgs_fold_direction(st: LbfgsReplicas, pstats: wp.array(dtype=wp.float64)):
-    """Block r, launched over (replicas, ``fold_lanes``), if renew[r]: max_p[r] = max |p| from the replica's
+    """Block r, launched over (replicas, ``block_lanes``), if renew[r]: max_p[r] = max |p| from the replica's
     BINS entries of ``pstats`` (which are zeroed for the next direction); the direction is renewed."""
     r, lane = wp.tid()
     if st.renew[r] == 0:
@@ -604,14 +604,17 @@ def lbfgs_fold_direction(st: LbfgsReplicas, pstats: wp.array(dtype=wp.float64)):
 def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float64, move_limit: wp.float64,
                moved: wp.array(dtype=wp.float64), prune_limit: wp.float64, active_moved: wp.array(dtype=wp.float64),
                go: wp.array(dtype=wp.int32), prune: wp.array(dtype=wp.int32), active_count: wp.array(dtype=wp.int32)):
-    """One thread: the next trial's λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) for every
-    searching replica (0 for the others); go[0] = 1 while some replica searches, none has become NaN or
-    infinite, and moved[0] ≤ move_limit, moved[0] being the largest move of a bead since the neighbour
-    list was built (nm, ``accept_trial``). Then whether the next trial prunes the active list
-    (kernels/neighbors.py ``prune_due``, with ``prune_limit``)."""
+    """One block, launched over (1, ``block_lanes``), its threads taking every lanes-th replica: the next
+    trial's λ_r = factor_r · min(cap_r, max_displacement / max|p|_r) for every searching replica (0 for the
+    others); go[0] = 1 while some replica searches, none has become NaN or infinite, and moved[0] ≤
+    move_limit, moved[0] being the largest move of a bead since the neighbour list was built (nm,
+    ``accept_trial``). Then whether the next trial prunes the active list (kernels/neighbors.py
+    ``prune_due``, with ``prune_limit``). One thread looping over 64 replicas took 15 µs (H200)."""
+    _, lane = wp.tid()
+    lanes = wp.block_dim()
     searching = int(0)
     failed = int(0)
-    for r in range(replicas):
+    for r in range(lane, replicas, lanes):
         lam = wp.float64(0.0)
         if st.status[r] == LBFGS_SEARCHING:
             lam = st.factor[r] * wp.min(st.cap[r], max_displacement / wp.max(st.max_p[r], wp.float64(1.0e-300)))
@@ -619,10 +622,13 @@ def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float
         if st.status[r] == LBFGS_NOT_FINITE:
             failed = 1
         st.lam[r] = lam
-    go[0] = int(0)
-    if searching == 1 and failed == 0 and moved[0] <= move_limit:
-        go[0] = 1
-    prune_due(active_moved, prune_limit, prune, active_count)
+    any_searching = wp.tile_max(wp.tile(searching))
+    any_failed = wp.tile_max(wp.tile(failed))
+    if lane == 0:
+        go[0] = int(0)
+        if any_searching[0] == 1 and any_failed[0] == 0 and moved[0] <= move_limit:
+            go[0] = 1
+        prune_due(active_moved, prune_limit, prune, active_count)
 
 
 @wp.kernel

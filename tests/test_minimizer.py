@@ -288,8 +288,8 @@ def test_block_folds_sum_and_take_the_max_of_each_block(device):
     renewed replicas, their bins zeroed, the other replica's left as they were."""
     from warpmedyan.kernels import minimizer as km
     from warpmedyan.kernels.reduction import HISTORY_BINS, REDUCTION_BINS
-    from warpmedyan.launches import fold_lanes
-    rng, lanes, replicas = np.random.default_rng(4), fold_lanes(device), 3
+    from warpmedyan.launches import block_lanes
+    rng, lanes, replicas = np.random.default_rng(4), block_lanes(device), 3
     for kernel, bins, blocks in ((km.fold_blocks, REDUCTION_BINS, 5), (km.fold_history_blocks, HISTORY_BINS, 4)):
         stride = blocks * bins + 7  # a replica's blocks need not fill its stride
         values = rng.uniform(-1.0, 1.0, replicas * stride)

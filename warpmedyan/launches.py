@@ -15,18 +15,18 @@ from contextlib import contextmanager
 
 import warp as wp
 
-__all__ = ["PatchedLaunches", "fold_lanes", "launch_key"]
+__all__ = ["PatchedLaunches", "block_lanes", "launch_key"]
 
 
 _SCALARS = frozenset({bool, int, float, wp.int32, wp.int64, wp.uint32, wp.float32, wp.float64})
 _FLOATS = frozenset({float, wp.float32, wp.float64})
 
 
-def fold_lanes(device) -> int:
-    """The trailing launch dimension of a block-wise fold (kernels/minimizer.py ``fold_blocks``): one block
-    of threads per folded quantity. That is Warp's default block on a GPU (256 threads; Warp builds a
-    module once per block size, so every launch keeps the default), and one thread on the CPU, whose
-    tile reductions then run in order."""
+def block_lanes(device) -> int:
+    """The trailing launch dimension of the kernels that work block by block (kernels/minimizer.py
+    ``fold_blocks``, ``lbfgs_next``): one block of threads per folded quantity. That is Warp's default
+    block on a GPU (256 threads; Warp builds a module once per block size, so every launch keeps the
+    default), and one thread on the CPU, whose tile reductions then run in order."""
     return 1 if wp.get_device(device).is_cpu else 256
 
 

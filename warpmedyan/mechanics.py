@@ -29,7 +29,7 @@ from .kernels import springs as ks
 from .kernels import volume_exclusion as kv
 from .kernels.precision import for_precision
 from .kernels.reduction import REDUCTION_BINS as BINS
-from .launches import PatchedLaunches, fold_lanes
+from .launches import PatchedLaunches, block_lanes
 from .neighbors import CandidatePairs
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings, Scene
 from .state import State
@@ -264,7 +264,7 @@ class ForceField:
     def fold(self) -> None:
         """Fold the bins of ``stats`` into ``summary``: per replica the term energies and max |f|, Σ f·f,
         Σ f·f_old, Σ f·p (max |p| and λ are left as they are)."""
-        self.launches(km.fold_blocks, (self.replicas, len(TERMS) + 4, fold_lanes(self.state.device)),
+        self.launches(km.fold_blocks, (self.replicas, len(TERMS) + 4, block_lanes(self.state.device)),
                       [self.stats, self.stride, len(TERMS), 0, self.WIDTH], [self.summary])
 
     def read_summary(self) -> np.ndarray:

@@ -27,7 +27,7 @@ from .kernels import minimizer as km
 from .kernels import preconditioner as kp
 from .kernels.precision import for_precision
 from .kernels.reduction import HISTORY_BINS
-from .launches import fold_lanes
+from .launches import block_lanes
 from .scene import MAX_MONOMERS_PER_CYLINDER, MONOMER_LENGTH_NM, MinimizerSettings
 
 __all__ = ["CONTACT_FLOOR", "FilamentPreconditioner", "contact_range"]
@@ -126,5 +126,5 @@ class FilamentPreconditioner:
                [field.count["filaments"], forces, y, coefficients, renew, fil.pointed, fil.barbed, fil.alive,
                 cyl.bead0, cyl.bead1, cyl.next, cyl.prev, field.replica, field.first["beads"], self.diag, self.lower1,
                 self.lower2, HISTORY_BINS], [self.solved, self.dots])
-        launch(km.fold_history_blocks, (field.replicas, width, fold_lanes(st.device)),
+        launch(km.fold_history_blocks, (field.replicas, width, block_lanes(st.device)),
                [self.dots, width * HISTORY_BINS, -1, 0, width], [self.products])
