@@ -337,8 +337,8 @@ def test_a_window_split_by_lack_of_rows_is_bit_identical(monkeypatch):
         stalls = []
         original = FilamentChemistry.after_launch
 
-        def after_launch(self):
-            stalled = original(self)
+        def after_launch(self, counters=None):
+            stalled = original(self, counters)
             stalls.append(stalled)
             return stalled
         monkeypatch.setattr(FilamentChemistry, "after_launch", after_launch)

@@ -151,18 +151,34 @@ def test_a_batch_runs_its_host_loops_on_threads_as_each_replica_alone(monkeypatc
     """Three replicas' event loops, staged and run on a pool of three threads (as direct CPU launches,
     and mirrored), give each replica's run alone, bit for bit. The first replica's filament arrays get
     one spare row only, so its loops stall for lack of rows while the others finish: its continuations
-    are staged and run alone, after the three first launches ran together."""
+    are staged and run alone, after the three first launches ran together. After each round the batch reads
+    the running replicas' live-row counters at once, and hands each engine its own."""
     monkeypatch.setattr(batch_module, "host_threads", lambda: 3)
     rounds = []  # (launches, on the pool) of each call
     run = batch_module.run_host_launches
     monkeypatch.setattr(batch_module, "run_host_launches",
                         lambda launches, pool: (rounds.append((len(launches), pool is not None)), run(launches, pool)))
+    reads = []  # the replicas each read of the counters covered
+    read = Batch._read_engine_counters
+    monkeypatch.setattr(Batch, "_read_engine_counters", lambda self, running: (reads.append(len(running)),
+                                                                                read(self, running))[1])
     batch = Batch(sims=[Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)],
                   together=True)  # a GPU's way: on the CPU each replica steps alone by default
     tight = batch.sims[0].filament_chemistry
     roomy = FilamentChemistry.before_launch
     monkeypatch.setattr(FilamentChemistry, "before_launch",
                         lambda self: with_one_spare_row(self) if self is tight else roomy(self))
+    in_batch = [sim.filament_chemistry for sim in batch.sims]
+    read_alone = []  # batch replicas that read their own counters
+    after = FilamentChemistry.after_launch
+
+    def after_launch(self, counters=None):
+        if counters is None and any(self is c for c in in_batch):
+            read_alone.append(self)
+        if counters is not None:
+            assert np.array_equal(counters, self.counters.numpy())  # this replica's own, as on the device
+        return after(self, counters)
+    monkeypatch.setattr(FilamentChemistry, "after_launch", after_launch)
     alone = [Simulation(busy_scene(), device="cpu", seed=7 + r, nrm_host=host) for r in range(3)]
     windows = 2
     for window in range(windows):
@@ -172,6 +188,8 @@ def test_a_batch_runs_its_host_loops_on_threads_as_each_replica_alone(monkeypatc
             assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
     assert rounds.count((3, True)) == windows  # each window's first launches, all three on the pool
     assert (1, False) in rounds  # continuations of the tight replica alone
+    # one read after each round of launches but the last of a window, the first of each for all three
+    assert len(reads) == len(rounds) - windows and reads.count(3) == windows and not read_alone
     assert len({int(s.engine.events().sum()) for s in alone}) == 3
 
 

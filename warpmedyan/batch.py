@@ -123,6 +123,7 @@ class Batch:
         self._listing = BatchListing(self.device)
         self._counts: wp.array | None = None  # the replicas' site counts, read at once (:meth:`_read_counts`)
         self._detached: wp.array | None = None  # their detached springs, read at once (:meth:`_refresh_attachments`)
+        self._engine_counters: wp.array | None = None  # their engines' live rows, read at once (_read_engine_counters)
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
         self.first = first  # the index of sims[0] among the base seed's replicas
 
@@ -273,8 +274,9 @@ class Batch:
         for r in running:
             self._on_stream(r, lambda t, r=r: self.sims[r].engine.launch_advance(t, deferred), ends[r])
         run_host_launches(deferred, self._threads(len(deferred)))
-        while running:  # the first read waits for every stream
-            stalled = [r for r in running if self.sims[r].engine.stalled()]
+        while running:
+            counters = self._read_engine_counters(running)
+            stalled = [r for r in running if self.sims[r].engine.stalled(counters[r])]
             for r in set(running) - set(stalled):
                 self.sims[r].engine.arrive(ends[r])
             deferred = []
@@ -282,6 +284,35 @@ class Batch:
                 self._on_stream(r, lambda t, r=r: self.sims[r].engine.relaunch(t, deferred), ends[r])
             run_host_launches(deferred, self._threads(len(deferred)))
             running = stalled
+
+    def _read_engine_counters(self, running: list[int]) -> dict[int, list[np.ndarray]]:
+        """The live-row counters that each running replica's engine reads after a launch
+        (``engine.counter_arrays``), copied into one array after every replica's stream (one launch) and
+        read with one read, instead of a read, and a wait for the device, per array; per replica the host
+        copies in the engine's order."""
+        arrays = {r: self.sims[r].engine.counter_arrays() for r in running}
+        words = sum(a.size for group in arrays.values() for a in group)
+        if words == 0:
+            return {r: [] for r in running}
+        if self._engine_counters is None or self._engine_counters.size < words:
+            self._engine_counters = wp.zeros(words, dtype=wp.int32, device=self.device)
+        device = wp.get_device(self.device)
+        if device.is_cuda:  # every replica's engine launch, on its own stream, before the copies
+            for r in running:
+                device.stream.wait_stream(self._stream(r))
+        first = 0
+        for group in arrays.values():
+            for a in group:
+                self._copies.copy_words(self._engine_counters, a, a.size, dst_word=first)
+                first += a.size
+        self._copies.launch()
+        values, first, out = self._engine_counters.numpy(), 0, {}
+        for r, group in arrays.items():
+            out[r] = []
+            for a in group:
+                out[r].append(values[first:first + a.size])
+                first += a.size
+        return out
 
     def _threads(self, launches: int) -> ThreadPoolExecutor | None:
         """The pool that runs staged host launches (None where one core, or one launch, is all)."""

@@ -354,9 +354,10 @@ class BindingChemistry:
             group.reserve(group.count + SPARE_ROWS + group.count // 8)
         self.pool = self._struct()
 
-    def after_launch(self) -> None:
-        """Read the live row counts (and the unbindings so far) back into the state."""
-        counters = self.counters.numpy()
+    def after_launch(self, counters: np.ndarray | None = None) -> None:
+        """Read the live row counts (and the unbindings so far) back into the state (or take ``counters``, a
+        host copy of ``self.counters`` that a batch read for all its replicas at once)."""
+        counters = self.counters.numpy() if counters is None else counters
         self.state.linkers.count, self.state.motors.count = int(counters[0]), int(counters[1])
         self._unbound = (int(counters[kb.REMOVED_LINKERS]), int(counters[kb.REMOVED_MOTORS]))
 

@@ -349,10 +349,17 @@ class NRMEngine:
         else:
             self._advance_launch(t_end, deferred)
 
-    def stalled(self) -> bool:
-        """After a launch: read the live counts back; whether it stopped for lack of rows (then
-        :meth:`relaunch` continues it, after growing the arrays)."""
-        return bool(self.network.channels) and self._after_launch()
+    def stalled(self, counters: list[np.ndarray] | None = None) -> bool:
+        """After a launch: read the live counts back, or take ``counters``, host copies of the arrays of
+        :meth:`counter_arrays` in their order (a batch reads every replica's at once); whether it stopped for
+        lack of rows (then :meth:`relaunch` continues it, after growing the arrays)."""
+        return bool(self.network.channels) and self._after_launch(counters)
+
+    def counter_arrays(self) -> list[wp.array]:
+        """The device arrays :meth:`stalled` reads after a launch (none: it reads nothing)."""
+        if not self.network.channels or self.filaments is None:
+            return []
+        return ([self.binding.counters] if self.binding is not None else []) + [self.filaments.counters]
 
     def relaunch(self, t: float, deferred: list[HostLaunch] | None = None) -> None:
         """Continue a stalled advance to time t (s), with room made first; no host read."""
@@ -380,13 +387,15 @@ class NRMEngine:
         fil.before_launch()
         return fil.pool, bp, fil.state.beads.x, fil.state.beads.free
 
-    def _after_launch(self) -> bool:
-        """Read live counts back; whether the launch stopped for lack of rows."""
+    def _after_launch(self, counters: list[np.ndarray] | None = None) -> bool:
+        """Read live counts back (or take ``counters``, as :meth:`stalled`); whether the launch stopped for
+        lack of rows."""
         if self.filaments is None:
             return False
+        given = list(counters) if counters is not None else None
         if self.binding is not None:
-            self.binding.after_launch()
-        return self.filaments.after_launch()
+            self.binding.after_launch(given.pop(0) if given is not None else None)
+        return self.filaments.after_launch(given.pop(0) if given is not None else None)
 
     def copy_numbers(self) -> np.ndarray:
         """(replicas, slots) copy numbers."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numpy as np
 import warp as wp
 
 from .copies import CopyTable, Scratch
@@ -124,9 +125,10 @@ class FilamentChemistry:
             group.reserve(group.count + SPARE_ROWS + group.count // 8)
         self.pool = self._struct()
 
-    def after_launch(self) -> bool:
-        """Read the live counts back into the state; returns whether the launch stopped for lack of rows."""
-        counters = self.counters.numpy()
+    def after_launch(self, counters: np.ndarray | None = None) -> bool:
+        """Read the live counts back into the state (or take ``counters``, a host copy of ``self.counters``
+        that a batch read for all its replicas at once); returns whether the launch stopped for lack of rows."""
+        counters = self.counters.numpy() if counters is None else counters.copy()
         self._removed = int(counters[kfc.REMOVED])  # read here once; compact() needs it after the window
         st = self.state
         st.beads.count, st.cylinders.count, st.filaments.count = (int(v) for v in counters[:3])

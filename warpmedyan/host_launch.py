@@ -30,9 +30,9 @@ __all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
 
 class HostLaunch:
     """A recorded CPU kernel launch, with the copies around it: :meth:`wait` for the copies to the
-    host (queued on ``stream``), :meth:`run` the kernel (from any thread), :meth:`finish` by queueing
+    host (queued on ``stream``), :meth:`run` the kernel (from any thread), :meth:`send_back` by queueing
     ``back`` (a callable that copies the kernel's results to the device on ``stream``; None: nothing to
-    copy) and waiting for it.
+    copy), and :meth:`finish` by waiting for it (queueing it first where not sent).
 
     A recorded launch holds its struct arguments by reference (Warp packs them when it runs): nothing
     may change a struct instance it was given between recording and :meth:`run`. The engines' pools
@@ -44,7 +44,7 @@ class HostLaunch:
 
     def __init__(self, command, back: Callable[[], None] | None = None, stream: wp.Stream | None = None):
         self.command, self.back, self.stream = command, back, stream
-        self.ran = self.finished = False
+        self.ran = self.sent = self.finished = False
 
     def wait(self) -> None:
         if self.stream is not None:
@@ -54,9 +54,13 @@ class HostLaunch:
         self.command.launch()
         self.ran = True
 
-    def finish(self) -> None:
-        if self.back is not None:
+    def send_back(self) -> None:
+        if not self.sent and self.back is not None:
             self.back()
+        self.sent = True
+
+    def finish(self) -> None:
+        self.send_back()
         if self.stream is not None:  # the results are on the device before any host read of them
             wp.synchronize_stream(self.stream)
         self.finished = True
@@ -75,7 +79,9 @@ def host_threads() -> int:
 
 def run_host_launches(launches: list[HostLaunch], pool: ThreadPoolExecutor | None) -> None:
     """Complete staged launches: wait for all their copies, run the kernels on ``pool`` (in order
-    when None or only one), then finish them in order."""
+    when None or only one), then queue every launch's copies back before waiting for any (each launch
+    of a batch replica on its own stream, so that the waits overlap instead of adding up), and finish
+    them in order."""
     for launch in launches:
         launch.wait()
     if pool is None or len(launches) < 2:
@@ -86,6 +92,8 @@ def run_host_launches(launches: list[HostLaunch], pool: ThreadPoolExecutor | Non
         wait(futures)  # all of them, so that none still runs when an error is raised
         for future in futures:
             future.result()  # the first error, if any: the launches are then not finished
+    for launch in launches:
+        launch.send_back()
     for launch in launches:
         launch.finish()
 

@@ -75,9 +75,13 @@ class TauLeapEngine(NRMEngine):
         (and nothing is deferred)."""
         self.advance_to(t)
 
-    def stalled(self) -> bool:
+    def stalled(self, counters: list | None = None) -> bool:
         """Never: :meth:`launch_advance` went all the way."""
         return False
+
+    def counter_arrays(self) -> list:
+        """Nothing for :meth:`stalled` to read."""
+        return []
 
     def arrive(self, t: float) -> None:
         """Nothing is left after :meth:`launch_advance`, which set the clock."""
