@@ -62,7 +62,7 @@ TIMED = ("batch.Batch.chemistry", "batch.Batch._begin_chemistry", "batch.Batch._
          "binding.BindingChemistry.list_near", "binding.BindingChemistry.prepare_rows",
          "binding.BindingChemistry._near", "binding.BindingChemistry._count_partners",
          "near_sites.BatchListing.list", "near_sites.NearListing.run", "near_sites.NearListing._count_partners",
-         "binding.BindingChemistry.link_bound", "binding.BindingChemistry._prefix_sum",
+         "binding.BindingChemistry.link_bound", "batch.Batch._finish_bindings",
          "binding.BindingChemistry.before_launch", "binding.BindingChemistry.after_launch",
          "binding.BindingChemistry.finish_window", "binding.BindingChemistry._drop_unbound",
          "filament_chemistry.FilamentChemistry.prepare", "filament_chemistry.FilamentChemistry.before_launch",
@@ -70,8 +70,8 @@ TIMED = ("batch.Batch.chemistry", "batch.Batch._begin_chemistry", "batch.Batch._
          "simulation.Simulation.begin_chemistry", "simulation.Simulation.count_sites",
          "simulation.Simulation.begin_engine", "simulation.Simulation.end_chemistry",
          "simulation.Simulation.transport_at", "diffusion_split.DiffusionPropagator.apply",
-         "batch.Batch.mechanics", "batch.Batch._gather", "batch.minimize", "mechanics.ForceField.load_forces",
-         "simulation.Simulation.update_rates")
+         "simulation.Simulation.close_chemistry", "batch.Batch.mechanics", "batch.Batch._gather", "batch.minimize",
+         "mechanics.ForceField.load_forces", "simulation.Simulation.update_rates")
 """Functions of warpmedyan (module.owner.name) that ``--timers`` times."""
 
 

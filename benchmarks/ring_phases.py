@@ -17,8 +17,8 @@ untimed windows, then
 
 The phases nest: ``Batch.chemistry`` holds the chemistry's phases (``Batch._begin_chemistry`` the
 preparation: each replica's sites, the near sites of all at once, the bound rows, the engines' refresh),
-``Batch.mechanics`` the gather, the minimization and the rates, ``BindingChemistry.finish_window`` the
-unbound rows' compaction.
+``Batch.mechanics`` the gather, the minimization and the rates, ``Batch._finish_bindings`` (a replica
+alone: ``BindingChemistry.finish_window``) the unbound rows' compaction.
 
     python benchmarks/ring_phases.py [--device cuda:0] [--replicas 1 15] [--windows 10] [--warmup 8]
         [--diffusion-step 0.01] [--max-displacement 1.0] [--scene FILE] [--together] [--json out.json]
@@ -55,8 +55,8 @@ from warpmedyan.simulation import Simulation  # noqa: E402
 PHASES = ((FilamentChemistry, "prepare"), (BindingChemistry, "prepare"), (BindingChemistry, "prepare_sites"),
           (BindingChemistry, "list_near"), (BindingChemistry, "prepare_rows"), (Batch, "_begin_chemistry"),
           (NRMEngine, "refresh"), (Batch, "_advance_engines"), (Simulation, "transport_at"),
-          (BindingChemistry, "finish_window"),
-          (BindingChemistry, "_drop_unbound"), (FilamentChemistry, "compact"), (ForceField, "refresh_terms"),
+          (BindingChemistry, "finish_window"), (BindingChemistry, "_drop_unbound"), (Batch, "_finish_bindings"),
+          (FilamentChemistry, "compact"), (ForceField, "refresh_terms"),
           (Batch, "_gather"), (batch_module, "minimize"), (Simulation, "update_rates"), (Batch, "chemistry"),
           (Batch, "mechanics"))
 

@@ -81,6 +81,39 @@ def test_a_batch_equals_separate_runs_with_the_same_seeds(device, method, togeth
     assert sum(int(f["motors"]) + int(f["linkers"]) for f in finals) > 0, "no linker or motor bound: a weak test"
 
 
+def test_a_batch_drops_every_replicas_unbound_rows_at_once(monkeypatch):
+    """The window's end of a batch drops the unbound linkers and motors of all replicas together (one read
+    of their kept counts, one gather launch, one copy-back launch) and leaves each replica the rows its own
+    window end leaves, bit for bit: three replicas stepped together against three alone, over windows in
+    which rows were dropped; the batch never drops one replica's rows alone."""
+    from warpmedyan.binding import BindingChemistry
+    scene = actomyosin_scene()
+    batch = Batch(scene, replicas=3, device="cpu", seed=21, together=True)
+    alone = [Simulation(scene, device="cpu", seed=replica_seed(21, r)) for r in range(3)]
+    in_batch = [sim.binding for sim in batch.sims]
+    dropped_alone = []
+    drop = BindingChemistry._drop_unbound
+    monkeypatch.setattr(BindingChemistry, "_drop_unbound", lambda self, name, group: (
+        dropped_alone.append(any(self is b for b in in_batch)), drop(self, name, group))[1])
+    kept_counts = []
+    copy_back = BindingChemistry.copy_back_kept
+    monkeypatch.setattr(BindingChemistry, "copy_back_kept", lambda self, name, group, kept, copies: (
+        kept_counts.append((group.count, kept)), copy_back(self, name, group, kept, copies))[1])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for window in range(5):
+            batch.step()
+            for r, sim in enumerate(alone):
+                sim.step()
+                assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
+                for name in ("linkers", "motors"):
+                    for column in getattr(sim.state, name).specs:
+                        assert np.array_equal(getattr(batch.sims[r].state, name).host(column),
+                                              getattr(sim.state, name).host(column)), f"{name}.{column}"
+    assert not any(dropped_alone) and len(dropped_alone) > 0  # the replicas alone dropped rows; the batch not
+    assert any(before > kept for before, kept in kept_counts), "no row was dropped: a weak test"
+
+
 def test_replicas_do_not_interact_through_volume_exclusion(device):
     """Replicas overlap in space; the pair list must not join two of them. One replica's filaments
     copied into a second replica: the batch energy of each equals the energy alone."""

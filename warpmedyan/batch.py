@@ -124,6 +124,7 @@ class Batch:
         self._counts: wp.array | None = None  # the replicas' site counts, read at once (:meth:`_read_counts`)
         self._detached: wp.array | None = None  # their detached springs, read at once (:meth:`_refresh_attachments`)
         self._engine_counters: wp.array | None = None  # their engines' live rows, read at once (_read_engine_counters)
+        self._kept: wp.array | None = None  # the bound rows each replica keeps at the window's end (_finish_bindings)
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
         self.first = first  # the index of sims[0] among the base seed's replicas
 
@@ -217,8 +218,9 @@ class Batch:
             self._advance_engines(targets, overlap)
             for r, t in targets.items():
                 self.sims[r].transport_at(t)
-        for sim, t_end, detached in zip(self.sims, ends, self._refresh_attachments()):
-            sim.end_chemistry(t_end, detached)
+        self._finish_bindings(self._refresh_attachments())
+        for sim, t_end in zip(self.sims, ends):
+            sim.close_chemistry(t_end)
 
     def _refresh_attachments(self) -> list[np.ndarray | None]:
         """Every replica's attachment refresh (``BindingChemistry.refresh_attachments``), its detached
@@ -232,6 +234,36 @@ class Batch:
                 sim.binding.refresh_attachments(sim.filament_chemistry.pool, self._detached, 2 * r)
         counts = self._detached.numpy().reshape(self.replicas, 2)
         return [counts[r].copy() if sim.binding is not None else None for r, sim in enumerate(self.sims)]
+
+    def _finish_bindings(self, detached: list[np.ndarray | None]) -> None:
+        """Every replica's ``BindingChemistry.finish_window`` with its ``detached`` counts, the unbound rows of
+        all replicas dropped together: the prefix sums of their ``alive`` columns, one read of every kept
+        count (one copy launch), one launch gathering every replica's kept rows and one copying them back
+        and setting their device counters (instead of a read, two launches and a write per replica and
+        group)."""
+        drops, closing = [], []  # (binding, name, group, index) of each group with rows; (binding, dropped)
+        for sim, lost in zip(self.sims, detached):
+            if sim.binding is None:
+                continue
+            dropping = sim.binding.dropping(lost)
+            drops += [(sim.binding, name, group, sim.binding.keep_index(name, group))
+                      for name, group in dropping if group.count]
+            closing.append((sim.binding, bool(dropping)))
+        if drops:
+            if self._kept is None or self._kept.size < len(drops):
+                self._kept = wp.zeros(2 * self.replicas, dtype=wp.int32, device=self.device)
+            for k, (_, _, group, index) in enumerate(drops):
+                self._copies.copy_words(self._kept, index, 1, dst_word=k, src_word=group.count)
+            self._copies.launch()
+            kept = self._kept.numpy()[:len(drops)].tolist()
+            for binding, name, group, index in drops:
+                binding.gather_kept(name, group, index, self._copies)
+            self._copies.launch()
+            for (binding, name, group, _), n in zip(drops, kept):
+                binding.copy_back_kept(name, group, n, self._copies)
+        for binding, dropped in closing:
+            binding.close_window(dropped, self._copies)
+        self._copies.launch()
 
     def _begin_chemistry(self, ends: list[float]) -> None:
         """Every replica's :meth:`Simulation.begin_chemistry` to ``ends``, with the near sites of the

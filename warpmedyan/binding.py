@@ -170,11 +170,6 @@ class BindingChemistry:
         entries per site and the lists (:attr:`lists`)."""
         return (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), *self.slots.items(), *self.lists.items())
 
-    def _prefix_sum(self, name: str, counts: wp.array, n: int) -> tuple[wp.array, int]:
-        """(starts, total): :meth:`_starts` and its last element read."""
-        start = self._starts(name, counts, n)
-        return start, int(start[n:].numpy()[0])
-
     def _starts(self, name: str, counts: wp.array, n: int) -> wp.array:
         """Starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], on the device.
         starts[0] is never written: it is zero from the kept buffer's allocation (:class:`Scratch` zeroes new
@@ -382,36 +377,67 @@ class BindingChemistry:
         """Attachment fractions on the (grown or shrunk) cylinders (:meth:`refresh_attachments`, unless a
         batch did it and gives the ``detached`` counts of linkers and motors it read), then drop unbound rows
         (only where the window unbound something or a permanent spring lost its monomer)."""
-        st = self.state
         if detached is None:
             detached = self.refresh_attachments(filament_pool).numpy()
-        changed = False
-        for name, unbound, lost in zip(("linkers", "motors"), self._unbound, detached):
-            if unbound or lost:
-                self._drop_unbound(name, getattr(st, name))
-                changed = True
-        if changed:
-            self.counters.assign(np.array([st.linkers.count, st.motors.count, 0, 0], dtype=np.int32))
+        dropping = self.dropping(detached)
+        for name, group in dropping:
+            self._drop_unbound(name, group)
+        self.close_window(bool(dropping))
+
+    def dropping(self, detached: np.ndarray) -> list[tuple[str, object]]:
+        """(name, group) of linkers and motors whose unbound rows must be dropped at the window's end: those
+        the window unbound or that lost a permanent spring's monomer (``detached``, as :meth:`finish_window`)."""
+        return [(name, getattr(self.state, name)) for name, unbound, lost in
+                zip(("linkers", "motors"), self._unbound, detached) if unbound or lost]
+
+    def close_window(self, dropped: bool, copies: CopyTable | None = None) -> None:
+        """The end of :meth:`finish_window` once the rows are dropped: where ``dropped``, the device counters
+        set to the live rows (and the unbindings to zero), written now or, given ``copies``, as fill jobs
+        there (a batch writes every replica's in its launch); the pool made for the rows' arrays."""
+        st = self.state
+        if dropped:
+            if copies is None:
+                self.counters.assign(np.array([st.linkers.count, st.motors.count, 0, 0], dtype=np.int32))
+            else:
+                copies.fill(self.counters, 1, st.linkers.count, dst_row=0)
+                copies.fill(self.counters, 1, st.motors.count, dst_row=1)
+                copies.fill(self.counters, 2, 0, dst_row=2)
             self._unbound = (0, 0)
         self.pool = self._struct()
 
     def _drop_unbound(self, name: str, group) -> None:
         """Keep the rows of ``group`` (linkers or motors) whose ``alive`` (0 or 1) is 1, in order, on the
-        device: index = the exclusive prefix sum of alive (one host read: the new count); one launch
-        gathers the kept rows of every column into scratch columns, one copies them back
-        (warpmedyan/copies.py). ``alive`` itself is written only by the second."""
+        device: :meth:`keep_index`, one host read of the new count, then :meth:`gather_kept` and
+        :meth:`copy_back_kept`, one launch each (a batch reads every replica's count at once, and gathers
+        and copies back every replica's rows in one launch each)."""
         n = group.count
         if n == 0:
             return
-        index, kept = self._prefix_sum(name + "_keep", group.alive, n)
-        scratch = {column: self.scratch.rows(f"{name}_{column}", n, *spec)
-                   for column, spec in group.specs.items()}
-        for column, out in scratch.items():
-            self._copies.copy(out, group.arrays[column], n, keep=group.alive, index=index)
+        index = self.keep_index(name, group)
+        kept = int(index[n:].numpy()[0])
+        self.gather_kept(name, group, index, self._copies)
         self._copies.launch()
-        for column, out in scratch.items():
-            self._copies.copy(group.arrays[column], out, kept)
+        self.copy_back_kept(name, group, kept, self._copies)
         self._copies.launch()
+
+    def keep_index(self, name: str, group) -> wp.array:
+        """index = the exclusive prefix sum of the ``alive`` column of ``group``'s count (> 0) of rows, n + 1
+        long (index[n]: the rows kept), on the device."""
+        return self._starts(name + "_keep", group.alive, group.count)
+
+    def gather_kept(self, name: str, group, index: wp.array, copies: CopyTable) -> None:
+        """Jobs in ``copies`` gathering the kept rows of every column of ``group`` (to row index[r]) into
+        scratch columns (warpmedyan/copies.py); ``alive`` itself is written only by :meth:`copy_back_kept`."""
+        n = group.count
+        for column, spec in group.specs.items():
+            copies.copy(self.scratch.rows(f"{name}_{column}", n, *spec), group.arrays[column], n,
+                        keep=group.alive, index=index)
+
+    def copy_back_kept(self, name: str, group, kept: int, copies: CopyTable) -> None:
+        """Jobs in ``copies`` copying the ``kept`` gathered rows back into ``group``'s columns (after the
+        gather's launch), whose count becomes ``kept``."""
+        for column, spec in group.specs.items():
+            copies.copy(group.arrays[column], self.scratch.rows(f"{name}_{column}", group.count, *spec), kept)
         group.count = kept
 
     def update_rates(self, filament_pool) -> None:

@@ -178,6 +178,12 @@ class Simulation:
         self.time = t_end
         if self.binding is not None:
             self.binding.finish_window(self.filament_chemistry.pool, detached)
+        self.close_chemistry(t_end)
+
+    def close_chemistry(self, t_end: float) -> None:
+        """The end of :meth:`end_chemistry` after the binding's window end (which a batch does for all its
+        replicas at once): the clock at ``t_end``, removed filament rows compacted, the terms refreshed."""
+        self.time = t_end
         self.filament_chemistry.compact()
         self.forcefield.refresh_terms()
 
