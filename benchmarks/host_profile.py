@@ -62,7 +62,7 @@ TIMED = ("batch.Batch.chemistry", "batch.Batch._begin_chemistry", "batch.Batch._
          "binding.BindingChemistry.list_near", "binding.BindingChemistry.prepare_rows",
          "binding.BindingChemistry._near", "binding.BindingChemistry._count_partners",
          "near_sites.BatchListing.list", "near_sites.NearListing.run", "near_sites.NearListing._count_partners",
-         "binding.BindingChemistry.link_bound", "batch.Batch._finish_bindings",
+         "binding.BindingChemistry.link_bound", "batch.Batch._finish_bindings", "batch.Batch._transport",
          "binding.BindingChemistry.before_launch", "binding.BindingChemistry.after_launch",
          "binding.BindingChemistry.finish_window", "binding.BindingChemistry._drop_unbound",
          "filament_chemistry.FilamentChemistry.prepare", "filament_chemistry.FilamentChemistry.before_launch",

@@ -125,6 +125,7 @@ class Batch:
         self._detached: wp.array | None = None  # their detached springs, read at once (:meth:`_refresh_attachments`)
         self._engine_counters: wp.array | None = None  # their engines' live rows, read at once (_read_engine_counters)
         self._kept: wp.array | None = None  # the bound rows each replica keeps at the window's end (_finish_bindings)
+        self._transported: wp.array | None = None  # their copy numbers at a diffusion split's transport (_transport)
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
         self.first = first  # the index of sims[0] among the base seed's replicas
 
@@ -216,8 +217,7 @@ class Batch:
         for k in range(max(map(len, stops), default=0)):  # one round per stop of a diffusion split, else one
             targets = {r: at[k] for r, at in enumerate(stops) if k < len(at)}
             self._advance_engines(targets, overlap)
-            for r, t in targets.items():
-                self.sims[r].transport_at(t)
+            self._transport(targets)
         self._finish_bindings(self._refresh_attachments())
         for sim, t_end in zip(self.sims, ends):
             sim.close_chemistry(t_end)
@@ -316,6 +316,39 @@ class Batch:
                 self._on_stream(r, lambda t, r=r: self.sims[r].engine.relaunch(t, deferred), ends[r])
             run_host_launches(deferred, self._threads(len(deferred)))
             running = stalled
+
+    def _transport(self, targets: dict[int, float]) -> None:
+        """The diffusion split's transport of each replica r whose ``targets[r]`` is one of its grid times
+        (``Simulation.transport_at``), for all of them at once: their engines' copy numbers copied into one
+        array (one launch, after every replica's stream) and read once, each replica's drawn on the host,
+        then written once and copied back (one launch), instead of a read and a write per replica."""
+        due = {r: k for r, t in targets.items() if (k := self.sims[r].transport_index(t)) is not None}
+        if len(due) < 2 or any(self.sims[r].engine.replicas != 1 for r in due):
+            for r in due:
+                self.sims[r].transport_at(targets[r])
+            return
+        counts = {r: self.sims[r].engine.schedule.counts for r in due}
+        first, words = {}, 0
+        for r, a in counts.items():
+            first[r], words = words, words + a.size
+        if self._transported is None or self._transported.size < words:
+            self._transported = wp.zeros(words, dtype=wp.int32, device=self.device)
+        device = wp.get_device(self.device)
+        if device.is_cuda:  # every replica's engine launch, on its own stream, before the copies
+            for r in due:
+                device.stream.wait_stream(self._stream(r))
+        for r, a in counts.items():
+            self._copies.copy_words(self._transported, a, a.size, dst_word=first[r])
+        self._copies.launch()
+        host = self._transported.numpy()[:words].copy()
+        for r, k in due.items():
+            run = slice(first[r], first[r] + counts[r].size)
+            host[run] = self.sims[r].transport.apply(host[run], k)
+        self._transported[:words].assign(host)
+        for r, a in counts.items():
+            self._copies.copy_words(a, self._transported, a.size, src_word=first[r])
+            self.sims[r].engine.mark_stale()
+        self._copies.launch()
 
     def _read_engine_counters(self, running: list[int]) -> dict[int, list[np.ndarray]]:
         """The live-row counters that each running replica's engine reads after a launch

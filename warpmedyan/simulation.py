@@ -125,9 +125,14 @@ class Simulation:
 
     def transport_at(self, t: float) -> None:
         """A diffusion split's transport (warpmedyan/diffusion_split.py) if t (s) is one of its grid times."""
-        k = self.transport.index(t) if self.transport is not None else None
+        k = self.transport_index(t)
         if k is not None:
             self.engine.set_copy_numbers(self.transport.apply(self.engine.copy_numbers()[0], k))
+
+    def transport_index(self, t: float) -> int | None:
+        """The grid index of the diffusion split's transport at t (s), or None (no split, or not one of its
+        times): a batch moves the copy numbers of all its replicas due at t in one read and one write."""
+        return self.transport.index(t) if self.transport is not None else None
 
     def _engine_to(self, t: float) -> None:
         for stop in self.engine_stops(t):
