@@ -183,6 +183,8 @@ def main() -> None:
     parser.add_argument("--ungraphed", action="store_true",
                         help="with --device-time: launch the minimizer's trials from the host, kernel by kernel")
     args = parser.parse_args()
+    if args.ungraphed and not args.device_time:
+        parser.error("--ungraphed lists the minimizer's kernels for --device-time; give both")
     if args.ungraphed:
         warpmedyan.batch.minimize = functools.partial(warpmedyan.batch.minimize, capture=False)
     timers = Timers() if args.timers else None  # wrapped before the batch binds any of them

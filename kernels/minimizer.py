@@ -7,7 +7,7 @@ replica, each quantity spread over BINS entries (kernels/reduction.py), and ``fo
 bins into a (replicas, k) summary, one block of threads per quantity and replica. Conjugate gradients
 read that summary on the host once per trial and write the line search's scalars (step cap and factor,
 β) into small (replicas, k) arrays. L-BFGS keeps its whole state on the device (``LbfgsReplicas``) and
-decides with one thread per replica.
+decides with one thread per replica (``lbfgs_next``: one block of threads for all).
 
 The kernels over beads take ``count`` first, a one-element device array holding the live rows
 (``ForceField.count``), and are launched over the capacity, as are the force kernels over their entities
@@ -27,13 +27,12 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.func
 def fold_tile(t: Any, b: wp.int32, max_block: wp.int32):
-    """The sum of tile ``t``'s entries, or their max where b = ``max_block``; a cooperative reduction of the
-    block's threads (wp.tile_sum: a fixed tree on a GPU, in order on the CPU's one thread)."""
-    total = wp.tile_sum(t)
-    largest = wp.tile_max(t)
+    """The sum of tile ``t``'s entries, or their max where b = ``max_block``, read by every thread of the
+    block: a cooperative reduction (wp.tile_sum: a fixed tree on a GPU, in order on the CPU's one thread).
+    b is the block's, so all of its threads take the same branch."""
     if b == max_block:
-        return largest[0]
-    return total[0]
+        return wp.tile_max(t)[0]
+    return wp.tile_sum(t)[0]
 
 
 @wp.kernel
@@ -138,12 +137,12 @@ def take_where(count: wp.array(dtype=wp.int32), take: wp.array(dtype=wp.int32), 
 @wp.kernel
 def lbfgs_history(count: wp.array(dtype=wp.int32), x_new: wp.array(dtype=Any), x_old: wp.array(dtype=Any),
                   f_new: wp.array(dtype=Any), f_old: wp.array(dtype=Any), replica: wp.array(dtype=wp.int32),
-                  first: wp.array(dtype=wp.int32), slot: wp.array(dtype=wp.int32), bins: wp.int32,
+                  first: wp.array(dtype=wp.int32), slot: wp.array(dtype=wp.int32),
                   s: wp.array2d(dtype=Any), y: wp.array2d(dtype=Any), dots: wp.array(dtype=wp.float64)):
     """For the replicas r with slot[r] ≥ 0, store the accepted step's pair in that slot: s = x_new − x_old
     (nm), y = g_new − g_old = f_old − f_new (pN), and reduce, for every slot j of the m = s.shape[0], five
-    products into blocks of ``bins`` entries at (5·m·r + 5j + {0..4})·bins: s_j·f_new, y_j·f_new, s·y_j,
-    y·y_j, s_j·y (float64)."""
+    products into blocks of HISTORY_BINS entries at (5·m·r + 5j + {0..4})·HISTORY_BINS: s_j·f_new, y_j·f_new,
+    s·y_j, y·y_j, s_j·y (float64), for ``fold_history_blocks``."""
     i = wp.tid()
     if i >= count[0]:  # launched over the capacity: rows past the count are idle
         return
@@ -158,17 +157,17 @@ def lbfgs_history(count: wp.array(dtype=wp.int32), x_new: wp.array(dtype=Any), x
     sd = wp.vec3d(si)
     yd = wp.vec3d(yi)
     fd = wp.vec3d(f_new[i])
-    b = (i - first[r]) % bins  # the bead's row within its replica
+    b = (i - first[r]) % HISTORY_BINS  # the bead's row within its replica
     memory = s.shape[0]
     for j in range(memory):
         sj = wp.vec3d(s[j, i])
         yj = wp.vec3d(y[j, i])
-        base = (5 * memory * r + 5 * j) * bins + b
+        base = (5 * memory * r + 5 * j) * HISTORY_BINS + b
         wp.atomic_add(dots, base, wp.dot(sj, fd))
-        wp.atomic_add(dots, base + bins, wp.dot(yj, fd))
-        wp.atomic_add(dots, base + 2 * bins, wp.dot(sd, yj))
-        wp.atomic_add(dots, base + 3 * bins, wp.dot(yd, yj))
-        wp.atomic_add(dots, base + 4 * bins, wp.dot(sj, yd))
+        wp.atomic_add(dots, base + HISTORY_BINS, wp.dot(yj, fd))
+        wp.atomic_add(dots, base + 2 * HISTORY_BINS, wp.dot(sd, yj))
+        wp.atomic_add(dots, base + 3 * HISTORY_BINS, wp.dot(yd, yj))
+        wp.atomic_add(dots, base + 4 * HISTORY_BINS, wp.dot(sj, yd))
 
 
 @wp.kernel
@@ -593,10 +592,10 @@ def lbfgs_fold_direction(st: LbfgsReplicas, pstats: wp.array(dtype=wp.float64)):
     r, lane = wp.tid()
     if st.renew[r] == 0:
         return
-    largest = wp.tile_max(wp.tile_load(pstats, shape=BINS, offset=r * BINS))
+    largest = wp.tile_max(wp.tile_load(pstats, shape=BINS, offset=r * BINS))[0]  # read by every thread
     wp.tile_store(pstats, wp.tile_zeros(shape=BINS, dtype=wp.float64), offset=r * BINS)
     if lane == 0:
-        st.max_p[r] = largest[0]
+        st.max_p[r] = largest
         st.renew[r] = 0
 
 
@@ -622,11 +621,11 @@ def lbfgs_next(st: LbfgsReplicas, replicas: wp.int32, max_displacement: wp.float
         if st.status[r] == LBFGS_NOT_FINITE:
             failed = 1
         st.lam[r] = lam
-    any_searching = wp.tile_max(wp.tile(searching))
-    any_failed = wp.tile_max(wp.tile(failed))
+    any_searching = wp.tile_max(wp.tile(searching))[0]  # read by every thread, outside the branch below
+    any_failed = wp.tile_max(wp.tile(failed))[0]
     if lane == 0:
         go[0] = int(0)
-        if any_searching[0] == 1 and any_failed[0] == 0 and moved[0] <= move_limit:
+        if any_searching == 1 and any_failed == 0 and moved[0] <= move_limit:
             go[0] = 1
         prune_due(active_moved, prune_limit, prune, active_count)
 

@@ -44,6 +44,7 @@ import warp as wp
 
 from .boundary import boundary_hessian
 from .precision import overload_precisions
+from .reduction import HISTORY_BINS
 from .volume_exclusion import closest_separation, exclusion_pair, pair_positions
 
 wp.set_module_options({"enable_backward": False})
@@ -331,12 +332,13 @@ def precondition(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), y
                  cyl_bead0: wp.array(dtype=wp.int32), cyl_bead1: wp.array(dtype=wp.int32),
                  cyl_next: wp.array(dtype=wp.int32), cyl_prev: wp.array(dtype=wp.int32),
                  replica: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32), diag: wp.array(dtype=wp.mat33d),
-                 lower1: wp.array(dtype=wp.mat33d), lower2: wp.array(dtype=wp.mat33d), bins: wp.int32,
+                 lower1: wp.array(dtype=wp.mat33d), lower2: wp.array(dtype=wp.mat33d),
                  solved: wp.array(dtype=Any), dots: wp.array(dtype=wp.float64)):
     """One thread per filament of a replica whose direction is renewed: solved = P⁻¹ q on its beads, with
     q = −f − Σ_j α_j y_j (α_j = coefficients[r, 2 + 2j], the first loop's), by forward and back
-    substitution along the chain; then the products y_j·P⁻¹q (j < m) and f·P⁻¹q into blocks of ``bins``
-    entries at ((m + 1) r + j)·bins, the bin that of the filament's first bead within its replica."""
+    substitution along the chain; then the products y_j·P⁻¹q (j < m) and f·P⁻¹q into blocks of HISTORY_BINS
+    entries at ((m + 1) r + j)·HISTORY_BINS, the bin that of the filament's first bead within its replica
+    (kernels/minimizer.py ``fold_history_blocks`` folds them)."""
     f = wp.tid()
     k = chain_head(f, count, alive, pointed, cyl_bead0)
     if k < 0:
@@ -365,7 +367,7 @@ def precondition(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), y
     x1 = wp.vec3d(0.0, 0.0, 0.0)
     x2 = wp.vec3d(0.0, 0.0, 0.0)
     fz = wp.float64(0.0)
-    base = (memory + 1) * r * bins + (head - first[r]) % bins
+    base = (memory + 1) * r * HISTORY_BINS + (head - first[r]) % HISTORY_BINS
     while k >= 0:  # back: x_k = z_k − L_k+1,kᵀ x_k+1 − L_k+2,kᵀ x_k+2
         xk = wp.vec3d(solved[k])
         if n1 >= 0:
@@ -374,14 +376,14 @@ def precondition(count: wp.array(dtype=wp.int32), forces: wp.array(dtype=Any), y
             xk = xk - wp.transpose(lower2[n2]) * x2
         solved[k] = type(forces[k])(xk)
         for j in range(memory):
-            wp.atomic_add(dots, base + j * bins, wp.dot(wp.vec3d(y[j, k]), xk))
+            wp.atomic_add(dots, base + j * HISTORY_BINS, wp.dot(wp.vec3d(y[j, k]), xk))
         fz += wp.dot(wp.vec3d(forces[k]), xk)
         n2 = n1
         n1 = k
         x2 = x1
         x1 = xk
         k, c = chain_next(k, c, cyl_bead0, cyl_prev)
-    wp.atomic_add(dots, base + memory * bins, fz)
+    wp.atomic_add(dots, base + memory * HISTORY_BINS, fz)
 
 
 overload_precisions(filament_blocks, lambda s, v: {"x": wp.array(dtype=v)})

@@ -295,7 +295,7 @@ def test_block_folds_sum_and_take_the_max_of_each_block(device):
         values = rng.uniform(-1.0, 1.0, replicas * stride)
         out = wp.full(replicas * (blocks + 2), -9.0, dtype=wp.float64, device=device)
         wp.launch(kernel, (replicas, blocks, lanes), [wp.array(values, dtype=wp.float64, device=device), stride,
-                                                      2, 1, blocks + 2], [out], device=device)
+                                                      2, 1, blocks + 2], [out], device=device, block_dim=lanes)
         got = out.numpy().reshape(replicas, blocks + 2)
         per_block = values.reshape(replicas, stride)[:, : blocks * bins].reshape(replicas, blocks, bins)
         expected = per_block.sum(axis=2)
@@ -307,12 +307,46 @@ def test_block_folds_sum_and_take_the_max_of_each_block(device):
     st.renew.assign(np.array([1, 0, 1], dtype=np.int32))
     bins = rng.uniform(0.0, 5.0, replicas * REDUCTION_BINS)
     pstats = wp.array(bins, dtype=wp.float64, device=device)
-    wp.launch(km.lbfgs_fold_direction, (replicas, lanes), [st, pstats], device=device)
+    wp.launch(km.lbfgs_fold_direction, (replicas, lanes), [st, pstats], device=device, block_dim=lanes)
     per_replica = bins.reshape(replicas, REDUCTION_BINS)
     assert np.array_equal(st.max_p.numpy(), [per_replica[0].max(), 0.0, per_replica[2].max()])
     assert np.array_equal(st.renew.numpy(), [0, 0, 0])
     left = pstats.numpy().reshape(replicas, REDUCTION_BINS)
     assert not left[[0, 2]].any() and np.array_equal(left[1], per_replica[1])
+
+
+@pytest.mark.parametrize("case", ["go", "not_finite", "moved_too_far", "none_searching"])
+def test_lbfgs_next_gives_every_replicas_step_and_whether_to_go_on(device, case):
+    """lbfgs_next over 300 replicas (more than one block's threads on a GPU): λ_r = factor_r · min(cap_r,
+    max_displacement / max|p|_r) for the searching replicas and 0 for the others, go = 1 only while some
+    replica searches, none became NaN or infinite and the list's move stays within its limit, and the
+    active list's prune flagged (its count and move reset) once its move passed the prune limit."""
+    from warpmedyan.kernels import minimizer as km
+    from warpmedyan.launches import block_lanes
+    rng, n, max_displacement = np.random.default_rng(8), 300, 1.0
+    status = rng.choice([km.LBFGS_SEARCHING, km.LBFGS_CONVERGED, km.LBFGS_NO_DESCENT], n).astype(np.int32)
+    if case == "none_searching":
+        status[status == km.LBFGS_SEARCHING] = km.LBFGS_CONVERGED
+    if case == "not_finite":
+        status[297] = km.LBFGS_NOT_FINITE
+    factor, cap, max_p = rng.uniform(0.1, 1.0, n), rng.uniform(0.01, 2.0, n), rng.uniform(0.0, 5.0, n)
+    max_p[:3] = 0.0  # no direction: the cap alone
+    st = lbfgs_replicas(n, 3, device)
+    for name, values in (("status", status), ("factor", factor), ("cap", cap), ("max_p", max_p)):
+        getattr(st, name).assign(values)
+    st.lam.fill_(-1.0)
+    moved = wp.array([2.0 if case == "moved_too_far" else 0.5], dtype=wp.float64, device=device)
+    active_moved = wp.array([3.0], dtype=wp.float64, device=device)
+    go, prune, active_count = (wp.array([v], dtype=wp.int32, device=device) for v in (7, 7, 42))
+    lanes = block_lanes(device)
+    wp.launch(km.lbfgs_next, (1, lanes), [st, n, wp.float64(max_displacement), wp.float64(1.0), moved,
+                                          wp.float64(2.5), active_moved], [go, prune, active_count],
+              device=device, block_dim=lanes)
+    searching = status == km.LBFGS_SEARCHING
+    expected = np.where(searching, factor * np.minimum(cap, max_displacement / np.maximum(max_p, 1e-300)), 0.0)
+    assert np.array_equal(st.lam.numpy(), expected)
+    assert go.numpy()[0] == int(case == "go")
+    assert prune.numpy()[0] == 1 and active_count.numpy()[0] == 0 and active_moved.numpy()[0] == 0.0
 
 
 def test_a_patched_launch_follows_alternating_arguments(device):
@@ -425,8 +459,8 @@ def test_replayed_launches_minimize_exactly_as_fresh_ones(method):
     from warpmedyan.launches import PatchedLaunches
 
     class Fresh(PatchedLaunches):  # packs every launch anew
-        def __call__(self, kernel, dim, inputs, outputs=()):
-            wp.launch(kernel, dim, inputs, outputs, device=self.device)
+        def __call__(self, kernel, dim, inputs, outputs=(), block_dim=None):
+            wp.launch(kernel, dim, inputs, outputs, device=self.device, block_dim=block_dim)
 
     results = []
     for fresh in (False, True):

@@ -23,10 +23,11 @@ _FLOATS = frozenset({float, wp.float32, wp.float64})
 
 
 def block_lanes(device) -> int:
-    """The trailing launch dimension of the kernels that work block by block (kernels/minimizer.py
-    ``fold_blocks``, ``lbfgs_next``): one block of threads per folded quantity. That is Warp's default
-    block on a GPU (256 threads; Warp builds a module once per block size, so every launch keeps the
-    default), and one thread on the CPU, whose tile reductions then run in order."""
+    """The threads per block of the kernels that work block by block (kernels/minimizer.py ``fold_blocks``,
+    ``fold_history_blocks``, ``lbfgs_fold_direction``, ``lbfgs_next``), which they are launched with as
+    both their trailing launch dimension and their ``block_dim``: one block per folded quantity. On a GPU
+    it is Warp's default block (256 threads: Warp builds a module once per block size, so the module's
+    other launches share the build), on the CPU one thread, whose tile reductions then run in order."""
     return 1 if wp.get_device(device).is_cpu else 256
 
 
@@ -69,11 +70,13 @@ class PatchedLaunches:
         self._records: dict[tuple, list] = {}  # signature → [record, dim, the arguments' keys]
         self._direct = False
 
-    def __call__(self, kernel, dim, inputs, outputs=()) -> None:
+    def __call__(self, kernel, dim, inputs, outputs=(), block_dim: int | None = None) -> None:
+        """Launch ``kernel`` (``block_dim``: the threads per block, where the kernel relies on it, as the
+        block-wise folds do: :func:`block_lanes`; None: Warp's default)."""
         if self._direct:
-            wp.launch(kernel, dim, inputs, outputs, device=self.device)
+            wp.launch(kernel, dim, inputs, outputs, device=self.device, block_dim=block_dim)
             return
-        command = self.command(kernel, dim, inputs, outputs)
+        command = self.command(kernel, dim, inputs, outputs, block_dim)
         if command is not None:
             command.launch()
 
@@ -92,10 +95,10 @@ class PatchedLaunches:
         finally:
             self._direct = False
 
-    def command(self, kernel, dim, inputs, outputs=()) -> wp.Launch | None:
+    def command(self, kernel, dim, inputs, outputs=(), block_dim: int | None = None) -> wp.Launch | None:
         """The recorded launch set to these arguments, not launched (None for an empty launch). It stays
-        this call's until the next call for the same kernel and argument types sets it again."""
-        args, keys, signature = [], [], [kernel]
+        this call's until the next call for the same kernel, argument types and ``block_dim`` sets it again."""
+        args, keys, signature = [], [], [kernel, block_dim]
         for value in (*inputs, *outputs):  # what _owned, _identity and _argument_type give, inline by type
             kind = type(value)
             category = _CATEGORIES.get(kind) or _categorize(kind)
@@ -121,7 +124,7 @@ class PatchedLaunches:
         entry = self._records.get(signature)
         if entry is None:
             record = wp.launch(kernel, dim, args[:len(inputs)], args[len(inputs):], device=self.device,
-                               record_cmd=True)
+                               record_cmd=True, block_dim=block_dim)
             if record is not None:  # None: an empty launch, with nothing to run
                 self._records[signature] = [record, dim, keys]
             return record

@@ -264,8 +264,9 @@ class ForceField:
     def fold(self) -> None:
         """Fold the bins of ``stats`` into ``summary``: per replica the term energies and max |f|, Σ f·f,
         Σ f·f_old, Σ f·p (max |p| and λ are left as they are)."""
-        self.launches(km.fold_blocks, (self.replicas, len(TERMS) + 4, block_lanes(self.state.device)),
-                      [self.stats, self.stride, len(TERMS), 0, self.WIDTH], [self.summary])
+        lanes = block_lanes(self.state.device)
+        self.launches(km.fold_blocks, (self.replicas, len(TERMS) + 4, lanes),
+                      [self.stats, self.stride, len(TERMS), 0, self.WIDTH], [self.summary], block_dim=lanes)
 
     def read_summary(self) -> np.ndarray:
         """A host copy of ``summary``, (replicas, WIDTH)."""

@@ -293,9 +293,10 @@ class DeviceLbfgs:
         self.dots.zero_()
         launch(field.kernels["lbfgs_history"], n,
                [search.beads, search.x_trial, search.x, search.f_trial, search.f, field.replica, field.first["beads"],
-                r.slot, HISTORY_BINS, self.s_hist, self.y_hist], [self.dots])
-        launch(km.fold_history_blocks, (replicas, 5 * m, block_lanes(search.device)),
-               [self.dots, 5 * m * HISTORY_BINS, -1, 0, 5 * m], [self.folded])
+                r.slot, self.s_hist, self.y_hist], [self.dots])
+        lanes = block_lanes(search.device)
+        launch(km.fold_history_blocks, (replicas, 5 * m, lanes), [self.dots, 5 * m * HISTORY_BINS, -1, 0, 5 * m],
+               [self.folded], block_dim=lanes)
         refresh_every = settings.preconditioner_refresh if self.preconditioner is not None else 0
         launch(km.lbfgs_store, replicas, [r, self.folded, field.summary, width, ForceField.MAX_F, ForceField.FF,
                                           settings.force_tolerance, settings.max_iterations, refresh_every,
@@ -325,15 +326,16 @@ class DeviceLbfgs:
         launch(field.kernels["lbfgs_direction"], search.n,
                [search.beads, search.f, base, self.s_hist, self.y_hist, field.replica, field.first["beads"],
                 r.coefficients, r.base_weight, r.renew], [search.p, field.pstats])
-        launch(km.lbfgs_fold_direction, (replicas, block_lanes(search.device)), [r, field.pstats])
+        lanes = block_lanes(search.device)
+        launch(km.lbfgs_fold_direction, (replicas, lanes), [r, field.pstats], block_dim=lanes)
         pairs = field.pairs
         if self._prunes():
             moved, limit, due, count = pairs.active_moved, self.prune_limit, pairs.active_due, pairs.active_counter
         else:  # no trial prunes: an infinite limit on buffers of no use
             (moved, due, count), limit = self.unpruned, math.inf
-        launch(km.lbfgs_next, (1, block_lanes(search.device)),
+        launch(km.lbfgs_next, (1, lanes),
                [r, replicas, wp.float64(search.settings.max_displacement), wp.float64(self.move_limit), self.moved,
-                wp.float64(limit), moved], [self.go, due, count])
+                wp.float64(limit), moved], [self.go, due, count], block_dim=lanes)
 
     def _branches(self) -> bool:
         """Whether the trials take conditional branches (``wp.capture_if``): inside a captured graph, and on
@@ -528,8 +530,10 @@ class LineSearch:
 
     def fold_direction(self) -> None:
         """max |p| per replica from ``pstats`` into the summary's MAX_P column."""
-        self.field.launches(km.fold_blocks, (self.replicas, 1, block_lanes(self.device)),
-                            [self.pstats, BINS, 0, ForceField.MAX_P, ForceField.WIDTH], [self.field.summary])
+        lanes = block_lanes(self.device)
+        self.field.launches(km.fold_blocks, (self.replicas, 1, lanes),
+                            [self.pstats, BINS, 0, ForceField.MAX_P, ForceField.WIDTH], [self.field.summary],
+                            block_dim=lanes)
 
     def direction(self, beta: np.ndarray) -> None:
         """p ← f + β_r p per replica, with max |p| folded into the summary on the device."""

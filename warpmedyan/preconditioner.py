@@ -125,6 +125,7 @@ class FilamentPreconditioner:
         launch(self.kernels["solve"], fil.capacity,
                [field.count["filaments"], forces, y, coefficients, renew, fil.pointed, fil.barbed, fil.alive,
                 cyl.bead0, cyl.bead1, cyl.next, cyl.prev, field.replica, field.first["beads"], self.diag, self.lower1,
-                self.lower2, HISTORY_BINS], [self.solved, self.dots])
-        launch(km.fold_history_blocks, (field.replicas, width, block_lanes(st.device)),
-               [self.dots, width * HISTORY_BINS, -1, 0, width], [self.products])
+                self.lower2], [self.solved, self.dots])
+        lanes = block_lanes(st.device)
+        launch(km.fold_history_blocks, (field.replicas, width, lanes), [self.dots, width * HISTORY_BINS, -1, 0, width],
+               [self.products], block_dim=lanes)

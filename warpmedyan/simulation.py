@@ -180,7 +180,6 @@ class Simulation:
     def end_chemistry(self, t_end: float, detached: np.ndarray | None = None) -> None:
         """After the engine reached ``t_end``: unbound molecules and removed rows compacted (``detached``: the
         springs' detachments where a batch refreshed the attachments, ``BindingChemistry.finish_window``)."""
-        self.time = t_end
         if self.binding is not None:
             self.binding.finish_window(self.filament_chemistry.pool, detached)
         self.close_chemistry(t_end)
