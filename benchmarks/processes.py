@@ -16,9 +16,16 @@ times ``--windows`` windows. Reported per layout: each process's wall per window
 replica-window = the slowest process's wall per window / (P R), with the largest minimizer iteration
 count of each window in each process.
 
+What bounds several processes on one card: ``--waits`` counts, in each process over its timed windows, the
+host's waits for the device (``wp.array.numpy`` reads and the stream and device synchronizations) and the
+wall time spent in them, per replica-window; ``--device-time`` sums instead the device time of every CUDA
+activity each process issued (``wp.timing_begin``, as benchmarks/host_profile.py), per replica-window. If a
+process's device time grows with the processes beside it while its work stays the same, the card spends
+the difference switching between their contexts. Either option adds its own cost to the timed windows.
+
     python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
         [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf | --scene FILE]
-        [--shift 10] [--json out.json]
+        [--shift 10] [--waits | --device-time] [--json out.json]
 """
 
 from __future__ import annotations
@@ -32,6 +39,31 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+WAITS = (("array.numpy", "array", "numpy"), ("synchronize_stream", None, "synchronize_stream"),
+         ("synchronize_device", None, "synchronize_device"), ("synchronize", None, "synchronize"))
+"""The host's waits for the device that ``--waits`` counts: (label, the attribute of ``warp`` holding it or None
+for ``warp`` itself, the function's name)."""
+
+
+def count_waits(wp) -> dict[str, list]:
+    """Wrap every function of WAITS so that each call adds 1 and its wall seconds to its label's [calls,
+    seconds] (kept for the rest of the process: the worker ends after its windows)."""
+    counts = {}
+    for label, owner_name, name in WAITS:
+        owner = getattr(wp, owner_name) if owner_name else wp
+        original, tally = getattr(owner, name), counts.setdefault(label, [0, 0.0])
+
+        def waited(*args, _original=original, _tally=tally, **kwargs):
+            start = time.perf_counter()
+            try:
+                return _original(*args, **kwargs)
+            finally:
+                _tally[0] += 1
+                _tally[1] += time.perf_counter() - start
+        setattr(owner, name, waited)
+    return counts
 
 
 def worker(task: dict) -> None:
@@ -63,15 +95,24 @@ def worker(task: dict) -> None:
     Path(task["ready"]).touch()
     while not Path(task["go"]).exists():
         time.sleep(0.01)
+    waits = count_waits(wp) if task["waits"] else None
+    if task["device_time"]:
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     start = time.perf_counter()
     slowest = []
     for _ in range(task["windows"]):
         slowest.append(max((r.iterations for r in batch.step() if r is not None), default=0))
     wp.synchronize_device(task["device"])
     wall = time.perf_counter() - start
-    Path(task["out"]).write_text(json.dumps({"per_window_ms": 1e3 * wall / task["windows"],
-                                             "slowest_iterations": slowest,
-                                             "nrm_loop": nrm_loop(batch.sims[0])}))
+    per = task["windows"] * task["replicas"]
+    out = {"per_window_ms": 1e3 * wall / task["windows"], "slowest_iterations": slowest,
+           "nrm_loop": nrm_loop(batch.sims[0])}
+    if waits is not None:
+        out["waits_per_replica_window"] = {label: [calls / per, 1e3 * seconds / per]
+                                           for label, (calls, seconds) in waits.items()}
+    if task["device_time"]:
+        out["device_ms_per_replica_window"] = sum(r.elapsed for r in wp.timing_end()) / per
+    Path(task["out"]).write_text(json.dumps(out))
 
 
 def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) -> dict:
@@ -82,7 +123,7 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
         task = {"process": p, "replicas": replicas, "device": args.device, "warmup": args.warmup,
                 "windows": args.windows, "diffusion_step": args.diffusion_step,
                 "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "scene": args.scene,
-                "shift": args.shift,
+                "shift": args.shift, "waits": args.waits, "device_time": args.device_time,
                 "ready": str(workdir / f"ready{p}"),
                 "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
         Path(workdir / f"task{p}.json").write_text(json.dumps(task))
@@ -104,7 +145,9 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
             "per_window_ms": [round(r["per_window_ms"], 2) for r in results],
             "ms_per_replica_window": slowest / (processes * replicas),
             "nrm_loop": sorted({r["nrm_loop"] for r in results}),
-            "slowest_iterations": [r["slowest_iterations"] for r in results]}
+            "slowest_iterations": [r["slowest_iterations"] for r in results],
+            **{key: [r[key] for r in results] for key in ("waits_per_replica_window", "device_ms_per_replica_window")
+               if key in results[0]}}
 
 
 def main() -> None:
@@ -121,6 +164,11 @@ def main() -> None:
     source.add_argument("--scene", help="a scene file whose replicas start at t = 0 instead of the ring scene "
                                         "(--diffusion-step and --max-displacement then do nothing)")
     parser.add_argument("--shift", type=float, help="the preconditioner's shift μ (pN/nm), else the scene's")
+    probe = parser.add_mutually_exclusive_group()
+    probe.add_argument("--waits", action="store_true",
+                       help="count each process's waits for the device (calls and ms per replica-window)")
+    probe.add_argument("--device-time", action="store_true",
+                       help="sum each process's device time of CUDA activities (ms per replica-window)")
     parser.add_argument("--json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
