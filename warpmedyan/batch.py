@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -121,11 +121,8 @@ class Batch:
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
         self._listing = BatchListing(self.device)
-        self._counts: wp.array | None = None  # the replicas' site counts, read at once (:meth:`_read_counts`)
         self._detached: wp.array | None = None  # their detached springs, read at once (:meth:`_refresh_attachments`)
-        self._engine_counters: wp.array | None = None  # their engines' live rows, read at once (_read_engine_counters)
-        self._kept: wp.array | None = None  # the bound rows each replica keeps at the window's end (_finish_bindings)
-        self._transported: wp.array | None = None  # their copy numbers at a diffusion split's transport (_transport)
+        self._words: dict[str, wp.array] = {}  # the replicas' words read at once, by use (:meth:`_read_words`)
         self.branched: tuple[str, float] | None = None  # (source trajectory, checkpoint time s) of branch()
         self.first = first  # the index of sims[0] among the base seed's replicas
 
@@ -250,12 +247,7 @@ class Batch:
                       for name, group in dropping if group.count]
             closing.append((sim.binding, bool(dropping)))
         if drops:
-            if self._kept is None or self._kept.size < len(drops):
-                self._kept = wp.zeros(2 * self.replicas, dtype=wp.int32, device=self.device)
-            for k, (_, _, group, index) in enumerate(drops):
-                self._copies.copy_words(self._kept, index, 1, dst_word=k, src_word=group.count)
-            self._copies.launch()
-            kept = self._kept.numpy()[:len(drops)].tolist()
+            kept = self._read_words("kept", [(index, group.count, 1) for _, _, group, index in drops])[0].tolist()
             for binding, name, group, index in drops:
                 binding.gather_kept(name, group, index, self._copies)
             self._copies.launch()
@@ -286,13 +278,8 @@ class Batch:
     def _read_counts(self, totals: list[wp.array | None]) -> list[int]:
         """The replicas' one-element counts on the device (None: 0) read to the host at once: copied into one
         array in one launch, one read (instead of a read, and a wait for the device, per replica)."""
-        if self._counts is None:
-            self._counts = wp.zeros(self.replicas, dtype=wp.int32, device=self.device)
-        for r, total in enumerate(totals):
-            if total is not None:
-                self._copies.copy_words(self._counts, total, 1, dst_word=r)
-        self._copies.launch()
-        return [int(n) if total is not None else 0 for n, total in zip(self._counts.numpy(), totals)]
+        values = iter(self._read_words("site counts", [(total, 0, 1) for total in totals if total is not None])[0])
+        return [int(next(values)) if total is not None else 0 for total in totals]
 
     def _advance_engines(self, ends: dict[int, float], overlap: bool) -> None:
         """Advance the engine of each replica r in ``ends`` to ends[r] (s), overlapped as :meth:`chemistry`
@@ -327,26 +314,14 @@ class Batch:
             for r in due:
                 self.sims[r].transport_at(targets[r])
             return
-        counts = {r: self.sims[r].engine.schedule.counts for r in due}
-        first, words = {}, 0
-        for r, a in counts.items():
-            first[r], words = words, words + a.size
-        if self._transported is None or self._transported.size < words:
-            self._transported = wp.zeros(words, dtype=wp.int32, device=self.device)
-        device = wp.get_device(self.device)
-        if device.is_cuda:  # every replica's engine launch, on its own stream, before the copies
-            for r in due:
-                device.stream.wait_stream(self._stream(r))
-        for r, a in counts.items():
-            self._copies.copy_words(self._transported, a, a.size, dst_word=first[r])
-        self._copies.launch()
-        host = self._transported.numpy()[:words].copy()
-        for r, k in due.items():
-            run = slice(first[r], first[r] + counts[r].size)
-            host[run] = self.sims[r].transport.apply(host[run], k)
-        self._transported[:words].assign(host)
-        for r, a in counts.items():
-            self._copies.copy_words(a, self._transported, a.size, src_word=first[r])
+        counts = [self.sims[r].engine.schedule.counts for r in due]
+        host, firsts, words = self._read_words("copy numbers", [(a, 0, a.size) for a in counts], after=due)
+        host = host.copy()  # on the CPU a view of the words, which are written below
+        for (r, k), a, first in zip(due.items(), counts, firsts):
+            host[first:first + a.size] = self.sims[r].transport.apply(host[first:first + a.size], k)
+        words[:host.size].assign(host)
+        for r, a, first in zip(due, counts, firsts):
+            self._copies.copy_words(a, words, a.size, src_word=first)
             self.sims[r].engine.mark_stale()
         self._copies.launch()
 
@@ -356,28 +331,35 @@ class Batch:
         read with one read, instead of a read, and a wait for the device, per array; per replica the host
         copies in the engine's order."""
         arrays = {r: self.sims[r].engine.counter_arrays() for r in running}
-        words = sum(a.size for group in arrays.values() for a in group)
-        if words == 0:
-            return {r: [] for r in running}
-        if self._engine_counters is None or self._engine_counters.size < words:
-            self._engine_counters = wp.zeros(words, dtype=wp.int32, device=self.device)
+        flat = [a for group in arrays.values() for a in group]
+        values, firsts, _ = self._read_words("engine counters", [(a, 0, a.size) for a in flat], after=running)
+        runs = iter(values[first:first + a.size] for a, first in zip(flat, firsts))
+        return {r: [next(runs) for _ in group] for r, group in arrays.items()}
+
+    def _read_words(self, use: str, runs: list[tuple[wp.array, int, int]],
+                    after: Iterable[int] = ()) -> tuple[np.ndarray, list[int], wp.array | None]:
+        """The int32 words of ``runs`` ((array, first word, words) each, on the batch's device) copied one
+        after another into the batch's kept array for ``use`` (one launch; on a GPU after the streams of the
+        replicas in ``after``) and read to the host at once, instead of a read, and a wait for the device,
+        per run: (the words on the host, each run's first word there, the device array; None, and no read,
+        where the runs hold no words)."""
+        total = sum(words for _, _, words in runs)
+        if total == 0:
+            return np.zeros(0, dtype=np.int32), [0] * len(runs), None
+        kept = self._words.get(use)
+        if kept is None or kept.size < total:
+            kept = self._words[use] = wp.zeros(max(total, 2 * self.replicas), dtype=wp.int32, device=self.device)
         device = wp.get_device(self.device)
-        if device.is_cuda:  # every replica's engine launch, on its own stream, before the copies
-            for r in running:
+        if device.is_cuda:  # every named replica's launches, on its own stream, before the copies
+            for r in after:
                 device.stream.wait_stream(self._stream(r))
-        first = 0
-        for group in arrays.values():
-            for a in group:
-                self._copies.copy_words(self._engine_counters, a, a.size, dst_word=first)
-                first += a.size
+        firsts, first = [], 0
+        for array, src_word, words in runs:
+            self._copies.copy_words(kept, array, words, dst_word=first, src_word=src_word)
+            firsts.append(first)
+            first += words
         self._copies.launch()
-        values, first, out = self._engine_counters.numpy(), 0, {}
-        for r, group in arrays.items():
-            out[r] = []
-            for a in group:
-                out[r].append(values[first:first + a.size])
-                first += a.size
-        return out
+        return kept.numpy()[:total], firsts, kept
 
     def _threads(self, launches: int) -> ThreadPoolExecutor | None:
         """The pool that runs staged host launches (None where one core, or one launch, is all)."""
