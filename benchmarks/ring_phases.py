@@ -54,7 +54,7 @@ from warpmedyan.simulation import Simulation  # noqa: E402
 
 PHASES = ((FilamentChemistry, "prepare"), (BindingChemistry, "prepare"), (BindingChemistry, "prepare_sites"),
           (BindingChemistry, "list_near"), (BindingChemistry, "prepare_rows"), (Batch, "_begin_chemistry"),
-          (NRMEngine, "refresh"), (Batch, "_advance_engines"), (Simulation, "transport_at"), (Batch, "_transport"),
+          (NRMEngine, "refresh"), (Batch, "_advance_engines"), (Simulation, "transport_at"),
           (BindingChemistry, "finish_window"), (BindingChemistry, "_drop_unbound"), (Batch, "_finish_bindings"),
           (FilamentChemistry, "compact"), (ForceField, "refresh_terms"),
           (Batch, "_gather"), (batch_module, "minimize"), (Simulation, "update_rates"), (Batch, "chemistry"),

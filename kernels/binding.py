@@ -802,9 +802,15 @@ def listed_row(site0: wp.array(dtype=wp.int32), replicas: int, species: int, t: 
 
 
 @wp.func
-def entry_replica(entry0: wp.array(dtype=wp.int32), replicas: int, e: int):
-    """The replica r of common entry (or slot) e: entry0[r] ≤ e < entry0[r + 1]."""
-    return replica_of(entry0, replicas, 1, e)
+def entry0(sp: SiteSpecies, site0: wp.array(dtype=wp.int32), r: int):
+    """The first common entry (or slot) of replica r: first_slot[S] · site0[r], S the species listed."""
+    return sp.first_slot[sp.slots.shape[0]] * site0[r]
+
+
+@wp.func
+def entry_replica(sp: SiteSpecies, site0: wp.array(dtype=wp.int32), replicas: int, e: int):
+    """The replica r of common entry (or slot) e: entry0(r) ≤ e < entry0(r + 1)."""
+    return replica_of(site0, replicas, sp.first_slot[sp.slots.shape[0]], e)
 
 
 @wp.func
@@ -909,12 +915,12 @@ def count_partners(keys: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp
 
 @wp.kernel
 def near_entries(fs: fc.FilamentPool, points: wp.array(dtype=wp.vec3f), sp: SiteSpecies,
-                 site0: wp.array(dtype=wp.int32), entry0: wp.array(dtype=wp.int32), replicas: int,
-                 rank: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32)):
+                 site0: wp.array(dtype=wp.int32), replicas: int, rank: wp.array(dtype=wp.int32),
+                 keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32)):
     """Row t (:func:`listed_row`: replica r, species s, site i of its n): the compartments site i is a near
     site of for species s, those holding a point within the species' ``reach`` of it along every axis
     (half the range's maximum, plus a margin), where the midpoint of any of its pairs lies, each once.
-    Its slots are u = entry0[r] + n · first_slot[s] + i · slots[s] + q; slot q gets the key K_r + b_s +
+    Its slots are u = entry0(r) + n · first_slot[s] + i · slots[s] + q; slot q gets the key K_r + b_s +
     c · n + rank[t], with b_s = s · (compartments + 1) · n (so the species sort apart) and K_r the
     replica's first key (:func:`replica_keys`, so the replicas sort apart); unused slots get the key K_r +
     b_s + compartments · n, past every compartment of the species. Every slot gets slots_of[u] = u, which
@@ -923,7 +929,7 @@ def near_entries(fs: fc.FilamentPool, points: wp.array(dtype=wp.vec3f), sp: Site
     t = wp.tid()
     r, s, i, n = listed_row(site0, replicas, sp.slots.shape[0], t)
     slots = sp.slots[s]
-    first = entry0[r] + n * sp.first_slot[s] + i * slots
+    first = entry0(sp, site0, r) + n * sp.first_slot[s] + i * slots
     comps = wp.int64(fs.compartments)
     block = replica_keys(sp, site0, r, fs.compartments) + wp.int64(s) * (comps + wp.int64(1)) * wp.int64(n)
     for q in range(slots):
@@ -953,11 +959,10 @@ def near_entries(fs: fc.FilamentPool, points: wp.array(dtype=wp.vec3f), sp: Site
 
 @wp.kernel
 def compartment_starts(keys: wp.array(dtype=wp.int64), entries: int, site0: wp.array(dtype=wp.int32),
-                       entry0: wp.array(dtype=wp.int32), comps: int, sp: SiteSpecies,
-                       start: wp.array(dtype=wp.int32)):
+                       comps: int, sp: SiteSpecies, start: wp.array(dtype=wp.int32)):
     """Row r · S · (comps + 1) + s · (comps + 1) + c, for c = 0..comps: the first of the ``entries`` sorted
     entries with key ≥ K_r + b_s + c · n (``near_entries``), counted from the first entry of replica r's
-    species s, entry0[r] + n · first_slot[s]."""
+    species s, entry0(r) + n · first_slot[s]."""
     t = wp.tid()
     per = sp.slots.shape[0] * (comps + 1)
     r = t / per
@@ -965,7 +970,7 @@ def compartment_starts(keys: wp.array(dtype=wp.int64), entries: int, site0: wp.a
     c = t - r * per - s * (comps + 1)
     n = site0[r + 1] - site0[r]
     bound = replica_keys(sp, site0, r, comps) + (wp.int64(s) * wp.int64(comps + 1) + wp.int64(c)) * wp.int64(n)
-    start[t] = fc.lower_bound(keys, entries, bound) - (entry0[r] + n * sp.first_slot[s])
+    start[t] = fc.lower_bound(keys, entries, bound) - (entry0(sp, site0, r) + n * sp.first_slot[s])
 
 
 @wp.func
@@ -981,13 +986,13 @@ def entry_species(sp: SiteSpecies, n: int, e: int):
 @wp.kernel
 def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.int32),
                    occupant: wp.array(dtype=wp.int32), sp: SiteSpecies, site0: wp.array(dtype=wp.int32),
-                   entry0: wp.array(dtype=wp.int32), replicas: int, out: wp.array(dtype=wp.int64)):
+                   replicas: int, out: wp.array(dtype=wp.int64)):
     """out[e] = common entry e's free weight: the partners of its site (of its replica r) as a site of the
     entry's species where the site is free, else 0 (0 for an unused entry), for the cumulative sum."""
     e = wp.tid()
-    r = entry_replica(entry0, replicas, e)
+    r = entry_replica(sp, site0, replicas, e)
     n = site0[r + 1] - site0[r]
-    s = entry_species(sp, n, e - entry0[r])
+    s = entry_species(sp, n, e - entry0(sp, site0, r))
     out[e] = wp.int64(0)
     i = sites[e]
     if i >= 0:
@@ -996,18 +1001,19 @@ def entry_partners(sites: wp.array(dtype=wp.int32), partners: wp.array(dtype=wp.
 
 
 @wp.kernel
-def fenwick_build(cum: wp.array(dtype=wp.int64), sp: SiteSpecies, site0: wp.array(dtype=wp.int32),
-                  entry0: wp.array(dtype=wp.int32), replicas: int, fen: wp.array(dtype=wp.int64)):
+def fenwick_build(cum: wp.array(dtype=wp.int64), sp: SiteSpecies, site0: wp.array(dtype=wp.int32), replicas: int,
+                  fen: wp.array(dtype=wp.int64)):
     """Each replica's species' Fenwick tree of its entries' free weights from their cumulative sum ``cum``
-    (common entries + 1): replica r's trees are fen[entry0[r] + S · r ..], species s's tree n · first_slot[s]
+    (common entries + 1): replica r's trees are fen[entry0(r) + S · r ..], species s's tree n · first_slot[s]
     + s on from there (its entries + 1 long), node j = cum[j] − cum[j − lowbit(j)] of the species' own entries."""
     e = wp.tid()
-    r = entry_replica(entry0, replicas, e)
+    r = entry_replica(sp, site0, replicas, e)
     n = site0[r + 1] - site0[r]
-    s = entry_species(sp, n, e - entry0[r])
+    e0 = entry0(sp, site0, r)
+    s = entry_species(sp, n, e - e0)
     first = n * sp.first_slot[s]
-    j = e - entry0[r] - first + 1
-    tree = entry0[r] + sp.slots.shape[0] * r + first + s
+    j = e - e0 - first + 1
+    tree = e0 + sp.slots.shape[0] * r + first + s
     if j == 1:
         fen[tree] = wp.int64(0)
     fen[tree + j] = cum[e + 1] - cum[e + 1 - (j & (-j))]
@@ -1015,17 +1021,18 @@ def fenwick_build(cum: wp.array(dtype=wp.int64), sp: SiteSpecies, site0: wp.arra
 
 @wp.kernel
 def entry_sites(keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int32), sp: SiteSpecies,
-                site0: wp.array(dtype=wp.int32), entry0: wp.array(dtype=wp.int32), replicas: int, comps: int,
+                site0: wp.array(dtype=wp.int32), replicas: int, comps: int,
                 sites: wp.array(dtype=wp.int32), site_entries: wp.array(dtype=wp.int32)):
-    """Sorted entry e, from slot u = slots_of[e] = entry0[r] + n · first_slot[s] + i · slots[s] + q
+    """Sorted entry e, from slot u = slots_of[e] = entry0(r) + n · first_slot[s] + i · slots[s] + q
     (``near_entries``): its site i (of its replica r), and site_entries[u] = e's place among replica r's
     species s's entries; −1 for both where the slot is unused (its key past every compartment). Replica r's
-    entries sort into entry0[r] .. entry0[r + 1] − 1: its keys lie between K_r and K_{r + 1}."""
+    entries sort into entry0(r) .. entry0(r + 1) − 1: its keys lie between K_r and K_{r + 1}."""
     e = wp.tid()
     u = slots_of[e]
-    r = entry_replica(entry0, replicas, u)
+    r = entry_replica(sp, site0, replicas, u)
     n = site0[r + 1] - site0[r]
-    local = u - entry0[r]
+    e0 = entry0(sp, site0, r)
+    local = u - e0
     s = entry_species(sp, n, local)
     first = n * sp.first_slot[s]
     past = replica_keys(sp, site0, r, comps) + (wp.int64(s) * wp.int64(comps + 1) + wp.int64(comps)) * wp.int64(n)
@@ -1033,7 +1040,7 @@ def entry_sites(keys: wp.array(dtype=wp.int64), slots_of: wp.array(dtype=wp.int3
     site_entries[u] = -1
     if keys[e] < past:
         sites[e] = (local - first) / sp.slots[s]
-        site_entries[u] = e - entry0[r] - first
+        site_entries[u] = e - e0 - first
 
 
 @wp.func

@@ -114,30 +114,6 @@ def test_a_batch_drops_every_replicas_unbound_rows_at_once(monkeypatch):
     assert any(before > kept for before, kept in kept_counts), "no row was dropped: a weak test"
 
 
-def test_a_batch_moves_every_replicas_free_molecules_at_once(monkeypatch):
-    """With a diffusion split, a batch's transport reads every due replica's copy numbers at once, draws each
-    replica's own moves and writes them back at once: each replica gets the copy numbers and events of its
-    run alone, bit for bit, and no batch replica transports alone."""
-    scene = actomyosin_scene(diffusion_step=0.005)
-    batch = Batch(scene, replicas=3, device="cpu", seed=31, together=True)
-    alone = [Simulation(scene, device="cpu", seed=replica_seed(31, r)) for r in range(3)]
-    in_batch, alone_calls, transports = list(batch.sims), [], []
-    transport_at = Simulation.transport_at
-    monkeypatch.setattr(Simulation, "transport_at", lambda self, t: (
-        alone_calls.append(any(self is s for s in in_batch)), transport_at(self, t))[1])
-    apply = batch.sims[0].transport.apply
-    monkeypatch.setattr(batch.sims[0].transport, "apply", lambda counts, k: (transports.append(k), apply(counts, k))[1])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        for window in range(4):
-            batch.step()
-            for r, sim in enumerate(alone):
-                sim.step()
-                assert np.array_equal(batch.sims[r].engine.copy_numbers(), sim.engine.copy_numbers())
-                assert_same(observables(batch.sims[r]), observables(sim), f"window {window}, replica {r}")
-    assert len(transports) >= 4 and not any(alone_calls) and len(alone_calls) > 0
-
-
 def test_replicas_do_not_interact_through_volume_exclusion(device):
     """Replicas overlap in space; the pair list must not join two of them. One replica's filaments
     copied into a second replica: the batch energy of each equals the energy alone."""

@@ -214,7 +214,8 @@ class Batch:
         for k in range(max(map(len, stops), default=0)):  # one round per stop of a diffusion split, else one
             targets = {r: at[k] for r, at in enumerate(stops) if k < len(at)}
             self._advance_engines(targets, overlap)
-            self._transport(targets)
+            for r, t in targets.items():
+                self.sims[r].transport_at(t)
         self._finish_bindings(self._refresh_attachments())
         for sim, t_end in zip(self.sims, ends):
             sim.close_chemistry(t_end)
@@ -303,27 +304,6 @@ class Batch:
                 self._on_stream(r, lambda t, r=r: self.sims[r].engine.relaunch(t, deferred), ends[r])
             run_host_launches(deferred, self._threads(len(deferred)))
             running = stalled
-
-    def _transport(self, targets: dict[int, float]) -> None:
-        """The diffusion split's transport of each replica r whose ``targets[r]`` is one of its grid times
-        (``Simulation.transport_at``), for all of them at once: their engines' copy numbers copied into one
-        array (one launch, after every replica's stream) and read once, each replica's drawn on the host,
-        then written once and copied back (one launch), instead of a read and a write per replica."""
-        due = {r: k for r, t in targets.items() if (k := self.sims[r].transport_index(t)) is not None}
-        if len(due) < 2 or any(self.sims[r].engine.replicas != 1 for r in due):
-            for r in due:
-                self.sims[r].transport_at(targets[r])
-            return
-        counts = [self.sims[r].engine.schedule.counts for r in due]
-        host, firsts, words = self._read_words("copy numbers", [(a, 0, a.size) for a in counts], after=due)
-        host = host.copy()  # on the CPU a view of the words, which are written below
-        for (r, k), a, first in zip(due.items(), counts, firsts):
-            host[first:first + a.size] = self.sims[r].transport.apply(host[first:first + a.size], k)
-        words[:host.size].assign(host)
-        for r, a, first in zip(due, counts, firsts):
-            self._copies.copy_words(a, words, a.size, src_word=first)
-            self.sims[r].engine.mark_stale()
-        self._copies.launch()
 
     def _read_engine_counters(self, running: list[int]) -> dict[int, list[np.ndarray]]:
         """The live-row counters that each running replica's engine reads after a launch

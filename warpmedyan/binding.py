@@ -19,7 +19,7 @@ import warp as wp
 from .copies import CopyTable, Scratch
 from .kernels import binding as kb
 from .launches import PatchedLaunches
-from .near_sites import NearListing
+from .near_sites import RUNS, NearListing
 from .scene import MAX_MONOMERS_PER_CYLINDER, Scene
 from .state import State, array_layout
 
@@ -170,15 +170,6 @@ class BindingChemistry:
         entries per site and the lists (:attr:`lists`)."""
         return (("n_cyl", self.n_cyl), ("n_sites", self.n_sites), *self.slots.items(), *self.lists.items())
 
-    def _starts(self, name: str, counts: wp.array, n: int) -> wp.array:
-        """Starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k], on the device.
-        starts[0] is never written: it is zero from the kept buffer's allocation (:class:`Scratch` zeroes new
-        buffers), and the buffer ``name`` holds only these starts."""
-        start = self.scratch.array(name, n + 1, wp.int32)
-        if n:
-            wp.utils.array_scan(counts[:n], start[1:], inclusive=True)
-        return start
-
     def prepare(self, filament_pool) -> None:
         """List the sites at the current positions and each compartment's near sites (the binding
         candidates), mark the occupied sites, and rebuild the compartment lists and weights of the
@@ -206,7 +197,7 @@ class BindingChemistry:
         self._point_at_lists()
         if n_cyl:
             self._launches(kb.count_sites, n_cyl, [self.pool, filament_pool, n_cyl], [counts])
-        self.sites["site_start"] = self._starts("site_start", counts, n_cyl)
+        self.sites["site_start"] = self.scratch.starts("site_start", counts, n_cyl)
         return self.sites["site_start"][n_cyl:]
 
     def fill_sites(self, filament_pool, n_sites: int) -> None:
@@ -320,7 +311,7 @@ class BindingChemistry:
         """Species ``prefix``'s near lists this window: runs of the kept buffers named ``source`` + near,
         near_start, partners, site_entries and fen, from the offsets given (:class:`kernels.binding.BindingPool`),
         ``entries`` entries."""
-        for name in ("near", "near_start", "partners", "site_entries", "fen"):
+        for name in RUNS:
             self.lists[prefix + name] = self.scratch.buffer(source + name)
         self.lists.update({prefix + "entry0": entry0, prefix + "start0": start0, prefix + "partner0": partner0,
                            prefix + "fen0": fen0, prefix + "entries": entries})
@@ -373,12 +364,11 @@ class BindingChemistry:
                                 removed, first + slot])
         return removed
 
-    def finish_window(self, filament_pool, detached: np.ndarray | None = None) -> None:
-        """Attachment fractions on the (grown or shrunk) cylinders (:meth:`refresh_attachments`, unless a
-        batch did it and gives the ``detached`` counts of linkers and motors it read), then drop unbound rows
-        (only where the window unbound something or a permanent spring lost its monomer)."""
-        if detached is None:
-            detached = self.refresh_attachments(filament_pool).numpy()
+    def finish_window(self, filament_pool) -> None:
+        """Attachment fractions on the (grown or shrunk) cylinders (:meth:`refresh_attachments`), then drop
+        unbound rows (only where the window unbound something or a permanent spring lost its monomer); a
+        batch does the same for all its replicas at once (``Batch._finish_bindings``)."""
+        detached = self.refresh_attachments(filament_pool).numpy()
         dropping = self.dropping(detached)
         for name, group in dropping:
             self._drop_unbound(name, group)
@@ -392,17 +382,17 @@ class BindingChemistry:
 
     def close_window(self, dropped: bool, copies: CopyTable | None = None) -> None:
         """The end of :meth:`finish_window` once the rows are dropped: where ``dropped``, the device counters
-        set to the live rows (and the unbindings to zero), written now or, given ``copies``, as fill jobs
-        there (a batch writes every replica's in its launch); the pool made for the rows' arrays."""
-        st = self.state
+        set to the live rows (and the unbindings to zero) by fill jobs, launched here or, given ``copies``,
+        left there (a batch writes every replica's in its launch); the pool made for the rows' arrays."""
+        st, own = self.state, copies is None
+        copies = self._copies if own else copies
         if dropped:
-            if copies is None:
-                self.counters.assign(np.array([st.linkers.count, st.motors.count, 0, 0], dtype=np.int32))
-            else:
-                copies.fill(self.counters, 1, st.linkers.count, dst_row=0)
-                copies.fill(self.counters, 1, st.motors.count, dst_row=1)
-                copies.fill(self.counters, 2, 0, dst_row=2)
+            copies.fill(self.counters, 1, st.linkers.count, dst_row=0)
+            copies.fill(self.counters, 1, st.motors.count, dst_row=1)
+            copies.fill(self.counters, 2, 0, dst_row=2)
             self._unbound = (0, 0)
+        if own:
+            copies.launch()
         self.pool = self._struct()
 
     def _drop_unbound(self, name: str, group) -> None:
@@ -423,7 +413,7 @@ class BindingChemistry:
     def keep_index(self, name: str, group) -> wp.array:
         """index = the exclusive prefix sum of the ``alive`` column of ``group``'s count (> 0) of rows, n + 1
         long (index[n]: the rows kept), on the device."""
-        return self._starts(name + "_keep", group.alive, group.count)
+        return self.scratch.starts(name + "_keep", group.alive, group.count)
 
     def gather_kept(self, name: str, group, index: wp.array, copies: CopyTable) -> None:
         """Jobs in ``copies`` gathering the kept rows of every column of ``group`` (to row index[r]) into

@@ -201,6 +201,15 @@ class Scratch:
         view = self._views[name] = self.reserve(name, n, dtype)[:n]
         return view
 
+    def starts(self, name: str, counts: wp.array, n: int, dtype=wp.int32) -> wp.array:
+        """List ``name``: starts of length n + 1 with starts[0] = 0 and starts[i + 1] = Σ_{k ≤ i} counts[k]
+        (an exclusive prefix sum, of ``dtype``), on the device. starts[0] is never written: it is zero from
+        the kept buffer's allocation, and the buffer ``name`` holds only these starts."""
+        start = self.array(name, n + 1, dtype)
+        if n:
+            wp.utils.array_scan(counts[:n], start[1:], inclusive=True)
+        return start
+
     def reserve(self, name: str, n: int, dtype) -> wp.array:
         """The kept buffer of list ``name``, grown to hold at least ``n`` elements of ``dtype`` (no view made:
         for a caller that passes the whole buffer on, such as a copy into its first n rows)."""

@@ -9,10 +9,10 @@ partner counts, ranks, near lists, compartment starts and Fenwick trees) is the 
 bit for bit, laid out in runs of the common arrays:
 
 - rows (``partners``, ``rank``): S · site0[r] + s · n_r + i for site i as a site of species s (S species);
-- entries and slots (``near``, ``site_entries``): entry0[r] + n_r · first_slot[s] + ..., with entry0[r] =
-  first_slot[S] · site0[r];
+- entries and slots (``near``, ``site_entries``): entry0(r) + n_r · first_slot[s] + ..., with entry0(r) =
+  first_slot[S] · site0[r] (kernels/binding.py ``entry0``);
 - compartment starts (``near_start``): r · S · (compartments + 1) + s · (compartments + 1) + c;
-- Fenwick trees (``fen``): entry0[r] + S · r + n_r · first_slot[s] + s + j.
+- Fenwick trees (``fen``): entry0(r) + S · r + n_r · first_slot[s] + s + j.
 
 A simulation lists its own sites (R = 1, the runs are its lists). A batch lists all its replicas'
 (warpmedyan/batch.py): it gathers their sites into the common list, lists them, and scatters each
@@ -49,20 +49,15 @@ class NearListing:
         self.species_count = len(first_slot) - 1  # S, the species listed together
         self.compartments = compartments
         self.scratch, self._launches = scratch, launches
-        self._offsets: tuple[int, wp.array, wp.array, wp.array] | None = None  # (replicas, buffer, site0, entry0)
         self.site0 = np.zeros(1, dtype=np.int64)  # the last listing's site offsets (replicas + 1)
 
-    def _upload_offsets(self, counts: list[int]) -> tuple[wp.array, wp.array]:
-        """(site0, entry0) on the device for replicas of ``counts`` sites: one upload, into views kept while
-        the number of replicas stays."""
-        replicas = len(counts)
+    def _upload_offsets(self, counts: list[int]) -> wp.array:
+        """site0 on the device for replicas of ``counts`` sites (one upload; the kernels derive each replica's
+        first entry from it, kernels/binding.py ``entry0``)."""
         self.site0 = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        if self._offsets is None or self._offsets[0] != replicas:
-            buffer = self.scratch.array("offsets", 2 * (replicas + 1), wp.int32)
-            self._offsets = (replicas, buffer, buffer[: replicas + 1], buffer[replicas + 1:])
-        _, buffer, site0, entry0 = self._offsets
-        buffer.assign(np.concatenate([self.site0, self.first_slot[-1] * self.site0]).astype(np.int32))
-        return site0, entry0
+        site0 = self.scratch.array("site0", len(counts) + 1, wp.int32)
+        site0.assign(self.site0.astype(np.int32))
+        return site0
 
     def count_partners(self, counts: list[int], points: wp.array, fil: wp.array) -> tuple[wp.array, wp.array]:
         """(partners, rank) of the rows (see :mod:`near_sites`) of replicas of ``counts`` sites at ``points``
@@ -72,7 +67,7 @@ class NearListing:
         the sites of its replica on other filaments between the species' r_min and r_max nm of it
         (kernels/binding.py ``count_partners``). One thread per row meets the sites after it in its cell
         and in the 13 cells after its own, half the sites that a query of the 27 cells around it would meet."""
-        site0, _ = self._upload_offsets(counts)
+        site0 = self._upload_offsets(counts)
         return self._count_partners(len(counts), site0, points, fil)
 
     def _count_partners(self, replicas: int, site0: wp.array, points: wp.array, fil: wp.array):
@@ -107,29 +102,28 @@ class NearListing:
         (``site_entries``), with which the engine keeps the free weights as sites are taken and freed. No
         pair is stored, and nothing is read back to the host."""
         scratch, sp, comps, replicas = self.scratch, self.species, self.compartments, len(counts)
-        site0, entry0 = self._upload_offsets(counts)
+        site0 = self._upload_offsets(counts)
         partners, rank = self._count_partners(replicas, site0, points, fil)
         total = int(self.site0[-1])
         rows, entries = self.species_count * total, self.first_slot[-1] * total
         keys = scratch.array("near_keys", 2 * entries, wp.int64)  # the radix sort needs twice the length
         slots_of = scratch.array("near_slots", 2 * entries, wp.int32)
-        self._launches(kb.near_entries, rows, [filament_pool, points, sp, site0, entry0, replicas, rank],
+        self._launches(kb.near_entries, rows, [filament_pool, points, sp, site0, replicas, rank],
                        [keys, slots_of])
         # int64 keys sorted over the bits they use cost what int32 keys cost, without a size limit
         wp.utils.radix_sort_pairs(keys, slots_of, entries, end_bit=max(1, ((comps + 1) * rows).bit_length()))
         starts = replicas * self.species_count * (comps + 1)
         start = scratch.array("near_start", starts, wp.int32)
-        self._launches(kb.compartment_starts, starts, [keys, entries, site0, entry0, comps, sp], [start])
+        self._launches(kb.compartment_starts, starts, [keys, entries, site0, comps, sp], [start])
         sites = scratch.array("near", entries, wp.int32)
         site_entries = scratch.array("site_entries", entries, wp.int32)
-        self._launches(kb.entry_sites, entries, [keys, slots_of, sp, site0, entry0, replicas, comps],
+        self._launches(kb.entry_sites, entries, [keys, slots_of, sp, site0, replicas, comps],
                        [sites, site_entries])
         weights = scratch.array("near_weights", entries, wp.int64)
-        self._launches(kb.entry_partners, entries, [sites, partners, occupant, sp, site0, entry0, replicas], [weights])
-        cum = scratch.array("near_cum", entries + 1, wp.int64)  # cum[0] stays 0 from the buffer's allocation
-        wp.utils.array_scan(weights, cum[1:], inclusive=True)
+        self._launches(kb.entry_partners, entries, [sites, partners, occupant, sp, site0, replicas], [weights])
+        cum = scratch.starts("near_cum", weights, entries, wp.int64)
         fen = scratch.array("fen", entries + self.species_count * replicas, wp.int64)
-        self._launches(kb.fenwick_build, entries, [cum, sp, site0, entry0, replicas], [fen])
+        self._launches(kb.fenwick_build, entries, [cum, sp, site0, replicas], [fen])
 
     def run_lengths(self, r: int) -> dict[str, tuple[int, int]]:
         """(first, length) of replica r's run of each list of :data:`RUNS` in the last listing."""

@@ -125,14 +125,9 @@ class Simulation:
 
     def transport_at(self, t: float) -> None:
         """A diffusion split's transport (warpmedyan/diffusion_split.py) if t (s) is one of its grid times."""
-        k = self.transport_index(t)
+        k = self.transport.index(t) if self.transport is not None else None
         if k is not None:
             self.engine.set_copy_numbers(self.transport.apply(self.engine.copy_numbers()[0], k))
-
-    def transport_index(self, t: float) -> int | None:
-        """The grid index of the diffusion split's transport at t (s), or None (no split, or not one of its
-        times): a batch moves the copy numbers of all its replicas due at t in one read and one write."""
-        return self.transport.index(t) if self.transport is not None else None
 
     def _engine_to(self, t: float) -> None:
         for stop in self.engine_stops(t):
@@ -177,11 +172,10 @@ class Simulation:
                 self.time = event.time
             self._apply_event(event)
 
-    def end_chemistry(self, t_end: float, detached: np.ndarray | None = None) -> None:
-        """After the engine reached ``t_end``: unbound molecules and removed rows compacted (``detached``: the
-        springs' detachments where a batch refreshed the attachments, ``BindingChemistry.finish_window``)."""
+    def end_chemistry(self, t_end: float) -> None:
+        """After the engine reached ``t_end``: unbound molecules and removed rows compacted."""
         if self.binding is not None:
-            self.binding.finish_window(self.filament_chemistry.pool, detached)
+            self.binding.finish_window(self.filament_chemistry.pool)
         self.close_chemistry(t_end)
 
     def close_chemistry(self, t_end: float) -> None:
