@@ -22,16 +22,27 @@ wall time spent in them, per replica-window; ``--device-time`` sums instead the 
 activity each process issued (``wp.timing_begin``, as benchmarks/host_profile.py), per replica-window. If a
 process's device time grows with the processes beside it while its work stays the same, the card spends
 the difference switching between their contexts. Either option adds its own cost to the timed windows.
+Every process also reports its CPU time (user + system, all its threads) per replica-window: P processes
+whose CPU times add up to the host's cores are bound by the host, not the card.
+
+Two levers on the host side: ``--pin`` gives each process its own share of the CPU cores
+(``os.sched_setaffinity``: process p gets cores p k … p k + k − 1, k = cores // P), so its pool of event-loop
+threads has k threads instead of one per core of the machine in every process; ``--blocking-sync`` makes
+each process's CUDA context sleep in a synchronization (``CU_CTX_SCHED_BLOCKING_SYNC`` on the device's
+primary context, which Warp uses) instead of spinning on a core, as CUDA's default does where the machine
+has more cores than contexts.
 
     python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
         [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf | --scene FILE]
-        [--shift 10] [--waits | --device-time] [--json out.json]
+        [--shift 10] [--waits | --device-time] [--pin] [--blocking-sync] [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -66,8 +77,34 @@ def count_waits(wp) -> dict[str, list]:
     return counts
 
 
+CU_CTX_SCHED_BLOCKING_SYNC = 0x4
+"""The CUDA driver's context flag: a synchronizing host thread sleeps until the device is done."""
+
+
+def blocking_sync(device: str) -> None:
+    """Set CU_CTX_SCHED_BLOCKING_SYNC on ``device``'s (cuda:N) primary context, before Warp retains it."""
+    cuda = ctypes.CDLL("libcuda.so.1")
+    handle = ctypes.c_int()
+    for call in (lambda: cuda.cuInit(0), lambda: cuda.cuDeviceGet(ctypes.byref(handle), int(device.split(":")[1])),
+                 lambda: cuda.cuDevicePrimaryCtxSetFlags_v2(handle, CU_CTX_SCHED_BLOCKING_SYNC)):
+        status = call()
+        if status != 0:
+            raise RuntimeError(f"a CUDA driver call failed with status {status}")
+
+
+def pin(process: int, processes: int) -> None:
+    """Restrict this process to its share of the cores: p k … p k + k − 1 of the sorted cores, k = cores // P."""
+    cores = sorted(os.sched_getaffinity(0))
+    share = max(1, len(cores) // processes)
+    os.sched_setaffinity(0, cores[(process * share) % len(cores):][:share])
+
+
 def worker(task: dict) -> None:
     """One process: a batch of task["replicas"] ring replicas, timed after the barrier opens."""
+    if task["pin"]:
+        pin(task["process"], task["processes"])
+    if task["blocking_sync"]:
+        blocking_sync(task["device"])
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import dataclasses
 
@@ -98,15 +135,17 @@ def worker(task: dict) -> None:
     waits = count_waits(wp) if task["waits"] else None
     if task["device_time"]:
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), os.times()
     slowest = []
     for _ in range(task["windows"]):
         slowest.append(max((r.iterations for r in batch.step() if r is not None), default=0))
     wp.synchronize_device(task["device"])
-    wall = time.perf_counter() - start
+    wall, cpu_end = time.perf_counter() - start, os.times()
     per = task["windows"] * task["replicas"]
+    cpu = (cpu_end.user - cpu_start.user) + (cpu_end.system - cpu_start.system)
     out = {"per_window_ms": 1e3 * wall / task["windows"], "slowest_iterations": slowest,
-           "nrm_loop": nrm_loop(batch.sims[0])}
+           "nrm_loop": nrm_loop(batch.sims[0]), "cpu_ms_per_replica_window": 1e3 * cpu / per,
+           "cores": len(os.sched_getaffinity(0))}
     if waits is not None:
         out["waits_per_replica_window"] = {label: [calls / per, 1e3 * seconds / per]
                                            for label, (calls, seconds) in waits.items()}
@@ -120,10 +159,11 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
     processes, replicas = layout
     tasks = []
     for p in range(processes):
-        task = {"process": p, "replicas": replicas, "device": args.device, "warmup": args.warmup,
+        task = {"process": p, "processes": processes, "replicas": replicas, "device": args.device, "warmup": args.warmup,
                 "windows": args.windows, "diffusion_step": args.diffusion_step,
                 "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "scene": args.scene,
                 "shift": args.shift, "waits": args.waits, "device_time": args.device_time,
+                "pin": args.pin, "blocking_sync": args.blocking_sync,
                 "ready": str(workdir / f"ready{p}"),
                 "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
         Path(workdir / f"task{p}.json").write_text(json.dumps(task))
@@ -146,6 +186,8 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
             "ms_per_replica_window": slowest / (processes * replicas),
             "nrm_loop": sorted({r["nrm_loop"] for r in results}),
             "slowest_iterations": [r["slowest_iterations"] for r in results],
+            "cpu_ms_per_replica_window": [round(r["cpu_ms_per_replica_window"], 3) for r in results],
+            "cores": [r["cores"] for r in results],
             **{key: [r[key] for r in results] for key in ("waits_per_replica_window", "device_ms_per_replica_window")
                if key in results[0]}}
 
@@ -169,6 +211,9 @@ def main() -> None:
                        help="count each process's waits for the device (calls and ms per replica-window)")
     probe.add_argument("--device-time", action="store_true",
                        help="sum each process's device time of CUDA activities (ms per replica-window)")
+    parser.add_argument("--pin", action="store_true", help="give each process its own share of the CPU cores")
+    parser.add_argument("--blocking-sync", action="store_true",
+                        help="CUDA synchronizations sleep instead of spinning (CU_CTX_SCHED_BLOCKING_SYNC)")
     parser.add_argument("--json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
