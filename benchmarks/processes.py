@@ -22,8 +22,8 @@ wall time spent in them, per replica-window; ``--device-time`` sums instead the 
 activity each process issued (``wp.timing_begin``, as benchmarks/host_profile.py), per replica-window. If a
 process's device time grows with the processes beside it while its work stays the same, the card spends
 the difference switching between their contexts. Either option adds its own cost to the timed windows.
-Every process also reports its CPU time (user + system, all its threads) per replica-window: P processes
-whose CPU times add up to the host's cores are bound by the host, not the card.
+Every process also reports its CPU time (user + system, all its threads) per replica-window, and its main
+thread's alone: P processes whose CPU times add up to the host's cores are bound by the host, not the card.
 
 Two levers on the host side: ``--pin`` gives each process its own share of the CPU cores
 (``os.sched_setaffinity``: process p gets cores p k … p k + k − 1, k = cores // P), so its pool of event-loop
@@ -135,16 +135,17 @@ def worker(task: dict) -> None:
     waits = count_waits(wp) if task["waits"] else None
     if task["device_time"]:
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-    start, cpu_start = time.perf_counter(), os.times()
+    start, cpu_start, main_start = time.perf_counter(), os.times(), time.thread_time()
     slowest = []
     for _ in range(task["windows"]):
         slowest.append(max((r.iterations for r in batch.step() if r is not None), default=0))
     wp.synchronize_device(task["device"])
-    wall, cpu_end = time.perf_counter() - start, os.times()
+    wall, cpu_end, main_cpu = time.perf_counter() - start, os.times(), time.thread_time() - main_start
     per = task["windows"] * task["replicas"]
     cpu = (cpu_end.user - cpu_start.user) + (cpu_end.system - cpu_start.system)
     out = {"per_window_ms": 1e3 * wall / task["windows"], "slowest_iterations": slowest,
            "nrm_loop": nrm_loop(batch.sims[0]), "cpu_ms_per_replica_window": 1e3 * cpu / per,
+           "main_cpu_ms_per_replica_window": 1e3 * main_cpu / per,
            "cores": len(os.sched_getaffinity(0))}
     if waits is not None:
         out["waits_per_replica_window"] = {label: [calls / per, 1e3 * seconds / per]
@@ -186,7 +187,8 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
             "ms_per_replica_window": slowest / (processes * replicas),
             "nrm_loop": sorted({r["nrm_loop"] for r in results}),
             "slowest_iterations": [r["slowest_iterations"] for r in results],
-            "cpu_ms_per_replica_window": [round(r["cpu_ms_per_replica_window"], 3) for r in results],
+            **{key: [round(r[key], 3) for r in results]
+               for key in ("cpu_ms_per_replica_window", "main_cpu_ms_per_replica_window")},
             "cores": [r["cores"] for r in results],
             **{key: [r[key] for r in results] for key in ("waits_per_replica_window", "device_ms_per_replica_window")
                if key in results[0]}}
