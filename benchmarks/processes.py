@@ -30,11 +30,14 @@ Two levers on the host side: ``--pin`` gives each process its own share of the C
 threads has k threads instead of one per core of the machine in every process; ``--blocking-sync`` makes
 each process's CUDA context sleep in a synchronization (``CU_CTX_SCHED_BLOCKING_SYNC`` on the device's
 primary context, which Warp uses) instead of spinning on a core, as CUDA's default does where the machine
-has more cores than contexts.
+has more cores than contexts. ``--device-loops K`` runs the exact NRM's event loops of the first K processes
+on the device (one GPU thread per replica) instead of the host, so that the card takes some of the host's
+work where the host's cores are what bounds them.
 
     python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
         [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf | --scene FILE]
-        [--shift 10] [--waits | --device-time] [--pin] [--blocking-sync] [--json out.json]
+        [--shift 10] [--waits | --device-time] [--pin] [--blocking-sync] [--device-loops K]
+        [--json out.json]
 """
 
 from __future__ import annotations
@@ -115,12 +118,13 @@ def worker(task: dict) -> None:
     from warpmedyan.scene import Scene
 
     seed = 1000 * task["process"] + 1
+    nrm_host = False if task["process"] < task["device_loops"] else None
     if task["checkpoint"]:
-        batch = Batch.branch(task["checkpoint"], task["replicas"], seed=seed, device=task["device"])
+        batch = Batch.branch(task["checkpoint"], task["replicas"], seed=seed, device=task["device"], nrm_host=nrm_host)
     else:
         scene = (Scene.from_toml(task["scene"]) if task["scene"]
                  else ring_scene("nrm", task["diffusion_step"], task["max_displacement"]))
-        batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=seed)
+        batch = Batch(scene, replicas=task["replicas"], device=task["device"], seed=seed, nrm_host=nrm_host)
         for sim in batch.sims:
             sim.minimize()
     if task["shift"] is not None:
@@ -164,7 +168,7 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
                 "windows": args.windows, "diffusion_step": args.diffusion_step,
                 "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "scene": args.scene,
                 "shift": args.shift, "waits": args.waits, "device_time": args.device_time,
-                "pin": args.pin, "blocking_sync": args.blocking_sync,
+                "pin": args.pin, "blocking_sync": args.blocking_sync, "device_loops": args.device_loops,
                 "ready": str(workdir / f"ready{p}"),
                 "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
         Path(workdir / f"task{p}.json").write_text(json.dumps(task))
@@ -216,6 +220,8 @@ def main() -> None:
     parser.add_argument("--pin", action="store_true", help="give each process its own share of the CPU cores")
     parser.add_argument("--blocking-sync", action="store_true",
                         help="CUDA synchronizations sleep instead of spinning (CU_CTX_SCHED_BLOCKING_SYNC)")
+    parser.add_argument("--device-loops", type=int, default=0, metavar="K",
+                        help="the first K processes run their exact NRM event loops on the device")
     parser.add_argument("--json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
