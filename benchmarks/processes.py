@@ -164,8 +164,8 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
     processes, replicas = layout
     tasks = []
     for p in range(processes):
-        task = {"process": p, "processes": processes, "replicas": replicas, "device": args.device, "warmup": args.warmup,
-                "windows": args.windows, "diffusion_step": args.diffusion_step,
+        task = {"process": p, "processes": processes, "replicas": replicas, "device": args.device,
+                "warmup": args.warmup, "windows": args.windows, "diffusion_step": args.diffusion_step,
                 "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "scene": args.scene,
                 "shift": args.shift, "waits": args.waits, "device_time": args.device_time,
                 "pin": args.pin, "blocking_sync": args.blocking_sync, "device_loops": args.device_loops,
