@@ -21,10 +21,11 @@ because exponential waiting times are memoryless). A window advances every repli
 time + dt: events past the end stay scheduled for the next window.
 
 Beyond mass action, a channel may carry a weight (a = c_j · x · W[w_j], the summed per-end weights of
-kernels/filament_chemistry.py) and an action (a filament edit chosen when it fires), and slots may be
-clamped (a buffered reservoir: its copy number never changes). Dependencies are then three CSR lists:
+kernels/filament_chemistry.py), an action (a filament edit chosen when it fires) or a fan (one product
+slot drawn at each firing: a diffusion jump out of a compartment to one of its neighbours), and slots may
+be clamped (a buffered reservoir: its copy number never changes). Dependencies are then three CSR lists:
 the channels reading a slot the fired channel's stoichiometry changes, the channels reading a slot an
-action changed, and the weight-carrying channels of a compartment whose weights an action changed.
+action or a fan changed, and the weight-carrying channels of a compartment whose weights an action changed.
 
 Each replica keeps its random state in ``rng`` across launches, re-seeded by the host once per window
 from (seed, window), so the stream of a run does not depend on how a window is split into launches.
@@ -65,6 +66,9 @@ class Network:
     reader: wp.array(dtype=wp.int32)
     weighted_start: wp.array(dtype=wp.int32)
     weighted: wp.array(dtype=wp.int32)
+    fan_start: wp.array(dtype=wp.int32)  # CSR per channel: the slots of which a firing draws one more product
+    fan_slot: wp.array(dtype=wp.int32)
+    fan_cum: wp.array(dtype=wp.float64)  # cumulative probabilities of the fan's slots
     clamped: wp.array(dtype=wp.int32)  # per slot
     slots: wp.int32
     channels: wp.int32
@@ -202,6 +206,18 @@ def stoichiometry(net: Network, sc: Schedule, j: int, cbase: int):
     change(net, sc, net.r1[j], -1, cbase)
     change(net, sc, net.p0[j], 1, cbase)
     change(net, sc, net.p1[j], 1, cbase)
+
+
+@wp.func
+def fan_out(net: Network, j: int, rng: wp.uint32):
+    """The product slot a firing of fan channel j draws: slot d of its fan with probability q_d (the last
+    one where u passes every cumulative sum by round-off). Returns (slot, rng state)."""
+    u = wp.float64(wp.randf(rng))
+    d = net.fan_start[j]
+    last = net.fan_start[j + 1] - 1
+    while d < last and u >= net.fan_cum[d]:
+        d += 1
+    return net.fan_slot[d], rng
 
 
 @wp.func
@@ -372,6 +388,11 @@ def nrm_advance(net: Network, sc: Schedule, fs: fc.FilamentPool, bp: bd.BindingP
         outcome = int(1)
         if net.action[j] == 0:
             stoichiometry(net, sc, j, cbase)
+            if net.fan_start[j + 1] > net.fan_start[j]:  # a jump to a drawn neighbour: its readers below
+                s_fan, rng = fan_out(net, j, rng)
+                change(net, sc, s_fan, 1, cbase)
+                sc.touched[tbase] = s_fan
+                n_slots = 1
         else:
             rng, n_slots, n_comps, outcome = apply_action(net, sc, fs, bp, x, free, j, t, rng, cbase, tbase)
         if outcome > 0:

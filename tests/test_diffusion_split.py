@@ -124,9 +124,14 @@ def total_actin(sim: Simulation) -> int:
 @pytest.mark.parametrize("engine", ["nrm", "tau"])
 def test_split_conserves_actin_and_batches_like_separate_runs(engine):
     scene = actomyosin(0.005)
-    scene = dataclasses.replace(scene, chemistry=dataclasses.replace(scene.chemistry, engine=engine,
-                                                                     tau_exact_below=0.0))  # tau: always leap
-    batch = Batch(scene, replicas=2, device="cpu", seed=21, together=True)  # the batch's rounds of stops, as on a GPU
+    assert_conserved_and_batched(dataclasses.replace(scene, chemistry=dataclasses.replace(
+        scene.chemistry, engine=engine, tau_exact_below=0.0)))  # tau: always leap
+
+
+def assert_conserved_and_batched(scene: Scene) -> None:
+    """Three windows of two replicas of ``scene``: each conserves its actin, and a batch stepped together
+    (the batch's rounds of stops, as on a GPU) gives each replica's copy numbers and positions, bit for bit."""
+    batch = Batch(scene, replicas=2, device="cpu", seed=21, together=True)
     alone = [Simulation(scene, device="cpu", seed=replica_seed(21, r)) for r in range(2)]
     before = [total_actin(s) for s in alone]
     for _ in range(3):

@@ -126,6 +126,7 @@ class ReactionNetwork:
     action: list[int] = field(default_factory=list)
     compartment: list[int] = field(default_factory=list)
     kind: list[str] = field(default_factory=list)
+    fan: list[list[tuple[int, float]]] = field(default_factory=list)
     clamped: set[int] = field(default_factory=set)
 
     def slot(self, species: str, compartment: int) -> int:
@@ -143,6 +144,11 @@ class ReactionNetwork:
     def has_actions(self) -> bool:
         return any(self.action)
 
+    @property
+    def has_fans(self) -> bool:
+        """Whether a channel draws its product (add_diffusion per compartment): the exact NRM's alone."""
+        return any(self.fan)
+
     def add_reaction(self, reactants: list[str], products: list[str], rate: float, kind: str,
                      compartments: range | None = None) -> None:
         """The same reaction in every compartment (or the given ones); at most two reactants/products."""
@@ -153,16 +159,36 @@ class ReactionNetwork:
             p = [self.slot(s, c) for s in products] + [-1, -1]
             self.add_channel(kind, rate, r[:2], p[:2], compartment=c)
 
-    def add_diffusion(self, species: str, diffusion: float, grid: CompartmentGrid) -> None:
-        """Jumps i → j and j → i across each open face at the rates of CompartmentGrid.face_rates."""
+    def add_diffusion(self, species: str, diffusion: float, grid: CompartmentGrid, per: str = "direction") -> None:
+        """Jumps i → j and j → i across each open face at the rates of CompartmentGrid.face_rates: one channel
+        per direction (``per`` = "direction"), or one per compartment ("compartment") of rate Σ_j k_ij whose
+        firing moves the molecule to neighbour j with probability k_ij / Σ_j k_ij (its ``fan``). The two are
+        the same process exactly (the first of independent exponential clocks fires with the summed rate,
+        and it is clock j with probability k_ij over the sum); the second fires the same jumps with fewer
+        channels to reschedule after each (the readers of the two copy numbers a jump changes)."""
+        if per not in ("direction", "compartment"):
+            raise ValueError(f"diffusion channels are per 'direction' or per 'compartment' (got {per!r})")
+        jumps: dict[int, list[tuple[int, float]]] = {}
         for i, j, k_ij, k_ji in grid.face_rates(diffusion):
-            self.add_channel("diffusion", k_ij, [self.slot(species, i)], [self.slot(species, j)], compartment=i)
-            self.add_channel("diffusion", k_ji, [self.slot(species, j)], [self.slot(species, i)], compartment=j)
+            if per == "direction":
+                self.add_channel("diffusion", k_ij, [self.slot(species, i)], [self.slot(species, j)], compartment=i)
+                self.add_channel("diffusion", k_ji, [self.slot(species, j)], [self.slot(species, i)], compartment=j)
+            else:
+                jumps.setdefault(i, []).append((self.slot(species, j), k_ij))
+                jumps.setdefault(j, []).append((self.slot(species, i), k_ji))
+        for i, out in sorted(jumps.items()):
+            total = sum(k for _, k in out)
+            if total > 0:
+                self.add_channel("diffusion", total, [self.slot(species, i)], compartment=i,
+                                 fan=[(slot, k / total) for slot, k in out])
 
     def add_channel(self, kind: str, rate: float, reactants=(), products=(), *, weight: int = -1, action: int = 0,
-                    compartment: int = -1, aux: int = -1) -> None:
+                    compartment: int = -1, aux: int = -1, fan: list[tuple[int, float]] = ()) -> None:
         """One channel: reactant and product slots (at most two each), optional weight index, action
-        (kernels/filament_chemistry.py) and auxiliary slot the action changes."""
+        (kernels/filament_chemistry.py) and auxiliary slot the action changes; ``fan``: (slot, probability)
+        pairs of which one more product is drawn at each firing (probabilities summing to 1)."""
+        if fan and (action or products or abs(sum(q for _, q in fan) - 1.0) > 1e-9):
+            raise ValueError("a fan is a plain channel's one drawn product, with probabilities summing to 1")
         if not (rate >= 0 and math.isfinite(rate)):
             raise ValueError(f"rate of a {kind} channel must be finite and >= 0 (got {rate})")
         r = [s for s in reactants if s >= 0] + [-1, -1]
@@ -177,6 +203,7 @@ class ReactionNetwork:
         self.action.append(action)
         self.compartment.append(compartment)
         self.kind.append(kind)
+        self.fan.append(list(fan))
 
     def _readers(self) -> dict[int, set[int]]:
         readers: dict[int, set[int]] = {}
@@ -194,7 +221,8 @@ class ReactionNetwork:
 
     def dependencies(self) -> tuple[np.ndarray, np.ndarray]:
         """CSR (start, list): the channels whose propensity reads a non-clamped slot that channel j's
-        stoichiometry changes (j itself always included)."""
+        stoichiometry changes (j itself always included; the readers of a fan's drawn slot are found when
+        it fires, from :meth:`slot_readers`)."""
         readers = self._readers()
         groups = []
         for j in range(self.channels):
@@ -226,6 +254,9 @@ class ReactionNetwork:
         net.dep_start, net.dep = (arr(a, wp.int32) for a in self.dependencies())
         net.reader_start, net.reader = (arr(a, wp.int32) for a in self.slot_readers())
         net.weighted_start, net.weighted = (arr(a, wp.int32) for a in self.weighted_channels())
+        net.fan_start = arr(np.concatenate([[0], np.cumsum([len(f) for f in self.fan])]), wp.int32)
+        net.fan_slot = arr([slot for f in self.fan for slot, _ in f], wp.int32)
+        net.fan_cum = arr([c for f in self.fan for c in np.cumsum([q for _, q in f])], wp.float64)
         clamped = np.zeros(max(self.slots, 1), dtype=np.int32)
         clamped[list(self.clamped)] = 1
         net.clamped = arr(clamped, wp.int32)

@@ -15,8 +15,9 @@ Per compartment c with inside volume V_c (nm³) and N = 6.022e-7 copies per µM 
 k_nu (1/s) is read as MEDYAN states it, per (formin, G-actin) pair in a compartment of the paper's
 V_ref = 500 × 500 × 400 nm³, i.e. a bimolecular constant k_nu · V_ref · N ≈ 0.30 µM⁻¹s⁻¹ for the
 paper's 0.005 s⁻¹; rescaling by V_ref/V_c keeps it independent of the compartment size chosen.
-Diffusion: channels of chemistry.ReactionNetwork.add_diffusion with D in nm²/s, or none where the scene
-splits diffusion from the reactions (``diffusion_step`` > 0, warpmedyan/diffusion_split.py).
+Diffusion: channels of chemistry.ReactionNetwork.add_diffusion with D in nm²/s (per direction, or per
+compartment: ``diffusion_channels``), or none where the scene splits diffusion from the reactions
+(``diffusion_step`` > 0, warpmedyan/diffusion_split.py).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray 
     live = [c for c in range(n) if grid.fraction[c] > 0]
     for name, d in diffusion_constants(scene).items():
         if d > 0 and n > 1 and chem.diffusion_step == 0:  # else split (warpmedyan/diffusion_split.py)
-            net.add_diffusion(name, d, grid)
+            net.add_diffusion(name, d, grid, per=chem.diffusion_channels)
     a = chem.actin
     for c in live:
         g = net.slot("actin", c)

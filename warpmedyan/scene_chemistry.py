@@ -105,6 +105,9 @@ class Chemistry:
     tau_exact_below: float | None = None
     # s; > 0: diffusion split from the reactions, moved every step by its exact law (warpmedyan/diffusion_split.py)
     diffusion_step: float = 0.0
+    # "direction": a diffusion channel per jump direction; "compartment": one per species and compartment,
+    # drawing the direction (the same process, fewer reschedules per jump; the exact NRM only)
+    diffusion_channels: str = "direction"
 
     def diffusing(self) -> dict:
         """Each diffusing species of the scene, in slot order, with its table (every one has
@@ -139,6 +142,11 @@ def read_chemistry(t, error) -> Chemistry:
     if diffusion_step > window * (1.0 + 1e-9):
         raise error(f"'{t.key('diffusion_step')}' = {diffusion_step} s must not exceed '{t.key('window')}' = "
                     f"{window} s; give a step <= the window, or 0 for diffusion jumps as events")
+    diffusion_channels = t.string("diffusion_channels", ("direction", "compartment"), "direction")
+    if diffusion_channels == "compartment" and (engine != "nrm" or diffusion_step > 0):
+        raise error(f"'{t.key('diffusion_channels')}' = \"compartment\" is for the exact NRM's diffusion jumps: it "
+                    f"needs '{t.key('engine')}' = \"nrm\" and '{t.key('diffusion_step')}' = 0 (no split); "
+                    "use \"direction\" otherwise")
     a = t.table("actin")
     factor = a.number("treadmilling_factor", 1.0)
     actin = Actin(
@@ -205,7 +213,7 @@ def read_chemistry(t, error) -> Chemistry:
         raise error(f"'{t.key('binding_sites')}' = {binding_sites} must divide the 40 monomers of a cylinder "
                     "(1, 2, 4, 5, 8, 10, 20 or 40)")
     chemistry = Chemistry(engine, window, tau_epsilon, actin, formin, linkers, motors, binding_sites, (),
-                          tau_exact_below, diffusion_step)
+                          tau_exact_below, diffusion_step, diffusion_channels)
     species = chemistry.species
     events = []
     for e in t.tables("events"):

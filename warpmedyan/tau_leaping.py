@@ -41,6 +41,9 @@ class TauLeapEngine(NRMEngine):
     def __init__(self, network: ReactionNetwork, counts: np.ndarray, device: str, seed: int, replicas: int = 1,
                  filaments=None, binding=None, epsilon: float = 0.03, critical: int = CRITICAL_COPIES,
                  exact_below: float | None = None):
+        if network.has_fans:
+            raise ValueError("tau-leaping reads a diffusion channel per direction: build the network with "
+                             "ReactionNetwork.add_diffusion(per='direction') (scene: chemistry.diffusion_channels)")
         if exact_below is None:
             exact_below = EXACT_BELOW["cpu" if wp.get_device(device).is_cpu else "cuda"]
         self.epsilon, self.critical, self.exact_below = float(epsilon), int(critical), float(exact_below)
