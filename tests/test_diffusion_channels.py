@@ -6,6 +6,7 @@ per-direction network's process is the same, so both are held to the same law; c
 against separate runs with the filaments' reactions; and the refusals where it does not apply."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -80,7 +81,7 @@ def test_where_it_does_not_apply_the_scene_is_refused(chemistry, fragment):
                          "compartments": {"size": [500.0] * 3}, "chemistry": chemistry})
 
 
-def test_tau_leaping_refuses_a_network_with_fans(tmp_path, capsys):
+def test_tau_leaping_refuses_a_network_with_fans_and_check_reports_the_layout(tmp_path, capsys):
     net = ReactionNetwork(["G"], 2)
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0, 500.0, 500.0]},
                              "compartments": {"size": [500.0] * 3}})
@@ -94,6 +95,8 @@ def test_tau_leaping_refuses_a_network_with_fans(tmp_path, capsys):
     assert cli.main(["run", str(path), "--chemistry", "tau", "--time", "0.02", "--out", str(out)]) == 2
     assert "'chemistry.diffusion_channels'" in capsys.readouterr().err
     assert not out.exists()
+    assert cli.main(["check", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["chemistry"]["diffusion_channels"] == "compartment"
 
 
 def test_the_example_scene_runs_with_channels_per_compartment():

@@ -400,7 +400,8 @@ class Scene:
             "motors": len(self.motors),
             "chemistry": None if self.chemistry is None else {"engine": self.chemistry.engine,
                                                              "species": list(self.chemistry.species),
-                                                             "diffusion_step_s": self.chemistry.diffusion_step},
+                                                             "diffusion_step_s": self.chemistry.diffusion_step,
+                                                             "diffusion_channels": self.chemistry.diffusion_channels},
             "pinned_beads": int(sum(len(f.pinned) for f in self.filaments)),
             "external_forces": int(sum(len(f.forces) for f in self.filaments)),
             "beads_within_shift": int(sum(np.count_nonzero(b.wall_distance(f.beads) < b.shift)
