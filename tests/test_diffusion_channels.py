@@ -108,3 +108,23 @@ def test_the_example_scene_runs_with_channels_per_compartment():
     assert sum(k == "diffusion" for k in per["direction"].kind) == 3 * 24
     assert sum(k == "diffusion" for k in per["compartment"].kind) == 3 * 8
     assert per["compartment"].channels == per["direction"].channels - 2 * 3 * 8
+
+
+def test_resume_with_channels_per_compartment_equals_the_uninterrupted_run(tmp_path):
+    # the checkpoint holds the schedule of the per-compartment channels; the resumed run rebuilds the same
+    # network from the scene it recorded and must fire what the whole run fired
+    data = {"boundary": {"shape": "box", "size": [1000.0] * 3}, "compartments": {"size": [500.0] * 3},
+            "random_filaments": {"count": 6, "monomers": 60},
+            "chemistry": {"diffusion_channels": "compartment", "actin": {"concentration": 3.0},
+                          "alpha_actinin": {"concentration": 0.5}, "myosin": {"concentration": 0.05}},
+            "run": {"time": 0.2, "snapshot_interval": 0.05}}
+    whole = Simulation(Scene.from_dict(data), device="cpu", seed=9)
+    whole.run(out=tmp_path / "whole.vtkhdf")
+    part = Simulation(Scene.from_dict(data), device="cpu", seed=9)
+    part.run(until=0.1, out=tmp_path / "part.vtkhdf")
+    resumed, writer = Simulation.resume(tmp_path / "part.vtkhdf")
+    assert resumed.network.has_fans
+    resumed.run(until=0.2, writer=writer)
+    np.testing.assert_array_equal(resumed.engine.events(), whole.engine.events())
+    np.testing.assert_array_equal(resumed.engine.copy_numbers(), whole.engine.copy_numbers())
+    np.testing.assert_array_equal(resumed.state.bead_positions(), whole.state.bead_positions())
