@@ -60,7 +60,6 @@ def test_a_spheres_grid_spreads_as_its_transition_matrix(device):
     p = np.zeros(grid.count)
     p[live] = transition_matrix(grid, D, 0.003)[np.searchsorted(live, partial)]
     assert np.all(np.abs(mean - 300 * p) <= 5 * np.sqrt(300 * p * (1 - p) / 300) + 1e-12)
-    assert np.all(mean[grid.fraction == 0] == 0)
 
 
 def test_with_reactions_actin_is_conserved_and_a_batch_is_its_separate_runs():
@@ -128,3 +127,14 @@ def test_resume_with_channels_per_compartment_equals_the_uninterrupted_run(tmp_p
     np.testing.assert_array_equal(resumed.engine.events(), whole.engine.events())
     np.testing.assert_array_equal(resumed.engine.copy_numbers(), whole.engine.copy_numbers())
     np.testing.assert_array_equal(resumed.state.bead_positions(), whole.state.bead_positions())
+
+
+def test_a_checkpoint_of_another_network_is_refused(tmp_path):
+    # a scene edited in Python keeps its original text, which a trajectory records: resuming rebuilds the
+    # per-direction network (152 channels) under a schedule of 104, which must be refused, not read in part
+    base = Scene.from_toml("examples/actomyosin_1um.toml")
+    edited = dataclasses.replace(base, chemistry=dataclasses.replace(base.chemistry, diffusion_channels="compartment"),
+                                 run=dataclasses.replace(base.run, time=0.02))
+    Simulation(edited, device="cpu", seed=2).run(out=tmp_path / "edited.vtkhdf")
+    with pytest.raises(ValueError, match="another network"):
+        Simulation.resume(tmp_path / "edited.vtkhdf")

@@ -62,10 +62,10 @@ def restore(sim, group) -> None:
     if sim.chemistry is not None:
         eng = sim.engine
         for key in SCHEDULE:
-            getattr(eng.schedule, key).assign(group[f"engine/{key}"][()])
+            _assign(getattr(eng.schedule, key), group, f"engine/{key}")
         if hasattr(eng, "accepted"):
             for key in TAU_EXTRA:
-                getattr(eng, key).assign(group[f"engine/{key}"][()])
+                _assign(getattr(eng, key), group, f"engine/{key}")
             eng.exact_windows = int(a.get("exact_windows", 0))
         eng.window, eng.clock = int(a["engine_window"]), float(a["engine_clock"])
         eng.mark_stale()  # the checkpoint's schedule may not have been rescaled since its last transport
@@ -76,3 +76,13 @@ def restore(sim, group) -> None:
             sim.binding.rebuild_pool()
         sim._pending_events = list(sim.chemistry.events)[int(a["events_applied"]):]
     sim.forcefield.refresh_terms()
+
+
+def _assign(array, group, key: str) -> None:
+    """``array`` ← the checkpoint's ``key``, which must have its shape (Warp's assign would copy what fits)."""
+    saved = group[key][()]
+    if saved.shape != array.shape:
+        raise ValueError(f"the checkpoint's {key} has shape {saved.shape} where this simulation's reaction network "
+                         f"needs {array.shape}: the trajectory was written with another network than its recorded "
+                         "scene builds (a scene changed in Python after it was read records its original text)")
+    array.assign(saved)
