@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 import pytest
-from test_diffusion_split import D, H, actomyosin, assert_conserved_and_batched, chain_transition
+from test_diffusion_split import D, H, actomyosin, assert_conserved_and_batched, chain_transition, resumed_and_whole
 
 from warpmedyan import Scene, Simulation, cli
 from warpmedyan.chemistry import CompartmentGrid, NRMEngine, ReactionNetwork
@@ -117,13 +117,8 @@ def test_resume_with_channels_per_compartment_equals_the_uninterrupted_run(tmp_p
             "chemistry": {"diffusion_channels": "compartment", "actin": {"concentration": 3.0},
                           "alpha_actinin": {"concentration": 0.5}, "myosin": {"concentration": 0.05}},
             "run": {"time": 0.2, "snapshot_interval": 0.05}}
-    whole = Simulation(Scene.from_dict(data), device="cpu", seed=9)
-    whole.run(out=tmp_path / "whole.vtkhdf")
-    part = Simulation(Scene.from_dict(data), device="cpu", seed=9)
-    part.run(until=0.1, out=tmp_path / "part.vtkhdf")
-    resumed, writer = Simulation.resume(tmp_path / "part.vtkhdf")
+    resumed, whole = resumed_and_whole(data, tmp_path)
     assert resumed.network.has_fans
-    resumed.run(until=0.2, writer=writer)
     np.testing.assert_array_equal(resumed.engine.events(), whole.engine.events())
     np.testing.assert_array_equal(resumed.engine.copy_numbers(), whole.engine.copy_numbers())
     np.testing.assert_array_equal(resumed.state.bead_positions(), whole.state.bead_positions())

@@ -170,15 +170,22 @@ def test_resume_with_a_split_equals_the_uninterrupted_run(tmp_path):
             "chemistry": {"diffusion_step": 0.004, "actin": {"concentration": 3.0},
                           "alpha_actinin": {"concentration": 0.5}, "myosin": {"concentration": 0.05}},
             "run": {"time": 0.2, "snapshot_interval": 0.05}}
+    resumed, whole = resumed_and_whole(data, tmp_path)
+    assert resumed.transport is not None
+    np.testing.assert_array_equal(resumed.engine.copy_numbers(), whole.engine.copy_numbers())
+    np.testing.assert_array_equal(resumed.state.bead_positions(), whole.state.bead_positions())
+
+
+def resumed_and_whole(data: dict, tmp_path) -> tuple[Simulation, Simulation]:
+    """The scene ``data`` (its run to 0.2 s) run whole, and run to 0.1 s, then resumed from that trajectory
+    to 0.2 s: (resumed, whole), seed 9 on the CPU."""
     whole = Simulation(Scene.from_dict(data), device="cpu", seed=9)
     whole.run(out=tmp_path / "whole.vtkhdf")
     part = Simulation(Scene.from_dict(data), device="cpu", seed=9)
     part.run(until=0.1, out=tmp_path / "part.vtkhdf")
     resumed, writer = Simulation.resume(tmp_path / "part.vtkhdf")
-    assert resumed.transport is not None
     resumed.run(until=0.2, writer=writer)
-    np.testing.assert_array_equal(resumed.engine.copy_numbers(), whole.engine.copy_numbers())
-    np.testing.assert_array_equal(resumed.state.bead_positions(), whole.state.bead_positions())
+    return resumed, whole
 
 
 def test_the_cli_rejects_a_bad_step_and_check_reports_a_good_one(tmp_path):

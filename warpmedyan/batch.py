@@ -312,20 +312,19 @@ class Batch:
         copies in the engine's order."""
         arrays = {r: self.sims[r].engine.counter_arrays() for r in running}
         flat = [a for group in arrays.values() for a in group]
-        values, firsts, _ = self._read_words("engine counters", [(a, 0, a.size) for a in flat], after=running)
+        values, firsts = self._read_words("engine counters", [(a, 0, a.size) for a in flat], after=running)
         runs = iter(values[first:first + a.size] for a, first in zip(flat, firsts))
         return {r: [next(runs) for _ in group] for r, group in arrays.items()}
 
     def _read_words(self, use: str, runs: list[tuple[wp.array, int, int]],
-                    after: Iterable[int] = ()) -> tuple[np.ndarray, list[int], wp.array | None]:
+                    after: Iterable[int] = ()) -> tuple[np.ndarray, list[int]]:
         """The int32 words of ``runs`` ((array, first word, words) each, on the batch's device) copied one
         after another into the batch's kept array for ``use`` (one launch; on a GPU after the streams of the
         replicas in ``after``) and read to the host at once, instead of a read, and a wait for the device,
-        per run: (the words on the host, each run's first word there, the device array; None, and no read,
-        where the runs hold no words)."""
+        per run: (the words on the host, each run's first word there; no read where the runs hold no words)."""
         total = sum(words for _, _, words in runs)
         if total == 0:
-            return np.zeros(0, dtype=np.int32), [0] * len(runs), None
+            return np.zeros(0, dtype=np.int32), [0] * len(runs)
         kept = self._words.get(use)
         if kept is None or kept.size < total:
             kept = self._words[use] = wp.zeros(max(total, 2 * self.replicas), dtype=wp.int32, device=self.device)
@@ -339,7 +338,7 @@ class Batch:
             firsts.append(first)
             first += words
         self._copies.launch()
-        return kept.numpy()[:total], firsts, kept
+        return kept.numpy()[:total], firsts
 
     def _threads(self, launches: int) -> ThreadPoolExecutor | None:
         """The pool that runs staged host launches (None where one core, or one launch, is all)."""
