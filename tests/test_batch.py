@@ -87,9 +87,9 @@ def test_a_batch_drops_every_replicas_unbound_rows_at_once(monkeypatch):
     window end leaves, bit for bit: three replicas stepped together against three alone, over windows in
     which rows were dropped; the batch never drops one replica's rows alone."""
     from warpmedyan.binding import BindingChemistry
-    scene = actomyosin_scene()
-    batch = Batch(scene, replicas=3, device="cpu", seed=21, together=True)
-    alone = [Simulation(scene, device="cpu", seed=replica_seed(21, r)) for r in range(3)]
+    scene = actomyosin_scene()  # unbindings are rare in its first windows: seed 47 has one (a motor's)
+    batch = Batch(scene, replicas=3, device="cpu", seed=47, together=True)
+    alone = [Simulation(scene, device="cpu", seed=replica_seed(47, r)) for r in range(3)]
     in_batch = [sim.binding for sim in batch.sims]
     dropped_alone = []
     drop = BindingChemistry._drop_unbound

@@ -1,6 +1,6 @@
-"""Diffusion channels per compartment (``[chemistry] diffusion_channels = "compartment"``,
-ReactionNetwork.add_diffusion(per="compartment")): one channel per species and compartment whose firing
-draws the neighbour. Against the closed form of a chain and the transition matrix of a sphere's grid
+"""Diffusion channels per compartment (``[chemistry] diffusion_channels = "compartment"``, the exact NRM's
+default; ReactionNetwork.add_diffusion(per="compartment")): one channel per species and compartment whose
+firing draws the neighbour. Against the closed form of a chain and the transition matrix of a sphere's grid
 (unequal jump rates, so the draw's probabilities matter), with stated bounds and fixed seeds; the
 per-direction network's process is the same, so both are held to the same law; conservation and a batch
 against separate runs with the filaments' reactions; and the refusals where it does not apply."""
@@ -8,6 +8,7 @@ against separate runs with the filaments' reactions; and the refusals where it d
 import dataclasses
 import json
 
+import h5py
 import numpy as np
 import pytest
 from test_diffusion_split import D, H, actomyosin, assert_conserved_and_batched, chain_transition, resumed_and_whole
@@ -87,15 +88,25 @@ def test_tau_leaping_refuses_a_network_with_fans_and_check_reports_the_layout(tm
     net.add_diffusion("G", D, CompartmentGrid(scene.boundary, scene.compartment_size), per="compartment")
     with pytest.raises(ValueError, match="per direction"):
         TauLeapEngine(net, np.array([10, 0]), "cpu", seed=1)
-    path = tmp_path / "scene.toml"
-    path.write_text('[boundary]\nshape = "box"\nsize = [1000.0, 500.0, 500.0]\n'
-                    '[compartments]\nsize = [500.0, 500.0, 500.0]\n[chemistry]\ndiffusion_channels = "compartment"\n')
+    text = '[boundary]\nshape = "box"\nsize = [1000.0, 500.0, 500.0]\n[compartments]\nsize = [500.0, 500.0, 500.0]\n'
+    given, left_out = tmp_path / "given.toml", tmp_path / "left_out.toml"
+    given.write_text(text + '[chemistry]\ndiffusion_channels = "compartment"\n')
+    left_out.write_text(text + "[chemistry]\n")
     out = tmp_path / "run.vtkhdf"
-    assert cli.main(["run", str(path), "--chemistry", "tau", "--time", "0.02", "--out", str(out)]) == 2
+    assert cli.main(["run", str(given), "--chemistry", "tau", "--time", "0.02", "--out", str(out)]) == 2
     assert "'chemistry.diffusion_channels'" in capsys.readouterr().err
     assert not out.exists()
-    assert cli.main(["check", str(path), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["chemistry"]["diffusion_channels"] == "compartment"
+    # left out, the layout is the engine's: per compartment for the NRM, per direction where tau-leaping runs
+    assert cli.main(["run", str(left_out), "--chemistry", "tau", "--time", "0.02", "--out", str(out)]) == 0
+    with h5py.File(out, "r") as f:
+        assert f["warpmedyan"].attrs["diffusion_channels"] == "direction"
+    for path, engine, layout in ((given, "nrm", "compartment"), (left_out, "nrm", "compartment"),
+                                 (left_out, "tau", "direction")):
+        if engine == "tau":
+            path.write_text(text + '[chemistry]\nengine = "tau"\n')
+        capsys.readouterr()
+        assert cli.main(["check", str(path), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["chemistry"]["diffusion_channels"] == layout
 
 
 def test_the_example_scene_runs_with_channels_per_compartment():
@@ -124,12 +135,21 @@ def test_resume_with_channels_per_compartment_equals_the_uninterrupted_run(tmp_p
     np.testing.assert_array_equal(resumed.state.bead_positions(), whole.state.bead_positions())
 
 
-def test_a_checkpoint_of_another_network_is_refused(tmp_path):
-    # a scene edited in Python keeps its original text, which a trajectory records: resuming rebuilds the
-    # per-direction network (152 channels) under a schedule of 104, which must be refused, not read in part
+def test_a_trajectory_resumes_with_the_layout_it_was_written_with(tmp_path):
+    # a trajectory records the layout it ran (the scene's text does not, for a scene that leaves the key out
+    # or was edited in Python): an edited scene's run resumes per direction although its text now resolves
+    # to per compartment. A file from before the layout was recorded resumes per direction, every scene's
+    # layout then; one whose checkpoint holds a per-compartment schedule (104 channels) under that network
+    # (152) is refused, not read in part
     base = Scene.from_toml("examples/actomyosin_1um.toml")
-    edited = dataclasses.replace(base, chemistry=dataclasses.replace(base.chemistry, diffusion_channels="compartment"),
-                                 run=dataclasses.replace(base.run, time=0.02))
-    Simulation(edited, device="cpu", seed=2).run(out=tmp_path / "edited.vtkhdf")
+    assert base.chemistry.diffusion_channels is None and Simulation(base, device="cpu", seed=2).network.has_fans
+    for layout in ("direction", "compartment"):
+        edited = dataclasses.replace(base, chemistry=dataclasses.replace(base.chemistry, diffusion_channels=layout),
+                                     run=dataclasses.replace(base.run, time=0.02))
+        Simulation(edited, device="cpu", seed=2).run(out=tmp_path / f"{layout}.vtkhdf")
+        assert Simulation.from_trajectory(tmp_path / f"{layout}.vtkhdf").diffusion_channels == layout
+        with h5py.File(tmp_path / f"{layout}.vtkhdf", "r+") as f:
+            del f["warpmedyan"].attrs["diffusion_channels"]
+    assert Simulation.from_trajectory(tmp_path / "direction.vtkhdf").diffusion_channels == "direction"
     with pytest.raises(ValueError, match="another network"):
-        Simulation.resume(tmp_path / "edited.vtkhdf")
+        Simulation.from_trajectory(tmp_path / "compartment.vtkhdf")

@@ -264,7 +264,7 @@ def _plan(args) -> RunPlan:
             raise UsageError(f"--tau-epsilon must be in (0, 1] (got {args.tau_epsilon})")
         if args.chemistry == "tau" and scene.chemistry.diffusion_channels == "compartment":
             raise UsageError("--chemistry tau reads a diffusion channel per direction: set the scene's "
-                             "'chemistry.diffusion_channels' to \"direction\"")
+                             "'chemistry.diffusion_channels' to \"direction\" or leave it out")
         out = args.out or str(Path(args.scene).with_suffix(".vtkhdf"))
         outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
         _check_outputs(out, outs, Path(args.scene), "the scene file itself", args.force)

@@ -27,7 +27,7 @@ import numpy as np
 from .chemistry import COPIES_PER_UM_NM3, CompartmentGrid, ReactionNetwork
 from .kernels import filament_chemistry as kfc
 from .scene import Scene
-from .scene_chemistry import REFERENCE_COMPARTMENT_NM3
+from .scene_chemistry import REFERENCE_COMPARTMENT_NM3, diffusion_layout
 
 __all__ = ["build_network", "diffusion_constants", "initial_counts", "copies", "total_copies"]
 
@@ -35,16 +35,19 @@ UM2_PER_S_TO_NM2 = 1.0e6
 """1 µm²/s in nm²/s."""
 
 
-def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray | None = None) -> ReactionNetwork:
+def build_network(scene: Scene, grid: CompartmentGrid, can_nucleate: np.ndarray | None = None,
+                  diffusion_channels: str | None = None) -> ReactionNetwork:
     """Channels for ``scene.chemistry`` on ``grid``; nucleation only where ``can_nucleate`` (a point of
-    the compartment lies far enough inside the shifted boundary)."""
+    the compartment lies far enough inside the shifted boundary); diffusion channels laid out per
+    ``diffusion_channels`` ("direction" or "compartment"; None: the scene's engine's, diffusion_layout)."""
     chem = scene.chemistry
+    per = diffusion_channels or diffusion_layout(chem, chem.engine)
     net = ReactionNetwork(list(chem.species), grid.count)
     n = grid.count
     live = [c for c in range(n) if grid.fraction[c] > 0]
     for name, d in diffusion_constants(scene).items():
         if d > 0 and n > 1 and chem.diffusion_step == 0:  # else split (warpmedyan/diffusion_split.py)
-            net.add_diffusion(name, d, grid, per=chem.diffusion_channels)
+            net.add_diffusion(name, d, grid, per=per)
     a = chem.actin
     for c in live:
         g = net.slot("actin", c)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .scene_chemistry import MAX_SPLIT_COMPARTMENTS, Chemistry, read_chemistry
+from .scene_chemistry import MAX_SPLIT_COMPARTMENTS, Chemistry, diffusion_layout, read_chemistry
 
 __all__ = [
     "Boundary",
@@ -386,7 +386,7 @@ class Scene:
 
     def summary(self) -> dict:
         """What the scene contains, for ``warpmedyan check``."""
-        b = self.boundary
+        b, chem = self.boundary, self.chemistry
         n_random = self.random_filaments.count if self.random_filaments else 0
         return {
             "boundary": b.shape,
@@ -398,10 +398,9 @@ class Scene:
             "cylinders_explicit": int(sum(len(f.monomers) for f in self.filaments)),
             "linkers": len(self.linkers),
             "motors": len(self.motors),
-            "chemistry": None if self.chemistry is None else {"engine": self.chemistry.engine,
-                                                             "species": list(self.chemistry.species),
-                                                             "diffusion_step_s": self.chemistry.diffusion_step,
-                                                             "diffusion_channels": self.chemistry.diffusion_channels},
+            "chemistry": None if chem is None else {"engine": chem.engine, "species": list(chem.species),
+                                                    "diffusion_step_s": chem.diffusion_step,
+                                                    "diffusion_channels": diffusion_layout(chem, chem.engine)},
             "pinned_beads": int(sum(len(f.pinned) for f in self.filaments)),
             "external_forces": int(sum(len(f.forces) for f in self.filaments)),
             "beads_within_shift": int(sum(np.count_nonzero(b.wall_distance(f.beads) < b.shift)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-__all__ = ["Actin", "Chemistry", "Formin", "Linkers", "Motors", "TimedEvent", "read_chemistry",
+__all__ = ["Actin", "Chemistry", "Formin", "Linkers", "Motors", "TimedEvent", "diffusion_layout", "read_chemistry",
            "SPECIES_DEFAULT_DIFFUSION"]
 
 SPECIES_DEFAULT_DIFFUSION = {"actin": 20.0, "formin": 13.0, "alpha_actinin": 12.0, "myosin": 2.8}
@@ -106,8 +106,9 @@ class Chemistry:
     # s; > 0: diffusion split from the reactions, moved every step by its exact law (warpmedyan/diffusion_split.py)
     diffusion_step: float = 0.0
     # "direction": a diffusion channel per jump direction; "compartment": one per species and compartment,
-    # drawing the direction (the same process, fewer reschedules per jump; the exact NRM only)
-    diffusion_channels: str = "direction"
+    # drawing the direction (the same process, fewer reschedules per jump; the exact NRM only); None: the
+    # engine's own (diffusion_layout)
+    diffusion_channels: str | None = None
 
     def diffusing(self) -> dict:
         """Each diffusing species of the scene, in slot order, with its table (every one has
@@ -132,6 +133,15 @@ def _rate(t, name: str, default: float) -> float:
     return t.number(name, default, positive=False, minimum=0.0)
 
 
+def diffusion_layout(chemistry: Chemistry, engine: str) -> str:
+    """The diffusion channels' layout a run of ``engine`` ("nrm" or "tau") uses: the scene's
+    ``diffusion_channels`` where given, else one channel per compartment for the exact NRM's jumps (fewer
+    reschedules per jump, the same process) and one per direction where tau-leaping reads them."""
+    if chemistry.diffusion_channels is not None:
+        return chemistry.diffusion_channels
+    return "compartment" if engine == "nrm" and chemistry.diffusion_step == 0 else "direction"
+
+
 def read_chemistry(t, error) -> Chemistry:
     """Validate a ``[chemistry]`` table (a scene._Table); ``error`` is SceneError."""
     engine = t.string("engine", ("nrm", "tau"), "nrm")
@@ -142,7 +152,9 @@ def read_chemistry(t, error) -> Chemistry:
     if diffusion_step > window * (1.0 + 1e-9):
         raise error(f"'{t.key('diffusion_step')}' = {diffusion_step} s must not exceed '{t.key('window')}' = "
                     f"{window} s; give a step <= the window, or 0 for diffusion jumps as events")
-    diffusion_channels = t.string("diffusion_channels", ("direction", "compartment"), "direction")
+    diffusion_channels = None  # not given: the engine's own (diffusion_layout)
+    if t.has("diffusion_channels"):
+        diffusion_channels = t.string("diffusion_channels", ("direction", "compartment"))
     if diffusion_channels == "compartment" and (engine != "nrm" or diffusion_step > 0):
         raise error(f"'{t.key('diffusion_channels')}' = \"compartment\" is for the exact NRM's diffusion jumps: it "
                     f"needs '{t.key('engine')}' = \"nrm\" and '{t.key('diffusion_step')}' = 0 (no split); "

@@ -23,6 +23,7 @@ from .mechanics import ForceField
 from .minimizer import MinimizeResult
 from .network import build_network, copies, diffusion_constants, initial_counts, total_copies
 from .scene import Scene
+from .scene_chemistry import diffusion_layout
 from .state import build_state
 from .tau_leaping import TauLeapEngine
 
@@ -51,8 +52,10 @@ class Simulation:
 
     precision: "float64" (default) or "float32" for positions, forces and constants (energies are
     always accumulated in float64). seed: an integer; None draws one, recorded in ``self.seed``.
-    engine ("nrm" or "tau"), tau_epsilon and tau_exact_below override the scene's chemistry settings
-    (a resume restores the values recorded in the trajectory, whatever the device). nrm_host: whether
+    engine ("nrm" or "tau"), tau_epsilon, tau_exact_below and diffusion_channels ("direction" or
+    "compartment") override the scene's chemistry settings (a resume restores the values recorded in the
+    trajectory, whatever the device); a scene that gives no diffusion_channels gets the engine's
+    (scene_chemistry.diffusion_layout), recorded in ``self.diffusion_channels``. nrm_host: whether
     the NRM's event loop runs on the host CPU (warpmedyan/chemistry.py, NRMEngine); None: on the host
     when the device is a GPU (and Warp has its CPU compiler), where it is several times faster
     (docs/performance.md).
@@ -60,7 +63,7 @@ class Simulation:
 
     def __init__(self, scene: Scene, device: str = "auto", precision: str = "float64", seed: int | None = None,
                  engine: str | None = None, tau_epsilon: float | None = None, nrm_host: bool | None = None,
-                 tau_exact_below: float | None = None):
+                 tau_exact_below: float | None = None, diffusion_channels: str | None = None):
         precision_types(precision)  # validates
         self.scene = scene
         self.device = resolve_device(device)
@@ -77,7 +80,12 @@ class Simulation:
         if self.chemistry is not None:
             self.grid = CompartmentGrid(scene.boundary, scene.compartment_size)
             self.filament_chemistry = FilamentChemistry(self.state, self.grid, scene.boundary)
-            self.network = build_network(scene, self.grid, self.filament_chemistry.can_nucleate)
+            self.engine_name = engine or self.chemistry.engine
+            if self.engine_name not in ("nrm", "tau"):
+                raise ValueError(f"engine must be 'nrm' or 'tau' (got {self.engine_name!r})")
+            self.diffusion_channels = diffusion_channels or diffusion_layout(self.chemistry, self.engine_name)
+            self.network = build_network(scene, self.grid, self.filament_chemistry.can_nucleate,
+                                         self.diffusion_channels)
             counts = initial_counts(scene, self.grid, self.network, self.rng)
             self.binding = None
             if self.chemistry.linkers or self.chemistry.motors:
@@ -85,9 +93,6 @@ class Simulation:
                          if name in self.network.species}
                 self.binding = BindingChemistry(scene, self.state, self.grid, slot0)
             self._prepare_chemistry()
-            self.engine_name = engine or self.chemistry.engine
-            if self.engine_name not in ("nrm", "tau"):
-                raise ValueError(f"engine must be 'nrm' or 'tau' (got {self.engine_name!r})")
             if self.engine_name == "tau":
                 epsilon = tau_epsilon if tau_epsilon is not None else self.chemistry.tau_epsilon
                 exact_below = tau_exact_below if tau_exact_below is not None else self.chemistry.tau_exact_below
@@ -302,11 +307,15 @@ class Simulation:
         engine = str(meta.attrs["engine"])
         epsilon = float(meta.attrs.get("tau_epsilon", math.nan))
         exact_below = float(meta.attrs.get("tau_exact_below", math.nan))  # the device's default when recorded
+        layout = str(meta.attrs.get("diffusion_channels", ""))  # "" where no chemistry
+        if "diffusion_channels" not in meta.attrs and scene.chemistry is not None:  # written before it was recorded,
+            layout = scene.chemistry.diffusion_channels or "direction"  # when per direction was every scene's default
         sim = cls(scene, device=device or str(meta.attrs["device"]), precision=str(meta.attrs["precision"]),
                   seed=int(meta.attrs["seed"]) if seed is None else int(seed),
                   engine=engine if engine in ("nrm", "tau") else None,
                   tau_epsilon=epsilon if math.isfinite(epsilon) else None, nrm_host=nrm_host,
-                  tau_exact_below=exact_below if math.isfinite(exact_below) else None)
+                  tau_exact_below=exact_below if math.isfinite(exact_below) else None,
+                  diffusion_channels=layout or None)
         restore(sim, checkpoint)
         if seed is not None:
             sim.rng = np.random.default_rng(sim.seed)

@@ -111,6 +111,7 @@ class TrajectoryWriter:
             "tau_exact_below": float(getattr(sim.engine, "exact_below", np.nan)) if sim.chemistry else np.nan,
             "species": json.dumps(list(sim.network.species) if sim.chemistry else []),
             "channel_kinds": json.dumps(sorted(set(sim.network.kind)) if sim.chemistry else []),
+            "diffusion_channels": sim.diffusion_channels if sim.chemistry else "",
             "terms": json.dumps(list(TERMS)),
             "compartment_shape": json.dumps(list(sim.grid.shape) if sim.chemistry else []),
         })
