@@ -278,6 +278,37 @@ def test_branched_replicas_start_from_the_checkpoint_and_part(tmp_path):
     assert sim.time == pytest.approx(0.3)
 
 
+def test_branched_replicas_draw_their_own_waiting_times(tmp_path):
+    """A branch's pending waiting times are drawn anew (NRMEngine.redraw), not kept from the recorded run,
+    whose future every branch would then share until each channel fired. Over 20 branched replicas each
+    pending channel's waiting time scaled by the propensity it was drawn with, w = (τ − t)·a, is Exp(1)
+    and independent across replicas: pooled (about 1000 values), w's largest distance to the Exp(1) CDF
+    stays under the 0.1% Kolmogorov–Smirnov bound 1.95/√n; per channel pending in every replica, the 20
+    replicas' sample variances average 1 (that of Exp(1)) within 5 standard errors, sqrt(Var s²/channels)
+    with Var s² = (μ₄ − (n−3)/(n−1))/n and μ₄ = 9, where shared times would give 0. (The propensities
+    differ between replicas here: a branch draws before its first window's weights are prepared, and that
+    window rescales the draws, exactly.)"""
+    source = tmp_path / "source.vtkhdf"
+    Simulation(actomyosin_scene(time=0.2, snapshot_interval=0.1), device="cpu", seed=2).run(until=0.1, out=source)
+    n = 20
+    batch = Batch.branch(source, n, seed=4, device="cpu")
+    scaled = []
+    for sim in batch.sims:
+        sc, t = sim.engine.schedule, sim.time
+        prop, tau = sc.prop.numpy()[: sim.network.channels], sc.tau.numpy()[: sim.network.channels]
+        scaled.append(np.where(prop > 0, (tau - t) * prop, np.nan))
+    scaled = np.array(scaled)
+    pending = ~np.isnan(scaled).any(axis=0)  # channels with a positive propensity in every replica
+    assert pending.sum() >= 20
+    w = np.sort(scaled[~np.isnan(scaled)])
+    cdf = 1.0 - np.exp(-w)
+    ks = max(np.max(np.arange(1, len(w) + 1) / len(w) - cdf), np.max(cdf - np.arange(len(w)) / len(w)))
+    assert ks < 1.95 / np.sqrt(len(w))
+    variances = scaled[:, pending].var(axis=0, ddof=1)
+    standard_error = np.sqrt((9.0 - (n - 3) / (n - 1)) / n / pending.sum())
+    assert abs(variances.mean() - 1.0) < 5 * standard_error
+
+
 def test_run_command_branches_a_trajectory_and_refuses_what_it_cannot(tmp_path, capsys):
     from warpmedyan.cli import main
 

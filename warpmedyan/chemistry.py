@@ -444,6 +444,15 @@ class NRMEngine:
         self.schedule.counts.assign(np.ascontiguousarray(counts).reshape(-1))
         self.mark_stale()
 
+    def redraw(self) -> None:
+        """Every waiting time drawn anew from this engine's seed at its window, then rescaled at the next
+        advance (:meth:`mark_stale`: weights may change before it). For a run branched from a checkpoint:
+        the recorded run's pending waiting times are its own future, which every branch would otherwise
+        share until each channel fired; fresh ones are as exact (memorylessness of the jump process)."""
+        self._reseed()
+        self._start()
+        self.mark_stale()
+
     def mark_stale(self) -> None:
         """Rescale the schedule before the next advance (its copy numbers or arrays were set from outside)."""
         self._stale = True

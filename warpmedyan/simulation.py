@@ -298,9 +298,10 @@ class Simulation:
                         seed: int | None = None) -> Simulation:
         """A simulation in the state of ``checkpoint`` (an h5py group) of the trajectory whose
         ``/warpmedyan`` group is ``meta``: its scene, engine and precision, on its device unless ``device``
-        is given. With ``seed`` it is a new run from that state (:meth:`Batch.branch`): the chemistry and
-        the diffusion split draw from ``seed`` from the next window on, and the host generator is reseeded
-        from it; without, the recorded run goes on exactly."""
+        is given. With ``seed`` it is a new run from that state (:meth:`Batch.branch`): every pending
+        waiting time of the chemistry is drawn anew from ``seed`` (NRMEngine.redraw), the chemistry and the
+        diffusion split draw from it from the next window on, and the host generator is reseeded from it;
+        without, the recorded run goes on exactly."""
         from .checkpoint import restore
 
         scene = Scene.from_text(str(meta.attrs["scene"]))
@@ -319,6 +320,8 @@ class Simulation:
         restore(sim, checkpoint)
         if seed is not None:
             sim.rng = np.random.default_rng(sim.seed)
+            if sim.chemistry is not None:
+                sim.engine.redraw()
         return sim
 
     def copy_numbers(self, species: str) -> np.ndarray:
