@@ -14,6 +14,7 @@ import pytest
 from test_diffusion_split import D, H, actomyosin, assert_conserved_and_batched, chain_transition, resumed_and_whole
 
 from warpmedyan import Scene, Simulation, cli
+from warpmedyan.batch import Batch, replica_paths
 from warpmedyan.chemistry import CompartmentGrid, NRMEngine, ReactionNetwork
 from warpmedyan.diffusion_split import transition_matrix
 from warpmedyan.scene import SceneError
@@ -153,3 +154,30 @@ def test_a_trajectory_resumes_with_the_layout_it_was_written_with(tmp_path):
     assert Simulation.from_trajectory(tmp_path / "direction.vtkhdf").diffusion_channels == "direction"
     with pytest.raises(ValueError, match="another network"):
         Simulation.from_trajectory(tmp_path / "compartment.vtkhdf")
+
+
+def test_a_branch_takes_its_scenes_layout_and_keeps_the_events_per_kind(tmp_path):
+    # a branch draws its schedule anew, so it takes the layout its scene gives today (per compartment here)
+    # from a trajectory that ran per direction: the same copy numbers, the events refiled channel by channel
+    # (checkpoint.refiled_events) with the same totals per kind, and its own trajectory records the layout
+    base = Scene.from_toml("examples/actomyosin_1um.toml")
+    direction = dataclasses.replace(base, chemistry=dataclasses.replace(base.chemistry, diffusion_channels="direction"),
+                                    run=dataclasses.replace(base.run, time=0.02))
+    Simulation(direction, device="cpu", seed=2).run(out=tmp_path / "source.vtkhdf")
+    recorded = Simulation.from_trajectory(tmp_path / "source.vtkhdf")
+
+    def per_kind(sim):
+        totals = {}
+        for kind, n in zip(sim.network.kind, sim.engine.events()[0]):
+            totals[kind] = totals.get(kind, 0) + int(n)
+        return totals
+
+    assert recorded.diffusion_channels == "direction" and per_kind(recorded)["diffusion"] > 1000
+    batch = Batch.branch(tmp_path / "source.vtkhdf", 2, seed=5, device="cpu")
+    for sim in batch.sims:
+        assert sim.diffusion_channels == "compartment" and sim.network.channels == recorded.network.channels - 48
+        np.testing.assert_array_equal(sim.engine.copy_numbers(), recorded.engine.copy_numbers())
+        assert per_kind(sim) == per_kind(recorded)
+    batch.run(until=0.04, out=tmp_path / "branch.vtkhdf")
+    for path in replica_paths(tmp_path / "branch.vtkhdf", 2):
+        assert Simulation.from_trajectory(path).diffusion_channels == "compartment"

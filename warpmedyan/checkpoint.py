@@ -19,7 +19,7 @@ ENTITIES = ("beads", "cylinders", "filaments", "linkers", "motors", "loads")
 SCHEDULE = ("counts", "time", "rng", "prop", "tau", "fired")
 TAU_EXTRA = ("scale", "accepted", "dropped_events")
 
-__all__ = ["capture", "restore"]
+__all__ = ["capture", "refiled_events", "restore"]
 
 
 def capture(sim) -> tuple[dict[str, np.ndarray], dict]:
@@ -48,8 +48,11 @@ def capture(sim) -> tuple[dict[str, np.ndarray], dict]:
     return payload, attrs
 
 
-def restore(sim, group) -> None:
-    """Load a checkpoint (an h5py group written from :func:`capture`) into ``sim``."""
+def restore(sim, group, recorded_network=None) -> None:
+    """Load a checkpoint (an h5py group written from :func:`capture`) into ``sim``. Given the
+    ``recorded_network`` (a ReactionNetwork) where it differs from ``sim``'s (another layout of the
+    diffusion channels), the copy numbers are loaded and the events refiled (:func:`refiled_events`), and
+    the caller draws the schedule anew (NRMEngine.redraw: a branch)."""
     a = group.attrs
     for name in ENTITIES:
         entity = getattr(sim.state, name)
@@ -61,8 +64,10 @@ def restore(sim, group) -> None:
     sim.unconverged_minimizations = int(a["unconverged"])
     if sim.chemistry is not None:
         eng = sim.engine
-        for key in SCHEDULE:
+        for key in SCHEDULE if recorded_network is None else ("counts", "time", "rng"):
             _assign(getattr(eng.schedule, key), group, f"engine/{key}")
+        if recorded_network is not None:
+            eng.schedule.fired.assign(refiled_events(recorded_network, sim.network, group["engine/fired"][()]))
         if hasattr(eng, "accepted"):
             for key in TAU_EXTRA:
                 _assign(getattr(eng, key), group, f"engine/{key}")
@@ -76,6 +81,25 @@ def restore(sim, group) -> None:
             sim.binding.rebuild_pool()
         sim._pending_events = list(sim.chemistry.events)[int(a["events_applied"]):]
     sim.forcefield.refresh_terms()
+
+
+def refiled_events(recorded, network, fired: np.ndarray) -> np.ndarray:
+    """(channels of ``network``,) int64: the cumulative firings ``fired`` of the ``recorded`` network's
+    channels, each filed under the first channel of ``network`` with its kind, compartment and first
+    reactant: a per-compartment diffusion channel gathers its compartment's per-direction ones (and the
+    first of those takes them the other way), every other channel is the same in both, so the events per
+    kind that trajectories record are kept."""
+    first = {}
+    for j in range(network.channels):
+        first.setdefault((network.kind[j], network.compartment[j], network.r0[j]), j)
+    out = np.zeros(network.channels, dtype=np.int64)
+    for j in range(recorded.channels):
+        key = (recorded.kind[j], recorded.compartment[j], recorded.r0[j])
+        if key in first:
+            out[first[key]] += fired[j]
+        elif fired[j]:
+            raise ValueError(f"a fired {recorded.kind[j]} channel of the checkpoint has no counterpart in this network")
+    return out
 
 
 def _assign(array, group, key: str) -> None:

@@ -301,7 +301,8 @@ class Simulation:
         is given. With ``seed`` it is a new run from that state (:meth:`Batch.branch`): every pending
         waiting time of the chemistry is drawn anew from ``seed`` (NRMEngine.redraw), the chemistry and the
         diffusion split draw from it from the next window on, and the host generator is reseeded from it;
-        without, the recorded run goes on exactly."""
+        a branch lays its diffusion channels out as its scene does today (scene_chemistry.diffusion_layout),
+        whatever the recorded run's layout. Without, the recorded run goes on exactly, in its layout."""
         from .checkpoint import restore
 
         scene = Scene.from_text(str(meta.attrs["scene"]))
@@ -316,8 +317,10 @@ class Simulation:
                   engine=engine if engine in ("nrm", "tau") else None,
                   tau_epsilon=epsilon if math.isfinite(epsilon) else None, nrm_host=nrm_host,
                   tau_exact_below=exact_below if math.isfinite(exact_below) else None,
-                  diffusion_channels=layout or None)
-        restore(sim, checkpoint)
+                  diffusion_channels=layout if layout and seed is None else None)
+        relaid = sim.chemistry is not None and sim.diffusion_channels != layout
+        restore(sim, checkpoint, build_network(scene, sim.grid, sim.filament_chemistry.can_nucleate, layout)
+                if relaid else None)
         if seed is not None:
             sim.rng = np.random.default_rng(sim.seed)
             if sim.chemistry is not None:
