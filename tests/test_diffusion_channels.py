@@ -86,9 +86,13 @@ def test_tau_leaping_refuses_a_network_with_fans_and_check_reports_the_layout(tm
     net = ReactionNetwork(["G"], 2)
     scene = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0, 500.0, 500.0]},
                              "compartments": {"size": [500.0] * 3}})
+    scene_with_chemistry = Scene.from_dict({"boundary": {"shape": "box", "size": [1000.0, 500.0, 500.0]},
+                                            "compartments": {"size": [500.0] * 3}, "chemistry": {}})
     net.add_diffusion("G", D, CompartmentGrid(scene.boundary, scene.compartment_size), per="compartment")
     with pytest.raises(ValueError, match="per direction"):
         TauLeapEngine(net, np.array([10, 0]), "cpu", seed=1)
+    with pytest.raises(ValueError, match="exact NRM's"):
+        Simulation(scene_with_chemistry, device="cpu", seed=1, engine="tau", diffusion_channels="compartment")
     text = '[boundary]\nshape = "box"\nsize = [1000.0, 500.0, 500.0]\n[compartments]\nsize = [500.0, 500.0, 500.0]\n'
     given, left_out = tmp_path / "given.toml", tmp_path / "left_out.toml"
     given.write_text(text + '[chemistry]\ndiffusion_channels = "compartment"\n')
@@ -154,6 +158,8 @@ def test_a_trajectory_resumes_with_the_layout_it_was_written_with(tmp_path):
     assert Simulation.from_trajectory(tmp_path / "direction.vtkhdf").diffusion_channels == "direction"
     with pytest.raises(ValueError, match="another network"):
         Simulation.from_trajectory(tmp_path / "compartment.vtkhdf")
+    with pytest.raises(ValueError, match="another network"):  # a branch, which relays the channels out, as well
+        Batch.branch(tmp_path / "compartment.vtkhdf", 1, seed=3, device="cpu")
 
 
 def test_a_branch_takes_its_scenes_layout_and_keeps_the_events_per_kind(tmp_path):

@@ -67,7 +67,9 @@ def restore(sim, group, recorded_network=None) -> None:
         for key in SCHEDULE if recorded_network is None else ("counts", "time", "rng"):
             _assign(getattr(eng.schedule, key), group, f"engine/{key}")
         if recorded_network is not None:
-            eng.schedule.fired.assign(refiled_events(recorded_network, sim.network, group["engine/fired"][()]))
+            fired = group["engine/fired"][()]
+            _check_shape(fired.shape, (max(eng.replicas * recorded_network.channels, 1),), "engine/fired")
+            eng.schedule.fired.assign(refiled_events(recorded_network, sim.network, fired))
         if hasattr(eng, "accepted"):
             for key in TAU_EXTRA:
                 _assign(getattr(eng, key), group, f"engine/{key}")
@@ -105,8 +107,12 @@ def refiled_events(recorded, network, fired: np.ndarray) -> np.ndarray:
 def _assign(array, group, key: str) -> None:
     """``array`` ← the checkpoint's ``key``, which must have its shape (Warp's assign would copy what fits)."""
     saved = group[key][()]
-    if saved.shape != array.shape:
-        raise ValueError(f"the checkpoint's {key} has shape {saved.shape} where this simulation's reaction network "
-                         f"needs {array.shape}: the trajectory was written with another network than its recorded "
-                         "scene builds (a scene changed in Python after it was read records its original text)")
+    _check_shape(saved.shape, array.shape, key)
     array.assign(saved)
+
+
+def _check_shape(saved: tuple, needed: tuple, key: str) -> None:
+    if saved != needed:
+        raise ValueError(f"the checkpoint's {key} has shape {saved} where this simulation's reaction network "
+                         f"needs {needed}: the trajectory was written with another network than its recorded "
+                         "scene builds (a scene changed in Python after it was read records its original text)")
