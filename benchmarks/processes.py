@@ -32,11 +32,13 @@ each process's CUDA context sleep in a synchronization (``CU_CTX_SCHED_BLOCKING_
 primary context, which Warp uses) instead of spinning on a core, as CUDA's default does where the machine
 has more cores than contexts. ``--device-loops K`` runs the exact NRM's event loops of the first K processes
 on the device (one GPU thread per replica) instead of the host, so that the card takes some of the host's
-work where the host's cores are what bounds them.
+work where the host's cores are what bounds them. ``--host-threads K`` caps each process's pool of
+event-loop threads at K (``WARPMEDYAN_HOST_THREADS``) without pinning, so that P processes run P K threads
+on the machine's cores instead of P × cores.
 
     python benchmarks/processes.py [--device cuda:0] [--layouts 1x15 3x5 5x3 15x1] [--windows 8]
         [--warmup 6] [--diffusion-step 0.01] [--max-displacement 1.0] [--checkpoint ring.vtkhdf | --scene FILE]
-        [--shift 10] [--waits | --device-time] [--pin] [--blocking-sync] [--device-loops K]
+        [--shift 10] [--waits | --device-time] [--pin] [--blocking-sync] [--device-loops K] [--host-threads K]
         [--json out.json]
 """
 
@@ -106,6 +108,8 @@ def worker(task: dict) -> None:
     """One process: a batch of task["replicas"] ring replicas, timed after the barrier opens."""
     if task["pin"]:
         pin(task["process"], task["processes"])
+    if task["host_threads"]:
+        os.environ["WARPMEDYAN_HOST_THREADS"] = str(task["host_threads"])
     if task["blocking_sync"]:
         blocking_sync(task["device"])
     sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -169,6 +173,7 @@ def measure(layout: tuple[int, int], args: argparse.Namespace, workdir: Path) ->
                 "max_displacement": args.max_displacement, "checkpoint": args.checkpoint, "scene": args.scene,
                 "shift": args.shift, "waits": args.waits, "device_time": args.device_time,
                 "pin": args.pin, "blocking_sync": args.blocking_sync, "device_loops": args.device_loops,
+                "host_threads": args.host_threads,
                 "ready": str(workdir / f"ready{p}"),
                 "go": str(workdir / "go"), "out": str(workdir / f"out{p}.json")}
         Path(workdir / f"task{p}.json").write_text(json.dumps(task))
@@ -218,6 +223,8 @@ def main() -> None:
     probe.add_argument("--device-time", action="store_true",
                        help="sum each process's device time of CUDA activities (ms per replica-window)")
     parser.add_argument("--pin", action="store_true", help="give each process its own share of the CPU cores")
+    parser.add_argument("--host-threads", type=int, default=0,
+                        help="threads of each process's pool of host launches (WARPMEDYAN_HOST_THREADS; 0: every core)")
     parser.add_argument("--blocking-sync", action="store_true",
                         help="CUDA synchronizations sleep instead of spinning (CU_CTX_SCHED_BLOCKING_SYNC)")
     parser.add_argument("--device-loops", type=int, default=0, metavar="K",

@@ -2,6 +2,7 @@
 the same run as the loop on the device, and a batch's host loops run side by side on threads give the
 runs of its replicas alone (warpmedyan/host_launch.py)."""
 
+import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -14,7 +15,7 @@ from warpmedyan import batch as batch_module
 from warpmedyan.batch import Batch
 from warpmedyan.chemistry import NRMEngine
 from warpmedyan.filament_chemistry import FilamentChemistry
-from warpmedyan.host_launch import HostMirror, run_host_launches
+from warpmedyan.host_launch import HOST_THREADS_VARIABLE, HostMirror, host_threads, run_host_launches
 
 from test_batch import assert_same, observables
 from test_filament_chemistry import with_one_spare_row
@@ -251,3 +252,18 @@ def test_where_the_nrm_loop_runs_and_the_warning_of_a_gpu_without_the_cpu_compil
         assert nrm_loop_on_host(None, device_is_cuda=True, cpu_compiler=False) is False
     with pytest.raises(ValueError, match="cannot run on the host"):
         nrm_loop_on_host(True, device_is_cuda=True, cpu_compiler=False)
+
+
+def test_the_host_threads_follow_the_environment_variable(monkeypatch):
+    # WARPMEDYAN_HOST_THREADS caps the pool at its value, never above the cores this process may use
+    cores = len(os.sched_getaffinity(0))
+    monkeypatch.delenv(HOST_THREADS_VARIABLE, raising=False)
+    assert host_threads() == cores
+    monkeypatch.setenv(HOST_THREADS_VARIABLE, "1")
+    assert host_threads() == 1
+    monkeypatch.setenv(HOST_THREADS_VARIABLE, str(cores + 5))
+    assert host_threads() == cores
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(HOST_THREADS_VARIABLE, bad)
+        with pytest.raises(ValueError, match="WARPMEDYAN_HOST_THREADS must be a whole number"):
+            host_threads()

@@ -25,7 +25,7 @@ import warp as wp
 from .copies import CopyTable
 from .launches import PatchedLaunches, launch_key
 
-__all__ = ["HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
+__all__ = ["HOST_THREADS_VARIABLE", "HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
 
 
 class HostLaunch:
@@ -72,9 +72,21 @@ class HostLaunch:
         self.finish()
 
 
+HOST_THREADS_VARIABLE = "WARPMEDYAN_HOST_THREADS"
+"""Environment variable: at most this many threads run a batch's host launches (several processes sharing
+one machine's cores, e.g. 12 processes of 64 replicas on 16 cores, may each take a share)."""
+
+
 def host_threads() -> int:
-    """CPU cores this process may use."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    """CPU cores this process may use, at most ``$WARPMEDYAN_HOST_THREADS`` where that is set."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    limit = os.environ.get(HOST_THREADS_VARIABLE, "")
+    if not limit:
+        return cores
+    if not limit.isdigit() or int(limit) < 1:
+        raise ValueError(f"{HOST_THREADS_VARIABLE} must be a whole number >= 1 (got {limit!r}); unset it to use "
+                         "every core this process may use")
+    return min(cores, int(limit))
 
 
 def run_host_launches(launches: list[HostLaunch], pool: ThreadPoolExecutor | None) -> None:
