@@ -86,7 +86,8 @@ def test_the_mirror_keeps_its_host_structs_and_sets_again_what_changed(device):
 @pytest.mark.parametrize("direct", [0, 4])
 def test_the_mirror_lays_out_its_slots_again_when_an_array_outgrows_its_own(device, direct, monkeypatch):
     """Arrays move in one staging buffer with a slot per name and a quarter to spare: a list that
-    grows past its slot makes a new layout, and every array still round-trips (the scaled values come
+    grows past its slot makes a new layout, where its slot is twice its size (a growing list lays the
+    slots out again a logarithmic number of times), and every array still round-trips (the scaled values come
     back, a read-only array keeps its device contents), packed into one transfer or (a launch of at
     most ``DIRECT_COPIES`` arrays) copied one by one. An array of bytes, not 4-byte words, is refused
     with its name."""
@@ -102,7 +103,7 @@ def test_the_mirror_lays_out_its_slots_again_when_an_array_outgrows_its_own(devi
         t.values, t.factor = other, 3.0
         mirror.launch(scale_in_place, n, {"t": t})
         np.testing.assert_array_equal(other.numpy(), 3.0 * np.arange(n))
-    assert mirror._slots["t.values"][1] >= 2 * 40  # float64: two words a value, with room to spare
+    assert mirror._slots["t.values"][1] == 2 * (2 * 40)  # float64: two words a value; twice the outgrowing list
     shared = Scaled()  # one device array under a read-only name and a writable one: written back
     shared.values, shared.factor = wp.array([1.0, 2.0], dtype=wp.float64, device=device), 5.0
     mirror.launch(scale_second, 2, {"s": shared, "t": shared})

@@ -124,7 +124,9 @@ class HostMirror:
 
     A slot is kept per argument name (``"fs.cyl_next"``: field ``cyl_next`` of a struct argument ``fs``);
     the layout is redone only when an array outgrows its slot or a new name comes, the slots of that
-    launch's arrays then a quarter larger than the arrays. Each transfer covers the span of the launch's
+    launch's arrays then a quarter larger than the arrays, and twice the size of those that outgrew theirs
+    (a growing network's site lists laid the slots out again about every 7 windows: 0.15 layouts per
+    replica-window of actomyosin_1um from t = 0, 0.075 with the doubling, on this VM's CPU). Each transfer covers the span of the launch's
     own slots. A host view is kept while its array's shape and type stay. ``read_only`` names the arrays
     (or whole struct arguments) no launch writes; they are not copied back. The same device array given
     twice (same address, shape and type) shares one host copy, copied back if either name may be
@@ -214,7 +216,7 @@ class HostMirror:
         """The record of every array argument and struct field on the mirror's device, made where its
         name is new or its array (pointer, shape, strides, type) changed, after a new layout where one
         outgrew its slot."""
-        records, grown = [], False
+        records, outgrown, new_name = [], set(), False
         for name, value in named_inputs.items():
             pairs = ([(full, getattr(value, field)) for field, full in self._field_names(name, value)]
                      if wp.types.is_struct(value) else [(name, value)])
@@ -224,10 +226,13 @@ class HostMirror:
                 record = self._records.get(full)
                 if record is None or record.key != (a.ptr, a.shape, a.strides, a.dtype):
                     record = self._records[full] = _Mirrored(full, a, not self._is_read_only(full), record)
-                    grown |= self._slots.get(full, (0, -1))[1] < record.words
+                    if full not in self._slots:
+                        new_name = True
+                    elif self._slots[full][1] < record.words:
+                        outgrown.add(full)
                 records.append(record)
-        if grown:
-            self._lay_out(records)
+        if new_name or outgrown:
+            self._lay_out(records, outgrown)
         for record in records:
             if record.pack is None:
                 self._place(record)
@@ -265,12 +270,15 @@ class HostMirror:
     def _is_read_only(self, name: str) -> bool:
         return name in self.read_only or name.split(".")[0] in self.read_only
 
-    def _lay_out(self, records: list[_Mirrored]) -> None:
+    def _lay_out(self, records: list[_Mirrored], outgrown: set[str]) -> None:
         """New staging buffers with a slot for every name seen so far, the writable ones first, each a
-        quarter larger than its array (or its old slot). The records of the old layout are dropped."""
+        quarter larger than its array (or its old slot), and twice its array for a name in ``outgrown``
+        (its array outgrew its slot: a growing network's site lists, which would otherwise lay the slots
+        out again every few windows). The records of the old layout are dropped."""
         need = {name: words for name, (_, words) in self._slots.items()}
         for record in records:
-            need[record.name] = max(need.get(record.name, 0), record.words + record.words // 4)
+            room = 2 * record.words if record.name in outgrown else record.words + record.words // 4
+            need[record.name] = max(need.get(record.name, 0), room)
         self._slots, first = {}, 0
         for writable in (True, False):
             for name in sorted(n for n in need if self._is_read_only(n) != writable):
