@@ -126,12 +126,13 @@ class HostMirror:
     the layout is redone only when an array outgrows its slot or a new name comes, the slots of that
     launch's arrays then a quarter larger than the arrays, and twice the size of those that outgrew theirs
     (a growing network's site lists laid the slots out again about every 7 windows: 0.15 layouts per
-    replica-window of actomyosin_1um from t = 0, 0.075 with the doubling, on this VM's CPU). Each transfer covers the span of the launch's
-    own slots. A host view is kept while its array's shape and type stay. ``read_only`` names the arrays
-    (or whole struct arguments) no launch writes; they are not copied back. The same device array given
-    twice (same address, shape and type) shares one host copy, copied back if either name may be
-    written. Every array must be contiguous and made of 4-byte words (as the state's columns are). On
-    the CPU device the mirror still copies (tests use it to prove the round trip loses nothing).
+    replica-window of actomyosin_1um from t = 0, 0.075 with the doubling, on this VM's CPU). Each transfer
+    covers the span of the launch's own slots. A host view is kept while its array's shape and type stay.
+    ``read_only`` names the arrays (or whole struct arguments) no launch writes; they are not copied back.
+    The same device array given twice (same address, shape and type) shares one host copy, copied back if
+    either name may be written. Every array must be contiguous and made of 4-byte words (as the state's
+    columns are). On the CPU device the mirror still copies (tests use it to prove the round trip loses
+    nothing).
 
     What staging an array needs (its checks, its slot's first word, its host view, the jobs that pack
     and unpack it) is kept per name in a record while the array (pointer, shape, strides, type) and the

@@ -84,7 +84,8 @@ class Simulation:
             if self.engine_name not in ("nrm", "tau"):
                 raise ValueError(f"engine must be 'nrm' or 'tau' (got {self.engine_name!r})")
             self.diffusion_channels = diffusion_channels or diffusion_layout(self.chemistry, self.engine_name)
-            if self.diffusion_channels == "compartment" and (self.engine_name != "nrm" or self.chemistry.diffusion_step):
+            split = self.chemistry.diffusion_step > 0
+            if self.diffusion_channels == "compartment" and (self.engine_name != "nrm" or split):
                 raise ValueError("diffusion channels per compartment are the exact NRM's, without a diffusion split "
                                  f"(engine {self.engine_name!r}, diffusion_step {self.chemistry.diffusion_step} s)")
             self.network = build_network(scene, self.grid, self.filament_chemistry.can_nucleate,
