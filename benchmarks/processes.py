@@ -110,6 +110,8 @@ def worker(task: dict) -> None:
         pin(task["process"], task["processes"])
     if task["host_threads"]:
         os.environ["WARPMEDYAN_HOST_THREADS"] = str(task["host_threads"])
+    else:
+        os.environ.pop("WARPMEDYAN_HOST_THREADS", None)  # every core, whatever the parent's environment
     if task["blocking_sync"]:
         blocking_sync(task["device"])
     sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -232,6 +234,8 @@ def main() -> None:
     parser.add_argument("--json")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.host_threads < 0:
+        parser.error("--host-threads must be >= 0 (0: every core)")
     if args.worker:
         worker(json.loads(Path(args.worker).read_text()))
         return

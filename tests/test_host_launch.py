@@ -255,16 +255,28 @@ def test_where_the_nrm_loop_runs_and_the_warning_of_a_gpu_without_the_cpu_compil
         nrm_loop_on_host(True, device_is_cuda=True, cpu_compiler=False)
 
 
-def test_the_host_threads_follow_the_environment_variable(monkeypatch):
-    # WARPMEDYAN_HOST_THREADS caps the pool at its value, never above the cores this process may use
+def test_the_host_threads_follow_the_environment_variable(monkeypatch, tmp_path, capsys):
+    # WARPMEDYAN_HOST_THREADS caps the pool at its value, never above the cores this process may use, and
+    # leaves the cores that --processes auto counts alone; a bad value is refused before any output
+    from warpmedyan.cli import main
+    from warpmedyan.host_launch import host_cores
+
     cores = len(os.sched_getaffinity(0))
     monkeypatch.delenv(HOST_THREADS_VARIABLE, raising=False)
-    assert host_threads() == cores
+    assert host_threads() == cores == host_cores()
     monkeypatch.setenv(HOST_THREADS_VARIABLE, "1")
-    assert host_threads() == 1
+    assert host_threads() == 1 and host_cores() == cores
     monkeypatch.setenv(HOST_THREADS_VARIABLE, str(cores + 5))
     assert host_threads() == cores
-    for bad in ("0", "two", "-1"):
+    for bad in ("0", "two", "-1", "²"):
         monkeypatch.setenv(HOST_THREADS_VARIABLE, bad)
         with pytest.raises(ValueError, match="WARPMEDYAN_HOST_THREADS must be a whole number"):
             host_threads()
+    scene = tmp_path / "scene.toml"
+    scene.write_text('[boundary]\nshape = "box"\nsize = [1000.0, 500.0, 500.0]\n'
+                     '[compartments]\nsize = [500.0, 500.0, 500.0]\n[chemistry]\n')
+    capsys.readouterr()
+    assert main(["run", str(scene), "--replicas", "2", "--device", "cpu", "--time", "0.02",
+                 "--out", str(tmp_path / "run.vtkhdf")]) == 2
+    assert "WARPMEDYAN_HOST_THREADS must be a whole number" in capsys.readouterr().err
+    assert not list(tmp_path.glob("run*"))

@@ -14,7 +14,7 @@ import pytest
 
 from warpmedyan.batch import replica_paths, replica_seed
 from warpmedyan.cli import main
-from warpmedyan.host_launch import host_threads
+from warpmedyan.host_launch import host_cores
 from warpmedyan.parallel import auto_processes, groups
 from warpmedyan.trajectory import Trajectory
 
@@ -72,7 +72,7 @@ def test_replicas_in_processes_are_the_runs_of_one_batch_and_resume_in_processes
     capsys.readouterr()
     assert main(["run", str(scene), "--replicas", "3", "--seed", "9", "--out", str(whole), "--device", "cpu"]) == 0
     # without --processes the replicas run as one batch, with a hint where auto would split them
-    hint = auto_processes(3, "cpu", host_threads())
+    hint = auto_processes(3, "cpu", host_cores())
     assert ("hint: --processes auto" in capsys.readouterr().err) == (hint > 1)
     for r, (a, b) in enumerate(zip(paths, replica_paths(whole, 3))):
         with Trajectory(a) as traj:

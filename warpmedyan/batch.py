@@ -120,6 +120,7 @@ class Batch:
         self.timings = {"chemistry": 0.0, "gather": 0.0, "minimization": 0.0, "rates": 0.0}
         self._streams: list[wp.Stream] = []
         self._pool: ThreadPoolExecutor | None = None
+        self._host_threads = host_threads()  # checked here, before any output (WARPMEDYAN_HOST_THREADS)
         self._listing = BatchListing(self.device)
         self._detached: wp.array | None = None  # their detached springs, read at once (:meth:`_refresh_attachments`)
         self._words: dict[str, wp.array] = {}  # the replicas' words read at once, by use (:meth:`_read_words`)
@@ -342,10 +343,10 @@ class Batch:
 
     def _threads(self, launches: int) -> ThreadPoolExecutor | None:
         """The pool that runs staged host launches (None where one core, or one launch, is all)."""
-        if launches < 2 or host_threads() < 2:
+        if launches < 2 or self._host_threads < 2:
             return None
         if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=min(host_threads(), self.replicas),
+            self._pool = ThreadPoolExecutor(max_workers=min(self._host_threads, self.replicas),
                                             thread_name_prefix="warpmedyan-host")
         return self._pool
 

@@ -296,10 +296,10 @@ def _check_processes(args, replicas: int) -> None:
     args.processes_hint = None
     if args.processes == "auto" or (args.processes is None and replicas > 1):
         from .device import resolve_device
-        from .host_launch import host_threads
+        from .host_launch import host_cores
         from .parallel import auto_processes
 
-        auto = auto_processes(replicas, resolve_device(args.device or "auto"), host_threads())
+        auto = auto_processes(replicas, resolve_device(args.device or "auto"), host_cores())
         if args.processes is None:
             args.processes_hint = auto if auto > 1 else None
         else:

@@ -25,7 +25,7 @@ import warp as wp
 from .copies import CopyTable
 from .launches import PatchedLaunches, launch_key
 
-__all__ = ["HOST_THREADS_VARIABLE", "HostLaunch", "HostMirror", "host_threads", "run_host_launches"]
+__all__ = ["HOST_THREADS_VARIABLE", "HostLaunch", "HostMirror", "host_cores", "host_threads", "run_host_launches"]
 
 
 class HostLaunch:
@@ -77,16 +77,21 @@ HOST_THREADS_VARIABLE = "WARPMEDYAN_HOST_THREADS"
 one machine's cores, e.g. 12 processes of 64 replicas on 16 cores, may each take a share)."""
 
 
+def host_cores() -> int:
+    """CPU cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def host_threads() -> int:
-    """CPU cores this process may use, at most ``$WARPMEDYAN_HOST_THREADS`` where that is set."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    """Threads for a batch's host launches: :func:`host_cores`, at most ``$WARPMEDYAN_HOST_THREADS`` where
+    that is set (a ValueError names the variable where it is not a whole number >= 1)."""
     limit = os.environ.get(HOST_THREADS_VARIABLE, "")
     if not limit:
-        return cores
-    if not limit.isdigit() or int(limit) < 1:
+        return host_cores()
+    if not limit.isdecimal() or int(limit) < 1:
         raise ValueError(f"{HOST_THREADS_VARIABLE} must be a whole number >= 1 (got {limit!r}); unset it to use "
                          "every core this process may use")
-    return min(cores, int(limit))
+    return min(host_cores(), int(limit))
 
 
 def run_host_launches(launches: list[HostLaunch], pool: ThreadPoolExecutor | None) -> None:
@@ -216,7 +221,7 @@ class HostMirror:
     def _records_of(self, named_inputs: dict) -> list[_Mirrored]:
         """The record of every array argument and struct field on the mirror's device, made where its
         name is new or its array (pointer, shape, strides, type) changed, after a new layout where one
-        outgrew its slot."""
+        outgrew its slot or a name is new."""
         records, outgrown, new_name = [], set(), False
         for name, value in named_inputs.items():
             pairs = ([(full, getattr(value, field)) for field, full in self._field_names(name, value)]
