@@ -110,6 +110,13 @@ def test_the_mirror_lays_out_its_slots_again_when_an_array_outgrows_its_own(devi
     np.testing.assert_array_equal(shared.values.numpy(), [5.0, 10.0])
     with pytest.raises(ValueError, match="4-byte words; flags"):
         mirror.launch(scale_in_place, 3, {"s": s, "flags": wp.zeros(3, dtype=wp.uint8, device=device)})
+    # a launch refused part-way leaves a renewed record that outgrew its slot; the next launch lays it out
+    t.values = wp.array(np.arange(100, dtype=np.float64), device=device)
+    with pytest.raises(ValueError, match="4-byte words; flags"):
+        mirror.launch(scale_in_place, 100, {"t": t, "flags": wp.zeros(3, dtype=wp.uint8, device=device)})
+    mirror.launch(scale_in_place, 100, {"t": t})
+    np.testing.assert_array_equal(t.values.numpy(), 3.0 * np.arange(100))
+    assert mirror._slots["t.values"][1] >= 2 * 100  # its slot holds it: no spill into the next slot
 
 
 def busy_scene() -> Scene:

@@ -232,6 +232,7 @@ class HostMirror:
                 record = self._records.get(full)
                 if record is None or record.key != (a.ptr, a.shape, a.strides, a.dtype):
                     record = self._records[full] = _Mirrored(full, a, not self._is_read_only(full), record)
+                if record.pack is None:  # not placed yet (new, renewed, or left by a launch refused part-way)
                     if full not in self._slots:
                         new_name = True
                     elif self._slots[full][1] < record.words:
