@@ -262,9 +262,6 @@ def _plan(args) -> RunPlan:
                              "use 'warpmedyan minimize' for mechanics alone")
         if args.tau_epsilon is not None and not 0 < args.tau_epsilon <= 1:
             raise UsageError(f"--tau-epsilon must be in (0, 1] (got {args.tau_epsilon})")
-        if args.chemistry == "tau" and scene.chemistry.diffusion_channels == "compartment":
-            raise UsageError("--chemistry tau reads a diffusion channel per direction: set the scene's "
-                             "'chemistry.diffusion_channels' to \"direction\" or leave it out")
         out = args.out or str(Path(args.scene).with_suffix(".vtkhdf"))
         outs = [out] if args.replicas is None else [str(p) for p in replica_paths(out, args.replicas)]
         _check_outputs(out, outs, Path(args.scene), "the scene file itself", args.force)

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-__all__ = ["Actin", "Chemistry", "Formin", "Linkers", "Motors", "TimedEvent", "diffusion_layout", "read_chemistry",
-           "SPECIES_DEFAULT_DIFFUSION"]
+__all__ = ["Actin", "Chemistry", "Formin", "Linkers", "Motors", "TimedEvent", "diffusion_layout",
+           "per_compartment_applies", "read_chemistry", "SPECIES_DEFAULT_DIFFUSION"]
 
 SPECIES_DEFAULT_DIFFUSION = {"actin": 20.0, "formin": 13.0, "alpha_actinin": 12.0, "myosin": 2.8}
 """µm²/s. Actin from the paper (Hu & Papoian 2010); the others scaled from actin's 42 kDa by
@@ -133,13 +133,19 @@ def _rate(t, name: str, default: float) -> float:
     return t.number(name, default, positive=False, minimum=0.0)
 
 
+def per_compartment_applies(engine: str, diffusion_step: float) -> bool:
+    """Whether diffusion channels per compartment can run: only the exact NRM fires diffusion jumps as
+    events from them (tau-leaping and the split, ``diffusion_step`` > 0, read one channel per direction)."""
+    return engine == "nrm" and diffusion_step == 0
+
+
 def diffusion_layout(chemistry: Chemistry, engine: str) -> str:
     """The diffusion channels' layout a run of ``engine`` ("nrm" or "tau") uses: the scene's
-    ``diffusion_channels`` where given, else one channel per compartment for the exact NRM's jumps (fewer
-    reschedules per jump, the same process) and one per direction where tau-leaping reads them."""
+    ``diffusion_channels`` where given, else one channel per compartment where it applies (fewer
+    reschedules per jump, the same process) and one per direction otherwise."""
     if chemistry.diffusion_channels is not None:
         return chemistry.diffusion_channels
-    return "compartment" if engine == "nrm" and chemistry.diffusion_step == 0 else "direction"
+    return "compartment" if per_compartment_applies(engine, chemistry.diffusion_step) else "direction"
 
 
 def read_chemistry(t, error) -> Chemistry:
@@ -155,7 +161,7 @@ def read_chemistry(t, error) -> Chemistry:
     diffusion_channels = None  # not given: the engine's own (diffusion_layout)
     if t.has("diffusion_channels"):
         diffusion_channels = t.string("diffusion_channels", ("direction", "compartment"))
-    if diffusion_channels == "compartment" and (engine != "nrm" or diffusion_step > 0):
+    if diffusion_channels == "compartment" and not per_compartment_applies(engine, diffusion_step):
         raise error(f"'{t.key('diffusion_channels')}' = \"compartment\" is for the exact NRM's diffusion jumps: it "
                     f"needs '{t.key('engine')}' = \"nrm\" and '{t.key('diffusion_step')}' = 0 (no split); "
                     "use \"direction\" otherwise")

@@ -23,7 +23,7 @@ from .mechanics import ForceField
 from .minimizer import MinimizeResult
 from .network import build_network, copies, diffusion_constants, initial_counts, total_copies
 from .scene import Scene
-from .scene_chemistry import diffusion_layout
+from .scene_chemistry import diffusion_layout, per_compartment_applies
 from .state import build_state
 from .tau_leaping import TauLeapEngine
 
@@ -84,10 +84,11 @@ class Simulation:
             if self.engine_name not in ("nrm", "tau"):
                 raise ValueError(f"engine must be 'nrm' or 'tau' (got {self.engine_name!r})")
             self.diffusion_channels = diffusion_channels or diffusion_layout(self.chemistry, self.engine_name)
-            split = self.chemistry.diffusion_step > 0
-            if self.diffusion_channels == "compartment" and (self.engine_name != "nrm" or split):
-                raise ValueError("diffusion channels per compartment are the exact NRM's, without a diffusion split "
-                                 f"(engine {self.engine_name!r}, diffusion_step {self.chemistry.diffusion_step} s)")
+            step = self.chemistry.diffusion_step
+            if self.diffusion_channels == "compartment" and not per_compartment_applies(self.engine_name, step):
+                raise ValueError(f"diffusion channels per compartment are the exact NRM's, without a diffusion split "
+                                 f"(engine {self.engine_name!r}, diffusion_step {step} s): set the scene's "
+                                 "'chemistry.diffusion_channels' to \"direction\" or leave it out")
             self.network = build_network(scene, self.grid, self.filament_chemistry.can_nucleate,
                                          self.diffusion_channels)
             counts = initial_counts(scene, self.grid, self.network, self.rng)
