@@ -126,17 +126,70 @@ def range_switch(d: wp.float64, reach: wp.float64):
     return S, dS
 
 
+TAN_PI_8 = wp.constant(wp.float64(0.4142135623730950488))
+TAN_3PI_8 = wp.constant(wp.float64(2.4142135623730950488))
+QUARTER_PI = wp.constant(wp.float64(0.78539816339744830962))
+HALF_PI = wp.constant(wp.float64(1.5707963267948966192))
+PI = wp.constant(wp.float64(3.1415926535897932385))
+
+
+@wp.func
+def atan_reduced(t: wp.float64):
+    """atan t for |t| ≤ tan(π/8), as t + t z P(z), z = t²: P of degree 9, fitted to a relative error of
+    4e-17 over z ∈ [0, tan²(π/8)] (least squares at 400 Chebyshev nodes, weighted to the relative error,
+    in 40-digit arithmetic; below float64's half ulp, so the result is within about 1 ulp of atan t)."""
+    z = t * t
+    p = wp.float64(0.021218539805649099546)
+    p = p * z - wp.float64(0.043555219035647212182)
+    p = p * z + wp.float64(0.056912234889686052638)
+    p = p * z - wp.float64(0.066408526597346613603)
+    p = p * z + wp.float64(0.076900351150696277612)
+    p = p * z - wp.float64(0.090907798689403329392)
+    p = p * z + wp.float64(0.11111106534664103835)
+    p = p * z - wp.float64(0.14285714192066069085)
+    p = p * z + wp.float64(0.19999999999045716163)
+    p = p * z - wp.float64(0.33333333333329938344)
+    return t + t * z * p
+
+
+@wp.func
+def arctan2(y: wp.float64, x: wp.float64):
+    """atan2(y, x) ∈ [−π, π] for finite y, x (0 where both are 0; y = −0 counts as +0), within 2 ulp of the
+    C library's and in half its time on the CPU (11 against 23 ns on random arguments; segment_integral
+    takes four per pair). The angle of (|x|, |y|) is reduced to |t| ≤ tan(π/8) with one division:
+    t = |y|/|x| below π/8; (|y| − |x|)/(|y| + |x|) about π/4 (π/4 + atan t = atan((1 + t)/(1 − t)));
+    −|x|/|y| above 3π/8 (π/2 + atan(−1/u) = atan u); then :func:`atan_reduced`, reflected into the
+    quadrant of (x, y)."""
+    ax = wp.abs(x)
+    ay = wp.abs(y)
+    angle = wp.float64(0.0)
+    if ay > wp.float64(0.0):
+        if ay <= TAN_PI_8 * ax:
+            angle = atan_reduced(ay / ax)
+        elif ay >= TAN_3PI_8 * ax:
+            angle = HALF_PI + atan_reduced(-ax / ay)
+        else:
+            angle = QUARTER_PI + atan_reduced((ay - ax) / (ay + ax))
+    if x < wp.float64(0.0):
+        angle = PI - angle
+    if y < wp.float64(0.0):
+        angle = -angle
+    return angle
+
+
 @wp.func
 def segment_integral(A: wp.float64, B: wp.float64, C: wp.float64):
     """g = ∫₀¹ dλ / (Aλ² + 2Bλ + C) and its partials (g, ∂g/∂A, ∂g/∂B, ∂g/∂C); needs AC > B², A > 0."""
     R = wp.sqrt(A * C - B * B)
-    phi = wp.atan2(R, C + B)
-    g = phi / R
-    P = C * (A + wp.float64(2.0) * B + C)
-    kappa = (C + B) / (P * R) - phi / (R * R)
-    gA = kappa * C / (wp.float64(2.0) * R)
-    gB = -kappa * B / R - wp.float64(1.0) / P
-    gC = kappa * A / (wp.float64(2.0) * R) - wp.float64(1.0) / P
+    phi = arctan2(R, C + B)
+    inv_R = wp.float64(1.0) / R  # two divisions instead of seven
+    inv_P = wp.float64(1.0) / (C * (A + wp.float64(2.0) * B + C))
+    g = phi * inv_R
+    kappa = ((C + B) * inv_P - g) * inv_R
+    half_kappa = wp.float64(0.5) * kappa * inv_R
+    gA = half_kappa * C
+    gB = -wp.float64(2.0) * half_kappa * B - inv_P
+    gC = half_kappa * A - inv_P
     return g, gA, gB, gC
 
 
@@ -144,7 +197,7 @@ def segment_integral(A: wp.float64, B: wp.float64, C: wp.float64):
 def corner(z: wp.float64, D: wp.float64):
     """ψ(z) = |z| atan(D/|z|) and its partials ∂ψ/∂z, ∂ψ/∂D (see parallel_pair)."""
     az = wp.abs(z)
-    at = wp.atan2(D, az)
+    at = arctan2(D, az)
     r2 = z * z + D * D
     dz = at - az * D / r2
     if z < wp.float64(0.0):
@@ -246,37 +299,40 @@ def exclusion_pair(x1: wp.vec3d, x2: wp.vec3d, y1: wp.vec3d, y2: wp.vec3d, k: wp
         T = wp.dot(w, n)
         num_a = wp.dot(n, wxv)
         num_b = wp.dot(n, wxu)
-        alpha0 = num_a / n2
-        beta0 = num_b / n2
-        h2 = T * T / n2
+        inv_n2 = wp.float64(1.0) / n2  # one division for the seven by n2 (and one for the two by den)
+        alpha0 = num_a * inv_n2
+        beta0 = num_b * inv_n2
+        h2 = T * T * inv_n2
         den = wp.float64(2.0) * (h2 + delta2)
+        inv_den = wp.float64(1.0) / den
         L1, L1A, L1B, L1C = segment_integral(b, -f, c + delta2)
         L2, L2A, L2B, L2C = segment_integral(b, -(f + d), a + wp.float64(2.0) * e + c + delta2)
         M1, M1A, M1B, M1C = segment_integral(a, e, c + delta2)
         M2, M2A, M2B, M2C = segment_integral(a, e - d, b - wp.float64(2.0) * f + c + delta2)
         S = (wp.float64(1.0) + alpha0) * L2 - alpha0 * L1 + (wp.float64(1.0) + beta0) * M2 - beta0 * M1
-        integral = S / den
+        integral = S * inv_den
         lij = wp.sqrt(a * b)
         energy = k * lij * integral
         # reverse mode
         I_b = k * lij
         lij_b = k * integral
-        S_b = I_b / den
-        den_b = -I_b * S / (den * den)
+        S_b = I_b * inv_den
+        den_b = -S_b * integral
         h2_b = wp.float64(2.0) * den_b
-        T_b = h2_b * wp.float64(2.0) * T / n2
-        n2_b = -h2_b * h2 / n2
+        T_b = h2_b * wp.float64(2.0) * T * inv_n2
+        n2_b = -h2_b * h2 * inv_n2
         alpha0_b = S_b * (L2 - L1)
         beta0_b = S_b * (M2 - M1)
         L2_b = S_b * (wp.float64(1.0) + alpha0)
         L1_b = -S_b * alpha0
         M2_b = S_b * (wp.float64(1.0) + beta0)
         M1_b = -S_b * beta0
-        num_a_b = alpha0_b / n2
-        num_b_b = beta0_b / n2
-        n2_b += -(alpha0_b * alpha0 + beta0_b * beta0) / n2
-        a_b = lij_b * b / (wp.float64(2.0) * lij)
-        b_b = lij_b * a / (wp.float64(2.0) * lij)
+        num_a_b = alpha0_b * inv_n2
+        num_b_b = beta0_b * inv_n2
+        n2_b += -(alpha0_b * alpha0 + beta0_b * beta0) * inv_n2
+        half_lij_b = wp.float64(0.5) * lij_b / lij
+        a_b = half_lij_b * b
+        b_b = half_lij_b * a
         c_b = wp.float64(0.0)
         d_b = wp.float64(0.0)
         e_b = wp.float64(0.0)

@@ -15,6 +15,7 @@ import reference as ref
 from conftest import TOLERANCE, finite_difference_forces, make_sim, relative_error
 
 from warpmedyan import Scene, Simulation
+from warpmedyan.kernels import volume_exclusion as kv
 
 K = 1.0e5 / 108.0**2
 DELTA = 0.1  # nm, the default regularization
@@ -71,6 +72,35 @@ DEGENERATE = {
     "crossing_at_1nm": ([0, -50, 0], [0, 50, 0], [-30, 0, 1], [70, 20, 1], 1e-9),
     "short_cylinders": ([0, 0, 0], [2.7, 0, 0], [1, 3, 0], [1, 3, 2.7], 1e-9),
 }
+
+
+@wp.kernel
+def _arctan2_kernel(y: wp.array(dtype=wp.float64), x: wp.array(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+    i = wp.tid()
+    out[i] = kv.arctan2(y[i], x[i])
+
+
+def test_arctan2_within_two_ulp_of_the_library(device):
+    """The closed form's polynomial atan2 against numpy's (the C library's, correctly rounded to within
+    an ulp) on 200,000 random points over 16 decades of |y|/|x| in all four quadrants, plus the axes and
+    the octant edges where its reduction switches; atan2(0, 0) is 0, and −0 counts as +0."""
+    rng = np.random.default_rng(7)
+    n = 200_000
+    y = rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8, n)
+    x = rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8, n)
+    edges = np.tan(np.pi / 8 * np.arange(5))  # 0, tan(π/8), 1, tan(3π/8), ~1.6e16
+    ey = np.concatenate([edges, edges * (1 + 1e-15), edges * (1 - 1e-15), [1.0, 0.0, -1.0, 3.0, 0.0]])
+    ex = np.concatenate([np.ones(15), [0.0, -1.0, 0.0, -1e-300, 0.0]])
+    y = np.concatenate([y, ey, -ey, ey, -ey])
+    x = np.concatenate([x, ex, ex, -ex, -ex])
+    out = wp.zeros(len(y), dtype=wp.float64, device=device)
+    wp.launch(_arctan2_kernel, len(y), [wp.array(y, dtype=wp.float64, device=device),
+                                        wp.array(x, dtype=wp.float64, device=device)], [out], device=device)
+    got, want = out.numpy(), np.arctan2(y + 0.0, x)  # y + 0.0: −0 is taken as +0
+    both_zero = (y == 0) & (x == 0)
+    assert np.all(got[both_zero] == 0.0)
+    ulp = np.abs(got - want)[~both_zero] / np.spacing(np.abs(want[~both_zero]))
+    assert ulp.max() <= 2.0
 
 
 @needs_scipy
