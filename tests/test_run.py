@@ -171,6 +171,20 @@ def test_resume_equals_the_uninterrupted_run(tmp_path):
             assert np.array_equal(a.frame(name, -1), b.frame(name, -1))
 
 
+def test_a_resumed_run_reports_its_own_unconverged_minimizations(tmp_path):
+    """The run's count is this run's; the trajectory's goes on from its checkpoint's (a branch's too)."""
+    part = Simulation(small_scene(time=0.4), device="cpu", seed=9)
+    part.unconverged_minimizations = 7  # as if the first windows had left seven unconverged
+    assert part.run(until=0.2, out=tmp_path / "part.vtkhdf").unconverged_minimizations == 0
+    resumed, writer = Simulation.resume(tmp_path / "part.vtkhdf")
+    assert resumed.unconverged_minimizations == 7
+    object.__setattr__(resumed.scene.minimizer, "max_iterations", 1)  # some minimizations stop short
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        result = resumed.run(until=0.3, writer=writer)
+    assert result.windows == 10 and result.unconverged_minimizations >= 1
+    assert resumed.unconverged_minimizations == 7 + result.unconverged_minimizations
+
+
 def _cli(*args, **kwargs):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen([sys.executable, "-m", "warpmedyan.cli", *map(str, args)], env=env,

@@ -40,7 +40,8 @@ class Interrupted(RuntimeError):
 
 @dataclass
 class RunResult:
-    """What a run did: windows stepped, snapshots written, minimizations that did not converge."""
+    """What a run did: windows stepped, snapshots written, minimizations that did not converge (in this run;
+    the trajectory's own count, ``Simulation.unconverged_minimizations``, goes on from its checkpoint's)."""
 
     windows: int
     snapshots: int
@@ -380,7 +381,7 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
     called with the first simulation after each window. ``stop`` (default: a new one) is where the
     run's SIGINT and SIGTERM handlers record the signal (``stop["signum"]``); a caller whose own handler
     records into the same dict until these take over loses no signal. Returns the windows and
-    snapshots of the first and the unconverged minimizations of all."""
+    snapshots of the first and the unconverged minimizations of all, this run's only."""
     import contextlib
 
     from .checkpoint import capture
@@ -417,6 +418,7 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
         for signum in (signal.SIGINT, signal.SIGTERM):
             previous[signum] = signal.signal(signum, lambda s, _f: stop.__setitem__("signum", s))
     start = lead.windows_done
+    unconverged_before = sum(s.unconverged_minimizations for s in sims)  # a resume's or a branch's are the past's
     try:
         if any(w is not None and w.steps == 0 for w in writers):
             snapshot([None] * len(sims))
@@ -443,4 +445,5 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
         for writer in writers:
             if writer is not None:
                 writer.close()
-    return RunResult(lead.windows_done - start, written, sum(s.unconverged_minimizations for s in sims))
+    return RunResult(lead.windows_done - start, written,
+                     sum(s.unconverged_minimizations for s in sims) - unconverged_before)
