@@ -40,6 +40,7 @@ from chemistry import ring_scene, write_block  # noqa: E402
 from warpmedyan import Scene, Simulation  # noqa: E402
 from warpmedyan.batch import _checkpoint_group  # noqa: E402
 from warpmedyan.device import resolve_device  # noqa: E402
+from warpmedyan.simulation import frozen_heap  # noqa: E402
 from warpmedyan.trajectory import Trajectory, TrajectoryWriter  # noqa: E402
 
 MINIMIZERS = {"lbfgs": {"method": "lbfgs"},
@@ -67,13 +68,14 @@ def measure(scene: Scene, device: str, windows: int, warmup: int, checkpoint: st
     with tempfile.TemporaryDirectory() as tmp:
         writer = TrajectoryWriter.create(Path(tmp) / "bench.vtkhdf", sim)
         start = time.perf_counter()
-        for k in range(windows):
-            result = sim.step()
-            if (k + 1) % 10 == 0:
-                t = time.perf_counter()
-                writer.write(sim, result)
-                split["output"] += time.perf_counter() - t
-        wp.synchronize_device(device)
+        with frozen_heap():  # as a run's windows
+            for k in range(windows):
+                result = sim.step()
+                if (k + 1) % 10 == 0:
+                    t = time.perf_counter()
+                    writer.write(sim, result)
+                    split["output"] += time.perf_counter() - t
+            wp.synchronize_device(device)
         wall = time.perf_counter() - start
         writer.close()
     split.update({k: sim.timings[k] - before[k] for k in before})

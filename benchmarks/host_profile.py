@@ -10,7 +10,9 @@ cProfile's cost per call (about 1 µs) inflates functions made of many small cal
 mirror's staging, two or three times. ``--timers`` measures instead, without the profiler, the host's
 wall time inside each function of ``TIMED`` (with their callees, waits on the device included; a
 function that calls itself counts once): the real split of a window's host time, function by function.
-``--device-time`` records instead the device's own activity (``wp.timing_begin`` with ``TIMING_ALL``:
+Each output also gives the time of Python's garbage collector over the profiled windows (its collections,
+timed by ``gc.callbacks``). The windows run with the heap frozen, as a run's do
+(``warpmedyan.simulation.frozen_heap``), unless ``--thawed``. ``--device-time`` records instead the device's own activity (``wp.timing_begin`` with ``TIMING_ALL``:
 each kernel launch, graph launch, copy and fill on a CUDA device, with its time on the device): per
 replica-window their count and device ms by kind, then the ``--top`` names with the most device time.
 Their sum against the wall time tells whether the window is bound by the host or by the device (several
@@ -28,16 +30,18 @@ and benchmarks/ring_phases.py or steady_state.py for throughput.
 
     python benchmarks/host_profile.py (--checkpoint FILE | --scene FILE) [--device cuda:0] [--replicas 15]
         [--windows 20] [--warmup 5] [--shift 10] [--together] [--top 40] [--stats out.prof]
-        [--timers | --device-time [--ungraphed]]
+        [--timers | --device-time [--ungraphed]] [--thawed]
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import cProfile
 import dataclasses
 import functools
+import gc
 import importlib
 import pstats
 import sys
@@ -54,6 +58,7 @@ from chemistry import nrm_loop  # noqa: E402
 import warpmedyan.batch  # noqa: E402
 from warpmedyan.batch import Batch  # noqa: E402
 from warpmedyan.scene import Scene  # noqa: E402
+from warpmedyan.simulation import frozen_heap  # noqa: E402
 
 
 TIMED = ("batch.Batch.chemistry", "batch.Batch._begin_chemistry", "batch.Batch._advance_engines",
@@ -111,6 +116,27 @@ class Timers:
             if self.calls[label]:
                 out.append(f"{self.calls[label] / per:9.2f} {1e3 * self.seconds[label] / per:9.3f}  {label}")
         return out
+
+
+class CollectorTimer:
+    """The garbage collector's collections and their wall seconds while ``on`` (``gc.callbacks``)."""
+
+    def __init__(self):
+        self.on, self.seconds, self.collections, self._start = False, 0.0, 0, None
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._start = time.perf_counter()
+        elif self.on and self._start is not None:
+            self.seconds += time.perf_counter() - self._start
+            self.collections += 1
+
+    def line(self, per: int, frozen: int) -> str:
+        """The collector's ms per replica-window; ``frozen``: the objects the heap's freeze held (0: none)."""
+        heap = f"{frozen} objects frozen, as in a run" if frozen else "heap not frozen: --thawed"
+        return (f"garbage collector: {1e3 * self.seconds / per:.3f} ms per replica-window in {self.collections} "
+                f"collections ({heap})")
 
 
 KINDS = {wp.TIMING_KERNEL: "kernel", wp.TIMING_KERNEL_BUILTIN: "builtin kernel", wp.TIMING_MEMCPY: "copy",
@@ -181,6 +207,8 @@ def main() -> None:
                       help="record the CUDA device's activities (kernels, graphs, copies, fills) instead of cProfile")
     parser.add_argument("--ungraphed", action="store_true",
                         help="with --device-time: launch the minimizer's trials from the host, kernel by kernel")
+    parser.add_argument("--thawed", action="store_true",
+                        help="profile the windows without freezing the heap for the garbage collector (a run freezes it)")
     args = parser.parse_args()
     if args.ungraphed and not args.device_time:
         parser.error("--ungraphed lists the minimizer's kernels for --device-time; give both")
@@ -199,9 +227,13 @@ def main() -> None:
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     else:
         profile.enable()
-    for _ in range(args.windows):
-        batch.step()
-    wp.synchronize_device(args.device)
+    collector = CollectorTimer()
+    with contextlib.nullcontext() if args.thawed else frozen_heap():
+        collector.on = True
+        for _ in range(args.windows):
+            batch.step()
+        wp.synchronize_device(args.device)
+        collector.on, frozen = False, gc.get_freeze_count()
     profile.disable()
     wall = time.perf_counter() - start
     activities = wp.timing_end() if args.device_time else None
@@ -209,6 +241,7 @@ def main() -> None:
     under = "with timers" if timers is not None else "with device timing" if args.device_time else "under the profiler"
     print(f"{wp.get_device(args.device).name}: {args.replicas} replicas, {args.windows} windows, "
           f"{1e3 * wall / per:.2f} ms per replica-window {under}; NRM loop: {nrm_loop(batch.sims[0])}")
+    print(collector.line(per, frozen))
     if timers is not None:
         print("\n".join(timers.lines(per)))
         return

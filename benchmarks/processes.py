@@ -116,6 +116,7 @@ def worker(task: dict) -> None:
 
     from warpmedyan.batch import Batch
     from warpmedyan.scene import Scene
+    from warpmedyan.simulation import frozen_heap
 
     seed = 1000 * task["process"] + 1
     nrm_host = False if task["process"] < task["device_loops"] else None
@@ -141,9 +142,10 @@ def worker(task: dict) -> None:
         wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     start, cpu_start, main_start = time.perf_counter(), os.times(), time.thread_time()
     slowest = []
-    for _ in range(task["windows"]):
-        slowest.append(max((r.iterations for r in batch.step() if r is not None), default=0))
-    wp.synchronize_device(task["device"])
+    with frozen_heap():  # as a run's windows
+        for _ in range(task["windows"]):
+            slowest.append(max((r.iterations for r in batch.step() if r is not None), default=0))
+        wp.synchronize_device(task["device"])
     wall, cpu_end, main_cpu = time.perf_counter() - start, os.times(), time.thread_time() - main_start
     per = task["windows"] * task["replicas"]
     cpu = (cpu_end.user - cpu_start.user) + (cpu_end.system - cpu_start.system)

@@ -185,6 +185,25 @@ def test_a_resumed_run_reports_its_own_unconverged_minimizations(tmp_path):
     assert resumed.unconverged_minimizations == 7 + result.unconverged_minimizations
 
 
+def test_the_windows_run_with_the_heap_frozen_and_thaw_however_the_run_ends(tmp_path):
+    """The garbage collector skips the objects made before the windows (warpmedyan.simulation.frozen_heap)
+    while they run, and sees them again after the run, whether it finished or was stopped by a signal."""
+    import gc
+
+    from warpmedyan.simulation import Interrupted
+
+    assert gc.get_freeze_count() == 0
+    frozen = []
+    sim = Simulation(small_scene(time=0.05), device="cpu", seed=2)
+    sim.run(out=tmp_path / "done.vtkhdf", progress=lambda s: frozen.append(gc.get_freeze_count()))
+    assert len(frozen) == 5 and min(frozen) > 1000  # the scene's state, Warp's modules, ...
+    assert gc.get_freeze_count() == 0
+    stopped = Simulation(small_scene(), device="cpu", seed=2)
+    with pytest.raises(Interrupted):
+        stopped.run(out=tmp_path / "stopped.vtkhdf", stop={"signum": signal.SIGTERM})
+    assert gc.get_freeze_count() == 0
+
+
 def _cli(*args, **kwargs):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen([sys.executable, "-m", "warpmedyan.cli", *map(str, args)], env=env,

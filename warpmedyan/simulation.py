@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 import secrets
 import signal
@@ -27,7 +29,7 @@ from .scene_chemistry import diffusion_layout, per_compartment_applies
 from .state import build_state
 from .tau_leaping import TauLeapEngine
 
-__all__ = ["Simulation", "Interrupted", "RunResult", "run_windows"]
+__all__ = ["Simulation", "Interrupted", "RunResult", "frozen_heap", "run_windows"]
 
 
 class Interrupted(RuntimeError):
@@ -373,6 +375,23 @@ class Simulation:
         return result
 
 
+@contextlib.contextmanager
+def frozen_heap():
+    """Python's cyclic garbage collector ignores the objects that exist when the block starts
+    (``gc.freeze``) and sees them again when it ends (``gc.unfreeze``), however it ends.
+
+    A run's objects are nearly all made before its windows (Warp's modules and kernels, the state, the
+    recorded launches: about 220,000 tracked by the collector in actomyosin_1um), and every
+    collection of the oldest generation walked them all again: 0.53–0.79 ms per window of the contracted
+    actomyosin_1um on one CPU thread, 4–5% of the window (docs/performance.md, ``gc-s29:cpu``). Objects
+    made inside the block are collected as before; garbage cycles among the frozen ones wait for its end."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list], until: float | None,
                 progress: Callable[[Simulation], None] | None = None, stop: dict | None = None) -> RunResult:
     """The window loop of :meth:`Simulation.run` for simulations that step together (one, or the
@@ -381,9 +400,8 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
     called with the first simulation after each window. ``stop`` (default: a new one) is where the
     run's SIGINT and SIGTERM handlers record the signal (``stop["signum"]``); a caller whose own handler
     records into the same dict until these take over loses no signal. Returns the windows and
-    snapshots of the first and the unconverged minimizations of all, this run's only."""
-    import contextlib
-
+    snapshots of the first and the unconverged minimizations of all, this run's only. The windows run
+    with the heap frozen (:func:`frozen_heap`)."""
     from .checkpoint import capture
 
     lead = sims[0]
@@ -422,15 +440,16 @@ def run_windows(sims: list[Simulation], writers: list, step: Callable[[], list],
     try:
         if any(w is not None and w.steps == 0 for w in writers):
             snapshot([None] * len(sims))
-        while lead.windows_done < total:
-            results = step()
-            due = lead.windows_done % per_snapshot == 0 or lead.windows_done == total
-            if due or stop["signum"] is not None:
-                snapshot(results)
-            if progress is not None:
-                progress(lead)
-            if stop["signum"] is not None and lead.windows_done < total:
-                raise Interrupted(stop["signum"])
+        with frozen_heap():
+            while lead.windows_done < total:
+                results = step()
+                due = lead.windows_done % per_snapshot == 0 or lead.windows_done == total
+                if due or stop["signum"] is not None:
+                    snapshot(results)
+                if progress is not None:
+                    progress(lead)
+                if stop["signum"] is not None and lead.windows_done < total:
+                    raise Interrupted(stop["signum"])
         record_wall_time()
         for writer in writers:
             if writer is not None:
