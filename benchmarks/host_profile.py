@@ -12,7 +12,8 @@ wall time inside each function of ``TIMED`` (with their callees, waits on the de
 function that calls itself counts once): the real split of a window's host time, function by function.
 Each output also gives the time of Python's garbage collector over the profiled windows (its collections,
 timed by ``gc.callbacks``). The windows run with the heap frozen, as a run's do
-(``warpmedyan.simulation.frozen_heap``), unless ``--thawed``. ``--device-time`` records instead the device's own activity (``wp.timing_begin`` with ``TIMING_ALL``:
+(``warpmedyan.simulation.frozen_heap``), unless ``--thawed``.
+``--device-time`` records instead the device's own activity (``wp.timing_begin`` with ``TIMING_ALL``:
 each kernel launch, graph launch, copy and fill on a CUDA device, with its time on the device): per
 replica-window their count and device ms by kind, then the ``--top`` names with the most device time.
 Their sum against the wall time tells whether the window is bound by the host or by the device (several
@@ -208,7 +209,8 @@ def main() -> None:
     parser.add_argument("--ungraphed", action="store_true",
                         help="with --device-time: launch the minimizer's trials from the host, kernel by kernel")
     parser.add_argument("--thawed", action="store_true",
-                        help="profile the windows without freezing the heap for the garbage collector (a run freezes it)")
+                        help="profile the windows without freezing the heap for the garbage collector "
+                             "(a run freezes it)")
     args = parser.parse_args()
     if args.ungraphed and not args.device_time:
         parser.error("--ungraphed lists the minimizer's kernels for --device-time; give both")

@@ -126,8 +126,6 @@ def range_switch(d: wp.float64, reach: wp.float64):
     return S, dS
 
 
-TAN_PI_8 = wp.constant(wp.float64(0.4142135623730950488))
-TAN_3PI_8 = wp.constant(wp.float64(2.4142135623730950488))
 QUARTER_PI = wp.constant(wp.float64(0.78539816339744830962))
 HALF_PI = wp.constant(wp.float64(1.5707963267948966192))
 PI = wp.constant(wp.float64(3.1415926535897932385))
@@ -135,38 +133,40 @@ PI = wp.constant(wp.float64(3.1415926535897932385))
 
 @wp.func
 def atan_reduced(t: wp.float64):
-    """atan t for |t| ≤ tan(π/8), as t + t z P(z), z = t²: P of degree 9, fitted to a relative error of
-    4e-17 over z ∈ [0, tan²(π/8)] (least squares at 400 Chebyshev nodes, weighted to the relative error,
-    in 40-digit arithmetic; below float64's half ulp, so the result is within about 1 ulp of atan t)."""
+    """atan t for |t| ≤ 1/2, as t + t z P(z), z = t²: P of degree 11, fitted to a relative error of 4.5e-18
+    over z ∈ [0, 1/4] (least squares at 400 Chebyshev nodes, weighted to the relative error, in 40-digit
+    arithmetic); far below float64's half ulp, so the float64 evaluation is within about 1 ulp of atan t."""
     z = t * t
-    p = wp.float64(0.021218539805649099546)
-    p = p * z - wp.float64(0.043555219035647212182)
-    p = p * z + wp.float64(0.056912234889686052638)
-    p = p * z - wp.float64(0.066408526597346613603)
-    p = p * z + wp.float64(0.076900351150696277612)
-    p = p * z - wp.float64(0.090907798689403329392)
-    p = p * z + wp.float64(0.11111106534664103835)
-    p = p * z - wp.float64(0.14285714192066069085)
-    p = p * z + wp.float64(0.19999999999045716163)
-    p = p * z - wp.float64(0.33333333333329938344)
+    p = wp.float64(0.010082059759526048093)
+    p = p * z - wp.float64(0.027382486591658002455)
+    p = p * z + wp.float64(0.041830405935385082572)
+    p = p * z - wp.float64(0.051206910952083897136)
+    p = p * z + wp.float64(0.058579821802629259381)
+    p = p * z - wp.float64(0.066637601629381905106)
+    p = p * z + wp.float64(0.076920685448132015099)
+    p = p * z - wp.float64(0.090908958683578282289)
+    p = p * z + wp.float64(0.11111110642892403357)
+    p = p * z - wp.float64(0.14285714275946937206)
+    p = p * z + wp.float64(0.19999999999897229458)
+    p = p * z - wp.float64(0.33333333333332953029)
     return t + t * z * p
 
 
 @wp.func
 def arctan2(y: wp.float64, x: wp.float64):
-    """atan2(y, x) ∈ [−π, π] for finite y, x (0 where both are 0; y = −0 counts as +0), within 2 ulp of the
-    C library's and in half its time on the CPU (11 against 23 ns on random arguments; segment_integral
-    takes four per pair). The angle of (|x|, |y|) is reduced to |t| ≤ tan(π/8) with one division:
-    t = |y|/|x| below π/8; (|y| − |x|)/(|y| + |x|) about π/4 (π/4 + atan t = atan((1 + t)/(1 − t)));
-    −|x|/|y| above 3π/8 (π/2 + atan(−1/u) = atan u); then :func:`atan_reduced`, reflected into the
-    quadrant of (x, y)."""
+    """atan2(y, x) ∈ [−π, π] (0 where both are 0; y = −0 counts as +0) for |x|, |y| below about 1e307, within
+    2 ulp of the C library's and in about half its time on the CPU (14 against 28 ns on random arguments
+    here; segment_integral takes four per pair). With r = |y|/|x|, one division brings the angle to |t| ≤ 1/2:
+    t = |y|/|x| for r ≤ 1/2; t = (|y| − |x|)/(|y| + |x|) about π/4 for 1/2 < r < 2 (π/4 + atan t =
+    atan((1 + t)/(1 − t)); the difference is exact there, by Sterbenz's lemma); t = −|x|/|y| for r ≥ 2
+    (π/2 + atan(−1/u) = atan u); then :func:`atan_reduced`, reflected into the quadrant of (x, y)."""
     ax = wp.abs(x)
     ay = wp.abs(y)
     angle = wp.float64(0.0)
     if ay > wp.float64(0.0):
-        if ay <= TAN_PI_8 * ax:
+        if ay <= wp.float64(0.5) * ax:
             angle = atan_reduced(ay / ax)
-        elif ay >= TAN_3PI_8 * ax:
+        elif ay >= wp.float64(2.0) * ax:
             angle = HALF_PI + atan_reduced(-ax / ay)
         else:
             angle = QUARTER_PI + atan_reduced((ay - ax) / (ay + ax))
@@ -182,7 +182,7 @@ def segment_integral(A: wp.float64, B: wp.float64, C: wp.float64):
     """g = ∫₀¹ dλ / (Aλ² + 2Bλ + C) and its partials (g, ∂g/∂A, ∂g/∂B, ∂g/∂C); needs AC > B², A > 0."""
     R = wp.sqrt(A * C - B * B)
     phi = arctan2(R, C + B)
-    inv_R = wp.float64(1.0) / R  # two divisions instead of seven
+    inv_R = wp.float64(1.0) / R  # two divisions instead of eight
     inv_P = wp.float64(1.0) / (C * (A + wp.float64(2.0) * B + C))
     g = phi * inv_R
     kappa = ((C + B) * inv_P - g) * inv_R
@@ -299,7 +299,7 @@ def exclusion_pair(x1: wp.vec3d, x2: wp.vec3d, y1: wp.vec3d, y2: wp.vec3d, k: wp
         T = wp.dot(w, n)
         num_a = wp.dot(n, wxv)
         num_b = wp.dot(n, wxu)
-        inv_n2 = wp.float64(1.0) / n2  # one division for the seven by n2 (and one for the two by den)
+        inv_n2 = wp.float64(1.0) / n2  # one division for the eight by n2 (and one for the three by den)
         alpha0 = num_a * inv_n2
         beta0 = num_b * inv_n2
         h2 = T * T * inv_n2

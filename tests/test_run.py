@@ -172,7 +172,7 @@ def test_resume_equals_the_uninterrupted_run(tmp_path):
 
 
 def test_a_resumed_run_reports_its_own_unconverged_minimizations(tmp_path):
-    """The run's count is this run's; the trajectory's goes on from its checkpoint's (a branch's too)."""
+    """The run's count is this run's; the trajectory's goes on from its checkpoint's."""
     part = Simulation(small_scene(time=0.4), device="cpu", seed=9)
     part.unconverged_minimizations = 7  # as if the first windows had left seven unconverged
     assert part.run(until=0.2, out=tmp_path / "part.vtkhdf").unconverged_minimizations == 0
@@ -187,7 +187,8 @@ def test_a_resumed_run_reports_its_own_unconverged_minimizations(tmp_path):
 
 def test_the_windows_run_with_the_heap_frozen_and_thaw_however_the_run_ends(tmp_path):
     """The garbage collector skips the objects made before the windows (warpmedyan.simulation.frozen_heap)
-    while they run, and sees them again after the run, whether it finished or was stopped by a signal."""
+    while they run, and sees them again after the run, whether it finished or was stopped by a signal; a
+    heap its caller froze stays frozen."""
     import gc
 
     from warpmedyan.simulation import Interrupted
@@ -202,6 +203,13 @@ def test_the_windows_run_with_the_heap_frozen_and_thaw_however_the_run_ends(tmp_
     with pytest.raises(Interrupted):
         stopped.run(out=tmp_path / "stopped.vtkhdf", stop={"signum": signal.SIGTERM})
     assert gc.get_freeze_count() == 0
+    gc.freeze()  # a caller's own freeze is left as it was
+    try:
+        held = gc.get_freeze_count()
+        Simulation(small_scene(time=0.02), device="cpu", seed=2).run(out=tmp_path / "caller.vtkhdf")
+        assert gc.get_freeze_count() > held // 2  # not thawed (reference counting frees a few)
+    finally:
+        gc.unfreeze()
 
 
 def _cli(*args, **kwargs):

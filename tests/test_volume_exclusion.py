@@ -82,17 +82,22 @@ def _arctan2_kernel(y: wp.array(dtype=wp.float64), x: wp.array(dtype=wp.float64)
 
 def test_arctan2_within_two_ulp_of_the_library(device):
     """The closed form's polynomial atan2 against numpy's (the C library's, correctly rounded to within
-    an ulp) on 200,000 random points over 16 decades of |y|/|x| in all four quadrants, plus the axes and
-    the octant edges where its reduction switches; atan2(0, 0) is 0, and −0 counts as +0."""
+    an ulp): 200,000 random points with |y| and |x| over 16 decades each in all four quadrants; 200,000 whose
+    ratio |y|/|x| lies densely around the reduction's switches at 1/2 and 2 (and π/8, 3π/8); the axes; and
+    0, where atan2(0, 0) is 0, and −0 counts as +0."""
     rng = np.random.default_rng(7)
     n = 200_000
     y = rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8, n)
     x = rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8, n)
-    edges = np.tan(np.pi / 8 * np.arange(5))  # 0, tan(π/8), 1, tan(3π/8), ~1.6e16
-    ey = np.concatenate([edges, edges * (1 + 1e-15), edges * (1 - 1e-15), [1.0, 0.0, -1.0, 3.0, 0.0]])
-    ex = np.concatenate([np.ones(15), [0.0, -1.0, 0.0, -1e-300, 0.0]])
-    y = np.concatenate([y, ey, -ey, ey, -ey])
-    x = np.concatenate([x, ex, ex, -ex, -ex])
+    ratio = np.concatenate([rng.uniform(0.3, 0.7, n // 4), rng.uniform(1.5, 2.6, n // 4),
+                            rng.uniform(0.0, 4.0, n // 2)])
+    scale = 10.0 ** rng.uniform(-6, 6, n)
+    sign_y, sign_x = rng.choice([-1.0, 1.0], n), rng.choice([-1.0, 1.0], n)
+    edges = np.array([0.0, 0.5, 2.0, np.tan(np.pi / 8), np.tan(3 * np.pi / 8), 1.0])
+    ey = np.concatenate([edges, np.nextafter(edges, 1), np.nextafter(edges, -1)[1:], [1.0, 0.0, -1.0, 3.0, 0.0]])
+    ex = np.concatenate([np.ones(17), [0.0, -1.0, 0.0, -1e-300, 0.0]])
+    y = np.concatenate([y, sign_y * ratio * scale, ey, -ey, ey, -ey])
+    x = np.concatenate([x, sign_x * scale, ex, ex, -ex, -ex])
     out = wp.zeros(len(y), dtype=wp.float64, device=device)
     wp.launch(_arctan2_kernel, len(y), [wp.array(y, dtype=wp.float64, device=device),
                                         wp.array(x, dtype=wp.float64, device=device)], [out], device=device)

@@ -378,13 +378,18 @@ class Simulation:
 @contextlib.contextmanager
 def frozen_heap():
     """Python's cyclic garbage collector ignores the objects that exist when the block starts
-    (``gc.freeze``) and sees them again when it ends (``gc.unfreeze``), however it ends.
+    (``gc.freeze``) and sees them again when it ends (``gc.unfreeze``), however it ends; where some are
+    frozen already (by the caller, or by a run in another thread) the block leaves the heap as it is.
 
     A run's objects are nearly all made before its windows (Warp's modules and kernels, the state, the
     recorded launches: about 220,000 tracked by the collector in actomyosin_1um), and every
-    collection of the oldest generation walked them all again: 0.53–0.79 ms per window of the contracted
-    actomyosin_1um on one CPU thread, 4–5% of the window (docs/performance.md, ``gc-s29:cpu``). Objects
-    made inside the block are collected as before; garbage cycles among the frozen ones wait for its end."""
+    collection of the oldest generation walked them all again: 0.57–0.77 ms per window of actomyosin_1um
+    on one CPU thread, 4–6% of a window, against 0.01–0.02 frozen (docs/performance.md, ``gc-s29:cpu``).
+    Objects made inside the block are collected as before; garbage cycles among the frozen ones wait
+    for its end."""
+    if gc.get_freeze_count():
+        yield
+        return
     gc.freeze()
     try:
         yield
