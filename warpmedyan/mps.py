@@ -31,7 +31,8 @@ from pathlib import Path
 
 from .device import BLOCKING_SYNC_VARIABLE
 
-__all__ = ["MAX_CLIENTS", "MpsError", "connected", "daemon", "machine_wide", "servers", "CONTROL"]
+__all__ = ["MAX_CLIENTS", "MpsError", "connected", "daemon", "machine_wide", "servers", "start_refusal",
+           "unconnected", "CONTROL"]
 
 CONTROL = "nvidia-cuda-mps-control"
 """The MPS control program (CUDA's driver package installs it beside nvidia-smi)."""
@@ -63,6 +64,17 @@ def clients_refusal(clients: int, what: str, option: str) -> str | None:
     if clients <= MAX_CLIENTS:
         return None
     return f"--mps takes at most {MAX_CLIENTS} {what}, the clients MPS serves on one GPU (got {option} {clients})"
+
+
+def start_refusal(err: MpsError, who: str) -> str:
+    """What a run or sweep says where the daemon could not start (``err``) for its ``who`` (processes, workers)."""
+    return f"--mps: {err}; leave --mps out to run the {who} by turns"
+
+
+def unconnected(who: str) -> str:
+    """The warning where none of the ``who`` (processes, workers) connected to the daemon (:func:`connected`)."""
+    return (f"no {who} connected to the MPS daemon, so they share the GPU by turns (is MPS allowed on this GPU "
+            "and driver?)")
 
 
 def _control(env: dict[str, str], command: str | None = None) -> subprocess.CompletedProcess:

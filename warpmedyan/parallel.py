@@ -107,7 +107,7 @@ def run_in_processes(args, plan) -> int:
         with mps_service.daemon() as variables:  # MpsError comes from its start alone
             return _run_processes(args, plan, variables)
     except mps_service.MpsError as err:
-        raise cli.UsageError(f"--mps: {err}; leave --mps out to run the processes by turns") from None
+        raise cli.UsageError(mps_service.start_refusal(err, "processes")) from None
     except Interrupted as err:  # a SIGTERM outside the processes' own handling (starting or stopping the daemon)
         print(f"warpmedyan run: stopped by signal {signal.Signals(err.signum).name}", file=sys.stderr)
         return 128 + err.signum
@@ -145,8 +145,7 @@ def _run_processes(args, plan, variables: dict[str, str]) -> int:
         seeds = [seed for fact in facts for seed in fact["seeds"]]
         connected = bool(variables) and mps_service.connected(variables)  # each process has built its batch on the GPU
         if variables and not connected:
-            print("warpmedyan run: warning: no process connected to the MPS daemon, so they share the GPU by "
-                  "turns (is MPS allowed on this GPU and driver?)", file=sys.stderr)
+            print(f"warpmedyan run: warning: {mps_service.unconnected('process')}", file=sys.stderr)
         what = cli._what(plan.outs, args.processes) + (" under MPS" if connected else "")
         print(cli._describe_run(what, facts[0], seeds, facts[0]["base_seed"],
                                 facts[0]["branched_at"], args, plan.until), file=sys.stderr)

@@ -491,8 +491,7 @@ def _check_connected(variables: dict[str, str]) -> None:
     """Warn where no worker connected to the MPS daemon of ``variables`` (the workers' CUDA contexts stay
     open until the cluster closes, so a worker that connected still has its server)."""
     if not mps_service.connected(variables):
-        warnings.warn("no worker connected to the MPS daemon, so they shared the GPU by turns (is MPS allowed on "
-                      "this GPU and driver?)", RuntimeWarning, stacklevel=3)
+        warnings.warn(mps_service.unconnected("worker"), RuntimeWarning, stacklevel=3)
 
 
 @contextlib.contextmanager
@@ -516,7 +515,7 @@ def _dask_client(scheduler: str | None, local_cluster: int | None, retries: int,
                 try:
                     variables = stack.enter_context(mps_service.daemon())
                 except mps_service.MpsError as err:
-                    raise SweepError(f"--mps: {err}; leave --mps out to run the workers by turns") from None
+                    raise SweepError(mps_service.start_refusal(err, "workers")) from None
                 env.update(variables)
             cluster = stack.enter_context(LocalCluster(n_workers=local_cluster, threads_per_worker=1, processes=True,
                                                        dashboard_address=None, env=env))

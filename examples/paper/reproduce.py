@@ -106,7 +106,7 @@ def run(args) -> int:
         with mps.daemon() as variables:
             return _run_piece(args, dict(env, **variables))
     except mps.MpsError as err:
-        print(f"reproduce.py run: --mps: {err}; leave --mps out to run the processes by turns", file=sys.stderr)
+        print(f"reproduce.py run: {mps.start_refusal(err, 'processes')}", file=sys.stderr)
         return 2
     except Interrupted as err:  # SIGTERM: the running processes were stopped at their checkpoints
         print(f"reproduce.py run: stopped by signal {signal.Signals(err.signum).name}", file=sys.stderr)
